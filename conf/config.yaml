@@ -1,0 +1,20 @@
+# lazyq: compose simulator, matcher, aggregator, policy and experiment (DESIGN.md section 7).
+# `lazyq` runs the default experiment (random vs center-of-gravity vs A-CMOMMT on one setting);
+# `lazyq experiment=fig9` reproduces a figure; `lazyq -m ...` sweeps.
+defaults:
+  - _self_
+  - sim: default
+  - matcher: cdist
+  - aggregator: min
+  - policy: random
+  - experiment: compare
+
+seed: 0            # base seed of every random draw (counter-based, batch-independent)
+device: cpu        # every tensor is made here: cpu, cuda, cuda:1, ...
+n_threads: 1       # torch/FAISS threads per job (1 is fastest for per-step searches and parallel sweeps)
+progress: auto     # progress bars: auto (only on a terminal), true, false
+tensorboard: true  # write TensorBoard events under <job dir>/tensorboard
+
+hydra:
+  job:
+    chdir: false

@@ -1,0 +1,108 @@
+"""Paper Figs. 6, 7, 8: center-of-gravity and A-CMOMMT over robots x arena radius, and the gain.
+
+For each team size the runs and the arena radii of the sweep are batched into the E dimension
+(the simulator takes a per-environment radius), so the loop is over team sizes only.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from lazyq_torch.experiments.common import (
+    Context,
+    build_sim,
+    format_table,
+    heatmap_figure,
+    save_figure,
+    summarize,
+    write_csv,
+    _pyplot,
+)
+from lazyq_torch.experiments.policies import make_policy
+from lazyq_torch.experiments.runner import rollout
+
+
+def sweep_grid(ctx: Context, policies: dict, robots: list[int], radii: list[float], n_runs: int,
+               n_steps: int, desc: str = "sweep") -> list[dict]:
+    """Performance of each policy on every (team size, radius, run) cell: tidy rows.
+
+    Environment ``e = radius_index * n_runs + run`` of team size index ``i`` draws the random
+    numbers of global environment ``i * len(radii) * n_runs + e``, so each cell is its own stream
+    and the same cell gets the same world for every policy.
+    """
+    from tqdm.auto import tqdm
+
+    rows = []
+    n_envs = len(radii) * n_runs
+    radius = torch.tensor(radii, dtype=torch.float32).repeat_interleave(n_runs)
+    bar = tqdm(total=len(robots) * len(policies), desc=desc, disable=not ctx.progress)
+    for i, n_robots in enumerate(robots):
+        sim = build_sim(ctx, n_envs=n_envs, n_robots=int(n_robots), arena_radius=radius, env_offset=i * n_envs)
+        for name, make in policies.items():
+            result = rollout(sim, make(), n_steps, seed=int(ctx.cfg.seed))
+            for e, value in enumerate(result.performance.tolist()):
+                rows.append({"policy": name, "n_robots": int(n_robots), "arena_radius": float(radii[e // n_runs]),
+                             "run": e % n_runs, "performance": value})
+            bar.update(1)
+    bar.close()
+    return rows
+
+
+def grid_of(summary: list[dict], policy: str, robots: list[int], radii: list[float]) -> torch.Tensor:
+    """(len(robots), len(radii)) mean performance of one policy."""
+    index = {(row["n_robots"], row["arena_radius"]): row["mean"] for row in summary if row["policy"] == policy}
+    return torch.tensor([[index[(r, float(a))] for a in radii] for r in robots])
+
+
+def surface_figure(grids, robots, radii):
+    plt = _pyplot()
+    fig = plt.figure(figsize=(5.2 * len(grids), 4.6))
+    x, y = torch.meshgrid(torch.tensor(radii, dtype=torch.float32), torch.tensor(robots, dtype=torch.float32),
+                          indexing="xy")
+    for i, (title, grid) in enumerate(grids):
+        ax = fig.add_subplot(1, len(grids), i + 1, projection="3d")
+        ax.plot_surface(x.numpy(), y.numpy(), grid.numpy(), cmap="viridis", edgecolor="none")
+        ax.set_xlabel("arena radius")
+        ax.set_ylabel("robots")
+        ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def run(ctx: Context) -> dict:
+    exp = ctx.exp
+    robots, radii = [int(r) for r in exp.robots], [float(a) for a in exp.radii]
+    nodes = {"center_of_gravity": exp.policies.center_of_gravity, "acmommt": exp.policies.acmommt}
+    makers = {name: (lambda node=node: make_policy(ctx, node)) for name, node in nodes.items()}
+    rows = sweep_grid(ctx, makers, robots, radii, int(exp.n_runs), int(exp.n_steps), desc="fig6_8")
+    summary = summarize(rows, by=["policy", "n_robots", "arena_radius"], value="performance")
+    write_csv(ctx.out_dir / "results.csv", rows)
+    write_csv(ctx.out_dir / "summary.csv", summary)
+
+    cog, acm = grid_of(summary, "center_of_gravity", robots, radii), grid_of(summary, "acmommt", robots, radii)
+    gain = acm - cog
+    grids = [("Fig. 6: center of gravity", cog), ("Fig. 7: A-CMOMMT", acm), ("Fig. 8: A-CMOMMT - center of gravity", gain)]
+    save_figure(heatmap_figure(grids, radii, robots, diverging=(False, False, True)), ctx.out_dir / "fig6_8.png",
+                ctx, "summary/fig6_8")
+    save_figure(surface_figure(grids, robots, radii), ctx.out_dir / "fig6_8_surfaces.png")
+
+    ctx.metrics.update({
+        "performance/center_of_gravity": float(cog.mean()),
+        "performance/acmommt": float(acm.mean()),
+        "gain/mean": float(gain.mean()),
+        "gain/max": float(gain.max()),
+    })
+    if ctx.writer is not None:
+        for i, n_robots in enumerate(robots):
+            ctx.writer.add_scalar("fig6_8/center_of_gravity", float(cog[i].mean()), n_robots)
+            ctx.writer.add_scalar("fig6_8/acmommt", float(acm[i].mean()), n_robots)
+            ctx.writer.add_scalar("fig6_8/gain", float(gain[i].mean()), n_robots)
+    best = torch.argmax(gain).item()
+    r_best, a_best = robots[best // len(radii)], radii[best % len(radii)]
+    ctx.log(format_table([
+        {"policy": "center_of_gravity", "mean over grid": float(cog.mean()), "max": float(cog.max())},
+        {"policy": "acmommt", "mean over grid": float(acm.mean()), "max": float(acm.max())},
+        {"policy": "gain (acmommt - cog)", "mean over grid": float(gain.mean()), "max": float(gain.max())},
+    ]))
+    ctx.log(f"largest gain {float(gain.max()):.3f} at {r_best} robots, radius {a_best:g}")
+    return {"summary": summary}

@@ -1,0 +1,118 @@
+"""A-CMOMMT (Parker & Touzet 2000) as far as a robot that only senses can run it (DESIGN.md section 6).
+
+The move direction is a weighted sum of force vectors: attractive/repulsive unit vectors to
+sensed targets with the piecewise-linear magnitude of A-CMOMMT's local control, and repulsive
+unit vectors from sensed robots. A target that a sensed robot is nearer to gets a low weight,
+so only the nearest robot follows it (the "high-level" part that, without communication,
+is all a robot can estimate). With nothing sensed the robot wanders.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from lazyq_torch.policies.base import Policy, heading_action
+from lazyq_torch.policies.random import RandomPolicy
+from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
+
+
+def target_force(x: torch.Tensor, repel_until: float, full_from: float) -> torch.Tensor:
+    """Magnitude of a target's force at distance ``x`` (in sensor ranges, so 1 = range).
+
+    -1 at 0 rising linearly to 0 at ``repel_until``, then to 1 at ``full_from``, 1 up to the
+    range, 0 beyond.
+    """
+    near = -1.0 + x / repel_until
+    rising = (x - repel_until) / (full_from - repel_until)
+    force = torch.where(x < repel_until, near, torch.where(x < full_from, rising, torch.ones_like(x)))
+    return torch.where(x <= 1.0, force, torch.zeros_like(x))
+
+
+def robot_force(x: torch.Tensor, full_until: float, zero_at: float) -> torch.Tensor:
+    """Magnitude of a robot's (repulsive) force at distance ``x`` in sensor ranges.
+
+    -1 up to ``full_until``, rising linearly to 0 at ``zero_at``.
+    """
+    rising = -1.0 + (x - full_until) / (zero_at - full_until)
+    force = torch.where(x <= full_until, -torch.ones_like(x), rising)
+    return force.clamp(max=0.0)
+
+
+class ACMOMMTPolicy(Policy):
+    """Force-vector A-CMOMMT without communication.
+
+    Args:
+        target_repel_until: targets nearer than this fraction of the range repel (0.4).
+        target_full_from: attraction reaches 1 at this fraction of the range (0.64).
+        robot_full_until: robot repulsion is -1 up to this fraction of the range (1.0).
+        robot_zero_at: robot repulsion would reach 0 at this fraction of the range (1.6); only
+            sensed robots (within range) push, so with the defaults every sensed robot pushes -1.
+        robot_weight: weight of the robots' repulsion relative to the targets' forces.
+        shared_target_weight: weight of a target that a sensed robot is nearer to.
+        wander_p_change: re-draw probability of the wandering random policy.
+    """
+
+    requires_sim = True
+
+    def __init__(
+        self,
+        target_repel_until: float = 0.4,
+        target_full_from: float = 0.64,
+        robot_full_until: float = 1.0,
+        robot_zero_at: float = 1.6,
+        robot_weight: float = 1.0,
+        shared_target_weight: float = 0.1,
+        wander_p_change: float = 0.05,
+    ) -> None:
+        if not (0.0 < target_repel_until < target_full_from <= 1.0):
+            raise ValueError(
+                "need 0 < target_repel_until < target_full_from <= 1, got "
+                f"{target_repel_until}, {target_full_from}"
+            )
+        if not (0.0 <= robot_full_until < robot_zero_at):
+            raise ValueError(f"need 0 <= robot_full_until < robot_zero_at, got {robot_full_until}, {robot_zero_at}")
+        if robot_weight < 0 or not (0.0 <= shared_target_weight <= 1.0):
+            raise ValueError("robot_weight must be >= 0 and shared_target_weight in [0, 1]")
+        self.target_repel_until = float(target_repel_until)
+        self.target_full_from = float(target_full_from)
+        self.robot_full_until = float(robot_full_until)
+        self.robot_zero_at = float(robot_zero_at)
+        self.robot_weight = float(robot_weight)
+        self.shared_target_weight = float(shared_target_weight)
+        self.wander = RandomPolicy(p_change=wander_p_change, stream=STREAM_POLICY_BASE + 2)
+
+    def __repr__(self) -> str:
+        return "ACMOMMTPolicy()"
+
+    def reset(self) -> None:
+        self.wander.reset()
+
+    def act(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
+        """Args: situations (E, R, D) (unused), sim. Returns: actions (E, R, 2)."""
+        sim = self._require_sim(sim)
+        wander = self.wander.act(situations, sim)
+        sensor_range = sim.sensor_range[None, :, None]
+        t_off, t_dist, t_sensed = sim.target_offsets()  # (E, R, M, ...)
+        r_off, r_dist, r_sensed = sim.robot_offsets()  # (E, R, R, ...)
+
+        # A target is shared when a robot that the observer senses is nearer to it:
+        # shared[e, i, j] = any_l sensed[e, i, l] and dist[e, l, j] < dist[e, i, j].
+        nearer = t_dist[:, None, :, :] < t_dist[:, :, None, :]  # (E, i, l, M)
+        shared = (nearer & r_sensed[..., None]).any(dim=2)
+        weight = torch.where(shared, torch.full_like(t_dist, self.shared_target_weight), torch.ones_like(t_dist))
+        magnitude = target_force(t_dist / sensor_range, self.target_repel_until, self.target_full_from)
+        magnitude = torch.where(t_sensed, weight * magnitude, torch.zeros_like(magnitude))
+        t_unit = t_off / t_dist.clamp_min(1e-9)[..., None]
+        force = (magnitude[..., None] * t_unit).sum(-2)
+
+        r_magnitude = robot_force(r_dist / sensor_range, self.robot_full_until, self.robot_zero_at)
+        r_magnitude = torch.where(r_sensed, r_magnitude, torch.zeros_like(r_magnitude))
+        r_unit = r_off / r_dist.clamp_min(1e-9)[..., None]
+        force = force + self.robot_weight * (r_magnitude[..., None] * r_unit).sum(-2)
+
+        strength = torch.linalg.vector_norm(force, dim=-1)
+        action = heading_action(force, sim.robot_heading, strength)
+        nothing_sensed = ~(t_sensed.any(-1) | r_sensed.any(-1))
+        return torch.where(nothing_sensed[..., None], wander, action)

@@ -1,0 +1,47 @@
+"""The paper's "user-defined non-cooperative" policy (Fig. 6, Fig. 9)."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from lazyq_torch.policies.base import Policy, heading_action
+from lazyq_torch.policies.random import RandomPolicy
+from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
+
+
+class CenterOfGravityPolicy(Policy):
+    """Go to the geographical centre of the sensed targets; wander when none is sensed.
+
+    Ignores the other robots (no awareness). The robot turns towards the centroid of the
+    targets within its sensor range and moves at most the distance to it (so it settles on the
+    centroid instead of overshooting). Wandering is a :class:`RandomPolicy` with
+    ``wander_p_change``.
+
+    Args:
+        wander_p_change: re-draw probability of the wandering random policy.
+    """
+
+    requires_sim = True
+
+    def __init__(self, wander_p_change: float = 0.05) -> None:
+        self.wander = RandomPolicy(p_change=wander_p_change, stream=STREAM_POLICY_BASE + 1)
+
+    def __repr__(self) -> str:
+        return f"CenterOfGravityPolicy(wander_p_change={self.wander.p_change})"
+
+    def reset(self) -> None:
+        self.wander.reset()
+
+    def act(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
+        """Args: situations (E, R, D) (unused), sim. Returns: actions (E, R, 2)."""
+        sim = self._require_sim(sim)
+        wander = self.wander.act(situations, sim)
+        offsets, _, sensed = sim.target_offsets()
+        n_sensed = sensed.sum(-1)
+        centroid = (offsets * sensed[..., None]).sum(-2) / n_sensed.clamp_min(1)[..., None]
+        distance = torch.linalg.vector_norm(centroid, dim=-1)
+        forward = distance / sim.robot_max_speed.clamp_min(1e-12)
+        action = heading_action(centroid, sim.robot_heading, forward)
+        return torch.where((n_sensed > 0)[..., None], action, wander)

@@ -1,0 +1,63 @@
+"""The random exploration policy of DESIGN.md section 3 (paper sections 4 and 6.2)."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from lazyq_torch.policies.base import Policy
+from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
+
+
+class RandomPolicy(Policy):
+    """Held random action, re-drawn with probability ``p_change`` each step.
+
+    A new action is uniform: rotation / pi in [-1, 1], forward / max speed in [0, 1]. With
+    ``p_change = 0.05`` a robot follows circle arcs for about 20 steps (the paper's Fig. 9
+    exploration); with ``p_change = 1`` it re-draws every step (Fig. 11's exploration).
+
+    Args:
+        p_change: probability of drawing a new action, in [0, 1].
+        stream: random stream id of the simulator's counter-based generator; two policies
+            acting in one simulator (e.g. a wander fallback) use different streams.
+        seed: seed of the fallback ``torch.Generator`` used when no simulator is passed.
+
+    With a simulator, draws come from ``sim.agent_uniform`` and are batch-independent like the
+    world's own; without one, from a seeded ``torch.Generator``.
+    """
+
+    def __init__(self, p_change: float = 1.0, stream: int = STREAM_POLICY_BASE, seed: int = 0) -> None:
+        if not (0.0 <= p_change <= 1.0):
+            raise ValueError(f"p_change must be in [0, 1], got {p_change}")
+        self.p_change = float(p_change)
+        self.stream = int(stream)
+        self.seed = int(seed)
+        self._held: Optional[torch.Tensor] = None
+        self._generator: Optional[torch.Generator] = None
+
+    def __repr__(self) -> str:
+        return f"RandomPolicy(p_change={self.p_change})"
+
+    def reset(self) -> None:
+        self._held = None
+
+    def _draws(self, shape: torch.Size, device: torch.device, sim: Optional[CMOMMT]) -> torch.Tensor:
+        if sim is not None and tuple(shape) == (sim.n_envs, sim.n_robots):
+            return sim.agent_uniform(self.stream, 3)
+        if self._generator is None or self._generator.device != device:
+            self._generator = torch.Generator(device=device).manual_seed(self.seed)
+        return torch.rand((*shape, 3), generator=self._generator, device=device)
+
+    def act(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
+        """Args: situations (..., D). Returns: actions (..., 2)."""
+        shape = situations.shape[:-1]
+        draws = self._draws(shape, situations.device, sim)
+        fresh = torch.stack((2.0 * draws[..., 0] - 1.0, draws[..., 1]), dim=-1)
+        restart = self._held is None or self._held.shape != fresh.shape or (sim is not None and sim.t == 0)
+        if restart:
+            self._held = fresh
+        else:
+            change = draws[..., 2] < self.p_change
+            self._held = torch.where(change[..., None], fresh, self._held)
+        return self._held
