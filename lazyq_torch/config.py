@@ -120,17 +120,19 @@ def _walk(node: Any, path: str) -> Iterator[tuple[str, str, Any]]:
                 continue
             value = node[key] if not OmegaConf.is_missing(node, key) else "???"
             sub = f"{path}.{key}" if path else str(key)
-            if isinstance(value, (DictConfig, ListConfig)):
-                yield from _walk(value, sub) if isinstance(value, DictConfig) else _walk_list(value, sub, str(key))
+            if isinstance(value, DictConfig):
+                yield from _walk(value, sub)
+            elif isinstance(value, (ListConfig, list, tuple)):  # resolvers may return plain lists
+                yield from _walk_list(value, sub, str(key))
             else:
                 yield sub, str(key), value
 
 
-def _walk_list(node: ListConfig, path: str, name: str) -> Iterator[tuple[str, str, Any]]:
+def _walk_list(node: Any, path: str, name: str) -> Iterator[tuple[str, str, Any]]:
     for i, value in enumerate(node):
         if isinstance(value, DictConfig):
             yield from _walk(value, f"{path}[{i}]")
-        elif isinstance(value, ListConfig):
+        elif isinstance(value, (ListConfig, list, tuple)):
             yield from _walk_list(value, f"{path}[{i}]", name)
         else:
             yield f"{path}[{i}]", name, value
