@@ -7,6 +7,7 @@ defaults:
   - matcher: cdist
   - aggregator: min
   - policy: random
+  - memory: single_robot   # used by lazy policies (built by exploration, or memory.path=FILE)
   - experiment: compare
 
 seed: 0            # base seed of every random draw (counter-based, batch-independent)

@@ -1,0 +1,70 @@
+"""Paper Fig. 9: lazy Q-learning vs random, center-of-gravity and A-CMOMMT against memory size.
+
+Test setting: 10 robots, 10 moving targets, arena radius 5, 1000 steps. Each lazy run explores
+its own memory (one robot among 15..25 static targets, random policy with 5% change
+probability) and is tested with the memory's first 100, 200, ..., 900 entries. Lazy run r is
+tested on the same world (initial placement and target paths) as baseline run r: paired.
+"""
+
+from __future__ import annotations
+
+from lazyq_torch.experiments.common import (
+    Context, build_sim, format_table, save_figure, summarize, write_csv, _pyplot,
+)
+from lazyq_torch.experiments.lazy import get_memory, lazy_policy
+from lazyq_torch.experiments.policies import make_policy, selected_name
+from lazyq_torch.experiments.runner import rollout
+
+
+def run(ctx: Context) -> dict:
+    from tqdm.auto import tqdm
+
+    exp, seed = ctx.exp, int(ctx.cfg.seed)
+    sizes = [int(s) for s in exp.memory_sizes]
+    rows = []
+    baselines = build_sim(ctx, n_envs=int(exp.n_runs))
+    for name, node in exp.policies.items():
+        result = rollout(baselines, make_policy(ctx, node), int(exp.n_steps), seed=seed, progress=ctx.progress,
+                         desc=name)
+        rows.extend({"policy": name, "memory_size": 0, "run": r, "performance": v}
+                    for r, v in enumerate(result.performance.tolist()))
+
+    lazy_name = selected_name(ctx)
+    bar = tqdm(total=int(exp.n_runs_lazy) * len(sizes), desc=lazy_name, disable=not ctx.progress)
+    for run_index in range(int(exp.n_runs_lazy)):
+        memory = get_memory(ctx, seed=seed + 1000 + run_index, tag=f"memory_run{run_index}", n_entries=max(sizes))
+        sim = build_sim(ctx, n_envs=1, env_offset=run_index)
+        for size in sizes:
+            policy = lazy_policy(ctx, ctx.cfg.policy, memory=memory.truncate(size))
+            result = rollout(sim, policy, int(exp.n_steps), seed=seed)
+            rows.append({"policy": lazy_name, "memory_size": size, "run": run_index,
+                         "performance": float(result.performance[0])})
+            bar.update(1)
+    bar.close()
+
+    summary = summarize(rows, by=["policy", "memory_size"], value="performance")
+    write_csv(ctx.out_dir / "results.csv", rows)
+    write_csv(ctx.out_dir / "summary.csv", summary)
+    lazy_rows = [r for r in summary if r["policy"] == lazy_name]
+    for row in summary:
+        key = row["policy"] if row["memory_size"] == 0 else f"{row['policy']}_{row['memory_size']}"
+        ctx.metrics[f"performance/{key}"] = row["mean"]
+        if ctx.writer is not None and row["policy"] == lazy_name:
+            ctx.writer.add_scalar(f"fig9/{lazy_name}", row["mean"], row["memory_size"])
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.errorbar(sizes, [r["mean"] for r in lazy_rows], yerr=[r["std"] for r in lazy_rows], marker="o", capsize=3,
+                label=f"{lazy_name} ({exp.n_runs_lazy} runs, mean ± std)")
+    for row in summary:
+        if row["memory_size"] == 0:
+            line = ax.axhline(row["mean"], ls="--", lw=1, label=f"{row['policy']} ({row['n']} runs)")
+            ax.axhspan(row["mean"] - row["std"], row["mean"] + row["std"], color=line.get_color(), alpha=0.1)
+    ax.set_xlabel("memory size (situation-action pairs)")
+    ax.set_ylabel("performance (mean fraction of targets observed)")
+    ax.set_title("Fig. 9: lazy Q-learning vs memory size", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, ctx.out_dir / "fig9.png", ctx, "summary/fig9")
+    ctx.log(format_table(summary, ["policy", "memory_size", "n", "mean", "std", "ci95"]))
+    return {"summary": summary}

@@ -1,0 +1,192 @@
+"""The :class:`Matcher` interface: exact or approximate L1 k-nearest-neighbour search (DESIGN §7).
+
+A backend implements three small methods (``_add``, ``_search_raw``, ``_reset``); the base class
+validates inputs, keeps ``ntotal`` and ``dim``, handles empty databases and padding, moves results
+to the queries' device and breaks ties (:mod:`lazyq_torch.matchers.ties`), so every backend has
+the same contract.
+"""
+
+from __future__ import annotations
+
+import abc
+import numbers
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES, check_tie_break, search_with_ties
+
+ArrayLike = Any
+"""A torch tensor, a numpy array, or anything ``torch.as_tensor`` takes."""
+
+
+def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None) -> Tensor:
+    """Convert ``data`` to a finite float32 tensor of shape (rows, dim), or raise ``ValueError``.
+
+    Args:
+        data: (N, D) tensor or array.
+        name: what ``data`` is, for the error message (``"keys"``, ``"queries"``).
+        rows: the letter of the first axis in the message (``"N"``, ``"B"``).
+        dim: the required D, or None to accept any D >= 1.
+
+    Returns:
+        (N, D) float32 tensor on ``data``'s device (CPU for numpy), detached.
+    """
+    if isinstance(data, np.ndarray):
+        with np.errstate(over="ignore"):  # overflow to inf is reported below as a ValueError
+            array = np.asarray(data, dtype=np.float32)
+        # torch.from_numpy warns on read-only arrays (e.g. np.broadcast_to, memory maps).
+        tensor = torch.from_numpy(array if array.flags.writeable else array.copy())
+    else:
+        tensor = torch.as_tensor(data).detach()
+    expected = f"({rows}, {dim if dim is not None else 'D'})"
+    if tensor.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D array of shape {expected}, got shape {tuple(tensor.shape)}")
+    if dim is not None and tensor.shape[1] != dim:
+        raise ValueError(
+            f"{name} must have shape {expected} (D = {dim} was fixed by the first add), got shape {tuple(tensor.shape)}"
+        )
+    if tensor.shape[1] < 1:
+        raise ValueError(f"{name} must have shape {expected} with D >= 1, got shape {tuple(tensor.shape)}")
+    tensor = tensor.to(torch.float32)
+    # After the float32 conversion, so float64 values that overflow float32 are caught too.
+    if not bool(torch.isfinite(tensor).all()):
+        raise ValueError(f"{name} of shape {tuple(tensor.shape)} contain NaN or infinite values")
+    return tensor
+
+
+def check_k(k: int) -> int:
+    """Return ``k`` as an int or raise ``ValueError`` unless it is an integer >= 1."""
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
+        raise ValueError(f"k must be an integer >= 1, got {k!r}")
+    return int(k)
+
+
+class Matcher(abc.ABC):
+    """L1 k-nearest-neighbour search over a growing database of keys.
+
+    Distances are true L1 distances (never squared), so every backend agrees with a brute-force
+    reference up to ties. ``search`` pads with ``+inf`` / ``-1`` when fewer than k results exist.
+    Ties are broken per query, uniformly at random (``tie_break="random"``, DESIGN §4) from the
+    matcher's own generator seeded with ``seed``, or to the lower index (``tie_break="index"``).
+
+    Args:
+        tie_break: ``"random"`` (default) or ``"index"``.
+        seed: seed of the matcher's CPU ``torch.Generator`` used for random tie-breaking.
+
+    Attributes:
+        tie_break: the tie-breaking rule.
+        seed: the seed of the generator.
+        max_block_bytes: memory budget of one block of candidates while resolving ties.
+    """
+
+    max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES
+
+    def __init__(self, *, tie_break: str = "random", seed: int = 0) -> None:
+        self.tie_break = check_tie_break(tie_break)
+        self.seed = int(seed)
+        # On CPU whatever the keys' device: the same seed then draws the same tie keys everywhere.
+        self._generator = torch.Generator().manual_seed(self.seed)
+        self._dim: int | None = None
+        self._ntotal = 0
+
+    @property
+    def ntotal(self) -> int:
+        """N, the number of keys added since construction or the last :meth:`reset`."""
+        return self._ntotal
+
+    @property
+    def dim(self) -> int | None:
+        """D, the key dimension fixed by the first :meth:`add`; None before it."""
+        return self._dim
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The matcher's own generator (seeded with ``seed``) used when ``search`` gets none."""
+        return self._generator
+
+    def add(self, keys: ArrayLike) -> None:
+        """Append keys; the first call fixes D.
+
+        Args:
+            keys: (N, D) tensor or array, converted to float32; N may be 0.
+
+        Raises:
+            ValueError: keys are not 2-D, D differs from the fixed one, or a value is not finite.
+        """
+        keys = as_matrix(keys, "keys", "N", self._dim)
+        if self._dim is None:
+            self._dim = int(keys.shape[1])
+        if keys.shape[0]:
+            self._add(keys)
+            self._ntotal += int(keys.shape[0])
+
+    def search(self, queries: ArrayLike, k: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """The k nearest keys of each query by L1 distance.
+
+        Args:
+            queries: (B, D) tensor or array, converted to float32.
+            k: number of neighbours, >= 1; k > ntotal pads.
+            generator: source of random tie keys for this call; default the matcher's own.
+
+        Returns:
+            distances: (B, k) float32, ascending per row, ``+inf`` for padding.
+            indices: (B, k) int64 indices into the keys in order of addition, ``-1`` for padding.
+            Both on the device of ``queries`` (CPU for numpy).
+
+        Raises:
+            ValueError: k < 1, queries are not 2-D, D differs from the keys', or a value is
+                not finite.
+        """
+        k = check_k(k)
+        queries = as_matrix(queries, "queries", "B", self._dim)
+        n_queries = queries.shape[0]
+        if self._ntotal == 0 or n_queries == 0:
+            return (
+                torch.full((n_queries, k), float("inf"), device=queries.device),
+                torch.full((n_queries, k), -1, dtype=torch.int64, device=queries.device),
+            )
+        with torch.no_grad():
+            distances, indices = search_with_ties(
+                self._search_raw,
+                queries,
+                k,
+                self._ntotal,
+                tie_break=self.tie_break,
+                generator=self._generator if generator is None else generator,
+                max_bytes=self.max_block_bytes,
+            )
+        return distances.to(queries.device), indices.to(queries.device)
+
+    def reset(self) -> None:
+        """Remove every key (``ntotal`` becomes 0 and ``dim`` None). The generator keeps its state."""
+        self._reset()
+        self._dim = None
+        self._ntotal = 0
+
+    def __repr__(self) -> str:
+        fields = f"{self._describe()}ntotal={self._ntotal}, dim={self._dim}, tie_break={self.tie_break!r}"
+        return f"{type(self).__name__}({fields})"
+
+    def _describe(self) -> str:
+        """Backend-specific ``key=value, `` fields for :meth:`__repr__`."""
+        return ""
+
+    @abc.abstractmethod
+    def _add(self, keys: Tensor) -> None:
+        """Store keys (N, D) float32, N >= 1, D already checked."""
+
+    @abc.abstractmethod
+    def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        """Exact top-k (within the backend's candidates) of ``queries`` (B, D) float32, 1 <= k <= ntotal.
+
+        Returns (distances (B, k) float32 ascending, indices (B, k) int64), ties in any order,
+        padded with ``+inf`` / ``-1``, on any device. Distances must be computed so that
+        bit-equal keys give bit-equal distances to a query.
+        """
+
+    @abc.abstractmethod
+    def _reset(self) -> None:
+        """Drop every stored key."""

@@ -1,0 +1,150 @@
+"""Exact L1 k-NN in torch: ``torch.cdist(p=1)`` + ``topk`` on blocks, on any device."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import torch
+from torch import Tensor
+
+from lazyq_torch.matchers.base import Matcher
+from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
+
+
+@contextlib.contextmanager
+def torch_threads(n_threads: int | None) -> Iterator[None]:
+    """Run the block with ``n_threads`` torch intra-op threads, restoring the setting after.
+
+    None leaves the global setting alone (DESIGN §8: tiny searches stall with 2 threads when
+    another process holds a core).
+    """
+    if n_threads is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def block_shape(n_queries: int, n_keys: int, max_block_bytes: int) -> tuple[int, int]:
+    """(query rows, key columns) of a float32 distance block within ``max_block_bytes``.
+
+    Whole database rows are preferred (no top-k merges); the database is split only when a
+    single query row against all N keys exceeds the budget.
+    """
+    budget = max(1, max_block_bytes // 4)
+    if n_keys <= budget:
+        return max(1, min(n_queries, budget // n_keys)), n_keys
+    return 1, budget
+
+
+class CdistMatcher(Matcher):
+    """Exact k-NN by ``torch.cdist`` + ``topk`` on the keys' device.
+
+    Distances are computed block by block (queries x keys, each block at most
+    ``max_block_bytes`` of float32) with running top-k merges, so a search of B = 100k queries
+    against N = 200k keys never materialises the (B, N) matrix. ``torch.cdist`` computes each
+    pair with the same reduction order whatever its position, so bit-equal keys give bit-equal
+    distances, which exact tie detection needs.
+
+    Args:
+        p: Minkowski exponent. The matcher contract (and every other backend) is L1, ``p=1``;
+            other values give true ``p``-norm distances (never powered), for ablations only.
+        device: where keys are stored and distances computed; None keeps them on the device of
+            the first added keys (CPU for numpy).
+        max_block_bytes: memory budget of one distance block (default 256 MiB).
+        n_threads: torch intra-op threads during ``add``/``search`` on CPU; None leaves the
+            global setting.
+        tie_break: ``"random"`` (default) or ``"index"``.
+        seed: seed of the tie-breaking generator.
+
+    Example:
+        >>> matcher = CdistMatcher()
+        >>> matcher.add(torch.tensor([[0.0, 0.0], [1.0, 1.0], [3.0, 0.0]]))
+        >>> distances, indices = matcher.search(torch.tensor([[0.5, 0.0]]), k=2)
+        >>> distances.tolist(), indices.tolist()
+        ([[0.5, 1.5]], [[0, 1]])
+    """
+
+    def __init__(
+        self,
+        p: float = 1.0,
+        *,
+        device: str | torch.device | None = None,
+        max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+        n_threads: int | None = None,
+        tie_break: str = "random",
+        seed: int = 0,
+    ) -> None:
+        super().__init__(tie_break=tie_break, seed=seed)
+        if not p >= 0:
+            raise ValueError(f"p must be >= 0, got {p!r}")
+        if max_block_bytes < 1:
+            raise ValueError(f"max_block_bytes must be >= 1, got {max_block_bytes!r}")
+        if n_threads is not None and n_threads < 1:
+            raise ValueError(f"n_threads must be None or >= 1, got {n_threads!r}")
+        self.p = float(p)
+        self.device = torch.device(device) if device is not None else None
+        self.max_block_bytes = int(max_block_bytes)
+        self.n_threads = n_threads
+        self._chunks: list[Tensor] = []
+
+    @property
+    def keys(self) -> Tensor | None:
+        """The stored keys (N, D) float32 on the matcher's device, None before any add."""
+        if not self._chunks:
+            return None
+        if len(self._chunks) > 1:
+            # Concatenate lazily: exploration may add one step at a time.
+            self._chunks = [torch.cat(self._chunks)]
+        return self._chunks[0]
+
+    def _add(self, keys: Tensor) -> None:
+        if self.device is None:
+            self.device = keys.device
+        self._chunks.append(keys.to(self.device).contiguous())
+
+    def _reset(self) -> None:
+        self._chunks = []
+
+    def _describe(self) -> str:
+        return f"p={self.p}, device={str(self.device) if self.device is not None else None!r}, "
+
+    def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        keys = self.keys
+        queries = queries.to(keys.device)
+        n_queries, n_keys = queries.shape[0], keys.shape[0]
+        rows, columns = block_shape(n_queries, n_keys, self.max_block_bytes)
+        distances = torch.empty((n_queries, k), dtype=torch.float32, device=keys.device)
+        indices = torch.empty((n_queries, k), dtype=torch.int64, device=keys.device)
+        threads = self.n_threads if keys.device.type == "cpu" else None
+        with torch_threads(threads):
+            for start in range(0, n_queries, rows):
+                block_distances, block_indices = self._block_top_k(queries[start : start + rows], keys, k, columns)
+                distances[start : start + rows] = block_distances
+                indices[start : start + rows] = block_indices
+        return distances, indices
+
+    def _block_top_k(self, queries: Tensor, keys: Tensor, k: int, columns: int) -> tuple[Tensor, Tensor]:
+        """Sorted top-k of ``queries`` (b, D) over ``keys`` (N, D), k <= N, by blocks of ``columns`` keys."""
+        best_distances = best_indices = None
+        for start in range(0, keys.shape[0], columns):
+            # Never the matmul path: it is not exact, so duplicates could differ in the last bit.
+            block = torch.cdist(
+                queries, keys[start : start + columns], p=self.p, compute_mode="donot_use_mm_for_euclid_dist"
+            )
+            block_distances, block_indices = block.topk(min(k, block.shape[1]), dim=1, largest=False, sorted=False)
+            block_indices += start
+            if best_distances is not None:
+                block_distances = torch.cat([best_distances, block_distances], dim=1)
+                block_indices = torch.cat([best_indices, block_indices], dim=1)
+                if block_distances.shape[1] > k:
+                    block_distances, selected = block_distances.topk(k, dim=1, largest=False, sorted=False)
+                    block_indices = block_indices.gather(1, selected)
+            best_distances, best_indices = block_distances, block_indices
+        best_distances, order = best_distances.sort(dim=1)
+        return best_distances, best_indices.gather(1, order)

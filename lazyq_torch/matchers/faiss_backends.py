@@ -1,0 +1,191 @@
+"""FAISS backends: exact ``IndexFlat`` and approximate ``IndexIVFFlat``, both with ``METRIC_L1``.
+
+FAISS runs on CPU: keys and queries are copied to contiguous float32 numpy arrays, results come
+back to the queries' device. FAISS's ``METRIC_L1`` distances are true L1 sums (not squared);
+its ``FLT_MAX`` padding is turned into ``+inf``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lazyq_torch.matchers.base import Matcher
+
+
+def import_faiss() -> Any:
+    """Import FAISS on first use, so that ``lazyq_torch.matchers`` imports without it."""
+    try:
+        import faiss
+    except ImportError as error:  # pragma: no cover - faiss-cpu is a dependency
+        raise ImportError("the FAISS matchers need the faiss package: pip install faiss-cpu") from error
+    return faiss
+
+
+@contextlib.contextmanager
+def faiss_threads(n_threads: int | None) -> Iterator[None]:
+    """Run the block with ``n_threads`` OpenMP threads in FAISS, restoring the setting after.
+
+    None leaves the global setting alone; nothing is changed at import time (DESIGN §8).
+    """
+    if n_threads is None:
+        yield
+        return
+    faiss = import_faiss()
+    previous = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(n_threads)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(previous)
+
+
+def _to_numpy(tensor: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(tensor.detach().to("cpu", torch.float32).numpy())
+
+
+class _FaissMatcher(Matcher):
+    """Shared plumbing of the FAISS backends: CPU copies, thread count, padding."""
+
+    def __init__(self, *, n_threads: int | None = None, tie_break: str = "random", seed: int = 0) -> None:
+        super().__init__(tie_break=tie_break, seed=seed)
+        if n_threads is not None and n_threads < 1:
+            raise ValueError(f"n_threads must be None or >= 1, got {n_threads!r}")
+        self.n_threads = n_threads
+        self._faiss = import_faiss()
+        self._index: Any = None
+
+    def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        with faiss_threads(self.n_threads):
+            distances, indices = self._index_for_search().search(_to_numpy(queries), k)
+        distances, indices = torch.from_numpy(distances), torch.from_numpy(indices)
+        distances[indices < 0] = float("inf")
+        return distances, indices
+
+    def _reset(self) -> None:
+        self._index = None
+
+    def _index_for_search(self) -> Any:
+        return self._index
+
+
+class FaissFlatMatcher(_FaissMatcher):
+    """Exact k-NN by ``faiss.IndexFlat(D, faiss.METRIC_L1)``, the fastest exact backend on CPU.
+
+    Args:
+        n_threads: OpenMP threads during ``add``/``search``; None leaves FAISS's global setting
+            (use 1 for tiny per-step searches, DESIGN §8).
+        tie_break: ``"random"`` (default) or ``"index"``.
+        seed: seed of the tie-breaking generator.
+    """
+
+    def __init__(self, *, n_threads: int | None = None, tie_break: str = "random", seed: int = 0) -> None:
+        super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
+
+    def _add(self, keys: Tensor) -> None:
+        if self._index is None:
+            self._index = self._faiss.IndexFlat(int(keys.shape[1]), self._faiss.METRIC_L1)
+        with faiss_threads(self.n_threads):
+            self._index.add(_to_numpy(keys))
+
+
+class FaissIVFMatcher(_FaissMatcher):
+    """Approximate k-NN by ``faiss.IndexIVFFlat(quantizer, D, nlist, faiss.METRIC_L1)``.
+
+    The paper's "clustering method to pre-select the situations": keys are clustered into
+    ``nlist`` lists by k-means, and a query scans only the ``nprobe`` lists nearest to it.
+    Returned distances are exact L1 distances of the keys scanned; ``nprobe >= nlist`` scans
+    everything and is exact.
+
+    Training is lazy. Keys are buffered until there are ``nlist * min_points_per_list`` of them
+    (then the index is trained on them and later adds go straight in) or until the first
+    search, whichever comes first. A first search on fewer keys trains with
+    ``nlist = max(1, ntotal // min_points_per_list)`` lists instead (k-means needs points per
+    centroid, 39 being FAISS's own minimum), and ``nprobe`` is capped at the lists there are;
+    see :attr:`effective_nlist` / :attr:`effective_nprobe`. The index is trained once:
+    keys added later are assigned to the existing lists; :meth:`reset` forgets the training.
+
+    Args:
+        nlist: number of inverted lists (k-means centroids).
+        nprobe: number of lists scanned per query.
+        min_points_per_list: keys per list required to train with the full ``nlist``.
+        n_threads: OpenMP threads during ``add``/``search``/training; None leaves the global setting.
+        tie_break: ``"random"`` (default) or ``"index"``.
+        seed: seed of the tie-breaking generator and of k-means.
+    """
+
+    def __init__(
+        self,
+        nlist: int = 100,
+        nprobe: int = 10,
+        *,
+        min_points_per_list: int = 39,
+        n_threads: int | None = None,
+        tie_break: str = "random",
+        seed: int = 0,
+    ) -> None:
+        super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
+        for name, value in (("nlist", nlist), ("nprobe", nprobe), ("min_points_per_list", min_points_per_list)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value!r}")
+        self.nlist = int(nlist)
+        self.nprobe = int(nprobe)
+        self.min_points_per_list = int(min_points_per_list)
+        self._pending: list[np.ndarray] = []
+        self._quantizer: Any = None
+
+    @property
+    def effective_nlist(self) -> int | None:
+        """The number of lists the index was trained with; None before training."""
+        return None if self._index is None else int(self._index.nlist)
+
+    @property
+    def effective_nprobe(self) -> int | None:
+        """The number of lists a search scans; None before training."""
+        return None if self._index is None else int(self._index.nprobe)
+
+    def _describe(self) -> str:
+        return f"nlist={self.nlist}, nprobe={self.nprobe}, "
+
+    def _add(self, keys: Tensor) -> None:
+        array = _to_numpy(keys)
+        if self._index is not None:
+            with faiss_threads(self.n_threads):
+                self._index.add(array)
+            return
+        self._pending.append(array)
+        if sum(len(chunk) for chunk in self._pending) >= self.nlist * self.min_points_per_list:
+            self._train()
+
+    def _reset(self) -> None:
+        super()._reset()
+        self._pending = []
+        self._quantizer = None
+
+    def _index_for_search(self) -> Any:
+        if self._index is None:
+            self._train()
+        return self._index
+
+    def _train(self) -> None:
+        faiss = self._faiss
+        keys = np.concatenate(self._pending)
+        n_keys, dim = keys.shape
+        nlist = min(self.nlist, max(1, n_keys // self.min_points_per_list))
+        # IndexIVFFlat does not own its quantizer: keep a reference, or Python frees it.
+        self._quantizer = faiss.IndexFlat(dim, faiss.METRIC_L1)
+        index = faiss.IndexIVFFlat(self._quantizer, dim, nlist, faiss.METRIC_L1)
+        index.cp.seed = self.seed
+        # nlist was sized above; this only silences FAISS's "please provide more points" warning.
+        index.cp.min_points_per_centroid = 1
+        with faiss_threads(self.n_threads):
+            index.train(keys)
+            index.add(keys)
+        index.nprobe = min(self.nprobe, nlist)
+        self._index = index
+        self._pending = []
