@@ -6,11 +6,14 @@ One job = one experiment: validate the config, build the components, run, write 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
 import sys
+import shutil
 import time
+import traceback
 from pathlib import Path
 from typing import Any, Optional
 
@@ -65,17 +68,101 @@ def flat_hparams(cfg: DictConfig) -> dict[str, Any]:
     return out
 
 
+def _hydra_runtime() -> tuple[Optional[Path], list[str], bool]:
+    """(job output dir, task overrides, is multirun) of the current Hydra job, or (None, [], False)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        hydra_cfg = HydraConfig.get()
+    except (ImportError, ValueError):
+        return None, [], False
+    return (Path(hydra_cfg.runtime.output_dir), list(hydra_cfg.overrides.task),
+            hydra_cfg.mode == RunMode.MULTIRUN)
+
+
+def derived_seed(base_seed: int, overrides: list[str]) -> int:
+    """Seed of a multirun job: a hash of the base seed and the job's own overrides.
+
+    Jobs that differ in any parameter get different, reproducible seeds; re-running the same
+    command gives every job the seed it had. ``seed`` itself is part of the parameters when swept.
+    """
+    text = "\n".join([str(base_seed), *sorted(o for o in overrides if not o.startswith("hydra"))])
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little") & 0x7FFFFFFF
+
+
+def config_hash(cfg: DictConfig) -> str:
+    return hashlib.sha256(config_yaml(cfg).encode()).hexdigest()
+
+
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+_NOT_OUTPUTS = {"done.json", "failed.json", "app.log", "lazyq_torch.log"}
+
+
+def _outputs(out_dir: Path) -> dict[str, dict]:
+    """Every output file of a job (relative path -> size and sha256), Hydra's own files excluded."""
+    files = {}
+    for path in sorted(out_dir.rglob("*")):
+        rel = path.relative_to(out_dir).as_posix()
+        if path.is_file() and not rel.startswith(".hydra/") and rel not in _NOT_OUTPUTS and not rel.endswith(".tmp"):
+            files[rel] = {"bytes": path.stat().st_size, "sha256": _file_digest(path)}
+    return files
+
+
+def completed(out_dir: Path, cfg: DictConfig) -> bool:
+    """True when ``out_dir`` holds a finished job of this exact config with all its outputs intact."""
+    try:
+        done = json.loads((out_dir / "done.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if done.get("config_sha256") != config_hash(cfg) or not done.get("files"):
+        return False
+    for rel, info in done["files"].items():
+        path = out_dir / rel
+        if not path.is_file() or path.stat().st_size != info["bytes"] or _file_digest(path) != info["sha256"]:
+            return False
+    return True
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as handle:
+        json.dump(payload, handle, indent=2, default=str)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
 def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
-    """Run one job of the app; ``out_dir`` defaults to Hydra's job output directory."""
+    """Run one job of the app; ``out_dir`` defaults to Hydra's job output directory.
+
+    A job whose directory already holds a complete result of the same config (``done.json``
+    with matching config hash and every output file's checksum) is skipped: re-running a killed
+    multirun redoes only the unfinished jobs.
+    """
+    hydra_dir, overrides, multirun = _hydra_runtime()
     validate(cfg)
     # FAISS announces each instruction set it tries at INFO level; keep job logs readable.
     logging.getLogger("faiss.loader").setLevel(logging.WARNING)
-    if out_dir is None:
-        from hydra.core.hydra_config import HydraConfig
-
-        out_dir = Path(HydraConfig.get().runtime.output_dir)
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir if out_dir is not None else (hydra_dir or "."))
     out_dir.mkdir(parents=True, exist_ok=True)
+    base_seed = int(cfg.seed)
+    if multirun and cfg.get("derive_seed", True):
+        cfg.seed = derived_seed(base_seed, overrides)
+    if completed(out_dir, cfg):
+        print(f"lazyq: {out_dir} is complete (checksums match); skipping", flush=True)
+        return json.loads((out_dir / "done.json").read_text())
+    for stale in ("done.json", "failed.json"):
+        (out_dir / stale).unlink(missing_ok=True)
+    shutil.rmtree(out_dir / "tensorboard", ignore_errors=True)  # a redone job must not append to old events
+
     if cfg.get("n_threads"):
         torch.set_num_threads(int(cfg.n_threads))
         try:
@@ -101,26 +188,39 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
         writer.add_hparams(flat_hparams(cfg), metrics, run_name=".")
         writer.add_scalar("charts/job_seconds", seconds, 0)
         writer.close()
-    done = {"experiment": cfg.experiment.name, "seconds": seconds, "metrics": ctx.metrics}
-    with open(out_dir / "done.json.tmp", "w") as handle:
-        json.dump(done, handle, indent=2)
-    os.replace(out_dir / "done.json.tmp", out_dir / "done.json")
+    done = {"experiment": cfg.experiment.name, "seconds": seconds, "metrics": ctx.metrics,
+            "base_seed": base_seed, "seed": int(cfg.seed), "overrides": overrides,
+            "config_sha256": config_hash(cfg), "files": _outputs(out_dir)}
+    _write_json(out_dir / "done.json", done)
     ctx.log(f"outputs in {out_dir} ({seconds:.1f} s)")
     return result
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="config")
 def _hydra_main(cfg: DictConfig) -> Optional[float]:
+    out_dir, overrides, multirun = _hydra_runtime()
     try:
         run_job(cfg)
     except ConfigError as err:
         print(f"lazyq: config error: {err}", file=sys.stderr)
-        sys.exit(2)
+        if not multirun:
+            sys.exit(2)
+        _write_json(out_dir / "failed.json", {"error": f"config error: {err}", "overrides": overrides})
+    except Exception as err:  # a failed sweep job records why and lets its siblings run
+        if not multirun:
+            raise
+        print(f"lazyq: job {out_dir} failed: {type(err).__name__}: {err}", file=sys.stderr)
+        _write_json(out_dir / "failed.json", {"error": f"{type(err).__name__}: {err}", "overrides": overrides,
+                                              "traceback": traceback.format_exc()})
     return None
 
 
 def main() -> None:
-    """Console entry point (``lazyq``)."""
+    """Console entry point (``lazyq``). ``--quiet`` (or ``-q``) turns progress bars off."""
+    for flag in ("--quiet", "-q"):
+        if flag in sys.argv[1:]:
+            sys.argv.remove(flag)
+            sys.argv.append("progress=false")
     _hydra_main()
 
 

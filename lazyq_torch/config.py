@@ -84,6 +84,7 @@ RULES: dict[str, Rule] = {
     "static_targets": Rule("bool"),
     "allow_fast_targets": Rule("bool"),
     "tensorboard": Rule("bool"),
+    "derive_seed": Rule("bool"),
     "n_steps": Rule("int", low=1),
     "n_runs": Rule("int", low=1),
     "n_runs_lazy": Rule("int", low=1),

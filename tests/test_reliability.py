@@ -1,0 +1,139 @@
+"""Reliability: resumable sweeps, failing jobs, derived seeds, bit-identical reruns, bounded state."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lazyq_torch.sim import CMOMMT
+
+
+def lazyq(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "lazyq_torch", *args], capture_output=True, text=True, timeout=600,
+                          cwd=cwd)
+
+
+TINY = ["experiment.n_runs=2", "experiment.n_steps=10"]
+
+
+def job_dirs(sweep: Path) -> dict[str, Path]:
+    return {p.name: p for p in sweep.iterdir() if p.is_dir()}
+
+
+def test_sweep_resumes_skips_complete_jobs_and_redoes_broken_ones(tmp_path):
+    sweep = tmp_path / "sweep"
+    first = lazyq("-m", f"hydra.sweep.dir={sweep}", *TINY, "sim.arena_radius=2,3")
+    assert first.returncode == 0, first.stderr[-2000:]
+    jobs = job_dirs(sweep)
+    assert len(jobs) == 2 and all((j / "done.json").exists() for j in jobs.values())
+    done = {name: json.loads((j / "done.json").read_text()) for name, j in jobs.items()}
+    seeds = {d["seed"] for d in done.values()}
+    assert len(seeds) == 2  # derived from each job's parameters
+    # break one job's result (a truncated CSV, as a crash mid-write would leave)
+    broken_name = sorted(jobs)[0]
+    results = jobs[broken_name] / "results.csv"
+    original = results.read_bytes()
+    results.write_bytes(original[: len(original) // 2])
+
+    second = lazyq("-m", f"hydra.sweep.dir={sweep}", *TINY, "sim.arena_radius=2,3")
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert second.stdout.count("skipping") == 1
+    assert f"{broken_name} is complete" not in second.stdout
+    assert results.read_bytes() == original  # redone with the same derived seed: same result
+    again = {name: json.loads((j / "done.json").read_text())["seed"] for name, j in jobs.items()}
+    assert again == {name: d["seed"] for name, d in done.items()}
+
+
+def test_a_failing_job_records_why_and_its_siblings_run(tmp_path):
+    sweep = tmp_path / "sweep"
+    result = lazyq("-m", f"hydra.sweep.dir={sweep}", *TINY, "sim.arena_radius=-1,2")
+    assert result.returncode == 0
+    jobs = job_dirs(sweep)
+    failed = [j for j in jobs.values() if (j / "failed.json").exists()]
+    ok = [j for j in jobs.values() if (j / "done.json").exists()]
+    assert len(failed) == 1 and len(ok) == 1
+    reason = json.loads((failed[0] / "failed.json").read_text())["error"]
+    assert "sim.arena_radius=-1" in reason and "must be" in reason
+
+
+def test_unknown_group_option_fails_clearly(tmp_path):
+    result = lazyq(f"hydra.run.dir={tmp_path}", "policy=telepathy")
+    assert result.returncode != 0
+    assert "telepathy" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    "experiment, overrides",
+    [
+        ("compare", TINY),
+        ("fig2", ["experiment.n_steps=15"]),
+        ("fig3", ["experiment.memory_size=300", "experiment.set_sizes=[1,2,3]"]),
+        ("fig6_8", ["experiment.robots=[2]", "experiment.radii=[2,3]", "experiment.n_runs=2", "experiment.n_steps=10"]),
+        ("fig9", ["experiment.memory_sizes=[40]", "experiment.n_runs=2", "experiment.n_runs_lazy=1",
+                  "experiment.n_steps=15"]),
+        ("fig11", ["experiment.robots=[3]", "experiment.radii=[2]", "experiment.n_runs=2", "experiment.n_steps=10"]),
+    ],
+)
+def test_same_seed_gives_bit_identical_results(tmp_path, experiment, overrides):
+    outputs = []
+    for name in ("a", "b"):
+        result = lazyq(f"experiment={experiment}", f"hydra.run.dir={tmp_path / name}", *overrides)
+        assert result.returncode == 0, result.stderr[-2000:]
+        outputs.append((tmp_path / name / "results.csv").read_bytes())
+    assert outputs[0] == outputs[1]
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    actions=st.lists(st.tuples(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)), min_size=6, max_size=6),
+    radius=st.floats(0.2, 8.0),
+    speed=st.floats(0.0, 2.0),
+)
+def test_arbitrary_actions_keep_everything_inside_and_bounded(actions, radius, speed):
+    """Out-of-range actions are clipped: rotation to [-pi, pi], forward to [0, max speed]."""
+    speed = float(torch.tensor(speed, dtype=torch.float32))  # the simulator keeps float32 speeds
+    sim = CMOMMT(2, 3, 4, arena_radius=radius, robot_max_speed=speed, target_max_speed=speed * 0.5, p_turn=0.3, seed=1)
+    sim.reset()
+    tensor = torch.tensor(actions, dtype=torch.float32).view(2, 3, 2)
+    for _ in range(5):
+        before = sim.robot_pos.clone()
+        result = sim.step(tensor)
+        moved = torch.linalg.vector_norm(sim.robot_pos - before, dim=-1)
+        assert (moved <= speed + 1e-4).all()
+        assert (torch.linalg.vector_norm(sim.robot_pos, dim=-1) <= radius * (1 + 1e-5)).all()
+        assert (torch.linalg.vector_norm(sim.target_pos, dim=-1) <= radius * (1 + 1e-5)).all()
+        assert ((result.situations >= 0) & (result.situations <= 1)).all()
+        assert torch.isfinite(sim.robot_heading).all() and (sim.robot_heading.abs() <= math.pi + 1e-6).all()
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as handle:
+        for line in handle:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+@pytest.mark.slow
+def test_long_run_keeps_memory_flat():
+    """100k steps of 1000 environments (10 robots, 15 targets) through the runner's loop body."""
+    from lazyq_torch.policies import ACMOMMTPolicy
+
+    sim = CMOMMT(1000, 10, 15, seed=0)
+    policy = ACMOMMTPolicy()
+    situations = sim.reset()
+    samples = []
+    for step in range(100_000):
+        situations = sim.step(policy.act(situations, sim)).situations
+        if step % 10_000 == 9_999:
+            samples.append(_rss_mb())
+    # after warm-up the resident set must not grow (allow 64 MB of allocator noise)
+    assert max(samples[2:]) - samples[1] < 64, samples
