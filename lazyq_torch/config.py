@@ -155,18 +155,16 @@ def validate(cfg: DictConfig) -> None:
             fail(path, value, rule.describe())
     _check_device(cfg)
     _check_speeds(cfg, "sim")
+    # Ordered pairs: (smaller key, larger key) within the same node, wherever the node is.
+    ordered = {"target_repel_until": "target_full_from", "robot_full_until": "robot_zero_at",
+               "n_targets_min": "n_targets_max"}
     for path, name, value in _walk(cfg, ""):
-        if name == "target_repel_until":
+        if name in ordered:
             parent = path.rsplit(".", 1)[0]
-            full = OmegaConf.select(cfg, f"{parent}.target_full_from")
-            if full is not None and not value < full:
-                fail(path, value, f"< {parent}.target_full_from={full}")
-    for path, name, value in _walk(cfg, ""):
-        if name == "robot_full_until":
-            parent = path.rsplit(".", 1)[0]
-            zero = OmegaConf.select(cfg, f"{parent}.robot_zero_at")
-            if zero is not None and not value < zero:
-                fail(path, value, f"< {parent}.robot_zero_at={zero}")
+            other = OmegaConf.select(cfg, f"{parent}.{ordered[name]}")
+            strict = name != "n_targets_min"
+            if other is not None and not (value < other or (not strict and value == other)):
+                fail(path, value, f"{'<' if strict else '<='} {parent}.{ordered[name]}={other}")
 
 
 def _check_device(cfg: DictConfig) -> None:
