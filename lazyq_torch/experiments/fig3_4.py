@@ -44,7 +44,7 @@ def run_fig3(ctx: Context) -> dict:
         ctx.metrics[f"coherence_gain/{c}_k{max(set_sizes)}"] = tables["real"][c][-1] - tables["incoherent"][c][-1]
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(7, 5.2))
     colors = {"positive": "tab:green", "null": "tab:gray", "negative": "tab:red"}
     for c in CLASSES:
         ax.plot(set_sizes, tables["real"][c], "-o", color=colors[c], ms=3, label=f"{c}: memory")
@@ -55,7 +55,7 @@ def run_fig3(ctx: Context) -> dict:
     ax.set_title(f"Fig. 3: coherence of a {len(memory)}-entry memory; p+/p0/p- = "
                  f"{ours['positive']:.3f}/{ours['null']:.3f}/{ours['negative']:.3f} (paper 0.210/0.578/0.212)",
                  fontsize=8)
-    ax.legend(fontsize=7, ncol=3)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.13))
     fig.tight_layout()
     save_figure(fig, ctx.out_dir / "fig3.png", ctx, "summary/fig3")
     ctx.log(format_table(comparison))
