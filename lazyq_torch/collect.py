@@ -1,0 +1,347 @@
+"""Collect the jobs of a Hydra multirun into one table and one plot (console script ``lazyq-collect``).
+
+A multirun (``lazyq -m ...``) writes one directory per job under its sweep directory; each
+holds ``.hydra/overrides.yaml``, the experiment's tidy ``results.csv`` and, once the job has
+finished, ``done.json``. This module concatenates every finished job's ``results.csv`` rows,
+adds one column per override of the job (``aggregator=min`` becomes a column ``aggregator``
+with the value ``min``) and the job number, writes one CSV, and plots the main metric (mean
+and standard deviation over the job's rows) per job, one bar or line per ``policy`` (or
+``class``) when the results have that column. Jobs without ``done.json`` (still running,
+failed, killed) are skipped and reported.
+
+Usage::
+
+    lazyq-collect multirun/2024-05-01/12-00-00
+    lazyq-collect SWEEP_DIR --out ablation.csv --plot ablation.png --metric performance --by policy
+
+Only the standard library, PyYAML (a dependency of OmegaConf) and matplotlib are imported, so
+the command starts in well under a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+#: Columns tried, in order, as the main metric when ``--metric`` is not given.
+METRIC_CANDIDATES = ("performance", "difference", "fraction", "value")
+#: Columns tried, in order, as the series of the plot when ``--by`` is not given.
+SERIES_CANDIDATES = ("policy", "class")
+#: Columns added by the collector itself.
+JOB_COLUMNS = ("job", "job_dir")
+
+
+@dataclass
+class Job:
+    """One job directory of a multirun.
+
+    Attributes:
+        number: Hydra's job number (``hydra.job.num``), else the directory name, else its rank.
+        path: the job directory.
+        overrides: the job's overrides as ``{key: value}`` strings, in command-line order.
+    """
+
+    number: int
+    path: Path
+    overrides: dict[str, str]
+
+
+@dataclass
+class Collection:
+    """The collected rows of a sweep and what the plot needs.
+
+    Attributes:
+        rows: one dict per results row, with the job and override columns first.
+        columns: every column, in output order.
+        jobs: the collected jobs, by number.
+        skipped: ``(job, reason)`` for every job left out.
+        swept: the override keys whose values differ between the collected jobs.
+        override_columns: override key -> its column name (``override.<key>`` when the key
+            clashes with a results column, e.g. ``policy``).
+        metric: the main metric column (None when no numeric column exists).
+        series: the column that splits each job's rows into bars or lines (or None).
+    """
+
+    rows: list[dict[str, Any]]
+    columns: list[str]
+    jobs: list[Job]
+    skipped: list[tuple[Job, str]]
+    swept: list[str]
+    override_columns: dict[str, str]
+    metric: Optional[str]
+    series: Optional[str]
+    labels: dict[int, str] = field(default_factory=dict)
+
+
+def parse_override(text: str) -> tuple[str, str]:
+    """``"aggregator=min"`` -> ``("aggregator", "min")``; ``+x=1`` -> ``("x", "1")``; ``~x`` -> ``("x", "~")``."""
+    text = str(text)
+    key, sep, value = text.partition("=")
+    if not sep:
+        return text.lstrip("~+"), "~" if text.startswith("~") else ""
+    return key.lstrip("~+"), value
+
+
+def _job_number(path: Path) -> Optional[int]:
+    import yaml
+
+    hydra_yaml = path / ".hydra" / "hydra.yaml"
+    if hydra_yaml.exists():
+        try:
+            # The file holds unresolved interpolations (${now:...}); read it as plain YAML.
+            with open(hydra_yaml) as handle:
+                number = yaml.safe_load(handle)["hydra"]["job"]["num"]
+            if isinstance(number, int):
+                return number
+        except (KeyError, TypeError, yaml.YAMLError):
+            pass
+    return int(path.name) if path.name.isdigit() else None
+
+
+def find_jobs(sweep_dir: Path) -> list[Job]:
+    """Every job directory under ``sweep_dir`` (any ``hydra.sweep.subdir`` layout), by job number."""
+    import yaml
+
+    sweep_dir = Path(sweep_dir)
+    found = []
+    for overrides_file in sorted(sweep_dir.rglob(".hydra/overrides.yaml")):
+        path = overrides_file.parent.parent
+        with open(overrides_file) as handle:
+            overrides = yaml.safe_load(handle) or []
+        found.append((_job_number(path), path, dict(parse_override(o) for o in overrides)))
+    found.sort(key=lambda item: (item[0] is None, item[0] if item[0] is not None else 0, str(item[1])))
+    used = {number for number, _, _ in found if number is not None}
+    spare = (n for n in range(len(found) + len(used)) if n not in used)
+    return [Job(number if number is not None else next(spare), path, overrides) for number, path, overrides in found]
+
+
+def _is_number(text: Any) -> bool:
+    try:
+        return math.isfinite(float(text))
+    except (TypeError, ValueError):
+        return False
+
+
+def _pick(candidates: Sequence[str], columns: Sequence[str]) -> Optional[str]:
+    return next((c for c in candidates if c in columns), None)
+
+
+def collect(sweep_dir: Path, metric: Optional[str] = None, series: Optional[str] = None) -> Collection:
+    """Read every finished job of the multirun in ``sweep_dir``.
+
+    Args:
+        sweep_dir: the multirun's ``hydra.sweep.dir``.
+        metric: the value column to plot; default the first of :data:`METRIC_CANDIDATES`
+            present, else the last column that is numeric in every row.
+        series: the column splitting a job's rows (``policy``...); default the first of
+            :data:`SERIES_CANDIDATES` present, ``""`` for none.
+
+    Raises:
+        FileNotFoundError: ``sweep_dir`` does not exist or holds no job directory.
+        ValueError: ``metric`` or ``series`` is not a column of the results.
+    """
+    sweep_dir = Path(sweep_dir)
+    if not sweep_dir.is_dir():
+        raise FileNotFoundError(f"{sweep_dir} is not a directory")
+    jobs = find_jobs(sweep_dir)
+    if not jobs:
+        raise FileNotFoundError(f"no job directories (with .hydra/overrides.yaml) under {sweep_dir}")
+
+    collected, skipped, results = [], [], {}
+    for job in jobs:
+        if not (job.path / "done.json").exists():
+            skipped.append((job, "no done.json (unfinished or failed)"))
+        elif not (job.path / "results.csv").exists():
+            skipped.append((job, "no results.csv"))
+        else:
+            with open(job.path / "results.csv", newline="") as handle:
+                results[job.number] = list(csv.DictReader(handle))
+            collected.append(job)
+
+    result_columns: list[str] = []
+    for rows in results.values():
+        for row in rows[:1]:
+            result_columns.extend(c for c in row if c not in result_columns)
+    keys: list[str] = []
+    for job in collected:
+        keys.extend(k for k in job.overrides if k not in keys)
+    taken = set(result_columns) | set(JOB_COLUMNS)
+    override_columns = {k: (f"override.{k}" if k in taken else k) for k in keys}
+    swept = [k for k in keys if len({job.overrides.get(k) for job in collected}) > 1]
+
+    rows = []
+    for job in collected:
+        base = {"job": job.number, "job_dir": str(job.path.relative_to(sweep_dir))}
+        base.update({override_columns[k]: job.overrides.get(k, "") for k in keys})
+        rows.extend({**base, **row} for row in results[job.number])
+    columns = list(JOB_COLUMNS) + list(override_columns.values()) + result_columns
+
+    if metric is None:
+        metric = _pick(METRIC_CANDIDATES, result_columns)
+        if metric is None:
+            numeric = [c for c in result_columns if rows and all(_is_number(r.get(c)) for r in rows)]
+            metric = numeric[-1] if numeric else None
+    elif metric not in result_columns:
+        raise ValueError(f"--metric {metric!r} is not a column of results.csv (columns: {result_columns})")
+    if series is None:
+        series = _pick(SERIES_CANDIDATES, result_columns)
+    elif series == "":
+        series = None
+    elif series not in columns:
+        raise ValueError(f"--by {series!r} is not a column (columns: {columns})")
+    labels = {job.number: (" ".join(f"{k}={job.overrides.get(k, '')}" for k in swept) or f"job {job.number}")
+              for job in collected}
+    return Collection(rows, columns, collected, skipped, swept, override_columns, metric, series, labels)
+
+
+def summary(collection: Collection) -> list[dict[str, Any]]:
+    """Mean and standard deviation of the metric per (job, series value): the plotted numbers."""
+    if collection.metric is None:
+        return []
+    groups: dict[tuple, list[float]] = {}
+    for row in collection.rows:
+        if _is_number(row.get(collection.metric)):
+            key = (row["job"], row.get(collection.series, "") if collection.series else "")
+            groups.setdefault(key, []).append(float(row[collection.metric]))
+    out = []
+    for (job, value), values in groups.items():
+        mean = sum(values) / len(values)
+        std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 else 0.0
+        entry = {"job": job, "label": collection.labels[job]}
+        if collection.series:
+            entry[collection.series] = value
+        out.append({**entry, "n": len(values), "mean": mean, "std": std})
+    return out
+
+
+def write_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(columns), extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Path:
+    """Bars (or lines, when one numeric override is swept) of the metric per job and series."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    table = summary(collection)
+    jobs = [job.number for job in collection.jobs]
+    series_values: list[str] = []
+    for entry in table:
+        value = entry.get(collection.series, "") if collection.series else ""
+        if value not in series_values:
+            series_values.append(value)
+    index = {(e["job"], e.get(collection.series, "") if collection.series else ""): e for e in table}
+    # A line only for a numeric sweep of 3+ values (sim.arena_radius=1,3,5); seeds are categories.
+    numeric_x = (len(collection.swept) == 1 and collection.swept[0] != "seed" and len(jobs) >= 3
+                 and all(_is_number(job.overrides.get(collection.swept[0])) for job in collection.jobs))
+
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(jobs) * max(1, len(series_values)) ** 0.5 + 3), 4.5))
+    if numeric_x:
+        key = collection.swept[0]
+        order = sorted(collection.jobs, key=lambda job: float(job.overrides[key]))
+        xs = [float(job.overrides[key]) for job in order]
+        for value in series_values:
+            points = [(x, index.get((job.number, value))) for x, job in zip(xs, order)]
+            points = [(x, e) for x, e in points if e is not None]
+            ax.errorbar([x for x, _ in points], [e["mean"] for _, e in points], yerr=[e["std"] for _, e in points],
+                        marker="o", capsize=3, label=value or None)
+        ax.set_xlabel(key)
+    else:
+        width = 0.8 / max(1, len(series_values))
+        for s, value in enumerate(series_values):
+            xs, means, stds = [], [], []
+            for i, job in enumerate(jobs):
+                entry = index.get((job, value))
+                if entry is not None:
+                    xs.append(i - 0.4 + width * (s + 0.5))
+                    means.append(entry["mean"])
+                    stds.append(entry["std"])
+            ax.bar(xs, means, width=width, yerr=stds, capsize=3, label=value or None)
+        ax.set_xticks(range(len(jobs)), [collection.labels[j] for j in jobs], rotation=20 if len(jobs) > 3 else 0,
+                      ha="right" if len(jobs) > 3 else "center", fontsize=8)
+        ax.set_xlabel(" ".join(collection.swept) or "job")
+    ax.set_ylabel(f"{collection.metric} (mean ± std over rows)")
+    if collection.series and any(series_values):
+        ax.legend(title=collection.series, fontsize=8)
+    ax.set_title(title or f"{len(jobs)} jobs", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _format(table: Sequence[dict[str, Any]]) -> str:
+    if not table:
+        return "(nothing to summarise)"
+    columns = list(table[0])
+    cells = [[f"{v:.4f}" if isinstance(v, float) else str(v) for v in (row.get(c, "") for c in columns)]
+             for row in table]
+    widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(columns, widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(v.ljust(w) for v, w in zip(r, widths)) for r in cells]
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``lazyq-collect SWEEP_DIR [--out FILE.csv] [--plot FILE.png] [--metric NAME] [--by COLUMN]``."""
+    parser = argparse.ArgumentParser(
+        prog="lazyq-collect",
+        description="Concatenate the results.csv of every finished job of a multirun (one column per "
+                    "override, plus the job number) into one CSV, and plot the main metric per job.")
+    parser.add_argument("sweep_dir", type=Path, help="the multirun's hydra.sweep.dir")
+    parser.add_argument("--out", type=Path, default=None, help="CSV to write (default SWEEP_DIR/collected.csv)")
+    parser.add_argument("--plot", type=Path, default=None, help="PNG to write (default SWEEP_DIR/collected.png)")
+    parser.add_argument("--no-plot", action="store_true", help="write the CSV only")
+    parser.add_argument("--metric", default=None,
+                        help=f"column to plot (default: first of {', '.join(METRIC_CANDIDATES)} present)")
+    parser.add_argument("--by", default=None,
+                        help=f"column splitting each job's rows into bars (default: first of "
+                             f"{', '.join(SERIES_CANDIDATES)} present; '' for none)")
+    args = parser.parse_args(argv)
+
+    try:
+        collection = collect(args.sweep_dir, metric=args.metric, series=args.by)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"lazyq-collect: {err}", file=sys.stderr)
+        return 2
+    for job, reason in collection.skipped:
+        print(f"lazyq-collect: skipped job {job.number} ({job.path}): {reason}", file=sys.stderr)
+    if not collection.jobs:
+        print(f"lazyq-collect: no finished job in {args.sweep_dir}", file=sys.stderr)
+        return 1
+    out = write_rows(args.out or args.sweep_dir / "collected.csv", collection.rows, collection.columns)
+    print(f"collected {len(collection.rows)} rows from {len(collection.jobs)} jobs "
+          f"({len(collection.skipped)} skipped); swept: {', '.join(collection.swept) or 'nothing'}")
+    print(f"wrote {out}")
+    if collection.metric is not None:
+        print(_format(summary(collection)))
+        if not args.no_plot:
+            experiments = set()
+            for job in collection.jobs:
+                try:
+                    experiments.add(json.loads((job.path / "done.json").read_text()).get("experiment", "?"))
+                except (OSError, ValueError):
+                    pass
+            title = f"{', '.join(sorted(experiments))}: {collection.metric} per job ({args.sweep_dir.name})"
+            print(f"wrote {plot(collection, args.plot or args.sweep_dir / 'collected.png', title)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
