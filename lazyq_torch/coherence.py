@@ -165,7 +165,7 @@ def coherence(
     if progress:
         from tqdm.auto import tqdm
 
-        starts = tqdm(starts, desc="coherence", unit="chunk")
+        starts = tqdm(starts, desc="coherence", unit="chunk", leave=False)
     for start in starts:
         query_index = torch.arange(start, min(start + chunk_size, n), device=device)
         batch = query_index.numel()

@@ -587,7 +587,7 @@ def explore(sim, policy, n_steps: int, situation_dim: Optional[int] = None, prog
     if progress:
         from tqdm.auto import tqdm
 
-        steps = tqdm(steps, desc="explore", unit="step")
+        steps = tqdm(steps, desc="explore", unit="step", leave=False)
     for t in steps:
         actions = torch.as_tensor(policy.act(situations, sim)).to(device=device, dtype=torch.float32)
         if tuple(actions.shape) != (n_envs, n_robots, 2):

@@ -23,7 +23,7 @@ def measure(ctx: Context, memory, set_sizes: list[int]) -> dict[str, dict]:
         "real": coherence(memory, set_sizes, incoherent=False, matcher=_matcher(ctx), seed=int(ctx.cfg.seed),
                           action_weight=float(ctx.exp.action_weight), progress=ctx.progress),
         "incoherent": coherence(memory, set_sizes, incoherent=True, matcher=_matcher(ctx), seed=int(ctx.cfg.seed),
-                                action_weight=float(ctx.exp.action_weight)),
+                                action_weight=float(ctx.exp.action_weight), progress=ctx.progress),
         "analytic": incoherent_analytic(fractions["positive"], fractions["null"], fractions["negative"], set_sizes),
     }
 
@@ -69,8 +69,10 @@ def run_fig4(ctx: Context) -> dict:
     exp = ctx.exp
     set_sizes, sizes = [int(k) for k in exp.set_sizes], [int(n) for n in exp.memory_sizes]
     full = get_memory(ctx, n_entries=max(sizes), tag="memory")
+    from tqdm.auto import tqdm
+
     rows = []
-    for size in sizes:
+    for size in tqdm(sizes, desc="fig4 memory sizes", disable=not ctx.progress):
         tables = measure(ctx, full.truncate(size), set_sizes)
         for i, k in enumerate(set_sizes):
             for c in CLASSES:
