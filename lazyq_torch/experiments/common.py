@@ -179,7 +179,7 @@ def trajectory_figure(robot_pos: torch.Tensor, target_pos: torch.Tensor, arena_r
     ax.set_xlim(-arena_radius * 1.05, arena_radius * 1.05)
     ax.set_ylim(-arena_radius * 1.05, arena_radius * 1.05)
     ax.set_aspect("equal")
-    ax.set_title(title)
+    ax.set_title(title, fontsize=8)
     ax.plot([], [], "o", color="tab:blue", label="robot (sensor range)")
     ax.plot([], [], "s", color="tab:red", label="target")
     ax.legend(loc="upper right", fontsize=8)
