@@ -143,9 +143,9 @@ def _write_json(path: Path, payload: dict) -> None:
 def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     """Run one job of the app; ``out_dir`` defaults to Hydra's job output directory.
 
-    A job whose directory already holds a complete result of the same config (``done.json``
-    with matching config hash and every output file's checksum) is skipped: re-running a killed
-    multirun redoes only the unfinished jobs.
+    In a multirun, a job whose directory already holds a complete result of the same config
+    (``done.json`` with matching config hash and every output file's checksum) is skipped:
+    re-running a killed sweep redoes only the unfinished jobs. A single run always runs.
     """
     hydra_dir, overrides, multirun = _hydra_runtime()
     validate(cfg)
@@ -156,7 +156,7 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     base_seed = int(cfg.seed)
     if multirun and cfg.get("derive_seed", True):
         cfg.seed = derived_seed(base_seed, overrides)
-    if completed(out_dir, cfg):
+    if multirun and completed(out_dir, cfg):
         print(f"lazyq: {out_dir} is complete (checksums match); skipping", flush=True)
         return json.loads((out_dir / "done.json").read_text())
     for stale in ("done.json", "failed.json"):
