@@ -35,37 +35,54 @@ def _progress(setting: Any) -> bool:
     return bool(setting)
 
 
+_UNION_GROUPS = ("sim", "matcher", "aggregator", "policy", "memory")
+
+
+def _flatten(node: Any, prefix: str, out: dict[str, Any]) -> None:
+    if isinstance(node, dict):
+        for key, value in node.items():
+            if key not in ("_target_", "_partial_"):
+                _flatten(value, f"{prefix}{key}.", out)
+    elif isinstance(node, (bool, int, float, str)):
+        out[prefix[:-1]] = node
+    elif node is None:
+        out[prefix[:-1]] = "null"
+    else:
+        out[prefix[:-1]] = str(node)
+
+
+def _group_keys(group: str) -> set[str]:
+    """Every hparam key any option of a config group can have (e.g. nlist only for faiss_ivf)."""
+    keys: set[str] = set()
+    for path in sorted((Path(CONFIG_DIR) / group).glob("*.yaml")):
+        flat: dict[str, Any] = {}
+        _flatten(OmegaConf.to_container(OmegaConf.load(path), resolve=False), f"{group}.", flat)
+        keys.update(flat)
+    return keys
+
+
 def flat_hparams(cfg: DictConfig) -> dict[str, Any]:
     """The hyper-parameters of a job for TensorBoard's HPARAMS view.
 
-    The key set depends only on the experiment's config tree, so every job of a sweep has the
-    same keys (TensorBoard needs that to show them side by side). Lists become strings.
+    TensorBoard shows the jobs of a sweep side by side only when they share one key set, so the
+    keys are the job's whole config tree plus, for the groups that a sweep typically varies
+    (sim, matcher, aggregator, policy, memory), the fields of every option of the group, with
+    "n/a" where this job's option has no such field. Lists become strings.
     """
     from hydra.core.hydra_config import HydraConfig
 
-    container = OmegaConf.to_container(cfg, resolve=True)
     out: dict[str, Any] = {}
-
-    def visit(node: Any, prefix: str) -> None:
-        if isinstance(node, dict):
-            for key, value in node.items():
-                if key != "_target_":
-                    visit(value, f"{prefix}{key}.")
-        elif isinstance(node, (bool, int, float, str)):
-            out[prefix[:-1]] = node
-        elif node is None:
-            out[prefix[:-1]] = "null"
-        else:
-            out[prefix[:-1]] = str(node)
-
-    visit(container, "")
+    _flatten(OmegaConf.to_container(cfg, resolve=True), "", out)
+    for group in _UNION_GROUPS:
+        for key in _group_keys(group):
+            out.setdefault(key, "n/a")
     try:
         for group, choice in HydraConfig.get().runtime.choices.items():
             if not group.startswith("hydra"):
                 out[f"choice.{group}"] = str(choice)
     except ValueError:  # outside a Hydra job (tests calling run_job directly)
         pass
-    return out
+    return dict(sorted(out.items()))
 
 
 def _hydra_runtime() -> tuple[Optional[Path], list[str], bool]:
