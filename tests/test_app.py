@@ -137,3 +137,12 @@ def test_fig2_and_fig6_8_end_to_end(tmp_path):
     assert len(rows) == 2 * 2 * 2 * 2  # policies x robots x radii x runs
     assert {(r["n_robots"], r["arena_radius"]) for r in rows} == {("1", "1.0"), ("1", "4.0"), ("3", "1.0"), ("3", "4.0")}
     assert (tmp_path / "fig6_8" / "fig6_8.png").exists()
+
+
+def test_hparam_keys_do_not_depend_on_the_group_options():
+    from lazyq_torch.app import flat_hparams
+
+    keys = [set(flat_hparams(composed(f"matcher={m}", f"policy={p}")))
+            for m in options("matcher") for p in options("policy")]
+    assert all(k == keys[0] for k in keys)
+    assert "matcher.nlist" in keys[0] and "policy.set_size" in keys[0]
