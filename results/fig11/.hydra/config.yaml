@@ -86,20 +86,16 @@ experiment:
       situation_dim: 16
   name: fig11
   runner: lazyq_torch.experiments.fig11.run
-  robots:
-  - 1
-  - 3
-  - 5
-  - 10
-  - 15
-  - 20
-  - 30
+  robots: ${range:1,31}
   radii:
   - 1
   - 2
   - 3
+  - 4
   - 5
+  - 6
   - 7
+  - 8
   - 9
-  n_runs: 3
+  n_runs: 5
   n_steps: 600

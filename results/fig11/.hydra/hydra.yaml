@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: /tmp/runs/fig11
+    dir: /tmp/runs/fig11full
   sweep:
     dir: multirun/${experiment.name}
     subdir: ${hydra.job.override_dirname}
@@ -110,17 +110,14 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/tmp/runs/fig11
+    - hydra.run.dir=/tmp/runs/fig11full
     - hydra.mode=RUN
     task:
     - experiment=fig11
-    - experiment.robots=[1,3,5,10,15,20,30]
-    - experiment.radii=[1,2,3,5,7,9]
-    - experiment.n_runs=3
   job:
     name: app
     chdir: false
-    override_dirname: experiment.n_runs=3,experiment.radii=[1,2,3,5,7,9],experiment.robots=[1,3,5,10,15,20,30],experiment=fig11
+    override_dirname: experiment=fig11
     id: ???
     num: ???
     config_name: config
@@ -147,7 +144,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /tmp/runs/fig11
+    output_dir: /tmp/runs/fig11full
     choices:
       experiment: fig11
       policy@experiment.policies.collective: lazy_q

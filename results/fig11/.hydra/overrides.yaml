@@ -1,4 +1,1 @@
 - experiment=fig11
-- experiment.robots=[1,3,5,10,15,20,30]
-- experiment.radii=[1,2,3,5,7,9]
-- experiment.n_runs=3
