@@ -1,0 +1,2 @@
+- experiment=fig4
+- experiment.memory_sizes=[10000,20000,40000]
