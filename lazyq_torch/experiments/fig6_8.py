@@ -22,6 +22,46 @@ from lazyq_torch.experiments.policies import make_policy
 from lazyq_torch.experiments.runner import rollout
 
 
+_SWEEP: dict = {}
+"""What the forked workers of :func:`sweep_grid` share with the parent (set just before the fork)."""
+
+
+def _sweep_cell(task: tuple[int, int, str]) -> tuple[tuple[int, int, str], list[float]]:
+    """Performance (E,) of one (team size index, team size, policy) cell; also run in workers."""
+    i, n_robots, name = task
+    ctx, policies, radius, n_envs, n_steps = _SWEEP["args"]
+    sim = build_sim(ctx, n_envs=n_envs, n_robots=int(n_robots), arena_radius=radius, env_offset=i * n_envs)
+    result = rollout(sim, policies[name](), n_steps, seed=int(ctx.cfg.seed))
+    return task, result.performance.tolist()
+
+
+def sweep_workers(n_tasks: int) -> int:
+    """Processes for a sweep: the CPUs of this job, when each runs one torch thread.
+
+    One process when torch uses several threads (they would compete), inside a Hydra multirun
+    (its launcher already runs jobs in parallel), off Linux (fork), or with
+    ``LAZYQ_SWEEP_WORKERS=1``; ``LAZYQ_SWEEP_WORKERS=n`` sets the number.
+    """
+    import os
+    import sys
+
+    setting = os.environ.get("LAZYQ_SWEEP_WORKERS")
+    if setting:
+        return max(1, min(int(setting), n_tasks))
+    if not sys.platform.startswith("linux") or torch.get_num_threads() != 1:
+        return 1
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+            return 1
+    except (ImportError, ValueError):
+        pass
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cpus, n_tasks))
+
+
 def sweep_grid(ctx: Context, policies: dict, robots: list[int], radii: list[float], n_runs: int,
                n_steps: int, desc: str = "sweep") -> list[dict]:
     """Performance of each policy on every (team size, radius, run) cell: tidy rows.
@@ -29,22 +69,42 @@ def sweep_grid(ctx: Context, policies: dict, robots: list[int], radii: list[floa
     Environment ``e = radius_index * n_runs + run`` of team size index ``i`` draws the random
     numbers of global environment ``i * len(radii) * n_runs + e``, so each cell is its own stream
     and the same cell gets the same world for every policy.
+
+    The (team size, policy) cells are independent (each builds its world and a fresh policy), so
+    they run on :func:`sweep_workers` forked processes, largest teams first; the rows, in the
+    order of a serial sweep, are the same whatever the number of processes.
     """
+    import multiprocessing
+
     from tqdm.auto import tqdm
 
-    rows = []
     n_envs = len(radii) * n_runs
     radius = torch.tensor(radii, dtype=torch.float32).repeat_interleave(n_runs)
-    bar = tqdm(total=len(robots) * len(policies), desc=desc, disable=not ctx.progress)
-    for i, n_robots in enumerate(robots):
-        sim = build_sim(ctx, n_envs=n_envs, n_robots=int(n_robots), arena_radius=radius, env_offset=i * n_envs)
-        for name, make in policies.items():
-            result = rollout(sim, make(), n_steps, seed=int(ctx.cfg.seed))
-            for e, value in enumerate(result.performance.tolist()):
-                rows.append({"policy": name, "n_robots": int(n_robots), "arena_radius": float(radii[e // n_runs]),
-                             "run": e % n_runs, "performance": value})
-            bar.update(1)
-    bar.close()
+    tasks = [(i, int(n_robots), name) for i, n_robots in enumerate(robots) for name in policies]
+    workers = sweep_workers(len(tasks))
+    bar = tqdm(total=len(tasks), desc=desc, disable=not ctx.progress)
+    results: dict[tuple[int, int, str], list[float]] = {}
+    _SWEEP["args"] = (ctx, policies, radius, n_envs, n_steps)
+    try:
+        if workers == 1:
+            for task in tasks:
+                results[task] = _sweep_cell(task)[1]
+                bar.update(1)
+        else:
+            largest_first = sorted(tasks, key=lambda task: -task[1])
+            with multiprocessing.get_context("fork").Pool(workers) as pool:
+                for task, performance in pool.imap_unordered(_sweep_cell, largest_first):
+                    results[task] = performance
+                    bar.update(1)
+    finally:
+        _SWEEP.clear()
+        bar.close()
+    rows = []
+    for task in tasks:
+        _, n_robots, name = task
+        for e, value in enumerate(results[task]):
+            rows.append({"policy": name, "n_robots": n_robots, "arena_radius": float(radii[e // n_runs]),
+                         "run": e % n_runs, "performance": value})
     return rows
 
 

@@ -1,4 +1,5 @@
-"""Exact L1 k-NN in torch: ``torch.cdist(p=1)`` + ``topk`` on blocks, on any device."""
+"""Exact L1 k-NN in torch: ``torch.cdist(p=1)`` + ``topk`` on blocks, on any device; optionally
+the compiled CPU kernel of :mod:`lazyq_torch.matchers.kernels` (``kernel=True``)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from collections.abc import Iterator
 import torch
 from torch import Tensor
 
+from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
@@ -51,6 +53,14 @@ class CdistMatcher(Matcher):
     pair with the same reduction order whatever its position, so bit-equal keys give bit-equal
     distances, which exact tie detection needs.
 
+    With ``kernel=True``, on CPU and for ``p = 1``, searches run in the compiled kernel of
+    :mod:`lazyq_torch.matchers.kernels` instead: distances and running top-k selection fused
+    block by block (several times faster than FAISS flat, see ``benchmarks/README.md``), no
+    distance matrix at all, distances summed in the fixed order of
+    :func:`~lazyq_torch.matchers.kernels.reference_l1_distances` and rows canonical by
+    (distance, index). Where the kernel cannot be built (no C compiler, ``LAZYQ_KERNELS=0``) the
+    matcher silently keeps ``torch.cdist``.
+
     Args:
         p: Minkowski exponent. The matcher contract (and every other backend) is L1, ``p=1``;
             other values give true ``p``-norm distances (never powered), for ablations only.
@@ -61,6 +71,7 @@ class CdistMatcher(Matcher):
             global setting.
         tie_break: ``"random"`` (default) or ``"index"``.
         seed: seed of the tie-breaking generator.
+        kernel: use the compiled L1 kernel on CPU when ``p = 1`` (default False: torch.cdist).
 
     Example:
         >>> matcher = CdistMatcher()
@@ -79,6 +90,7 @@ class CdistMatcher(Matcher):
         n_threads: int | None = None,
         tie_break: str = "random",
         seed: int = 0,
+        kernel: bool = False,
     ) -> None:
         super().__init__(tie_break=tie_break, seed=seed)
         if not p >= 0:
@@ -91,7 +103,9 @@ class CdistMatcher(Matcher):
         self.device = torch.device(device) if device is not None else None
         self.max_block_bytes = int(max_block_bytes)
         self.n_threads = n_threads
+        self.kernel = bool(kernel)
         self._chunks: list[Tensor] = []
+        self._packed: Tensor | None = None
 
     @property
     def keys(self) -> Tensor | None:
@@ -103,19 +117,32 @@ class CdistMatcher(Matcher):
             self._chunks = [torch.cat(self._chunks)]
         return self._chunks[0]
 
+    @property
+    def uses_kernel(self) -> bool:
+        """Whether searches run in the compiled kernel (``kernel=True``, CPU keys, p = 1, built)."""
+        device = self.device if self.device is not None else torch.device("cpu")
+        return self.kernel and self.p == 1.0 and device.type == "cpu" and kernels.available()
+
     def _add(self, keys: Tensor) -> None:
         if self.device is None:
             self.device = keys.device
         self._chunks.append(keys.to(self.device).contiguous())
+        self._packed = None
 
     def _reset(self) -> None:
         self._chunks = []
+        self._packed = None
 
     def _describe(self) -> str:
         return f"p={self.p}, device={str(self.device) if self.device is not None else None!r}, "
 
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
         keys = self.keys
+        if self.uses_kernel:
+            if self._packed is None:
+                self._packed = kernels.pack(keys)
+            return kernels.l1_topk(queries, self._packed, keys.shape[0], k, n_threads=self.n_threads,
+                                   max_bytes=self.max_block_bytes)
         queries = queries.to(keys.device)
         n_queries, n_keys = queries.shape[0], keys.shape[0]
         rows, columns = block_shape(n_queries, n_keys, self.max_block_bytes)

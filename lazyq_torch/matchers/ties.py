@@ -193,6 +193,17 @@ def _positions_with_random_ties(n_nearer: Tensor, n_tied: Tensor, k: int, genera
     return torch.where(slots < n_nearer[:, None], slots, n_nearer[:, None] + chosen.gather(1, tied_slot))
 
 
+def _unique_rows(rows: Tensor) -> tuple[Tensor, Tensor]:
+    """``torch.unique(rows, dim=0, return_inverse=True)``; on CPU by the compiled kernel when it
+    builds (same result: torch's CPU ``unique_dim`` compares rows one tensor op at a time)."""
+    if rows.device.type == "cpu" and rows.dtype == torch.float32:
+        from lazyq_torch.matchers import kernels
+
+        if kernels.available():
+            return kernels.unique_rows_sorted(rows)
+    return torch.unique(rows, dim=0, return_inverse=True)
+
+
 def _tied_candidates(
     raw_search: RawSearch,
     queries: Tensor,
@@ -213,7 +224,7 @@ def _tied_candidates(
         return
 
     # All "nothing sensed" robots of a step ask the same query: search each distinct one once.
-    unique_queries, inverse = torch.unique(queries[rows.to(queries.device)], dim=0, return_inverse=True)
+    unique_queries, inverse = _unique_rows(queries[rows.to(queries.device)])
     inverse = inverse.to(rows.device)
     n_unique = unique_queries.shape[0]
     pending = torch.arange(n_unique, device=queries.device)

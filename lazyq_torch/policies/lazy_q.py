@@ -21,7 +21,8 @@ from typing import Callable, Optional, Union
 import torch
 
 from lazyq_torch.aggregators import Aggregator
-from lazyq_torch.matchers import CdistMatcher, Matcher, make_matcher
+from lazyq_torch.matchers import CdistMatcher, Matcher, kernels, make_matcher
+from lazyq_torch.matchers.base import as_matrix
 from lazyq_torch.matchers.ties import search_with_ties
 from lazyq_torch.memory import LazyMemory
 from lazyq_torch.policies.base import Policy
@@ -49,6 +50,11 @@ class LazyQPolicy(Policy):
             ``|s - s_i|_1 + w |a_c - a_i|_1`` (the situation part shared by the K candidates of
             a robot). Only with the cdist matcher; ``"auto"`` uses it whenever that is the
             matcher. Results equal the generic path up to float rounding of the distance sums.
+            On CPU, where the compiled kernels build (:mod:`lazyq_torch.matchers.kernels`), both
+            searches of the fused path run there, with the matchers' tie rules and generators:
+            the situation part is computed once per robot for its K candidates, entries whose
+            situation distance alone exceeds every current bound are skipped, and the key
+            distances are summed exactly as a plain L1 search over the key ``[s, w a_c]``.
         seed: seed of the matchers' tie-breaking generators.
 
     ``act(situations (..., D)) -> actions (..., 2)``: any leading shape, e.g. (E, R, D).
@@ -116,7 +122,11 @@ class LazyQPolicy(Policy):
         return matcher
 
     def _prepare(self, device: torch.device) -> None:
-        """Move the memory to the queries' device and fill the matchers (once per device)."""
+        """Move the memory to the queries' device and fill the matchers (once per device).
+
+        On CPU, when the fused path is on and the compiled kernels build, also pack the
+        memory for them (:mod:`lazyq_torch.matchers.kernels`): both searches then run there.
+        """
         if self._device == device:
             return
         self.memory = self.memory.to(device)
@@ -126,6 +136,18 @@ class LazyQPolicy(Policy):
         self._key_matcher.add(self.memory.keys(self.action_weight))
         self._utilities = self.memory.utilities.to(torch.float32)
         self._weighted_actions = self.action_weight * self.memory.actions
+        situation_matcher = self._situation_matcher
+        self._kernel = (
+            self.fused
+            and device.type == "cpu"
+            and isinstance(situation_matcher, CdistMatcher)
+            and situation_matcher.p == 1.0
+            and kernels.available()
+        )
+        if self._kernel:
+            self._packed_situations = kernels.pack(self.memory.situations)
+            self._packed_actions = kernels.pack(self._weighted_actions)
+            self._packed_keys = kernels.pack(self.memory.keys(self.action_weight))
         self._device = device
 
     # ------------------------------------------------------------------ decision
@@ -159,10 +181,15 @@ class LazyQPolicy(Policy):
         """
         self._prepare(queries.device)
         B, K, k = queries.shape[0], self.n_candidates, self.set_size
-        _, candidates = self._situation_matcher.search(queries, K)  # (B, K), nearest first
+        if self._kernel:
+            candidates = self._candidates_kernel(queries, K)
+        else:
+            _, candidates = self._situation_matcher.search(queries, K)  # (B, K), nearest first
         valid_candidate = candidates >= 0
         candidate_actions = self.memory.actions[candidates.clamp_min(0)]  # (B, K, 2)
-        if self.fused:
+        if self.fused and self._kernel:
+            similar = self._similar_sets_kernel(queries, candidate_actions, k, candidates)
+        elif self.fused:
             similar = self._similar_sets_fused(queries, candidate_actions, k)
         else:
             keys = torch.cat((queries[:, None, :].expand(B, K, -1), self.action_weight * candidate_actions), dim=-1)
@@ -177,6 +204,31 @@ class LazyQPolicy(Policy):
         best = bounds.argmax(dim=1)
         chosen = candidate_actions[torch.arange(B, device=queries.device), best]
         return chosen, bounds
+
+    def _candidates_kernel(self, queries: torch.Tensor, K: int) -> torch.Tensor:
+        """(B, K) candidate indices by the compiled kernel, with the situation matcher's tie rule,
+        generator and validation (what ``self._situation_matcher.search`` does, in the kernel).
+
+        Robots with identical situations (all the "nothing sensed" ones) share one raw search;
+        each still gets its own random tie-break.
+        """
+        matcher = self._situation_matcher
+        queries = as_matrix(queries, "queries", "B", matcher.dim)
+        n_entries = len(self.memory)
+        packed = self._packed_situations
+
+        def raw_search(rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+            if rows is queries:
+                distinct, inverse = kernels.unique_rows(rows)
+                distances, indices = kernels.l1_topk(distinct, packed, n_entries, width, n_threads=matcher.n_threads,
+                                                     max_bytes=matcher.max_block_bytes)
+                return distances.index_select(0, inverse), indices.index_select(0, inverse)
+            return kernels.l1_topk(rows, packed, n_entries, width, n_threads=matcher.n_threads,
+                                   max_bytes=matcher.max_block_bytes)
+
+        _, candidates = search_with_ties(raw_search, queries, K, n_entries, tie_break=matcher.tie_break,
+                                         generator=matcher.generator, max_bytes=matcher.max_block_bytes)
+        return candidates.to(queries.device)  # padded with -1 when K > N
 
     def _similar_sets_fused(self, queries: torch.Tensor, candidate_actions: torch.Tensor, k: int) -> torch.Tensor:
         """Similar sets by the factorised key distance, with the matchers' tie rules.
@@ -217,4 +269,40 @@ class LazyQPolicy(Policy):
         _, similar = search_with_ties(
             raw_search, flat, k, N, tie_break=self._key_matcher.tie_break, generator=self._key_matcher.generator
         )
+        return similar.reshape(B, K, k)
+
+    def _similar_sets_kernel(self, queries: torch.Tensor, candidate_actions: torch.Tensor, k: int,
+                             candidates: torch.Tensor) -> torch.Tensor:
+        """:meth:`_similar_sets_fused` in the compiled kernel (CPU): equal bit for bit to a plain
+        kernel search of the keys ``[s, w a_c]`` among ``[s_i, w a_i]``.
+
+        A key depends only on (situation, candidate entry), so each distinct pair is searched
+        once (robots that sense the same thing share their situation part and, for common
+        candidates, their sets); each robot still gets its own random tie-breaks.
+        """
+        B, K, _ = candidate_actions.shape
+        matcher = self._key_matcher
+        n_entries = len(self.memory)
+        weighted = self.action_weight * candidate_actions
+        flat = torch.cat((queries[:, None, :].expand(B, K, -1), weighted), dim=-1).reshape(B * K, -1)
+        packed_keys = self._packed_keys
+
+        def raw_search(rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+            if rows is flat and width <= kernels.HEAP_MAX_WIDTH:  # the full batch: shared situation parts
+                distinct, situation_of = kernels.unique_rows(queries)
+                pairs = situation_of[:, None] * n_entries + candidates.clamp_min(0)
+                pair_ids, pair_of = torch.unique(pairs.reshape(-1), return_inverse=True)  # sorted by situation
+                entry = pair_ids % n_entries
+                offsets = torch.zeros(distinct.shape[0] + 1, dtype=torch.int64)
+                offsets[1:] = torch.bincount(pair_ids // n_entries, minlength=distinct.shape[0]).cumsum(0)
+                pair_actions = self.action_weight * self.memory.actions.index_select(0, entry)
+                distances, indices = kernels.grouped_similar_sets(
+                    distinct, self._packed_situations, self._packed_actions, n_entries, pair_actions, offsets, width,
+                    n_threads=matcher.n_threads)
+                return distances.index_select(0, pair_of), indices.index_select(0, pair_of)
+            return kernels.l1_topk(rows, packed_keys, n_entries, width, n_threads=matcher.n_threads,
+                                   max_bytes=matcher.max_block_bytes)
+
+        _, similar = search_with_ties(raw_search, flat, k, n_entries, tie_break=matcher.tie_break,
+                                      generator=matcher.generator, max_bytes=matcher.max_block_bytes)
         return similar.reshape(B, K, k)

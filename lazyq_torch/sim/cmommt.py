@@ -6,12 +6,14 @@ environment dimension, no Python loop over environments, robots or targets.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Optional, Union
 
 import torch
 
+from lazyq_torch.matchers import native
 from lazyq_torch.sim.rng import counter_uniform
 
 TensorLike = Union[float, int, torch.Tensor]
@@ -309,6 +311,10 @@ class CMOMMT:
         actions = actions.to(torch.float32)
         if not torch.isfinite(actions).all():
             raise ValueError("actions must be finite (got NaN or inf)")
+        if self.device.type == "cpu":
+            lib = native.library()
+            if lib is not None:
+                return self._step_native(lib, actions)
         rotation = actions[..., 0].clamp(-1.0, 1.0) * math.pi
         forward = actions[..., 1].clamp(0.0, 1.0) * self.robot_max_speed
 
@@ -327,6 +333,68 @@ class CMOMMT:
         self.observed, self.count = observed, count
         return StepResult(situations=situations, observed=observed, count=count, reward=reward)
 
+    def _step_native(self, lib, actions: torch.Tensor) -> StepResult:
+        """:meth:`step` in the compiled kernels (CPU): the same float32 operations in the same
+        order, torch computing only the cos / sin of the headings (bit-identical trajectories,
+        checked in tests/test_fast_paths.py)."""
+        E, R, M = self.n_envs, self.n_robots, self.n_targets
+        pointer = native.pointer
+        actions = actions.contiguous()
+        robot_heading = torch.empty(E, R)
+        forward = torch.empty(E, R)
+        self.t += 1
+        move_targets = not self.static_targets and M > 0
+        target_heading = self.target_heading.contiguous()
+        if move_targets:
+            u_turn = self._uniform(_STREAM_TARGET_TURN, self._target_ids)
+            u_new = self._uniform(_STREAM_TARGET_NEW_HEADING, self._target_ids)
+            turned_heading = torch.empty(E, M)
+            turn_args = (pointer(u_turn), pointer(u_new))
+        else:
+            turned_heading = target_heading
+            turn_args = (None, None)
+        pi, two_pi, _ = self._float32_constants
+        native.check(lib.lq_step_headings(E, R, M, pointer(actions), pointer(self.robot_heading.contiguous()),
+                                          pointer(self.robot_max_speed), pointer(robot_heading), pointer(forward),
+                                          *turn_args, self._p_turn32, pointer(target_heading),
+                                          pointer(turned_heading), pi, two_pi), "lq_step_headings")
+        robot_cos, robot_sin = robot_heading.cos(), robot_heading.sin()
+        robot_pos = torch.empty(E, R, 2)
+        if move_targets:
+            target_cos, target_sin = turned_heading.cos(), turned_heading.sin()
+            target_pos, target_heading_out = torch.empty(E, M, 2), torch.empty(E, M)
+        else:
+            target_cos = target_sin = target_pos = target_heading_out = turned_heading
+        old_robot_pos, old_target_pos = self.robot_pos.contiguous(), self.target_pos.contiguous()
+        target_speed = self.target_speed.contiguous()
+
+        def task(start: int, stop: int) -> None:
+            native.check(lib.lq_step_positions(
+                start, stop, R, M, pointer(old_robot_pos), pointer(robot_cos), pointer(robot_sin), pointer(forward),
+                pointer(robot_pos), int(move_targets), pointer(old_target_pos), pointer(turned_heading),
+                pointer(target_cos), pointer(target_sin), pointer(target_speed), pointer(target_pos),
+                pointer(target_heading_out), pointer(self.arena_radius)), "lq_step_positions")
+
+        native.run_parallel(task, E, 1 if E * (R + M) < 200_000 else native.n_threads())
+        self.robot_heading, self.robot_pos = robot_heading, robot_pos
+        if move_targets:
+            self.target_pos, self.target_heading = target_pos, target_heading_out
+        situations, observed = self._sense_native(lib)
+        count = observed.sum(-1)
+        reward = torch.sign(count - self.count)
+        self.observed, self.count = observed, count
+        return StepResult(situations=situations, observed=observed, count=count, reward=reward)
+
+    @functools.cached_property
+    def _float32_constants(self) -> tuple[float, float, float]:
+        """pi, 2 pi and S / (2 pi) as the float32 values torch's ops use for those Python floats."""
+        values = torch.tensor([math.pi, TWO_PI, self.n_sectors / TWO_PI], dtype=torch.float32).tolist()
+        return values[0], values[1], values[2]
+
+    @functools.cached_property
+    def _p_turn32(self) -> float:
+        return float(torch.tensor(self.p_turn, dtype=torch.float32))
+
     def situations(self) -> torch.Tensor:
         """Situations (E, R, 2S) of the current state."""
         return self._sense()[0]
@@ -342,8 +410,8 @@ class CMOMMT:
         turn = self._uniform(_STREAM_TARGET_TURN, self._target_ids) < self.p_turn
         new_heading = wrap_angle(TWO_PI * self._uniform(_STREAM_TARGET_NEW_HEADING, self._target_ids))
         heading = torch.where(turn, new_heading, self.target_heading)
-        velocity = self.target_speed[..., None] * torch.stack((heading.cos(), heading.sin()), dim=-1)
-        pos = self.target_pos + velocity
+        unit = torch.stack((heading.cos(), heading.sin()), dim=-1)
+        pos = self.target_pos + self.target_speed[..., None] * unit
 
         # Reflection at the wall: mirror the overshoot back inside along the normal and the
         # heading about the wall normal (a small-step approximation of the exact bounce point,
@@ -353,12 +421,17 @@ class CMOMMT:
         outside = norm > radius
         normal = pos / norm.clamp_min(1e-12)[..., None]
         reflected_pos = pos - 2.0 * (norm - radius)[..., None] * normal
-        unit = torch.stack((heading.cos(), heading.sin()), dim=-1)
         mirrored = unit - 2.0 * (unit * normal).sum(-1, keepdim=True) * normal
-        mirrored_heading = torch.atan2(mirrored[..., 1], mirrored[..., 0])
         pos = torch.where(outside[..., None], reflected_pos, pos)
         self.target_pos = self._project_inside(pos)
-        self.target_heading = torch.where(outside, mirrored_heading, heading)
+        # atan2 only where a target bounced (few of them); on strided views like the dense
+        # version's, so torch takes the same (scalar) atan2 and the headings are bit-identical.
+        bounced = outside.reshape(-1).nonzero().squeeze(1)
+        if bounced.numel():
+            rows = mirrored.reshape(-1, 2).index_select(0, bounced)
+            heading = heading.clone()
+            heading.view(-1)[bounced] = torch.atan2(rows[:, 1], rows[:, 0])
+        self.target_heading = heading
 
     # ------------------------------------------------------------------ sensing
     def target_offsets(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -384,24 +457,73 @@ class CMOMMT:
         sensed = (distances <= self.sensor_range[None, :, None]) & ~self._self_mask
         return offsets, distances, sensed
 
-    def _ring(self, offsets: torch.Tensor, distances: torch.Tensor, sensed: torch.Tensor) -> torch.Tensor:
-        """(E, R, S) ring: proximity ``1 - d / range`` of the nearest sensed entity per sector."""
-        E, R = self.n_envs, self.n_robots
-        ring = torch.zeros(E, R, self.n_sectors, device=self.device)
-        if offsets.shape[2] == 0:
-            return ring
-        bearing = torch.atan2(offsets[..., 1], offsets[..., 0]) - self.robot_heading[..., None]
-        bearing = torch.remainder(bearing, TWO_PI)
-        sector = (bearing * (self.n_sectors / TWO_PI)).floor().long().clamp_(0, self.n_sectors - 1)
-        proximity = 1.0 - distances / self.sensor_range[None, :, None]
-        proximity = torch.where(sensed, proximity, torch.zeros_like(proximity))
-        # Nearest entity of the sector = largest proximity.
-        return ring.scatter_reduce_(-1, sector, proximity, reduce="amax", include_self=True)
-
     def _sense(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Situations (E, R, 2S) and observed (E, M): the compiled kernel on CPU, else torch.
+
+        Both compute the same float32 operations in the same order (checked bit for bit in
+        tests/test_fast_paths.py).
+        """
+        if self.device.type == "cpu":
+            lib = native.library()
+            if lib is not None:
+                return self._sense_native(lib)
+        return self._sense_torch()
+
+    def _sense_native(self, lib) -> tuple[torch.Tensor, torch.Tensor]:
+        E, R, M, S = self.n_envs, self.n_robots, self.n_targets, self.n_sectors
+        robot_pos = self.robot_pos.contiguous()
+        robot_heading = self.robot_heading.contiguous()
+        target_pos = self.target_pos.contiguous()
+        sensor_range = self.sensor_range.contiguous()
+        situations = torch.zeros(E, R, 2 * S)
+        observed = torch.zeros(E, M, dtype=torch.bool)
+        # Python floats become float32 scalars in the torch version's ops.
+        _, two_pi, scale = self._float32_constants
+
+        def task(start: int, stop: int) -> None:
+            native.check(lib.lq_sense(start, stop, R, M, S, native.pointer(robot_pos), native.pointer(robot_heading),
+                                      native.pointer(target_pos), native.pointer(sensor_range), two_pi, scale,
+                                      native.pointer(situations), native.pointer(observed)), "lq_sense")
+
+        work = E * R * (M + R)
+        native.run_parallel(task, E, 1 if work < 200_000 else native.n_threads())
+        return situations, observed
+
+    def _sense_torch(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Situations (E, R, 2S) and observed (E, M) with torch ops (any device).
+
+        Ring component = proximity ``1 - d / range`` of the nearest sensed entity of its sector
+        (the largest proximity). Only sensed pairs (a few percent of all robot-entity pairs)
+        get a bearing: the atan2, the sector and the scatter run on those alone; bearings are
+        computed from strided (n, 2) views, as the dense (E, R, M, 2) offsets would give them,
+        so torch uses the same atan2 and the results are those of the dense computation bit for
+        bit (unsensed pairs only ever contributed proximity 0 to a max over non-negatives).
+        """
+        E, R, S = self.n_envs, self.n_robots, self.n_sectors
         t_off, t_dist, t_sensed = self.target_offsets()
         r_off, r_dist, r_sensed = self.robot_offsets()
-        situations = torch.cat((self._ring(t_off, t_dist, t_sensed), self._ring(r_off, r_dist, r_sensed)), dim=-1)
+        situations = torch.zeros(E, R, 2 * S, device=self.device)
+        offsets, distances, owners, columns = [], [], [], []
+        for column, (off, dist, sensed) in enumerate(((t_off, t_dist, t_sensed), (r_off, r_dist, r_sensed))):
+            if sensed.shape[2] == 0:
+                continue
+            pairs = sensed.reshape(-1).nonzero().squeeze(1)
+            if not pairs.numel():
+                continue
+            offsets.append(off.reshape(-1, 2).index_select(0, pairs))
+            distances.append(dist.reshape(-1).index_select(0, pairs))
+            owners.append(pairs // sensed.shape[2])  # e * R + r, the sensing robot
+            columns.append(torch.full_like(pairs, column * S))
+        if offsets:
+            offsets, distances = torch.cat(offsets), torch.cat(distances)
+            owners, columns = torch.cat(owners), torch.cat(columns)
+            bearing = torch.atan2(offsets[:, 1], offsets[:, 0]) - self.robot_heading.reshape(-1)[owners]
+            bearing = torch.remainder(bearing, TWO_PI)
+            sector = (bearing * (self.n_sectors / TWO_PI)).floor().long().clamp_(0, S - 1)
+            proximity = 1.0 - distances / self.sensor_range[owners % R]
+            # Nearest entity of the sector = largest proximity.
+            situations.view(-1).scatter_reduce_(0, owners * (2 * S) + columns + sector, proximity, reduce="amax",
+                                                include_self=True)
         observed = t_sensed.any(dim=1)
         return situations, observed
 

@@ -8,13 +8,20 @@ same numbers whether it runs alone or among thousands, on any device, with no Py
 The hash is Chris Wellons' ``lowbias32`` applied per counter (a sponge: ``h = mix(h ^ c)``),
 on int64 tensors holding 32-bit values. Products are formed from 16-bit halves so no
 intermediate exceeds 2**63 (signed overflow is never relied upon).
+
+On CPU the same integer arithmetic runs in one pass of the compiled kernel of
+:mod:`lazyq_torch.matchers.native` (unsigned 32-bit, exact, so the results are identical bit for bit)
+instead of ~50 tensor ops per call; elsewhere, or without a C compiler, in torch.
 """
 
 from __future__ import annotations
 
-from typing import Union
+import ctypes
+from typing import Optional, Union
 
 import torch
+
+from lazyq_torch.matchers import native
 
 Counter = Union[int, torch.Tensor]
 
@@ -49,6 +56,70 @@ def _mix32_int(x: int) -> int:
     return x ^ (x >> 16)
 
 
+def _broadcast_shape(shapes: list) -> Optional[tuple]:
+    """Broadcast shape of ``shapes`` (torch.broadcast_shapes costs more than a small hash)."""
+    ndim = max(len(shape) for shape in shapes)
+    result = [1] * ndim
+    for shape in shapes:
+        for axis, size in enumerate(shape, start=ndim - len(shape)):
+            if size != 1:
+                if result[axis] not in (1, size):
+                    return None  # let torch raise its own error
+                result[axis] = size
+    return tuple(result)
+
+
+def _native_hash(h: int, counters: tuple, uniform: bool) -> Optional[torch.Tensor]:
+    """The sponge from the first tensor counter on, in the compiled kernel; None if it cannot run."""
+    shapes = []
+    for c in counters:
+        if isinstance(c, torch.Tensor):
+            if c.device.type != "cpu":
+                return None
+            shapes.append(c.shape)
+    lib = native.library()
+    if lib is None:
+        return None
+    shape = _broadcast_shape(shapes)
+    if shape is None or len(shape) > 4:
+        return None
+    grid = (1,) * (4 - len(shape)) + shape
+    n_rounds = len(counters)
+    kinds = (ctypes.c_int64 * n_rounds)()
+    scalars = (ctypes.c_int64 * n_rounds)()
+    pointers = (ctypes.c_void_p * n_rounds)()
+    strides = (ctypes.c_int64 * (4 * n_rounds))()
+    keep = []  # the int64 tensors must outlive the call
+    for r, c in enumerate(counters):
+        if isinstance(c, torch.Tensor):
+            if c.dtype != torch.int64:
+                c = c.to(torch.int64)
+            keep.append(c)
+            kinds[r] = 1
+            pointers[r] = c.data_ptr()
+            # Strides of c broadcast to the grid: 0 along broadcast axes.
+            offset = 4 - c.ndim
+            for axis, (size, stride) in enumerate(zip(c.shape, c.stride())):
+                strides[4 * r + offset + axis] = stride if size != 1 else 0
+        else:
+            scalars[r] = int(c) & _MASK32
+    out = torch.empty(shape, dtype=torch.float32 if uniform else torch.int64)
+    if out.numel():
+        native.check(lib.lq_counter_hash(h, n_rounds, kinds, scalars, pointers, strides, (ctypes.c_int64 * 4)(*grid),
+                                         int(uniform), out.data_ptr()), "lq_counter_hash")
+    return out
+
+
+def _split_prefix(seed: int, counters: tuple) -> tuple[int, tuple]:
+    """Fold the leading scalar counters into the hash state (a Python int)."""
+    h = _mix32_int((int(seed) * _GOLDEN + 0x632BE5AB) & _MASK32)
+    for position, c in enumerate(counters):
+        if isinstance(c, torch.Tensor):
+            return h, counters[position:]
+        h = _mix32_int(h ^ (int(c) & _MASK32))
+    return h, ()
+
+
 def counter_hash(seed: int, *counters: Counter, device: torch.device | str = "cpu") -> torch.Tensor:
     """32-bit hash of ``seed`` and the counters, broadcast over tensor counters.
 
@@ -60,6 +131,11 @@ def counter_hash(seed: int, *counters: Counter, device: torch.device | str = "cp
     Returns:
         int64 tensor of values in [0, 2**32), of the broadcast shape of the counters.
     """
+    prefix, rest = _split_prefix(seed, counters)
+    if rest:
+        fast = _native_hash(prefix, rest, uniform=False)
+        if fast is not None:
+            return fast
     h: Union[int, torch.Tensor] = _mix32_int((int(seed) * _GOLDEN + 0x632BE5AB) & _MASK32)
     for c in counters:
         if isinstance(c, torch.Tensor):
@@ -76,4 +152,9 @@ def counter_hash(seed: int, *counters: Counter, device: torch.device | str = "cp
 
 def counter_uniform(seed: int, *counters: Counter, device: torch.device | str = "cpu") -> torch.Tensor:
     """Uniform float32 numbers in [0, 1) from :func:`counter_hash` (24 bits of it, exact in float32)."""
+    prefix, rest = _split_prefix(seed, counters)
+    if rest:
+        fast = _native_hash(prefix, rest, uniform=True)
+        if fast is not None:
+            return fast
     return (counter_hash(seed, *counters, device=device) >> 8).to(torch.float32) * (1.0 / (1 << 24))

@@ -1,0 +1,387 @@
+"""Fast exact L1 kernels on CPU and their torch references (DESIGN §4, §8).
+
+The compiled kernels (:mod:`lazyq_torch.matchers.native`) compute every L1 distance as the sequential
+float32 sum ``acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j|``, for every key alike, so
+bit-equal keys give bit-equal distances (the tie-breaking of :mod:`~lazyq_torch.matchers.ties`
+compares distances exactly). :func:`reference_l1_distances` computes the same sums with torch
+ops in the same order; the fast paths are tested equal to it bit for bit.
+
+The top-width results are *canonical*: rows ascending by (distance, index), so among keys at
+the boundary distance the lowest indices are returned. The tie-breaking's random draws then see
+the same input whatever the thread split or the block size, and every fast path gives the same
+results as :func:`reference_l1_topk`.
+
+Keys are packed once in blocks of 16 (:func:`pack`, shape (ceil(N / 16), D, 16)) so one
+AVX-512 register holds one component of 16 keys; a search keeps a max-heap of width entries
+per query and never materialises the (B, N) distance matrix. Widths above
+:data:`HEAP_MAX_WIDTH` (re-searches of huge tie sets) compute dense distance blocks of at most
+``max_bytes`` and sort them.
+
+Every function here needs :func:`lazyq_torch.matchers.native.available`; callers test it and use torch
+otherwise.
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import torch
+from torch import Tensor
+
+from lazyq_torch.matchers import native
+
+LANES = 16
+"""Keys per packed block (one AVX-512 register of float32)."""
+
+HEAP_MAX_WIDTH = 4096
+"""Largest width searched with per-query heaps; wider searches sort dense distance blocks."""
+
+SORTED_LIST_WIDTH = 16
+"""Widths up to this keep a sorted vector per query (branch-free insertion) instead of a heap."""
+
+_SMALL_WORK = 1 << 22
+"""Below this many query-key-component triples a call runs on one thread (DESIGN §8: tiny calls
+stall with two threads when another process holds a core)."""
+
+
+def available() -> bool:
+    """Whether the compiled kernels can be used in this process."""
+    return native.available()
+
+
+def pack(keys: Tensor) -> Tensor:
+    """Pack keys (N, D) float32 CPU into blocks of 16: (ceil(N / 16), D, 16), zero padded.
+
+    Padded lanes are never returned (the kernels mask lanes past N).
+    """
+    n_keys, dim = keys.shape
+    n_blocks = -(-n_keys // LANES)
+    padded = keys.new_zeros((n_blocks * LANES, dim), dtype=torch.float32)
+    padded[:n_keys] = keys
+    return padded.view(n_blocks, LANES, dim).transpose(1, 2).contiguous()
+
+
+def _as_queries(queries: Tensor, dim: int) -> Tensor:
+    if queries.ndim != 2 or queries.shape[1] != dim:
+        raise ValueError(f"queries must have shape (B, {dim}), got {tuple(queries.shape)}")
+    return queries.detach().to("cpu", torch.float32).contiguous()
+
+
+def _parts(work: int, n_items: int, n_threads: int | None) -> int:
+    threads = native.n_threads() if n_threads is None else max(1, int(n_threads))
+    return 1 if work < _SMALL_WORK else min(threads, n_items)
+
+
+def l1_topk(
+    queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_threads: int | None = None,
+    max_bytes: int = 256 * 2**20,
+) -> tuple[Tensor, Tensor]:
+    """Exact top-``width`` L1 neighbours, rows ascending by (distance, index).
+
+    Args:
+        queries: (B, D) float32 (moved to CPU).
+        packed: :func:`pack` of the N keys.
+        n_keys: N.
+        width: 1 <= width; columns past N are padded with ``+inf`` / ``-1``.
+        n_threads: threads for large calls; None = ``torch.get_num_threads()``.
+        max_bytes: budget of one dense distance block (only for widths above
+            :data:`HEAP_MAX_WIDTH` or above N / 4, which sort dense rows).
+
+    Returns:
+        distances (B, width) float32 and indices (B, width) int64, on CPU.
+    """
+    lib = native.library()
+    dim = packed.shape[1]
+    queries = _as_queries(queries, dim)
+    n_queries = queries.shape[0]
+    if width > HEAP_MAX_WIDTH or (width > SORTED_LIST_WIDTH and 4 * width > n_keys):
+        # A large share of the keys (re-searches of big tie sets): sorting dense rows is cheaper.
+        return _dense_topk(queries, packed, n_keys, width, n_threads=n_threads, max_bytes=max_bytes)
+    distances = torch.empty((n_queries, width), dtype=torch.float32)
+    indices = torch.empty((n_queries, width), dtype=torch.int64)
+    if n_queries == 0:
+        return distances, indices
+    n_blocks = packed.shape[0]
+    parts = _parts(n_queries * n_keys * dim, max(n_queries, n_blocks), n_threads)
+    if parts > 1 and n_queries < 8 * parts:
+        return _topk_split_keys(lib, queries, packed, n_keys, width, parts)
+
+    def task(start: int, stop: int) -> None:
+        native.check(lib.lq_l1_topk(native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed),
+                                    n_keys, 0, n_blocks, width, native.pointer(distances[start:stop]),
+                                    native.pointer(indices[start:stop])), "lq_l1_topk")
+
+    native.run_parallel(task, n_queries, parts)
+    return distances, indices
+
+
+def _topk_split_keys(lib, queries: Tensor, packed: Tensor, n_keys: int, width: int,
+                     parts: int) -> tuple[Tensor, Tensor]:
+    """Few queries, many keys: each thread scans a range of key blocks, then the lists merge."""
+    n_queries, dim = queries.shape
+    n_blocks = packed.shape[0]
+    distances = torch.empty((parts, n_queries, width), dtype=torch.float32)
+    indices = torch.empty((parts, n_queries, width), dtype=torch.int64)
+    bounds = [n_blocks * part // parts for part in range(parts + 1)]
+
+    def task(start: int, stop: int) -> None:
+        for part in range(start, stop):
+            native.check(lib.lq_l1_topk(native.pointer(queries), n_queries, dim, native.pointer(packed), n_keys,
+                                        bounds[part], bounds[part + 1], width, native.pointer(distances[part]),
+                                        native.pointer(indices[part])), "lq_l1_topk")
+
+    native.run_parallel(task, parts, parts)
+    return merge_canonical(distances.transpose(0, 1).reshape(n_queries, -1),
+                           indices.transpose(0, 1).reshape(n_queries, -1), width)
+
+
+def merge_canonical(distances: Tensor, indices: Tensor, width: int) -> tuple[Tensor, Tensor]:
+    """The first ``width`` entries by (distance, index) of rows of candidates (padding ``-1`` last)."""
+    order_key = torch.where(indices < 0, torch.full_like(indices, torch.iinfo(torch.int64).max), indices)
+    by_index = order_key.argsort(dim=1, stable=True)
+    distances, indices = distances.gather(1, by_index), indices.gather(1, by_index)
+    distances, by_distance = distances.sort(dim=1, stable=True)
+    indices = indices.gather(1, by_distance)
+    return distances[:, :width].contiguous(), indices[:, :width].contiguous()
+
+
+def l1_distances(queries: Tensor, packed: Tensor, n_keys: int, *, n_threads: int | None = None) -> Tensor:
+    """Every distance (B, N) float32, the kernel's summation order (= :func:`reference_l1_distances`)."""
+    lib = native.library()
+    dim = packed.shape[1]
+    queries = _as_queries(queries, dim)
+    n_queries = queries.shape[0]
+    out = torch.empty((n_queries, n_keys), dtype=torch.float32)
+    if n_queries == 0 or n_keys == 0:
+        return out
+
+    def task(start: int, stop: int) -> None:
+        native.check(lib.lq_l1_dense(native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed),
+                                     n_keys, native.pointer(out[start:stop])), "lq_l1_dense")
+
+    native.run_parallel(task, n_queries, _parts(n_queries * n_keys * dim, n_queries, n_threads))
+    return out
+
+
+_MEMO_ENTRIES = 1 << 22
+"""Largest number of (row, key) entries the dense path remembers between calls (48 MB)."""
+
+_memo: tuple = ()  # (weakref to packed, n_keys, rows (U, D), distances (U, N), indices (U, N))
+
+
+def _dense_topk(queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_threads: int | None,
+                max_bytes: int) -> tuple[Tensor, Tensor]:
+    """Wide widths: dense distance rows (8 at a time per thread) fully sorted in C.
+
+    The re-searches of a tie set come in rounds of growing width over the same queries (see
+    :mod:`~lazyq_torch.matchers.ties`); each row is sorted completely anyway, so the last call's
+    sorted rows are remembered (for the same packed keys, up to :data:`_MEMO_ENTRIES`) and a
+    later call takes its prefix instead of searching again. A pure memo: results are unchanged.
+    """
+    global _memo
+    lib = native.library()
+    n_queries, dim = queries.shape
+    if n_keys >= 2**31:
+        raise ValueError("the wide selection kernel packs indices in 32 bits: N must be < 2**31")
+    keep = min(width, n_keys)
+    hits = torch.full((n_queries,), -1, dtype=torch.int64)
+    memo = _memo
+    if memo and memo[0]() is packed and memo[1] == n_keys:
+        cached_rows = memo[2]
+        _, inverse, first = unique_rows(torch.cat((cached_rows, queries)), return_first=True)
+        found = first[inverse[cached_rows.shape[0]:]]  # the first equal row: a cached one if any
+        hits = torch.where(found < cached_rows.shape[0], found, hits)
+    missing = (hits < 0).nonzero().squeeze(1)
+    full_d = torch.empty((missing.numel(), n_keys), dtype=torch.float32)
+    full_i = torch.empty((missing.numel(), n_keys), dtype=torch.int64)
+    if missing.numel():
+        rows = queries.index_select(0, missing)
+
+        def task(start: int, stop: int) -> None:
+            native.check(lib.lq_l1_select(native.pointer(rows[start:stop]), stop - start, dim, native.pointer(packed),
+                                          n_keys, n_keys, native.pointer(full_d[start:stop]),
+                                          native.pointer(full_i[start:stop])), "lq_l1_select")
+
+        native.run_parallel(task, rows.shape[0], _parts(rows.shape[0] * n_keys * dim, rows.shape[0], n_threads))
+    if missing.numel() == n_queries:
+        distances, indices = full_d[:, :keep], full_i[:, :keep]
+    elif not missing.numel():
+        distances = memo[3].index_select(0, hits)[:, :keep]
+        indices = memo[4].index_select(0, hits)[:, :keep]
+    else:
+        distances = torch.empty((n_queries, keep), dtype=torch.float32)
+        indices = torch.empty((n_queries, keep), dtype=torch.int64)
+        distances[missing], indices[missing] = full_d[:, :keep], full_i[:, :keep]
+        found_rows = (hits >= 0).nonzero().squeeze(1)
+        distances[found_rows] = memo[3].index_select(0, hits[found_rows])[:, :keep]
+        indices[found_rows] = memo[4].index_select(0, hits[found_rows])[:, :keep]
+    if keep < width:  # only when width > N: pad
+        distances = torch.cat((distances, distances.new_full((n_queries, width - keep), float("inf"))), dim=1)
+        indices = torch.cat((indices, indices.new_full((n_queries, width - keep), -1)), dim=1)
+    else:
+        distances, indices = distances.contiguous(), indices.contiguous()
+    if missing.numel() and missing.numel() * n_keys <= _MEMO_ENTRIES:
+        _memo = (weakref.ref(packed), n_keys, queries.index_select(0, missing), full_d, full_i)
+    return distances, indices
+
+
+def similar_sets(
+    queries: Tensor, packed_situations: Tensor, packed_actions: Tensor, n_keys: int, candidate_actions: Tensor,
+    width: int, *, n_threads: int | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Top-``width`` of every (query, candidate) key ``[s, x_c]`` in the key space ``[s_i, y_i]``.
+
+    The distance is ``(|s - s_i|_1 + |x_c0 - y_i0|) + |x_c1 - y_i1|``, the sequential L1 sum over
+    the D + 2 key components: equal bit for bit to :func:`l1_topk` over :func:`pack` of the keys
+    ``[s_i, y_i]``; the situation part is computed once per query for its K candidates.
+
+    Args:
+        queries: (B, D) situations s.
+        packed_situations: :func:`pack` of the memory situations (N, D).
+        packed_actions: :func:`pack` of the memory's weighted actions y (N, 2).
+        n_keys: N.
+        candidate_actions: (B, K, 2) weighted candidate actions x.
+        width: 1 <= width <= :data:`HEAP_MAX_WIDTH`.
+
+    Returns:
+        distances (B, K, width) and indices (B, K, width), rows ascending by (distance, index).
+    """
+    n_queries, n_candidates = queries.shape[0], candidate_actions.shape[1]
+    if tuple(candidate_actions.shape) != (n_queries, n_candidates, 2):
+        raise ValueError(f"candidate_actions must have shape (B, K, 2), got {tuple(candidate_actions.shape)}")
+    offsets = torch.arange(0, n_queries * n_candidates + 1, max(n_candidates, 1), dtype=torch.int64)
+    if n_candidates == 0:
+        offsets = torch.zeros(n_queries + 1, dtype=torch.int64)
+    distances, indices = grouped_similar_sets(queries, packed_situations, packed_actions, n_keys,
+                                              candidate_actions.reshape(-1, 2), offsets, width, n_threads=n_threads)
+    return distances.view(n_queries, n_candidates, width), indices.view(n_queries, n_candidates, width)
+
+
+def grouped_similar_sets(
+    queries: Tensor, packed_situations: Tensor, packed_actions: Tensor, n_keys: int, candidate_actions: Tensor,
+    offsets: Tensor, width: int, *, n_threads: int | None = None,
+) -> tuple[Tensor, Tensor]:
+    """:func:`similar_sets` with a variable number of candidates per query (CSR layout).
+
+    Args:
+        queries: (U, D) situations.
+        candidate_actions: (T, 2) weighted candidate actions; those of query u are rows
+            ``offsets[u] : offsets[u + 1]``.
+        offsets: (U + 1,) int64, non-decreasing, ``offsets[0] = 0``, ``offsets[U] = T``.
+
+    Returns:
+        distances (T, width) and indices (T, width), rows ascending by (distance, index).
+    """
+    lib = native.library()
+    dim = packed_situations.shape[1]
+    queries = _as_queries(queries, dim)
+    n_queries = queries.shape[0]
+    if width > HEAP_MAX_WIDTH:
+        raise ValueError(f"width must be <= {HEAP_MAX_WIDTH}, got {width}")
+    candidate_actions = candidate_actions.detach().to("cpu", torch.float32).contiguous()
+    offsets = offsets.to("cpu", torch.int64).contiguous()
+    n_pairs = candidate_actions.shape[0]
+    if offsets.shape != (n_queries + 1,) or int(offsets[0]) != 0 or int(offsets[-1]) != n_pairs:
+        raise ValueError("offsets must be (U + 1,) from 0 to the number of candidates")
+    distances = torch.empty((n_pairs, width), dtype=torch.float32)
+    indices = torch.empty((n_pairs, width), dtype=torch.int64)
+    if n_queries == 0 or n_pairs == 0:
+        return distances, indices
+
+    def task(start: int, stop: int) -> None:
+        first = int(offsets[start])
+        native.check(lib.lq_similar_sets(
+            native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed_situations),
+            native.pointer(packed_actions), n_keys, native.pointer(candidate_actions[first:]),
+            native.pointer(offsets[start:]), width, native.pointer(distances[first:]),
+            native.pointer(indices[first:])), "lq_similar_sets")
+
+    work = n_keys * (n_queries * dim + 4 * n_pairs)
+    native.run_parallel(task, n_queries, _parts(work, n_queries, n_threads))
+    return distances, indices
+
+
+def unique_rows(rows: Tensor, return_first: bool = False):
+    """Distinct rows (bit for bit) in order of first occurrence, and the inverse map.
+
+    Args:
+        rows: (B, D) float32.
+        return_first: also return the first row of each distinct row.
+
+    Returns:
+        unique (U, D) and inverse (B,) int64 with ``unique[inverse] == rows`` (and first (U,)).
+    """
+    lib = native.library()
+    rows = rows.detach().to("cpu", torch.float32).contiguous()
+    inverse = torch.empty(rows.shape[0], dtype=torch.int64)
+    first = torch.empty(rows.shape[0], dtype=torch.int64)
+    if rows.shape[0] == 0:
+        return (rows, inverse, first) if return_first else (rows, inverse)
+    n_unique = lib.lq_unique_rows(native.pointer(rows), rows.shape[0], rows.shape[1], native.pointer(inverse),
+                                  native.pointer(first))
+    native.check(0 if n_unique >= 0 else -1, "lq_unique_rows")
+    first = first[:n_unique]
+    distinct = rows.index_select(0, first)
+    return (distinct, inverse, first) if return_first else (distinct, inverse)
+
+
+def unique_rows_sorted(rows: Tensor) -> tuple[Tensor, Tensor]:
+    """Exactly ``torch.unique(rows, dim=0, return_inverse=True)`` for float32 CPU rows, fast.
+
+    Distinct rows sorted lexicographically by value (``-0 == +0``), and the inverse map (B,).
+    torch's CPU ``unique_dim`` compares rows with one tensor op each (tens of ms for 10k rows).
+    """
+    lib = native.library()
+    rows = rows.detach().contiguous()
+    inverse = torch.empty(rows.shape[0], dtype=torch.int64)
+    first = torch.empty(rows.shape[0], dtype=torch.int64)
+    if rows.shape[0] == 0:
+        return rows.clone(), inverse
+    n_unique = lib.lq_unique_rows_sorted(native.pointer(rows), rows.shape[0], rows.shape[1], native.pointer(inverse),
+                                         native.pointer(first))
+    native.check(0 if n_unique >= 0 else -1, "lq_unique_rows_sorted")
+    return rows.index_select(0, first[:n_unique]), inverse
+
+
+# ---------------------------------------------------------------------- torch references
+
+
+def reference_l1_distances(queries: Tensor, keys: Tensor) -> Tensor:
+    """(B, N) float32 L1 distances summed in the kernels' order, with torch ops (any device).
+
+    ``acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j|``: the specification the kernels are
+    tested against bit for bit (``torch.cdist`` sums in another order).
+    """
+    queries = queries.to(torch.float32)
+    keys = keys.to(torch.float32)
+    acc = torch.zeros((queries.shape[0], keys.shape[0]), dtype=torch.float32, device=queries.device)
+    for j in range(queries.shape[1]):
+        acc = acc + (queries[:, j : j + 1] - keys[None, :, j]).abs()
+    return acc
+
+
+def reference_l1_topk(queries: Tensor, keys: Tensor, width: int) -> tuple[Tensor, Tensor]:
+    """Canonical top-``width`` (ascending by (distance, index), padded ``+inf`` / ``-1``) by torch."""
+    distances, indices = reference_l1_distances(queries, keys).sort(dim=1, stable=True)
+    keep = min(width, keys.shape[0])
+    out_d = torch.full((queries.shape[0], width), float("inf"), device=queries.device)
+    out_i = torch.full((queries.shape[0], width), -1, dtype=torch.int64, device=queries.device)
+    out_d[:, :keep], out_i[:, :keep] = distances[:, :keep], indices[:, :keep]
+    return out_d, out_i
+
+
+__all__ = [
+    "HEAP_MAX_WIDTH",
+    "LANES",
+    "available",
+    "l1_distances",
+    "l1_topk",
+    "merge_canonical",
+    "pack",
+    "reference_l1_distances",
+    "reference_l1_topk",
+    "grouped_similar_sets",
+    "similar_sets",
+    "unique_rows",
+    "unique_rows_sorted",
+]

@@ -1,0 +1,926 @@
+"""Small compiled CPU kernels, built at first use with the system C compiler (DESIGN §8).
+
+It lives in the matchers package, which stands alone (it imports nothing from the simulator);
+the simulator imports it for its two kernels (hash and sensing rings).
+
+Two hot spots have no fast enough torch expression on CPU:
+
+* exact L1 k-nearest-neighbours, where the cost is the *selection*, not the arithmetic
+  (``torch.topk`` on a (B, N) matrix costs more than computing it): the kernel computes the
+  distances block by block and keeps a running top-width per query in a small heap, so the
+  (B, N) matrix never exists;
+* the counter-based hash of the simulator (:mod:`lazyq_torch.sim.rng`), ~50 tiny integer
+  tensor ops per draw in torch, one pass here.
+
+The C source below is compiled once per machine with ``cc -O3 -march=native`` into a cache
+directory (``$LAZYQ_KERNEL_CACHE``, else ``~/.cache/lazyq_torch``, else a temporary
+directory) and loaded with :mod:`ctypes`, which releases the GIL during a call, so large calls
+are split over ``torch.get_num_threads()`` Python threads. Nothing is built at import time.
+
+Where no compiler works, or with ``LAZYQ_KERNELS=0`` in the environment, or after
+:func:`set_enabled(False) <set_enabled>`, :func:`library` returns None and every caller uses its
+torch path. The arithmetic is IEEE float32 in a fixed order (see
+:mod:`lazyq_torch.matchers.kernels`), with or without AVX-512, so results are the same
+bit for bit on every machine that builds it.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+SOURCE = r"""
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <math.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
+#define LANES 16
+#define NO_INDEX INT64_MAX
+/* Keys of one tile stay in L2 while every query group of a thread scans them. */
+#define TILE_BYTES (192 * 1024)
+
+int64_t lq_version(void) { return 7; }
+int64_t lq_has_avx512(void) {
+#if defined(__AVX512F__)
+    return 1;
+#else
+    return 0;
+#endif
+}
+
+/* ------------------------------------------------------------------ top-w heaps
+   One max-heap of w (distance, index) entries per query, ordered lexicographically, so that
+   among equal distances the lowest indices are kept (keys are scanned in increasing index
+   order; a new key only enters when strictly nearer than the root). */
+static inline int entry_gt(float da, int64_t ia, float db, int64_t ib) {
+    return da > db || (da == db && ia > ib);
+}
+
+static void heap_init(float* hd, int64_t* hi, int64_t w) {
+    for (int64_t j = 0; j < w; j++) { hd[j] = INFINITY; hi[j] = NO_INDEX; }
+}
+
+static inline void heap_sift_down(float* hd, int64_t* hi, int64_t size, int64_t pos, float d, int64_t i) {
+    for (;;) {
+        int64_t child = 2 * pos + 1;
+        if (child >= size) break;
+        if (child + 1 < size && entry_gt(hd[child + 1], hi[child + 1], hd[child], hi[child])) child++;
+        if (!entry_gt(hd[child], hi[child], d, i)) break;
+        hd[pos] = hd[child]; hi[pos] = hi[child];
+        pos = child;
+    }
+    hd[pos] = d; hi[pos] = i;
+}
+
+/* Heap -> ascending (distance, index) rows, padding index -1. */
+static void heap_finish(float* hd, int64_t* hi, int64_t w) {
+    for (int64_t size = w - 1; size > 0; size--) {
+        float d = hd[size]; int64_t i = hi[size];
+        hd[size] = hd[0]; hi[size] = hi[0];
+        heap_sift_down(hd, hi, size, 0, d, i);
+    }
+    for (int64_t j = 0; j < w; j++) if (hi[j] == NO_INDEX) hi[j] = -1;
+}
+
+static inline void heap_offer(float* hd, int64_t* hi, int64_t w, float d, int64_t i) {
+    if (d < hd[0]) heap_sift_down(hd, hi, w, 0, d, i);
+}
+
+/* ------------------------------------------------------------------ sorted lists (w <= 16)
+   For small widths, a list of 16 (distance, index) pairs kept sorted by (distance, index), in
+   one vector each: a new pair (always the largest index so far) goes after every entry of equal
+   distance; inserting is branch-free. Pairs past w are kept too and simply never returned. */
+#define SL 16
+static void sl_init(float* ld, int32_t* li) {
+    for (int j = 0; j < SL; j++) { ld[j] = INFINITY; li[j] = -1; }
+}
+
+#if defined(__AVX512F__)
+static inline float sl_offer(float* ld, int32_t* li, int64_t w, float v, int32_t index) {
+    if (!(v < ld[w - 1])) return ld[w - 1];
+    const __m512i up = _mm512_set_epi32(14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0, 0);
+    __m512 best = _mm512_loadu_ps(ld);
+    __m512i best_index = _mm512_loadu_si512((const void*)li);
+    __m512 value = _mm512_set1_ps(v);
+    __mmask16 after = _mm512_cmp_ps_mask(best, value, _CMP_GT_OQ); /* a suffix of the lanes */
+    __mmask16 slot = after & (__mmask16)~(after << 1);
+    best = _mm512_mask_blend_ps(after, best, _mm512_permutexvar_ps(up, best));
+    best_index = _mm512_mask_blend_epi32(after, best_index, _mm512_permutexvar_epi32(up, best_index));
+    best = _mm512_mask_blend_ps(slot, best, value);
+    best_index = _mm512_mask_blend_epi32(slot, best_index, _mm512_set1_epi32(index));
+    _mm512_storeu_ps(ld, best);
+    _mm512_storeu_si512((void*)li, best_index);
+    return ld[w - 1];
+}
+#else
+static inline float sl_offer(float* ld, int32_t* li, int64_t w, float v, int32_t index) {
+    if (!(v < ld[w - 1])) return ld[w - 1];
+    int j = SL - 1;
+    while (j > 0 && ld[j - 1] > v) { ld[j] = ld[j - 1]; li[j] = li[j - 1]; j--; }
+    ld[j] = v; li[j] = index;
+    return ld[w - 1];
+}
+#endif
+
+static void sl_finish(const float* ld, const int32_t* li, int64_t w, float* out_d, int64_t* out_i) {
+    for (int64_t j = 0; j < w; j++) { out_d[j] = ld[j]; out_i[j] = li[j]; }
+}
+
+/* Per-slot top-w state: sorted lists for w <= 16, heaps written in place otherwise. */
+typedef struct {
+    int64_t w;
+    float* ld; int32_t* li;      /* sorted lists, SL per slot (w <= 16) */
+    float* hd; int64_t* hi;      /* heaps, w per slot (w > 16): the output arrays */
+} topw;
+
+static int topw_init(topw* t, int64_t slots, int64_t w, float* out_d, int64_t* out_i) {
+    t->w = w; t->hd = out_d; t->hi = out_i; t->ld = NULL; t->li = NULL;
+    if (w <= SL) {
+        t->ld = (float*)malloc(sizeof(float) * SL * (slots > 0 ? slots : 1));
+        t->li = (int32_t*)malloc(sizeof(int32_t) * SL * (slots > 0 ? slots : 1));
+        if (!t->ld || !t->li) { free(t->ld); free(t->li); return -1; }
+        for (int64_t s = 0; s < slots; s++) sl_init(t->ld + s * SL, t->li + s * SL);
+    } else {
+        for (int64_t s = 0; s < slots; s++) heap_init(out_d + s * w, out_i + s * w, w);
+    }
+    return 0;
+}
+
+/* Offer (v, index) to slot s; returns the slot's new admission bound. */
+static inline float topw_offer(const topw* t, int64_t s, float v, int64_t index) {
+    if (t->ld) return sl_offer(t->ld + s * SL, t->li + s * SL, t->w, v, (int32_t)index);
+    heap_offer(t->hd + s * t->w, t->hi + s * t->w, t->w, v, index);
+    return t->hd[s * t->w];
+}
+
+static void topw_finish(topw* t, int64_t slots) {
+    for (int64_t s = 0; s < slots; s++) {
+        if (t->ld) sl_finish(t->ld + s * SL, t->li + s * SL, t->w, t->hd + s * t->w, t->hi + s * t->w);
+        else heap_finish(t->hd + s * t->w, t->hi + s * t->w, t->w);
+    }
+    free(t->ld); free(t->li);
+}
+
+static int64_t tile_blocks(int64_t row_floats) {
+    int64_t t = TILE_BYTES / (row_floats * LANES * 4);
+    return t < 1 ? 1 : t;
+}
+
+/* ------------------------------------------------------------------ L1 distances
+   Keys are packed in blocks of 16: P[b][j][l] = key (16 b + l), component j. The distance of a
+   query to a key is  acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j|  in float32, in that
+   order, for every key: bit-equal keys give bit-equal distances. */
+#if defined(__AVX512F__)
+typedef __m512 vec;
+#define VZERO() _mm512_setzero_ps()
+#define VLOAD(p) _mm512_loadu_ps(p)
+#define VSET1(x) _mm512_set1_ps(x)
+#define VABSDIFF(a, b) _mm512_abs_ps(_mm512_sub_ps((a), (b)))
+#define VADD(a, b) _mm512_add_ps((a), (b))
+typedef __mmask16 lanemask;
+#define VLESS(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LT_OQ)
+#define VSTORE(p, a) _mm512_storeu_ps((p), (a))
+#else
+typedef struct { float v[LANES]; } vec;
+static inline vec VZERO(void) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = 0.0f; return r; }
+static inline vec VLOAD(const float* p) { vec r; memcpy(r.v, p, sizeof r.v); return r; }
+static inline vec VSET1(float x) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = x; return r; }
+static inline vec VABSDIFF(vec a, vec b) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = fabsf(a.v[l] - b.v[l]); return r; }
+static inline vec VADD(vec a, vec b) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = a.v[l] + b.v[l]; return r; }
+typedef uint32_t lanemask;
+static inline lanemask VLESS(lanemask valid, vec a, float x) {
+    lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] < x) m |= 1u << l; return m & valid;
+}
+static inline void VSTORE(float* p, vec a) { memcpy(p, a.v, sizeof a.v); }
+#endif
+
+static inline lanemask valid_lanes(int64_t base, int64_t n) {
+    int64_t left = n - base;
+    return left >= LANES ? (lanemask)0xFFFF : (lanemask)((1u << left) - 1u);
+}
+
+/* acc[g] = distances of queries q + g D (g < G) to the 16 keys of block kb. */
+static inline __attribute__((always_inline)) void block_l1(const float* q, int64_t D, const float* kb, int G, vec* acc) {
+    for (int g = 0; g < G; g++) acc[g] = VZERO();
+    for (int64_t j = 0; j < D; j++) {
+        vec kv = VLOAD(kb + j * LANES);
+#pragma GCC unroll 8
+        for (int g = 0; g < G; g++) acc[g] = VADD(acc[g], VABSDIFF(VSET1(q[g * D + j]), kv));
+    }
+}
+
+static inline __attribute__((always_inline)) void topk_scan(
+    int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1,
+    const topw* t, int64_t s0, float* worst)
+{
+    vec acc[8];
+    float tmp[LANES];
+    for (int64_t b = b0; b < b1; b++) {
+        block_l1(q, D, P + b * D * LANES, G, acc);
+        int64_t base = b * LANES;
+        lanemask valid = valid_lanes(base, n);
+        for (int g = 0; g < G; g++) {
+            lanemask m = VLESS(valid, acc[g], worst[g]);
+            if (!m) continue;
+            VSTORE(tmp, acc[g]);
+            float bound = worst[g];
+            do {
+                int l = __builtin_ctz((unsigned)m);
+                m &= m - 1;
+                if (tmp[l] < bound) bound = topw_offer(t, s0 + g, tmp[l], base + l);
+            } while (m);
+            worst[g] = bound;
+        }
+    }
+}
+
+/* Exact top-w by (distance, index) of queries Q (nq, D) over key blocks [b0, b1) of P (n keys).
+   out_d, out_i: (nq, w) ascending, padded with (+inf, -1). */
+int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
+                   int64_t b0, int64_t b1, int64_t w, float* out_d, int64_t* out_i) {
+    topw t;
+    float* worst = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
+    if (!worst || topw_init(&t, nq, w, out_d, out_i)) { free(worst); return -1; }
+    for (int64_t r = 0; r < nq; r++) worst[r] = INFINITY;
+    int64_t tile = tile_blocks(D);
+    for (int64_t t0 = b0; t0 < b1; t0 += tile) {
+        int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
+        int64_t r = 0;
+        for (; r + 8 <= nq; r += 8) topk_scan(8, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
+        for (; r + 4 <= nq; r += 4) topk_scan(4, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
+        for (; r < nq; r++) topk_scan(1, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
+    }
+    topw_finish(&t, nq);
+    free(worst);
+    return 0;
+}
+
+static inline __attribute__((always_inline)) void dense_scan(
+    int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1, float* out)
+{
+    vec acc[8];
+    float tmp[LANES];
+    for (int64_t b = b0; b < b1; b++) {
+        block_l1(q, D, P + b * D * LANES, G, acc);
+        int64_t base = b * LANES, count = n - base < LANES ? n - base : LANES;
+        for (int g = 0; g < G; g++) {
+            if (count == LANES) { VSTORE(out + g * n + base, acc[g]); continue; }
+            VSTORE(tmp, acc[g]);
+            memcpy(out + g * n + base, tmp, sizeof(float) * count);
+        }
+    }
+}
+
+/* Every distance: out (nq, n). */
+int64_t lq_l1_dense(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n, float* out) {
+    int64_t nblocks = (n + LANES - 1) / LANES, tile = tile_blocks(D);
+    for (int64_t t0 = 0; t0 < nblocks; t0 += tile) {
+        int64_t t1 = t0 + tile < nblocks ? t0 + tile : nblocks;
+        int64_t r = 0;
+        for (; r + 8 <= nq; r += 8) dense_scan(8, Q + r * D, D, P, n, t0, t1, out + r * n);
+        for (; r < nq; r++) dense_scan(1, Q + r * D, D, P, n, t0, t1, out + r * n);
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ wide selections
+   For widths that are a large share of N (re-searches of big tie sets): each row's distances
+   are computed densely (in index order) and sorted by a stable LSD radix sort on their bit
+   patterns (distances are >= +0, so the bits sort like the values): the canonical
+   (distance, index) order, whatever the number of equal distances. */
+static int64_t radix_sort(uint32_t* keys, int32_t* index, uint32_t* keys2, int32_t* index2, int64_t n) {
+    /* Returns 0 if the result is in (keys, index), 1 if in (keys2, index2). */
+    int64_t count[256];
+    int where = 0;
+    for (int shift = 0; shift < 32; shift += 8) {
+        uint32_t* src_k = where ? keys2 : keys; int32_t* src_i = where ? index2 : index;
+        uint32_t* dst_k = where ? keys : keys2; int32_t* dst_i = where ? index : index2;
+        memset(count, 0, sizeof count);
+        for (int64_t i = 0; i < n; i++) count[(src_k[i] >> shift) & 255u]++;
+        int skip = 0;
+        for (int b = 0; b < 256; b++) if (count[b] == n) { skip = 1; break; }
+        if (skip) continue;  /* every key has this byte: the pass would not move anything */
+        int64_t total = 0;
+        for (int b = 0; b < 256; b++) { int64_t c = count[b]; count[b] = total; total += c; }
+        for (int64_t i = 0; i < n; i++) {
+            int64_t pos = count[(src_k[i] >> shift) & 255u]++;
+            dst_k[pos] = src_k[i]; dst_i[pos] = src_i[i];
+        }
+        where ^= 1;
+    }
+    return where;
+}
+
+int64_t lq_l1_select(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n, int64_t w,
+                     float* out_d, int64_t* out_i) {
+    int64_t nblocks = (n + LANES - 1) / LANES, keep = w < n ? w : n, m = n > 0 ? n : 1;
+    float* rows = (float*)malloc(sizeof(float) * 8 * m);
+    uint32_t* keys = (uint32_t*)malloc(sizeof(uint32_t) * 2 * m);
+    int32_t* index = (int32_t*)malloc(sizeof(int32_t) * 2 * m);
+    if (!rows || !keys || !index) { free(rows); free(keys); free(index); return -1; }
+    for (int64_t r0 = 0; r0 < nq; r0 += 8) {
+        int64_t g_count = nq - r0 < 8 ? nq - r0 : 8;
+        if (g_count == 8) dense_scan(8, Q + r0 * D, D, P, n, 0, nblocks, rows);
+        else for (int64_t g = 0; g < g_count; g++) dense_scan(1, Q + (r0 + g) * D, D, P, n, 0, nblocks, rows + g * n);
+        for (int64_t g = 0; g < g_count; g++) {
+            memcpy(keys, rows + g * n, sizeof(uint32_t) * n);
+            for (int64_t i = 0; i < n; i++) index[i] = (int32_t)i;
+            int64_t where = radix_sort(keys, index, keys + m, index + m, n);
+            const uint32_t* sorted_k = keys + where * m; const int32_t* sorted_i = index + where * m;
+            float* d = out_d + (r0 + g) * w; int64_t* ix = out_i + (r0 + g) * w;
+            memcpy(d, sorted_k, sizeof(float) * keep);
+            for (int64_t j = 0; j < keep; j++) ix[j] = sorted_i[j];
+            for (int64_t j = keep; j < w; j++) { d[j] = INFINITY; ix[j] = -1; }
+        }
+    }
+    free(rows); free(keys); free(index);
+    return 0;
+}
+
+/* ------------------------------------------------------------------ duplicate rows
+   Identical queries have identical raw results: search each distinct row once. inverse[i] =
+   the distinct row of row i, in order of first occurrence; returns the number of distinct rows
+   (first[j] = the first row of distinct row j). Rows are compared bit for bit. */
+static inline uint64_t row_hash(const uint32_t* row, int64_t d) {
+    uint64_t h = 0x9E3779B97F4A7C15ull;
+    for (int64_t j = 0; j < d; j++) { h ^= row[j]; h *= 0xBF58476D1CE4E5B9ull; h ^= h >> 29; }
+    return h;
+}
+
+int64_t lq_unique_rows(const float* X, int64_t n, int64_t d, int64_t* inverse, int64_t* first) {
+    int64_t size = 16;
+    while (size < 2 * n) size <<= 1;
+    int64_t* table = (int64_t*)malloc(sizeof(int64_t) * size);
+    if (!table) return -1;
+    for (int64_t s = 0; s < size; s++) table[s] = -1;
+    const uint32_t* bits = (const uint32_t*)X;
+    int64_t n_unique = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const uint32_t* row = bits + i * d;
+        int64_t slot = (int64_t)(row_hash(row, d) & (uint64_t)(size - 1));
+        for (;;) {
+            int64_t u = table[slot];
+            if (u < 0) { table[slot] = n_unique; first[n_unique] = i; inverse[i] = n_unique++; break; }
+            if (memcmp(bits + first[u] * d, row, sizeof(uint32_t) * d) == 0) { inverse[i] = u; break; }
+            slot = (slot + 1) & (size - 1);
+        }
+    }
+    free(table);
+    return n_unique;
+}
+
+/* torch.unique(rows, dim=0, return_inverse=True) on CPU compares rows one tensor op at a time:
+   this gives the same result (distinct rows sorted lexicographically by value, -0 == +0, and
+   the inverse map) by hashing, then a merge sort of the distinct rows only. */
+static inline int row_cmp(const float* a, const float* b, int64_t d) {
+    for (int64_t j = 0; j < d; j++) {
+        if (a[j] < b[j]) return -1;
+        if (a[j] > b[j]) return 1;
+    }
+    return 0;
+}
+
+static inline uint64_t value_hash(const float* row, int64_t d) {
+    uint64_t h = 0x9E3779B97F4A7C15ull;
+    for (int64_t j = 0; j < d; j++) {
+        uint32_t bits; float v = row[j] + 0.0f;  /* -0 + 0 = +0: equal values, equal bits */
+        memcpy(&bits, &v, 4);
+        h ^= bits; h *= 0xBF58476D1CE4E5B9ull; h ^= h >> 29;
+    }
+    return h;
+}
+
+int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inverse, int64_t* first) {
+    int64_t size = 16;
+    while (size < 2 * n) size <<= 1;
+    int64_t* table = (int64_t*)malloc(sizeof(int64_t) * size);
+    int64_t* order = (int64_t*)malloc(sizeof(int64_t) * (n > 0 ? n : 1));
+    int64_t* spare = (int64_t*)malloc(sizeof(int64_t) * (n > 0 ? n : 1));
+    if (!table || !order || !spare) { free(table); free(order); free(spare); return -1; }
+    for (int64_t s = 0; s < size; s++) table[s] = -1;
+    int64_t n_unique = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const float* row = X + i * d;
+        int64_t slot = (int64_t)(value_hash(row, d) & (uint64_t)(size - 1));
+        for (;;) {
+            int64_t u = table[slot];
+            if (u < 0) { table[slot] = n_unique; first[n_unique] = i; inverse[i] = n_unique++; break; }
+            if (row_cmp(X + first[u] * d, row, d) == 0) { inverse[i] = u; break; }
+            slot = (slot + 1) & (size - 1);
+        }
+    }
+    /* bottom-up merge sort of the distinct ids by their rows */
+    for (int64_t u = 0; u < n_unique; u++) order[u] = u;
+    for (int64_t width = 1; width < n_unique; width *= 2) {
+        for (int64_t lo = 0; lo < n_unique; lo += 2 * width) {
+            int64_t mid = lo + width < n_unique ? lo + width : n_unique;
+            int64_t hi = lo + 2 * width < n_unique ? lo + 2 * width : n_unique;
+            int64_t a = lo, b = mid, o = lo;
+            while (a < mid && b < hi)
+                spare[o++] = row_cmp(X + first[order[b]] * d, X + first[order[a]] * d, d) < 0 ? order[b++] : order[a++];
+            while (a < mid) spare[o++] = order[a++];
+            while (b < hi) spare[o++] = order[b++];
+        }
+        int64_t* t = order; order = spare; spare = t;
+    }
+    /* rank of each distinct id; first[] in sorted order */
+    for (int64_t r = 0; r < n_unique; r++) { table[order[r]] = r; spare[r] = first[order[r]]; }
+    for (int64_t r = 0; r < n_unique; r++) first[r] = spare[r];
+    for (int64_t i = 0; i < n; i++) inverse[i] = table[inverse[i]];
+    free(table); free(order); free(spare);
+    return n_unique;
+}
+
+/* ------------------------------------------------------------------ lazy-Q similar sets
+   Key distance of candidate c of query r to entry i, factorised (DESIGN §4):
+     ((|s_r - s_i|_1 + |x_rc0 - y_i0|) + |x_rc1 - y_i1|)
+   with the situation part in the order above: exactly the sequential L1 sum over the key
+   [s, x] (D + 2 components), so it equals a plain search in the key space bit for bit.
+   The situation part is computed once per query and shared by its K candidates; a block whose
+   situation distances alone exceed every candidate's current bound is skipped. */
+/* Situations q + g D (g < G); situation g has the K[g] candidates X[g] (x0, x1 pairs) whose
+   lists are slots slot0[g] .. slot0[g] + K[g] - 1. */
+static inline __attribute__((always_inline)) void similar_scan(
+    int G, const float* q, int64_t D, const float* P, const float* PA, int64_t n, int64_t b0, int64_t b1,
+    const float* const* X, const int64_t* K, const int64_t* slot0, const topw* t, float* worst, float* bound)
+{
+    vec acc[8];
+    float tmp[LANES];
+    for (int64_t b = b0; b < b1; b++) {
+        block_l1(q, D, P + b * D * LANES, G, acc);
+        int64_t base = b * LANES;
+        lanemask valid = valid_lanes(base, n);
+        vec y0 = VLOAD(PA + b * 2 * LANES), y1 = VLOAD(PA + b * 2 * LANES + LANES);
+        for (int g = 0; g < G; g++) {
+            /* A key whose situation part alone reaches every candidate's bound cannot enter any
+               list (adding the action part never lowers a float sum): skip the candidates. */
+            lanemask near = VLESS(valid, acc[g], bound[g]);
+            if (!near) continue;
+            int changed = 0;
+            for (int64_t c = 0; c < K[g]; c++) {
+                const float* x = X[g] + c * 2;
+                vec total = VADD(VADD(acc[g], VABSDIFF(VSET1(x[0]), y0)), VABSDIFF(VSET1(x[1]), y1));
+                int64_t slot = slot0[g] + c;
+                lanemask m = VLESS(near, total, worst[slot]);
+                if (!m) continue;
+                VSTORE(tmp, total);
+                float admit = worst[slot];
+                do {
+                    int l = __builtin_ctz((unsigned)m);
+                    m &= m - 1;
+                    if (tmp[l] < admit) admit = topw_offer(t, slot, tmp[l], base + l);
+                } while (m);
+                worst[slot] = admit;
+                changed = 1;
+            }
+            if (changed) {
+                float top = -INFINITY;
+                for (int64_t c = 0; c < K[g]; c++) if (worst[slot0[g] + c] > top) top = worst[slot0[g] + c];
+                bound[g] = top;
+            }
+        }
+    }
+}
+
+/* Similar sets of candidate keys grouped by situation (CSR): situation u (Q row u, nq rows)
+   has the candidates X[offsets[u] - offsets[0] ...] (weighted actions, pairs) up to offsets[u + 1].
+   P: packed situations, PA: packed weighted actions (blocks of 2 x 16).
+   out (offsets[nq] - offsets[0], w) ascending by (distance, index). */
+int64_t lq_similar_sets(const float* Q, int64_t nq, int64_t D, const float* P, const float* PA, int64_t n,
+                        const float* X, const int64_t* offsets, int64_t w, float* out_d, int64_t* out_i) {
+    topw t;
+    int64_t base = offsets[0], slots = offsets[nq] - base;
+    float* worst = (float*)malloc(sizeof(float) * (slots > 0 ? slots : 1));
+    float* bound = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
+    if (!worst || !bound || topw_init(&t, slots, w, out_d, out_i)) { free(worst); free(bound); return -1; }
+    for (int64_t s = 0; s < slots; s++) worst[s] = INFINITY;
+    for (int64_t r = 0; r < nq; r++) bound[r] = INFINITY;
+    int64_t nblocks = (n + LANES - 1) / LANES, tile = tile_blocks(D + 2);
+    for (int64_t t0 = 0; t0 < nblocks; t0 += tile) {
+        int64_t t1 = t0 + tile < nblocks ? t0 + tile : nblocks;
+        int64_t r = 0;
+        const float* xs[4]; int64_t ks[4], s0[4];
+        for (; r + 4 <= nq; r += 4) {
+            for (int g = 0; g < 4; g++) {
+                xs[g] = X + (offsets[r + g] - base) * 2;
+                ks[g] = offsets[r + g + 1] - offsets[r + g];
+                s0[g] = offsets[r + g] - base;
+            }
+            similar_scan(4, Q + r * D, D, P, PA, n, t0, t1, xs, ks, s0, &t, worst, bound + r);
+        }
+        for (; r < nq; r++) {
+            xs[0] = X + (offsets[r] - base) * 2; ks[0] = offsets[r + 1] - offsets[r]; s0[0] = offsets[r] - base;
+            similar_scan(1, Q + r * D, D, P, PA, n, t0, t1, xs, ks, s0, &t, worst, bound + r);
+        }
+    }
+    topw_finish(&t, slots);
+    free(worst); free(bound);
+    return 0;
+}
+
+/* ------------------------------------------------------------------ CMOMMT sensing
+   The sensing rings of lazyq_torch.sim.CMOMMT._sense_torch, op for op in float32: offsets by
+   subtraction, distance sqrt(fma(dy, dy, dx * dx)) (torch's vector_norm over a last axis of 2),
+   bearing atan2f (torch's scalar atan2 on strided views is the C library's), Python-style
+   remainder (exact fmod), sector floor(bearing * (S / 2 pi)) clamped, proximity 1 - d / range,
+   max per sector. tests/test_fast_paths.py checks it against torch bit for bit. */
+static inline float py_remainder(float a, float b) {
+    float m = fmodf(a, b);
+    if (m != 0.0f && ((b < 0.0f) != (m < 0.0f))) m += b;
+    return m;
+}
+
+static inline void ring_put(float* ring, float dx, float dy, float d, float heading, float range, int64_t S,
+                            float two_pi, float scale) {
+    float bearing = py_remainder(atan2f(dy, dx) - heading, two_pi);
+    int64_t sector = (int64_t)floorf(bearing * scale);
+    sector = sector < 0 ? 0 : (sector > S - 1 ? S - 1 : sector);
+    float proximity = 1.0f - d / range;
+    if (proximity > ring[sector]) ring[sector] = proximity;
+}
+
+/* Environments [e0, e1): situations (E, R, 2S) and observed (E, M) must be zero on entry. */
+int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const float* robot_pos,
+                 const float* robot_heading, const float* target_pos, const float* sensor_range, float two_pi,
+                 float scale, float* situations, uint8_t* observed) {
+    for (int64_t e = e0; e < e1; e++) {
+        const float* rp = robot_pos + e * R * 2;
+        const float* tp = target_pos + e * M * 2;
+        uint8_t* seen = observed + e * M;
+        for (int64_t r = 0; r < R; r++) {
+            float x = rp[2 * r], y = rp[2 * r + 1], heading = robot_heading[e * R + r], range = sensor_range[r];
+            float* ring = situations + (e * R + r) * 2 * S;
+            for (int64_t m = 0; m < M; m++) {
+                float dx = tp[2 * m] - x, dy = tp[2 * m + 1] - y;
+                float d = sqrtf(fmaf(dy, dy, dx * dx));
+                if (!(d <= range)) continue;
+                seen[m] = 1;
+                ring_put(ring, dx, dy, d, heading, range, S, two_pi, scale);
+            }
+            for (int64_t o = 0; o < R; o++) {
+                if (o == r) continue;
+                float dx = rp[2 * o] - x, dy = rp[2 * o + 1] - y;
+                float d = sqrtf(fmaf(dy, dy, dx * dx));
+                if (!(d <= range)) continue;
+                ring_put(ring + S, dx, dy, d, heading, range, S, two_pi, scale);
+            }
+        }
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ CMOMMT motion
+   lazyq_torch.sim.CMOMMT.step's torch ops, op for op in float32 (no fused multiply-add: the
+   library is built with -ffp-contract=off), except the cos / sin of the headings, which torch
+   computes between the two calls (its vectorised cos / sin are not the C library's):
+   lq_step_headings before them, lq_step_positions after. Python scalars enter torch's ops as
+   float32, so they come here as float32 too. */
+static inline float clampf(float x, float lo, float hi) { return x < lo ? lo : (x > hi ? hi : x); }
+static inline float wrapf(float a, float pi, float two_pi) { return py_remainder(a + pi, two_pi) - pi; }
+static inline float norm2(float x, float y) { return sqrtf(fmaf(y, y, x * x)); }
+
+int64_t lq_step_headings(int64_t E, int64_t R, int64_t M, const float* actions, const float* robot_heading,
+                         const float* max_speed, float* robot_heading_out, float* forward_out,
+                         const float* u_turn, const float* u_new, float p_turn, const float* target_heading,
+                         float* target_heading_out, float pi, float two_pi) {
+    for (int64_t e = 0; e < E; e++)
+        for (int64_t r = 0; r < R; r++) {
+            int64_t i = e * R + r;
+            float rotation = clampf(actions[2 * i], -1.0f, 1.0f) * pi;
+            forward_out[i] = clampf(actions[2 * i + 1], 0.0f, 1.0f) * max_speed[r];
+            robot_heading_out[i] = wrapf(robot_heading[i] + rotation, pi, two_pi);
+        }
+    if (u_turn)
+        for (int64_t i = 0; i < E * M; i++)
+            target_heading_out[i] = u_turn[i] < p_turn ? wrapf(two_pi * u_new[i], pi, two_pi) : target_heading[i];
+    return 0;
+}
+
+/* Scale a position back onto the disk when outside (CMOMMT._project_inside). */
+static inline void project_inside(float* x, float* y, float radius) {
+    float norm = norm2(*x, *y);
+    float scale = norm > radius ? radius / (norm > 1e-12f ? norm : 1e-12f) : 1.0f;
+    *x = *x * scale; *y = *y * scale;
+}
+
+/* Environments [e0, e1): robots move (cos / sin of their new headings given), targets move and
+   bounce (cos / sin of their headings given; move_targets = 0 for static targets). Writes new
+   positions and target headings. */
+int64_t lq_step_positions(int64_t e0, int64_t e1, int64_t R, int64_t M, const float* robot_pos,
+                          const float* robot_cos, const float* robot_sin, const float* forward, float* robot_pos_out,
+                          int64_t move_targets, const float* target_pos, const float* target_heading,
+                          const float* target_cos, const float* target_sin, const float* target_speed,
+                          float* target_pos_out, float* target_heading_out, const float* arena_radius) {
+    for (int64_t e = e0; e < e1; e++) {
+        float radius = arena_radius[e];
+        for (int64_t r = 0; r < R; r++) {
+            int64_t i = e * R + r;
+            float x = robot_pos[2 * i] + forward[i] * robot_cos[i];
+            float y = robot_pos[2 * i + 1] + forward[i] * robot_sin[i];
+            project_inside(&x, &y, radius);
+            robot_pos_out[2 * i] = x; robot_pos_out[2 * i + 1] = y;
+        }
+        if (!move_targets) continue;
+        for (int64_t m = 0; m < M; m++) {
+            int64_t i = e * M + m;
+            float ux = target_cos[i], uy = target_sin[i];
+            float x = target_pos[2 * i] + target_speed[i] * ux;
+            float y = target_pos[2 * i + 1] + target_speed[i] * uy;
+            float heading = target_heading[i];
+            float norm = norm2(x, y);
+            if (norm > radius) {
+                float safe = norm > 1e-12f ? norm : 1e-12f;
+                float nx = x / safe, ny = y / safe;
+                float overshoot = 2.0f * (norm - radius);
+                float rx = x - overshoot * nx, ry = y - overshoot * ny;
+                float along = 2.0f * (ux * nx + uy * ny);
+                float mx = ux - along * nx, my = uy - along * ny;
+                x = rx; y = ry;
+                heading = atan2f(my, mx);
+            }
+            project_inside(&x, &y, radius);
+            target_pos_out[2 * i] = x; target_pos_out[2 * i + 1] = y;
+            target_heading_out[i] = heading;
+        }
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ counter-based hash
+   The sponge of lazyq_torch.sim.rng: h = mix32(h ^ c) per counter, over a broadcast 4-d grid.
+   Round r takes the scalar scalars[r] (kinds[r] == 0) or the int64 tensor ptrs[r] with element
+   strides strides[4 r .. 4 r + 3] (0 on broadcast axes). mode 0: int64 hashes, 1: float32
+   uniforms (h >> 8) * 2^-24. */
+static inline uint32_t mix32(uint32_t x) {
+    x ^= x >> 16; x *= 0x7FEB352Du; x ^= x >> 15; x *= 0x846CA68Bu; x ^= x >> 16;
+    return x;
+}
+
+int64_t lq_counter_hash(uint32_t h0, int64_t n_rounds, const int64_t* kinds, const int64_t* scalars,
+                        const int64_t* const* ptrs, const int64_t* strides, const int64_t* shape,
+                        int64_t mode, void* out) {
+    int64_t n = shape[0] * shape[1] * shape[2] * shape[3];
+    uint32_t* state = (uint32_t*)malloc(sizeof(uint32_t) * (n > 0 ? n : 1));
+    uint32_t* counter = (uint32_t*)malloc(sizeof(uint32_t) * (n > 0 ? n : 1));
+    if (!state || !counter) { free(state); free(counter); return -1; }
+    for (int64_t i = 0; i < n; i++) state[i] = h0;
+    /* One round at a time over the whole grid: each loop is a plain vectorisable pass. */
+    for (int64_t r = 0; r < n_rounds; r++) {
+        if (!kinds[r]) {
+            uint32_t c = (uint32_t)scalars[r];
+            for (int64_t i = 0; i < n; i++) state[i] = mix32(state[i] ^ c);
+            continue;
+        }
+        const int64_t* s = strides + 4 * r;
+        const int64_t* p = ptrs[r];
+        int64_t idx = 0;
+        for (int64_t i0 = 0; i0 < shape[0]; i0++)
+        for (int64_t i1 = 0; i1 < shape[1]; i1++)
+        for (int64_t i2 = 0; i2 < shape[2]; i2++) {
+            const int64_t* row = p + i0 * s[0] + i1 * s[1] + i2 * s[2];
+            for (int64_t i3 = 0; i3 < shape[3]; i3++) counter[idx++] = (uint32_t)row[i3 * s[3]];
+        }
+        for (int64_t i = 0; i < n; i++) state[i] = mix32(state[i] ^ counter[i]);
+    }
+    if (mode) {
+        float* uniform = (float*)out;
+        for (int64_t i = 0; i < n; i++) uniform[i] = (float)(state[i] >> 8) * (1.0f / 16777216.0f);
+    } else {
+        int64_t* hash = (int64_t*)out;
+        for (int64_t i = 0; i < n; i++) hash[i] = (int64_t)state[i];
+    }
+    free(state); free(counter);
+    return 0;
+}
+"""
+
+_FLAGS = ["-O3", "-march=native", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
+
+_lock = threading.Lock()
+_library: Optional[ctypes.CDLL] = None
+_tried = False
+_enabled = os.environ.get("LAZYQ_KERNELS", "1").strip().lower() not in ("0", "false", "no", "off")
+_failure: Optional[str] = None
+_pool: Optional[concurrent.futures.ThreadPoolExecutor] = None
+_pool_size = 0
+
+_I64 = ctypes.c_int64
+_PTR = ctypes.c_void_p
+
+
+def set_enabled(enabled: bool) -> None:
+    """Turn the compiled kernels on or off for this process (off: every caller uses torch)."""
+    global _enabled
+    _enabled = bool(enabled)
+
+
+def enabled() -> bool:
+    """Whether the kernels may be used (they may still fail to build: see :func:`library`)."""
+    return _enabled
+
+
+def failure() -> Optional[str]:
+    """Why the library could not be built or loaded, or None."""
+    return _failure
+
+
+def _cpu_signature() -> str:
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("flags"):
+                    return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _cache_dirs() -> list[Path]:
+    dirs = []
+    if os.environ.get("LAZYQ_KERNEL_CACHE"):
+        dirs.append(Path(os.environ["LAZYQ_KERNEL_CACHE"]))
+    dirs.append(Path.home() / ".cache" / "lazyq_torch")
+    dirs.append(Path(tempfile.gettempdir()) / f"lazyq_torch_kernels_{os.getuid() if hasattr(os, 'getuid') else 0}")
+    return dirs
+
+
+def _compiler() -> Optional[str]:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _build() -> ctypes.CDLL:
+    compiler = _compiler()
+    if compiler is None:
+        raise RuntimeError("no C compiler found (set CC, or install gcc)")
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
+    digest = hashlib.sha256("\0".join([SOURCE, " ".join(_FLAGS), version, _cpu_signature(), platform.machine(),
+                                       sys.platform]).encode()).hexdigest()[:16]
+    errors = []
+    for directory in _cache_dirs():
+        target = directory / f"lazyq_kernels_{digest}.so"
+        try:
+            if not target.exists():
+                directory.mkdir(parents=True, exist_ok=True)
+                with tempfile.TemporaryDirectory(dir=directory) as scratch:
+                    source = Path(scratch) / "lazyq_kernels.c"
+                    source.write_text(SOURCE)
+                    built = Path(scratch) / "lazyq_kernels.so"
+                    result = subprocess.run([compiler, *_FLAGS, str(source), "-o", str(built), "-lm"],
+                                            capture_output=True, text=True, timeout=300)
+                    if result.returncode != 0:
+                        raise RuntimeError(f"{compiler} failed:\n{result.stderr[-2000:]}")
+                    os.replace(built, target)  # atomic: concurrent builders never see half a file
+            return ctypes.CDLL(str(target))
+        except (OSError, RuntimeError, subprocess.SubprocessError) as error:
+            errors.append(f"{directory}: {error}")
+            if "failed:" in str(error):
+                break  # the source does not compile here: another directory will not help
+    raise RuntimeError("; ".join(errors))
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    lib.lq_version.restype = _I64
+    lib.lq_has_avx512.restype = _I64
+    lib.lq_l1_topk.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR]
+    lib.lq_l1_topk.restype = _I64
+    lib.lq_l1_dense.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR]
+    lib.lq_l1_dense.restype = _I64
+    lib.lq_l1_select.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _PTR, _PTR]
+    lib.lq_l1_select.restype = _I64
+    lib.lq_unique_rows.argtypes = [_PTR, _I64, _I64, _PTR, _PTR]
+    lib.lq_unique_rows.restype = _I64
+    lib.lq_unique_rows_sorted.argtypes = [_PTR, _I64, _I64, _PTR, _PTR]
+    lib.lq_unique_rows_sorted.restype = _I64
+    lib.lq_similar_sets.argtypes = [_PTR, _I64, _I64, _PTR, _PTR, _I64, _PTR, _PTR, _I64, _PTR, _PTR]
+    lib.lq_similar_sets.restype = _I64
+    lib.lq_sense.argtypes = [_I64, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, ctypes.c_float, ctypes.c_float,
+                             _PTR, _PTR]
+    lib.lq_sense.restype = _I64
+    lib.lq_step_headings.argtypes = [_I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, ctypes.c_float, _PTR,
+                                     _PTR, ctypes.c_float, ctypes.c_float]
+    lib.lq_step_headings.restype = _I64
+    lib.lq_step_positions.argtypes = [_I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR, _PTR, _PTR,
+                                      _PTR, _PTR, _PTR, _PTR, _PTR]
+    lib.lq_step_positions.restype = _I64
+    lib.lq_counter_hash.argtypes = [ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR]
+    lib.lq_counter_hash.restype = _I64
+
+
+def library() -> Optional[ctypes.CDLL]:
+    """The loaded kernel library, building it on the first call; None when disabled or unbuildable.
+
+    A build failure is reported once as a ``RuntimeWarning`` and remembered (:func:`failure`).
+    """
+    global _library, _tried, _failure
+    if not _enabled:
+        return None
+    if _tried:
+        return _library
+    with _lock:
+        if not _tried:
+            try:
+                lib = _build()
+                _declare(lib)
+                _library = lib
+            except Exception as error:  # any failure means: use torch
+                _failure = str(error)
+                warnings.warn(f"lazyq_torch: compiled kernels unavailable, using torch fallbacks ({error})",
+                              RuntimeWarning, stacklevel=2)
+            _tried = True
+    return _library
+
+
+def available() -> bool:
+    """True when the kernels are enabled and built."""
+    return library() is not None
+
+
+def has_avx512() -> bool:
+    """Whether the built library uses AVX-512 (False when unavailable)."""
+    lib = library()
+    return bool(lib is not None and lib.lq_has_avx512())
+
+
+def pointer(tensor: torch.Tensor) -> ctypes.c_void_p:
+    """Address of a contiguous CPU tensor's data for a kernel argument."""
+    return ctypes.c_void_p(tensor.data_ptr())
+
+
+def n_threads() -> int:
+    """Threads a large kernel call is split over: torch's intra-op setting."""
+    return max(1, torch.get_num_threads())
+
+
+def run_parallel(task: Callable[[int, int], None], n_items: int, n_parts: int) -> None:
+    """Run ``task(start, stop)`` over ``n_parts`` contiguous slices of ``range(n_items)``.
+
+    One part runs inline; more run on a shared thread pool (the kernels release the GIL).
+    """
+    global _pool, _pool_size
+    n_parts = max(1, min(n_parts, n_items))
+    if n_parts == 1:
+        task(0, n_items)
+        return
+    bounds = [n_items * part // n_parts for part in range(n_parts + 1)]
+    with _lock:
+        if _pool is None or _pool_size < n_parts - 1:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool = concurrent.futures.ThreadPoolExecutor(max_workers=n_parts - 1,
+                                                          thread_name_prefix="lazyq_kernel")
+            _pool_size = n_parts - 1
+        pool = _pool
+    futures = [pool.submit(task, bounds[part], bounds[part + 1]) for part in range(1, n_parts)]
+    task(bounds[0], bounds[1])
+    for future in futures:
+        future.result()
+
+
+def _after_fork_in_child() -> None:
+    """A forked process (parallel sweeps) has none of the parent's pool threads: start afresh."""
+    global _pool, _pool_size, _lock
+    _pool, _pool_size, _lock = None, 0, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+def check(status: int, name: str) -> None:
+    if status != 0:
+        raise MemoryError(f"lazyq_torch kernel {name} could not allocate its work buffers")
+
+
+__all__: Sequence[str] = [
+    "SOURCE",
+    "available",
+    "enabled",
+    "failure",
+    "has_avx512",
+    "library",
+    "n_threads",
+    "pointer",
+    "run_parallel",
+    "set_enabled",
+]
