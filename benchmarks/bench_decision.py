@@ -11,8 +11,10 @@ utilities, argmax (no tie-breaking at all). Ours: ``LazyQPolicy(memory).decide``
 fused path: the compiled kernel where it builds), which also breaks every tie at random as
 DESIGN.md section 4 requires.
 
-Both run with the same number of threads; ``--threads 1`` is the setting of simulation loops
-and parallel sweeps (DESIGN §8).
+Also "ours, torch path": the same policy with the compiled kernels off (``LAZYQ_KERNELS=0``:
+torch.cdist + topk, as before the kernels; timed up to ``--torch-max-batch``). Both run with the
+same number of threads; ``--threads 1`` is the setting of simulation loops and parallel sweeps
+(DESIGN §8).
 
 Usage::
 
@@ -71,11 +73,22 @@ class TwoFaissSearches:
         return candidate_actions[np.arange(n_queries), bounds.argmax(axis=1)]
 
 
+def without_kernels(function, *args):
+    from lazyq_torch.matchers import native
+
+    native.set_enabled(False)
+    try:
+        return function(*args)
+    finally:
+        native.set_enabled(True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="B up to 300")
+    parser.add_argument("--torch-max-batch", type=int, default=300, help="time the torch path up to this B")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
@@ -95,16 +108,20 @@ def main() -> None:
     for n_entries in (600, 10_000):
         memory = team_memory(n_entries)
         ours = LazyQPolicy(memory, n_candidates=10, set_size=5, aggregator="min")
+        torch_only = LazyQPolicy(memory, n_candidates=10, set_size=5, aggregator="min")
         baseline = TwoFaissSearches(memory, n_candidates=10, set_size=5)
         for n_queries in batches:
             queries = all_queries[:n_queries].contiguous()
             queries_np = queries.numpy()
-            times = interleaved({"baseline": lambda: baseline.decide(queries_np), "ours": lambda: ours.decide(queries)},
-                                repeat=args.repeat)
+            candidates = {"baseline": lambda: baseline.decide(queries_np), "ours": lambda: ours.decide(queries)}
+            if n_queries <= args.torch_max_batch:
+                candidates["torch path"] = lambda: without_kernels(torch_only.decide, queries)
+            times = interleaved(candidates, repeat=args.repeat)
             zero = float((queries == 0).all(dim=1).float().mean())
             row = {"N": n_entries, "B": n_queries, "robots sensing nothing": f"{zero:.0%}",
                    "baseline (ms)": fmt_ms(times["baseline"]), "ours (ms)": fmt_ms(times["ours"]),
                    "speed-up": f"{times['baseline'] / times['ours']:.1f}x",
+                   "ours, torch path (ms)": fmt_ms(times.get("torch path")),
                    "ours per robot (us)": f"{times['ours'] / n_queries * 1e6:.1f}"}
             rows.append(row)
             print(markdown_table([row]).splitlines()[-1], flush=True)

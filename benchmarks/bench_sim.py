@@ -4,6 +4,7 @@ E in {1, 100, 1000, 10000} environments, R = 10 robots, M = 15 targets, random a
 by side in one run:
 
 ours       ``lazyq_torch.sim.CMOMMT(E, 10, 15).step`` (returns the (E, R, 32) situations)
+torch      the same with the compiled kernels off (``LAZYQ_KERNELS=0``): the torch path
 loop       ``benchmarks/reference_numpy_sim.py``: one environment at a time, numpy state,
            Python loops over robots and targets (a direct reading of the paper); its cost per
            environment does not depend on E, so above ``--loop-envs`` environments it is timed on
@@ -33,7 +34,18 @@ from reference_numpy_sim import ReferenceCMOMMT
 R, M = 10, 15
 
 
-def time_ours(n_envs: int, steps: int) -> float:
+def time_ours(n_envs: int, steps: int, kernels: bool = True) -> float:
+    from lazyq_torch.matchers import native
+    from lazyq_torch.sim import CMOMMT
+
+    native.set_enabled(kernels)
+    try:
+        return _time_ours(n_envs, steps)
+    finally:
+        native.set_enabled(True)
+
+
+def _time_ours(n_envs: int, steps: int) -> float:
     from lazyq_torch.sim import CMOMMT
 
     sim = CMOMMT(n_envs, R, M, seed=0)
@@ -92,9 +104,11 @@ def main() -> None:
     rows = []
     for n_envs in args.envs:
         loop_envs = min(n_envs, args.loop_envs)
-        samples = {"ours": [], "loop": [], "vmas": []}
+        samples = {"ours": [], "torch": [], "loop": [], "vmas": []}
         for _ in range(args.repeat):
-            samples["ours"].append(time_ours(n_envs, args.steps if n_envs < 10_000 else max(3, args.steps // 4)))
+            steps = args.steps if n_envs < 10_000 else max(3, args.steps // 4)
+            samples["ours"].append(time_ours(n_envs, steps))
+            samples["torch"].append(time_ours(n_envs, max(2, steps // 2), kernels=False))
             samples["loop"].append(time_loop(loop_envs, 2) * n_envs / loop_envs)
             if args.vmas:
                 samples["vmas"].append(time_vmas(n_envs, 2 if n_envs >= 1000 else 5))
@@ -102,6 +116,7 @@ def main() -> None:
         robot_steps = {name: n_envs * R / seconds for name, seconds in per_step.items()}
         row = {"E": n_envs, "ours (robot-steps/s)": f"{robot_steps['ours']:,.0f}",
                "ours step (ms)": f"{per_step['ours'] * 1e3:.2f}",
+               "torch path (robot-steps/s)": f"{robot_steps['torch']:,.0f}",
                "loop (robot-steps/s)": f"{robot_steps['loop']:,.0f}" + (" (scaled)" if loop_envs < n_envs else ""),
                "ours / loop": f"{robot_steps['ours'] / robot_steps['loop']:.0f}x"}
         if args.vmas:

@@ -2,7 +2,8 @@
 
 fig11     the whole app job ``python -m lazyq_torch experiment=fig11`` (both learners, 1..30 robots x
           radius 1..9, 5 runs x 600 steps, 15 targets; memories explored, tables and figures
-          written), wall time of the subprocess. ``--quick``: robots [1, 10, 30], 2 runs x 200 steps.
+          written), wall time of the subprocess. ``--quick``: robots [1, 10, 30], 2 runs x 200
+          steps, and beside it the same job with the kernels off in one process.
 coherence ``lazyq_torch.coherence.coherence`` of a 200,000-entry memory (``--quick``: 50,000) of the
           Fig. 4 kind (one robot, static targets, radius 1.5, random policy holding its action
           ~20 steps; explored as 100 independent one-robot worlds, exploration not timed), set
@@ -32,20 +33,25 @@ import torch
 from _common import ROOT, machine, markdown_table, print_machine, save_json
 
 
-def fig11(quick: bool, extra: list[str]) -> dict:
+def fig11(quick: bool, extra: list[str], torch_only: bool = False) -> dict:
+    """Wall time of the fig11 job; ``torch_only``: kernels off and one process (as before them)."""
     overrides = ["experiment=fig11", "tensorboard=false", "progress=false"]
+    env = dict(os.environ)
+    if torch_only:
+        env.update(LAZYQ_KERNELS="0", LAZYQ_SWEEP_WORKERS="1")
     if quick:
         overrides += ["experiment.robots=[1,10,30]", "experiment.n_runs=2", "experiment.n_steps=200"]
     with tempfile.TemporaryDirectory() as out:
         command = [sys.executable, "-m", "lazyq_torch", *overrides, *extra, f"hydra.run.dir={out}"]
         start = time.perf_counter()
-        result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+        result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env=env)
         seconds = time.perf_counter() - start
     if result.returncode != 0:
         raise RuntimeError(f"fig11 failed:\n{result.stderr[-3000:]}")
     inner = re.search(r"outputs in .* \(([\d.]+) s\)", result.stdout)
-    return {"experiment": "fig11" + (" (quick)" if quick else ""),
-            "command": "python -m lazyq_torch " + " ".join(overrides + extra),
+    prefix = "LAZYQ_KERNELS=0 LAZYQ_SWEEP_WORKERS=1 " if torch_only else ""
+    return {"experiment": "fig11" + (" (quick)" if quick else "") + (", torch only, 1 process" if torch_only else ""),
+            "command": prefix + "python -m lazyq_torch " + " ".join(overrides + extra),
             "wall (s)": f"{seconds:.1f}", "job (s)": inner.group(1) if inner else "?"}
 
 
@@ -95,11 +101,12 @@ def coherence_rows(quick: bool, nlist: int, nprobe: int, recall_sample: int) -> 
         seconds = time.perf_counter() - start
         recall = neighbour_recall(memory, matcher, recall_sample) if "faiss" in name else 1.0
         rows.append({"experiment": f"fig4 coherence, {n_entries} entries", "matcher": name,
-                     "time (s)": f"{seconds:.1f}", "recall@10": f"{recall:.3f}"})
+                     "time (s)": f"{seconds:.1f}", "recall@10": f"{recall:.3f}",
+                     "max abs(exact - approximate) class fraction": "-"})
         print(markdown_table([rows[-1]]).splitlines()[-1], flush=True)
     exact, approx = tables.values()
     gap = max(abs(a - b) for c in ("positive", "null", "negative") for a, b in zip(exact[c], approx[c]))
-    rows[-1]["max |exact - approx| fraction"] = f"{gap:.4f}"
+    rows[-1]["max abs(exact - approximate) class fraction"] = f"{gap:.4f}"
     return rows
 
 
@@ -119,13 +126,17 @@ def main() -> None:
     if "fig11" not in args.skip:
         rows.append(fig11(args.quick, args.fig11_args))
         print(markdown_table([rows[-1]]), flush=True)
+        if args.quick:  # side by side: the same job with torch only, in one process
+            rows.append(fig11(args.quick, args.fig11_args, torch_only=True))
+            print(markdown_table([rows[-1]]).splitlines()[-1], flush=True)
     if "coherence" not in args.skip:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", torch.get_num_threads())))
         rows += coherence_rows(args.quick, args.nlist, args.nprobe, args.recall_sample)
-    print()
-    print(markdown_table([r for r in rows if r["experiment"].startswith("fig11")]))
-    print()
-    print(markdown_table([r for r in rows if not r["experiment"].startswith("fig11")]))
+    for group in ([r for r in rows if r["experiment"].startswith("fig11")],
+                  [r for r in rows if not r["experiment"].startswith("fig11")]):
+        if group:
+            print()
+            print(markdown_table(group))
     save_json(args.json, {"machine": info, "rows": rows})
 
 

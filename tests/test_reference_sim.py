@@ -67,7 +67,8 @@ def test_reference_and_batched_simulator_agree_step_by_step(arena_radius, static
             np.testing.assert_allclose(sim.robot_pos[e].numpy(), reference.robot_pos, atol=2e-5, err_msg=where)
             assert angle_difference(sim.robot_heading[e].double().numpy(), reference.robot_heading).max() < 2e-5, where
             np.testing.assert_allclose(sim.target_pos[e].numpy(), reference.target_pos, atol=2e-5, err_msg=where)
-            assert angle_difference(sim.target_heading[e].double().numpy(), reference.target_heading).max() < 2e-5, where
+            heading_error = angle_difference(sim.target_heading[e].double().numpy(), reference.target_heading)
+            assert heading_error.max() < 2e-5, where
             np.testing.assert_allclose(result.situations[e].numpy(), situations_e, atol=1e-4, err_msg=where)
             assert result.observed[e].tolist() == observed_e.tolist(), where
             assert int(result.count[e]) == count_e and int(result.reward[e]) == reward_e, where

@@ -74,8 +74,9 @@ class AutoMatcher(Matcher):
         if self._backend is None:
             device = self.device if self.device is not None else keys.device
             if device.type == "cpu" and self.kernel and kernels.available():
-                self._backend = CdistMatcher(device=device, n_threads=self.n_threads, max_block_bytes=self.max_block_bytes,
-                                             tie_break=self.tie_break, kernel=True)
+                self._backend = CdistMatcher(device=device, n_threads=self.n_threads,
+                                             max_block_bytes=self.max_block_bytes, tie_break=self.tie_break,
+                                             kernel=True)
             elif device.type == "cpu":
                 self._backend = FaissFlatMatcher(n_threads=self.n_threads, tie_break=self.tie_break)
             else:

@@ -203,7 +203,9 @@ typedef struct { float v[LANES]; } vec;
 static inline vec VZERO(void) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = 0.0f; return r; }
 static inline vec VLOAD(const float* p) { vec r; memcpy(r.v, p, sizeof r.v); return r; }
 static inline vec VSET1(float x) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = x; return r; }
-static inline vec VABSDIFF(vec a, vec b) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = fabsf(a.v[l] - b.v[l]); return r; }
+static inline vec VABSDIFF(vec a, vec b) {
+    vec r; for (int l = 0; l < LANES; l++) r.v[l] = fabsf(a.v[l] - b.v[l]); return r;
+}
 static inline vec VADD(vec a, vec b) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = a.v[l] + b.v[l]; return r; }
 typedef uint32_t lanemask;
 static inline lanemask VLESS(lanemask valid, vec a, float x) {
@@ -218,7 +220,8 @@ static inline lanemask valid_lanes(int64_t base, int64_t n) {
 }
 
 /* acc[g] = distances of queries q + g D (g < G) to the 16 keys of block kb. */
-static inline __attribute__((always_inline)) void block_l1(const float* q, int64_t D, const float* kb, int G, vec* acc) {
+static inline __attribute__((always_inline)) void block_l1(const float* q, int64_t D, const float* kb, int G,
+                                                           vec* acc) {
     for (int g = 0; g < G; g++) acc[g] = VZERO();
     for (int64_t j = 0; j < D; j++) {
         vec kv = VLOAD(kb + j * LANES);

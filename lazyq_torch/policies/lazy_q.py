@@ -23,6 +23,7 @@ import torch
 from lazyq_torch.aggregators import Aggregator
 from lazyq_torch.matchers import CdistMatcher, Matcher, kernels, make_matcher
 from lazyq_torch.matchers.base import as_matrix
+from lazyq_torch.matchers.cdist import torch_threads
 from lazyq_torch.matchers.ties import search_with_ties
 from lazyq_torch.memory import LazyMemory
 from lazyq_torch.policies.base import Policy
@@ -180,6 +181,16 @@ class LazyQPolicy(Policy):
             actions (B, 2) and the lower bounds (B, K) of the candidates (``-inf`` for padding).
         """
         self._prepare(queries.device)
+        if self._kernel:
+            # The kernels split large calls over the threads themselves; the many small torch ops
+            # of the tie-breaking run faster on one (DESIGN §8: two threads stall when another
+            # process holds a core).
+            self._outer_threads = torch.get_num_threads()
+            with torch_threads(1 if self._outer_threads > 1 else None):
+                return self._decide(queries)
+        return self._decide(queries)
+
+    def _decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, K, k = queries.shape[0], self.n_candidates, self.set_size
         if self._kernel:
             candidates = self._candidates_kernel(queries, K)
@@ -205,6 +216,11 @@ class LazyQPolicy(Policy):
         chosen = candidate_actions[torch.arange(B, device=queries.device), best]
         return chosen, bounds
 
+    def _kernel_threads(self, matcher: Matcher) -> int:
+        """Threads of one kernel call: the matcher's setting, else the caller's torch setting."""
+        n_threads = getattr(matcher, "n_threads", None)
+        return int(n_threads) if n_threads else getattr(self, "_outer_threads", 1)
+
     def _candidates_kernel(self, queries: torch.Tensor, K: int) -> torch.Tensor:
         """(B, K) candidate indices by the compiled kernel, with the situation matcher's tie rule,
         generator and validation (what ``self._situation_matcher.search`` does, in the kernel).
@@ -217,13 +233,15 @@ class LazyQPolicy(Policy):
         n_entries = len(self.memory)
         packed = self._packed_situations
 
+        threads = self._kernel_threads(matcher)
+
         def raw_search(rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
             if rows is queries:
                 distinct, inverse = kernels.unique_rows(rows)
-                distances, indices = kernels.l1_topk(distinct, packed, n_entries, width, n_threads=matcher.n_threads,
+                distances, indices = kernels.l1_topk(distinct, packed, n_entries, width, n_threads=threads,
                                                      max_bytes=matcher.max_block_bytes)
                 return distances.index_select(0, inverse), indices.index_select(0, inverse)
-            return kernels.l1_topk(rows, packed, n_entries, width, n_threads=matcher.n_threads,
+            return kernels.l1_topk(rows, packed, n_entries, width, n_threads=threads,
                                    max_bytes=matcher.max_block_bytes)
 
         _, candidates = search_with_ties(raw_search, queries, K, n_entries, tie_break=matcher.tie_break,
@@ -286,6 +304,7 @@ class LazyQPolicy(Policy):
         weighted = self.action_weight * candidate_actions
         flat = torch.cat((queries[:, None, :].expand(B, K, -1), weighted), dim=-1).reshape(B * K, -1)
         packed_keys = self._packed_keys
+        threads = self._kernel_threads(matcher)
 
         def raw_search(rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
             if rows is flat and width <= kernels.HEAP_MAX_WIDTH:  # the full batch: shared situation parts
@@ -298,9 +317,9 @@ class LazyQPolicy(Policy):
                 pair_actions = self.action_weight * self.memory.actions.index_select(0, entry)
                 distances, indices = kernels.grouped_similar_sets(
                     distinct, self._packed_situations, self._packed_actions, n_entries, pair_actions, offsets, width,
-                    n_threads=matcher.n_threads)
+                    n_threads=threads)
                 return distances.index_select(0, pair_of), indices.index_select(0, pair_of)
-            return kernels.l1_topk(rows, packed_keys, n_entries, width, n_threads=matcher.n_threads,
+            return kernels.l1_topk(rows, packed_keys, n_entries, width, n_threads=threads,
                                    max_bytes=matcher.max_block_bytes)
 
         _, similar = search_with_ties(raw_search, flat, k, n_entries, tie_break=matcher.tie_break,

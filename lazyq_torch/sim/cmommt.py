@@ -14,6 +14,7 @@ from typing import Optional, Union
 import torch
 
 from lazyq_torch.matchers import native
+from lazyq_torch.matchers.cdist import torch_threads
 from lazyq_torch.sim.rng import counter_uniform
 
 TensorLike = Union[float, int, torch.Tensor]
@@ -314,7 +315,11 @@ class CMOMMT:
         if self.device.type == "cpu":
             lib = native.library()
             if lib is not None:
-                return self._step_native(lib, actions)
+                # The kernels split large steps over the threads themselves; torch's few small ops
+                # here run on one (two OpenMP threads stall when another process holds a core).
+                threads = torch.get_num_threads()
+                with torch_threads(1 if threads > 1 else None):
+                    return self._step_native(lib, actions, threads)
         rotation = actions[..., 0].clamp(-1.0, 1.0) * math.pi
         forward = actions[..., 1].clamp(0.0, 1.0) * self.robot_max_speed
 
@@ -333,7 +338,7 @@ class CMOMMT:
         self.observed, self.count = observed, count
         return StepResult(situations=situations, observed=observed, count=count, reward=reward)
 
-    def _step_native(self, lib, actions: torch.Tensor) -> StepResult:
+    def _step_native(self, lib, actions: torch.Tensor, threads: int = 1) -> StepResult:
         """:meth:`step` in the compiled kernels (CPU): the same float32 operations in the same
         order, torch computing only the cos / sin of the headings (bit-identical trajectories,
         checked in tests/test_fast_paths.py)."""
@@ -375,11 +380,11 @@ class CMOMMT:
                 pointer(target_cos), pointer(target_sin), pointer(target_speed), pointer(target_pos),
                 pointer(target_heading_out), pointer(self.arena_radius)), "lq_step_positions")
 
-        native.run_parallel(task, E, 1 if E * (R + M) < 200_000 else native.n_threads())
+        native.run_parallel(task, E, 1 if E * (R + M) < 200_000 else threads)
         self.robot_heading, self.robot_pos = robot_heading, robot_pos
         if move_targets:
             self.target_pos, self.target_heading = target_pos, target_heading_out
-        situations, observed = self._sense_native(lib)
+        situations, observed = self._sense_native(lib, threads)
         count = observed.sum(-1)
         reward = torch.sign(count - self.count)
         self.observed, self.count = observed, count
@@ -469,7 +474,7 @@ class CMOMMT:
                 return self._sense_native(lib)
         return self._sense_torch()
 
-    def _sense_native(self, lib) -> tuple[torch.Tensor, torch.Tensor]:
+    def _sense_native(self, lib, threads: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor]:
         E, R, M, S = self.n_envs, self.n_robots, self.n_targets, self.n_sectors
         robot_pos = self.robot_pos.contiguous()
         robot_heading = self.robot_heading.contiguous()
@@ -486,7 +491,7 @@ class CMOMMT:
                                       native.pointer(situations), native.pointer(observed)), "lq_sense")
 
         work = E * R * (M + R)
-        native.run_parallel(task, E, 1 if work < 200_000 else native.n_threads())
+        native.run_parallel(task, E, 1 if work < 200_000 else (threads or native.n_threads()))
         return situations, observed
 
     def _sense_torch(self) -> tuple[torch.Tensor, torch.Tensor]:
