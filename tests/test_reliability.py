@@ -123,17 +123,35 @@ def _rss_mb() -> float:
 
 
 @pytest.mark.slow
-def test_long_run_keeps_memory_flat():
-    """100k steps of 1000 environments (10 robots, 15 targets) through the runner's loop body."""
-    from lazyq_torch.policies import ACMOMMTPolicy
+def test_long_run_keeps_memory_flat(tmp_path):
+    """Load: 100k steps of 1000 environments (10 robots, 15 targets), then 20k steps of a lazy-Q team.
 
-    sim = CMOMMT(1000, 10, 15, seed=0)
-    policy = ACMOMMTPolicy()
-    situations = sim.reset()
-    samples = []
-    for step in range(100_000):
-        situations = sim.step(policy.act(situations, sim)).situations
-        if step % 10_000 == 9_999:
+    Both go through the app's loop (:func:`~lazyq_torch.experiments.runner.rollout`, one episode of
+    1000 steps at a time, as ``experiment.n_steps`` does) and log every step to TensorBoard as the
+    ``compare`` experiment does. The resident set is sampled after each episode; after two episodes
+    of warm-up it must not grow (64 MB allowed for allocator noise): no growth from logging, the
+    per-step records, the matchers' tie generators or the compiled kernels' buffers.
+    """
+    from torch.utils.tensorboard import SummaryWriter
+
+    from lazyq_torch.experiments.runner import rollout
+    from lazyq_torch.memory import explore
+    from lazyq_torch.policies import LazyQPolicy, RandomPolicy
+
+    writer = SummaryWriter(str(tmp_path / "tb"))
+
+    def episodes(sim, policy, n_episodes, tag):
+        samples = []
+        for episode in range(n_episodes):
+            result = rollout(sim, policy, 1000)
+            for t, value in enumerate(result.observed_fraction.mean(1).tolist()):
+                writer.add_scalar(f"{tag}/observed_fraction", value, episode * 1000 + t)
             samples.append(_rss_mb())
-    # after warm-up the resident set must not grow (allow 64 MB of allocator noise)
-    assert max(samples[2:]) - samples[1] < 64, samples
+        print(f"{tag}: RSS MB after each 1000-step episode: {[round(s) for s in samples]}")
+        assert max(samples[2:]) - samples[1] < 64, samples
+        return samples
+
+    episodes(CMOMMT(1000, 10, 15, seed=0), RandomPolicy(seed=0), 100, "random_E1000")
+    memory = explore(CMOMMT(1, 10, 10, arena_radius=5.0, seed=1), RandomPolicy(seed=1), 90)
+    episodes(CMOMMT(10, 10, 10, arena_radius=5.0, seed=2), LazyQPolicy(memory), 20, "lazy_q_E10")
+    writer.close()
