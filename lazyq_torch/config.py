@@ -110,6 +110,22 @@ RULES: dict[str, Rule] = {
     "robot_weight": Rule("float", low=0),
     "shared_target_weight": _PROB,
     "progress": Rule("choice", choices=("auto", True, False)),
+    # lazy variants (lazyq_torch.policies.lazy_variants, docs/beyond.md)
+    "utility": Rule("choice", choices=("sign", "count")),
+    "discount": Rule("float", low=0, high=1, high_open=True),
+    "n_sweeps": Rule("int", low=0),
+    "candidates": Rule("choice", choices=("memory", "grid")),
+    "grid_rotations": Rule("int", low=1),
+    "grid_forwards": Rule("int", low=1),
+    "secondary": Rule("choice", choices=("nearest", "mean")),
+    "baseline": Rule("choice", choices=("none", "situation")),
+    "baseline_size": Rule("int", low=1),
+    "aggregation": Rule("choice", choices=("min", "mean", "max"), nullable=True),
+    "set_size_rule": Rule("choice", choices=("fixed", "coherence")),
+    "coherence_set_sizes": Rule("int", low=1),
+    "ring_smoothing": Rule("float", low=0),
+    "n_runs_baselines": Rule("int", low=1),
+    "memory_size": Rule("int", low=1),
 }
 
 
