@@ -18,7 +18,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
-FIGURES = ["fig2", "fig3", "fig4", "fig6_8", "fig9", "fig10", "fig11"]
+FIGURES = ["fig2", "fig3", "fig4", "fig6_8", "fig9", "fig10", "fig11", "beyond"]
 #: Tinier than each notebook's own SMALL_OVERRIDES, injected after its parameters cell (as papermill
 #: does): every code path runs, in a few seconds of experiment per notebook.
 TINY = {
@@ -30,6 +30,10 @@ TINY = {
              "experiment.n_steps=40"],
     "fig10": ["experiment.n_steps=40", "memory.n_steps=200"],
     "fig11": ["experiment.robots=[1,4]", "experiment.radii=[1,3,5]", "experiment.n_runs=1", "experiment.n_steps=30"],
+    "beyond": ["experiment.fig9.n_runs=2", "experiment.fig9.n_runs_baselines=2", "experiment.fig9.n_steps=10",
+               "experiment.fig9.memory_size=60", "experiment.fig11.robots=[2]", "experiment.fig11.radii=[2,4]",
+               "experiment.fig11.n_runs=2", "experiment.fig11.n_steps=10",
+               "experiment.fig11.memories.cooperative.n_steps=20", "experiment.fig11.memories.collective.n_steps=60"],
 }
 #: Seconds one notebook may take (kernel start-up, the experiment's start-up and run, plots), and
 #: one cell; generous because the 2 cores are shared (a loaded machine runs this 2-3x slower).
@@ -90,10 +94,15 @@ def test_notebook_runs_its_small_setting(figure, tmp_path, monkeypatch):
     small = tmp_path / f"{figure}_small"
     done = json.loads((small / "done.json").read_text())
     assert done["experiment"] == figure
-    assert (small / f"{figure}.png").stat().st_size > 0
-    assert not any(results.iterdir()), "the small run must not write into RESULTS"
     text = outputs_text(nb)
-    assert "checks reproduce" in text
-    assert "a reduced setting" in text or "default (paper-scale)" in text
+    assert not any(results.iterdir()), "the small run must not write into RESULTS"
+    if figure == "beyond":  # a study, not a figure of the paper: its verdict is about the targets
+        assert (small / "beyond_fig9.png").stat().st_size > 0 and (small / "beyond_fig11.png").stat().st_size > 0
+        assert "above center-of-gravity" in text and "cooperative beats its collective" in text
+        assert "a reduced setting" in text
+    else:
+        assert (small / f"{figure}.png").stat().st_size > 0
+        assert "checks reproduce" in text
+        assert "a reduced setting" in text or "default (paper-scale)" in text
     images = [o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
     assert images, "the notebook shows no figure"
