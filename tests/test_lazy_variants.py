@@ -279,3 +279,16 @@ def test_beyond_runs_end_to_end(tmp_path):
     assert len(comparisons) == 2 * len(VARIANT_CONFIGS)
     for name in ("results.csv", "fig11_cells.csv", "memories.csv", "beyond_fig9.png", "beyond_fig11.png"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+def test_probe_example_compares_variants_on_the_same_worlds():
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
+    try:
+        from beyond_probe import probe
+    finally:
+        sys.path.pop(0)
+    results = probe([{}, {"ring_smoothing": 2.0}], n_runs=2, n_steps=5)
+    assert list(results) == ["center_of_gravity", "{}", '{"ring_smoothing": 2.0}']
+    assert all(len(v) == 2 and all(0.0 <= x <= 1.0 for x in v) for v in results.values())
+    again = probe([{}], n_runs=1, n_steps=5)
+    assert again["{}"][0] == results["{}"][0]  # seeded: the same world and memory give the same run
