@@ -1,0 +1,2 @@
+- experiment=beyond
+- progress=false
