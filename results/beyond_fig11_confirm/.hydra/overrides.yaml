@@ -1,0 +1,14 @@
+- experiment=beyond
+- ~policy@experiment.variants.lazy_count
+- ~policy@experiment.variants.lazy_dyna
+- ~policy@experiment.variants.lazy_dyna_count
+- ~policy@experiment.variants.lazy_advantage
+- ~policy@experiment.variants.lazy_grid
+- ~policy@experiment.variants.lazy_tiebreak
+- ~policy@experiment.variants.lazy_coherence
+- ~policy@experiment.variants.lazy_smooth
+- ~policy@experiment.variants.lazy_smooth_count
+- experiment.parts=[fig11]
+- experiment.fig11.robots=[1,5,10,15,20,25,30]
+- experiment.fig11.radii=[1,2,3,4,5,6,7,8,9]
+- progress=false
