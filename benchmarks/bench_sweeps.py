@@ -8,9 +8,10 @@ coherence ``lazyq_torch.coherence.coherence`` of a 200,000-entry memory (``--qui
           Fig. 4 kind (one robot, static targets, radius 1.5, random policy holding its action
           ~20 steps; explored as 100 independent one-robot worlds, exploration not timed), set
           sizes 1..10, exact (the compiled kernel: ``CdistMatcher(kernel=True)``) and approximate
-          (``FaissIVFMatcher``, ``--nlist`` / ``--nprobe``), with the approximate search's
-          recall@10 on ``--recall-sample`` entries (distance ties count as hits) and the largest
-          difference between the two coherence tables.
+          (``FaissIVFMatcher``, ``--nlist`` / ``--nprobe``; ``KernelIVFMatcher``, ``--kernel-nlist`` /
+          ``--kernel-nprobe``), training included, with each approximate search's recall@10 on
+          ``--recall-sample`` entries (distance ties count as hits) and the largest difference
+          between its coherence table and the exact one.
 
 Usage::
 
@@ -80,9 +81,10 @@ def neighbour_recall(memory, matcher, sample: int, k: int = 10) -> float:
     return float(hits.float().mean())
 
 
-def coherence_rows(quick: bool, nlist: int, nprobe: int, recall_sample: int) -> list[dict]:
+def coherence_rows(quick: bool, nlist: int, nprobe: int, recall_sample: int, kernel_nlist: int = 2048,
+                   kernel_nprobe: int = 48) -> list[dict]:
     from lazyq_torch.coherence import coherence
-    from lazyq_torch.matchers import CdistMatcher, FaissIVFMatcher
+    from lazyq_torch.matchers import CdistMatcher, FaissIVFMatcher, KernelIVFMatcher
 
     n_entries = 50_000 if quick else 200_000
     start = time.perf_counter()
@@ -93,20 +95,26 @@ def coherence_rows(quick: bool, nlist: int, nprobe: int, recall_sample: int) -> 
     print(f"fig4 memory: {n_entries} entries explored in {explore_s:.0f} s; p+/p0/p- = "
           f"{fractions['positive']:.3f}/{fractions['null']:.3f}/{fractions['negative']:.3f}; "
           f"{zero:.0%} nothing-sensed situations", flush=True)
-    rows, tables = [], {}
-    for name, matcher in (("exact: kernel", CdistMatcher(kernel=True)),
-                          (f"approximate: faiss_ivf nlist={nlist} nprobe={nprobe}", FaissIVFMatcher(nlist, nprobe))):
+    rows, exact = [], None
+    for name, matcher in (
+        ("exact: kernel", CdistMatcher(kernel=True)),
+        (f"approximate: faiss_ivf nlist={nlist} nprobe={nprobe}", FaissIVFMatcher(nlist, nprobe)),
+        (f"approximate: kernel_ivf nlist={kernel_nlist} nprobe={kernel_nprobe}",
+         KernelIVFMatcher(kernel_nlist, kernel_nprobe)),
+    ):
         start = time.perf_counter()
-        tables[name] = coherence(memory, range(1, 11), matcher=matcher, seed=0)
+        table = coherence(memory, range(1, 11), matcher=matcher, seed=0)
         seconds = time.perf_counter() - start
-        recall = neighbour_recall(memory, matcher, recall_sample) if "faiss" in name else 1.0
+        gap = "-"
+        if exact is None:
+            exact, recall = table, 1.0
+        else:
+            recall = neighbour_recall(memory, matcher, recall_sample)
+            gap = f"{max(abs(a - b) for c in ('positive', 'null', 'negative') for a, b in zip(exact[c], table[c])):.4f}"
         rows.append({"experiment": f"fig4 coherence, {n_entries} entries", "matcher": name,
                      "time (s)": f"{seconds:.1f}", "recall@10": f"{recall:.3f}",
-                     "max abs(exact - approximate) class fraction": "-"})
+                     "max abs(exact - approximate) class fraction": gap})
         print(markdown_table([rows[-1]]).splitlines()[-1], flush=True)
-    exact, approx = tables.values()
-    gap = max(abs(a - b) for c in ("positive", "null", "negative") for a, b in zip(exact[c], approx[c]))
-    rows[-1]["max abs(exact - approximate) class fraction"] = f"{gap:.4f}"
     return rows
 
 
@@ -116,6 +124,8 @@ def main() -> None:
     parser.add_argument("--skip", choices=["fig11", "coherence"], action="append", default=[])
     parser.add_argument("--nlist", type=int, default=1024)
     parser.add_argument("--nprobe", type=int, default=16)
+    parser.add_argument("--kernel-nlist", type=int, default=2048, help="nlist of the KernelIVFMatcher row")
+    parser.add_argument("--kernel-nprobe", type=int, default=48, help="nprobe of the KernelIVFMatcher row")
     parser.add_argument("--recall-sample", type=int, default=2000)
     parser.add_argument("--fig11-args", nargs="*", default=[], help="extra Hydra overrides for the fig11 job")
     parser.add_argument("--json", default=None)
@@ -131,7 +141,8 @@ def main() -> None:
             print(markdown_table([rows[-1]]).splitlines()[-1], flush=True)
     if "coherence" not in args.skip:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", torch.get_num_threads())))
-        rows += coherence_rows(args.quick, args.nlist, args.nprobe, args.recall_sample)
+        rows += coherence_rows(args.quick, args.nlist, args.nprobe, args.recall_sample, args.kernel_nlist,
+                               args.kernel_nprobe)
     for group in ([r for r in rows if r["experiment"].startswith("fig11")],
                   [r for r in rows if not r["experiment"].startswith("fig11")]):
         if group:

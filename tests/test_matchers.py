@@ -20,6 +20,7 @@ from lazyq_torch.matchers import (
     CdistMatcher,
     FaissFlatMatcher,
     FaissIVFMatcher,
+    KernelIVFMatcher,
     Matcher,
     make_matcher,
 )
@@ -34,6 +35,7 @@ EXACT: dict[str, Callable[..., Matcher]] = {
     "cdist_chunked": lambda device, **kw: CdistMatcher(device=device, max_block_bytes=300, n_threads=1, **kw),
     "faiss_flat": lambda device, **kw: FaissFlatMatcher(n_threads=1, **kw),
     "faiss_ivf": lambda device, **kw: FaissIVFMatcher(nlist=4, nprobe=4, n_threads=1, **kw),
+    "kernel_ivf": lambda device, **kw: KernelIVFMatcher(nlist=4, nprobe=4, min_points_per_list=4, n_threads=1, **kw),
     "auto": lambda device, **kw: AutoMatcher(device=device, n_threads=1, **kw),
 }
 
@@ -75,6 +77,15 @@ def test_check_matcher_passes(make, device, tie_break):
 def test_check_matcher_approximate_ivf(device):
     check_matcher(
         lambda: FaissIVFMatcher(nlist=8, nprobe=1, min_points_per_list=4, n_threads=1), device=device, exact=False
+    )
+
+
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+def test_check_matcher_approximate_kernel_ivf(device, tie_break):
+    check_matcher(
+        lambda: KernelIVFMatcher(nlist=8, nprobe=2, min_points_per_list=4, n_threads=1, tie_break=tie_break),
+        device=device,
+        exact=False,
     )
 
 
@@ -125,7 +136,7 @@ def test_faiss_l1_distances_are_true_l1():
     )
 
 
-@pytest.mark.parametrize("backend", ["cdist", "faiss_flat", "faiss_ivf"])
+@pytest.mark.parametrize("backend", ["cdist", "faiss_flat", "faiss_ivf", "kernel_ivf"])
 def test_duplicate_keys_give_bit_equal_distances(backend, device):
     """Exact tie detection compares floats with ==: duplicates must not differ in the last bit."""
     generator = torch.Generator().manual_seed(2)
@@ -276,8 +287,9 @@ def test_rejects_unknown_tie_break(name):
 
 
 def test_make_matcher_names():
-    assert sorted(MATCHERS) == ["auto", "cdist", "faiss_flat", "faiss_ivf"]
+    assert sorted(MATCHERS) == ["auto", "cdist", "faiss_flat", "faiss_ivf", "kernel_ivf"]
     assert isinstance(make_matcher("faiss_ivf", nlist=3, nprobe=2), FaissIVFMatcher)
+    assert isinstance(make_matcher("kernel_ivf", nlist=3, nprobe=2), KernelIVFMatcher)
     with pytest.raises(ValueError, match="faiss_flat"):
         make_matcher("kdtree")
 
@@ -418,7 +430,7 @@ def _problems(draw):
     return torch.tensor(keys, dtype=torch.float32).reshape(n_keys, dim), torch.tensor(queries, dtype=torch.float32), k
 
 
-@pytest.mark.parametrize("name", ["cdist", "cdist_chunked", "faiss_flat", "faiss_ivf", "auto"])
+@pytest.mark.parametrize("name", ["cdist", "cdist_chunked", "faiss_flat", "faiss_ivf", "kernel_ivf", "auto"])
 @settings(max_examples=25, deadline=None)
 @given(problem=_problems())
 def test_property_matches_brute_force(name, problem):

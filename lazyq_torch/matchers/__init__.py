@@ -13,6 +13,9 @@ Backends:
 * :class:`FaissFlatMatcher`: FAISS ``IndexFlat`` with ``METRIC_L1``, CPU, exact.
 * :class:`FaissIVFMatcher`: FAISS ``IndexIVFFlat`` with ``METRIC_L1``, CPU, approximate
   (exact when ``nprobe >= nlist``).
+* :class:`KernelIVFMatcher` (``"kernel_ivf"``): an inverted file scanned by the compiled L1
+  kernel, CPU, approximate (exact when ``nprobe >= nlist``); several times faster than
+  ``faiss_ivf`` at the same recall on large memories.
 * :class:`AutoMatcher` (``"auto"``): FAISS flat for CPU keys, cdist for accelerator keys.
 
 This package imports nothing from the simulator, the memory or the policies, so any learner
@@ -37,12 +40,14 @@ from lazyq_torch.matchers.auto import AutoMatcher
 from lazyq_torch.matchers.base import Matcher
 from lazyq_torch.matchers.cdist import CdistMatcher
 from lazyq_torch.matchers.faiss_backends import FaissFlatMatcher, FaissIVFMatcher
+from lazyq_torch.matchers.kernel_ivf import KernelIVFMatcher
 from lazyq_torch.matchers.ties import TIE_BREAKS
 
 MATCHERS: dict[str, type[Matcher]] = {
     "cdist": CdistMatcher,
     "faiss_flat": FaissFlatMatcher,
     "faiss_ivf": FaissIVFMatcher,
+    "kernel_ivf": KernelIVFMatcher,
     "auto": AutoMatcher,
 }
 """Matcher classes by the name :func:`make_matcher` takes."""
@@ -52,7 +57,7 @@ def make_matcher(name: str, **kwargs: Any) -> Matcher:
     """Build a matcher by name.
 
     Args:
-        name: one of ``"cdist"``, ``"faiss_flat"``, ``"faiss_ivf"``, ``"auto"``.
+        name: one of ``"cdist"``, ``"faiss_flat"``, ``"faiss_ivf"``, ``"kernel_ivf"``, ``"auto"``.
         **kwargs: the constructor arguments of that class (e.g. ``nlist``, ``nprobe``,
             ``tie_break``, ``seed``, ``device``).
 
@@ -76,6 +81,7 @@ __all__ = [
     "CdistMatcher",
     "FaissFlatMatcher",
     "FaissIVFMatcher",
+    "KernelIVFMatcher",
     "Matcher",
     "make_matcher",
 ]
