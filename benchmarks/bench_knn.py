@@ -14,9 +14,10 @@ raw searches (no tie-breaking; the targets compare these)
 
 matchers (the full contract: validation, random tie-breaking with re-searches)
   m:cdist, m:cdist+kernel, m:faiss_flat, m:auto, m:auto+kernel, m:faiss_ivf (nlist 64,
-  nprobe 16 as conf/matcher/faiss_ivf.yaml, trained outside the timing)
+  nprobe 16 as conf/matcher/faiss_ivf.yaml, trained outside the timing), m:kernel_ivf (the same
+  nlist and nprobe)
 
-Approximate (m:faiss_ivf): recall@10, a returned key counting as a hit when its true distance is
+Approximate (m:faiss_ivf, m:kernel_ivf): recall@10, a returned key counting as a hit when its true distance is
 at most the true 10th distance (distance ties are hits).
 
 Memory: B = 100k queries against N = 200k keys with the kernel matcher, in a fresh process:
@@ -77,7 +78,7 @@ def run_cell(kind: str, dim: int, n_keys: int, n_queries: int, pools: dict, args
     import faiss
     from scipy.spatial import cKDTree
 
-    from lazyq_torch.matchers import AutoMatcher, CdistMatcher, FaissFlatMatcher, FaissIVFMatcher, kernels
+    from lazyq_torch.matchers import AutoMatcher, CdistMatcher, FaissFlatMatcher, FaissIVFMatcher, KernelIVFMatcher, kernels
 
     keys = pools[kind]["keys"][:n_keys, :dim].contiguous()
     queries = pools[kind]["queries"][:n_queries, :dim].contiguous()
@@ -103,6 +104,7 @@ def run_cell(kind: str, dim: int, n_keys: int, n_queries: int, pools: dict, args
         "m:auto": AutoMatcher(),
         "m:auto+kernel": AutoMatcher(kernel=True),
         "m:faiss_ivf": FaissIVFMatcher(nlist=64, nprobe=16),
+        "m:kernel_ivf": KernelIVFMatcher(nlist=64, nprobe=16),
     }
     if heavy > args.torch_limit:
         matchers.pop("m:cdist")
@@ -112,10 +114,12 @@ def run_cell(kind: str, dim: int, n_keys: int, n_queries: int, pools: dict, args
     candidates.update({name: (lambda m=m: m.search(queries, K)) for name, m in matchers.items()})
     times = interleaved(candidates, repeat=args.repeat if heavy < 2e10 else 1, budget_s=args.budget)
     _, ivf_indices = matchers["m:faiss_ivf"].search(queries, K)
+    _, kernel_ivf_indices = matchers["m:kernel_ivf"].search(queries, K)
     row = {"data": kind, "d": dim, "N": n_keys, "B": n_queries}
     row.update({name: fmt_ms(times.get(name)) for name in list(raw) + list(matchers)})
     row["faiss/kernel"] = f"{times['faiss'] / times['kernel']:.1f}x"
     row["ivf recall@10"] = f"{recall_at_k(ivf_indices, keys, queries, K):.3f}"
+    row["kernel_ivf recall@10"] = f"{recall_at_k(kernel_ivf_indices, keys, queries, K):.3f}"
     return row
 
 
@@ -149,6 +153,8 @@ def main() -> None:
     parser.add_argument("--memory-only", action="store_true")
     parser.add_argument("--no-memory", dest="memory", action="store_false")
     parser.add_argument("--json", default=None, help="also write the results here")
+    parser.add_argument("--data", nargs="*", choices=["uniform", "real"], default=["uniform", "real"])
+    parser.add_argument("--dims", nargs="*", type=int, choices=[16, 32], default=[16, 32])
     args = parser.parse_args()
 
     import faiss
@@ -172,8 +178,8 @@ def main() -> None:
     zero = float((pools["real"]["keys"] == 0).all(dim=1).float().mean())
     print(f"real data: {zero:.0%} of the keys are all-zero situations", flush=True)
     rows = []
-    for kind in ("uniform", "real"):
-        for dim in (16, 32):
+    for kind in args.data:
+        for dim in args.dims:
             for n_keys in sizes_n:
                 for n_queries in sizes_b:
                     row = run_cell(kind, dim, n_keys, n_queries, pools, args)
