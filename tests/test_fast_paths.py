@@ -31,16 +31,6 @@ from lazyq_torch.testing import check_matcher, check_search_result
 needs_kernels = pytest.mark.skipif(not native.available(), reason=f"no compiled kernels: {native.failure()}")
 
 
-@pytest.fixture
-def kernels_off():
-    """Run a block with the compiled kernels disabled (every caller takes its torch path)."""
-    native.set_enabled(False)
-    try:
-        yield
-    finally:
-        native.set_enabled(True)
-
-
 def sparse_data(n: int, dim: int, n_queries: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Sensor-like keys: a third all-zero, the rest with few nonzero components on a coarse grid
     (many exact ties), and queries drawn the same way plus a few keys themselves."""

@@ -12,16 +12,6 @@ from lazyq_torch.testing import check_matcher, check_search_result
 needs_kernels = pytest.mark.skipif(not kernel_ivf.available(), reason=f"no compiled kernels: {native.failure()}")
 
 
-@pytest.fixture
-def kernels_off():
-    """Run a block with the compiled kernels disabled (the matcher takes its torch path)."""
-    native.set_enabled(False)
-    try:
-        yield
-    finally:
-        native.set_enabled(True)
-
-
 def tied_data(n_keys: int, n_queries: int, dim: int = 8, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Keys with many exact duplicates (a third zero rows, the rest on a coarse grid), and queries
     drawn the same way plus copies of keys."""

@@ -29,15 +29,9 @@ is used only when that library is available (not with ``LAZYQ_KERNELS=0`` or aft
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import numbers
-import platform
-import subprocess
-import sys
-import tempfile
 import threading
 import warnings
-from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -61,34 +55,16 @@ SOURCE = r"""
 #define NO_INDEX INT64_MAX
 #define GROUP 8
 
-/* The vector type of the library's other kernels: one AVX-512 register of 16 keys' partial
-   sums, or a plain array the compiler may vectorize. */
+/* The vector type and operations of the library's other kernels (native.VECTOR_OPS), plus an
+   expand of a sparse key's stored components and a <= comparison. */""" + native.VECTOR_OPS + r"""
 #if defined(__AVX512F__)
-typedef __m512 vec;
-#define VZERO() _mm512_setzero_ps()
-#define VLOAD(p) _mm512_loadu_ps(p)
-#define VSET1(x) _mm512_set1_ps(x)
-#define VABSDIFF(a, b) _mm512_abs_ps(_mm512_sub_ps((a), (b)))
-#define VADD(a, b) _mm512_add_ps((a), (b))
-#define VSTORE(p, a) _mm512_storeu_ps((p), (a))
 /* A full load then an expand in registers: faster than the memory form (V is padded for the over-read). */
 #define VEXPAND(m, p) _mm512_maskz_expand_ps((__mmask16)(m), _mm512_loadu_ps(p))
-typedef __mmask16 lanemask;
 #define VLESS_EQ(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LE_OQ)
 #else
-typedef struct { float v[LANES]; } vec;
-static inline vec VZERO(void) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = 0.0f; return r; }
-static inline vec VLOAD(const float* p) { vec r; memcpy(r.v, p, sizeof r.v); return r; }
-static inline vec VSET1(float x) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = x; return r; }
-static inline vec VABSDIFF(vec a, vec b) {
-    vec r; for (int l = 0; l < LANES; l++) r.v[l] = fabsf(a.v[l] - b.v[l]); return r;
-}
-static inline vec VADD(vec a, vec b) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = a.v[l] + b.v[l]; return r; }
-static inline void VSTORE(float* p, vec a) { memcpy(p, a.v, sizeof a.v); }
 static inline vec VEXPAND(unsigned m, const float* p) {
     vec r; int c = 0; for (int l = 0; l < LANES; l++) r.v[l] = (m >> l) & 1u ? p[c++] : 0.0f; return r;
 }
-typedef uint32_t lanemask;
 static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) {
     lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] <= x) m |= 1u << l; return m & valid;
 }
@@ -289,38 +265,12 @@ _SMALL_WORK = 1 << 22
 
 
 def _build() -> ctypes.CDLL:
-    """Compile :data:`SOURCE` like :mod:`~lazyq_torch.matchers.native` does its own (same flags and cache)."""
-    compiler = native._compiler()
-    if compiler is None:
-        raise RuntimeError("no C compiler found (set CC, or install gcc)")
-    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
-    digest = hashlib.sha256("\0".join([SOURCE, " ".join(native._FLAGS), version, native._cpu_signature(),
-                                       platform.machine(), sys.platform]).encode()).hexdigest()[:16]
-    errors = []
-    for directory in native._cache_dirs():
-        target = directory / f"lazyq_ivf_{digest}.so"
-        try:
-            if not target.exists():
-                directory.mkdir(parents=True, exist_ok=True)
-                with tempfile.TemporaryDirectory(dir=directory) as scratch:
-                    source = Path(scratch) / "lazyq_ivf.c"
-                    source.write_text(SOURCE)
-                    built = Path(scratch) / "lazyq_ivf.so"
-                    result = subprocess.run([compiler, *native._FLAGS, str(source), "-o", str(built), "-lm"],
-                                            capture_output=True, text=True, timeout=300)
-                    if result.returncode != 0:
-                        raise RuntimeError(f"{compiler} failed:\n{result.stderr[-2000:]}")
-                    built.replace(target)  # atomic: concurrent builders never see half a file
-            lib = ctypes.CDLL(str(target))
-            lib.lq_ivf_search.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR,
-                                          _PTR, _I64, _PTR, _PTR]
-            lib.lq_ivf_search.restype = _I64
-            return lib
-        except (OSError, RuntimeError, subprocess.SubprocessError) as error:
-            errors.append(f"{directory}: {error}")
-            if "failed:" in str(error):
-                break
-    raise RuntimeError("; ".join(errors))
+    """Compile :data:`SOURCE` with :func:`~lazyq_torch.matchers.native.compile_library` (same flags and cache)."""
+    lib = native.compile_library(SOURCE, "lazyq_ivf")
+    lib.lq_ivf_search.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR,
+                                  _PTR, _I64, _PTR, _PTR]
+    lib.lq_ivf_search.restype = _I64
+    return lib
 
 
 def library() -> Optional[ctypes.CDLL]:

@@ -43,6 +43,37 @@ from typing import Optional
 
 import torch
 
+VECTOR_OPS = r"""
+#if defined(__AVX512F__)
+typedef __m512 vec;
+#define VZERO() _mm512_setzero_ps()
+#define VLOAD(p) _mm512_loadu_ps(p)
+#define VSET1(x) _mm512_set1_ps(x)
+#define VABSDIFF(a, b) _mm512_abs_ps(_mm512_sub_ps((a), (b)))
+#define VADD(a, b) _mm512_add_ps((a), (b))
+typedef __mmask16 lanemask;
+#define VLESS(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LT_OQ)
+#define VSTORE(p, a) _mm512_storeu_ps((p), (a))
+#else
+typedef struct { float v[LANES]; } vec;
+static inline vec VZERO(void) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = 0.0f; return r; }
+static inline vec VLOAD(const float* p) { vec r; memcpy(r.v, p, sizeof r.v); return r; }
+static inline vec VSET1(float x) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = x; return r; }
+static inline vec VABSDIFF(vec a, vec b) {
+    vec r; for (int l = 0; l < LANES; l++) r.v[l] = fabsf(a.v[l] - b.v[l]); return r;
+}
+static inline vec VADD(vec a, vec b) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = a.v[l] + b.v[l]; return r; }
+typedef uint32_t lanemask;
+static inline lanemask VLESS(lanemask valid, vec a, float x) {
+    lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] < x) m |= 1u << l; return m & valid;
+}
+static inline void VSTORE(float* p, vec a) { memcpy(p, a.v, sizeof a.v); }
+#endif
+"""
+"""The vector type of the kernels and its operations: one AVX-512 register of 16 float32 lanes, or
+a plain array the compiler may vectorize (needs ``LANES``, <immintrin.h>, <string.h>, <math.h>).
+Shared with :mod:`lazyq_torch.matchers.kernel_ivf`."""
+
 SOURCE = r"""
 #include <stdint.h>
 #include <stdlib.h>
@@ -187,33 +218,7 @@ static int64_t tile_blocks(int64_t row_floats) {
 /* ------------------------------------------------------------------ L1 distances
    Keys are packed in blocks of 16: P[b][j][l] = key (16 b + l), component j. The distance of a
    query to a key is  acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j|  in float32, in that
-   order, for every key: bit-equal keys give bit-equal distances. */
-#if defined(__AVX512F__)
-typedef __m512 vec;
-#define VZERO() _mm512_setzero_ps()
-#define VLOAD(p) _mm512_loadu_ps(p)
-#define VSET1(x) _mm512_set1_ps(x)
-#define VABSDIFF(a, b) _mm512_abs_ps(_mm512_sub_ps((a), (b)))
-#define VADD(a, b) _mm512_add_ps((a), (b))
-typedef __mmask16 lanemask;
-#define VLESS(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LT_OQ)
-#define VSTORE(p, a) _mm512_storeu_ps((p), (a))
-#else
-typedef struct { float v[LANES]; } vec;
-static inline vec VZERO(void) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = 0.0f; return r; }
-static inline vec VLOAD(const float* p) { vec r; memcpy(r.v, p, sizeof r.v); return r; }
-static inline vec VSET1(float x) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = x; return r; }
-static inline vec VABSDIFF(vec a, vec b) {
-    vec r; for (int l = 0; l < LANES; l++) r.v[l] = fabsf(a.v[l] - b.v[l]); return r;
-}
-static inline vec VADD(vec a, vec b) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = a.v[l] + b.v[l]; return r; }
-typedef uint32_t lanemask;
-static inline lanemask VLESS(lanemask valid, vec a, float x) {
-    lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] < x) m |= 1u << l; return m & valid;
-}
-static inline void VSTORE(float* p, vec a) { memcpy(p, a.v, sizeof a.v); }
-#endif
-
+   order, for every key: bit-equal keys give bit-equal distances. */""" + VECTOR_OPS + r"""
 static inline lanemask valid_lanes(int64_t base, int64_t n) {
     int64_t left = n - base;
     return left >= LANES ? (lanemask)0xFFFF : (lanemask)((1u << left) - 1u);
@@ -772,24 +777,30 @@ def _compiler() -> Optional[str]:
     return None
 
 
-def _build() -> ctypes.CDLL:
+def compile_library(source: str, name: str) -> ctypes.CDLL:
+    """Compile C ``source`` into ``<cache>/<name>_<digest>.so`` (once) and load it.
+
+    The digest covers the source, the flags, the compiler's version and the CPU, so a changed
+    source or machine builds anew; the build is atomic (a temporary file renamed into place), so
+    concurrent builders never see half a file. The first writable cache directory is used.
+    """
     compiler = _compiler()
     if compiler is None:
         raise RuntimeError("no C compiler found (set CC, or install gcc)")
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
-    digest = hashlib.sha256("\0".join([SOURCE, " ".join(_FLAGS), version, _cpu_signature(), platform.machine(),
+    digest = hashlib.sha256("\0".join([source, " ".join(_FLAGS), version, _cpu_signature(), platform.machine(),
                                        sys.platform]).encode()).hexdigest()[:16]
     errors = []
     for directory in _cache_dirs():
-        target = directory / f"lazyq_kernels_{digest}.so"
+        target = directory / f"{name}_{digest}.so"
         try:
             if not target.exists():
                 directory.mkdir(parents=True, exist_ok=True)
                 with tempfile.TemporaryDirectory(dir=directory) as scratch:
-                    source = Path(scratch) / "lazyq_kernels.c"
-                    source.write_text(SOURCE)
-                    built = Path(scratch) / "lazyq_kernels.so"
-                    result = subprocess.run([compiler, *_FLAGS, str(source), "-o", str(built), "-lm"],
+                    source_path = Path(scratch) / f"{name}.c"
+                    source_path.write_text(source)
+                    built = Path(scratch) / f"{name}.so"
+                    result = subprocess.run([compiler, *_FLAGS, str(source_path), "-o", str(built), "-lm"],
                                             capture_output=True, text=True, timeout=300)
                     if result.returncode != 0:
                         raise RuntimeError(f"{compiler} failed:\n{result.stderr[-2000:]}")
@@ -800,6 +811,10 @@ def _build() -> ctypes.CDLL:
             if "failed:" in str(error):
                 break  # the source does not compile here: another directory will not help
     raise RuntimeError("; ".join(errors))
+
+
+def _build() -> ctypes.CDLL:
+    return compile_library(SOURCE, "lazyq_kernels")
 
 
 def _declare(lib: ctypes.CDLL) -> None:
