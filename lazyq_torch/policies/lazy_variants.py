@@ -56,7 +56,6 @@ import torch
 
 from lazyq_torch.aggregators import Aggregator
 from lazyq_torch.coherence import coherence, incoherent_analytic
-from lazyq_torch.matchers import Matcher, make_matcher
 from lazyq_torch.matchers.ties import search_with_ties
 from lazyq_torch.memory import LazyMemory
 from lazyq_torch.policies.lazy_q import LazyQPolicy, MatcherSpec
@@ -247,7 +246,6 @@ class VariantLazyQPolicy(LazyQPolicy):
         super().__init__(memory, matcher=matcher, aggregator=aggregator, n_candidates=n_candidates,
                          set_size=set_size, action_weight=action_weight, situation_dim=situation_dim,
                          fused=fused, seed=seed)
-        self._variant_matcher_spec = matcher
         self.set_size_rule = set_size_rule
         self.utility, self.discount, self.n_sweeps = utility, float(discount), int(n_sweeps)
         self.candidates, self.secondary = candidates, secondary
@@ -273,8 +271,8 @@ class VariantLazyQPolicy(LazyQPolicy):
         if self._variant_device == device:
             return
         self.memory = self.memory.to(device)
-        self._situations_index = self._new_matcher(10)
-        self._keys_index = self._new_matcher(11)  # only its tie rule and generator: distances are fused
+        self._situations_index = self._make_matcher(10)
+        self._keys_index = self._make_matcher(11)  # only its tie rule and generator: distances are fused
         self._situations_index.add(self.memory.situations)
         self._grid = action_grid(self.grid_rotations, self.grid_forwards, device)
         proposed = self._grid if self.candidates == "grid" else self.memory.actions
@@ -293,13 +291,6 @@ class VariantLazyQPolicy(LazyQPolicy):
             self._values = self.value_iteration(self._values)
         if self.baseline == "situation":
             self._values = self._values - self.situation_baseline(self._values)
-
-    def _new_matcher(self, offset: int) -> Matcher:
-        """A new empty matcher from the spec (a name or a factory), seeded ``seed + offset``."""
-        spec = self._variant_matcher_spec
-        if isinstance(spec, str):
-            return make_matcher(spec, seed=self.seed + offset)
-        return spec(seed=self.seed + offset)
 
     def _base_utility(self) -> torch.Tensor:
         """u (N,) float32: the team reward's sign (paper) or the team count after the step."""
