@@ -516,20 +516,54 @@ def test_docstring_examples():
         assert attempted > 0 and failures == 0
 
 
-def test_floyd_sampling_draws_uniform_subsets():
-    """The boundary sampler: 2 nearer entries always kept, then 3 of 7 tied ones, each of the
-    C(7, 3) = 35 subsets equally likely."""
-    from lazyq_torch.matchers.ties import _positions_with_random_ties
+def _tied_raw_search(n_rows: int):
+    """A raw search over 9 keys: keys 0, 1 at distances 0.1, 0.2, keys 2..8 tied at 0.5."""
+    row = torch.tensor([0.1, 0.2] + [0.5] * 7)
+
+    def raw_search(queries, width):
+        return row[:width].expand(queries.shape[0], width).clone(), torch.arange(width).expand(queries.shape[0], width).clone()
+
+    return raw_search, torch.zeros(n_rows, 3)
+
+
+def test_random_ties_draw_uniform_subsets_and_orders():
+    """2 nearer entries always kept, then 3 of 7 tied ones: each of the C(7, 3) = 35 subsets
+    equally likely, and each tied key equally likely in each of the 3 tied slots."""
+    from lazyq_torch.matchers.ties import search_with_ties
 
     n_rows = 7000
-    positions = _positions_with_random_ties(
-        torch.full((n_rows,), 2), torch.full((n_rows,), 7), 5, torch.Generator().manual_seed(0)
-    )
-    assert bool((positions[:, :2] == torch.tensor([0, 1])).all())
-    tied = positions[:, 2:].sort(dim=1).values
+    raw_search, queries = _tied_raw_search(n_rows)
+    distances, indices = search_with_ties(raw_search, queries, 5, 9, tie_break="random",
+                                          generator=torch.Generator().manual_seed(0))
+    assert bool((indices[:, :2] == torch.tensor([0, 1])).all())
+    assert torch.equal(distances, torch.tensor([0.1, 0.2, 0.5, 0.5, 0.5]).expand(n_rows, 5))
+    tied = indices[:, 2:].sort(dim=1).values
     assert bool(((tied >= 2) & (tied < 9)).all()) and bool((tied[:, 1:] > tied[:, :-1]).all())
     codes = (1 << (tied - 2)).sum(dim=1)
     counts = torch.bincount(codes, minlength=128)[torch.unique(codes)].double()
     assert counts.numel() == 35
     chi_square = float(((counts - n_rows / 35) ** 2 / (n_rows / 35)).sum())
     assert chi_square < 100, counts.tolist()  # 34 degrees of freedom
+    for slot in range(2, 5):
+        per_key = torch.bincount(indices[:, slot] - 2, minlength=7).double()
+        chi_square = float(((per_key - n_rows / 7) ** 2 / (n_rows / 7)).sum())
+        assert chi_square < 40, (slot, per_key.tolist())  # 6 degrees of freedom
+
+
+def test_random_ties_follow_the_documented_keys():
+    """Row r keeps its first k entries by (distance, key(r, i), index), with the keys of
+    counter_hash and the seeds of one (2,) draw from the generator per call."""
+    from lazyq_torch.matchers.ties import search_with_ties
+    from lazyq_torch.sim.rng import counter_hash
+
+    raw_search, queries = _tied_raw_search(50)
+    generator = torch.Generator().manual_seed(4)
+    _, indices = search_with_ties(raw_search, queries, 5, 9, tie_break="random", generator=generator)
+    replay = torch.Generator().manual_seed(4)
+    seed_a, seed_b = torch.randint(0, 2**32, (2,), generator=replay, dtype=torch.int64).tolist()
+    assert torch.equal(generator.get_state(), replay.get_state())  # exactly one draw per call
+    rows, entries = torch.arange(50)[:, None], torch.arange(9)[None, :]
+    keys = (counter_hash(seed_a, rows, entries) << 31) | (counter_hash(seed_b, rows, entries) >> 1)
+    tied_order = keys[:, 2:].argsort(dim=1) + 2
+    assert torch.equal(indices[:, 2:], tied_order[:, :3])
+    assert torch.equal(indices[:, :2], torch.tensor([0, 1]).expand(50, 2))

@@ -301,6 +301,69 @@ def grouped_similar_sets(
     return distances, indices
 
 
+def lazy_sets(
+    queries: Tensor, packed_situations: Tensor, weighted_actions: Tensor, n_candidates: int,
+    set_size: int, *, candidate_rule: tuple[str, tuple[int, int]], key_rule: tuple[str, tuple[int, int]],
+    neighbours: Tensor | None = None, n_threads: int | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Both searches of a lazy-Q decision in one call, ties broken as the matchers break them.
+
+    Candidates: the K nearest entries of each situation; similar sets: for each (robot, candidate
+    c) the k nearest entries to the key ``[s, y_max(c, 0)]`` in the key space ``[s_i, y_i]``. Each
+    search breaks its ties as :func:`lazyq_torch.matchers.ties.search_with_ties` does with its
+    rule and seeds (key rows numbered ``b K + c``), over the kernel's distances: equal bit for
+    bit to a :func:`l1_topk`-backed matcher searching the situations, then the keys.
+
+    Args:
+        queries: (B, D) situations s.
+        packed_situations: :func:`pack` of the memory situations (N, D).
+        weighted_actions: the memory's weighted actions y (N, 2).
+        n_candidates: K >= 1; set_size: k >= 1 (both <= :data:`HEAP_MAX_WIDTH` - 1).
+        candidate_rule, key_rule: ``(tie_break, seeds)`` of each search (seeds of
+            :func:`~lazyq_torch.matchers.ties.draw_tie_seeds`; ignored for ``"index"``).
+        neighbours: optional (N, k) int64, for each entry e some k entries near its own key
+            ``[s_e, y_e]`` (e.g. its k nearest, :func:`l1_topk` of the keys): their distances to a
+            query key ``[s, y_e]`` bound that key's k-th distance, so the similar-set scans
+            admit only entries below the bound. Any k distinct entries give exact results;
+            near ones make the scans cheap. ``-1`` anywhere in a row: no bound for it.
+
+    Returns:
+        candidates (B, K) and similar (B, K, k) int64 entry indices, padded with -1.
+    """
+    lib = native.library()
+    dim = packed_situations.shape[1]
+    queries = _as_queries(queries, dim)
+    n_queries, n_keys = queries.shape[0], weighted_actions.shape[0]
+    K, k = int(n_candidates), int(set_size)
+    if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
+        raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
+    actions = weighted_actions.detach().to("cpu", torch.float32).contiguous()
+    columns = actions.t().contiguous()
+    if neighbours is not None:
+        neighbours = neighbours.to("cpu", torch.int64).contiguous()
+        if tuple(neighbours.shape) != (n_keys, k):
+            raise ValueError(f"neighbours must have shape (N, k) = {(n_keys, k)}, got {tuple(neighbours.shape)}")
+        if n_keys and not bool(((neighbours >= -1) & (neighbours < n_keys)).all()):
+            raise ValueError("neighbours must hold entry indices in [0, N) or -1")
+    candidates = torch.empty((n_queries, K), dtype=torch.int64)
+    similar = torch.empty((n_queries, K, k), dtype=torch.int64)
+    if n_queries == 0:
+        return candidates, similar
+    (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
+
+    def task(start: int, stop: int) -> None:
+        native.check(lib.lq_lazy_sets(
+            native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed_situations),
+            native.pointer(actions), native.pointer(columns),
+            None if neighbours is None else native.pointer(neighbours), n_keys, K, k, int(c_rule == "random"), ca, cb,
+            int(s_rule == "random"), sa, sb, start, native.pointer(candidates[start:]),
+            native.pointer(similar[start:])), "lq_lazy_sets")
+
+    work = n_keys * n_queries * (dim + 4 * K)
+    native.run_parallel(task, n_queries, _parts(work, n_queries, n_threads))
+    return candidates, similar
+
+
 def unique_rows(rows: Tensor, return_first: bool = False):
     """Distinct rows (bit for bit) in order of first occurrence, and the inverse map.
 
@@ -381,6 +444,7 @@ __all__ = [
     "reference_l1_distances",
     "reference_l1_topk",
     "grouped_similar_sets",
+    "lazy_sets",
     "similar_sets",
     "unique_rows",
     "unique_rows_sorted",

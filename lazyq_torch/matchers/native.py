@@ -88,7 +88,7 @@ SOURCE = r"""
 /* Keys of one tile stay in L2 while every query group of a thread scans them. */
 #define TILE_BYTES (192 * 1024)
 
-int64_t lq_version(void) { return 7; }
+int64_t lq_version(void) { return 8; }
 int64_t lq_has_avx512(void) {
 #if defined(__AVX512F__)
     return 1;
@@ -718,6 +718,328 @@ int64_t lq_counter_hash(uint32_t h0, int64_t n_rounds, const int64_t* kinds, con
     free(state); free(counter);
     return 0;
 }
+/* ------------------------------------------------------------------ random tie keys
+   lazyq_torch.matchers.ties: row r of a search call with seeds (a, b) gives entry i the key
+     key = sponge(a, r, i) << 31 | sponge(b, r, i) >> 1,  sponge(s, r, i) = mix32(mix32(h(s) ^ r) ^ i),
+   h(s) = mix32(s * 0x9E3779B9 + 0x632BE5AB) (lazyq_torch.sim.rng.counter_hash), rows and indices
+   modulo 2^32; each row returns its first w entries by (distance, key, index) ("random") or by
+   (distance, index) ("index"). */
+static inline uint32_t seed_state(uint32_t s) { return mix32(s * 0x9E3779B9u + 0x632BE5ABu); }
+
+typedef struct { uint32_t a, b; int random; } tie_row;
+
+static inline tie_row tie_row_of(int random, uint32_t ha, uint32_t hb, uint64_t r) {
+    tie_row t = { mix32(ha ^ (uint32_t)r), mix32(hb ^ (uint32_t)r), random };
+    return t;
+}
+
+static inline uint64_t tie_key(tie_row t, int64_t i) {
+    uint32_t u = (uint32_t)i;
+    return ((uint64_t)mix32(t.a ^ u) << 31) | (uint64_t)(mix32(t.b ^ u) >> 1);
+}
+
+typedef struct { float d; int64_t i; uint64_t key; } tentry;
+
+static inline int tentry_lt(tentry x, tentry y) {
+    if (x.d != y.d) return x.d < y.d;
+    if (x.key != y.key) return x.key < y.key;
+    return x.i < y.i;
+}
+
+/* Insert e into the ascending buf[lo..m) (m < capacity). */
+static inline void tentry_insert(tentry* buf, int64_t lo, int64_t m, tentry e) {
+    int64_t j = m;
+    while (j > lo && tentry_lt(e, buf[j - 1])) { buf[j] = buf[j - 1]; j--; }
+    buf[j] = e;
+}
+
+/* out[0..w) = the n (<= w) entries (ld, li) ordered by the tie rule; padding -1. buf: w entries. */
+static void order_entries(const float* ld, const int64_t* li, int64_t n, int64_t w, tie_row t, tentry* buf,
+                          int64_t* out) {
+    for (int64_t j = 0; j < n; j++) {
+        tentry e = { ld[j], li[j], t.random ? tie_key(t, li[j]) : 0 };
+        tentry_insert(buf, 0, j, e);
+    }
+    for (int64_t j = 0; j < n; j++) out[j] = buf[j].i;
+    for (int64_t j = n; j < w; j++) out[j] = -1;
+}
+
+/* Canonical top-w of a dense row (n values; entry j is ids[j], or j when ids is NULL; ids
+   increasing): ascending by (value, entry), padded with (+inf, -1). */
+static void row_topw(const float* row, const int64_t* ids, int64_t n, int64_t w, float* out_d, int64_t* out_i) {
+    if (w <= SL) {
+        float ld[SL]; int32_t li[SL];
+        sl_init(ld, li);
+        float worst = INFINITY;
+        float tmp[LANES];
+        for (int64_t base = 0; base < n; base += LANES) {
+            lanemask valid = valid_lanes(base, n);
+            vec v;
+            if (base + LANES <= n) v = VLOAD(row + base);
+            else { for (int l = 0; l < LANES; l++) tmp[l] = base + l < n ? row[base + l] : INFINITY; v = VLOAD(tmp); }
+            lanemask m = VLESS(valid, v, worst);
+            if (!m) continue;
+            VSTORE(tmp, v);
+            do {
+                int l = __builtin_ctz((unsigned)m);
+                m &= m - 1;
+                if (tmp[l] < worst) worst = sl_offer(ld, li, w, tmp[l], (int32_t)(base + l));
+            } while (m);
+        }
+        for (int64_t j = 0; j < w; j++) {
+            out_d[j] = ld[j];
+            out_i[j] = li[j] < 0 ? -1 : (ids ? ids[li[j]] : li[j]);
+        }
+        return;
+    }
+    heap_init(out_d, out_i, w);
+    for (int64_t j = 0; j < n; j++) heap_offer(out_d, out_i, w, row[j], j);
+    heap_finish(out_d, out_i, w);
+    if (ids) for (int64_t j = 0; j < w; j++) if (out_i[j] >= 0) out_i[j] = ids[out_i[j]];
+}
+
+/* Canonical top-w, among the entries whose key distance (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| is
+   below admit, of the n entries (ds: their situation distances, Y0, Y1: their weighted actions):
+   ascending by (distance, index), padded with (+inf, -1). */
+static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t n, float x0, float x1,
+                     int64_t w, float admit, float* out_d, int64_t* out_i) {
+    float tmp[LANES];
+    vec vx0 = VSET1(x0), vx1 = VSET1(x1);
+    if (w <= SL) {
+        float ld[SL]; int32_t li[SL];
+        sl_init(ld, li);
+        float worst = admit;
+        for (int64_t base = 0; base < n; base += LANES) {
+            lanemask valid = valid_lanes(base, n);
+            vec v;
+            if (base + LANES <= n) {
+                v = VADD(VADD(VLOAD(ds + base), VABSDIFF(vx0, VLOAD(Y0 + base))), VABSDIFF(vx1, VLOAD(Y1 + base)));
+            } else {
+                for (int l = 0; l < LANES; l++)
+                    tmp[l] = base + l < n ? (ds[base + l] + fabsf(x0 - Y0[base + l])) + fabsf(x1 - Y1[base + l]) : INFINITY;
+                v = VLOAD(tmp);
+            }
+            lanemask m = VLESS(valid, v, worst);
+            if (!m) continue;
+            VSTORE(tmp, v);
+            do {
+                int l = __builtin_ctz((unsigned)m);
+                m &= m - 1;
+                if (tmp[l] < worst) {
+                    worst = sl_offer(ld, li, w, tmp[l], (int32_t)(base + l));
+                    if (worst > admit) worst = admit;
+                }
+            } while (m);
+        }
+        for (int64_t j = 0; j < w; j++) { out_d[j] = ld[j]; out_i[j] = li[j]; }
+        return;
+    }
+    heap_init(out_d, out_i, w);
+    for (int64_t i = 0; i < n; i++) {
+        float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+        if (v < admit) heap_offer(out_d, out_i, w, v, i);
+    }
+    heap_finish(out_d, out_i, w);
+}
+
+/* The tie state of one top-w search of a distinct query: its canonical top-(w + 1) (rd, ri:
+   width entries) and, when the (w + 1)-th distance ties with the w-th (kth), the entries nearer
+   than kth (near_d, near_i) and those at kth (tied, in index order), built on first use from a
+   pool (pool_d over entries pool_i, or 0 .. n_pool - 1 when NULL, in index order) that holds
+   every entry at a distance <= kth. */
+typedef struct {
+    const float* rd; const int64_t* ri; int64_t width, w;
+    const float* pool_d; const int64_t* pool_i; int64_t n_pool;
+    int boundary, runs, built;
+    int64_t n_near, n_tied; float* near_d; int64_t* near_i; uint32_t* tied; uint32_t* hashes;
+} tie_search;
+
+static void tie_search_init(tie_search* s, const float* rd, const int64_t* ri, int64_t width, int64_t w,
+                            float* near_d, int64_t* near_i, uint32_t* tied, uint32_t* hashes) {
+    s->rd = rd; s->ri = ri; s->width = width; s->w = w;
+    s->pool_d = NULL; s->pool_i = NULL; s->n_pool = 0;
+    s->near_d = near_d; s->near_i = near_i; s->tied = tied; s->hashes = hashes;
+    s->built = 0; s->n_near = 0; s->n_tied = 0;
+    s->boundary = width > w && rd[w] == rd[w - 1] && isfinite(rd[w - 1]);
+    int64_t have = width < w ? width : w;
+    s->runs = 0;
+    for (int64_t j = 1; j < have; j++) if (rd[j] == rd[j - 1] && isfinite(rd[j])) { s->runs = 1; break; }
+}
+
+/* Boundary rows: every entry nearer than kth, then the w - n_near tied entries of smallest
+   (key, index) ("random") or index ("index"). The keys' high halves are hashed in one
+   vectorisable pass; the low half is computed only for entries that can enter. */
+static void select_boundary(tie_search* s, tie_row t, tentry* buf, int64_t* out) {
+    int64_t w = s->w, near = s->n_near, m = w - near, T = s->n_tied, count = 0;
+    float kth = s->rd[w - 1];
+    const uint32_t* tied = s->tied;
+    tentry* chosen = buf + near;
+    if (t.random) {
+        uint32_t* h = s->hashes;
+        uint32_t a = t.a, threshold = UINT32_MAX;
+        for (int64_t j = 0; j < T; j++) h[j] = mix32(a ^ tied[j]);
+        for (int64_t j = 0; j < T; j++) {
+            if (count == m && h[j] > threshold) continue;
+            tentry e = { kth, (int64_t)tied[j], ((uint64_t)h[j] << 31) | (uint64_t)(mix32(t.b ^ tied[j]) >> 1) };
+            if (count < m) tentry_insert(chosen, 0, count++, e);
+            else if (tentry_lt(e, chosen[m - 1])) tentry_insert(chosen, 0, m - 1, e);
+            else continue;
+            if (count == m) threshold = (uint32_t)(chosen[m - 1].key >> 31);
+        }
+    } else {
+        for (int64_t j = 0; j < m; j++) { tentry e = { kth, (int64_t)tied[j], 0 }; chosen[j] = e; }
+    }
+    for (int64_t j = 0; j < near; j++) {
+        tentry e = { s->near_d[j], s->near_i[j], t.random ? tie_key(t, s->near_i[j]) : 0 };
+        tentry_insert(buf, 0, j, e);
+    }
+    for (int64_t j = 0; j < w; j++) out[j] = buf[j].i;
+}
+
+/* out (w,) = the row's entries by the tie rule t. */
+static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) {
+    int64_t w = s->w, have = s->width < w ? s->width : w;
+    if (s->boundary) {
+        if (!s->built) {
+            float kth = s->rd[w - 1];
+            int64_t n_near = 0, n_tied = 0;
+            for (int64_t j = 0; j < s->n_pool; j++) {
+                float v = s->pool_d[j];
+                int64_t i = s->pool_i ? s->pool_i[j] : j;
+                if (v < kth) { s->near_d[n_near] = v; s->near_i[n_near++] = i; }
+                else if (v == kth) s->tied[n_tied++] = (uint32_t)i;
+            }
+            s->n_near = n_near; s->n_tied = n_tied; s->built = 1;
+        }
+        select_boundary(s, t, buf, out);
+        return;
+    }
+    if (!s->runs || !t.random) {  /* canonical order is the rule's order */
+        for (int64_t j = 0; j < have; j++) out[j] = s->ri[j];
+        for (int64_t j = have; j < w; j++) out[j] = -1;
+        return;
+    }
+    int64_t n = 0;
+    for (int64_t j = 0; j < have; j++) if (s->ri[j] >= 0) n++;
+    order_entries(s->rd, s->ri, n, w, t, buf, out);
+}
+
+/* The two searches of a lazy-Q decision (DESIGN §4) for robots Q (B, D), rows row0 .. row0 + B - 1
+   of the call: candidates (B, K), the K nearest entries by situation; similar (B, K, k), for each
+   (robot, candidate c) the k nearest entries to the key [s, A[max(c, 0)]] in the key space
+   [s_i, A_i] (A: the weighted actions, (N, 2)). Each search breaks ties by its rule and seeds as
+   lazyq_torch.matchers.ties does (key rows: (row0 + b) K + c), over the distances the kernel
+   searches compute, so the result equals two searches of the kernel matchers bit for bit.
+
+   Per distinct situation (robots with bit-equal situations share everything but their tie
+   keys): the dense situation distances ds (8 queries at a time); the candidates from them; for
+   each distinct candidate entry, an upper bound of its k-th key distance from the key distances
+   of the situation's K + 1 nearest entries; then only the entries with ds at most the largest
+   bound are scanned for the similar sets (a key distance is never below its situation part:
+   adding the action part never lowers a float sum). Returns 0, or -1 without memory. */
+int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const float* A, const float* Y,
+                     const int64_t* neighbours, int64_t N, int64_t K, int64_t k, int64_t random_c, uint32_t ca, uint32_t cb,
+                     int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
+                     int64_t* candidates, int64_t* similar) {
+    if (B <= 0) return 0;
+    int64_t wc = K + 1 < N ? K + 1 : N, ws = k + 1, wmax = K > k ? K : k;
+    int64_t nblocks = (N + LANES - 1) / LANES, status = -1, U = 0;
+    uint32_t hca = seed_state(ca), hcb = seed_state(cb), hsa = seed_state(sa), hsb = seed_state(sb);
+    int64_t *inverse = NULL, *first = NULL, *row_start = NULL, *row_list = NULL, *stamp = NULL, *pair_of = NULL,
+            *pair_entry = NULL, *slot_pair = NULL, *slot_start = NULL, *slot_list = NULL, *list_i = NULL,
+            *ci = NULL, *si = NULL;
+    float *Qu = NULL, *ds8 = NULL, *list_d = NULL, *keyd = NULL, *cd = NULL, *sd = NULL;
+    uint32_t *tied = NULL, *hashes = NULL;
+    const float *Y0 = Y, *Y1 = Y + N;
+    tentry* buf = NULL;
+#define LQ_ALLOC(p, type, count) do { p = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)); if (!p) goto done; } while (0)
+    LQ_ALLOC(inverse, int64_t, B); LQ_ALLOC(first, int64_t, B);
+    LQ_ALLOC(ds8, float, 8 * N); LQ_ALLOC(list_d, float, N); LQ_ALLOC(list_i, int64_t, N);
+    LQ_ALLOC(tied, uint32_t, N); LQ_ALLOC(hashes, uint32_t, N);
+    LQ_ALLOC(keyd, float, N); LQ_ALLOC(stamp, int64_t, N); LQ_ALLOC(pair_of, int64_t, N);
+    LQ_ALLOC(cd, float, wc); LQ_ALLOC(ci, int64_t, wc); LQ_ALLOC(sd, float, ws); LQ_ALLOC(si, int64_t, ws);
+    LQ_ALLOC(buf, tentry, wmax + 1);
+    LQ_ALLOC(pair_entry, int64_t, B * K); LQ_ALLOC(slot_pair, int64_t, B * K);
+    LQ_ALLOC(slot_start, int64_t, B * K + 1); LQ_ALLOC(slot_list, int64_t, B * K);
+    U = lq_unique_rows(Q, B, D, inverse, first);
+    if (U < 0) goto done;
+    LQ_ALLOC(Qu, float, U * D);
+    for (int64_t u = 0; u < U; u++) memcpy(Qu + u * D, Q + first[u] * D, sizeof(float) * D);
+    /* rows of each distinct situation (CSR) */
+    LQ_ALLOC(row_start, int64_t, U + 1); LQ_ALLOC(row_list, int64_t, B);
+    for (int64_t u = 0; u <= U; u++) row_start[u] = 0;
+    for (int64_t b = 0; b < B; b++) row_start[inverse[b] + 1]++;
+    for (int64_t u = 0; u < U; u++) row_start[u + 1] += row_start[u];
+    for (int64_t u = 0; u < U; u++) first[u] = row_start[u];
+    for (int64_t b = 0; b < B; b++) row_list[first[inverse[b]]++] = b;
+    for (int64_t i = 0; i < N; i++) stamp[i] = -1;
+
+    for (int64_t g0 = 0; g0 < U; g0 += 8) {
+        int64_t G = U - g0 < 8 ? U - g0 : 8;
+        if (G == 8) dense_scan(8, Qu + g0 * D, D, P, N, 0, nblocks, ds8);
+        else for (int64_t g = 0; g < G; g++) dense_scan(1, Qu + (g0 + g) * D, D, P, N, 0, nblocks, ds8 + g * N);
+        for (int64_t g = 0; g < G; g++) {
+            int64_t u = g0 + g;
+            const float* ds = ds8 + g * N;
+            /* candidates of the rows of u */
+            row_topw(ds, NULL, N, wc, cd, ci);
+            tie_search cs;
+            tie_search_init(&cs, cd, ci, wc, K, list_d, list_i, tied, hashes);
+            cs.pool_d = ds; cs.n_pool = N;
+            int64_t n_pairs = 0;
+            for (int64_t r = row_start[u]; r < row_start[u + 1]; r++) {
+                int64_t b = row_list[r];
+                tie_search_row(&cs, tie_row_of((int)random_c, hca, hcb, (uint64_t)(row0 + b)), buf, candidates + b * K);
+                for (int64_t c = 0; c < K; c++) {
+                    int64_t e = candidates[b * K + c];
+                    if (e < 0) e = 0;
+                    if (stamp[e] != u) { stamp[e] = u; pair_of[e] = n_pairs; pair_entry[n_pairs++] = e; }
+                    slot_pair[(r - row_start[u]) * K + c] = pair_of[e];
+                }
+            }
+            /* slots of each pair (CSR over the local slots (r - row_start[u]) K + c) */
+            int64_t n_slots = (row_start[u + 1] - row_start[u]) * K;
+            for (int64_t p = 0; p <= n_pairs; p++) slot_start[p] = 0;
+            for (int64_t s = 0; s < n_slots; s++) slot_start[slot_pair[s] + 1]++;
+            for (int64_t p = 0; p < n_pairs; p++) slot_start[p + 1] += slot_start[p];
+            for (int64_t s = 0; s < n_slots; s++) slot_list[slot_start[slot_pair[s]]++] = s;
+            for (int64_t p = n_pairs; p > 0; p--) slot_start[p] = slot_start[p - 1];
+            slot_start[0] = 0;
+            for (int64_t p = 0; p < n_pairs; p++) {
+                int64_t e = pair_entry[p];
+                float x0 = A[2 * e], x1 = A[2 * e + 1];
+                /* k entries at key distances <= bound: the k-th distance is at most bound */
+                float bound = neighbours ? -INFINITY : INFINITY;
+                for (int64_t j = 0; neighbours && j < k; j++) {
+                    int64_t i = neighbours[e * k + j];
+                    if (i < 0) { bound = INFINITY; break; }
+                    float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+                    if (v > bound) bound = v;
+                }
+                key_topw(ds, Y0, Y1, N, x0, x1, ws, isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY, sd, si);
+                tie_search ks;
+                tie_search_init(&ks, sd, si, ws < N ? ws : N, k, list_d, list_i, tied, hashes);
+                if (ks.boundary) {
+                    for (int64_t i = 0; i < N; i++) keyd[i] = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+                    ks.pool_d = keyd; ks.n_pool = N;
+                }
+                for (int64_t q = slot_start[p]; q < slot_start[p + 1]; q++) {
+                    int64_t local = slot_list[q], b = row_list[row_start[u] + local / K], c = local % K;
+                    int64_t slot = b * K + c;
+                    tie_search_row(&ks, tie_row_of((int)random_s, hsa, hsb, (uint64_t)(row0 * K + slot)), buf,
+                                   similar + slot * k);
+                }
+            }
+        }
+    }
+    status = 0;
+done:
+#undef LQ_ALLOC
+    free(inverse); free(first); free(row_start); free(row_list); free(stamp); free(pair_of); free(pair_entry);
+    free(slot_pair); free(slot_start); free(slot_list); free(list_i); free(ci); free(si);
+    free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes);
+    return status;
+}
 """
 
 _FLAGS = ["-O3", "-march=native", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
@@ -843,6 +1165,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_step_positions.restype = _I64
     lib.lq_counter_hash.argtypes = [ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR]
     lib.lq_counter_hash.restype = _I64
+    lib.lq_lazy_sets.argtypes = [_PTR, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32,
+                                 ctypes.c_uint32, _I64, ctypes.c_uint32, ctypes.c_uint32, _I64, _PTR, _PTR]
+    lib.lq_lazy_sets.restype = _I64
 
 
 def library() -> Optional[ctypes.CDLL]:

@@ -5,19 +5,25 @@ vector), so which of several equidistant memory entries a query gets decides wha
 learner does. A backend only has to return *some* exact top-k (its ``raw_search``); this module
 turns that into the matcher contract:
 
-* ``"random"``: when more entries than fit tie with the k-th distance, the returned ones are a
-  uniform random subset of the tied entries, drawn independently per query; within a row,
+* ``"random"``: each search call draws one pair of 32-bit seeds from the generator; row ``r`` of
+  the call gives entry ``i`` the 63-bit tie key
+  ``key(r, i) = counter_hash(seed_a, r, i) << 31 | counter_hash(seed_b, r, i) >> 1``
+  (:func:`lazyq_torch.sim.rng.counter_hash`), and returns the first k entries by
+  ``(distance, key, index)``. Among entries of equal distance the keys are an independent
+  random permutation per row, so when more entries than fit tie with the k-th distance the
+  returned ones are a uniform random subset of them, drawn independently per query, and
   entries of equal distance appear in uniformly random order.
 * ``"index"``: ties go to the lower index, rows are ordered by (distance, index).
 
+Because a row's result is a pure function of (its distances, its row number, the call's seeds),
+a compiled kernel can reproduce it exactly (``LazyQPolicy``'s fused decision does, in one call).
+
 Algorithm: search k + 1 and look for a tie between the k-th and (k+1)-th distances. Rows without
-one (the common case on continuous data) only have their equal-distance runs shuffled. Rows with
-one are searched again with a growing k (at least 256, then x4) until every entry at the k-th distance is in the list
-(or the whole database is); then each row keeps the entries nearer than the k-th distance plus a
-uniform random subset of the tied ones (Floyd's sampling, cost O(k^2) per row however many
-tie), ordered by (distance, random key).
-Identical queries among the tied rows are searched once: all the "nothing sensed" robots of a
-step share one re-search, yet each gets its own random subset.
+one (the common case on continuous data) only have their equal-distance runs reordered. Rows with
+one are searched again with a growing width (at least 256, then x4) until every entry at the
+k-th distance is in the list (or the whole database is); then each row keeps its first k of
+that list by ``(distance, key, index)``. Identical queries among the tied rows are searched
+once: all the "nothing sensed" robots of a step share one re-search, yet each gets its own keys.
 
 Equal distances are exact float comparisons of what the backend computed, so backends must give
 bit-equal distances to bit-equal keys (``torch.cdist(p=1)`` and FAISS ``METRIC_L1`` both do).
@@ -26,6 +32,7 @@ bit-equal distances to bit-equal keys (``torch.cdist(p=1)`` and FAISS ``METRIC_L
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from typing import Optional
 
 import torch
 from torch import Tensor
@@ -41,9 +48,12 @@ RawSearch = Callable[[Tensor, int], tuple[Tensor, Tensor]]
 an exact top-``width`` (for the backend's own candidate set), rows ascending, ties in any order,
 padded with ``+inf`` / ``-1``; ``1 <= width <= ntotal``."""
 
-# Bytes per candidate entry held while resolving ties: float32 distance + int64 index, plus
-# the sort buffers of the "index" ordering.
-_BYTES_PER_CANDIDATE = 4 + 8 + 8 + 8
+TieSeeds = tuple[int, int]
+"""The two 32-bit seeds of one search call's tie keys (:func:`draw_tie_seeds`)."""
+
+# Bytes per candidate entry held while resolving ties: float32 distance + int64 index + int64 key,
+# plus the sort buffers.
+_BYTES_PER_CANDIDATE = 4 + 8 + 8 + 8 + 8
 
 # First width of a re-search; it then grows 4x per round until the tied entries all fit.
 _MIN_RESEARCH_WIDTH = 256
@@ -56,30 +66,52 @@ def check_tie_break(tie_break: str) -> str:
     return tie_break
 
 
-def order_rows(distances: Tensor, indices: Tensor, tie_break: str, generator: torch.Generator) -> tuple[Tensor, Tensor]:
-    """Sort each row by (distance, tie key).
+def draw_tie_seeds(generator: torch.Generator) -> TieSeeds:
+    """The seeds of one search call: two 32-bit integers drawn from ``generator`` (one draw of
+    shape (2,), whatever the data, so the generator's state after a call never depends on it)."""
+    seeds = torch.randint(0, 2**32, (2,), generator=generator, device=generator.device, dtype=torch.int64)
+    first, second = seeds.tolist()
+    return int(first), int(second)
 
-    The tie key is a fresh uniform random number per entry (``"random"``) or the index
-    (``"index"``); padding (``+inf`` / ``-1``) stays last because the final sort is by distance.
+
+def tie_keys(seeds: TieSeeds, rows: Tensor, indices: Tensor) -> Tensor:
+    """Tie keys (R, L) int64 in [0, 2**63) of entries ``indices`` (R, L) for rows ``rows`` (R,).
+
+    ``key = counter_hash(seed_a, row, index) << 31 | counter_hash(seed_b, row, index) >> 1``;
+    rows and indices are taken modulo 2**32 (padding ``-1`` gets a key like any index).
+    """
+    from lazyq_torch.sim.rng import counter_hash
+
+    device = indices.device
+    rows = rows.to(device=device, dtype=torch.int64)[:, None]
+    indices = indices.to(torch.int64)
+    high = counter_hash(seeds[0], rows, indices, device=device)
+    low = counter_hash(seeds[1], rows, indices, device=device)
+    return (high.to(device) << 31) | (low.to(device) >> 1)
+
+
+def order_rows(
+    distances: Tensor, indices: Tensor, tie_break: str, seeds: Optional[TieSeeds] = None, rows: Optional[Tensor] = None
+) -> tuple[Tensor, Tensor]:
+    """Sort each row by (distance, key, index) (``"random"``) or (distance, index) (``"index"``).
 
     Args:
-        distances: (B, L) float32.
-        indices: (B, L) int64.
+        distances: (R, L) float32.
+        indices: (R, L) int64 (padding ``-1`` with distance ``+inf`` stays last).
         tie_break: ``"random"`` or ``"index"``.
-        generator: source of the random keys (any device; keys are moved to ``distances``').
+        seeds: the call's :func:`draw_tie_seeds` (``"random"``).
+        rows: (R,) the rows' numbers in the search call (``"random"``).
 
     Returns:
-        (distances (B, L), indices (B, L)), rows ascending by (distance, key).
+        (distances (R, L), indices (R, L)) reordered.
     """
+    permutation = indices.argsort(dim=1, stable=True)
+    distances, indices = distances.gather(1, permutation), indices.gather(1, permutation)
     if tie_break == "random":
-        # float64 keys: with float32's 24 bits, large tie sets would collide and fall back to
-        # whatever order the sort leaves them in.
-        keys = torch.rand(distances.shape, generator=generator, device=generator.device, dtype=torch.float64)
-        permutation = keys.to(distances.device).argsort(dim=1)
-    else:
-        permutation = indices.argsort(dim=1)
-    distances = distances.gather(1, permutation)
-    indices = indices.gather(1, permutation)
+        if seeds is None or rows is None:
+            raise ValueError("random tie-breaking needs the call's seeds and the row numbers")
+        permutation = tie_keys(seeds, rows, indices).argsort(dim=1, stable=True)
+        distances, indices = distances.gather(1, permutation), indices.gather(1, permutation)
     distances, order = distances.sort(dim=1, stable=True)
     return distances, indices.gather(1, order)
 
@@ -102,13 +134,14 @@ def search_with_ties(
         k: number of neighbours, >= 1.
         ntotal: N, number of keys in the backend, >= 1.
         tie_break: ``"random"`` or ``"index"``.
-        generator: source of the random keys.
+        generator: source of the call's tie seeds (``"random"``: one draw per call).
         max_bytes: memory budget for the candidates of one re-search chunk.
 
     Returns:
         distances (B, k) float32 ascending and indices (B, k) int64, padded with ``+inf`` / ``-1``
         past the available results, on the device ``raw_search`` returned.
     """
+    seeds = draw_tie_seeds(generator) if tie_break == "random" else None
     width = min(k + 1, ntotal)
     distances, indices = raw_search(queries, width)
     n_rows = distances.shape[0]
@@ -125,7 +158,7 @@ def search_with_ties(
     runs = ((distances[:, 1:] == distances[:, :-1]) & torch.isfinite(distances[:, 1:])).any(dim=1)
     rows = (runs & ~boundary).nonzero().squeeze(1)
     if rows.numel():
-        distances[rows], indices[rows] = order_rows(distances[rows], indices[rows], tie_break, generator)
+        distances[rows], indices[rows] = order_rows(distances[rows], indices[rows], tie_break, seeds, rows)
 
     rows = boundary.nonzero().squeeze(1)
     if rows.numel():
@@ -133,7 +166,7 @@ def search_with_ties(
             raw_search, queries, rows, first_distances[rows], first_indices[rows], k, ntotal, max_bytes
         ):
             distances[chunk_rows], indices[chunk_rows] = _select_at_boundary(
-                candidate_distances, candidate_indices, owner, k, tie_break, generator
+                candidate_distances, candidate_indices, owner, chunk_rows, k, tie_break, seeds, max_bytes
             )
 
     if distances.shape[1] < k:
@@ -144,7 +177,8 @@ def search_with_ties(
 
 
 def _select_at_boundary(
-    distances: Tensor, indices: Tensor, owner: Tensor, k: int, tie_break: str, generator: torch.Generator
+    distances: Tensor, indices: Tensor, owner: Tensor, rows: Tensor, k: int, tie_break: str,
+    seeds: Optional[TieSeeds], max_bytes: int,
 ) -> tuple[Tensor, Tensor]:
     """Final (R, k) rows from candidate lists shared by several rows.
 
@@ -153,44 +187,24 @@ def _select_at_boundary(
             distance <= the k-th (the k-th distance ties with the (k+1)-th).
         indices: (U, L) their indices.
         owner: (R,) the candidate list of each row.
+        rows: (R,) the rows' numbers in the search call (their tie keys).
 
     Returns:
-        (distances (R, k), indices (R, k)): every entry nearer than the k-th distance, then a
-        uniform random subset (``"random"``, independent per row) or the lowest indices
-        (``"index"``) of the entries tying with it, ordered by (distance, tie key).
+        (distances (R, k), indices (R, k)): each row's first k of its list by (distance, key,
+        index) (``"random"``) or (distance, index) (``"index"``).
     """
     if tie_break == "index":
-        distances, indices = order_rows(distances, indices, tie_break, generator)
+        distances, indices = order_rows(distances, indices, tie_break)
         return distances[owner, :k], indices[owner, :k]
-    kth = distances[:, k - 1 : k]
-    n_nearer = (distances < kth).sum(dim=1)[owner]
-    n_tied = (distances == kth).sum(dim=1)[owner]
-    positions = _positions_with_random_ties(n_nearer, n_tied, k, generator)
-    rows = owner[:, None]
-    return order_rows(distances[rows, positions], indices[rows, positions], tie_break, generator)
-
-
-def _positions_with_random_ties(n_nearer: Tensor, n_tied: Tensor, k: int, generator: torch.Generator) -> Tensor:
-    """Positions (R, k) in ascending candidate lists: the ``n_nearer`` first ones, then
-    ``k - n_nearer`` drawn uniformly without replacement from the ``n_tied`` that follow.
-
-    Floyd's algorithm, vectorised over rows: O(R k^2) whatever the number of tied entries (all
-    the zero situations of a large memory tie with a "nothing sensed" query).
-    """
-    n_rows, device = n_nearer.shape[0], n_nearer.device
-    n_chosen = k - n_nearer
-    uniforms = torch.rand((n_rows, k), generator=generator, device=generator.device, dtype=torch.float64).to(device)
-    # Step j of Floyd draws r in [0, j] and takes j instead if r was already drawn (j is new by
-    # construction). Columns past a row's k - n_nearer draws are computed and never used.
-    last = (n_tied - n_chosen)[:, None] + torch.arange(k, device=device)
-    draws = torch.minimum((uniforms * (last + 1).to(torch.float64)).long(), last)
-    chosen = draws.clone()
-    for slot in range(1, k):
-        taken = (chosen[:, :slot] == draws[:, slot : slot + 1]).any(dim=1)
-        chosen[:, slot] = torch.where(taken, last[:, slot], draws[:, slot])
-    slots = torch.arange(k, device=device).expand(n_rows, k)
-    tied_slot = (slots - n_nearer[:, None]).clamp(min=0)
-    return torch.where(slots < n_nearer[:, None], slots, n_nearer[:, None] + chosen.gather(1, tied_slot))
+    # Each row orders its own copy of the list by its own keys, a chunk of rows at a time.
+    chunk = max(1, max_bytes // (_BYTES_PER_CANDIDATE * distances.shape[1]))
+    out_d, out_i = [], []
+    for start in range(0, owner.numel(), chunk):
+        lists = owner[start : start + chunk]
+        chunk_d, chunk_i = order_rows(distances[lists], indices[lists], tie_break, seeds, rows[start : start + chunk])
+        out_d.append(chunk_d[:, :k])
+        out_i.append(chunk_i[:, :k])
+    return torch.cat(out_d), torch.cat(out_i)
 
 
 def _unique_rows(rows: Tensor) -> tuple[Tensor, Tensor]:

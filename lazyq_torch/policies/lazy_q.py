@@ -24,11 +24,16 @@ from lazyq_torch.aggregators import Aggregator
 from lazyq_torch.matchers import CdistMatcher, Matcher, kernels, make_matcher
 from lazyq_torch.matchers.base import as_matrix
 from lazyq_torch.matchers.cdist import torch_threads
-from lazyq_torch.matchers.ties import search_with_ties
+from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 from lazyq_torch.memory import LazyMemory
 from lazyq_torch.policies.base import Policy
 
 MatcherSpec = Union[str, Callable[..., Matcher]]
+
+NEIGHBOUR_BOUND_MAX_ENTRIES = 20_000
+"""Largest memory whose entries' k nearest keys the compiled path computes once (an N x N
+search, ~1 s at this size on one core): they bound the similar-set scans. Larger memories scan
+without the bound (same results)."""
 
 
 class LazyQPolicy(Policy):
@@ -144,11 +149,17 @@ class LazyQPolicy(Policy):
             and isinstance(situation_matcher, CdistMatcher)
             and situation_matcher.p == 1.0
             and kernels.available()
+            and self.n_candidates < kernels.HEAP_MAX_WIDTH
+            and self.set_size < kernels.HEAP_MAX_WIDTH
         )
         if self._kernel:
             self._packed_situations = kernels.pack(self.memory.situations)
-            self._packed_actions = kernels.pack(self._weighted_actions)
-            self._packed_keys = kernels.pack(self.memory.keys(self.action_weight))
+            self._neighbours = None
+            if len(self.memory) <= NEIGHBOUR_BOUND_MAX_ENTRIES:
+                # Each entry's k nearest keys: they bound the k-th distance of a robot's key with
+                # that entry's action, so the similar-set scans skip most entries (exact results).
+                keys = self.memory.keys(self.action_weight)
+                self._neighbours = kernels.l1_topk(keys, kernels.pack(keys), len(self.memory), self.set_size)[1]
         self._device = device
 
     # ------------------------------------------------------------------ decision
@@ -193,19 +204,19 @@ class LazyQPolicy(Policy):
     def _decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, K, k = queries.shape[0], self.n_candidates, self.set_size
         if self._kernel:
-            candidates = self._candidates_kernel(queries, K)
+            candidates, similar = self._sets_kernel(queries)
+            candidate_actions = self.memory.actions[candidates.clamp_min(0)]  # (B, K, 2)
         else:
             _, candidates = self._situation_matcher.search(queries, K)  # (B, K), nearest first
+            candidate_actions = self.memory.actions[candidates.clamp_min(0)]  # (B, K, 2)
+            if self.fused:
+                similar = self._similar_sets_fused(queries, candidate_actions, k)
+            else:
+                keys = torch.cat((queries[:, None, :].expand(B, K, -1), self.action_weight * candidate_actions),
+                                 dim=-1)
+                _, similar = self._key_matcher.search(keys.reshape(B * K, -1), k)
+                similar = similar.reshape(B, K, k)
         valid_candidate = candidates >= 0
-        candidate_actions = self.memory.actions[candidates.clamp_min(0)]  # (B, K, 2)
-        if self.fused and self._kernel:
-            similar = self._similar_sets_kernel(queries, candidate_actions, k, candidates)
-        elif self.fused:
-            similar = self._similar_sets_fused(queries, candidate_actions, k)
-        else:
-            keys = torch.cat((queries[:, None, :].expand(B, K, -1), self.action_weight * candidate_actions), dim=-1)
-            _, similar = self._key_matcher.search(keys.reshape(B * K, -1), k)
-            similar = similar.reshape(B, K, k)
         valid = similar >= 0
         utilities = self._utilities[similar.clamp_min(0)]  # (B, K, k)
         bounds = self.aggregator(utilities, valid)
@@ -221,32 +232,26 @@ class LazyQPolicy(Policy):
         n_threads = getattr(matcher, "n_threads", None)
         return int(n_threads) if n_threads else getattr(self, "_outer_threads", 1)
 
-    def _candidates_kernel(self, queries: torch.Tensor, K: int) -> torch.Tensor:
-        """(B, K) candidate indices by the compiled kernel, with the situation matcher's tie rule,
-        generator and validation (what ``self._situation_matcher.search`` does, in the kernel).
+    def _sets_kernel(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Candidates (B, K) and similar sets (B, K, k) in one compiled call
+        (:func:`lazyq_torch.matchers.kernels.lazy_sets`): what ``self._situation_matcher.search``
+        then ``self._key_matcher.search`` of the keys ``[s, w a_c]`` return, bit for bit, with
+        the matchers' tie rules, one seed draw from each matcher's generator, and validation.
 
-        Robots with identical situations (all the "nothing sensed" ones) share one raw search;
-        each still gets its own random tie-break.
+        Robots with identical situations (all the "nothing sensed" ones) share their raw
+        searches, and so do their common (situation, candidate) keys; each still gets its own
+        random tie-breaks.
         """
-        matcher = self._situation_matcher
-        queries = as_matrix(queries, "queries", "B", matcher.dim)
-        n_entries = len(self.memory)
-        packed = self._packed_situations
-
-        threads = self._kernel_threads(matcher)
-
-        def raw_search(rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-            if rows is queries:
-                distinct, inverse = kernels.unique_rows(rows)
-                distances, indices = kernels.l1_topk(distinct, packed, n_entries, width, n_threads=threads,
-                                                     max_bytes=matcher.max_block_bytes)
-                return distances.index_select(0, inverse), indices.index_select(0, inverse)
-            return kernels.l1_topk(rows, packed, n_entries, width, n_threads=threads,
-                                   max_bytes=matcher.max_block_bytes)
-
-        _, candidates = search_with_ties(raw_search, queries, K, n_entries, tie_break=matcher.tie_break,
-                                         generator=matcher.generator, max_bytes=matcher.max_block_bytes)
-        return candidates.to(queries.device)  # padded with -1 when K > N
+        situation_matcher, key_matcher = self._situation_matcher, self._key_matcher
+        queries = as_matrix(queries, "queries", "B", situation_matcher.dim)
+        rules = []
+        for matcher in (situation_matcher, key_matcher):
+            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
+            rules.append((matcher.tie_break, seeds))
+        n_threads = getattr(situation_matcher, "n_threads", None) or getattr(self, "_outer_threads", 1)
+        return kernels.lazy_sets(queries, self._packed_situations, self._weighted_actions,
+                                 self.n_candidates, self.set_size, candidate_rule=rules[0], key_rule=rules[1],
+                                 neighbours=self._neighbours, n_threads=int(n_threads))
 
     def _similar_sets_fused(self, queries: torch.Tensor, candidate_actions: torch.Tensor, k: int) -> torch.Tensor:
         """Similar sets by the factorised key distance, with the matchers' tie rules.
@@ -287,41 +292,4 @@ class LazyQPolicy(Policy):
         _, similar = search_with_ties(
             raw_search, flat, k, N, tie_break=self._key_matcher.tie_break, generator=self._key_matcher.generator
         )
-        return similar.reshape(B, K, k)
-
-    def _similar_sets_kernel(self, queries: torch.Tensor, candidate_actions: torch.Tensor, k: int,
-                             candidates: torch.Tensor) -> torch.Tensor:
-        """:meth:`_similar_sets_fused` in the compiled kernel (CPU): equal bit for bit to a plain
-        kernel search of the keys ``[s, w a_c]`` among ``[s_i, w a_i]``.
-
-        A key depends only on (situation, candidate entry), so each distinct pair is searched
-        once (robots that sense the same thing share their situation part and, for common
-        candidates, their sets); each robot still gets its own random tie-breaks.
-        """
-        B, K, _ = candidate_actions.shape
-        matcher = self._key_matcher
-        n_entries = len(self.memory)
-        weighted = self.action_weight * candidate_actions
-        flat = torch.cat((queries[:, None, :].expand(B, K, -1), weighted), dim=-1).reshape(B * K, -1)
-        packed_keys = self._packed_keys
-        threads = self._kernel_threads(matcher)
-
-        def raw_search(rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-            if rows is flat and width <= kernels.HEAP_MAX_WIDTH:  # the full batch: shared situation parts
-                distinct, situation_of = kernels.unique_rows(queries)
-                pairs = situation_of[:, None] * n_entries + candidates.clamp_min(0)
-                pair_ids, pair_of = torch.unique(pairs.reshape(-1), return_inverse=True)  # sorted by situation
-                entry = pair_ids % n_entries
-                offsets = torch.zeros(distinct.shape[0] + 1, dtype=torch.int64)
-                offsets[1:] = torch.bincount(pair_ids // n_entries, minlength=distinct.shape[0]).cumsum(0)
-                pair_actions = self.action_weight * self.memory.actions.index_select(0, entry)
-                distances, indices = kernels.grouped_similar_sets(
-                    distinct, self._packed_situations, self._packed_actions, n_entries, pair_actions, offsets, width,
-                    n_threads=threads)
-                return distances.index_select(0, pair_of), indices.index_select(0, pair_of)
-            return kernels.l1_topk(rows, packed_keys, n_entries, width, n_threads=threads,
-                                   max_bytes=matcher.max_block_bytes)
-
-        _, similar = search_with_ties(raw_search, flat, k, n_entries, tie_break=matcher.tie_break,
-                                      generator=matcher.generator, max_bytes=matcher.max_block_bytes)
         return similar.reshape(B, K, k)
