@@ -117,38 +117,69 @@ def test_dense_memo_is_transparent():
                        kernels.reference_l1_topk(queries[10:30], keys + 1, 400)[0])
 
 
-@needs_kernels
-@pytest.mark.parametrize("data", [sparse_data, uniform_data])
-@pytest.mark.parametrize("width", [1, 6, 16, 17, 50])
-def test_similar_sets_equal_a_plain_search_of_the_keys(data, width):
-    situations, queries = data(700, 32, 23, seed=width)
-    generator = torch.Generator().manual_seed(width)
-    actions = torch.rand((700, 2), generator=generator) * torch.tensor([2.0, 1.0]) - torch.tensor([1.0, 0.0])
-    actions[::3] = actions[0]  # repeated actions: ties in key space
-    weight = 0.7
-    weighted = weight * actions
-    candidates = torch.randint(0, 700, (23, 10), generator=generator)
-    candidate_actions = weight * actions[candidates]
-    got = kernels.similar_sets(queries, kernels.pack(situations), kernels.pack(weighted), 700, candidate_actions, width)
-    keys = torch.cat([queries[:, None, :].expand(23, 10, 32), candidate_actions], dim=-1).reshape(-1, 34)
-    expected = kernels.reference_l1_topk(keys, torch.cat([situations, weighted], dim=1), width)
-    assert torch.equal(got[0].reshape(-1, width), expected[0])
-    assert torch.equal(got[1].reshape(-1, width), expected[1])
+def two_kernel_searches(queries, situations, weighted, K, k, tie_break, seed):
+    """The reference of kernels.lazy_sets: a kernel-backed search of the situations, then of the
+    keys [s, y_c] among [s_i, y_i], each through ties.search_with_ties with its own generator."""
+    from lazyq_torch.matchers.ties import search_with_ties
+
+    n = situations.shape[0]
+    keys = torch.cat([situations, weighted], dim=1)
+    packed_s, packed_k = kernels.pack(situations), kernels.pack(keys)
+    _, candidates = search_with_ties(lambda rows, width: kernels.l1_topk(rows, packed_s, n, width), queries, K, n,
+                                     tie_break=tie_break, generator=torch.Generator().manual_seed(seed))
+    flat = torch.cat([queries[:, None, :].expand(-1, K, -1), weighted[candidates.clamp_min(0)]], dim=-1)
+    _, similar = search_with_ties(lambda rows, width: kernels.l1_topk(rows, packed_k, n, width),
+                                  flat.reshape(-1, keys.shape[1]), k, n, tie_break=tie_break,
+                                  generator=torch.Generator().manual_seed(seed + 1))
+    return candidates, similar.reshape(queries.shape[0], K, k)
 
 
 @needs_kernels
-def test_grouped_similar_sets_with_variable_candidates():
-    situations, queries = sparse_data(300, 16, 6, seed=2)
-    actions = torch.rand(300, 2)
-    counts = torch.tensor([0, 3, 1, 7, 0, 2])
-    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)])
-    pair_actions = torch.rand(int(counts.sum()), 2)
-    got = kernels.grouped_similar_sets(queries, kernels.pack(situations), kernels.pack(actions), 300, pair_actions,
-                                       offsets, 6)
-    owner = torch.repeat_interleave(torch.arange(6), counts)
-    keys = torch.cat([queries[owner], pair_actions], dim=1)
-    expected = kernels.reference_l1_topk(keys, torch.cat([situations, actions], dim=1), 6)
-    assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1])
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+@pytest.mark.parametrize(("n_entries", "K", "k"), [(300, 10, 5), (300, 3, 1), (300, 12, 17), (7, 10, 5), (40, 4, 40)])
+@pytest.mark.parametrize("bound", ["none", "nearest", "any"])
+def test_lazy_sets_equal_two_kernel_searches(tie_break, n_entries, K, k, bound):
+    """Ties everywhere (zero rows, repeated situations and actions), K or k above N, widths
+    above the sorted-list size; the neighbour bound (the true nearest keys, or any k entries)
+    only prunes the scans."""
+    from lazyq_torch.matchers.ties import draw_tie_seeds
+
+    situations, queries = sparse_data(n_entries, 16, 90, seed=n_entries + K + k)
+    queries = torch.cat([queries, queries[:30], torch.zeros(10, 16)])  # repeated and "nothing sensed" robots
+    generator = torch.Generator().manual_seed(k)
+    actions = torch.rand((n_entries, 2), generator=generator) * 2 - 1
+    actions[::4] = actions[1]  # repeated actions: ties in key space
+    weighted = 0.8 * actions
+    keys = torch.cat([situations, weighted], dim=1)
+    neighbours = None
+    if bound == "nearest":
+        neighbours = kernels.l1_topk(keys, kernels.pack(keys), n_entries, k)[1]
+    elif bound == "any" and k <= n_entries:
+        neighbours = torch.stack([torch.randperm(n_entries, generator=generator)[:k] for _ in range(n_entries)])
+    rules = [(tie_break, draw_tie_seeds(torch.Generator().manual_seed(seed)) if tie_break == "random" else (0, 0))
+             for seed in (5, 6)]
+    candidates, similar = kernels.lazy_sets(queries, kernels.pack(situations), weighted, K, k, candidate_rule=rules[0],
+                                            key_rule=rules[1], neighbours=neighbours)
+    expected_candidates, expected_similar = two_kernel_searches(queries, situations, weighted, K, k, tie_break, 5)
+    assert torch.equal(candidates, expected_candidates)
+    assert torch.equal(similar, expected_similar)
+
+
+@needs_kernels
+def test_lazy_sets_split_over_threads_is_identical():
+    situations, queries = sparse_data(500, 32, 400, seed=3)
+    weighted = torch.rand(500, 2)
+    rules = [("random", (1, 2)), ("random", (3, 4))]
+    one = kernels.lazy_sets(queries, kernels.pack(situations), weighted, 10, 5, candidate_rule=rules[0],
+                            key_rule=rules[1], n_threads=1)
+    native_parts = kernels._parts
+    try:
+        kernels._parts = lambda work, n_items, n_threads: min(3, n_items)
+        split = kernels.lazy_sets(queries, kernels.pack(situations), weighted, 10, 5, candidate_rule=rules[0],
+                                  key_rule=rules[1], n_threads=3)
+    finally:
+        kernels._parts = native_parts
+    assert torch.equal(one[0], split[0]) and torch.equal(one[1], split[1])
 
 
 @needs_kernels

@@ -225,82 +225,6 @@ def _dense_topk(queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_t
     return distances, indices
 
 
-def similar_sets(
-    queries: Tensor, packed_situations: Tensor, packed_actions: Tensor, n_keys: int, candidate_actions: Tensor,
-    width: int, *, n_threads: int | None = None,
-) -> tuple[Tensor, Tensor]:
-    """Top-``width`` of every (query, candidate) key ``[s, x_c]`` in the key space ``[s_i, y_i]``.
-
-    The distance is ``(|s - s_i|_1 + |x_c0 - y_i0|) + |x_c1 - y_i1|``, the sequential L1 sum over
-    the D + 2 key components: equal bit for bit to :func:`l1_topk` over :func:`pack` of the keys
-    ``[s_i, y_i]``; the situation part is computed once per query for its K candidates.
-
-    Args:
-        queries: (B, D) situations s.
-        packed_situations: :func:`pack` of the memory situations (N, D).
-        packed_actions: :func:`pack` of the memory's weighted actions y (N, 2).
-        n_keys: N.
-        candidate_actions: (B, K, 2) weighted candidate actions x.
-        width: 1 <= width <= :data:`HEAP_MAX_WIDTH`.
-
-    Returns:
-        distances (B, K, width) and indices (B, K, width), rows ascending by (distance, index).
-    """
-    n_queries, n_candidates = queries.shape[0], candidate_actions.shape[1]
-    if tuple(candidate_actions.shape) != (n_queries, n_candidates, 2):
-        raise ValueError(f"candidate_actions must have shape (B, K, 2), got {tuple(candidate_actions.shape)}")
-    offsets = torch.arange(0, n_queries * n_candidates + 1, max(n_candidates, 1), dtype=torch.int64)
-    if n_candidates == 0:
-        offsets = torch.zeros(n_queries + 1, dtype=torch.int64)
-    distances, indices = grouped_similar_sets(queries, packed_situations, packed_actions, n_keys,
-                                              candidate_actions.reshape(-1, 2), offsets, width, n_threads=n_threads)
-    return distances.view(n_queries, n_candidates, width), indices.view(n_queries, n_candidates, width)
-
-
-def grouped_similar_sets(
-    queries: Tensor, packed_situations: Tensor, packed_actions: Tensor, n_keys: int, candidate_actions: Tensor,
-    offsets: Tensor, width: int, *, n_threads: int | None = None,
-) -> tuple[Tensor, Tensor]:
-    """:func:`similar_sets` with a variable number of candidates per query (CSR layout).
-
-    Args:
-        queries: (U, D) situations.
-        candidate_actions: (T, 2) weighted candidate actions; those of query u are rows
-            ``offsets[u] : offsets[u + 1]``.
-        offsets: (U + 1,) int64, non-decreasing, ``offsets[0] = 0``, ``offsets[U] = T``.
-
-    Returns:
-        distances (T, width) and indices (T, width), rows ascending by (distance, index).
-    """
-    lib = native.library()
-    dim = packed_situations.shape[1]
-    queries = _as_queries(queries, dim)
-    n_queries = queries.shape[0]
-    if width > HEAP_MAX_WIDTH:
-        raise ValueError(f"width must be <= {HEAP_MAX_WIDTH}, got {width}")
-    candidate_actions = candidate_actions.detach().to("cpu", torch.float32).contiguous()
-    offsets = offsets.to("cpu", torch.int64).contiguous()
-    n_pairs = candidate_actions.shape[0]
-    if offsets.shape != (n_queries + 1,) or int(offsets[0]) != 0 or int(offsets[-1]) != n_pairs:
-        raise ValueError("offsets must be (U + 1,) from 0 to the number of candidates")
-    distances = torch.empty((n_pairs, width), dtype=torch.float32)
-    indices = torch.empty((n_pairs, width), dtype=torch.int64)
-    if n_queries == 0 or n_pairs == 0:
-        return distances, indices
-
-    def task(start: int, stop: int) -> None:
-        first = int(offsets[start])
-        native.check(lib.lq_similar_sets(
-            native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed_situations),
-            native.pointer(packed_actions), n_keys, native.pointer(candidate_actions[first:]),
-            native.pointer(offsets[start:]), width, native.pointer(distances[first:]),
-            native.pointer(indices[first:])), "lq_similar_sets")
-
-    work = n_keys * (n_queries * dim + 4 * n_pairs)
-    native.run_parallel(task, n_queries, _parts(work, n_queries, n_threads))
-    return distances, indices
-
-
 def lazy_sets(
     queries: Tensor, packed_situations: Tensor, weighted_actions: Tensor, n_candidates: int,
     set_size: int, *, candidate_rule: tuple[str, tuple[int, int]], key_rule: tuple[str, tuple[int, int]],
@@ -443,9 +367,7 @@ __all__ = [
     "pack",
     "reference_l1_distances",
     "reference_l1_topk",
-    "grouped_similar_sets",
     "lazy_sets",
-    "similar_sets",
     "unique_rows",
     "unique_rows_sorted",
 ]

@@ -457,93 +457,6 @@ int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inv
     return n_unique;
 }
 
-/* ------------------------------------------------------------------ lazy-Q similar sets
-   Key distance of candidate c of query r to entry i, factorised (DESIGN §4):
-     ((|s_r - s_i|_1 + |x_rc0 - y_i0|) + |x_rc1 - y_i1|)
-   with the situation part in the order above: exactly the sequential L1 sum over the key
-   [s, x] (D + 2 components), so it equals a plain search in the key space bit for bit.
-   The situation part is computed once per query and shared by its K candidates; a block whose
-   situation distances alone exceed every candidate's current bound is skipped. */
-/* Situations q + g D (g < G); situation g has the K[g] candidates X[g] (x0, x1 pairs) whose
-   lists are slots slot0[g] .. slot0[g] + K[g] - 1. */
-static inline __attribute__((always_inline)) void similar_scan(
-    int G, const float* q, int64_t D, const float* P, const float* PA, int64_t n, int64_t b0, int64_t b1,
-    const float* const* X, const int64_t* K, const int64_t* slot0, const topw* t, float* worst, float* bound)
-{
-    vec acc[8];
-    float tmp[LANES];
-    for (int64_t b = b0; b < b1; b++) {
-        block_l1(q, D, P + b * D * LANES, G, acc);
-        int64_t base = b * LANES;
-        lanemask valid = valid_lanes(base, n);
-        vec y0 = VLOAD(PA + b * 2 * LANES), y1 = VLOAD(PA + b * 2 * LANES + LANES);
-        for (int g = 0; g < G; g++) {
-            /* A key whose situation part alone reaches every candidate's bound cannot enter any
-               list (adding the action part never lowers a float sum): skip the candidates. */
-            lanemask near = VLESS(valid, acc[g], bound[g]);
-            if (!near) continue;
-            int changed = 0;
-            for (int64_t c = 0; c < K[g]; c++) {
-                const float* x = X[g] + c * 2;
-                vec total = VADD(VADD(acc[g], VABSDIFF(VSET1(x[0]), y0)), VABSDIFF(VSET1(x[1]), y1));
-                int64_t slot = slot0[g] + c;
-                lanemask m = VLESS(near, total, worst[slot]);
-                if (!m) continue;
-                VSTORE(tmp, total);
-                float admit = worst[slot];
-                do {
-                    int l = __builtin_ctz((unsigned)m);
-                    m &= m - 1;
-                    if (tmp[l] < admit) admit = topw_offer(t, slot, tmp[l], base + l);
-                } while (m);
-                worst[slot] = admit;
-                changed = 1;
-            }
-            if (changed) {
-                float top = -INFINITY;
-                for (int64_t c = 0; c < K[g]; c++) if (worst[slot0[g] + c] > top) top = worst[slot0[g] + c];
-                bound[g] = top;
-            }
-        }
-    }
-}
-
-/* Similar sets of candidate keys grouped by situation (CSR): situation u (Q row u, nq rows)
-   has the candidates X[offsets[u] - offsets[0] ...] (weighted actions, pairs) up to offsets[u + 1].
-   P: packed situations, PA: packed weighted actions (blocks of 2 x 16).
-   out (offsets[nq] - offsets[0], w) ascending by (distance, index). */
-int64_t lq_similar_sets(const float* Q, int64_t nq, int64_t D, const float* P, const float* PA, int64_t n,
-                        const float* X, const int64_t* offsets, int64_t w, float* out_d, int64_t* out_i) {
-    topw t;
-    int64_t base = offsets[0], slots = offsets[nq] - base;
-    float* worst = (float*)malloc(sizeof(float) * (slots > 0 ? slots : 1));
-    float* bound = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
-    if (!worst || !bound || topw_init(&t, slots, w, out_d, out_i)) { free(worst); free(bound); return -1; }
-    for (int64_t s = 0; s < slots; s++) worst[s] = INFINITY;
-    for (int64_t r = 0; r < nq; r++) bound[r] = INFINITY;
-    int64_t nblocks = (n + LANES - 1) / LANES, tile = tile_blocks(D + 2);
-    for (int64_t t0 = 0; t0 < nblocks; t0 += tile) {
-        int64_t t1 = t0 + tile < nblocks ? t0 + tile : nblocks;
-        int64_t r = 0;
-        const float* xs[4]; int64_t ks[4], s0[4];
-        for (; r + 4 <= nq; r += 4) {
-            for (int g = 0; g < 4; g++) {
-                xs[g] = X + (offsets[r + g] - base) * 2;
-                ks[g] = offsets[r + g + 1] - offsets[r + g];
-                s0[g] = offsets[r + g] - base;
-            }
-            similar_scan(4, Q + r * D, D, P, PA, n, t0, t1, xs, ks, s0, &t, worst, bound + r);
-        }
-        for (; r < nq; r++) {
-            xs[0] = X + (offsets[r] - base) * 2; ks[0] = offsets[r + 1] - offsets[r]; s0[0] = offsets[r] - base;
-            similar_scan(1, Q + r * D, D, P, PA, n, t0, t1, xs, ks, s0, &t, worst, bound + r);
-        }
-    }
-    topw_finish(&t, slots);
-    free(worst); free(bound);
-    return 0;
-}
-
 /* ------------------------------------------------------------------ CMOMMT sensing
    The sensing rings of lazyq_torch.sim.CMOMMT._sense_torch, op for op in float32: offsets by
    subtraction, distance sqrt(fma(dy, dy, dx * dx)) (torch's vector_norm over a last axis of 2),
@@ -876,9 +789,21 @@ static void select_boundary(tie_search* s, tie_row t, tentry* buf, int64_t* out)
     tentry* chosen = buf + near;
     if (t.random) {
         uint32_t* h = s->hashes;
-        uint32_t a = t.a, threshold = UINT32_MAX;
+        uint32_t a = t.a;
         for (int64_t j = 0; j < T; j++) h[j] = mix32(a ^ tied[j]);
-        for (int64_t j = 0; j < T; j++) {
+        /* The m smallest keys have the m smallest high halves (up to equal ones): keep only the
+           entries below a cut that about 2m of the T uniform hashes pass (exact whenever at
+           least m pass; otherwise every entry is examined). */
+        uint64_t cut = T > 4 * m ? ((uint64_t)(2 * m + 8) << 32) / (uint64_t)T : (1ull << 32);
+        int64_t n_pass = 0;
+        int32_t* pass = (int32_t*)(h + T);
+        if (cut < (1ull << 32)) {
+            for (int64_t j = 0; j < T; j++) { pass[n_pass] = (int32_t)j; n_pass += (uint64_t)h[j] < cut; }
+        }
+        if (n_pass < m) { n_pass = T; for (int64_t j = 0; j < T; j++) pass[j] = (int32_t)j; }
+        uint32_t threshold = UINT32_MAX;
+        for (int64_t q = 0; q < n_pass; q++) {
+            int64_t j = pass[q];
             if (count == m && h[j] > threshold) continue;
             tentry e = { kth, (int64_t)tied[j], ((uint64_t)h[j] << 31) | (uint64_t)(mix32(t.b ^ tied[j]) >> 1) };
             if (count < m) tentry_insert(chosen, 0, count++, e);
@@ -932,11 +857,12 @@ static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) 
    searches compute, so the result equals two searches of the kernel matchers bit for bit.
 
    Per distinct situation (robots with bit-equal situations share everything but their tie
-   keys): the dense situation distances ds (8 queries at a time); the candidates from them; for
-   each distinct candidate entry, an upper bound of its k-th key distance from the key distances
-   of the situation's K + 1 nearest entries; then only the entries with ds at most the largest
-   bound are scanned for the similar sets (a key distance is never below its situation part:
-   adding the action part never lowers a float sum). Returns 0, or -1 without memory. */
+   keys): the dense situation distances ds (8 queries at a time), the candidates from them, and
+   for each distinct candidate entry e one scan of the key distances ds_i + |y_e - y_i|_1 that
+   admits only entries below a bound of the k-th distance: the largest key distance of e's
+   precomputed near entries (neighbours (N, k), or NULL for no bound). A boundary tie gathers
+   every entry at the k-th distance once per distinct search; each row then picks its own.
+   Y: the weighted actions by column (2, N). Returns 0, or -1 without memory. */
 int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const float* A, const float* Y,
                      const int64_t* neighbours, int64_t N, int64_t K, int64_t k, int64_t random_c, uint32_t ca, uint32_t cb,
                      int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
@@ -955,7 +881,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
 #define LQ_ALLOC(p, type, count) do { p = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)); if (!p) goto done; } while (0)
     LQ_ALLOC(inverse, int64_t, B); LQ_ALLOC(first, int64_t, B);
     LQ_ALLOC(ds8, float, 8 * N); LQ_ALLOC(list_d, float, N); LQ_ALLOC(list_i, int64_t, N);
-    LQ_ALLOC(tied, uint32_t, N); LQ_ALLOC(hashes, uint32_t, N);
+    LQ_ALLOC(tied, uint32_t, N); LQ_ALLOC(hashes, uint32_t, 2 * N);
     LQ_ALLOC(keyd, float, N); LQ_ALLOC(stamp, int64_t, N); LQ_ALLOC(pair_of, int64_t, N);
     LQ_ALLOC(cd, float, wc); LQ_ALLOC(ci, int64_t, wc); LQ_ALLOC(sd, float, ws); LQ_ALLOC(si, int64_t, ws);
     LQ_ALLOC(buf, tentry, wmax + 1);
@@ -1152,8 +1078,6 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_unique_rows.restype = _I64
     lib.lq_unique_rows_sorted.argtypes = [_PTR, _I64, _I64, _PTR, _PTR]
     lib.lq_unique_rows_sorted.restype = _I64
-    lib.lq_similar_sets.argtypes = [_PTR, _I64, _I64, _PTR, _PTR, _I64, _PTR, _PTR, _I64, _PTR, _PTR]
-    lib.lq_similar_sets.restype = _I64
     lib.lq_sense.argtypes = [_I64, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, ctypes.c_float, ctypes.c_float,
                              _PTR, _PTR]
     lib.lq_sense.restype = _I64
