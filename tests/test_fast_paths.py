@@ -158,7 +158,7 @@ def test_lazy_sets_equal_two_kernel_searches(tie_break, n_entries, K, k, bound):
         neighbours = torch.stack([torch.randperm(n_entries, generator=generator)[:k] for _ in range(n_entries)])
     rules = [(tie_break, draw_tie_seeds(torch.Generator().manual_seed(seed)) if tie_break == "random" else (0, 0))
              for seed in (5, 6)]
-    candidates, similar = kernels.lazy_sets(queries, kernels.pack(situations), weighted, K, k, candidate_rule=rules[0],
+    candidates, similar = kernels.lazy_sets(queries, situations, weighted, K, k, candidate_rule=rules[0],
                                             key_rule=rules[1], neighbours=neighbours)
     expected_candidates, expected_similar = two_kernel_searches(queries, situations, weighted, K, k, tie_break, 5)
     assert torch.equal(candidates, expected_candidates)
@@ -170,12 +170,12 @@ def test_lazy_sets_split_over_threads_is_identical():
     situations, queries = sparse_data(500, 32, 400, seed=3)
     weighted = torch.rand(500, 2)
     rules = [("random", (1, 2)), ("random", (3, 4))]
-    one = kernels.lazy_sets(queries, kernels.pack(situations), weighted, 10, 5, candidate_rule=rules[0],
+    one = kernels.lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
                             key_rule=rules[1], n_threads=1)
     native_parts = kernels._parts
     try:
         kernels._parts = lambda work, n_items, n_threads: min(3, n_items)
-        split = kernels.lazy_sets(queries, kernels.pack(situations), weighted, 10, 5, candidate_rule=rules[0],
+        split = kernels.lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
                                   key_rule=rules[1], n_threads=3)
     finally:
         kernels._parts = native_parts

@@ -225,66 +225,120 @@ def _dense_topk(queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_t
     return distances, indices
 
 
-def lazy_sets(
-    queries: Tensor, packed_situations: Tensor, weighted_actions: Tensor, n_candidates: int,
-    set_size: int, *, candidate_rule: tuple[str, tuple[int, int]], key_rule: tuple[str, tuple[int, int]],
-    neighbours: Tensor | None = None, n_threads: int | None = None,
-) -> tuple[Tensor, Tensor]:
-    """Both searches of a lazy-Q decision in one call, ties broken as the matchers break them.
+AGGREGATIONS = {"min": 1, "mean": 2, "max": 3}
+"""The aggregations :class:`LazyKernel` computes in the kernel (codes of ``lq_lazy_sets``)."""
 
-    Candidates: the K nearest entries of each situation; similar sets: for each (robot, candidate
-    c) the k nearest entries to the key ``[s, y_max(c, 0)]`` in the key space ``[s_i, y_i]``. Each
-    search breaks its ties as :func:`lazyq_torch.matchers.ties.search_with_ties` does with its
-    rule and seeds (key rows numbered ``b K + c``), over the kernel's distances: equal bit for
-    bit to a :func:`l1_topk`-backed matcher searching the situations, then the keys.
+
+class LazyKernel:
+    """A frozen memory prepared for the one-call lazy-Q decision (``lq_lazy_sets``), checked once.
 
     Args:
-        queries: (B, D) situations s.
-        packed_situations: :func:`pack` of the memory situations (N, D).
-        weighted_actions: the memory's weighted actions y (N, 2).
-        n_candidates: K >= 1; set_size: k >= 1 (both <= :data:`HEAP_MAX_WIDTH` - 1).
-        candidate_rule, key_rule: ``(tie_break, seeds)`` of each search (seeds of
-            :func:`~lazyq_torch.matchers.ties.draw_tie_seeds`; ignored for ``"index"``).
+        situations: (N, D) memory situations.
+        weighted_actions: (N, 2) the memory's weighted actions y.
+        utilities: optional (N,) utilities, for the aggregation in the kernel.
         neighbours: optional (N, k) int64, for each entry e some k entries near its own key
             ``[s_e, y_e]`` (e.g. its k nearest, :func:`l1_topk` of the keys): their distances to a
             query key ``[s, y_e]`` bound that key's k-th distance, so the similar-set scans
             admit only entries below the bound. Any k distinct entries give exact results;
             near ones make the scans cheap. ``-1`` anywhere in a row: no bound for it.
-
-    Returns:
-        candidates (B, K) and similar (B, K, k) int64 entry indices, padded with -1.
     """
-    lib = native.library()
-    dim = packed_situations.shape[1]
-    queries = _as_queries(queries, dim)
-    n_queries, n_keys = queries.shape[0], weighted_actions.shape[0]
-    K, k = int(n_candidates), int(set_size)
-    if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
-        raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
-    actions = weighted_actions.detach().to("cpu", torch.float32).contiguous()
-    columns = actions.t().contiguous()
-    if neighbours is not None:
-        neighbours = neighbours.to("cpu", torch.int64).contiguous()
-        if tuple(neighbours.shape) != (n_keys, k):
-            raise ValueError(f"neighbours must have shape (N, k) = {(n_keys, k)}, got {tuple(neighbours.shape)}")
-        if n_keys and not bool(((neighbours >= -1) & (neighbours < n_keys)).all()):
-            raise ValueError("neighbours must hold entry indices in [0, N) or -1")
-    candidates = torch.empty((n_queries, K), dtype=torch.int64)
-    similar = torch.empty((n_queries, K, k), dtype=torch.int64)
-    if n_queries == 0:
-        return candidates, similar
-    (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
 
-    def task(start: int, stop: int) -> None:
-        native.check(lib.lq_lazy_sets(
-            native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed_situations),
-            native.pointer(actions), native.pointer(columns),
-            None if neighbours is None else native.pointer(neighbours), n_keys, K, k, int(c_rule == "random"), ca, cb,
-            int(s_rule == "random"), sa, sb, start, native.pointer(candidates[start:]),
-            native.pointer(similar[start:])), "lq_lazy_sets")
+    def __init__(self, situations: Tensor, weighted_actions: Tensor, utilities: Tensor | None = None,
+                 neighbours: Tensor | None = None) -> None:
+        situations = situations.detach().to("cpu", torch.float32).contiguous()
+        self.n_keys, self.dim = situations.shape
+        self.packed = pack(situations)
+        self.actions = weighted_actions.detach().to("cpu", torch.float32).contiguous()
+        if tuple(self.actions.shape) != (self.n_keys, 2):
+            raise ValueError(f"weighted_actions must have shape (N, 2) = {(self.n_keys, 2)}")
+        self.columns = self.actions.t().contiguous()
+        self.utilities = None
+        if utilities is not None:
+            self.utilities = utilities.detach().to("cpu", torch.float32).contiguous()
+            if tuple(self.utilities.shape) != (self.n_keys,):
+                raise ValueError(f"utilities must have shape (N,) = ({self.n_keys},)")
+        self.neighbours = None
+        if neighbours is not None:
+            neighbours = neighbours.detach().to("cpu", torch.int64).contiguous()
+            if neighbours.ndim != 2 or neighbours.shape[0] != self.n_keys:
+                raise ValueError(f"neighbours must have shape (N, k) with N = {self.n_keys}, got {tuple(neighbours.shape)}")
+            if self.n_keys and not bool(((neighbours >= -1) & (neighbours < self.n_keys)).all()):
+                raise ValueError("neighbours must hold entry indices in [0, N) or -1")
+            self.neighbours = neighbours
 
-    work = n_keys * n_queries * (dim + 4 * K)
-    native.run_parallel(task, n_queries, _parts(work, n_queries, n_threads))
+    def search(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
+               key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None,
+               n_threads: int | None = None) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """Both searches of a lazy-Q decision in one call, ties broken as the matchers break them.
+
+        Candidates: the K nearest entries of each situation; similar sets: for each (robot,
+        candidate c) the k nearest entries to the key ``[s, y_max(c, 0)]`` in the key space
+        ``[s_i, y_i]``. Each search breaks its ties as
+        :func:`lazyq_torch.matchers.ties.search_with_ties` does with its rule and seeds (key rows
+        numbered ``b K + c``), over the kernel's distances: equal bit for bit to a
+        :func:`l1_topk`-backed matcher searching the situations, then the keys.
+
+        Args:
+            queries: (B, D) situations s.
+            n_candidates: K >= 1; set_size: k >= 1 (both <= :data:`HEAP_MAX_WIDTH` - 1; the
+                neighbours, if any, must have k columns).
+            candidate_rule, key_rule: ``(tie_break, seeds)`` of each search (seeds of
+                :func:`~lazyq_torch.matchers.ties.draw_tie_seeds`; ignored for ``"index"``).
+            aggregation: ``"min"``, ``"mean"`` or ``"max"`` to also compute the bounds and the
+                comparator's choice in the kernel (needs the utilities), as
+                :class:`~lazyq_torch.aggregators.Aggregator` and ``LazyQPolicy`` do.
+
+        Returns:
+            candidates (B, K) and similar (B, K, k) int64 entry indices, padded with -1; with an
+            aggregation, the bounds (B, K) float32 (``-inf`` for padding) and best (B,) int64,
+            the first candidate of the greatest bound; else None, None.
+        """
+        lib = native.library()
+        queries = _as_queries(queries, self.dim)
+        n_queries, n_keys = queries.shape[0], self.n_keys
+        K, k = int(n_candidates), int(set_size)
+        if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
+            raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
+        if self.neighbours is not None and self.neighbours.shape[1] != k:
+            raise ValueError(f"the neighbours have {self.neighbours.shape[1]} columns, set_size is {k}")
+        code = 0
+        if aggregation is not None:
+            if aggregation not in AGGREGATIONS or self.utilities is None:
+                raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got {aggregation!r}")
+            code = AGGREGATIONS[aggregation]
+        candidates = torch.empty((n_queries, K), dtype=torch.int64)
+        similar = torch.empty((n_queries, K, k), dtype=torch.int64)
+        bounds = torch.empty((n_queries, K), dtype=torch.float32) if code else None
+        best = torch.empty(n_queries, dtype=torch.int64) if code else None
+        if n_queries == 0:
+            return candidates, similar, bounds, best
+        (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
+        neighbours = None if self.neighbours is None else native.pointer(self.neighbours)
+        utilities = None if self.utilities is None else native.pointer(self.utilities)
+
+        def task(start: int, stop: int) -> None:
+            native.check(lib.lq_lazy_sets(
+                native.pointer(queries[start:stop]), stop - start, self.dim, native.pointer(self.packed),
+                native.pointer(self.actions), native.pointer(self.columns), neighbours, n_keys, K, k,
+                int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, start,
+                native.pointer(candidates[start:]), native.pointer(similar[start:]), utilities, code,
+                native.pointer(bounds[start:]) if code else None, native.pointer(best[start:]) if code else None),
+                "lq_lazy_sets")
+
+        work = n_keys * n_queries * (self.dim + 4 * K)
+        native.run_parallel(task, n_queries, _parts(work, n_queries, n_threads))
+        return candidates, similar, bounds, best
+
+
+def lazy_sets(
+    queries: Tensor, situations: Tensor, weighted_actions: Tensor, n_candidates: int, set_size: int, *,
+    candidate_rule: tuple[str, tuple[int, int]], key_rule: tuple[str, tuple[int, int]],
+    neighbours: Tensor | None = None, n_threads: int | None = None,
+) -> tuple[Tensor, Tensor]:
+    """:meth:`LazyKernel.search` of a memory prepared for this one call: (candidates, similar)."""
+    kernel = LazyKernel(situations, weighted_actions, neighbours=neighbours)
+    candidates, similar, _, _ = kernel.search(queries, n_candidates, set_size, candidate_rule=candidate_rule,
+                                              key_rule=key_rule, n_threads=n_threads)
     return candidates, similar
 
 
@@ -358,7 +412,9 @@ def reference_l1_topk(queries: Tensor, keys: Tensor, width: int) -> tuple[Tensor
 
 
 __all__ = [
+    "AGGREGATIONS",
     "HEAP_MAX_WIDTH",
+    "LazyKernel",
     "LANES",
     "available",
     "l1_distances",

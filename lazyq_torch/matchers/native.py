@@ -849,6 +849,37 @@ static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) 
     order_entries(s->rd, s->ri, n, w, t, buf, out);
 }
 
+/* lazyq_torch.aggregators over the utilities U of each (robot, candidate)'s similar set and the
+   action comparator, as LazyQPolicy computes them with torch: aggregation 1 = min, 2 = mean
+   (sum / count; exact sums of the integer utilities), 3 = max; -inf for a set without a valid
+   entry and for a padded candidate; best = the first candidate of the greatest bound. */
+static void aggregate_rows(const int64_t* rows, int64_t n_rows, int64_t K, int64_t k, const int64_t* candidates,
+                           const int64_t* similar, const float* U, int64_t aggregation, float* bounds, int64_t* best) {
+    for (int64_t r = 0; r < n_rows; r++) {
+        int64_t b = rows[r], choice = 0;
+        for (int64_t c = 0; c < K; c++) {
+            const int64_t* set = similar + (b * K + c) * k;
+            float value = -INFINITY;
+            if (candidates[b * K + c] >= 0) {
+                float acc = aggregation == 1 ? INFINITY : (aggregation == 3 ? -INFINITY : 0.0f);
+                int64_t count = 0;
+                for (int64_t j = 0; j < k; j++) {
+                    if (set[j] < 0) continue;
+                    float v = U[set[j]];
+                    if (aggregation == 1) acc = v < acc ? v : acc;
+                    else if (aggregation == 3) acc = v > acc ? v : acc;
+                    else acc = acc + v;
+                    count++;
+                }
+                if (count) value = aggregation == 2 ? acc / (float)count : acc;
+            }
+            bounds[b * K + c] = value;
+            if (value > bounds[b * K + choice]) choice = c;
+        }
+        best[b] = choice;
+    }
+}
+
 /* The two searches of a lazy-Q decision (DESIGN §4) for robots Q (B, D), rows row0 .. row0 + B - 1
    of the call: candidates (B, K), the K nearest entries by situation; similar (B, K, k), for each
    (robot, candidate c) the k nearest entries to the key [s, A[max(c, 0)]] in the key space
@@ -866,7 +897,8 @@ static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) 
 int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const float* A, const float* Y,
                      const int64_t* neighbours, int64_t N, int64_t K, int64_t k, int64_t random_c, uint32_t ca, uint32_t cb,
                      int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
-                     int64_t* candidates, int64_t* similar) {
+                     int64_t* candidates, int64_t* similar, const float* utilities, int64_t aggregation,
+                     float* bounds, int64_t* best) {
     if (B <= 0) return 0;
     int64_t wc = K + 1 < N ? K + 1 : N, ws = k + 1, wmax = K > k ? K : k;
     int64_t nblocks = (N + LANES - 1) / LANES, status = -1, U = 0;
@@ -956,6 +988,8 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                                    similar + slot * k);
                 }
             }
+            if (aggregation) aggregate_rows(row_list + row_start[u], row_start[u + 1] - row_start[u], K, k,
+                                            candidates, similar, utilities, aggregation, bounds, best);
         }
     }
     status = 0;
@@ -1090,7 +1124,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_counter_hash.argtypes = [ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR]
     lib.lq_counter_hash.restype = _I64
     lib.lq_lazy_sets.argtypes = [_PTR, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32,
-                                 ctypes.c_uint32, _I64, ctypes.c_uint32, ctypes.c_uint32, _I64, _PTR, _PTR]
+                                 ctypes.c_uint32, _I64, ctypes.c_uint32, ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _I64,
+                                 _PTR, _PTR]
     lib.lq_lazy_sets.restype = _I64
 
 

@@ -20,7 +20,7 @@ from typing import Callable, Optional, Union
 
 import torch
 
-from lazyq_torch.aggregators import Aggregator
+from lazyq_torch.aggregators import Aggregator, masked_max, masked_mean, masked_min
 from lazyq_torch.matchers import CdistMatcher, Matcher, kernels, make_matcher
 from lazyq_torch.matchers.base import as_matrix
 from lazyq_torch.matchers.cdist import torch_threads
@@ -153,13 +153,18 @@ class LazyQPolicy(Policy):
             and self.set_size < kernels.HEAP_MAX_WIDTH
         )
         if self._kernel:
-            self._packed_situations = kernels.pack(self.memory.situations)
-            self._neighbours = None
+            neighbours = None
             if len(self.memory) <= NEIGHBOUR_BOUND_MAX_ENTRIES:
                 # Each entry's k nearest keys: they bound the k-th distance of a robot's key with
                 # that entry's action, so the similar-set scans skip most entries (exact results).
                 keys = self.memory.keys(self.action_weight)
-                self._neighbours = kernels.l1_topk(keys, kernels.pack(keys), len(self.memory), self.set_size)[1]
+                neighbours = kernels.l1_topk(keys, kernels.pack(keys), len(self.memory), self.set_size)[1]
+            self._lazy_kernel = kernels.LazyKernel(self.memory.situations, self._weighted_actions, self._utilities,
+                                                   neighbours)
+            # The built-in reductions run in the kernel too (same values); a custom one in torch.
+            name = self.aggregator.name
+            builtin = self.aggregator.reduction is {"min": masked_min, "mean": masked_mean, "max": masked_max}.get(name)
+            self._kernel_aggregation = name if builtin else None
         self._device = device
 
     # ------------------------------------------------------------------ decision
@@ -204,7 +209,10 @@ class LazyQPolicy(Policy):
     def _decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, K, k = queries.shape[0], self.n_candidates, self.set_size
         if self._kernel:
-            candidates, similar = self._sets_kernel(queries)
+            candidates, similar, bounds, best = self._sets_kernel(queries)
+            if bounds is not None:
+                chosen = self.memory.actions[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)]
+                return chosen, bounds
             candidate_actions = self.memory.actions[candidates.clamp_min(0)]  # (B, K, 2)
         else:
             _, candidates = self._situation_matcher.search(queries, K)  # (B, K), nearest first
@@ -232,11 +240,13 @@ class LazyQPolicy(Policy):
         n_threads = getattr(matcher, "n_threads", None)
         return int(n_threads) if n_threads else getattr(self, "_outer_threads", 1)
 
-    def _sets_kernel(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _sets_kernel(self, queries: torch.Tensor):
         """Candidates (B, K) and similar sets (B, K, k) in one compiled call
-        (:func:`lazyq_torch.matchers.kernels.lazy_sets`): what ``self._situation_matcher.search``
-        then ``self._key_matcher.search`` of the keys ``[s, w a_c]`` return, bit for bit, with
-        the matchers' tie rules, one seed draw from each matcher's generator, and validation.
+        (:meth:`lazyq_torch.matchers.kernels.LazyKernel.search`): what
+        ``self._situation_matcher.search`` then ``self._key_matcher.search`` of the keys
+        ``[s, w a_c]`` return, bit for bit, with the matchers' tie rules, one seed draw from each
+        matcher's generator, and validation; with a built-in aggregator also the bounds (B, K)
+        and the chosen candidate (B,) (else None, None).
 
         Robots with identical situations (all the "nothing sensed" ones) share their raw
         searches, and so do their common (situation, candidate) keys; each still gets its own
@@ -249,9 +259,9 @@ class LazyQPolicy(Policy):
             seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
             rules.append((matcher.tie_break, seeds))
         n_threads = getattr(situation_matcher, "n_threads", None) or getattr(self, "_outer_threads", 1)
-        return kernels.lazy_sets(queries, self._packed_situations, self._weighted_actions,
-                                 self.n_candidates, self.set_size, candidate_rule=rules[0], key_rule=rules[1],
-                                 neighbours=self._neighbours, n_threads=int(n_threads))
+        return self._lazy_kernel.search(queries, self.n_candidates, self.set_size, candidate_rule=rules[0],
+                                        key_rule=rules[1], aggregation=self._kernel_aggregation,
+                                        n_threads=int(n_threads))
 
     def _similar_sets_fused(self, queries: torch.Tensor, candidate_actions: torch.Tensor, k: int) -> torch.Tensor:
         """Similar sets by the factorised key distance, with the matchers' tie rules.
