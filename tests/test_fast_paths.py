@@ -266,6 +266,40 @@ def test_fused_kernel_path_equals_the_generic_path_with_random_ties(team_memory,
         assert torch.equal(bounds_f, bounds_g) and torch.equal(actions_f, actions_g)
 
 
+@needs_kernels
+@pytest.mark.parametrize("aggregator", ["mean", "max", "custom"])
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+def test_kernel_aggregation_equals_the_torch_aggregation(team_memory, aggregator, tie_break):
+    """The built-in reductions run in the compiled call; a custom one goes through torch: both
+    decide like the generic path (which always aggregates in torch)."""
+    from lazyq_torch.aggregators import Aggregator
+
+    reduction = (lambda values, valid: values.masked_fill(~valid, 0.0).sum(-1)) if aggregator == "custom" else aggregator
+    matcher = partial(CdistMatcher, kernel=True, tie_break=tie_break)
+    fused = LazyQPolicy(team_memory, matcher=matcher, aggregator=Aggregator(reduction), seed=2)
+    generic = LazyQPolicy(team_memory, matcher=matcher, aggregator=Aggregator(reduction), fused=False, seed=2)
+    queries = sim_situations(3.0, n_envs=20)
+    for _ in range(2):
+        actions_f, bounds_f = fused.decide(queries)
+        actions_g, bounds_g = generic.decide(queries)
+        assert fused._kernel and (fused._kernel_aggregation is None) == (aggregator == "custom")
+        assert torch.equal(bounds_f, bounds_g) and torch.equal(actions_f, actions_g)
+
+
+def test_lazy_kernel_checks_its_inputs():
+    situations, queries = sparse_data(50, 8, 4, seed=0)
+    with pytest.raises(ValueError, match="weighted_actions"):
+        kernels.LazyKernel(situations, torch.zeros(49, 2))
+    with pytest.raises(ValueError, match="neighbours"):
+        kernels.LazyKernel(situations, torch.zeros(50, 2), neighbours=torch.full((50, 3), 50))
+    kernel = kernels.LazyKernel(situations, torch.zeros(50, 2), neighbours=torch.zeros(50, 3, dtype=torch.int64))
+    rules = {"candidate_rule": ("index", (0, 0)), "key_rule": ("index", (0, 0))}
+    with pytest.raises(ValueError, match="columns"):
+        kernel.search(queries, 4, 2, **rules)
+    with pytest.raises(ValueError, match="aggregation"):
+        kernel.search(queries, 4, 3, aggregation="min", **rules)  # no utilities
+
+
 def test_fused_path_without_kernels_equals_kernel_path_on_exact_data(team_memory, kernels_off):
     """On values whose L1 sums are exact in float32, the torch fused path decides like the kernel."""
     memory = team_memory

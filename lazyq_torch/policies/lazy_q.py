@@ -56,11 +56,12 @@ class LazyQPolicy(Policy):
             ``|s - s_i|_1 + w |a_c - a_i|_1`` (the situation part shared by the K candidates of
             a robot). Only with the cdist matcher; ``"auto"`` uses it whenever that is the
             matcher. Results equal the generic path up to float rounding of the distance sums.
-            On CPU, where the compiled kernels build (:mod:`lazyq_torch.matchers.kernels`), both
-            searches of the fused path run there, with the matchers' tie rules and generators:
-            the situation part is computed once per robot for its K candidates, entries whose
-            situation distance alone exceeds every current bound are skipped, and the key
-            distances are summed exactly as a plain L1 search over the key ``[s, w a_c]``.
+            On CPU, where the compiled kernels build (:mod:`lazyq_torch.matchers.kernels`), the
+            whole decision is one call (:class:`~lazyq_torch.matchers.kernels.LazyKernel`): both
+            searches with the matchers' tie rules and one seed draw from each matcher's
+            generator, the built-in aggregations and the comparator, equal bit for bit to the
+            generic path over kernel matchers (key distances summed exactly as a plain L1 search
+            over ``[s, w a_c]``; the situation part computed once per distinct situation).
         seed: seed of the matchers' tie-breaking generators.
 
     ``act(situations (..., D)) -> actions (..., 2)``: any leading shape, e.g. (E, R, D).
