@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: /tmp/runs/fig3
+    dir: results/fig3
   sweep:
     dir: multirun/${experiment.name}
     subdir: ${hydra.job.override_dirname}
@@ -110,7 +110,7 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/tmp/runs/fig3
+    - hydra.run.dir=results/fig3
     - hydra.mode=RUN
     task:
     - experiment=fig3
@@ -133,7 +133,7 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/runs
+    cwd: /work/main
     config_sources:
     - path: hydra.conf
       schema: pkg
@@ -144,7 +144,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /tmp/runs/fig3
+    output_dir: /work/main/results/fig3
     choices:
       experiment: fig3
       memory: single_robot

@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: /tmp/runs/fig4
+    dir: results/fig4
   sweep:
     dir: multirun/${experiment.name}
     subdir: ${hydra.job.override_dirname}
@@ -110,7 +110,7 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/tmp/runs/fig4
+    - hydra.run.dir=results/fig4
     - hydra.mode=RUN
     task:
     - experiment=fig4
@@ -134,7 +134,7 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/runs
+    cwd: /work/main
     config_sources:
     - path: hydra.conf
       schema: pkg
@@ -145,7 +145,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /tmp/runs/fig4
+    output_dir: /work/main/results/fig4
     choices:
       experiment: fig4
       memory: single_robot
