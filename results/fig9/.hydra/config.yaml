@@ -3,6 +3,7 @@ device: cpu
 n_threads: 1
 progress: auto
 tensorboard: true
+derive_seed: true
 sim:
   _target_: lazyq_torch.sim.CMOMMT
   n_envs: 1

@@ -1,9 +1,9 @@
 hydra:
   run:
-    dir: /tmp/runs/fig9
+    dir: results/fig9
   sweep:
-    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}
+    dir: multirun/${experiment.name}
+    subdir: ${hydra.job.override_dirname}
   launcher:
     _target_: hydra._internal.core_plugins.basic_launcher.BasicLauncher
   sweeper:
@@ -110,7 +110,7 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/tmp/runs/fig9
+    - hydra.run.dir=results/fig9
     - hydra.mode=RUN
     task:
     - experiment=fig9
@@ -127,11 +127,13 @@ hydra:
       override_dirname:
         kv_sep: '='
         item_sep: ','
-        exclude_keys: []
+        exclude_keys:
+        - hydra/launcher
+        - hydra.launcher.n_jobs
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/runs
+    cwd: /work/main
     config_sources:
     - path: hydra.conf
       schema: pkg
@@ -142,7 +144,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /tmp/runs/fig9
+    output_dir: /work/main/results/fig9
     choices:
       experiment: fig9
       policy@experiment.policies.acmommt: acmommt
