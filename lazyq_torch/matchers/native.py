@@ -755,6 +755,16 @@ static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t 
     heap_finish(out_d, out_i, w);
 }
 
+/* Merge (d, i) into the canonical ascending list (ld, li) of w entries (padding +inf / -1). */
+static inline void canonical_offer(float* ld, int64_t* li, int64_t w, float d, int64_t i) {
+    if (!(d < ld[w - 1] || (d == ld[w - 1] && (li[w - 1] < 0 || i < li[w - 1])))) return;
+    int64_t j = w - 1;
+    while (j > 0 && (ld[j - 1] > d || (ld[j - 1] == d && (li[j - 1] < 0 || li[j - 1] > i)))) {
+        ld[j] = ld[j - 1]; li[j] = li[j - 1]; j--;
+    }
+    ld[j] = d; li[j] = i;
+}
+
 /* The tie state of one top-w search of a distinct query: its canonical top-(w + 1) (rd, ri:
    width entries) and, when the (w + 1)-th distance ties with the w-th (kth), the entries nearer
    than kth (near_d, near_i) and those at kth (tied, in index order), built on first use from a
@@ -974,7 +984,21 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                     float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
                     if (v > bound) bound = v;
                 }
-                key_topw(ds, Y0, Y1, N, x0, x1, ws, isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY, sd, si);
+                float admit = isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY;
+                if (wc == N || admit <= cd[wc - 1]) {
+                    /* Every entry outside the situation's canonical top-wc has a situation distance
+                       >= cd[wc - 1] >= admit, hence a key distance >= admit: only those wc entries
+                       can enter (with k = 1 the bound is the candidate's own distance: the usual case). */
+                    for (int64_t j = 0; j < ws; j++) { sd[j] = INFINITY; si[j] = -1; }
+                    for (int64_t j = 0; j < wc; j++) {
+                        int64_t i = ci[j];
+                        if (i < 0) continue;
+                        float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+                        if (v < admit) canonical_offer(sd, si, ws, v, i);
+                    }
+                } else {
+                    key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, sd, si);
+                }
                 tie_search ks;
                 tie_search_init(&ks, sd, si, ws < N ? ws : N, k, list_d, list_i, tied, hashes);
                 if (ks.boundary) {
