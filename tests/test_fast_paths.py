@@ -14,6 +14,7 @@ Tests of compiled code skip where no C compiler works.
 from __future__ import annotations
 
 import math
+import warnings
 from functools import partial
 
 import pytest
@@ -284,6 +285,23 @@ def test_kernel_aggregation_equals_the_torch_aggregation(team_memory, aggregator
         actions_g, bounds_g = generic.decide(queries)
         assert fused._kernel and (fused._kernel_aggregation is None) == (aggregator == "custom")
         assert torch.equal(bounds_f, bounds_g) and torch.equal(actions_f, actions_g)
+
+
+def test_a_library_that_does_not_build_warns_once_and_falls_back():
+    calls = []
+
+    def build():
+        calls.append(1)
+        raise OSError("no compiler")
+
+    loader = native.BuildOnce(build, "test library unavailable")
+    with pytest.warns(RuntimeWarning, match="test library unavailable .no compiler."):
+        assert loader.get() is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert loader.get() is None  # remembered: no second build, no second warning
+    assert calls == [1] and loader.failure == "no compiler"
+    native.BuildOnce.instances.remove(loader)  # a test-only loader: keep it out of the after-fork reset
 
 
 def test_lazy_kernel_checks_its_inputs():

@@ -64,6 +64,16 @@ def check_k(k: int) -> int:
     return int(k)
 
 
+def joined(chunks: list[Tensor]) -> Tensor | None:
+    """The tensors of ``chunks`` (added one batch at a time, e.g. one exploration step each) as
+    one, concatenated in place on first use; None when there are none."""
+    if not chunks:
+        return None
+    if len(chunks) > 1:
+        chunks[:] = [torch.cat(chunks)]
+    return chunks[0]
+
+
 class Matcher(abc.ABC):
     """L1 k-nearest-neighbour search over a growing database of keys.
 

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher
+from lazyq_torch.matchers.base import Matcher, joined
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
 
@@ -110,12 +110,7 @@ class CdistMatcher(Matcher):
     @property
     def keys(self) -> Tensor | None:
         """The stored keys (N, D) float32 on the matcher's device, None before any add."""
-        if not self._chunks:
-            return None
-        if len(self._chunks) > 1:
-            # Concatenate lazily: exploration may add one step at a time.
-            self._chunks = [torch.cat(self._chunks)]
-        return self._chunks[0]
+        return joined(self._chunks)
 
     @property
     def uses_kernel(self) -> bool:

@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import ctypes
 import numbers
-import threading
-import warnings
 from typing import Optional
 
 import numpy as np
@@ -39,7 +37,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels, native
-from lazyq_torch.matchers.base import Matcher
+from lazyq_torch.matchers.base import Matcher, joined
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
 SOURCE = r"""
@@ -250,11 +248,6 @@ int64_t lq_ivf_search(const float* Q, int64_t nq, int64_t D, const float* PC, in
 _I64 = ctypes.c_int64
 _PTR = ctypes.c_void_p
 
-_lock = threading.Lock()
-_library: Optional[ctypes.CDLL] = None
-_tried = False
-_failure: Optional[str] = None
-
 SPARSE_MIN_ZERO_FRACTION = 0.5
 """Keys with at least this fraction of zero components are stored sparse (only the other
 components, expanded back during the scan): a scan reads memory more than it computes."""
@@ -273,24 +266,13 @@ def _build() -> ctypes.CDLL:
     return lib
 
 
+_scan = native.BuildOnce(_build, "the KernelIVFMatcher scan does not build, using torch")
+
+
 def library() -> Optional[ctypes.CDLL]:
     """The compiled list scan, built on first use; None when the library kernels are unavailable
     (disabled, or no compiler) or this one does not build (reported once as a ``RuntimeWarning``)."""
-    global _library, _tried, _failure
-    if not native.available():
-        return None
-    if _tried:
-        return _library
-    with _lock:
-        if not _tried:
-            try:
-                _library = _build()
-            except Exception as error:  # any failure means: use torch
-                _failure = str(error)
-                warnings.warn(f"lazyq_torch: the KernelIVFMatcher scan does not build, using torch ({error})",
-                              RuntimeWarning, stacklevel=2)
-            _tried = True
-    return _library
+    return _scan.get() if native.available() else None
 
 
 def available() -> bool:
@@ -426,11 +408,7 @@ class KernelIVFMatcher(Matcher):
     @property
     def keys(self) -> Tensor | None:
         """The stored keys (N, D) float32 on CPU, in order of addition; None before any add."""
-        if not self._chunks:
-            return None
-        if len(self._chunks) > 1:
-            self._chunks = [torch.cat(self._chunks)]
-        return self._chunks[0]
+        return joined(self._chunks)
 
     @property
     def centroids(self) -> Tensor | None:
@@ -446,9 +424,7 @@ class KernelIVFMatcher(Matcher):
             self._list_chunks.append(self._nearest_lists(self.keys[self._n_assigned :], 1)[:, 0].contiguous())
             self._n_assigned = self._ntotal
             self._layout = None
-        if len(self._list_chunks) > 1:
-            self._list_chunks = [torch.cat(self._list_chunks)]
-        return self._list_chunks[0]
+        return joined(self._list_chunks)
 
     def _describe(self) -> str:
         return f"nlist={self.nlist}, nprobe={self.nprobe}, "

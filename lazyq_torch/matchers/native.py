@@ -677,38 +677,43 @@ static void order_entries(const float* ld, const int64_t* li, int64_t n, int64_t
     for (int64_t j = n; j < w; j++) out[j] = -1;
 }
 
-/* Canonical top-w of a dense row (n values; entry j is ids[j], or j when ids is NULL; ids
-   increasing): ascending by (value, entry), padded with (+inf, -1). */
-static void row_topw(const float* row, const int64_t* ids, int64_t n, int64_t w, float* out_d, int64_t* out_i) {
+/* Offer the lanes m of v (entries base + l, the largest indices so far) to the sorted list
+   (w <= SL) while they stay below the admission bound; returns the new bound, at most cap. */
+static inline float sl_offer_lanes(float* ld, int32_t* li, int64_t w, vec v, lanemask m, int64_t base,
+                                   float worst, float cap) {
+    float tmp[LANES];
+    VSTORE(tmp, v);
+    do {
+        int l = __builtin_ctz((unsigned)m);
+        m &= m - 1;
+        if (tmp[l] < worst) {
+            worst = sl_offer(ld, li, w, tmp[l], (int32_t)(base + l));
+            if (worst > cap) worst = cap;
+        }
+    } while (m);
+    return worst;
+}
+
+/* Canonical top-w of a dense row of n values: ascending by (value, index), padded (+inf, -1). */
+static void row_topw(const float* row, int64_t n, int64_t w, float* out_d, int64_t* out_i) {
     if (w <= SL) {
-        float ld[SL]; int32_t li[SL];
+        float ld[SL], tmp[LANES]; int32_t li[SL];
         sl_init(ld, li);
         float worst = INFINITY;
-        float tmp[LANES];
         for (int64_t base = 0; base < n; base += LANES) {
             lanemask valid = valid_lanes(base, n);
             vec v;
             if (base + LANES <= n) v = VLOAD(row + base);
             else { for (int l = 0; l < LANES; l++) tmp[l] = base + l < n ? row[base + l] : INFINITY; v = VLOAD(tmp); }
             lanemask m = VLESS(valid, v, worst);
-            if (!m) continue;
-            VSTORE(tmp, v);
-            do {
-                int l = __builtin_ctz((unsigned)m);
-                m &= m - 1;
-                if (tmp[l] < worst) worst = sl_offer(ld, li, w, tmp[l], (int32_t)(base + l));
-            } while (m);
+            if (m) worst = sl_offer_lanes(ld, li, w, v, m, base, worst, INFINITY);
         }
-        for (int64_t j = 0; j < w; j++) {
-            out_d[j] = ld[j];
-            out_i[j] = li[j] < 0 ? -1 : (ids ? ids[li[j]] : li[j]);
-        }
+        sl_finish(ld, li, w, out_d, out_i);
         return;
     }
     heap_init(out_d, out_i, w);
     for (int64_t j = 0; j < n; j++) heap_offer(out_d, out_i, w, row[j], j);
     heap_finish(out_d, out_i, w);
-    if (ids) for (int64_t j = 0; j < w; j++) if (out_i[j] >= 0) out_i[j] = ids[out_i[j]];
 }
 
 /* Canonical top-w, among the entries whose key distance (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| is
@@ -733,18 +738,9 @@ static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t 
                 v = VLOAD(tmp);
             }
             lanemask m = VLESS(valid, v, worst);
-            if (!m) continue;
-            VSTORE(tmp, v);
-            do {
-                int l = __builtin_ctz((unsigned)m);
-                m &= m - 1;
-                if (tmp[l] < worst) {
-                    worst = sl_offer(ld, li, w, tmp[l], (int32_t)(base + l));
-                    if (worst > admit) worst = admit;
-                }
-            } while (m);
+            if (m) worst = sl_offer_lanes(ld, li, w, v, m, base, worst, admit);
         }
-        for (int64_t j = 0; j < w; j++) { out_d[j] = ld[j]; out_i[j] = li[j]; }
+        sl_finish(ld, li, w, out_d, out_i);
         return;
     }
     heap_init(out_d, out_i, w);
@@ -824,11 +820,8 @@ static void select_boundary(tie_search* s, tie_row t, tentry* buf, int64_t* out)
     } else {
         for (int64_t j = 0; j < m; j++) { tentry e = { kth, (int64_t)tied[j], 0 }; chosen[j] = e; }
     }
-    for (int64_t j = 0; j < near; j++) {
-        tentry e = { s->near_d[j], s->near_i[j], t.random ? tie_key(t, s->near_i[j]) : 0 };
-        tentry_insert(buf, 0, j, e);
-    }
-    for (int64_t j = 0; j < w; j++) out[j] = buf[j].i;
+    order_entries(s->near_d, s->near_i, near, near, t, buf, out);  /* buf[near..w): the chosen, in order */
+    for (int64_t j = near; j < w; j++) out[j] = buf[j].i;
 }
 
 /* out (w,) = the row's entries by the tie rule t. */
@@ -950,7 +943,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
             int64_t u = g0 + g;
             const float* ds = ds8 + g * N;
             /* candidates of the rows of u */
-            row_topw(ds, NULL, N, wc, cd, ci);
+            row_topw(ds, N, wc, cd, ci);
             tie_search cs;
             tie_search_init(&cs, cd, ci, wc, K, list_d, list_i, tied, hashes);
             cs.pool_d = ds; cs.n_pool = N;
@@ -1029,10 +1022,7 @@ done:
 _FLAGS = ["-O3", "-march=native", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
 
 _lock = threading.Lock()
-_library: Optional[ctypes.CDLL] = None
-_tried = False
 _enabled = os.environ.get("LAZYQ_KERNELS", "1").strip().lower() not in ("0", "false", "no", "off")
-_failure: Optional[str] = None
 _pool: Optional[concurrent.futures.ThreadPoolExecutor] = None
 _pool_size = 0
 
@@ -1051,9 +1041,48 @@ def enabled() -> bool:
     return _enabled
 
 
+class BuildOnce:
+    """A compiled library built on first use, once per process (thread-safe).
+
+    Args:
+        build: returns the loaded, declared library; any exception means "use torch".
+        fallback: what the ``RuntimeWarning`` says when the build fails (once; the reason is
+            kept in :attr:`failure`).
+    """
+
+    instances: list["BuildOnce"] = []
+    """Every loader made (module-level singletons), for the after-fork reset."""
+
+    def __init__(self, build: Callable[[], ctypes.CDLL], fallback: str) -> None:
+        BuildOnce.instances.append(self)
+        self._build, self._fallback = build, fallback
+        self._lock = threading.Lock()
+        self._tried = False
+        self.library: Optional[ctypes.CDLL] = None
+        self.failure: Optional[str] = None
+
+    def get(self) -> Optional[ctypes.CDLL]:
+        """The library, building it on the first call; None when it does not build."""
+        if self._tried:
+            return self.library
+        with self._lock:
+            if not self._tried:
+                try:
+                    self.library = self._build()
+                except Exception as error:  # any failure means: use torch
+                    self.failure = str(error)
+                    warnings.warn(f"lazyq_torch: {self._fallback} ({error})", RuntimeWarning, stacklevel=3)
+                self._tried = True
+        return self.library
+
+    def after_fork(self) -> None:
+        """In a forked child: a fresh lock (another thread may have held the parent's)."""
+        self._lock = threading.Lock()
+
+
 def failure() -> Optional[str]:
     """Why the library could not be built or loaded, or None."""
-    return _failure
+    return _kernels.failure
 
 
 def _cpu_signature() -> str:
@@ -1120,7 +1149,9 @@ def compile_library(source: str, name: str) -> ctypes.CDLL:
 
 
 def _build() -> ctypes.CDLL:
-    return compile_library(SOURCE, "lazyq_kernels")
+    lib = compile_library(SOURCE, "lazyq_kernels")
+    _declare(lib)
+    return lib
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -1153,28 +1184,15 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_lazy_sets.restype = _I64
 
 
+_kernels = BuildOnce(_build, "compiled kernels unavailable, using torch fallbacks")
+
+
 def library() -> Optional[ctypes.CDLL]:
     """The loaded kernel library, building it on the first call; None when disabled or unbuildable.
 
     A build failure is reported once as a ``RuntimeWarning`` and remembered (:func:`failure`).
     """
-    global _library, _tried, _failure
-    if not _enabled:
-        return None
-    if _tried:
-        return _library
-    with _lock:
-        if not _tried:
-            try:
-                lib = _build()
-                _declare(lib)
-                _library = lib
-            except Exception as error:  # any failure means: use torch
-                _failure = str(error)
-                warnings.warn(f"lazyq_torch: compiled kernels unavailable, using torch fallbacks ({error})",
-                              RuntimeWarning, stacklevel=2)
-            _tried = True
-    return _library
+    return _kernels.get() if _enabled else None
 
 
 def available() -> bool:
@@ -1227,6 +1245,8 @@ def _after_fork_in_child() -> None:
     """A forked process (parallel sweeps) has none of the parent's pool threads: start afresh."""
     global _pool, _pool_size, _lock
     _pool, _pool_size, _lock = None, 0, threading.Lock()
+    for loader in BuildOnce.instances:
+        loader.after_fork()
 
 
 if hasattr(os, "register_at_fork"):
@@ -1240,6 +1260,7 @@ def check(status: int, name: str) -> None:
 
 __all__: Sequence[str] = [
     "SOURCE",
+    "BuildOnce",
     "available",
     "enabled",
     "failure",
