@@ -31,6 +31,8 @@ from typing import Any, Mapping, Optional, Union
 import torch
 import safetensors.torch
 
+from lazyq_torch.matchers.base import all_finite
+
 __all__ = ["LazyMemory", "MemoryFileError", "explore", "FORMAT_NAME", "FORMAT_VERSION"]
 
 FORMAT_NAME = "lazyq_torch.memory"
@@ -170,7 +172,7 @@ class LazyMemory:
         actions = actions.to(torch.float32)
         next_situations = next_situations.to(torch.float32)
         for name, tensor in (("situations", situations), ("actions", actions), ("next_situations", next_situations)):
-            if not bool(torch.isfinite(tensor).all()):
+            if not all_finite(tensor):
                 raise ValueError(f"{name} must be finite, found NaN or infinity")
         rotation, forward = actions[:, 0], actions[:, 1]
         if not bool(((rotation.abs() <= 1) & (forward >= 0) & (forward <= 1)).all()):

@@ -9,6 +9,7 @@ the same contract.
 from __future__ import annotations
 
 import abc
+import math
 import numbers
 from typing import Any
 
@@ -52,9 +53,21 @@ def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None) -> Tensor:
         raise ValueError(f"{name} must have shape {expected} with D >= 1, got shape {tuple(tensor.shape)}")
     tensor = tensor.to(torch.float32)
     # After the float32 conversion, so float64 values that overflow float32 are caught too.
-    if not bool(torch.isfinite(tensor).all()):
+    if not all_finite(tensor):
         raise ValueError(f"{name} of shape {tuple(tensor.shape)} contain NaN or infinite values")
     return tensor
+
+
+def all_finite(tensor: Tensor) -> bool:
+    """Whether every value of a tensor is finite (no NaN, no +-inf); True for integer tensors.
+
+    One reduction (``aminmax`` propagates NaN, and an infinity is an extreme):
+    ``torch.isfinite(t).all()`` builds boolean tensors in several passes, ~10x slower on CPU.
+    """
+    if not tensor.is_floating_point() or tensor.numel() == 0:
+        return True
+    low, high = torch.aminmax(tensor)
+    return math.isfinite(float(low)) and math.isfinite(float(high))
 
 
 def check_k(k: int) -> int:

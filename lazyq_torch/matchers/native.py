@@ -88,7 +88,7 @@ SOURCE = r"""
 /* Keys of one tile stay in L2 while every query group of a thread scans them. */
 #define TILE_BYTES (192 * 1024)
 
-int64_t lq_version(void) { return 8; }
+int64_t lq_version(void) { return 9; }
 int64_t lq_has_avx512(void) {
 #if defined(__AVX512F__)
     return 1;
@@ -235,6 +235,43 @@ static inline __attribute__((always_inline)) void block_l1(const float* q, int64
     }
 }
 
+/* block_l1 over the components in dims only (a bit set, ascending): exact whenever every
+   component left out is +-0 in all G queries and in all 16 keys (its terms |0 - 0| = +0 would
+   leave acc unchanged). */
+static inline __attribute__((always_inline)) void block_l1_dims(const float* q, int64_t D, const float* kb, int G,
+                                                                uint64_t dims, vec* acc) {
+    for (int g = 0; g < G; g++) acc[g] = VZERO();
+    while (dims) {
+        int64_t j = __builtin_ctzll(dims);
+        dims &= dims - 1;
+        vec kv = VLOAD(kb + j * LANES);
+#pragma GCC unroll 8
+        for (int g = 0; g < G; g++) acc[g] = VADD(acc[g], VABSDIFF(VSET1(q[g * D + j]), kv));
+    }
+}
+
+/* Bit j set when component j of some key of block b is nonzero (D <= 64): cols[b]. */
+static void block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* cols) {
+    for (int64_t b = 0; b < nblocks; b++) {
+        const float* kb = P + b * D * LANES;
+        uint64_t m = 0;
+        for (int64_t j = 0; j < D; j++) {
+            int any = 0;
+            for (int l = 0; l < LANES; l++) any |= kb[j * LANES + l] != 0.0f;
+            m |= (uint64_t)any << j;
+        }
+        cols[b] = m;
+    }
+}
+
+/* Bit j set when component j of some of the G queries q (G, D) is nonzero (D <= 64). */
+static inline uint64_t query_columns(const float* q, int64_t D, int G) {
+    uint64_t m = 0;
+    for (int g = 0; g < G; g++)
+        for (int64_t j = 0; j < D; j++) m |= (uint64_t)(q[g * D + j] != 0.0f) << j;
+    return m;
+}
+
 static inline __attribute__((always_inline)) void topk_scan(
     int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1,
     const topw* t, int64_t s0, float* worst)
@@ -288,6 +325,27 @@ static inline __attribute__((always_inline)) void dense_scan(
     float tmp[LANES];
     for (int64_t b = b0; b < b1; b++) {
         block_l1(q, D, P + b * D * LANES, G, acc);
+        int64_t base = b * LANES, count = n - base < LANES ? n - base : LANES;
+        for (int g = 0; g < G; g++) {
+            if (count == LANES) { VSTORE(out + g * n + base, acc[g]); continue; }
+            VSTORE(tmp, acc[g]);
+            memcpy(out + g * n + base, tmp, sizeof(float) * count);
+        }
+    }
+}
+
+/* dense_scan skipping the components that are zero in the G queries and in a whole block
+   (cols: block_columns): the same values bit for bit, in a fraction of the time on sparse
+   situations. */
+static inline __attribute__((always_inline)) void sparse_scan(
+    int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1, const uint64_t* cols,
+    float* out)
+{
+    vec acc[8];
+    float tmp[LANES];
+    uint64_t qcols = query_columns(q, D, G);
+    for (int64_t b = b0; b < b1; b++) {
+        block_l1_dims(q, D, P + b * D * LANES, G, qcols | cols[b], acc);
         int64_t base = b * LANES, count = n - base < LANES ? n - base : LANES;
         for (int g = 0; g < G; g++) {
             if (count == LANES) { VSTORE(out + g * n + base, acc[g]); continue; }
@@ -478,10 +536,13 @@ static inline void ring_put(float* ring, float dx, float dy, float d, float head
     if (proximity > ring[sector]) ring[sector] = proximity;
 }
 
-/* Environments [e0, e1): situations (E, R, 2S) and observed (E, M) must be zero on entry. */
+/* Environments [e0, e1): situations (E, R, 2S) and observed (E, M) must be zero on entry. With
+   count (E,) given, also the observed targets per environment, and with reward (E,) the team
+   reward sign(count - previous). */
 int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const float* robot_pos,
                  const float* robot_heading, const float* target_pos, const float* sensor_range, float two_pi,
-                 float scale, float* situations, uint8_t* observed) {
+                 float scale, float* situations, uint8_t* observed, const int64_t* previous, int64_t* count,
+                 int64_t* reward) {
     for (int64_t e = e0; e < e1; e++) {
         const float* rp = robot_pos + e * R * 2;
         const float* tp = target_pos + e * M * 2;
@@ -504,6 +565,12 @@ int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const 
                 ring_put(ring + S, dx, dy, d, heading, range, S, two_pi, scale);
             }
         }
+        if (count) {
+            int64_t c = 0;
+            for (int64_t m = 0; m < M; m++) c += seen[m];
+            count[e] = c;
+            if (reward) reward[e] = (c > previous[e]) - (c < previous[e]);
+        }
     }
     return 0;
 }
@@ -518,10 +585,23 @@ static inline float clampf(float x, float lo, float hi) { return x < lo ? lo : (
 static inline float wrapf(float a, float pi, float two_pi) { return py_remainder(a + pi, two_pi) - pi; }
 static inline float norm2(float x, float y) { return sqrtf(fmaf(y, y, x * x)); }
 
+static inline uint32_t mix32(uint32_t x);
+
+/* counter_uniform(seed, stream, episode, t, env, target, 0) of lazyq_torch.sim.rng, from the state
+   after the scalar prefix (seed, stream, episode, t). */
+static inline float target_uniform(uint32_t prefix, int64_t env, int64_t target) {
+    uint32_t h = mix32(mix32(mix32(prefix ^ (uint32_t)env) ^ (uint32_t)target) ^ 0u);
+    return (float)(h >> 8) * (1.0f / 16777216.0f);
+}
+
+/* Robots: rotation and forward speed from the actions, new headings. Targets (move_targets):
+   turn with probability p_turn to a uniform heading, the two uniforms of environment
+   env0 + e and target m drawn from the prefixes turn_prefix and heading_prefix. */
 int64_t lq_step_headings(int64_t E, int64_t R, int64_t M, const float* actions, const float* robot_heading,
                          const float* max_speed, float* robot_heading_out, float* forward_out,
-                         const float* u_turn, const float* u_new, float p_turn, const float* target_heading,
-                         float* target_heading_out, float pi, float two_pi) {
+                         int64_t move_targets, uint32_t turn_prefix, uint32_t heading_prefix, int64_t env0,
+                         float p_turn, const float* target_heading, float* target_heading_out, float pi,
+                         float two_pi) {
     for (int64_t e = 0; e < E; e++)
         for (int64_t r = 0; r < R; r++) {
             int64_t i = e * R + r;
@@ -529,9 +609,13 @@ int64_t lq_step_headings(int64_t E, int64_t R, int64_t M, const float* actions, 
             forward_out[i] = clampf(actions[2 * i + 1], 0.0f, 1.0f) * max_speed[r];
             robot_heading_out[i] = wrapf(robot_heading[i] + rotation, pi, two_pi);
         }
-    if (u_turn)
-        for (int64_t i = 0; i < E * M; i++)
-            target_heading_out[i] = u_turn[i] < p_turn ? wrapf(two_pi * u_new[i], pi, two_pi) : target_heading[i];
+    if (move_targets)
+        for (int64_t e = 0; e < E; e++)
+            for (int64_t m = 0; m < M; m++) {
+                int64_t i = e * M + m;
+                target_heading_out[i] = target_uniform(turn_prefix, env0 + e, m) < p_turn
+                    ? wrapf(two_pi * target_uniform(heading_prefix, env0 + e, m), pi, two_pi) : target_heading[i];
+            }
     return 0;
 }
 
@@ -911,6 +995,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
             *ci = NULL, *si = NULL;
     float *Qu = NULL, *ds8 = NULL, *list_d = NULL, *keyd = NULL, *cd = NULL, *sd = NULL;
     uint32_t *tied = NULL, *hashes = NULL;
+    uint64_t* cols = NULL;
     const float *Y0 = Y, *Y1 = Y + N;
     tentry* buf = NULL;
 #define LQ_ALLOC(p, type, count) do { p = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)); if (!p) goto done; } while (0)
@@ -922,6 +1007,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
     LQ_ALLOC(buf, tentry, wmax + 1);
     LQ_ALLOC(pair_entry, int64_t, B * K); LQ_ALLOC(slot_pair, int64_t, B * K);
     LQ_ALLOC(slot_start, int64_t, B * K + 1); LQ_ALLOC(slot_list, int64_t, B * K);
+    if (D <= 64) { LQ_ALLOC(cols, uint64_t, nblocks); block_columns(P, D, nblocks, cols); }
     U = lq_unique_rows(Q, B, D, inverse, first);
     if (U < 0) goto done;
     LQ_ALLOC(Qu, float, U * D);
@@ -937,7 +1023,10 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
 
     for (int64_t g0 = 0; g0 < U; g0 += 8) {
         int64_t G = U - g0 < 8 ? U - g0 : 8;
-        if (G == 8) dense_scan(8, Qu + g0 * D, D, P, N, 0, nblocks, ds8);
+        if (cols) {
+            if (G == 8) sparse_scan(8, Qu + g0 * D, D, P, N, 0, nblocks, cols, ds8);
+            else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qu + (g0 + g) * D, D, P, N, 0, nblocks, cols, ds8 + g * N);
+        } else if (G == 8) dense_scan(8, Qu + g0 * D, D, P, N, 0, nblocks, ds8);
         else for (int64_t g = 0; g < G; g++) dense_scan(1, Qu + (g0 + g) * D, D, P, N, 0, nblocks, ds8 + g * N);
         for (int64_t g = 0; g < G; g++) {
             int64_t u = g0 + g;
@@ -1014,7 +1103,7 @@ done:
 #undef LQ_ALLOC
     free(inverse); free(first); free(row_start); free(row_list); free(stamp); free(pair_of); free(pair_entry);
     free(slot_pair); free(slot_start); free(slot_list); free(list_i); free(ci); free(si);
-    free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes);
+    free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes); free(cols);
     return status;
 }
 """
@@ -1168,10 +1257,10 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_unique_rows_sorted.argtypes = [_PTR, _I64, _I64, _PTR, _PTR]
     lib.lq_unique_rows_sorted.restype = _I64
     lib.lq_sense.argtypes = [_I64, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, ctypes.c_float, ctypes.c_float,
-                             _PTR, _PTR]
+                             _PTR, _PTR, _PTR, _PTR, _PTR]
     lib.lq_sense.restype = _I64
-    lib.lq_step_headings.argtypes = [_I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, ctypes.c_float, _PTR,
-                                     _PTR, ctypes.c_float, ctypes.c_float]
+    lib.lq_step_headings.argtypes = [_I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, ctypes.c_uint32,
+                                     ctypes.c_uint32, _I64, ctypes.c_float, _PTR, _PTR, ctypes.c_float, ctypes.c_float]
     lib.lq_step_headings.restype = _I64
     lib.lq_step_positions.argtypes = [_I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR, _PTR, _PTR,
                                       _PTR, _PTR, _PTR, _PTR, _PTR]

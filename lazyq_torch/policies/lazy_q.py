@@ -22,7 +22,7 @@ import torch
 
 from lazyq_torch.aggregators import Aggregator, masked_max, masked_mean, masked_min
 from lazyq_torch.matchers import CdistMatcher, Matcher, kernels, make_matcher
-from lazyq_torch.matchers.base import as_matrix
+from lazyq_torch.matchers.base import all_finite, as_matrix
 from lazyq_torch.matchers.cdist import torch_threads
 from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 from lazyq_torch.memory import LazyMemory
@@ -180,7 +180,7 @@ class LazyQPolicy(Policy):
                 f"situations must have shape (..., {d_memory}) to match the memory's situation dimension "
                 f"D={d_memory}, got {tuple(situations.shape)}"
             )
-        if not torch.isfinite(situations).all():
+        if not all_finite(situations):
             raise ValueError("situations must be finite (got NaN or inf)")
         lead = situations.shape[:-1]
         queries = situations.reshape(-1, d_query)[:, :d_memory].to(torch.float32)

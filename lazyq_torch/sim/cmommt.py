@@ -14,8 +14,9 @@ from typing import Optional, Union
 import torch
 
 from lazyq_torch.matchers import native
+from lazyq_torch.matchers.base import all_finite
 from lazyq_torch.matchers.cdist import torch_threads
-from lazyq_torch.sim.rng import counter_uniform
+from lazyq_torch.sim.rng import counter_prefix, counter_uniform
 
 TensorLike = Union[float, int, torch.Tensor]
 
@@ -161,7 +162,7 @@ class CMOMMT:
             t = t.expand(n).clone()
         if t.shape != (n,):
             raise ValueError(f"{name} must be a float or a tensor of shape ({n},) [{what}], got shape {tuple(t.shape)}")
-        if not torch.isfinite(t).all():
+        if not all_finite(t):
             raise ValueError(f"{name} must be finite, got {value}")
         return t
 
@@ -285,7 +286,7 @@ class CMOMMT:
                 value = value.expand(shapes[name]).clone()
             except RuntimeError as err:
                 raise ValueError(f"{name} must broadcast to shape {shapes[name]}, got {tuple(value.shape)}") from err
-            if not torch.isfinite(value).all():
+            if not all_finite(value):
                 raise ValueError(f"{name} must be finite")
             setattr(self, name, value)
         if self.episode < 0:
@@ -310,7 +311,7 @@ class CMOMMT:
         if tuple(actions.shape) != expected:
             raise ValueError(f"actions must have shape (E, R, 2) = {expected}, got {tuple(actions.shape)}")
         actions = actions.to(torch.float32)
-        if not torch.isfinite(actions).all():
+        if not all_finite(actions):
             raise ValueError("actions must be finite (got NaN or inf)")
         if self.device.type == "cpu":
             lib = native.library()
@@ -340,29 +341,24 @@ class CMOMMT:
 
     def _step_native(self, lib, actions: torch.Tensor, threads: int = 1) -> StepResult:
         """:meth:`step` in the compiled kernels (CPU): the same float32 operations in the same
-        order, torch computing only the cos / sin of the headings (bit-identical trajectories,
-        checked in tests/test_fast_paths.py)."""
+        order and the same counter-based uniforms, torch computing only the cos / sin of the
+        headings (bit-identical trajectories, checked in tests/test_fast_paths.py)."""
         E, R, M = self.n_envs, self.n_robots, self.n_targets
-        pointer = native.pointer
         actions = actions.contiguous()
         robot_heading = torch.empty(E, R)
         forward = torch.empty(E, R)
-        self.t += 1
+        t = self.t + 1
         move_targets = not self.static_targets and M > 0
         target_heading = self.target_heading.contiguous()
-        if move_targets:
-            u_turn = self._uniform(_STREAM_TARGET_TURN, self._target_ids)
-            u_new = self._uniform(_STREAM_TARGET_NEW_HEADING, self._target_ids)
-            turned_heading = torch.empty(E, M)
-            turn_args = (pointer(u_turn), pointer(u_new))
-        else:
-            turned_heading = target_heading
-            turn_args = (None, None)
+        turned_heading = torch.empty(E, M) if move_targets else target_heading
+        prefixes = (counter_prefix(self.seed, _STREAM_TARGET_TURN, self.episode, t),
+                    counter_prefix(self.seed, _STREAM_TARGET_NEW_HEADING, self.episode, t)) if move_targets else (0, 0)
         pi, two_pi, _ = self._float32_constants
-        native.check(lib.lq_step_headings(E, R, M, pointer(actions), pointer(self.robot_heading.contiguous()),
-                                          pointer(self.robot_max_speed), pointer(robot_heading), pointer(forward),
-                                          *turn_args, self._p_turn32, pointer(target_heading),
-                                          pointer(turned_heading), pi, two_pi), "lq_step_headings")
+        native.check(lib.lq_step_headings(E, R, M, actions.data_ptr(), self.robot_heading.contiguous().data_ptr(),
+                                          self.robot_max_speed.data_ptr(), robot_heading.data_ptr(), forward.data_ptr(),
+                                          int(move_targets), *prefixes, self.env_offset, self._p_turn32,
+                                          target_heading.data_ptr(), turned_heading.data_ptr(), pi, two_pi),
+                     "lq_step_headings")
         robot_cos, robot_sin = robot_heading.cos(), robot_heading.sin()
         robot_pos = torch.empty(E, R, 2)
         if move_targets:
@@ -372,21 +368,20 @@ class CMOMMT:
             target_cos = target_sin = target_pos = target_heading_out = turned_heading
         old_robot_pos, old_target_pos = self.robot_pos.contiguous(), self.target_pos.contiguous()
         target_speed = self.target_speed.contiguous()
+        args = (R, M, old_robot_pos.data_ptr(), robot_cos.data_ptr(), robot_sin.data_ptr(), forward.data_ptr(),
+                robot_pos.data_ptr(), int(move_targets), old_target_pos.data_ptr(), turned_heading.data_ptr(),
+                target_cos.data_ptr(), target_sin.data_ptr(), target_speed.data_ptr(), target_pos.data_ptr(),
+                target_heading_out.data_ptr(), self.arena_radius.data_ptr())
 
         def task(start: int, stop: int) -> None:
-            native.check(lib.lq_step_positions(
-                start, stop, R, M, pointer(old_robot_pos), pointer(robot_cos), pointer(robot_sin), pointer(forward),
-                pointer(robot_pos), int(move_targets), pointer(old_target_pos), pointer(turned_heading),
-                pointer(target_cos), pointer(target_sin), pointer(target_speed), pointer(target_pos),
-                pointer(target_heading_out), pointer(self.arena_radius)), "lq_step_positions")
+            native.check(lib.lq_step_positions(start, stop, *args), "lq_step_positions")
 
         native.run_parallel(task, E, 1 if E * (R + M) < 200_000 else threads)
+        self.t = t
         self.robot_heading, self.robot_pos = robot_heading, robot_pos
         if move_targets:
             self.target_pos, self.target_heading = target_pos, target_heading_out
-        situations, observed = self._sense_native(lib, threads)
-        count = observed.sum(-1)
-        reward = torch.sign(count - self.count)
+        situations, observed, count, reward = self._sense_native(lib, threads, previous_count=self.count)
         self.observed, self.count = observed, count
         return StepResult(situations=situations, observed=observed, count=count, reward=reward)
 
@@ -474,7 +469,8 @@ class CMOMMT:
                 return self._sense_native(lib)
         return self._sense_torch()
 
-    def _sense_native(self, lib, threads: Optional[int] = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _sense_native(self, lib, threads: Optional[int] = None, previous_count: Optional[torch.Tensor] = None):
+        """Situations and observed (with ``previous_count`` (E,) also count and reward) in the kernel."""
         E, R, M, S = self.n_envs, self.n_robots, self.n_targets, self.n_sectors
         robot_pos = self.robot_pos.contiguous()
         robot_heading = self.robot_heading.contiguous()
@@ -482,16 +478,25 @@ class CMOMMT:
         sensor_range = self.sensor_range.contiguous()
         situations = torch.zeros(E, R, 2 * S)
         observed = torch.zeros(E, M, dtype=torch.bool)
+        with_reward = previous_count is not None
+        if with_reward:
+            previous_count = previous_count.contiguous()
+            count, reward = torch.empty(E, dtype=torch.int64), torch.empty(E, dtype=torch.int64)
+            rewards = (previous_count.data_ptr(), count.data_ptr(), reward.data_ptr())
+        else:
+            rewards = (None, None, None)
         # Python floats become float32 scalars in the torch version's ops.
         _, two_pi, scale = self._float32_constants
+        args = (R, M, S, robot_pos.data_ptr(), robot_heading.data_ptr(), target_pos.data_ptr(), sensor_range.data_ptr(),
+                two_pi, scale, situations.data_ptr(), observed.data_ptr(), *rewards)
 
         def task(start: int, stop: int) -> None:
-            native.check(lib.lq_sense(start, stop, R, M, S, native.pointer(robot_pos), native.pointer(robot_heading),
-                                      native.pointer(target_pos), native.pointer(sensor_range), two_pi, scale,
-                                      native.pointer(situations), native.pointer(observed)), "lq_sense")
+            native.check(lib.lq_sense(start, stop, *args), "lq_sense")
 
         work = E * R * (M + R)
         native.run_parallel(task, E, 1 if work < 200_000 else (threads or native.n_threads()))
+        if with_reward:
+            return situations, observed, count, reward
         return situations, observed
 
     def _sense_torch(self) -> tuple[torch.Tensor, torch.Tensor]:

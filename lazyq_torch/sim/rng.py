@@ -120,6 +120,12 @@ def _split_prefix(seed: int, counters: tuple) -> tuple[int, tuple]:
     return h, ()
 
 
+def counter_prefix(seed: int, *counters: int) -> int:
+    """The sponge's 32-bit state after ``seed`` and the integer ``counters`` (what the compiled
+    kernels continue from with their own tensor counters)."""
+    return _split_prefix(seed, counters)[0]
+
+
 def counter_hash(seed: int, *counters: Counter, device: torch.device | str = "cpu") -> torch.Tensor:
     """32-bit hash of ``seed`` and the counters, broadcast over tensor counters.
 
