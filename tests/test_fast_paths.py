@@ -167,6 +167,34 @@ def test_lazy_sets_equal_two_kernel_searches(tie_break, n_entries, K, k, bound):
 
 
 @needs_kernels
+@pytest.mark.parametrize("dim", [32, 64, 65])
+def test_lazy_sets_skip_only_zero_components(dim):
+    """The situation distances skip the components that are zero in a whole block of keys and in
+    the queries (D <= 64): very sparse keys sorted so blocks share their few components, signed
+    zeros, a component used by one key only; D = 65 takes the dense loop. Same sets either way."""
+    generator = torch.Generator().manual_seed(dim)
+    n = 200
+    situations = torch.zeros(n, dim)
+    columns = torch.randint(0, 4, (n,), generator=generator).sort().values * (dim // 4)
+    values = torch.randint(1, 5, (n,), generator=generator).float() / 4
+    situations[torch.arange(n), columns] = values * (torch.rand(n, generator=generator) > 0.4)
+    situations[::9] = -0.0  # negative zeros equal +0
+    situations[n - 1, dim - 1] = 0.5  # a component only the last block has
+    queries = situations[torch.randint(0, n, (60,), generator=generator)].clone()
+    queries[::5, dim // 2 + 1] = 0.25  # a component no key has
+    queries[::7] = -0.0
+    weighted = torch.rand((n, 2), generator=generator) - 0.5
+    from lazyq_torch.matchers.ties import draw_tie_seeds
+
+    rules = [("random", draw_tie_seeds(torch.Generator().manual_seed(seed))) for seed in (5, 6)]
+    candidates, similar = kernels.lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
+                                            key_rule=rules[1])
+    expected_candidates, expected_similar = two_kernel_searches(queries, situations, weighted, 10, 5, "random", 5)
+    assert torch.equal(candidates, expected_candidates)
+    assert torch.equal(similar, expected_similar)
+
+
+@needs_kernels
 def test_lazy_sets_split_over_threads_is_identical():
     situations, queries = sparse_data(500, 32, 400, seed=3)
     weighted = torch.rand(500, 2)
