@@ -847,12 +847,11 @@ static inline void canonical_offer(float* ld, int64_t* li, int64_t w, float d, i
 
 /* The tie state of one top-w search of a distinct query: its canonical top-(w + 1) (rd, ri:
    width entries) and, when the (w + 1)-th distance ties with the w-th (kth), the entries nearer
-   than kth (near_d, near_i) and those at kth (tied, in index order), built on first use from a
-   pool (pool_d over entries pool_i, or 0 .. n_pool - 1 when NULL, in index order) that holds
-   every entry at a distance <= kth. */
+   than kth (near_d, near_i) and those at kth (tied, in index order), built on first use from the
+   dense distances pool_d of entries 0 .. n_pool - 1. */
 typedef struct {
     const float* rd; const int64_t* ri; int64_t width, w;
-    const float* pool_d; const int64_t* pool_i; int64_t n_pool;
+    const float* pool_d; int64_t n_pool;
     int boundary, runs, built;
     int64_t n_near, n_tied; float* near_d; int64_t* near_i; uint32_t* tied; uint32_t* hashes;
 } tie_search;
@@ -860,13 +859,62 @@ typedef struct {
 static void tie_search_init(tie_search* s, const float* rd, const int64_t* ri, int64_t width, int64_t w,
                             float* near_d, int64_t* near_i, uint32_t* tied, uint32_t* hashes) {
     s->rd = rd; s->ri = ri; s->width = width; s->w = w;
-    s->pool_d = NULL; s->pool_i = NULL; s->n_pool = 0;
+    s->pool_d = NULL; s->n_pool = 0;
     s->near_d = near_d; s->near_i = near_i; s->tied = tied; s->hashes = hashes;
     s->built = 0; s->n_near = 0; s->n_tied = 0;
     s->boundary = width > w && rd[w] == rd[w - 1] && isfinite(rd[w - 1]);
     int64_t have = width < w ? width : w;
     s->runs = 0;
     for (int64_t j = 1; j < have; j++) if (rd[j] == rd[j - 1] && isfinite(rd[j])) { s->runs = 1; break; }
+}
+
+/* Split the dense row v[0..n) at kth: the entries below it (values and indices) and those equal
+   to it (indices), both in index order. */
+static void split_at(const float* v, int64_t n, float kth, float* near_d, int64_t* near_i, int64_t* n_near,
+                     uint32_t* tied, int64_t* n_tied) {
+    int64_t nn = 0, nt = 0, j = 0;
+#if defined(__AVX512F__)
+    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    const __m512 vk = _mm512_set1_ps(kth);
+    for (; j < n; j += LANES) {
+        __mmask16 valid = n - j >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (n - j)) - 1u);
+        __m512 x = _mm512_maskz_loadu_ps(valid, v + j);
+        __mmask16 lt = _mm512_mask_cmp_ps_mask(valid, x, vk, _CMP_LT_OQ);
+        __mmask16 eq = _mm512_mask_cmp_ps_mask(valid, x, vk, _CMP_EQ_OQ);
+        while (lt) {
+            int l = __builtin_ctz((unsigned)lt);
+            lt &= lt - 1;
+            near_d[nn] = v[j + l]; near_i[nn++] = j + l;
+        }
+        _mm512_mask_compressstoreu_epi32(tied + nt, eq, _mm512_add_epi32(lane, _mm512_set1_epi32((int)j)));
+        nt += __builtin_popcount((unsigned)eq);
+    }
+#else
+    for (; j < n; j++) {
+        if (v[j] < kth) { near_d[nn] = v[j]; near_i[nn++] = j; }
+        else if (v[j] == kth) tied[nt++] = (uint32_t)j;
+    }
+#endif
+    *n_near = nn; *n_tied = nt;
+}
+
+/* pass[0..) = the positions j < T with h[j] < cut (cut <= 2^32 - 1), in order; returns their count. */
+static int64_t below_cut(const uint32_t* h, int64_t T, uint32_t cut, int32_t* pass) {
+    int64_t count = 0, j = 0;
+#if defined(__AVX512F__)
+    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    const __m512i vc = _mm512_set1_epi32((int)cut);
+    for (; j < T; j += LANES) {
+        __mmask16 valid = T - j >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (T - j)) - 1u);
+        __m512i x = _mm512_maskz_loadu_epi32(valid, h + j);
+        __mmask16 m = _mm512_mask_cmplt_epu32_mask(valid, x, vc);
+        _mm512_mask_compressstoreu_epi32(pass + count, m, _mm512_add_epi32(lane, _mm512_set1_epi32((int)j)));
+        count += __builtin_popcount((unsigned)m);
+    }
+#else
+    for (; j < T; j++) { pass[count] = (int32_t)j; count += h[j] < cut; }
+#endif
+    return count;
 }
 
 /* Boundary rows: every entry nearer than kth, then the w - n_near tied entries of smallest
@@ -887,9 +935,7 @@ static void select_boundary(tie_search* s, tie_row t, tentry* buf, int64_t* out)
         uint64_t cut = T > 4 * m ? ((uint64_t)(2 * m + 8) << 32) / (uint64_t)T : (1ull << 32);
         int64_t n_pass = 0;
         int32_t* pass = (int32_t*)(h + T);
-        if (cut < (1ull << 32)) {
-            for (int64_t j = 0; j < T; j++) { pass[n_pass] = (int32_t)j; n_pass += (uint64_t)h[j] < cut; }
-        }
+        if (cut < (1ull << 32)) n_pass = below_cut(h, T, (uint32_t)cut, pass);
         if (n_pass < m) { n_pass = T; for (int64_t j = 0; j < T; j++) pass[j] = (int32_t)j; }
         uint32_t threshold = UINT32_MAX;
         for (int64_t q = 0; q < n_pass; q++) {
@@ -913,15 +959,8 @@ static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) 
     int64_t w = s->w, have = s->width < w ? s->width : w;
     if (s->boundary) {
         if (!s->built) {
-            float kth = s->rd[w - 1];
-            int64_t n_near = 0, n_tied = 0;
-            for (int64_t j = 0; j < s->n_pool; j++) {
-                float v = s->pool_d[j];
-                int64_t i = s->pool_i ? s->pool_i[j] : j;
-                if (v < kth) { s->near_d[n_near] = v; s->near_i[n_near++] = i; }
-                else if (v == kth) s->tied[n_tied++] = (uint32_t)i;
-            }
-            s->n_near = n_near; s->n_tied = n_tied; s->built = 1;
+            split_at(s->pool_d, s->n_pool, s->rd[w - 1], s->near_d, s->near_i, &s->n_near, s->tied, &s->n_tied);
+            s->built = 1;
         }
         select_boundary(s, t, buf, out);
         return;
