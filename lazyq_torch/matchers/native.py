@@ -854,11 +854,14 @@ typedef struct {
     const float* pool_d; int64_t n_pool;
     int boundary, runs, built;
     int64_t n_near, n_tied; float* near_d; int64_t* near_i; uint32_t* tied; uint32_t* hashes;
+    uint64_t* sel_key; uint32_t* sel_id;  /* w entries each */
 } tie_search;
 
 static void tie_search_init(tie_search* s, const float* rd, const int64_t* ri, int64_t width, int64_t w,
-                            float* near_d, int64_t* near_i, uint32_t* tied, uint32_t* hashes) {
+                            float* near_d, int64_t* near_i, uint32_t* tied, uint32_t* hashes,
+                            uint64_t* sel_key, uint32_t* sel_id) {
     s->rd = rd; s->ri = ri; s->width = width; s->w = w;
+    s->sel_key = sel_key; s->sel_id = sel_id;
     s->pool_d = NULL; s->n_pool = 0;
     s->near_d = near_d; s->near_i = near_i; s->tied = tied; s->hashes = hashes;
     s->built = 0; s->n_near = 0; s->n_tied = 0;
@@ -930,23 +933,33 @@ static void select_boundary(tie_search* s, tie_row t, tentry* buf, int64_t* out)
         uint32_t a = t.a;
         for (int64_t j = 0; j < T; j++) h[j] = mix32(a ^ tied[j]);
         /* The m smallest keys have the m smallest high halves (up to equal ones): keep only the
-           entries below a cut that about 2m of the T uniform hashes pass (exact whenever at
-           least m pass; otherwise every entry is examined). */
-        uint64_t cut = T > 4 * m ? ((uint64_t)(2 * m + 8) << 32) / (uint64_t)T : (1ull << 32);
+           entries below a cut that about m + 2 sqrt(m) + 4 of the T uniform hashes pass (exact
+           whenever at least m pass; otherwise every entry is examined). */
+        int64_t expect = m + 2 * (int64_t)sqrt((double)m) + 4;
+        uint64_t cut = T > 2 * expect ? ((uint64_t)expect << 32) / (uint64_t)T : (1ull << 32);
         int64_t n_pass = 0;
         int32_t* pass = (int32_t*)(h + T);
         if (cut < (1ull << 32)) n_pass = below_cut(h, T, (uint32_t)cut, pass);
         if (n_pass < m) { n_pass = T; for (int64_t j = 0; j < T; j++) pass[j] = (int32_t)j; }
-        uint32_t threshold = UINT32_MAX;
+        /* the m smallest (key, index), ascending, by insertion into (sk, si) */
+        uint64_t* sk = s->sel_key;
+        uint32_t* si = s->sel_id;
         for (int64_t q = 0; q < n_pass; q++) {
             int64_t j = pass[q];
-            if (count == m && h[j] > threshold) continue;
-            tentry e = { kth, (int64_t)tied[j], ((uint64_t)h[j] << 31) | (uint64_t)(mix32(t.b ^ tied[j]) >> 1) };
-            if (count < m) tentry_insert(chosen, 0, count++, e);
-            else if (tentry_lt(e, chosen[m - 1])) tentry_insert(chosen, 0, m - 1, e);
+            uint64_t high = (uint64_t)h[j] << 31;
+            if (count == m && high > sk[m - 1]) continue;  /* the low half is < 2^31 */
+            uint64_t key = high | (uint64_t)(mix32(t.b ^ tied[j]) >> 1);
+            uint32_t id = tied[j];
+            int64_t pos;
+            if (count < m) pos = count++;
+            else if (key < sk[m - 1] || (key == sk[m - 1] && id < si[m - 1])) pos = m - 1;
             else continue;
-            if (count == m) threshold = (uint32_t)(chosen[m - 1].key >> 31);
+            while (pos > 0 && (key < sk[pos - 1] || (key == sk[pos - 1] && id < si[pos - 1]))) {
+                sk[pos] = sk[pos - 1]; si[pos] = si[pos - 1]; pos--;
+            }
+            sk[pos] = key; si[pos] = id;
         }
+        for (int64_t j = 0; j < m; j++) { tentry e = { kth, (int64_t)si[j], sk[j] }; chosen[j] = e; }
     } else {
         for (int64_t j = 0; j < m; j++) { tentry e = { kth, (int64_t)tied[j], 0 }; chosen[j] = e; }
     }
@@ -1034,7 +1047,8 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
             *ci = NULL, *si = NULL;
     float *Qu = NULL, *ds8 = NULL, *list_d = NULL, *keyd = NULL, *cd = NULL, *sd = NULL;
     uint32_t *tied = NULL, *hashes = NULL;
-    uint64_t* cols = NULL;
+    uint64_t *cols = NULL, *sel_key = NULL;
+    uint32_t* sel_id = NULL;
     const float *Y0 = Y, *Y1 = Y + N;
     tentry* buf = NULL;
 #define LQ_ALLOC(p, type, count) do { p = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)); if (!p) goto done; } while (0)
@@ -1043,7 +1057,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
     LQ_ALLOC(tied, uint32_t, N); LQ_ALLOC(hashes, uint32_t, 2 * N);
     LQ_ALLOC(keyd, float, N); LQ_ALLOC(stamp, int64_t, N); LQ_ALLOC(pair_of, int64_t, N);
     LQ_ALLOC(cd, float, wc); LQ_ALLOC(ci, int64_t, wc); LQ_ALLOC(sd, float, ws); LQ_ALLOC(si, int64_t, ws);
-    LQ_ALLOC(buf, tentry, wmax + 1);
+    LQ_ALLOC(buf, tentry, wmax + 1); LQ_ALLOC(sel_key, uint64_t, wmax + 1); LQ_ALLOC(sel_id, uint32_t, wmax + 1);
     LQ_ALLOC(pair_entry, int64_t, B * K); LQ_ALLOC(slot_pair, int64_t, B * K);
     LQ_ALLOC(slot_start, int64_t, B * K + 1); LQ_ALLOC(slot_list, int64_t, B * K);
     if (D <= 64) { LQ_ALLOC(cols, uint64_t, nblocks); block_columns(P, D, nblocks, cols); }
@@ -1073,7 +1087,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
             /* candidates of the rows of u */
             row_topw(ds, N, wc, cd, ci);
             tie_search cs;
-            tie_search_init(&cs, cd, ci, wc, K, list_d, list_i, tied, hashes);
+            tie_search_init(&cs, cd, ci, wc, K, list_d, list_i, tied, hashes, sel_key, sel_id);
             cs.pool_d = ds; cs.n_pool = N;
             int64_t n_pairs = 0;
             for (int64_t r = row_start[u]; r < row_start[u + 1]; r++) {
@@ -1121,7 +1135,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                     key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, sd, si);
                 }
                 tie_search ks;
-                tie_search_init(&ks, sd, si, ws < N ? ws : N, k, list_d, list_i, tied, hashes);
+                tie_search_init(&ks, sd, si, ws < N ? ws : N, k, list_d, list_i, tied, hashes, sel_key, sel_id);
                 if (ks.boundary) {
                     for (int64_t i = 0; i < N; i++) keyd[i] = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
                     ks.pool_d = keyd; ks.n_pool = N;
@@ -1143,6 +1157,7 @@ done:
     free(inverse); free(first); free(row_start); free(row_list); free(stamp); free(pair_of); free(pair_entry);
     free(slot_pair); free(slot_start); free(slot_list); free(list_i); free(ci); free(si);
     free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes); free(cols);
+    free(sel_key); free(sel_id);
     return status;
 }
 """
