@@ -488,6 +488,28 @@ def test_native_sensing_on_random_states_equals_torch():
     assert math.isclose(float(torch.tensor(TWO_PI, dtype=torch.float32)), 6.2831854820251465)
 
 
+@needs_kernels
+@pytest.mark.parametrize("n_sectors", [16, 7, 1])
+def test_native_sensing_on_sector_edges_equals_torch(n_sectors):
+    """Bearings on and a few ulps either side of every sector edge (where the kernel's fast
+    approximate angle must defer to atan2f), at the wrap, and targets on the robot itself."""
+    n_targets = 3 * n_sectors + 2
+    sim = CMOMMT(8, 1, n_targets, arena_radius=3.0, n_sectors=n_sectors, sensor_range=2.0)
+    headings = torch.tensor([0.0, 0.3, -1.1, 3.1, -3.14159, 2.0, 1e-7, -2.5])
+    edges = torch.arange(n_sectors, dtype=torch.float64) * (2 * math.pi / n_sectors)
+    angles = []
+    for heading in headings.tolist():
+        around = torch.cat([edges - 3e-7, edges, edges + 3e-7]) + heading
+        angles.append(torch.cat([around, torch.tensor([heading + math.pi, 0.0])]))
+    angles = torch.stack(angles)  # (E, M)
+    radius = torch.full_like(angles, 0.75)
+    radius[:, -1] = 0.0  # a target on the robot: atan2(0, 0)
+    target_pos = torch.stack([radius * angles.cos(), radius * angles.sin()], dim=-1).float()
+    sim.set_state(robot_pos=torch.zeros(8, 1, 2), robot_heading=headings[:, None], target_pos=target_pos)
+    fast, dense = sim._sense(), dense_sense(sim)
+    assert torch.equal(fast[0], dense[0]) and torch.equal(fast[1], dense[1])
+
+
 def test_simulator_without_kernels_is_identical(kernels_off):
     kwargs = WORLDS[3]
     without = trajectory(CMOMMT(**kwargs), 20, seed=1)

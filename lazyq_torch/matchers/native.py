@@ -522,34 +522,110 @@ int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inv
    remainder (exact fmod), sector floor(bearing * (S / 2 pi)) clamped, proximity 1 - d / range,
    max per sector. tests/test_fast_paths.py checks it against torch bit for bit. */
 static inline float py_remainder(float a, float b) {
-    float m = fmodf(a, b);
+    /* Python's a % b for b > 0 as torch.remainder computes it: fmodf, exact, taken directly
+       when |a| < 2b (Sterbenz: |a| - b is exact for b <= |a| < 2b). */
+    float m, aa = fabsf(a);
+    if (aa < b) m = a;
+    else if (aa < 2.0f * b) m = a - copysignf(b, a);
+    else m = fmodf(a, b);
     if (m != 0.0f && ((b < 0.0f) != (m < 0.0f))) m += b;
     return m;
 }
 
+static inline int64_t sector_of(float bearing_world, float heading, int64_t S, float two_pi, float scale) {
+    float bearing = py_remainder(bearing_world - heading, two_pi);
+    int64_t sector = (int64_t)floorf(bearing * scale);
+    return sector < 0 ? 0 : (sector > S - 1 ? S - 1 : sector);
+}
+
+/* atan2(y, x) within 1.3e-5 (Abramowitz & Stegun 4.4.49 on [0, 1], float evaluation), for
+   max(|x|, |y|) >= 1e-30. */
+static inline float atan2_near(float y, float x) {
+    float ax = fabsf(x), ay = fabsf(y);
+    float z = (ax < ay ? ax : ay) / (ax < ay ? ay : ax), s = z * z;
+    float p = ((((0.0208351f * s - 0.0851330f) * s + 0.1801410f) * s - 0.3302995f) * s + 0.9998660f) * z;
+    if (ay > ax) p = 1.57079633f - p;
+    if (x < 0.0f) p = 3.14159265f - p;
+    return y < 0.0f ? -p : p;
+}
+
+/* The sector of floor(((atan2f(dy, dx) - heading) mod 2 pi) * scale), clamped, exactly: from an
+   approximate angle when both ends of its error interval give the same sector (the map from
+   the angle to the sector is monotone between wraps), else from atan2f itself. */
+static inline int64_t bearing_sector(float dx, float dy, float heading, int64_t S, float two_pi, float scale) {
+    const float margin = 1e-4f;  /* > 7x the approximation's error plus atan2f's */
+    if (fabsf(dx) + fabsf(dy) >= 1e-30f) {
+        float near = atan2_near(dy, dx);
+        int64_t lo = sector_of(near - margin, heading, S, two_pi, scale);
+        if (lo == sector_of(near + margin, heading, S, two_pi, scale)) return lo;
+    }
+    return sector_of(atan2f(dy, dx), heading, S, two_pi, scale);
+}
+
 static inline void ring_put(float* ring, float dx, float dy, float d, float heading, float range, int64_t S,
                             float two_pi, float scale) {
-    float bearing = py_remainder(atan2f(dy, dx) - heading, two_pi);
-    int64_t sector = (int64_t)floorf(bearing * scale);
-    sector = sector < 0 ? 0 : (sector > S - 1 ? S - 1 : sector);
+    int64_t sector = bearing_sector(dx, dy, heading, S, two_pi, scale);
     float proximity = 1.0f - d / range;
     if (proximity > ring[sector]) ring[sector] = proximity;
 }
 
+#if defined(__AVX512F__)
+/* Offsets (dx, dy) and distances of the n points (px, py) from (x, y); the lanes within range. */
+static inline __mmask16 sensed_lanes(const float* px, const float* py, int64_t n, float x, float y, float range,
+                                     float* dx, float* dy, float* d) {
+    __mmask16 valid = n >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << n) - 1u);
+    __m512 vx = _mm512_sub_ps(_mm512_maskz_loadu_ps(valid, px), _mm512_set1_ps(x));
+    __m512 vy = _mm512_sub_ps(_mm512_maskz_loadu_ps(valid, py), _mm512_set1_ps(y));
+    __m512 vd = _mm512_sqrt_ps(_mm512_fmadd_ps(vy, vy, _mm512_mul_ps(vx, vx)));
+    _mm512_storeu_ps(dx, vx); _mm512_storeu_ps(dy, vy); _mm512_storeu_ps(d, vd);
+    return _mm512_mask_cmp_ps_mask(valid, vd, _mm512_set1_ps(range), _CMP_LE_OQ);
+}
+#endif
+
 /* Environments [e0, e1): situations (E, R, 2S) and observed (E, M) must be zero on entry. With
    count (E,) given, also the observed targets per environment, and with reward (E,) the team
-   reward sign(count - previous). */
+   reward sign(count - previous). Returns 0, or -1 without memory. */
 int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const float* robot_pos,
                  const float* robot_heading, const float* target_pos, const float* sensor_range, float two_pi,
                  float scale, float* situations, uint8_t* observed, const int64_t* previous, int64_t* count,
                  int64_t* reward) {
+#if defined(__AVX512F__)
+    float* xs = (float*)malloc(sizeof(float) * 2 * (M + R + 1));
+    if (!xs) return -1;
+    float *txs = xs, *tys = xs + M, *rxs = xs + 2 * M, *rys = xs + 2 * M + R;
+    float dx[LANES], dy[LANES], dd[LANES];
+#endif
     for (int64_t e = e0; e < e1; e++) {
         const float* rp = robot_pos + e * R * 2;
         const float* tp = target_pos + e * M * 2;
         uint8_t* seen = observed + e * M;
+#if defined(__AVX512F__)
+        for (int64_t m = 0; m < M; m++) { txs[m] = tp[2 * m]; tys[m] = tp[2 * m + 1]; }
+        for (int64_t o = 0; o < R; o++) { rxs[o] = rp[2 * o]; rys[o] = rp[2 * o + 1]; }
+#endif
         for (int64_t r = 0; r < R; r++) {
             float x = rp[2 * r], y = rp[2 * r + 1], heading = robot_heading[e * R + r], range = sensor_range[r];
             float* ring = situations + (e * R + r) * 2 * S;
+#if defined(__AVX512F__)
+            for (int64_t m0 = 0; m0 < M; m0 += LANES) {
+                __mmask16 in = sensed_lanes(txs + m0, tys + m0, M - m0, x, y, range, dx, dy, dd);
+                while (in) {
+                    int l = __builtin_ctz((unsigned)in);
+                    in &= in - 1;
+                    seen[m0 + l] = 1;
+                    ring_put(ring, dx[l], dy[l], dd[l], heading, range, S, two_pi, scale);
+                }
+            }
+            for (int64_t o0 = 0; o0 < R; o0 += LANES) {
+                __mmask16 in = sensed_lanes(rxs + o0, rys + o0, R - o0, x, y, range, dx, dy, dd);
+                if (r >= o0 && r < o0 + LANES) in &= (__mmask16)~(1u << (r - o0));
+                while (in) {
+                    int l = __builtin_ctz((unsigned)in);
+                    in &= in - 1;
+                    ring_put(ring + S, dx[l], dy[l], dd[l], heading, range, S, two_pi, scale);
+                }
+            }
+#else
             for (int64_t m = 0; m < M; m++) {
                 float dx = tp[2 * m] - x, dy = tp[2 * m + 1] - y;
                 float d = sqrtf(fmaf(dy, dy, dx * dx));
@@ -564,6 +640,7 @@ int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const 
                 if (!(d <= range)) continue;
                 ring_put(ring + S, dx, dy, d, heading, range, S, two_pi, scale);
             }
+#endif
         }
         if (count) {
             int64_t c = 0;
@@ -572,6 +649,9 @@ int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const 
             if (reward) reward[e] = (c > previous[e]) - (c < previous[e]);
         }
     }
+#if defined(__AVX512F__)
+    free(xs);
+#endif
     return 0;
 }
 
