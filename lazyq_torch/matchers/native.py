@@ -858,17 +858,16 @@ static inline float sl_offer_lanes(float* ld, int32_t* li, int64_t w, vec v, lan
     return worst;
 }
 
-/* Canonical top-w of a dense row of n values: ascending by (value, index), padded (+inf, -1). */
+/* Canonical top-w of a dense row of n values: ascending by (value, index), padded (+inf, -1).
+   row is readable up to a multiple of LANES (lanes past n are ignored). */
 static void row_topw(const float* row, int64_t n, int64_t w, float* out_d, int64_t* out_i) {
     if (w <= SL) {
-        float ld[SL], tmp[LANES]; int32_t li[SL];
+        float ld[SL]; int32_t li[SL];
         sl_init(ld, li);
         float worst = INFINITY;
         for (int64_t base = 0; base < n; base += LANES) {
             lanemask valid = valid_lanes(base, n);
-            vec v;
-            if (base + LANES <= n) v = VLOAD(row + base);
-            else { for (int l = 0; l < LANES; l++) tmp[l] = base + l < n ? row[base + l] : INFINITY; v = VLOAD(tmp); }
+            vec v = VLOAD(row + base);
             lanemask m = VLESS(valid, v, worst);
             if (m) worst = sl_offer_lanes(ld, li, w, v, m, base, worst, INFINITY);
         }
@@ -882,10 +881,10 @@ static void row_topw(const float* row, int64_t n, int64_t w, float* out_d, int64
 
 /* Canonical top-w, among the entries whose key distance (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| is
    below admit, of the n entries (ds: their situation distances, Y0, Y1: their weighted actions):
-   ascending by (distance, index), padded with (+inf, -1). */
+   ascending by (distance, index), padded with (+inf, -1). ds, Y0 and Y1 are readable up to a
+   multiple of LANES (lanes past n are ignored). */
 static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t n, float x0, float x1,
                      int64_t w, float admit, float* out_d, int64_t* out_i) {
-    float tmp[LANES];
     vec vx0 = VSET1(x0), vx1 = VSET1(x1);
     if (w <= SL) {
         float ld[SL]; int32_t li[SL];
@@ -893,14 +892,7 @@ static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t 
         float worst = admit;
         for (int64_t base = 0; base < n; base += LANES) {
             lanemask valid = valid_lanes(base, n);
-            vec v;
-            if (base + LANES <= n) {
-                v = VADD(VADD(VLOAD(ds + base), VABSDIFF(vx0, VLOAD(Y0 + base))), VABSDIFF(vx1, VLOAD(Y1 + base)));
-            } else {
-                for (int l = 0; l < LANES; l++)
-                    tmp[l] = base + l < n ? (ds[base + l] + fabsf(x0 - Y0[base + l])) + fabsf(x1 - Y1[base + l]) : INFINITY;
-                v = VLOAD(tmp);
-            }
+            vec v = VADD(VADD(VLOAD(ds + base), VABSDIFF(vx0, VLOAD(Y0 + base))), VABSDIFF(vx1, VLOAD(Y1 + base)));
             lanemask m = VLESS(valid, v, worst);
             if (m) worst = sl_offer_lanes(ld, li, w, v, m, base, worst, admit);
         }
@@ -1120,7 +1112,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                      float* bounds, int64_t* best) {
     if (B <= 0) return 0;
     int64_t wc = K + 1 < N ? K + 1 : N, ws = k + 1, wmax = K > k ? K : k;
-    int64_t nblocks = (N + LANES - 1) / LANES, status = -1, U = 0;
+    int64_t nblocks = (N + LANES - 1) / LANES, Np = nblocks * LANES, status = -1, U = 0;
     uint32_t hca = seed_state(ca), hcb = seed_state(cb), hsa = seed_state(sa), hsb = seed_state(sb);
     int64_t *inverse = NULL, *first = NULL, *row_start = NULL, *row_list = NULL, *stamp = NULL, *pair_of = NULL,
             *pair_entry = NULL, *slot_pair = NULL, *slot_start = NULL, *slot_list = NULL, *list_i = NULL,
@@ -1129,11 +1121,12 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
     uint32_t *tied = NULL, *hashes = NULL;
     uint64_t *cols = NULL, *sel_key = NULL;
     uint32_t* sel_id = NULL;
-    const float *Y0 = Y, *Y1 = Y + N;
+    float* Yp = NULL;  /* the weighted actions by column, each padded to Np with zeros */
+    const float *Y0 = NULL, *Y1 = NULL;
     tentry* buf = NULL;
 #define LQ_ALLOC(p, type, count) do { p = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)); if (!p) goto done; } while (0)
     LQ_ALLOC(inverse, int64_t, B); LQ_ALLOC(first, int64_t, B);
-    LQ_ALLOC(ds8, float, 8 * N); LQ_ALLOC(list_d, float, N); LQ_ALLOC(list_i, int64_t, N);
+    LQ_ALLOC(ds8, float, 8 * Np); LQ_ALLOC(Yp, float, 2 * Np); LQ_ALLOC(list_d, float, N); LQ_ALLOC(list_i, int64_t, N);
     LQ_ALLOC(tied, uint32_t, N); LQ_ALLOC(hashes, uint32_t, 2 * N);
     LQ_ALLOC(keyd, float, N); LQ_ALLOC(stamp, int64_t, N); LQ_ALLOC(pair_of, int64_t, N);
     LQ_ALLOC(cd, float, wc); LQ_ALLOC(ci, int64_t, wc); LQ_ALLOC(sd, float, ws); LQ_ALLOC(si, int64_t, ws);
@@ -1141,6 +1134,9 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
     LQ_ALLOC(pair_entry, int64_t, B * K); LQ_ALLOC(slot_pair, int64_t, B * K);
     LQ_ALLOC(slot_start, int64_t, B * K + 1); LQ_ALLOC(slot_list, int64_t, B * K);
     if (D <= 64) { LQ_ALLOC(cols, uint64_t, nblocks); block_columns(P, D, nblocks, cols); }
+    for (int64_t i = 0; i < 2 * Np; i++) Yp[i] = 0.0f;
+    memcpy(Yp, Y, sizeof(float) * N); memcpy(Yp + Np, Y + N, sizeof(float) * N);
+    Y0 = Yp; Y1 = Yp + Np;
     U = lq_unique_rows(Q, B, D, inverse, first);
     if (U < 0) goto done;
     LQ_ALLOC(Qu, float, U * D);
@@ -1157,13 +1153,13 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
     for (int64_t g0 = 0; g0 < U; g0 += 8) {
         int64_t G = U - g0 < 8 ? U - g0 : 8;
         if (cols) {
-            if (G == 8) sparse_scan(8, Qu + g0 * D, D, P, N, 0, nblocks, cols, ds8);
-            else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qu + (g0 + g) * D, D, P, N, 0, nblocks, cols, ds8 + g * N);
-        } else if (G == 8) dense_scan(8, Qu + g0 * D, D, P, N, 0, nblocks, ds8);
-        else for (int64_t g = 0; g < G; g++) dense_scan(1, Qu + (g0 + g) * D, D, P, N, 0, nblocks, ds8 + g * N);
+            if (G == 8) sparse_scan(8, Qu + g0 * D, D, P, Np, 0, nblocks, cols, ds8);
+            else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qu + (g0 + g) * D, D, P, Np, 0, nblocks, cols, ds8 + g * Np);
+        } else if (G == 8) dense_scan(8, Qu + g0 * D, D, P, Np, 0, nblocks, ds8);
+        else for (int64_t g = 0; g < G; g++) dense_scan(1, Qu + (g0 + g) * D, D, P, Np, 0, nblocks, ds8 + g * Np);
         for (int64_t g = 0; g < G; g++) {
             int64_t u = g0 + g;
-            const float* ds = ds8 + g * N;
+            const float* ds = ds8 + g * Np;  /* lanes N .. Np - 1: distances to the zero padding */
             /* candidates of the rows of u */
             row_topw(ds, N, wc, cd, ci);
             tie_search cs;
@@ -1237,7 +1233,7 @@ done:
     free(inverse); free(first); free(row_start); free(row_list); free(stamp); free(pair_of); free(pair_entry);
     free(slot_pair); free(slot_start); free(slot_list); free(list_i); free(ci); free(si);
     free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes); free(cols);
-    free(sel_key); free(sel_id);
+    free(sel_key); free(sel_id); free(Yp);
     return status;
 }
 """
