@@ -195,6 +195,28 @@ def test_lazy_sets_skip_only_zero_components(dim):
 
 
 @needs_kernels
+@pytest.mark.parametrize(("aggregator", "set_size", "situation_dim"), [("min", 5, None), ("mean", 3, None),
+                                                                      ("max", 1, 16)])
+def test_act_in_one_call_equals_decide(team_memory, aggregator, set_size, situation_dim):
+    """act()'s per-step path (LazyKernel.choose: the decision and the chosen actions in one call)
+    returns decide()'s actions and draws the same seeds, step after step; NaN is refused."""
+    fast = LazyQPolicy(team_memory, aggregator=aggregator, set_size=set_size, situation_dim=situation_dim, seed=3)
+    reference = LazyQPolicy(team_memory, aggregator=aggregator, set_size=set_size, situation_dim=situation_dim, seed=3)
+    sim = CMOMMT(6, 5, 8, arena_radius=2.5, seed=1)
+    situations = sim.reset()
+    for _ in range(12):
+        actions = fast.act(situations)
+        assert fast._choose_in_kernel(30)  # the per-step path ran
+        expected, _ = reference.decide(situations.reshape(-1, situations.shape[-1])[:, :reference.memory.dim])
+        assert torch.equal(actions, expected.reshape(6, 5, 2))
+        situations = sim.step(actions).situations
+    bad = situations.clone()
+    bad[2, 1, 4] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        fast.act(bad)
+
+
+@needs_kernels
 def test_lazy_sets_split_over_threads_is_identical():
     situations, queries = sparse_data(500, 32, 400, seed=3)
     weighted = torch.rand(500, 2)

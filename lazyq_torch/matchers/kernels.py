@@ -317,17 +317,60 @@ class LazyKernel:
         utilities = None if self.utilities is None else native.pointer(self.utilities)
 
         def task(start: int, stop: int) -> None:
-            native.check(lib.lq_lazy_sets(
+            _check_lazy(lib.lq_lazy_sets(
                 native.pointer(queries[start:stop]), stop - start, self.dim, native.pointer(self.packed),
                 native.pointer(self.actions), native.pointer(self.columns), neighbours, n_keys, K, k,
                 int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, start,
                 native.pointer(candidates[start:]), native.pointer(similar[start:]), utilities, code,
-                native.pointer(bounds[start:]) if code else None, native.pointer(best[start:]) if code else None),
-                "lq_lazy_sets")
+                native.pointer(bounds[start:]) if code else None, native.pointer(best[start:]) if code else None,
+                None, None))
 
         work = n_keys * n_queries * (self.dim + 4 * K)
         native.run_parallel(task, n_queries, _parts(work, n_queries, n_threads))
         return candidates, similar, bounds, best
+
+    def choose(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
+               key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor) -> Tensor:
+        """Only the decision of :meth:`search` with an aggregation: ``action_table[candidates[b,
+        best[b]].clamp(min=0)]`` (B, 2), gathered in the call, in one thread, nothing else returned
+        (the per-step path of ``LazyQPolicy.act``).
+
+        Args:
+            queries: (B, D) float32 CPU, contiguous (not copied: checked for finiteness in the call).
+            action_table: (N, 2) float32 CPU contiguous, e.g. the memory's (unweighted) actions.
+        """
+        lib = native.library()
+        n_queries = queries.shape[0]
+        K, k = int(n_candidates), int(set_size)
+        if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
+            raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
+        if self.neighbours is not None and self.neighbours.shape[1] != k:
+            raise ValueError(f"the neighbours have {self.neighbours.shape[1]} columns, set_size is {k}")
+        if aggregation not in AGGREGATIONS or self.utilities is None:
+            raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got {aggregation!r}")
+        if not (queries.dtype == torch.float32 and queries.device.type == "cpu" and queries.is_contiguous()
+                and queries.ndim == 2 and queries.shape[1] == self.dim):
+            raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")
+        if not (action_table.dtype == torch.float32 and action_table.is_contiguous()
+                and tuple(action_table.shape) == (self.n_keys, 2)):
+            raise ValueError(f"action_table must be a contiguous float32 tensor of shape ({self.n_keys}, 2)")
+        chosen = torch.empty((n_queries, 2), dtype=torch.float32)
+        if n_queries == 0:
+            return chosen
+        (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
+        _check_lazy(lib.lq_lazy_sets(
+            queries.data_ptr(), n_queries, self.dim, self.packed.data_ptr(), self.actions.data_ptr(),
+            self.columns.data_ptr(), None if self.neighbours is None else self.neighbours.data_ptr(), self.n_keys, K, k,
+            int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, 0, None, None,
+            self.utilities.data_ptr(), AGGREGATIONS[aggregation], None, None, action_table.data_ptr(),
+            chosen.data_ptr()))
+        return chosen
+
+
+def _check_lazy(status: int) -> None:
+    if status == -2:
+        raise ValueError("queries must be finite (got NaN or inf)")
+    native.check(status, "lq_lazy_sets")
 
 
 def lazy_sets(

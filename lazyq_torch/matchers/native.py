@@ -1165,8 +1165,9 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                      const int64_t* neighbours, int64_t N, int64_t K, int64_t k, int64_t random_c, uint32_t ca, uint32_t cb,
                      int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
                      int64_t* candidates, int64_t* similar, const float* utilities, int64_t aggregation,
-                     float* bounds, int64_t* best) {
+                     float* bounds, int64_t* best, const float* action_table, float* chosen) {
     if (B <= 0) return 0;
+    for (int64_t i = 0; i < B * D; i++) if (!isfinite(Q[i])) return -2;
     int64_t wc = K + 1 < N ? K + 1 : N, ws = k + 1, wmax = K > k ? K : k;
     int64_t nblocks = (N + LANES - 1) / LANES, Np = nblocks * LANES, status = -1, U = 0;
     uint32_t hca = seed_state(ca), hcb = seed_state(cb), hsa = seed_state(sa), hsb = seed_state(sb);
@@ -1181,6 +1182,12 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
     const float *Y0 = NULL, *Y1 = NULL;
     tentry* buf = NULL;
 #define LQ_ALLOC(p, type, count) do { p = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)); if (!p) goto done; } while (0)
+    int64_t *own_candidates = NULL, *own_similar = NULL, *own_best = NULL;
+    float* own_bounds = NULL;
+    if (!candidates) { LQ_ALLOC(own_candidates, int64_t, B * K); candidates = own_candidates; }
+    if (!similar) { LQ_ALLOC(own_similar, int64_t, B * K * k); similar = own_similar; }
+    if (aggregation && !bounds) { LQ_ALLOC(own_bounds, float, B * K); bounds = own_bounds; }
+    if (aggregation && !best) { LQ_ALLOC(own_best, int64_t, B); best = own_best; }
     LQ_ALLOC(inverse, int64_t, B); LQ_ALLOC(first, int64_t, B);
     LQ_ALLOC(ds8, float, 8 * Np); LQ_ALLOC(Yp, float, 2 * Np); LQ_ALLOC(list_d, float, N); LQ_ALLOC(list_i, int64_t, N);
     LQ_ALLOC(tied, uint32_t, N); LQ_ALLOC(hashes, uint32_t, 2 * N);
@@ -1283,6 +1290,12 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                                             candidates, similar, utilities, aggregation, bounds, best);
         }
     }
+    if (aggregation && chosen)  /* the chosen candidate's action (the first candidate when none is valid) */
+        for (int64_t b = 0; b < B; b++) {
+            int64_t e = candidates[b * K + best[b]];
+            e = e < 0 ? 0 : e;
+            chosen[2 * b] = action_table[2 * e]; chosen[2 * b + 1] = action_table[2 * e + 1];
+        }
     status = 0;
 done:
 #undef LQ_ALLOC
@@ -1290,6 +1303,7 @@ done:
     free(slot_pair); free(slot_start); free(slot_list); free(list_i); free(ci); free(si);
     free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes); free(cols);
     free(sel_key); free(sel_id); free(Yp);
+    free(own_candidates); free(own_similar); free(own_bounds); free(own_best);
     return status;
 }
 """
@@ -1455,7 +1469,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_counter_hash.restype = _I64
     lib.lq_lazy_sets.argtypes = [_PTR, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32,
                                  ctypes.c_uint32, _I64, ctypes.c_uint32, ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _I64,
-                                 _PTR, _PTR]
+                                 _PTR, _PTR, _PTR, _PTR]
     lib.lq_lazy_sets.restype = _I64
 
 

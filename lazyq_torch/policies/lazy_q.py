@@ -180,12 +180,46 @@ class LazyQPolicy(Policy):
                 f"situations must have shape (..., {d_memory}) to match the memory's situation dimension "
                 f"D={d_memory}, got {tuple(situations.shape)}"
             )
-        if not all_finite(situations):
-            raise ValueError("situations must be finite (got NaN or inf)")
         lead = situations.shape[:-1]
         queries = situations.reshape(-1, d_query)[:, :d_memory].to(torch.float32)
+        self._prepare(queries.device)
+        if self._choose_in_kernel(queries.shape[0]):
+            # The per-step path: the decision in one compiled call that also checks finiteness and
+            # gathers the chosen actions (what decide() returns, without the bounds).
+            queries = queries.contiguous()
+            rules = self._tie_rules()
+            try:
+                chosen = self._lazy_kernel.choose(queries, self.n_candidates, self.set_size, candidate_rule=rules[0],
+                                                  key_rule=rules[1], aggregation=self._kernel_aggregation,
+                                                  action_table=self.memory.actions)
+            except ValueError:
+                if not all_finite(queries):
+                    raise ValueError("situations must be finite (got NaN or inf)") from None
+                raise
+            return chosen.view(*lead, 2)
+        if not all_finite(situations):
+            raise ValueError("situations must be finite (got NaN or inf)")
         actions, _ = self.decide(queries)
         return actions.reshape(*lead, 2)
+
+    def _tie_rules(self) -> list[tuple[str, tuple[int, int]]]:
+        """Each matcher's tie rule and the seeds of this call (one draw from its generator)."""
+        rules = []
+        for matcher in (self._situation_matcher, self._key_matcher):
+            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
+            rules.append((matcher.tie_break, seeds))
+        return rules
+
+    def _choose_in_kernel(self, n_queries: int) -> bool:
+        """Whether act() can take the one-call decision: the kernel path with a built-in
+        aggregation, float32 actions, and a batch the kernel would run in one part."""
+        actions = self.memory.actions
+        if not (self._kernel and self._kernel_aggregation is not None and actions.dtype == torch.float32
+                and actions.is_contiguous()):
+            return False
+        n_threads = getattr(self._situation_matcher, "n_threads", None) or torch.get_num_threads()
+        work = len(self.memory) * n_queries * (self.memory.dim + 4 * self.n_candidates)
+        return kernels._parts(work, max(n_queries, 1), int(n_threads)) == 1
 
     @torch.no_grad()
     def decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -253,12 +287,9 @@ class LazyQPolicy(Policy):
         searches, and so do their common (situation, candidate) keys; each still gets its own
         random tie-breaks.
         """
-        situation_matcher, key_matcher = self._situation_matcher, self._key_matcher
+        situation_matcher = self._situation_matcher
         queries = as_matrix(queries, "queries", "B", situation_matcher.dim)
-        rules = []
-        for matcher in (situation_matcher, key_matcher):
-            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
-            rules.append((matcher.tie_break, seeds))
+        rules = self._tie_rules()
         n_threads = getattr(situation_matcher, "n_threads", None) or getattr(self, "_outer_threads", 1)
         return self._lazy_kernel.search(queries, self.n_candidates, self.set_size, candidate_rule=rules[0],
                                         key_rule=rules[1], aggregation=self._kernel_aggregation,
