@@ -366,6 +366,15 @@ def test_lazy_kernel_checks_its_inputs():
         kernel.search(queries, 4, 2, **rules)
     with pytest.raises(ValueError, match="aggregation"):
         kernel.search(queries, 4, 3, aggregation="min", **rules)  # no utilities
+    bad = queries.clone()
+    bad[1, 3] = float("inf")
+    with pytest.raises(ValueError, match="finite"):
+        kernel.search(bad, 4, 3, **rules)
+    scored = kernels.LazyKernel(situations, torch.zeros(50, 2), utilities=torch.zeros(50))
+    with pytest.raises(ValueError, match="finite"):
+        scored.choose(bad, 4, 3, aggregation="min", action_table=torch.zeros(50, 2), **rules)
+    with pytest.raises(ValueError, match="action_table"):
+        scored.choose(queries, 4, 3, aggregation="min", action_table=torch.zeros(49, 2), **rules)
 
 
 def test_fused_path_without_kernels_equals_kernel_path_on_exact_data(team_memory, kernels_off):
