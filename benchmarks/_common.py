@@ -63,6 +63,28 @@ def machine() -> dict[str, Any]:
     return info
 
 
+def host_steal() -> tuple[float, float] | None:
+    """(steal, total) CPU jiffies of this machine since boot (``/proc/stat``), or None off Linux.
+
+    Steal is the time the hypervisor ran something else while this VM wanted its CPUs: on a
+    shared VM it is what makes two runs of the same job differ. Take the difference of two
+    readings around a run and divide to get its steal share.
+    """
+    try:
+        with open("/proc/stat") as handle:
+            fields = [float(x) for x in handle.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return (fields[7] if len(fields) > 7 else 0.0), sum(fields[:8])
+
+
+def steal_share(before: tuple[float, float] | None, after: tuple[float, float] | None) -> str:
+    """The steal share of the CPU time between two :func:`host_steal` readings, e.g. ``"12%"``."""
+    if before is None or after is None or after[1] <= before[1]:
+        return "?"
+    return f"{100 * (after[0] - before[0]) / (after[1] - before[1]):.0f}%"
+
+
 def print_machine(info: dict[str, Any]) -> None:
     print("machine: " + ", ".join(f"{key}={value}" for key, value in info.items()), flush=True)
 

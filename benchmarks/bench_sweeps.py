@@ -15,45 +15,61 @@ coherence ``lazyq_torch.coherence.coherence`` of a 200,000-entry memory (``--qui
 
 Usage::
 
-    python benchmarks/bench_sweeps.py [--quick] [--skip fig11|coherence]
+    python benchmarks/bench_sweeps.py [--quick] [--skip fig11|coherence] [--compare-ref REF --rounds 2]
+
+Each fig11 row also gives the job's CPU time and the host's steal share during it (the time
+this VM's CPUs were held by other guests): on a shared VM the same job takes longer when the
+host is busy, so ratios against ``--compare-ref`` (timed alternately) are what to compare.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import _common  # noqa: F401
 import torch
 
-from _common import ROOT, machine, markdown_table, print_machine, save_json
+from _common import ROOT, host_steal, machine, markdown_table, print_machine, save_json, steal_share
 
 
-def fig11(quick: bool, extra: list[str], torch_only: bool = False) -> dict:
-    """Wall time of the fig11 job; ``torch_only``: kernels off and one process (as before them)."""
+def fig11(quick: bool, extra: list[str], torch_only: bool = False, checkout: Path = ROOT, label: str = "") -> dict:
+    """Wall time of the fig11 job; ``torch_only``: kernels off and one process (as before them);
+    ``checkout``: run the package of another checkout (a worktree of ``--compare-ref``)."""
     overrides = ["experiment=fig11", "tensorboard=false", "progress=false"]
     env = dict(os.environ)
+    if checkout != ROOT:
+        env["PYTHONPATH"] = str(checkout) + os.pathsep + env.get("PYTHONPATH", "")
     if torch_only:
         env.update(LAZYQ_KERNELS="0", LAZYQ_SWEEP_WORKERS="1")
     if quick:
         overrides += ["experiment.robots=[1,10,30]", "experiment.n_runs=2", "experiment.n_steps=200"]
     with tempfile.TemporaryDirectory() as out:
         command = [sys.executable, "-m", "lazyq_torch", *overrides, *extra, f"hydra.run.dir={out}"]
+        steal, children = host_steal(), resource.getrusage(resource.RUSAGE_CHILDREN)
         start = time.perf_counter()
-        result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env=env)
+        result = subprocess.run(command, cwd=checkout, capture_output=True, text=True, env=env)
         seconds = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - children.ru_utime) + (after.ru_stime - children.ru_stime)
+        stolen = steal_share(steal, host_steal())
     if result.returncode != 0:
         raise RuntimeError(f"fig11 failed:\n{result.stderr[-3000:]}")
     inner = re.search(r"outputs in .* \(([\d.]+) s\)", result.stdout)
     prefix = "LAZYQ_KERNELS=0 LAZYQ_SWEEP_WORKERS=1 " if torch_only else ""
-    return {"experiment": "fig11" + (" (quick)" if quick else "") + (", torch only, 1 process" if torch_only else ""),
+    return {"experiment": "fig11" + (" (quick)" if quick else "") + (", torch only, 1 process" if torch_only else "")
+            + label,
             "command": prefix + "python -m lazyq_torch " + " ".join(overrides + extra),
-            "wall (s)": f"{seconds:.1f}", "job (s)": inner.group(1) if inner else "?"}
+            "wall (s)": f"{seconds:.1f}", "job (s)": inner.group(1) if inner else "?", "CPU (s)": f"{cpu:.1f}",
+            "host steal": stolen}
 
 
 def fig4_memory(n_entries: int, seed: int = 0):
@@ -128,14 +144,29 @@ def main() -> None:
     parser.add_argument("--kernel-nprobe", type=int, default=48, help="nprobe of the KernelIVFMatcher row")
     parser.add_argument("--recall-sample", type=int, default=2000)
     parser.add_argument("--fig11-args", nargs="*", default=[], help="extra Hydra overrides for the fig11 job")
+    parser.add_argument("--compare-ref", default=None,
+                        help="also time the fig11 job of this git ref (a temporary worktree), alternating")
+    parser.add_argument("--rounds", type=int, default=1, help="fig11 runs per checkout (alternating with --compare-ref)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     info = machine()
     print_machine(info)
     rows = []
     if "fig11" not in args.skip:
-        rows.append(fig11(args.quick, args.fig11_args))
-        print(markdown_table([rows[-1]]), flush=True)
+        with contextlib.ExitStack() as stack:
+            checkouts = [(ROOT, "")]
+            if args.compare_ref:
+                worktree = Path(stack.enter_context(tempfile.TemporaryDirectory())) / "ref"
+                subprocess.run(["git", "worktree", "add", "--detach", str(worktree), args.compare_ref], cwd=ROOT,
+                               check=True, capture_output=True)
+                stack.callback(subprocess.run, ["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT,
+                               capture_output=True)
+                checkouts.append((worktree, f" at {args.compare_ref}"))
+            for round_ in range(args.rounds):
+                for checkout, label in checkouts:
+                    rows.append(fig11(args.quick, args.fig11_args, checkout=checkout,
+                                      label=label + (f", round {round_ + 1}" if args.rounds > 1 else "")))
+                    print(markdown_table([rows[-1]]), flush=True)
         if args.quick:  # side by side: the same job with torch only, in one process
             rows.append(fig11(args.quick, args.fig11_args, torch_only=True))
             print(markdown_table([rows[-1]]).splitlines()[-1], flush=True)
