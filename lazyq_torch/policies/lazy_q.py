@@ -62,6 +62,9 @@ class LazyQPolicy(Policy):
             generator, the built-in aggregations and the comparator, equal bit for bit to the
             generic path over kernel matchers (key distances summed exactly as a plain L1 search
             over ``[s, w a_c]``; the situation part computed once per distinct situation).
+            ``act`` then goes from the situations to the actions in that one call
+            (:meth:`~lazyq_torch.matchers.kernels.LazyKernel.choose`, which also checks them for
+            NaN / inf): the same actions and seed draws as ``decide``, without the bounds.
         seed: seed of the matchers' tie-breaking generators.
 
     ``act(situations (..., D)) -> actions (..., 2)``: any leading shape, e.g. (E, R, D).
