@@ -217,6 +217,35 @@ def test_act_in_one_call_equals_decide(team_memory, aggregator, set_size, situat
 
 
 @needs_kernels
+@pytest.mark.parametrize(("K", "k"), [(10, 5), (10, 1), (4, 3), (12, 17)])
+@pytest.mark.parametrize("levels", [3, 6])
+def test_choose_equals_the_searched_decision(K, k, levels):
+    """LazyKernel.choose (min: candidates whose bound cannot beat the best so far are not
+    searched) picks search()'s comparator choice, on sparse tied situations, repeated actions and
+    skewed utilities of several levels (few entries above each level, as rewards are)."""
+    from lazyq_torch.matchers.ties import draw_tie_seeds
+
+    situations, queries = sparse_data(300, 16, 150, seed=K + k + levels)
+    queries = torch.cat([queries, queries[:40], torch.zeros(12, 16)])
+    generator = torch.Generator().manual_seed(levels)
+    actions = torch.rand((300, 2), generator=generator) * 2 - 1
+    actions[::5] = actions[2]
+    weights = torch.tensor([0.5 ** i for i in range(levels)])
+    utilities = (torch.multinomial(weights, 300, replacement=True, generator=generator).float() - 1) * 0.5
+    keys = torch.cat([situations, actions], dim=1)
+    for neighbours in (None, kernels.l1_topk(keys, kernels.pack(keys), 300, k)[1]):
+        kernel = kernels.LazyKernel(situations, actions, utilities=utilities, neighbours=neighbours)
+        for draw in range(3):
+            rules = [("random", draw_tie_seeds(torch.Generator().manual_seed(10 * draw + j))) for j in (1, 2)]
+            candidates, _, bounds, best = kernel.search(queries, K, k, candidate_rule=rules[0], key_rule=rules[1],
+                                                        aggregation="min")
+            expected = actions[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)]
+            chosen = kernel.choose(queries, K, k, candidate_rule=rules[0], key_rule=rules[1], aggregation="min",
+                                   action_table=actions)
+            assert torch.equal(chosen, expected)
+
+
+@needs_kernels
 def test_lazy_sets_split_over_threads_is_identical():
     situations, queries = sparse_data(500, 32, 400, seed=3)
     weighted = torch.rand(500, 2)

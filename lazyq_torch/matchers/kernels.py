@@ -333,7 +333,12 @@ class LazyKernel:
                key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor) -> Tensor:
         """Only the decision of :meth:`search` with an aggregation: ``action_table[candidates[b,
         best[b]].clamp(min=0)]`` (B, 2), gathered in the call, in one thread, nothing else returned
-        (the per-step path of ``LazyQPolicy.act``).
+        (the per-step path of ``LazyQPolicy.act``). With ``"min"``, a robot's candidates are
+        taken nearest first and a candidate's similar set is searched only when its bound could
+        beat the best bound so far: it cannot when fewer than k entries have a greater utility,
+        or when an entry of utility <= the best (the candidate itself or one of its precomputed
+        near keys) is strictly nearer than the k-th nearest entry of greater utility. Same
+        choice as :meth:`search`, most scans skipped (rewards are mostly 0).
 
         Args:
             queries: (B, D) float32 CPU, contiguous (not copied: checked for finiteness in the call).

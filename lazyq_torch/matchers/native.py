@@ -1147,6 +1147,82 @@ static void aggregate_rows(const int64_t* rows, int64_t n_rows, int64_t K, int64
     }
 }
 
+/* The canonical top-ws (sd, si) of the key [s, y_e] for a situation s with distances ds to the
+   entries and canonical top-wc (cd, ci): only entries below a bound of the k-th distance are
+   admitted (the largest key distance of e's precomputed near entries), and when that bound is
+   below the situation's (K+1)-th distance only the wc candidates are checked. */
+static void pair_scan(const float* ds, const float* Y0, const float* Y1, const float* A, const int64_t* neighbours,
+                      int64_t N, int64_t k, int64_t ws, int64_t wc, const float* cd, const int64_t* ci, int64_t e,
+                      float* sd, int64_t* si) {
+    float x0 = A[2 * e], x1 = A[2 * e + 1];
+    /* k entries at key distances <= bound: the k-th distance is at most bound */
+    float bound = neighbours ? -INFINITY : INFINITY;
+    for (int64_t j = 0; neighbours && j < k; j++) {
+        int64_t i = neighbours[e * k + j];
+        if (i < 0) { bound = INFINITY; break; }
+        float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+        if (v > bound) bound = v;
+    }
+    float admit = isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY;
+    if (wc == N || admit <= cd[wc - 1]) {
+        /* Every entry outside the situation's canonical top-wc has a situation distance
+           >= cd[wc - 1] >= admit, hence a key distance >= admit: only those wc entries
+           can enter (with k = 1 the bound is the candidate's own distance: the usual case). */
+        for (int64_t j = 0; j < ws; j++) { sd[j] = INFINITY; si[j] = -1; }
+        for (int64_t j = 0; j < wc; j++) {
+            int64_t i = ci[j];
+            if (i < 0) continue;
+            float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+            if (v < admit) canonical_offer(sd, si, ws, v, i);
+        }
+    } else {
+        key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, sd, si);
+    }
+}
+
+#define MAX_LEVELS 4
+
+/* For the min aggregation: whether candidate entry e's bound (the least utility of its k nearest
+   keys) is certainly <= vstar, without its scan. G = the g entries of utility > vstar (gl, their
+   weighted actions gy0, gy1, each padded to a multiple of LANES); the bound exceeds vstar only if
+   all k nearest keys are in G: impossible when g < k, or when an entry outside G (e itself, or
+   one of its precomputed near entries) is strictly nearer than the k-th nearest member of G,
+   i.e. when fewer than k members of G are within the distance dw of the nearest such witness
+   (a witness nearer than the k-th member comes before it in any tie order). */
+static int bound_refuted(const float* ds, const float* Y0, const float* Y1, const float* A, const float* U,
+                         const int64_t* neighbours, int64_t k, int64_t e, float vstar, const int32_t* gl,
+                         const float* gy0, const float* gy1, int64_t g) {
+    if (g < k) return 1;
+    float x0 = A[2 * e], x1 = A[2 * e + 1];
+    float dw = U[e] > vstar ? INFINITY : ds[e];  /* e's own key distance: ds[e] + 0 + 0 */
+    for (int64_t j = 0; neighbours && j < k; j++) {
+        int64_t i = neighbours[e * k + j];
+        if (i < 0 || U[i] > vstar) continue;
+        float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+        if (v < dw) dw = v;
+    }
+    if (!(dw < INFINITY)) return 0;
+    int64_t within = 0;
+#if defined(__AVX512F__)
+    const __m512 vx0 = _mm512_set1_ps(x0), vx1 = _mm512_set1_ps(x1), vdw = _mm512_set1_ps(dw);
+    for (int64_t q = 0; q < g; q += LANES) {
+        __mmask16 valid = g - q >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (g - q)) - 1u);
+        __m512i idx = _mm512_maskz_loadu_epi32(valid, gl + q);
+        __m512 d = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), valid, idx, ds, 4);
+        d = _mm512_add_ps(_mm512_add_ps(d, _mm512_abs_ps(_mm512_sub_ps(vx0, _mm512_loadu_ps(gy0 + q)))),
+                          _mm512_abs_ps(_mm512_sub_ps(vx1, _mm512_loadu_ps(gy1 + q))));
+        within += __builtin_popcount((unsigned)_mm512_mask_cmp_ps_mask(valid, d, vdw, _CMP_LE_OQ));
+        if (within >= k) return 0;
+    }
+#else
+    for (int64_t q = 0; q < g; q++) {
+        int64_t i = gl[q];
+        if ((ds[i] + fabsf(x0 - gy0[q])) + fabsf(x1 - gy1[q]) <= dw && ++within >= k) return 0;
+    }
+#endif
+    return 1;
+}
+
 /* The two searches of a lazy-Q decision (DESIGN §4) for robots Q (B, D), rows row0 .. row0 + B - 1
    of the call: candidates (B, K), the K nearest entries by situation; similar (B, K, k), for each
    (robot, candidate c) the k nearest entries to the key [s, A[max(c, 0)]] in the key space
@@ -1160,7 +1236,12 @@ static void aggregate_rows(const int64_t* rows, int64_t n_rows, int64_t K, int64
    admits only entries below a bound of the k-th distance: the largest key distance of e's
    precomputed near entries (neighbours (N, k), or NULL for no bound). A boundary tie gathers
    every entry at the k-th distance once per distinct search; each row then picks its own.
-   Y: the weighted actions by column (2, N). Returns 0, or -1 without memory. */
+   Y: the weighted actions by column (2, N). candidates, similar, bounds, best may be NULL (then
+   allocated here); with chosen (B, 2) given, the chosen candidates' rows of action_table. With
+   the min aggregation and neither similar nor bounds asked for, a robot's candidates are taken
+   in order and one is searched only when its bound could exceed the best so far (see
+   bound_refuted): the same choice, most scans skipped. Returns 0, -1 without memory, -2 for a
+   non-finite query. */
 int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const float* A, const float* Y,
                      const int64_t* neighbours, int64_t N, int64_t K, int64_t k, int64_t random_c, uint32_t ca, uint32_t cb,
                      int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
@@ -1184,10 +1265,25 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
 #define LQ_ALLOC(p, type, count) do { p = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)); if (!p) goto done; } while (0)
     int64_t *own_candidates = NULL, *own_similar = NULL, *own_best = NULL;
     float* own_bounds = NULL;
+    /* The decision alone with the min aggregation (no sets or bounds asked for): candidates
+       whose bound cannot beat the best so far are not searched (bound_refuted). */
+    int prune = aggregation == 1 && chosen && utilities && !similar && !bounds && N > k && k <= 64;
+    int64_t n_levels = 0, *level_count = NULL;
+    float *level_value = NULL, *level_y = NULL, *pair_d = NULL;
+    int64_t* pair_i = NULL;
+    int32_t* level_list = NULL;
+    uint8_t* pair_done = NULL;
+    int8_t* pair_refuted = NULL;
     if (!candidates) { LQ_ALLOC(own_candidates, int64_t, B * K); candidates = own_candidates; }
     if (!similar) { LQ_ALLOC(own_similar, int64_t, B * K * k); similar = own_similar; }
     if (aggregation && !bounds) { LQ_ALLOC(own_bounds, float, B * K); bounds = own_bounds; }
     if (aggregation && !best) { LQ_ALLOC(own_best, int64_t, B); best = own_best; }
+    if (prune) {
+        LQ_ALLOC(level_count, int64_t, MAX_LEVELS); LQ_ALLOC(level_value, float, MAX_LEVELS);
+        LQ_ALLOC(level_list, int32_t, MAX_LEVELS * Np); LQ_ALLOC(level_y, float, 2 * MAX_LEVELS * Np);
+        LQ_ALLOC(pair_done, uint8_t, B * K); LQ_ALLOC(pair_d, float, B * K * ws); LQ_ALLOC(pair_i, int64_t, B * K * ws);
+        LQ_ALLOC(pair_refuted, int8_t, B * K * MAX_LEVELS);
+    }
     LQ_ALLOC(inverse, int64_t, B); LQ_ALLOC(first, int64_t, B);
     LQ_ALLOC(ds8, float, 8 * Np); LQ_ALLOC(Yp, float, 2 * Np); LQ_ALLOC(list_d, float, N); LQ_ALLOC(list_i, int64_t, N);
     LQ_ALLOC(tied, uint32_t, N); LQ_ALLOC(hashes, uint32_t, 2 * N);
@@ -1239,6 +1335,64 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                     slot_pair[(r - row_start[u]) * K + c] = pair_of[e];
                 }
             }
+            if (prune) {
+                /* Row by row, candidates in order: a candidate is searched only when its bound
+                   could beat the best so far (bound_refuted); its pair's scan is done once. */
+                for (int64_t p = 0; p < n_pairs; p++) { pair_done[p] = 0; for (int64_t l = 0; l < n_levels; l++) pair_refuted[p * MAX_LEVELS + l] = -1; }
+                for (int64_t r = row_start[u]; r < row_start[u + 1]; r++) {
+                    int64_t b = row_list[r], choice = 0;
+                    float vstar = -INFINITY;
+                    for (int64_t c = 0; c < K; c++) {
+                        int64_t e = candidates[b * K + c];
+                        if (e < 0) continue;  /* padding: -inf, never above the best */
+                        int64_t p = pair_of[e];
+                        if (c > 0 && vstar > -INFINITY) {
+                            int64_t level = 0;
+                            while (level < n_levels && level_value[level] != vstar) level++;
+                            if (level == n_levels && n_levels < MAX_LEVELS) {
+                                int64_t g = 0;
+                                int32_t* gl = level_list + n_levels * Np;
+                                float *gy0 = level_y + 2 * n_levels * Np, *gy1 = gy0 + Np;
+                                for (int64_t i = 0; i < N; i++)
+                                    if (utilities[i] > vstar) { gy0[g] = Y0[i]; gy1[g] = Y1[i]; gl[g++] = (int32_t)i; }
+                                for (int64_t q = g; q < Np; q++) { gy0[q] = 0.0f; gy1[q] = 0.0f; gl[q] = 0; }
+                                level_value[n_levels] = vstar; level_count[n_levels] = g;
+                                for (int64_t q = 0; q < n_pairs; q++) pair_refuted[q * MAX_LEVELS + n_levels] = -1;
+                                n_levels++;
+                            }
+                            if (level < n_levels && level_count[level] * 4 <= N) {
+                                int8_t* known = pair_refuted + p * MAX_LEVELS + level;
+                                if (*known < 0)
+                                    *known = (int8_t)bound_refuted(ds, Y0, Y1, A, utilities, neighbours, k, e, vstar,
+                                                                   level_list + level * Np, level_y + 2 * level * Np,
+                                                                   level_y + (2 * level + 1) * Np, level_count[level]);
+                                if (*known) continue;
+                            }
+                        }
+                        if (!pair_done[p]) {
+                            pair_scan(ds, Y0, Y1, A, neighbours, N, k, ws, wc, cd, ci, e, pair_d + p * ws, pair_i + p * ws);
+                            pair_done[p] = 1;
+                        }
+                        tie_search ks;
+                        tie_search_init(&ks, pair_d + p * ws, pair_i + p * ws, ws < N ? ws : N, k, list_d, list_i, tied,
+                                        hashes, sel_key, sel_id);
+                        if (ks.boundary) {
+                            float x0 = A[2 * e], x1 = A[2 * e + 1];
+                            for (int64_t i = 0; i < N; i++) keyd[i] = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+                            ks.pool_d = keyd; ks.n_pool = N;
+                        }
+                        int64_t* set = similar + (b * K + c) * k;
+                        tie_search_row(&ks, tie_row_of((int)random_s, hsa, hsb, (uint64_t)(row0 * K + b * K + c)), buf, set);
+                        float value = INFINITY;
+                        int64_t count = 0;
+                        for (int64_t j = 0; j < k; j++) if (set[j] >= 0) { float v = utilities[set[j]]; value = v < value ? v : value; count++; }
+                        if (!count) value = -INFINITY;
+                        if (value > vstar) { choice = c; vstar = value; }  /* the first greatest bound */
+                    }
+                    best[b] = choice;
+                }
+                continue;
+            }
             /* slots of each pair (CSR over the local slots (r - row_start[u]) K + c) */
             int64_t n_slots = (row_start[u + 1] - row_start[u]) * K;
             for (int64_t p = 0; p <= n_pairs; p++) slot_start[p] = 0;
@@ -1250,29 +1404,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
             for (int64_t p = 0; p < n_pairs; p++) {
                 int64_t e = pair_entry[p];
                 float x0 = A[2 * e], x1 = A[2 * e + 1];
-                /* k entries at key distances <= bound: the k-th distance is at most bound */
-                float bound = neighbours ? -INFINITY : INFINITY;
-                for (int64_t j = 0; neighbours && j < k; j++) {
-                    int64_t i = neighbours[e * k + j];
-                    if (i < 0) { bound = INFINITY; break; }
-                    float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
-                    if (v > bound) bound = v;
-                }
-                float admit = isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY;
-                if (wc == N || admit <= cd[wc - 1]) {
-                    /* Every entry outside the situation's canonical top-wc has a situation distance
-                       >= cd[wc - 1] >= admit, hence a key distance >= admit: only those wc entries
-                       can enter (with k = 1 the bound is the candidate's own distance: the usual case). */
-                    for (int64_t j = 0; j < ws; j++) { sd[j] = INFINITY; si[j] = -1; }
-                    for (int64_t j = 0; j < wc; j++) {
-                        int64_t i = ci[j];
-                        if (i < 0) continue;
-                        float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
-                        if (v < admit) canonical_offer(sd, si, ws, v, i);
-                    }
-                } else {
-                    key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, sd, si);
-                }
+                pair_scan(ds, Y0, Y1, A, neighbours, N, k, ws, wc, cd, ci, e, sd, si);
                 tie_search ks;
                 tie_search_init(&ks, sd, si, ws < N ? ws : N, k, list_d, list_i, tied, hashes, sel_key, sel_id);
                 if (ks.boundary) {
@@ -1304,6 +1436,7 @@ done:
     free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes); free(cols);
     free(sel_key); free(sel_id); free(Yp);
     free(own_candidates); free(own_similar); free(own_bounds); free(own_best);
+    free(level_count); free(level_value); free(level_list); free(pair_done); free(pair_d); free(pair_i); free(pair_refuted); free(level_y);
     return status;
 }
 """
