@@ -404,6 +404,8 @@ def test_lazy_kernel_checks_its_inputs():
         scored.choose(bad, 4, 3, aggregation="min", action_table=torch.zeros(50, 2), **rules)
     with pytest.raises(ValueError, match="action_table"):
         scored.choose(queries, 4, 3, aggregation="min", action_table=torch.zeros(49, 2), **rules)
+    with pytest.raises(ValueError, match="utilities must be finite"):
+        kernels.LazyKernel(situations, torch.zeros(50, 2), utilities=torch.full((50,), float("nan")))
 
 
 def test_fused_path_without_kernels_equals_kernel_path_on_exact_data(team_memory, kernels_off):

@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import native
+from lazyq_torch.matchers.base import all_finite
 
 LANES = 16
 """Keys per packed block (one AVX-512 register of float32)."""
@@ -257,6 +258,8 @@ class LazyKernel:
             self.utilities = utilities.detach().to("cpu", torch.float32).contiguous()
             if tuple(self.utilities.shape) != (self.n_keys,):
                 raise ValueError(f"utilities must have shape (N,) = ({self.n_keys},)")
+            if not all_finite(self.utilities):
+                raise ValueError("utilities must be finite (got NaN or inf)")
         self.neighbours = None
         if neighbours is not None:
             neighbours = neighbours.detach().to("cpu", torch.int64).contiguous()
