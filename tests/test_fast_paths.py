@@ -217,23 +217,24 @@ def test_act_in_one_call_equals_decide(team_memory, aggregator, set_size, situat
 
 
 @needs_kernels
-@pytest.mark.parametrize(("K", "k"), [(10, 5), (10, 1), (4, 3), (12, 17)])
+@pytest.mark.parametrize(("n", "K", "k"), [(300, 10, 5), (300, 10, 1), (300, 4, 3), (300, 12, 17), (7, 10, 5),
+                                           (4, 3, 5)])
 @pytest.mark.parametrize("levels", [3, 6])
-def test_choose_equals_the_searched_decision(K, k, levels):
+def test_choose_equals_the_searched_decision(n, K, k, levels):
     """LazyKernel.choose (min: candidates whose bound cannot beat the best so far are not
     searched) picks search()'s comparator choice, on sparse tied situations, repeated actions and
     skewed utilities of several levels (few entries above each level, as rewards are)."""
     from lazyq_torch.matchers.ties import draw_tie_seeds
 
-    situations, queries = sparse_data(300, 16, 150, seed=K + k + levels)
+    situations, queries = sparse_data(n, 16, 150, seed=K + k + levels)
     queries = torch.cat([queries, queries[:40], torch.zeros(12, 16)])
     generator = torch.Generator().manual_seed(levels)
-    actions = torch.rand((300, 2), generator=generator) * 2 - 1
-    actions[::5] = actions[2]
+    actions = torch.rand((n, 2), generator=generator) * 2 - 1
+    actions[::5] = actions[min(2, n - 1)]
     weights = torch.tensor([0.5 ** i for i in range(levels)])
-    utilities = (torch.multinomial(weights, 300, replacement=True, generator=generator).float() - 1) * 0.5
+    utilities = (torch.multinomial(weights, n, replacement=True, generator=generator).float() - 1) * 0.5
     keys = torch.cat([situations, actions], dim=1)
-    for neighbours in (None, kernels.l1_topk(keys, kernels.pack(keys), 300, k)[1]):
+    for neighbours in (None, kernels.l1_topk(keys, kernels.pack(keys), n, k)[1]):
         kernel = kernels.LazyKernel(situations, actions, utilities=utilities, neighbours=neighbours)
         for draw in range(3):
             rules = [("random", draw_tie_seeds(torch.Generator().manual_seed(10 * draw + j))) for j in (1, 2)]
