@@ -249,6 +249,13 @@ class LazyKernel:
         situations = situations.detach().to("cpu", torch.float32).contiguous()
         self.n_keys, self.dim = situations.shape
         self.packed = pack(situations)
+        # per block of 16, the components some of its keys use (the situation distances skip the rest)
+        self.block_columns = None
+        lib = native.library()
+        if lib is not None and self.dim <= 64:
+            self.block_columns = torch.empty(self.packed.shape[0], dtype=torch.int64)
+            native.check(lib.lq_block_columns(self.packed.data_ptr(), self.dim, self.packed.shape[0],
+                                                           self.block_columns.data_ptr()), "lq_block_columns")
         self.actions = weighted_actions.detach().to("cpu", torch.float32).contiguous()
         if tuple(self.actions.shape) != (self.n_keys, 2):
             raise ValueError(f"weighted_actions must have shape (N, 2) = {(self.n_keys, 2)}")
@@ -299,16 +306,7 @@ class LazyKernel:
         lib = native.library()
         queries = _as_queries(queries, self.dim)
         n_queries, n_keys = queries.shape[0], self.n_keys
-        K, k = int(n_candidates), int(set_size)
-        if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
-            raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
-        if self.neighbours is not None and self.neighbours.shape[1] != k:
-            raise ValueError(f"the neighbours have {self.neighbours.shape[1]} columns, set_size is {k}")
-        code = 0
-        if aggregation is not None:
-            if aggregation not in AGGREGATIONS or self.utilities is None:
-                raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got {aggregation!r}")
-            code = AGGREGATIONS[aggregation]
+        K, k, code = self._check_call(n_candidates, set_size, aggregation)
         candidates = torch.empty((n_queries, K), dtype=torch.int64)
         similar = torch.empty((n_queries, K, k), dtype=torch.int64)
         bounds = torch.empty((n_queries, K), dtype=torch.float32) if code else None
@@ -318,6 +316,7 @@ class LazyKernel:
         (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
         neighbours = None if self.neighbours is None else native.pointer(self.neighbours)
         utilities = None if self.utilities is None else native.pointer(self.utilities)
+        block_columns = None if self.block_columns is None else self.block_columns.data_ptr()
 
         def task(start: int, stop: int) -> None:
             _check_lazy(lib.lq_lazy_sets(
@@ -326,11 +325,29 @@ class LazyKernel:
                 int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, start,
                 native.pointer(candidates[start:]), native.pointer(similar[start:]), utilities, code,
                 native.pointer(bounds[start:]) if code else None, native.pointer(best[start:]) if code else None,
-                None, None))
+                None, None, block_columns))
 
-        work = n_keys * n_queries * (self.dim + 4 * K)
-        native.run_parallel(task, n_queries, _parts(work, n_queries, n_threads))
+        native.run_parallel(task, n_queries, self.parts(n_queries, K, n_threads))
         return candidates, similar, bounds, best
+
+    def _check_call(self, n_candidates: int, set_size: int, aggregation: str | None) -> tuple[int, int, int]:
+        """K, k and the aggregation's code (0: none) of a call, or ``ValueError``."""
+        K, k = int(n_candidates), int(set_size)
+        if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
+            raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
+        if self.neighbours is not None and self.neighbours.shape[1] != k:
+            raise ValueError(f"the neighbours have {self.neighbours.shape[1]} columns, set_size is {k}")
+        if aggregation is None:
+            return K, k, 0
+        if aggregation not in AGGREGATIONS or self.utilities is None:
+            raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got {aggregation!r}")
+        return K, k, AGGREGATIONS[aggregation]
+
+    def parts(self, n_queries: int, n_candidates: int, n_threads: int | None = None) -> int:
+        """How many threads :meth:`search` splits a batch of ``n_queries`` over (1: one call,
+        what :meth:`choose` always makes)."""
+        work = self.n_keys * n_queries * (self.dim + 4 * int(n_candidates))
+        return _parts(work, max(int(n_queries), 1), n_threads)
 
     def choose(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
                key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor) -> Tensor:
@@ -349,13 +366,9 @@ class LazyKernel:
         """
         lib = native.library()
         n_queries = queries.shape[0]
-        K, k = int(n_candidates), int(set_size)
-        if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
-            raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
-        if self.neighbours is not None and self.neighbours.shape[1] != k:
-            raise ValueError(f"the neighbours have {self.neighbours.shape[1]} columns, set_size is {k}")
-        if aggregation not in AGGREGATIONS or self.utilities is None:
-            raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got {aggregation!r}")
+        if aggregation is None:
+            raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got None")
+        K, k, code = self._check_call(n_candidates, set_size, aggregation)
         if not (queries.dtype == torch.float32 and queries.device.type == "cpu" and queries.is_contiguous()
                 and queries.ndim == 2 and queries.shape[1] == self.dim):
             raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")
@@ -370,8 +383,8 @@ class LazyKernel:
             queries.data_ptr(), n_queries, self.dim, self.packed.data_ptr(), self.actions.data_ptr(),
             self.columns.data_ptr(), None if self.neighbours is None else self.neighbours.data_ptr(), self.n_keys, K, k,
             int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, 0, None, None,
-            self.utilities.data_ptr(), AGGREGATIONS[aggregation], None, None, action_table.data_ptr(),
-            chosen.data_ptr()))
+            self.utilities.data_ptr(), code, None, None, action_table.data_ptr(),
+            chosen.data_ptr(), None if self.block_columns is None else self.block_columns.data_ptr()))
         return chosen
 
 

@@ -250,8 +250,9 @@ static inline __attribute__((always_inline)) void block_l1_dims(const float* q, 
     }
 }
 
-/* Bit j set when component j of some key of block b is nonzero (D <= 64): cols[b]. */
-static void block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* cols) {
+/* Bit j set when component j of some key of block b is nonzero (D <= 64): cols[b] (a memory's
+   constant: LazyKernel computes it once). */
+int64_t lq_block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* cols) {
     for (int64_t b = 0; b < nblocks; b++) {
         const float* kb = P + b * D * LANES;
         uint64_t m = 0;
@@ -262,6 +263,7 @@ static void block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* 
         }
         cols[b] = m;
     }
+    return 0;
 }
 
 /* Bit j set when component j of some of the G queries q (G, D) is nonzero (D <= 64). */
@@ -335,7 +337,7 @@ static inline __attribute__((always_inline)) void dense_scan(
 }
 
 /* dense_scan skipping the components that are zero in the G queries and in a whole block
-   (cols: block_columns): the same values bit for bit, in a fraction of the time on sparse
+   (cols: lq_block_columns): the same values bit for bit, in a fraction of the time on sparse
    situations. */
 static inline __attribute__((always_inline)) void sparse_scan(
     int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1, const uint64_t* cols,
@@ -1120,30 +1122,45 @@ static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) 
    action comparator, as LazyQPolicy computes them with torch: aggregation 1 = min, 2 = mean
    (sum / count; exact sums of the integer utilities), 3 = max; -inf for a set without a valid
    entry and for a padded candidate; best = the first candidate of the greatest bound. */
+/* The bound of one similar set (k entries, -1 padding): -inf without a valid entry. */
+static inline float set_bound(const int64_t* set, int64_t k, const float* U, int64_t aggregation) {
+    float acc = aggregation == 1 ? INFINITY : (aggregation == 3 ? -INFINITY : 0.0f);
+    int64_t count = 0;
+    for (int64_t j = 0; j < k; j++) {
+        if (set[j] < 0) continue;
+        float v = U[set[j]];
+        if (aggregation == 1) acc = v < acc ? v : acc;
+        else if (aggregation == 3) acc = v > acc ? v : acc;
+        else acc = acc + v;
+        count++;
+    }
+    return count ? (aggregation == 2 ? acc / (float)count : acc) : -INFINITY;
+}
+
 static void aggregate_rows(const int64_t* rows, int64_t n_rows, int64_t K, int64_t k, const int64_t* candidates,
                            const int64_t* similar, const float* U, int64_t aggregation, float* bounds, int64_t* best) {
     for (int64_t r = 0; r < n_rows; r++) {
         int64_t b = rows[r], choice = 0;
         for (int64_t c = 0; c < K; c++) {
-            const int64_t* set = similar + (b * K + c) * k;
-            float value = -INFINITY;
-            if (candidates[b * K + c] >= 0) {
-                float acc = aggregation == 1 ? INFINITY : (aggregation == 3 ? -INFINITY : 0.0f);
-                int64_t count = 0;
-                for (int64_t j = 0; j < k; j++) {
-                    if (set[j] < 0) continue;
-                    float v = U[set[j]];
-                    if (aggregation == 1) acc = v < acc ? v : acc;
-                    else if (aggregation == 3) acc = v > acc ? v : acc;
-                    else acc = acc + v;
-                    count++;
-                }
-                if (count) value = aggregation == 2 ? acc / (float)count : acc;
-            }
+            float value = candidates[b * K + c] >= 0 ? set_bound(similar + (b * K + c) * k, k, U, aggregation) : -INFINITY;
             bounds[b * K + c] = value;
             if (value > bounds[b * K + choice]) choice = c;
         }
         best[b] = choice;
+    }
+}
+
+/* A key search's tie state from its canonical list (sd, si); on a boundary tie, its pool: the key
+   distances of every entry to [s, y_e] (keyd). */
+static void pair_ties(tie_search* ks, const float* sd, const int64_t* si, int64_t ws, int64_t k, const float* ds,
+                      const float* Y0, const float* Y1, const float* A, int64_t N, int64_t e, float* keyd,
+                      float* list_d, int64_t* list_i, uint32_t* tied, uint32_t* hashes, uint64_t* sel_key,
+                      uint32_t* sel_id) {
+    tie_search_init(ks, sd, si, ws < N ? ws : N, k, list_d, list_i, tied, hashes, sel_key, sel_id);
+    if (ks->boundary) {
+        float x0 = A[2 * e], x1 = A[2 * e + 1];
+        for (int64_t i = 0; i < N; i++) keyd[i] = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+        ks->pool_d = keyd; ks->n_pool = N;
     }
 }
 
@@ -1181,6 +1198,24 @@ static void pair_scan(const float* ds, const float* Y0, const float* Y1, const f
 }
 
 #define MAX_LEVELS 4
+
+/* The index of the utility level vstar: the g entries of utility > vstar (their indices at
+   level_list + level Np, their weighted actions at level_y + 2 level Np and + (2 level + 1) Np,
+   zero padded to Np), made on first use; -1 when MAX_LEVELS levels are in use. */
+static int64_t utility_level(float vstar, const float* U, const float* Y0, const float* Y1, int64_t N, int64_t Np,
+                             int64_t* n_levels, float* level_value, int64_t* level_count, int32_t* level_list,
+                             float* level_y) {
+    for (int64_t level = 0; level < *n_levels; level++) if (level_value[level] == vstar) return level;
+    if (*n_levels == MAX_LEVELS) return -1;
+    int64_t level = (*n_levels)++, g = 0;
+    int32_t* gl = level_list + level * Np;
+    float *gy0 = level_y + 2 * level * Np, *gy1 = gy0 + Np;
+    for (int64_t i = 0; i < N; i++)
+        if (U[i] > vstar) { gy0[g] = Y0[i]; gy1[g] = Y1[i]; gl[g++] = (int32_t)i; }
+    for (int64_t q = g; q < Np; q++) { gy0[q] = 0.0f; gy1[q] = 0.0f; gl[q] = 0; }
+    level_value[level] = vstar; level_count[level] = g;
+    return level;
+}
 
 /* For the min aggregation: whether candidate entry e's bound (the least utility of its k nearest
    keys) is certainly <= vstar, without its scan. G = the g entries of utility > vstar (gl, their
@@ -1236,7 +1271,8 @@ static int bound_refuted(const float* ds, const float* Y0, const float* Y1, cons
    admits only entries below a bound of the k-th distance: the largest key distance of e's
    precomputed near entries (neighbours (N, k), or NULL for no bound). A boundary tie gathers
    every entry at the k-th distance once per distinct search; each row then picks its own.
-   Y: the weighted actions by column (2, N). candidates, similar, bounds, best may be NULL (then
+   Y: the weighted actions by column (2, N). block_cols: lq_block_columns of P, or NULL (then
+   computed here when D <= 64). candidates, similar, bounds, best may be NULL (then
    allocated here); with chosen (B, 2) given, the chosen candidates' rows of action_table. With
    the min aggregation and neither similar nor bounds asked for, a robot's candidates are taken
    in order and one is searched only when its bound could exceed the best so far (see
@@ -1246,7 +1282,8 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                      const int64_t* neighbours, int64_t N, int64_t K, int64_t k, int64_t random_c, uint32_t ca, uint32_t cb,
                      int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
                      int64_t* candidates, int64_t* similar, const float* utilities, int64_t aggregation,
-                     float* bounds, int64_t* best, const float* action_table, float* chosen) {
+                     float* bounds, int64_t* best, const float* action_table, float* chosen,
+                     const uint64_t* block_cols) {
     if (B <= 0) return 0;
     for (int64_t i = 0; i < B * D; i++) if (!isfinite(Q[i])) return -2;
     int64_t wc = K + 1 < N ? K + 1 : N, ws = k + 1, wmax = K > k ? K : k;
@@ -1257,7 +1294,8 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
             *ci = NULL, *si = NULL;
     float *Qu = NULL, *ds8 = NULL, *list_d = NULL, *keyd = NULL, *cd = NULL, *sd = NULL;
     uint32_t *tied = NULL, *hashes = NULL;
-    uint64_t *cols = NULL, *sel_key = NULL;
+    uint64_t *own_cols = NULL, *sel_key = NULL;
+    const uint64_t* cols = block_cols;
     uint32_t* sel_id = NULL;
     float* Yp = NULL;  /* the weighted actions by column, each padded to Np with zeros */
     const float *Y0 = NULL, *Y1 = NULL;
@@ -1292,7 +1330,7 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
     LQ_ALLOC(buf, tentry, wmax + 1); LQ_ALLOC(sel_key, uint64_t, wmax + 1); LQ_ALLOC(sel_id, uint32_t, wmax + 1);
     LQ_ALLOC(pair_entry, int64_t, B * K); LQ_ALLOC(slot_pair, int64_t, B * K);
     LQ_ALLOC(slot_start, int64_t, B * K + 1); LQ_ALLOC(slot_list, int64_t, B * K);
-    if (D <= 64) { LQ_ALLOC(cols, uint64_t, nblocks); block_columns(P, D, nblocks, cols); }
+    if (!cols && D <= 64) { LQ_ALLOC(own_cols, uint64_t, nblocks); lq_block_columns(P, D, nblocks, own_cols); cols = own_cols; }
     for (int64_t i = 0; i < 2 * Np; i++) Yp[i] = 0.0f;
     memcpy(Yp, Y, sizeof(float) * N); memcpy(Yp + Np, Y + N, sizeof(float) * N);
     Y0 = Yp; Y1 = Yp + Np;
@@ -1338,7 +1376,8 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
             if (prune) {
                 /* Row by row, candidates in order: a candidate is searched only when its bound
                    could beat the best so far (bound_refuted); its pair's scan is done once. */
-                for (int64_t p = 0; p < n_pairs; p++) { pair_done[p] = 0; for (int64_t l = 0; l < n_levels; l++) pair_refuted[p * MAX_LEVELS + l] = -1; }
+                memset(pair_done, 0, (size_t)n_pairs);
+                memset(pair_refuted, -1, (size_t)(n_pairs * MAX_LEVELS));
                 for (int64_t r = row_start[u]; r < row_start[u + 1]; r++) {
                     int64_t b = row_list[r], choice = 0;
                     float vstar = -INFINITY;
@@ -1347,20 +1386,9 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                         if (e < 0) continue;  /* padding: -inf, never above the best */
                         int64_t p = pair_of[e];
                         if (c > 0 && vstar > -INFINITY) {
-                            int64_t level = 0;
-                            while (level < n_levels && level_value[level] != vstar) level++;
-                            if (level == n_levels && n_levels < MAX_LEVELS) {
-                                int64_t g = 0;
-                                int32_t* gl = level_list + n_levels * Np;
-                                float *gy0 = level_y + 2 * n_levels * Np, *gy1 = gy0 + Np;
-                                for (int64_t i = 0; i < N; i++)
-                                    if (utilities[i] > vstar) { gy0[g] = Y0[i]; gy1[g] = Y1[i]; gl[g++] = (int32_t)i; }
-                                for (int64_t q = g; q < Np; q++) { gy0[q] = 0.0f; gy1[q] = 0.0f; gl[q] = 0; }
-                                level_value[n_levels] = vstar; level_count[n_levels] = g;
-                                for (int64_t q = 0; q < n_pairs; q++) pair_refuted[q * MAX_LEVELS + n_levels] = -1;
-                                n_levels++;
-                            }
-                            if (level < n_levels && level_count[level] * 4 <= N) {
+                            int64_t level = utility_level(vstar, utilities, Y0, Y1, N, Np, &n_levels, level_value,
+                                                          level_count, level_list, level_y);
+                            if (level >= 0 && level_count[level] * 4 <= N) {
                                 int8_t* known = pair_refuted + p * MAX_LEVELS + level;
                                 if (*known < 0)
                                     *known = (int8_t)bound_refuted(ds, Y0, Y1, A, utilities, neighbours, k, e, vstar,
@@ -1374,19 +1402,11 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                             pair_done[p] = 1;
                         }
                         tie_search ks;
-                        tie_search_init(&ks, pair_d + p * ws, pair_i + p * ws, ws < N ? ws : N, k, list_d, list_i, tied,
-                                        hashes, sel_key, sel_id);
-                        if (ks.boundary) {
-                            float x0 = A[2 * e], x1 = A[2 * e + 1];
-                            for (int64_t i = 0; i < N; i++) keyd[i] = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
-                            ks.pool_d = keyd; ks.n_pool = N;
-                        }
+                        pair_ties(&ks, pair_d + p * ws, pair_i + p * ws, ws, k, ds, Y0, Y1, A, N, e, keyd, list_d, list_i,
+                                  tied, hashes, sel_key, sel_id);
                         int64_t* set = similar + (b * K + c) * k;
                         tie_search_row(&ks, tie_row_of((int)random_s, hsa, hsb, (uint64_t)(row0 * K + b * K + c)), buf, set);
-                        float value = INFINITY;
-                        int64_t count = 0;
-                        for (int64_t j = 0; j < k; j++) if (set[j] >= 0) { float v = utilities[set[j]]; value = v < value ? v : value; count++; }
-                        if (!count) value = -INFINITY;
+                        float value = set_bound(set, k, utilities, 1);
                         if (value > vstar) { choice = c; vstar = value; }  /* the first greatest bound */
                     }
                     best[b] = choice;
@@ -1403,14 +1423,9 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
             slot_start[0] = 0;
             for (int64_t p = 0; p < n_pairs; p++) {
                 int64_t e = pair_entry[p];
-                float x0 = A[2 * e], x1 = A[2 * e + 1];
                 pair_scan(ds, Y0, Y1, A, neighbours, N, k, ws, wc, cd, ci, e, sd, si);
                 tie_search ks;
-                tie_search_init(&ks, sd, si, ws < N ? ws : N, k, list_d, list_i, tied, hashes, sel_key, sel_id);
-                if (ks.boundary) {
-                    for (int64_t i = 0; i < N; i++) keyd[i] = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
-                    ks.pool_d = keyd; ks.n_pool = N;
-                }
+                pair_ties(&ks, sd, si, ws, k, ds, Y0, Y1, A, N, e, keyd, list_d, list_i, tied, hashes, sel_key, sel_id);
                 for (int64_t q = slot_start[p]; q < slot_start[p + 1]; q++) {
                     int64_t local = slot_list[q], b = row_list[row_start[u] + local / K], c = local % K;
                     int64_t slot = b * K + c;
@@ -1433,7 +1448,7 @@ done:
 #undef LQ_ALLOC
     free(inverse); free(first); free(row_start); free(row_list); free(stamp); free(pair_of); free(pair_entry);
     free(slot_pair); free(slot_start); free(slot_list); free(list_i); free(ci); free(si);
-    free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes); free(cols);
+    free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes); free(own_cols);
     free(sel_key); free(sel_id); free(Yp);
     free(own_candidates); free(own_similar); free(own_bounds); free(own_best);
     free(level_count); free(level_value); free(level_list); free(pair_done); free(pair_d); free(pair_i); free(pair_refuted); free(level_y);
@@ -1602,8 +1617,10 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_counter_hash.restype = _I64
     lib.lq_lazy_sets.argtypes = [_PTR, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32,
                                  ctypes.c_uint32, _I64, ctypes.c_uint32, ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _I64,
-                                 _PTR, _PTR, _PTR, _PTR]
+                                 _PTR, _PTR, _PTR, _PTR, _PTR]
     lib.lq_lazy_sets.restype = _I64
+    lib.lq_block_columns.argtypes = [_PTR, _I64, _I64, _PTR]
+    lib.lq_block_columns.restype = _I64
 
 
 _kernels = BuildOnce(_build, "compiled kernels unavailable, using torch fallbacks")

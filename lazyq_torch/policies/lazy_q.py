@@ -221,8 +221,7 @@ class LazyQPolicy(Policy):
                 and actions.is_contiguous()):
             return False
         n_threads = getattr(self._situation_matcher, "n_threads", None) or torch.get_num_threads()
-        work = len(self.memory) * n_queries * (self.memory.dim + 4 * self.n_candidates)
-        return kernels._parts(work, max(n_queries, 1), int(n_threads)) == 1
+        return self._lazy_kernel.parts(n_queries, self.n_candidates, int(n_threads)) == 1
 
     @torch.no_grad()
     def decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
