@@ -126,7 +126,7 @@ def main() -> None:
             rows.append(row)
             print(markdown_table([row]).splitlines()[-1], flush=True)
     print()
-    print(f"D = 32, K = 10, k = 5, min aggregator; {threads} threads; kernel path: {ours._kernel}; "
+    print(f"D = 32, K = 10, k = 5, min aggregator; {threads} threads; path: {ours.path}; "
           f"median of {args.repeat} interleaved rounds")
     print(markdown_table(rows))
     save_json(args.json, {"machine": info, "threads": threads, "rows": rows})

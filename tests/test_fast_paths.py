@@ -206,7 +206,7 @@ def test_act_in_one_call_equals_decide(team_memory, aggregator, set_size, situat
     situations = sim.reset()
     for _ in range(12):
         actions = fast.act(situations)
-        assert fast._choose_in_kernel(30)  # the per-step path ran
+        assert fast.backend.chooses_in_one_call(30)  # the per-step path ran
         expected, _ = reference.decide(situations.reshape(-1, situations.shape[-1])[:, :reference.memory.dim])
         assert torch.equal(actions, expected.reshape(6, 5, 2))
         situations = sim.step(actions).situations
@@ -343,7 +343,7 @@ def test_fused_kernel_path_equals_the_generic_path_with_random_ties(team_memory,
     for _ in range(3):
         actions_f, bounds_f = fused.decide(queries)
         actions_g, bounds_g = generic.decide(queries)
-        assert fused._kernel and not generic.fused
+        assert fused.path == "compiled" and generic.path == "torch, generic"
         assert torch.equal(bounds_f, bounds_g) and torch.equal(actions_f, actions_g)
 
 
@@ -363,7 +363,7 @@ def test_kernel_aggregation_equals_the_torch_aggregation(team_memory, aggregator
     for _ in range(2):
         actions_f, bounds_f = fused.decide(queries)
         actions_g, bounds_g = generic.decide(queries)
-        assert fused._kernel and (fused._kernel_aggregation is None) == (aggregator == "custom")
+        assert fused.path == "compiled" and (fused.backend.aggregation is None) == (aggregator == "custom")
         assert torch.equal(bounds_f, bounds_g) and torch.equal(actions_f, actions_g)
 
 
@@ -417,13 +417,13 @@ def test_fused_path_without_kernels_equals_kernel_path_on_exact_data(team_memory
     queries = (sim_situations(3.0) * 8).round() / 8
     torch_path = LazyQPolicy(exact, matcher=partial(CdistMatcher, tie_break="index"))
     out_torch = torch_path.decide(queries)
-    assert not torch_path._kernel
+    assert torch_path.path == "torch, fused"
     native.set_enabled(True)
     if not native.available():
         pytest.skip("no compiled kernels")
     kernel_path = LazyQPolicy(exact, matcher=partial(CdistMatcher, tie_break="index"))
     out_kernel = kernel_path.decide(queries)
-    assert kernel_path._kernel
+    assert kernel_path.path == "compiled"
     assert torch.equal(out_torch[0], out_kernel[0]) and torch.equal(out_torch[1], out_kernel[1])
 
 

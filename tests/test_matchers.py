@@ -21,6 +21,7 @@ from lazyq_torch.matchers import (
     FaissFlatMatcher,
     FaissIVFMatcher,
     KernelIVFMatcher,
+    KernelMatcher,
     Matcher,
     make_matcher,
 )
@@ -33,6 +34,7 @@ from lazyq_torch.testing import check_matcher, check_search_result, reference_di
 EXACT: dict[str, Callable[..., Matcher]] = {
     "cdist": lambda device, **kw: CdistMatcher(device=device, n_threads=1, **kw),
     "cdist_chunked": lambda device, **kw: CdistMatcher(device=device, max_block_bytes=300, n_threads=1, **kw),
+    "kernel": lambda device, **kw: KernelMatcher(n_threads=1, **kw),
     "faiss_flat": lambda device, **kw: FaissFlatMatcher(n_threads=1, **kw),
     "faiss_ivf": lambda device, **kw: FaissIVFMatcher(nlist=4, nprobe=4, n_threads=1, **kw),
     "kernel_ivf": lambda device, **kw: KernelIVFMatcher(nlist=4, nprobe=4, min_points_per_list=4, n_threads=1, **kw),
@@ -287,7 +289,7 @@ def test_rejects_unknown_tie_break(name):
 
 
 def test_make_matcher_names():
-    assert sorted(MATCHERS) == ["auto", "cdist", "faiss_flat", "faiss_ivf", "kernel_ivf"]
+    assert sorted(MATCHERS) == ["auto", "cdist", "faiss_flat", "faiss_ivf", "kernel", "kernel_ivf"]
     assert isinstance(make_matcher("faiss_ivf", nlist=3, nprobe=2), FaissIVFMatcher)
     assert isinstance(make_matcher("kernel_ivf", nlist=3, nprobe=2), KernelIVFMatcher)
     with pytest.raises(ValueError, match="faiss_flat"):
@@ -319,14 +321,22 @@ def test_cdist_keeps_keys_on_their_device(device):
     assert distances.device.type == "cpu"
 
 
-def test_auto_rule(device):
-    matcher = AutoMatcher()
-    assert matcher.backend is None
-    matcher.add(torch.rand(4, 3, device=device))
-    expected = FaissFlatMatcher if device == "cpu" else CdistMatcher
-    assert isinstance(matcher.backend, expected)
-    matcher.reset()
-    assert matcher.backend is None
+@pytest.mark.parametrize("kernels", ["on", "off"])
+def test_auto_rule(device, kernels):
+    """CPU keys: the compiled kernel where it builds, else FAISS flat; accelerator keys: cdist."""
+    lazyq_torch.matchers.native.set_enabled(kernels == "on")
+    try:
+        matcher = AutoMatcher()
+        assert matcher.backend is None
+        matcher.add(torch.rand(4, 3, device=device))
+        on_cpu_kernel = kernels == "on" and lazyq_torch.matchers.native.available()
+        expected = (KernelMatcher if on_cpu_kernel else FaissFlatMatcher) if device == "cpu" else CdistMatcher
+        assert type(matcher.backend) is expected
+        assert AutoMatcher(kernel=False).capabilities.engine == "faiss"  # no device given: CPU
+        matcher.reset()
+        assert matcher.backend is None
+    finally:
+        lazyq_torch.matchers.native.set_enabled(True)
 
 
 # --- cdist chunking -----------------------------------------------------------------------------
@@ -430,7 +440,7 @@ def _problems(draw):
     return torch.tensor(keys, dtype=torch.float32).reshape(n_keys, dim), torch.tensor(queries, dtype=torch.float32), k
 
 
-@pytest.mark.parametrize("name", ["cdist", "cdist_chunked", "faiss_flat", "faiss_ivf", "kernel_ivf", "auto"])
+@pytest.mark.parametrize("name", ["cdist", "cdist_chunked", "kernel", "faiss_flat", "faiss_ivf", "kernel_ivf", "auto"])
 @settings(max_examples=25, deadline=None)
 @given(problem=_problems())
 def test_property_matches_brute_force(name, problem):

@@ -2,7 +2,7 @@
 # Q minus the mean Q of its baseline_size nearest entries by situation alone (an advantage
 # Q(s, a) - V(s)). A count-like value mostly says how many targets were around an entry; the
 # advantage keeps what its action added.
-_target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+_target_: lazyq_torch.policies.LazyQPolicy
 n_candidates: 10
 set_size: 5
 action_weight: 1.0

@@ -2,7 +2,7 @@
 # coherence analysis (lazyq_torch.coherence): the k in coherence_set_sizes where the memory's
 # negative sets fall furthest below an incoherent memory's, i.e. where a similar set tells most
 # about the action (set_size is the fallback for an empty memory).
-_target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+_target_: lazyq_torch.policies.LazyQPolicy
 n_candidates: 10
 set_size: 5
 action_weight: 1.0

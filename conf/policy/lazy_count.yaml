@@ -2,7 +2,7 @@
 # (the paper's stored M, the objective itself) instead of the sign of its change, averaged over
 # the similar set (a count has a meaningful mean; its minimum is mostly "how few targets were
 # around"). Everything else is the paper's rule.
-_target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+_target_: lazyq_torch.policies.LazyQPolicy
 n_candidates: 10
 set_size: 5
 action_weight: 1.0

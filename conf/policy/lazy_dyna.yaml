@@ -3,7 +3,7 @@
 # rule's best bound at the next situation, iterated n_sweeps times; the sign utility and the
 # job's aggregator (min: a pessimistic Q) as in the paper. discount 0.9 looks ~10 steps ahead,
 # about one sensor range of travel.
-_target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+_target_: lazyq_torch.policies.LazyQPolicy
 n_candidates: 10
 set_size: 5
 action_weight: 1.0

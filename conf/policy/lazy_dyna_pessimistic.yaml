@@ -3,7 +3,7 @@
 # set (a lower bound of the discounted number of targets the team will observe). In a team
 # memory the count is shared by every robot ("distribution" problem); the minimum over k similar
 # situations keeps the part of it that the robot's own situation explains (paper section 5).
-_target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+_target_: lazyq_torch.policies.LazyQPolicy
 n_candidates: 10
 set_size: 5
 action_weight: 1.0

@@ -2,7 +2,7 @@
 # [-1, 1] x 3 forwards in [0, 1], normalised) instead of the actions of the K nearest entries.
 # A memory explored with held random actions (Fig. 9: 5% change) stores ~45 distinct actions in
 # 900 entries, so the K nearest entries often propose one action K times.
-_target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+_target_: lazyq_torch.policies.LazyQPolicy
 n_candidates: 10
 set_size: 5
 action_weight: 1.0

@@ -2,7 +2,7 @@
 # situations compared after a circular Gaussian blur of each sensor ring (sigma 2 sectors,
 # lazyq_torch.policies.lazy_variants.smooth_rings). Raw L1 treats neighbouring sectors as
 # unrelated; blurred rings make a target seen at nearby bearings a near situation.
-_target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+_target_: lazyq_torch.policies.LazyQPolicy
 n_candidates: 10
 set_size: 5
 action_weight: 1.0

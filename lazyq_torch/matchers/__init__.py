@@ -10,13 +10,20 @@ seeded generator (``tie_break="random"``), or to the lower index (``tie_break="i
 Backends:
 
 * :class:`CdistMatcher`: ``torch.cdist(p=1)`` + ``topk`` by blocks, on any device, exact.
+* :class:`KernelMatcher` (``"kernel"``): the compiled exact L1 kernel, CPU (``torch.cdist``
+  where it does not build); the fastest exact backend on CPU.
 * :class:`FaissFlatMatcher`: FAISS ``IndexFlat`` with ``METRIC_L1``, CPU, exact.
 * :class:`FaissIVFMatcher`: FAISS ``IndexIVFFlat`` with ``METRIC_L1``, CPU, approximate
   (exact when ``nprobe >= nlist``).
 * :class:`KernelIVFMatcher` (``"kernel_ivf"``): an inverted file scanned by the compiled L1
   kernel, CPU, approximate (exact when ``nprobe >= nlist``); several times faster than
   ``faiss_ivf`` at the same recall on large memories.
-* :class:`AutoMatcher` (``"auto"``): FAISS flat for CPU keys, cdist for accelerator keys.
+* :class:`AutoMatcher` (``"auto"``): the kernel for CPU keys where it builds (else FAISS flat),
+  cdist for accelerator keys.
+
+Each matcher states its :attr:`~Matcher.capabilities` (:class:`MatcherCapabilities`: exact or
+not, metric, engine, device, and whether a consumer may compute its searches with another exact
+engine): the lazy policy chooses its path from them.
 
 This package imports nothing from the simulator, the memory or the policies, so any learner
 can reuse it.
@@ -37,14 +44,15 @@ from __future__ import annotations
 from typing import Any
 
 from lazyq_torch.matchers.auto import AutoMatcher
-from lazyq_torch.matchers.base import Matcher
-from lazyq_torch.matchers.cdist import CdistMatcher
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
+from lazyq_torch.matchers.cdist import CdistMatcher, KernelMatcher
 from lazyq_torch.matchers.faiss_backends import FaissFlatMatcher, FaissIVFMatcher
 from lazyq_torch.matchers.kernel_ivf import KernelIVFMatcher
 from lazyq_torch.matchers.ties import TIE_BREAKS
 
 MATCHERS: dict[str, type[Matcher]] = {
     "cdist": CdistMatcher,
+    "kernel": KernelMatcher,
     "faiss_flat": FaissFlatMatcher,
     "faiss_ivf": FaissIVFMatcher,
     "kernel_ivf": KernelIVFMatcher,
@@ -57,7 +65,7 @@ def make_matcher(name: str, **kwargs: Any) -> Matcher:
     """Build a matcher by name.
 
     Args:
-        name: one of ``"cdist"``, ``"faiss_flat"``, ``"faiss_ivf"``, ``"kernel_ivf"``, ``"auto"``.
+        name: one of ``"cdist"``, ``"kernel"``, ``"faiss_flat"``, ``"faiss_ivf"``, ``"kernel_ivf"``, ``"auto"``.
         **kwargs: the constructor arguments of that class (e.g. ``nlist``, ``nprobe``,
             ``tie_break``, ``seed``, ``device``).
 
@@ -82,6 +90,8 @@ __all__ = [
     "FaissFlatMatcher",
     "FaissIVFMatcher",
     "KernelIVFMatcher",
+    "KernelMatcher",
     "Matcher",
+    "MatcherCapabilities",
     "make_matcher",
 ]

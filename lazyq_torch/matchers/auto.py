@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher
-from lazyq_torch.matchers.cdist import CdistMatcher
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
+from lazyq_torch.matchers.cdist import CdistMatcher, KernelMatcher
 from lazyq_torch.matchers.faiss_backends import FaissFlatMatcher
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
@@ -15,27 +17,15 @@ from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 class AutoMatcher(Matcher):
     """Exact k-NN by the fastest exact backend, chosen at the first :meth:`add`.
 
-    Rule: keys on a CPU device (``device``, else the first keys' device; numpy is CPU) ->
-    :class:`FaissFlatMatcher`, or with ``kernel=True`` the compiled L1 kernel
-    (:class:`CdistMatcher` with ``kernel=True``, several times faster than FAISS flat at every
-    size, see ``benchmarks/README.md``) when it builds on this machine; keys on an accelerator
-    -> :class:`CdistMatcher` there (FAISS would copy everything to CPU and back).
+    Rule: keys on a CPU device (``device``, else the first keys' device; numpy is CPU) -> the
+    compiled L1 kernel (:class:`~lazyq_torch.matchers.cdist.KernelMatcher`) where it builds on
+    this machine, else :class:`FaissFlatMatcher`; keys on an accelerator -> :class:`CdistMatcher`
+    there (FAISS would copy everything to CPU and back). ``kernel=False`` skips the kernel.
 
-    Among the library backends, measured on the development machine (2 vCPU Xeon, d = 32,
-    k = 10, raw backend calls, best of 5, 1 thread / 2 threads), FAISS flat wins at every size,
-    tiny ones included, so there is no size threshold on CPU (the compiled kernel, opt-in with
-    ``kernel=True``, is 3-9x faster than FAISS flat again from N = 10k, B = 300 on, and never
-    slower: ``benchmarks/README.md``):
-
-    ============  =========================  =========================
-    N x B         cdist + topk (ms)          FAISS flat (ms)
-    ============  =========================  =========================
-    100 x 1       0.020 / 0.022              0.014 / 0.010
-    600 x 10      0.19 / 0.15                0.09 / 0.06
-    10k x 10      2.0 / 1.1                  1.1 / 0.6
-    10k x 300     63 / 34                    31 / 13
-    100k x 300    619 / 357                  218 / 114
-    ============  =========================  =========================
+    Measured on the development machine (``benchmarks/bench_knn.py``; d = 32, k = 10, one
+    thread): the kernel is never slower than FAISS flat and several times faster from N = 10k,
+    B = 300 on; FAISS flat is 2x faster than ``torch.cdist`` + ``topk`` at every size, tiny ones
+    included, so there is no size threshold.
 
     Args:
         device: where keys live; None follows the first added keys.
@@ -44,7 +34,7 @@ class AutoMatcher(Matcher):
         max_block_bytes: distance block budget of the cdist backend and the tie candidates.
         tie_break: ``"random"`` (default) or ``"index"``.
         seed: seed of the tie-breaking generator.
-        kernel: on CPU, prefer the compiled L1 kernel to FAISS flat (default False).
+        kernel: on CPU, prefer the compiled L1 kernel to FAISS flat where it builds (default True).
     """
 
     def __init__(
@@ -55,7 +45,7 @@ class AutoMatcher(Matcher):
         max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
         tie_break: str = "random",
         seed: int = 0,
-        kernel: bool = False,
+        kernel: bool = True,
     ) -> None:
         super().__init__(tie_break=tie_break, seed=seed)
         self.kernel = bool(kernel)
@@ -70,13 +60,23 @@ class AutoMatcher(Matcher):
         the tie-breaking uses this matcher's generator."""
         return self._backend
 
+    @property
+    def capabilities(self) -> MatcherCapabilities:
+        """Exact L1, delegable (any exact L1 engine gives its neighbours); the engine is the
+        chosen backend's (before the first add: the one it would choose on CPU)."""
+        if self._backend is not None:
+            return dataclasses.replace(self._backend.capabilities, delegate=True)
+        device = self.device.type if self.device is not None else None
+        on_cpu = device in (None, "cpu")
+        engine = ("kernel" if self.kernel and kernels.available() else "faiss") if on_cpu else "torch"
+        return MatcherCapabilities(exact=True, metric="l1", engine=engine, device=device, delegate=True)
+
     def _add(self, keys: Tensor) -> None:
         if self._backend is None:
             device = self.device if self.device is not None else keys.device
             if device.type == "cpu" and self.kernel and kernels.available():
-                self._backend = CdistMatcher(device=device, n_threads=self.n_threads,
-                                             max_block_bytes=self.max_block_bytes, tie_break=self.tie_break,
-                                             kernel=True)
+                self._backend = KernelMatcher(n_threads=self.n_threads, max_block_bytes=self.max_block_bytes,
+                                              tie_break=self.tie_break)
             elif device.type == "cpu":
                 self._backend = FaissFlatMatcher(n_threads=self.n_threads, tie_break=self.tie_break)
             else:

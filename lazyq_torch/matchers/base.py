@@ -9,6 +9,7 @@ the same contract.
 from __future__ import annotations
 
 import abc
+import dataclasses
 import math
 import numbers
 from typing import Any
@@ -87,6 +88,32 @@ def joined(chunks: list[Tensor]) -> Tensor | None:
     return chunks[0]
 
 
+@dataclasses.dataclass(frozen=True)
+class MatcherCapabilities:
+    """What a matcher's searches are, for consumers that choose their path from it (the lazy
+    policy: :mod:`lazyq_torch.lazy.backends`).
+
+    Attributes:
+        exact: the true k nearest keys (up to float rounding of the distance sums), ties broken
+            by the matcher's rule; False for approximate indexes (IVF).
+        metric: ``"l1"`` for every library backend; ``"l<p>"`` for :class:`CdistMatcher` with p != 1.
+        engine: what computes the distances: ``"kernel"`` (the compiled exact L1 of
+            :mod:`lazyq_torch.matchers.kernels`), ``"torch"``, ``"faiss"``, or ``"custom"``.
+        device: where the searches run (``"cpu"``, ``"cuda"``, ...); None: the keys' device.
+        delegate: a consumer may compute this matcher's searches with another exact engine of
+            the same metric and the same tie rule (results differ at most by the rounding of the
+            distance sums): True for the exact torch and kernel matchers and ``auto``; False for
+            FAISS, whose point in an ablation is that FAISS does the searches, and by default for
+            a user's own matcher.
+    """
+
+    exact: bool = False
+    metric: str = "l1"
+    engine: str = "custom"
+    device: str | None = None
+    delegate: bool = False
+
+
 class Matcher(abc.ABC):
     """L1 k-nearest-neighbour search over a growing database of keys.
 
@@ -124,6 +151,13 @@ class Matcher(abc.ABC):
     def dim(self) -> int | None:
         """D, the key dimension fixed by the first :meth:`add`; None before it."""
         return self._dim
+
+    @property
+    def capabilities(self) -> MatcherCapabilities:
+        """What this matcher's searches are (:class:`MatcherCapabilities`). The default is the
+        most cautious: approximate, computed by the matcher itself, never delegated; a backend
+        overrides it."""
+        return MatcherCapabilities()
 
     @property
     def generator(self) -> torch.Generator:

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, joined
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
 
@@ -118,6 +118,15 @@ class CdistMatcher(Matcher):
         device = self.device if self.device is not None else torch.device("cpu")
         return self.kernel and self.p == 1.0 and device.type == "cpu" and kernels.available()
 
+    @property
+    def capabilities(self) -> MatcherCapabilities:
+        """Exact; L1 for p = 1 (delegable: a lazy policy computes its searches fused, on CPU in
+        the compiled decision kernel), else the p-norm (never delegated)."""
+        device = None if self.device is None else self.device.type
+        metric = "l1" if self.p == 1.0 else f"l{self.p:g}"
+        return MatcherCapabilities(exact=True, metric=metric, engine="kernel" if self.uses_kernel else "torch",
+                                   device=device, delegate=self.p == 1.0)
+
     def _add(self, keys: Tensor) -> None:
         if self.device is None:
             self.device = keys.device
@@ -170,3 +179,36 @@ class CdistMatcher(Matcher):
             best_distances, best_indices = block_distances, block_indices
         best_distances, order = best_distances.sort(dim=1)
         return best_distances, best_indices.gather(1, order)
+
+
+class KernelMatcher(CdistMatcher):
+    """Exact L1 k-NN by the compiled CPU kernel (:func:`lazyq_torch.matchers.kernels.l1_topk`).
+
+    Keys packed in blocks of 16 and searched with the selection fused into the distance loop (no
+    (B, N) matrix); distances summed in the fixed order of
+    :func:`~lazyq_torch.matchers.kernels.reference_l1_distances`, rows canonical by (distance,
+    index), ties then broken by the matcher contract. Several times faster than FAISS flat from
+    N = 10k on (``benchmarks/README.md``). Where the kernel does not build (no C compiler,
+    ``LAZYQ_KERNELS=0``) it searches with ``torch.cdist`` (same neighbours up to the rounding of
+    the sums; the build failure is reported once as a ``RuntimeWarning``).
+
+    Args:
+        n_threads: threads of large calls (None: ``torch.get_num_threads()``).
+        max_block_bytes: budget of a dense block for very wide searches.
+        tie_break: ``"random"`` (default) or ``"index"``.
+        seed: seed of the tie-breaking generator.
+
+    Example:
+        >>> matcher = KernelMatcher(tie_break="index")
+        >>> matcher.add(torch.tensor([[0.0, 0.0], [1.0, 1.0], [3.0, 0.0]]))
+        >>> matcher.search(torch.tensor([[0.5, 0.0]]), k=2)[1].tolist()
+        [[0, 1]]
+    """
+
+    def __init__(self, *, n_threads: int | None = None, max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+                 tie_break: str = "random", seed: int = 0) -> None:
+        super().__init__(1.0, device="cpu", max_block_bytes=max_block_bytes, n_threads=n_threads,
+                         tie_break=tie_break, seed=seed, kernel=True)
+
+    def _describe(self) -> str:
+        return f"uses_kernel={self.uses_kernel}, "

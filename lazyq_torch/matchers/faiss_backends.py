@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch.matchers.base import Matcher
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
 
 
 def import_faiss() -> Any:
@@ -87,6 +87,11 @@ class FaissFlatMatcher(_FaissMatcher):
     def __init__(self, *, n_threads: int | None = None, tie_break: str = "random", seed: int = 0) -> None:
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
 
+    @property
+    def capabilities(self) -> MatcherCapabilities:
+        """Exact L1 on CPU, never delegated: with this matcher FAISS does the searches."""
+        return MatcherCapabilities(exact=True, metric="l1", engine="faiss", device="cpu", delegate=False)
+
     def _add(self, keys: Tensor) -> None:
         if self._index is None:
             self._index = self._faiss.IndexFlat(int(keys.shape[1]), self._faiss.METRIC_L1)
@@ -151,6 +156,11 @@ class FaissIVFMatcher(_FaissMatcher):
 
     def _describe(self) -> str:
         return f"nlist={self.nlist}, nprobe={self.nprobe}, "
+
+    @property
+    def capabilities(self) -> MatcherCapabilities:
+        """Approximate L1 on CPU (FAISS does the searches)."""
+        return MatcherCapabilities(exact=False, metric="l1", engine="faiss", device="cpu", delegate=False)
 
     def _add(self, keys: Tensor) -> None:
         array = _to_numpy(keys)

@@ -37,7 +37,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels, native
-from lazyq_torch.matchers.base import Matcher, joined
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
 SOURCE = r"""
@@ -394,6 +394,11 @@ class KernelIVFMatcher(Matcher):
         self._centroids: Tensor | None = None
         self._packed_centroids: Tensor | None = None
         self._layout: dict[str, Tensor] | None = None  # see _packed_layout
+
+    @property
+    def capabilities(self) -> MatcherCapabilities:
+        """Approximate L1 on CPU (its lists are what is searched: never delegated)."""
+        return MatcherCapabilities(exact=False, metric="l1", engine="kernel", device="cpu", delegate=False)
 
     @property
     def effective_nlist(self) -> int | None:

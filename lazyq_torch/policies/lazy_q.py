@@ -5,35 +5,38 @@ For B robots with situations s (B, D):
 1. situation matcher: the K = ``n_candidates`` nearest memory entries to s by L1; candidate c
    proposes its stored action a_c;
 2. similar sets: for each (robot, candidate), the k = ``set_size`` nearest entries to the key
-   ``[s, w a_c]`` in the key space ``[s_i, w a_i]``; their utilities (B, K, k);
+   ``[s, w a_c]`` in the key space ``[s_i, w a_i]``; their values (utilities) (B, K, k);
 3. aggregator: ``min`` over k (the pessimistic lower bound), or ``mean`` / ``max`` -> (B, K);
 4. action comparator: the candidate with the greatest bound; ties go to the candidate nearest
    to s, and candidates at equal distance are in random order (the matcher breaks ties at random
    per query), so ties among those are random too.
 
-No random action and no stored Q-value: bounds are computed when needed.
+No random action and no stored Q-value: bounds are computed when needed. The rule is written
+once, as stages, in :mod:`lazyq_torch.lazy.rule`; every option of this policy (beyond the paper,
+docs/beyond.md) is a choice of one stage, and a backend (:mod:`lazyq_torch.lazy.backends`)
+computes it: the compiled CPU kernel whenever the configuration is inside what it supports,
+else torch. ``act`` and ``decide`` give the same actions on every path.
 """
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Union
+from typing import Callable, Optional, Sequence, Union
 
 import torch
 
-from lazyq_torch.aggregators import Aggregator, masked_max, masked_mean, masked_min
-from lazyq_torch.matchers import CdistMatcher, Matcher, kernels, make_matcher
-from lazyq_torch.matchers.base import all_finite, as_matrix
-from lazyq_torch.matchers.cdist import torch_threads
-from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
+from lazyq_torch.aggregators import Aggregator
+from lazyq_torch.lazy.backends import NEIGHBOUR_BOUND_MAX_ENTRIES, CompiledStages, TorchStages, delegates
+from lazyq_torch.lazy.candidates import action_grid
+from lazyq_torch.lazy.rule import LazyRule
+from lazyq_torch.lazy.transforms import smooth_rings
+from lazyq_torch.lazy.values import SET_SIZE_RULES, ValueSpec, coherent_set_size, entry_values
+from lazyq_torch.matchers import Matcher, make_matcher
 from lazyq_torch.memory import LazyMemory
 from lazyq_torch.policies.base import Policy
 
 MatcherSpec = Union[str, Callable[..., Matcher]]
 
-NEIGHBOUR_BOUND_MAX_ENTRIES = 20_000
-"""Largest memory whose entries' k nearest keys the compiled path computes once (an N x N
-search, ~1 s at this size on one core): they bound the similar-set scans. Larger memories scan
-without the bound (same results)."""
+__all__ = ["LazyQPolicy", "MatcherSpec", "NEIGHBOUR_BOUND_MAX_ENTRIES"]
 
 
 class LazyQPolicy(Policy):
@@ -41,33 +44,43 @@ class LazyQPolicy(Policy):
 
     Args:
         memory: the lazy memory (N entries of dimension D).
-        matcher: a matcher name (``cdist``, ``faiss_flat``, ``faiss_ivf``, ``auto``) or a
-            factory returning a new empty :class:`~lazyq_torch.matchers.Matcher` (a Hydra
-            ``_partial_`` node); two matchers are built, one over situations (N, D), one over
-            keys (N, D + 2).
+        matcher: a matcher name (``cdist``, ``kernel``, ``faiss_flat``, ``faiss_ivf``,
+            ``kernel_ivf``, ``auto``) or a factory returning a new empty
+            :class:`~lazyq_torch.matchers.Matcher` (a Hydra ``_partial_`` node); two matchers are
+            built, one over situations (N, D), one over keys (N, D + 2). Their
+            :attr:`~lazyq_torch.matchers.Matcher.capabilities` select the path: exact L1
+            matchers that delegate (cdist, kernel, auto) get the fused searches, on CPU in the
+            compiled kernel; others (FAISS, IVF, a user's matcher) do the searches themselves.
         aggregator: ``"min"`` (Pessimistic Algorithm), ``"mean"``, ``"max"``, or an
             :class:`~lazyq_torch.aggregators.Aggregator`.
-        n_candidates: K >= 1.
-        set_size: k >= 1 (k = 1 is plain nearest-neighbour lazy Q-learning).
+        n_candidates: K >= 1 (with ``candidates="grid"``, the grid's size is K and this is ignored).
+        set_size: k >= 1 (k = 1 is plain nearest-neighbour lazy Q-learning; with
+            ``set_size_rule="coherence"`` replaced by the chosen k).
         action_weight: w >= 0, weight of the action in the key space.
         situation_dim: use only the first ``situation_dim`` components of memory and queries
             (16 = the targets ring: the collective learner); None uses all.
-        fused: compute the similar-set search with the factorised distance
-            ``|s - s_i|_1 + w |a_c - a_i|_1`` (the situation part shared by the K candidates of
-            a robot). Only with the cdist matcher; ``"auto"`` uses it whenever that is the
-            matcher. Results equal the generic path up to float rounding of the distance sums.
-            On CPU, where the compiled kernels build (:mod:`lazyq_torch.matchers.kernels`), the
-            whole decision is one call (:class:`~lazyq_torch.matchers.kernels.LazyKernel`): both
-            searches with the matchers' tie rules and one seed draw from each matcher's
-            generator, the built-in aggregations and the comparator, equal bit for bit to the
-            generic path over kernel matchers (key distances summed exactly as a plain L1 search
-            over ``[s, w a_c]``; the situation part computed once per distinct situation).
-            ``act`` then goes from the situations to the actions in that one call
-            (:meth:`~lazyq_torch.matchers.kernels.LazyKernel.choose`, which also checks them for
-            NaN / inf): the same actions and seed draws as ``decide``, without the bounds.
-        seed: seed of the matchers' tie-breaking generators.
+        fused: ``"auto"`` (fused searches whenever both matchers delegate), True (required),
+            False (the matchers' own searches: the generic path).
+        seed: seed of the matchers' tie-breaking generators (situations: seed, keys: seed + 1).
+
+    Beyond the paper (docs/beyond.md; each option is one stage, the defaults are the paper's):
+        utility: ``"sign"`` (the team reward) or ``"count"`` (the team count after the step).
+        discount, n_sweeps: a Dyna-style Q over the memory's transitions (discount in [0, 1)).
+        baseline, baseline_size: ``"situation"`` subtracts the mean value of the
+            ``baseline_size`` entries nearest by situation (an advantage).
+        candidates: ``"memory"`` or ``"grid"``; grid_rotations, grid_forwards: the grid
+            (:func:`~lazyq_torch.lazy.candidates.action_grid`).
+        secondary: the comparator's order among equal bounds, ``"nearest"`` or ``"mean"``.
+        aggregation: ``"min"``, ``"mean"``, ``"max"`` or None; set, it takes precedence over
+            ``aggregator`` (which the experiments inject from the job's ``aggregator`` group).
+        set_size_rule: ``"fixed"`` or ``"coherence"``
+            (:func:`~lazyq_torch.lazy.values.coherent_set_size` over ``coherence_set_sizes``).
+        ring_smoothing: sigma in sectors of a ring blur of memory and queries before matching
+            (:func:`~lazyq_torch.lazy.transforms.smooth_rings`; 0: raw situations); n_sectors:
+            sectors per ring (None: the memory's metadata, else 16).
 
     ``act(situations (..., D)) -> actions (..., 2)``: any leading shape, e.g. (E, R, D).
+    ``decide(queries (B, D)) -> (actions (B, 2), bounds (B, K))``.
     """
 
     def __init__(
@@ -81,42 +94,101 @@ class LazyQPolicy(Policy):
         situation_dim: Optional[int] = None,
         fused: Union[bool, str] = "auto",
         seed: int = 0,
+        utility: str = "sign",
+        discount: float = 0.0,
+        n_sweeps: int = 0,
+        candidates: str = "memory",
+        grid_rotations: int = 9,
+        grid_forwards: int = 3,
+        secondary: str = "nearest",
+        baseline: str = "none",
+        baseline_size: int = 10,
+        aggregation: Optional[str] = None,
+        set_size_rule: str = "fixed",
+        coherence_set_sizes: Sequence[int] = tuple(range(2, 11)),
+        ring_smoothing: float = 0.0,
+        n_sectors: Optional[int] = None,
     ) -> None:
         if not isinstance(memory, LazyMemory):
             raise TypeError(f"memory must be a LazyMemory, got {type(memory).__name__}")
         if len(memory) == 0:
             raise ValueError("memory is empty: a lazy policy needs at least one entry")
-        for name, value in (("n_candidates", n_candidates), ("set_size", set_size)):
-            if isinstance(value, bool) or int(value) != value or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not (action_weight >= 0):
-            raise ValueError(f"action_weight must be >= 0, got {action_weight}")
+        if fused not in (True, False, "auto"):
+            raise ValueError(f"fused must be true, false or 'auto', got {fused!r}")
+        if set_size_rule not in SET_SIZE_RULES:
+            raise ValueError(f"set_size_rule must be one of {SET_SIZE_RULES}, got {set_size_rule!r}")
+        self.value_spec = ValueSpec(utility=utility, discount=float(discount), n_sweeps=n_sweeps, baseline=baseline,
+                                    baseline_size=baseline_size)
+        self.value_spec.check_memory(memory)
+        if aggregation is not None:
+            aggregator = Aggregator(aggregation)
+        aggregator = aggregator if isinstance(aggregator, Aggregator) else Aggregator(aggregator)
+        if not (float(ring_smoothing) >= 0.0):
+            raise ValueError(f"ring_smoothing must be >= 0 (sectors), got {ring_smoothing}")
+        self.n_sectors = None
+        if float(ring_smoothing) > 0:
+            self.n_sectors = int(n_sectors or memory.n_sectors or 16)
+            memory = memory._replace(
+                situations=smooth_rings(memory.situations, float(ring_smoothing), self.n_sectors),
+                next_situations=smooth_rings(memory.next_situations, float(ring_smoothing), self.n_sectors))
         if situation_dim is not None:
             if not (1 <= int(situation_dim) <= memory.dim):
                 raise ValueError(
                     f"situation_dim={situation_dim} must be in [1, {memory.dim}] (the memory's situation dimension)"
                 )
             memory = memory.select_dims(int(situation_dim))
+        self.set_size_rule = set_size_rule
+        if set_size_rule == "coherence":
+            set_size = coherent_set_size(memory, coherence_set_sizes, action_weight, seed)
+        grid = None
+        if candidates == "grid":
+            grid = action_grid(int(grid_rotations), int(grid_forwards))
+        self.grid_rotations, self.grid_forwards = int(grid_rotations), int(grid_forwards)
+        self.rule = LazyRule(n_candidates=n_candidates, set_size=set_size, action_weight=float(action_weight),
+                             aggregator=aggregator, candidates=candidates, grid=grid, order=secondary,
+                             ring_smoothing=float(ring_smoothing), n_sectors=self.n_sectors)
         self.memory = memory
-        self.n_candidates, self.set_size = int(n_candidates), int(set_size)
-        self.action_weight = float(action_weight)
         self.situation_dim = situation_dim
-        self.aggregator = aggregator if isinstance(aggregator, Aggregator) else Aggregator(aggregator)
         self.seed = int(seed)
+        self.fused_option = fused
         self._matcher_spec = matcher
         self._situation_matcher = self._make_matcher(0)
         self._key_matcher = self._make_matcher(1)
-        if fused not in (True, False, "auto"):
-            raise ValueError(f"fused must be true, false or 'auto', got {fused!r}")
-        self.fused = isinstance(self._key_matcher, CdistMatcher) if fused == "auto" else bool(fused)
-        if self.fused and not isinstance(self._key_matcher, CdistMatcher):
-            raise ValueError("fused=True needs the cdist matcher")
+        fusable = delegates(self._situation_matcher) and delegates(self._key_matcher)
+        if fused is True and not fusable:
+            raise ValueError("fused=True needs exact L1 matchers that delegate their searches (cdist, kernel, auto)")
+        self.fused = fusable if fused == "auto" else bool(fused)
+        self.backend: Optional[Union[CompiledStages, TorchStages]] = None
         self._device: Optional[torch.device] = None
 
+    # ------------------------------------------------------------------ options, for reading
+    n_candidates = property(lambda self: self.rule.n_candidates)
+    set_size = property(lambda self: self.rule.set_size)
+    action_weight = property(lambda self: self.rule.action_weight)
+    aggregator = property(lambda self: self.rule.aggregator)
+    candidates = property(lambda self: self.rule.candidates)
+    secondary = property(lambda self: self.rule.order)
+    ring_smoothing = property(lambda self: self.rule.ring_smoothing)
+    utility = property(lambda self: self.value_spec.utility)
+    discount = property(lambda self: self.value_spec.discount)
+    n_sweeps = property(lambda self: self.value_spec.n_sweeps)
+    baseline = property(lambda self: self.value_spec.baseline)
+    baseline_size = property(lambda self: self.value_spec.baseline_size)
+
     def __repr__(self) -> str:
+        options = []
+        spec, rule = self.value_spec, self.rule
+        for name, value, default in (("utility", spec.utility, "sign"), ("discount", spec.discount, 0.0),
+                                     ("n_sweeps", spec.n_sweeps, 0), ("baseline", spec.baseline, "none"),
+                                     ("candidates", rule.candidates, "memory"), ("secondary", rule.order, "nearest"),
+                                     ("ring_smoothing", rule.ring_smoothing, 0.0),
+                                     ("set_size_rule", self.set_size_rule, "fixed")):
+            if value != default:
+                options.append(f", {name}={value}")
         return (
-            f"LazyQPolicy(N={len(self.memory)}, D={self.memory.dim}, n_candidates={self.n_candidates}, "
-            f"set_size={self.set_size}, action_weight={self.action_weight}, aggregator={self.aggregator.name})"
+            f"LazyQPolicy(N={len(self.memory)}, D={self.memory.dim}, n_candidates={rule.n_candidates}, "
+            f"set_size={rule.set_size}, action_weight={rule.action_weight}, aggregator={rule.aggregator.name}"
+            + "".join(options) + ")"
         )
 
     # ------------------------------------------------------------------ set-up
@@ -132,49 +204,36 @@ class LazyQPolicy(Policy):
         return matcher
 
     def _prepare(self, device: torch.device) -> None:
-        """Move the memory to the queries' device and fill the matchers (once per device).
-
-        On CPU, when the fused path is on and the compiled kernels build, also pack the
-        memory for them (:mod:`lazyq_torch.matchers.kernels`): both searches then run there.
-        """
+        """Move the memory to the queries' device, choose the backend, compute the values (once
+        per device)."""
         if self._device == device:
             return
         self.memory = self.memory.to(device)
-        self._situation_matcher.reset()
-        self._key_matcher.reset()
-        self._situation_matcher.add(self.memory.situations)
-        self._key_matcher.add(self.memory.keys(self.action_weight))
-        self._utilities = self.memory.utilities.to(torch.float32)
-        self._weighted_actions = self.action_weight * self.memory.actions
-        situation_matcher = self._situation_matcher
-        self._kernel = (
-            self.fused
-            and device.type == "cpu"
-            and isinstance(situation_matcher, CdistMatcher)
-            and situation_matcher.p == 1.0
-            and kernels.available()
-            and self.n_candidates < kernels.HEAP_MAX_WIDTH
-            and self.set_size < kernels.HEAP_MAX_WIDTH
-        )
-        if self._kernel:
-            neighbours = None
-            if len(self.memory) <= NEIGHBOUR_BOUND_MAX_ENTRIES:
-                # Each entry's k nearest keys: they bound the k-th distance of a robot's key with
-                # that entry's action, so the similar-set scans skip most entries (exact results).
-                keys = self.memory.keys(self.action_weight)
-                neighbours = kernels.l1_topk(keys, kernels.pack(keys), len(self.memory), self.set_size)[1]
-            self._lazy_kernel = kernels.LazyKernel(self.memory.situations, self._weighted_actions, self._utilities,
-                                                   neighbours)
-            # The built-in reductions run in the kernel too (same values); a custom one in torch.
-            name = self.aggregator.name
-            builtin = self.aggregator.reduction is {"min": masked_min, "mean": masked_mean, "max": masked_max}.get(name)
-            self._kernel_aggregation = name if builtin else None
+        matchers = (self._situation_matcher, self._key_matcher)
+        if self.fused and CompiledStages.supports(self.rule, device, *matchers) is None:
+            backend = CompiledStages(self.memory, self.rule, *matchers)
+        else:
+            backend = TorchStages(self.memory, self.rule, *matchers, fused=self.fused)
+        backend.set_values(entry_values(self.memory, self.value_spec, self.rule, backend.sets,
+                                        backend.situation_search))
+        self.backend = backend
         self._device = device
 
+    @property
+    def path(self) -> Optional[str]:
+        """Which backend computes the decisions (``"compiled"``, ``"torch, fused"``,
+        ``"torch, generic"``); None before the first decision."""
+        return None if self.backend is None else self.backend.path
+
+    @property
+    def values(self) -> torch.Tensor:
+        """(N,) the value of each memory entry that the similar sets gather (u, or Q after sweeps)."""
+        self._prepare(self.memory.device)
+        return self.backend.values
+
     # ------------------------------------------------------------------ decision
-    def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
-        """Args: situations (..., D). Returns: actions (..., 2), normalised."""
-        situations = torch.as_tensor(situations)
+    def _queries(self, situations: torch.Tensor) -> torch.Tensor:
+        """(B, D) float32 queries of the memory's dimension, transformed as the memory was."""
         d_memory = self.memory.dim
         d_query = situations.shape[-1] if situations.ndim else 0
         needed = d_memory if self.situation_dim is None else int(self.situation_dim)
@@ -183,45 +242,21 @@ class LazyQPolicy(Policy):
                 f"situations must have shape (..., {d_memory}) to match the memory's situation dimension "
                 f"D={d_memory}, got {tuple(situations.shape)}"
             )
-        lead = situations.shape[:-1]
         queries = situations.reshape(-1, d_query)[:, :d_memory].to(torch.float32)
+        return self._transform(queries)
+
+    def _transform(self, queries: torch.Tensor) -> torch.Tensor:
+        if self.rule.ring_smoothing > 0:
+            return smooth_rings(queries, self.rule.ring_smoothing, self.n_sectors)
+        return queries
+
+    def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
+        """Args: situations (..., D). Returns: actions (..., 2), normalised (what ``decide``
+        chooses; on the compiled path in one call that also checks finiteness)."""
+        situations = torch.as_tensor(situations)
+        queries = self._queries(situations)
         self._prepare(queries.device)
-        if self._choose_in_kernel(queries.shape[0]):
-            # The per-step path: the decision in one compiled call that also checks finiteness and
-            # gathers the chosen actions (what decide() returns, without the bounds).
-            queries = queries.contiguous()
-            rules = self._tie_rules()
-            try:
-                chosen = self._lazy_kernel.choose(queries, self.n_candidates, self.set_size, candidate_rule=rules[0],
-                                                  key_rule=rules[1], aggregation=self._kernel_aggregation,
-                                                  action_table=self.memory.actions)
-            except ValueError:
-                if not all_finite(queries):
-                    raise ValueError("situations must be finite (got NaN or inf)") from None
-                raise
-            return chosen.view(*lead, 2)
-        if not all_finite(situations):
-            raise ValueError("situations must be finite (got NaN or inf)")
-        actions, _ = self.decide(queries)
-        return actions.reshape(*lead, 2)
-
-    def _tie_rules(self) -> list[tuple[str, tuple[int, int]]]:
-        """Each matcher's tie rule and the seeds of this call (one draw from its generator)."""
-        rules = []
-        for matcher in (self._situation_matcher, self._key_matcher):
-            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
-            rules.append((matcher.tie_break, seeds))
-        return rules
-
-    def _choose_in_kernel(self, n_queries: int) -> bool:
-        """Whether act() can take the one-call decision: the kernel path with a built-in
-        aggregation, float32 actions, and a batch the kernel would run in one part."""
-        actions = self.memory.actions
-        if not (self._kernel and self._kernel_aggregation is not None and actions.dtype == torch.float32
-                and actions.is_contiguous()):
-            return False
-        n_threads = getattr(self._situation_matcher, "n_threads", None) or torch.get_num_threads()
-        return self._lazy_kernel.parts(n_queries, self.n_candidates, int(n_threads)) == 1
+        return self.backend.act(queries).reshape(*situations.shape[:-1], 2)
 
     @torch.no_grad()
     def decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -231,109 +266,11 @@ class LazyQPolicy(Policy):
             queries: (B, D) situations.
 
         Returns:
-            actions (B, 2) and the lower bounds (B, K) of the candidates (``-inf`` for padding).
+            actions (B, 2) and the bounds (B, K) of the candidates (``-inf`` for padding).
         """
+        queries = torch.as_tensor(queries)
+        if queries.ndim != 2:
+            raise ValueError(f"queries must have shape (B, D), got {tuple(queries.shape)}")
+        queries = self._queries(queries)
         self._prepare(queries.device)
-        if self._kernel:
-            # The kernels split large calls over the threads themselves; the many small torch ops
-            # of the tie-breaking run faster on one (DESIGN §8: two threads stall when another
-            # process holds a core).
-            self._outer_threads = torch.get_num_threads()
-            with torch_threads(1 if self._outer_threads > 1 else None):
-                return self._decide(queries)
-        return self._decide(queries)
-
-    def _decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        B, K, k = queries.shape[0], self.n_candidates, self.set_size
-        if self._kernel:
-            candidates, similar, bounds, best = self._sets_kernel(queries)
-            if bounds is not None:
-                chosen = self.memory.actions[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)]
-                return chosen, bounds
-            candidate_actions = self.memory.actions[candidates.clamp_min(0)]  # (B, K, 2)
-        else:
-            _, candidates = self._situation_matcher.search(queries, K)  # (B, K), nearest first
-            candidate_actions = self.memory.actions[candidates.clamp_min(0)]  # (B, K, 2)
-            if self.fused:
-                similar = self._similar_sets_fused(queries, candidate_actions, k)
-            else:
-                keys = torch.cat((queries[:, None, :].expand(B, K, -1), self.action_weight * candidate_actions),
-                                 dim=-1)
-                _, similar = self._key_matcher.search(keys.reshape(B * K, -1), k)
-                similar = similar.reshape(B, K, k)
-        valid_candidate = candidates >= 0
-        valid = similar >= 0
-        utilities = self._utilities[similar.clamp_min(0)]  # (B, K, k)
-        bounds = self.aggregator(utilities, valid)
-        bounds = torch.where(valid_candidate, bounds, torch.full_like(bounds, float("-inf")))
-        # argmax returns the first maximum: candidates are ordered nearest first (random among
-        # equal distances), so ties go to the nearest candidate.
-        best = bounds.argmax(dim=1)
-        chosen = candidate_actions[torch.arange(B, device=queries.device), best]
-        return chosen, bounds
-
-    def _kernel_threads(self, matcher: Matcher) -> int:
-        """Threads of one kernel call: the matcher's setting, else the caller's torch setting."""
-        n_threads = getattr(matcher, "n_threads", None)
-        return int(n_threads) if n_threads else getattr(self, "_outer_threads", 1)
-
-    def _sets_kernel(self, queries: torch.Tensor):
-        """Candidates (B, K) and similar sets (B, K, k) in one compiled call
-        (:meth:`lazyq_torch.matchers.kernels.LazyKernel.search`): what
-        ``self._situation_matcher.search`` then ``self._key_matcher.search`` of the keys
-        ``[s, w a_c]`` return, bit for bit, with the matchers' tie rules, one seed draw from each
-        matcher's generator, and validation; with a built-in aggregator also the bounds (B, K)
-        and the chosen candidate (B,) (else None, None).
-
-        Robots with identical situations (all the "nothing sensed" ones) share their raw
-        searches, and so do their common (situation, candidate) keys; each still gets its own
-        random tie-breaks.
-        """
-        situation_matcher = self._situation_matcher
-        queries = as_matrix(queries, "queries", "B", situation_matcher.dim)
-        rules = self._tie_rules()
-        n_threads = getattr(situation_matcher, "n_threads", None) or getattr(self, "_outer_threads", 1)
-        return self._lazy_kernel.search(queries, self.n_candidates, self.set_size, candidate_rule=rules[0],
-                                        key_rule=rules[1], aggregation=self._kernel_aggregation,
-                                        n_threads=int(n_threads))
-
-    def _similar_sets_fused(self, queries: torch.Tensor, candidate_actions: torch.Tensor, k: int) -> torch.Tensor:
-        """Similar sets by the factorised key distance, with the matchers' tie rules.
-
-        ``|[s, w a_c] - [s_i, w a_i]|_1 = |s - s_i|_1 + w |a_c - a_i|_1``: the situation part is
-        computed once per robot and broadcast over its K candidates.
-        """
-        B, K, _ = candidate_actions.shape
-        memory_situations = self.memory.situations
-        weighted = self._weighted_actions
-        N = memory_situations.shape[0]
-        flat = torch.cat((queries[:, None, :].expand(B, K, -1), self.action_weight * candidate_actions), dim=-1)
-        flat = flat.reshape(B * K, -1)
-        d = queries.shape[1]
-        # Rows per block so that a block's (rows, K, N) distances stay under ~64 MB.
-        rows_per_block = max(1, (64 * 2**20) // (4 * K * N))
-
-        def distances_of(rows: torch.Tensor) -> torch.Tensor:
-            situation_part = torch.cdist(rows[:, :d], memory_situations, p=1.0)
-            action_part = torch.cdist(rows[:, d:], weighted, p=1.0)
-            return situation_part + action_part
-
-        def raw_search(rows: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-            if rows is flat:  # the full batch: share the situation part among each robot's K keys
-                out_d, out_i = [], []
-                for start in range(0, B, rows_per_block):
-                    stop = min(B, start + rows_per_block)
-                    situation_part = torch.cdist(queries[start:stop], memory_situations, p=1.0)  # (b, N)
-                    action_part = torch.cdist(flat[start * K:stop * K, d:], weighted, p=1.0)  # (b K, N)
-                    total = (action_part.view(stop - start, K, N) + situation_part[:, None, :]).view(-1, N)
-                    values, indices = torch.topk(total, width, dim=1, largest=False, sorted=True)
-                    out_d.append(values)
-                    out_i.append(indices)
-                return torch.cat(out_d), torch.cat(out_i)
-            values, indices = torch.topk(distances_of(rows), width, dim=1, largest=False, sorted=True)
-            return values, indices
-
-        _, similar = search_with_ties(
-            raw_search, flat, k, N, tie_break=self._key_matcher.tie_break, generator=self._key_matcher.generator
-        )
-        return similar.reshape(B, K, k)
+        return self.backend.decide(queries)

@@ -1,0 +1,290 @@
+"""Backends of the lazy-Q rule: who computes its searches, chosen by capability.
+
+* :class:`TorchStages` (any device, any matcher): the candidates by the situation matcher's own
+  search (or the grid), the similar sets either by the key matcher's own search of the keys
+  ``[s, w a_c]`` (*generic*) or, when both matchers are exact L1 and let a consumer compute
+  their searches (:attr:`~lazyq_torch.matchers.MatcherCapabilities.delegate`), by the factorised
+  distance ``|s - s_i|_1 + w |a_c - a_i|_1`` (*fused*: the situation part shared by a robot's K
+  candidates). Scoring by the torch stages of :mod:`lazyq_torch.lazy.rule`.
+* :class:`CompiledStages` (CPU, where the decision kernel builds): both searches, with both
+  matchers' tie rules and one seed draw from each matcher's generator, in one call of
+  :class:`~lazyq_torch.lazy.kernel.LazyKernel`, equal bit for bit to the generic path over
+  kernel matchers (key distances summed exactly as a plain L1 search of ``[s, w a_c]``). It
+  supports (:meth:`CompiledStages.supports`): exact L1 matchers that delegate, memory
+  candidates, any finite per-entry values, any situation transform (applied before it), K and
+  k below :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`. The built-in aggregations with the
+  ``nearest`` order are scored in the same call (``mean`` only over integer values, whose sums
+  are exact in any order) (and ``act`` takes
+  :meth:`~lazyq_torch.lazy.kernel.LazyKernel.choose`, which prunes hopeless candidates under
+  ``min``); other aggregators and orders are scored by the torch stages over its sets.
+
+Outside what a backend supports the policy uses the torch stages: never a different rule.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from lazyq_torch.aggregators import masked_max, masked_mean, masked_min
+from lazyq_torch.lazy import rule as lazy_rule
+from lazyq_torch.lazy.candidates import grid_order
+from lazyq_torch.lazy.rule import LazyRule, Sets
+from lazyq_torch.matchers import Matcher, kernels
+from lazyq_torch.matchers.base import all_finite
+from lazyq_torch.matchers.cdist import torch_threads
+from lazyq_torch.matchers.kernels import LazyKernel
+from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
+from lazyq_torch.memory import LazyMemory
+
+NEIGHBOUR_BOUND_MAX_ENTRIES = 20_000
+"""Largest memory whose entries' k nearest keys the compiled path computes once (an N x N
+search, ~1 s at this size on one core): they bound the similar-set scans. Larger memories scan
+without the bound (same results)."""
+
+_BUILTIN = {"min": masked_min, "mean": masked_mean, "max": masked_max}
+
+
+def delegates(matcher: Matcher) -> bool:
+    """Whether a consumer may compute ``matcher``'s searches itself: exact L1 that delegates."""
+    caps = matcher.capabilities
+    return caps.exact and caps.metric == "l1" and caps.delegate
+
+
+def builtin_aggregation(rule: LazyRule) -> Optional[str]:
+    """The name of the rule's aggregation when it is one of the built-in reductions, else None."""
+    name = rule.aggregator.name
+    return name if rule.aggregator.reduction is _BUILTIN.get(name) else None
+
+
+class TorchStages:
+    """The rule's searches with torch and the matchers (any device).
+
+    Args:
+        memory: the (transformed) memory, on the decision's device.
+        rule: the stage choices.
+        situation_matcher, key_matcher: the two matchers (filled here).
+        fused: factorised similar-set distances (needs :func:`delegates` for both matchers).
+    """
+
+    name = "torch"
+
+    def __init__(self, memory: LazyMemory, rule: LazyRule, situation_matcher: Matcher, key_matcher: Matcher,
+                 fused: bool) -> None:
+        self.memory, self.rule, self.fused = memory, rule, bool(fused)
+        self.situation_matcher, self.key_matcher = situation_matcher, key_matcher
+        situation_matcher.reset()
+        situation_matcher.add(memory.situations)
+        key_matcher.reset()
+        if not self.fused:
+            key_matcher.add(memory.keys(rule.action_weight))
+        self.weighted_actions = rule.action_weight * memory.actions
+        self.grid = None if rule.grid is None else rule.grid.to(memory.device, torch.float32)
+        self.values: Optional[Tensor] = None
+
+    @property
+    def path(self) -> str:
+        return "torch, fused" if self.fused else "torch, generic"
+
+    def set_values(self, values: Tensor) -> None:
+        self.values = values
+
+    # ------------------------------------------------------------------ stages 2 and 3
+    def situation_search(self, situations: Tensor, width: int) -> Tensor:
+        """Indices (n, width) of the nearest entries by situation, the situation matcher's ties."""
+        return self.situation_matcher.search(situations, width)[1]
+
+    def candidates(self, situations: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Stage 2: candidate ids (B, K), actions (B, K, 2), validity (B, K)."""
+        B = situations.shape[0]
+        if self.rule.candidates == "grid":
+            matcher = self.situation_matcher
+            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else None
+            order = grid_order(B, self.grid.shape[0], matcher.tie_break, seeds, situations.device)
+            return order, self.grid[order], torch.ones(order.shape, dtype=torch.bool, device=situations.device)
+        _, ids = self.situation_matcher.search(situations, self.rule.n_candidates)  # nearest first
+        return ids, self.memory.actions[ids.clamp_min(0)], ids >= 0
+
+    def sets(self, situations: Tensor) -> Sets:
+        ids, actions, valid = self.candidates(situations)
+        if self.fused:
+            similar = self._similar_sets_fused(situations, actions)
+        else:
+            B, K, _ = actions.shape
+            keys = torch.cat((situations[:, None, :].expand(B, K, -1), self.rule.action_weight * actions), dim=-1)
+            _, similar = self.key_matcher.search(keys.reshape(B * K, keys.shape[-1]), self.rule.set_size)
+            similar = similar.reshape(B, K, self.rule.set_size)
+        return Sets(ids, actions, valid, similar)
+
+    def _similar_sets_fused(self, queries: Tensor, candidate_actions: Tensor) -> Tensor:
+        """Stage 3 by the factorised key distance, with the key matcher's tie rule.
+
+        ``|[s, w a_c] - [s_i, w a_i]|_1 = |s - s_i|_1 + w |a_c - a_i|_1``: the situation part is
+        computed once per robot and broadcast over its K candidates.
+        """
+        B, K, _ = candidate_actions.shape
+        k = self.rule.set_size
+        memory_situations, weighted = self.memory.situations, self.weighted_actions
+        N = memory_situations.shape[0]
+        flat = torch.cat((queries[:, None, :].expand(B, K, -1), self.rule.action_weight * candidate_actions), dim=-1)
+        flat = flat.reshape(B * K, flat.shape[-1])
+        d = queries.shape[1]
+        if B == 0:
+            return torch.empty((0, K, k), dtype=torch.int64, device=queries.device)
+        rows_per_block = max(1, (64 * 2**20) // (4 * K * N))  # a block's (rows, K, N) distances: ~64 MB
+
+        def raw_search(rows: Tensor, width: int) -> tuple[Tensor, Tensor]:
+            if rows is not flat:  # a re-search of tied rows: the same sums, row by row
+                total = torch.cdist(rows[:, :d], memory_situations, p=1.0) + torch.cdist(rows[:, d:], weighted, p=1.0)
+                return torch.topk(total, width, dim=1, largest=False, sorted=True)
+            out_d, out_i = [], []
+            for start in range(0, B, rows_per_block):
+                stop = min(B, start + rows_per_block)
+                situation_part = torch.cdist(queries[start:stop], memory_situations, p=1.0)  # (b, N)
+                action_part = torch.cdist(flat[start * K:stop * K, d:], weighted, p=1.0)  # (b K, N)
+                total = (action_part.view(stop - start, K, N) + situation_part[:, None, :]).view(-1, N)
+                values, indices = torch.topk(total, width, dim=1, largest=False, sorted=True)
+                out_d.append(values)
+                out_i.append(indices)
+            return torch.cat(out_d), torch.cat(out_i)
+
+        _, similar = search_with_ties(raw_search, flat, k, N, tie_break=self.key_matcher.tie_break,
+                                      generator=self.key_matcher.generator)
+        return similar.reshape(B, K, k)
+
+    # ------------------------------------------------------------------ the decision
+    def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
+        return lazy_rule.decide(self, self.rule, self.values, situations)
+
+    def act(self, situations: Tensor) -> Tensor:
+        if not all_finite(situations):
+            raise ValueError("situations must be finite (got NaN or inf)")
+        return self.decide(situations)[0]
+
+
+class CompiledStages:
+    """The rule's searches (and, for the built-in reductions, its scoring) in the compiled call.
+
+    Args as :class:`TorchStages`; the memory is on CPU.
+    """
+
+    name = "compiled"
+    path = "compiled"
+
+    @staticmethod
+    def supports(rule: LazyRule, device: torch.device, situation_matcher: Matcher, key_matcher: Matcher) -> Optional[str]:
+        """None when this backend computes ``rule`` exactly on ``device``, else why not."""
+        if device.type != "cpu":
+            return f"the compiled kernels run on CPU, the queries are on {device}"
+        if not (delegates(situation_matcher) and delegates(key_matcher)):
+            return "the matchers do not delegate exact L1 searches (e.g. FAISS, IVF, p != 1, a user's matcher)"
+        if rule.candidates != "memory":
+            return f"candidates={rule.candidates!r} (the kernel proposes the memory's actions)"
+        if not (rule.width < kernels.HEAP_MAX_WIDTH and rule.set_size < kernels.HEAP_MAX_WIDTH):
+            return f"n_candidates and set_size must be below {kernels.HEAP_MAX_WIDTH}"
+        if not kernels.available():
+            return "the compiled kernels are unavailable (LAZYQ_KERNELS=0 or no C compiler)"
+        return None
+
+    def __init__(self, memory: LazyMemory, rule: LazyRule, situation_matcher: Matcher, key_matcher: Matcher) -> None:
+        self.memory, self.rule = memory, rule
+        self.situation_matcher, self.key_matcher = situation_matcher, key_matcher
+        situation_matcher.reset()
+        situation_matcher.add(memory.situations)
+        key_matcher.reset()
+        self.neighbours = None
+        if len(memory) <= NEIGHBOUR_BOUND_MAX_ENTRIES:
+            # Each entry's k nearest keys bound the k-th distance of a robot's key with that
+            # entry's action, so the similar-set scans skip most entries (exact results).
+            keys = memory.keys(rule.action_weight)
+            self.neighbours = kernels.l1_topk(keys, kernels.pack(keys), len(memory), rule.set_size)[1]
+        self.weighted_actions = rule.action_weight * memory.actions
+        self.kernel = LazyKernel(memory.situations, self.weighted_actions, neighbours=self.neighbours)
+        self.aggregation = builtin_aggregation(rule) if rule.order == "nearest" else None
+        self.values: Optional[Tensor] = None
+
+    def set_values(self, values: Tensor) -> None:
+        """The per-entry values the kernel aggregates (rebuilds the prepared memory with them).
+
+        ``min`` and ``max`` are exact on any values; the kernel's ``mean`` sums in order, equal to
+        torch's sum only when every partial sum is exact: integer values (utilities, counts) with
+        ``k max|v| < 2**24``. Other values are scored by the torch stages over the kernel's sets.
+        """
+        self.values = values
+        if self.aggregation == "mean":
+            integral = bool((values == values.round()).all())
+            if not (integral and float(values.abs().max()) * self.rule.set_size < 2**24):
+                self.aggregation = None
+        self.kernel = LazyKernel(self.memory.situations, self.weighted_actions, utilities=values,
+                                 neighbours=self.neighbours)
+
+    def _rules(self) -> list[tuple[str, tuple[int, int]]]:
+        """Each matcher's tie rule and the seeds of this call (one draw from its generator)."""
+        rules = []
+        for matcher in (self.situation_matcher, self.key_matcher):
+            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
+            rules.append((matcher.tie_break, seeds))
+        return rules
+
+    def _threads(self) -> int:
+        """Threads of a large call: the situation matcher's setting, else the caller's torch setting."""
+        return int(getattr(self.situation_matcher, "n_threads", None) or torch.get_num_threads())
+
+    def situation_search(self, situations: Tensor, width: int) -> Tensor:
+        """A kernel search of the situations with the situation matcher's ties (its one draw)."""
+        packed, n_keys = self.kernel.packed, self.kernel.n_keys
+        queries = situations.to(torch.float32).contiguous()
+        threads = self._threads()
+
+        def raw_search(rows: Tensor, w: int) -> tuple[Tensor, Tensor]:
+            return kernels.l1_topk(rows, packed, n_keys, w, n_threads=threads)
+
+        matcher = self.situation_matcher
+        return search_with_ties(raw_search, queries, int(width), n_keys, tie_break=matcher.tie_break,
+                                generator=matcher.generator)[1]
+
+    def _search(self, situations: Tensor, aggregation: Optional[str]):
+        rules = self._rules()
+        threads = self._threads()
+        # The kernel splits a large call over the threads itself; the small torch ops around it
+        # run faster on one (DESIGN §8: two threads stall when another process holds a core).
+        with torch_threads(1 if torch.get_num_threads() > 1 else None):
+            return self.kernel.search(situations, self.rule.width, self.rule.set_size, candidate_rule=rules[0],
+                                      key_rule=rules[1], aggregation=aggregation, n_threads=threads)
+
+    def sets(self, situations: Tensor) -> Sets:
+        candidates, similar, _, _ = self._search(situations, None)
+        return Sets(candidates, self.memory.actions[candidates.clamp_min(0)], candidates >= 0, similar)
+
+    def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
+        if self.aggregation is None:  # a custom aggregator or order: torch scoring of the kernel's sets
+            return lazy_rule.decide(self, self.rule, self.values, situations)
+        candidates, _, bounds, best = self._search(situations, self.aggregation)
+        return self.memory.actions[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)], bounds
+
+    def chooses_in_one_call(self, n_queries: int) -> bool:
+        """Whether ``act`` takes :meth:`LazyKernel.choose` for this many robots: scoring in the
+        kernel, float32 contiguous actions, and a batch the kernel would run in one part."""
+        actions = self.memory.actions
+        return (self.aggregation is not None and actions.dtype == torch.float32 and actions.is_contiguous()
+                and self.kernel.parts(n_queries, self.rule.width, self._threads()) == 1)
+
+    def act(self, situations: Tensor) -> Tensor:
+        if not self.chooses_in_one_call(situations.shape[0]):
+            if not all_finite(situations):
+                raise ValueError("situations must be finite (got NaN or inf)")
+            return self.decide(situations)[0]
+        rules = self._rules()
+        try:
+            return self.kernel.choose(situations.contiguous(), self.rule.width, self.rule.set_size,
+                                      candidate_rule=rules[0], key_rule=rules[1], aggregation=self.aggregation,
+                                      action_table=self.memory.actions)
+        except ValueError:
+            if not all_finite(situations):
+                raise ValueError("situations must be finite (got NaN or inf)") from None
+            raise
+
+
+__all__ = ["NEIGHBOUR_BOUND_MAX_ENTRIES", "CompiledStages", "TorchStages", "builtin_aggregation", "delegates"]

@@ -1,0 +1,43 @@
+"""Situation transforms applied before any matching, to memory and queries alike."""
+
+from __future__ import annotations
+
+import torch
+
+
+def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int) -> torch.Tensor:
+    """Circular Gaussian blur of every ring of ``n_sectors`` sectors (a ring-sensor similarity).
+
+    Each ring of the situation (D = n_rings * n_sectors) is multiplied by the (S, S) circulant
+    matrix ``W[i, j] = exp(-d(i, j)^2 / (2 sigma^2))``, columns normalised to sum 1, with
+    ``d(i, j) = min(|i - j|, S - |i - j|)``. Sums of proximities per ring are kept; zero rings
+    (nothing sensed) stay zero. L1 over raw rings treats sector i and sector i + 1 as unrelated
+    dimensions; the blur makes nearby bearings near. It uses the ring's layout (DESIGN.md
+    section 2: sector i neighbours i +/- 1, cyclically), a property of the sensor, not of the task.
+
+    Args:
+        situations: (..., D) float32, D a multiple of ``n_sectors``.
+        sigma: the blur's width in sectors (> 0).
+        n_sectors: S.
+
+    Returns:
+        (..., D) float32.
+
+    >>> smooth_rings(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), 1.0, 4).sum().item()
+    1.0
+    """
+    if not sigma > 0:
+        raise ValueError(f"ring_smoothing must be > 0, got {sigma}")
+    D = situations.shape[-1]
+    if n_sectors < 1 or D % n_sectors:
+        raise ValueError(f"situation dimension {D} is not a multiple of the ring's {n_sectors} sectors")
+    i = torch.arange(n_sectors, device=situations.device)
+    gap = (i[:, None] - i[None, :]).abs()
+    gap = torch.minimum(gap, n_sectors - gap).to(torch.float32)
+    weights = torch.exp(-0.5 * (gap / float(sigma)) ** 2)
+    weights = weights / weights.sum(0, keepdim=True)
+    rings = situations.to(torch.float32).reshape(*situations.shape[:-1], D // n_sectors, n_sectors)
+    return (rings @ weights).reshape(situations.shape)
+
+
+__all__ = ["smooth_rings"]

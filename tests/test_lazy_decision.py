@@ -1,0 +1,230 @@
+"""One lazy-Q decision: every policy config of conf/policy/ on every path, through every entry point.
+
+* ``act`` and ``decide`` choose the same actions for every config, kernels on and off
+  (``check_policy``, which also checks shapes, flat batches, NaN and the dimension);
+* the compiled path equals the generic path over kernel matchers (the reference: two plain L1
+  searches with the matchers' tie rules, torch scoring) bit for bit, through ``decide``, ``act``
+  and the app's loop (``rollout``);
+* the torch fused path equals the compiled one on data whose L1 sums are exact in float32;
+* the path is chosen by the matchers' capabilities, not their class.
+"""
+
+from __future__ import annotations
+
+import functools
+from functools import partial
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from lazyq_torch.aggregators import Aggregator
+from lazyq_torch.app import CONFIG_DIR
+from lazyq_torch.experiments.runner import rollout
+from lazyq_torch.matchers import KernelMatcher, Matcher, MatcherCapabilities, make_matcher, native
+from lazyq_torch.memory import LazyMemory, explore
+from lazyq_torch.policies import LazyQPolicy, RandomPolicy
+from lazyq_torch.sim import CMOMMT
+from lazyq_torch.testing import check_policy
+
+POLICY_CONFIGS = sorted(p.stem for p in (Path(CONFIG_DIR) / "policy").glob("*.yaml"))
+LAZY_CONFIGS = [name for name in POLICY_CONFIGS if name.startswith("lazy_")]
+needs_kernels = pytest.mark.skipif(not native.available(), reason="compiled kernels unavailable")
+
+
+@functools.lru_cache(maxsize=None)
+def policy_node(name: str, *overrides: str):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        return compose(config_name="config", overrides=[f"policy={name}", *overrides]).policy
+
+
+@pytest.fixture(scope="module")
+def team_memory() -> LazyMemory:
+    """A small team memory with counts and sector metadata (every variant can use it)."""
+    return explore(CMOMMT(1, 5, 10, arena_radius=3.0, seed=1), RandomPolicy(1.0), 80)
+
+
+def exact(memory: LazyMemory) -> LazyMemory:
+    """The memory on a grid of 1/8: every L1 sum of its situations and actions is exact in float32."""
+    return memory._replace(situations=(memory.situations * 8).round() / 8, actions=(memory.actions * 8).round() / 8,
+                           next_situations=(memory.next_situations * 8).round() / 8)
+
+
+def lazy(name: str, memory: LazyMemory, matcher=None, **kwargs) -> LazyQPolicy:
+    build = instantiate(policy_node(name), _partial_=True)
+    matcher = instantiate(_matcher_node("cdist")) if matcher is None else matcher
+    return build(memory=memory, matcher=matcher, aggregator=Aggregator("min"), seed=3, **kwargs)
+
+
+@functools.lru_cache(maxsize=None)
+def _matcher_node(name: str):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        return compose(config_name="config", overrides=[f"matcher={name}"]).matcher
+
+
+def situations_of(n_envs: int = 6, radius: float = 2.5, seed: int = 5) -> torch.Tensor:
+    return CMOMMT(n_envs, 5, 8, arena_radius=radius, seed=seed).reset()
+
+
+# ------------------------------------------------------------------------------ act == decide
+@pytest.mark.parametrize("kernels", ["on", "off"])
+@pytest.mark.parametrize("name", LAZY_CONFIGS)
+def test_every_lazy_config_acts_as_it_decides(name, kernels, team_memory):
+    native.set_enabled(kernels == "on")
+    try:
+        check_policy(lambda: lazy(name, team_memory), situations_of())
+        policy = lazy(name, team_memory)
+        policy.act(situations_of(1))
+        if kernels == "off" or name == "lazy_grid":
+            assert policy.path == "torch, fused"
+        elif native.available():
+            assert policy.path == "compiled"
+    finally:
+        native.set_enabled(True)
+
+
+@pytest.mark.parametrize("name", [n for n in POLICY_CONFIGS if not n.startswith("lazy_")])
+def test_every_hand_written_config_passes_check_policy(name):
+    sim = CMOMMT(4, 6, 8, arena_radius=2.5, seed=2)
+    situations = sim.reset()
+    check_policy(lambda: instantiate(policy_node(name)), situations, sim=sim)
+
+
+@pytest.mark.parametrize("matcher", ["cdist", "kernel", "auto", "faiss_flat", "faiss_ivf", "kernel_ivf"])
+def test_every_matcher_config_acts_as_it_decides(matcher, team_memory):
+    check_policy(lambda: lazy("lazy_q", team_memory, matcher=instantiate(_matcher_node(matcher))), situations_of())
+
+
+# ------------------------------------------------------------------------------ compiled == reference
+@needs_kernels
+@pytest.mark.parametrize("name", LAZY_CONFIGS)
+def test_compiled_path_equals_the_generic_path_over_kernel_matchers(name, team_memory):
+    """The reference: the matchers' own searches (kernel sums, their tie rules), torch scoring."""
+    compiled = lazy(name, team_memory)
+    reference = lazy(name, team_memory, matcher=partial(KernelMatcher), fused=False)
+    queries = situations_of(8).reshape(-1, 32)
+    for _ in range(3):
+        actions_c, bounds_c = compiled.decide(queries)
+        actions_r, bounds_r = reference.decide(queries)
+        assert reference.path == "torch, generic"
+        assert compiled.path == ("torch, fused" if name == "lazy_grid" else "compiled")
+        if name != "lazy_grid":
+            assert torch.equal(compiled.values, reference.values)
+        assert torch.equal(bounds_c, bounds_r) and torch.equal(actions_c, actions_r)
+
+
+@needs_kernels
+@pytest.mark.parametrize("name", LAZY_CONFIGS)
+def test_the_app_loop_is_the_same_on_every_path(name, team_memory):
+    """rollout (the experiments' loop: act every step) of the compiled policy and of the
+    reference give the same episode, step for step."""
+    runs = []
+    for matcher, fused in ((None, "auto"), (partial(KernelMatcher), False)):
+        policy = lazy(name, team_memory, matcher=matcher, fused=fused)
+        runs.append(rollout(CMOMMT(3, 5, 8, arena_radius=2.5, seed=4), policy, 15, record_trajectories=True))
+    assert torch.equal(runs[0].count, runs[1].count)
+    assert torch.equal(runs[0].robot_pos, runs[1].robot_pos)
+
+
+@needs_kernels
+@pytest.mark.parametrize("name", [n for n in LAZY_CONFIGS if "smooth" not in n])
+def test_torch_path_equals_the_compiled_path_on_exact_data(name, team_memory):
+    """Kernels off (torch.cdist sums in another order) and on give the same decisions where every
+    sum is exact (the ring blur's weights are not dyadic: its configs are checked above)."""
+    memory = exact(team_memory)
+    queries = (situations_of(8).reshape(-1, 32) * 8).round() / 8
+    native.set_enabled(False)
+    try:
+        torch_path = lazy(name, memory)
+        out_torch = torch_path.decide(queries)
+        assert torch_path.path == "torch, fused"
+    finally:
+        native.set_enabled(True)
+    compiled = lazy(name, memory)
+    out_compiled = compiled.decide(queries)
+    assert torch.equal(out_torch[0], out_compiled[0]) and torch.equal(out_torch[1], out_compiled[1])
+
+
+# ------------------------------------------------------------------------------ variants run what they say
+@pytest.mark.parametrize("kernels", ["on", "off"])
+def test_the_grid_variant_acts_on_its_grid(kernels, team_memory):
+    from lazyq_torch.policies.lazy_variants import action_grid
+
+    native.set_enabled(kernels == "on")
+    try:
+        policy = lazy("lazy_grid", team_memory)
+        actions = policy.act(situations_of()).reshape(-1, 2)
+    finally:
+        native.set_enabled(True)
+    grid = action_grid(9, 3)
+    assert (actions[:, None, :] == grid[None]).all(-1).any(-1).all()
+
+
+@pytest.mark.parametrize("name", [n for n in LAZY_CONFIGS if n != "lazy_q"])
+def test_every_variant_decides_differently_from_the_papers_rule(name, team_memory):
+    """A variant config is not silently the paper's rule: over many situations some decision or
+    bound differs (values, candidates, order or transform changed)."""
+    queries = situations_of(20, radius=2.0).reshape(-1, 32)
+    variant = lazy(name, team_memory).decide(queries)
+    paper = lazy("lazy_q", team_memory).decide(queries)
+    assert not (torch.equal(variant[0], paper[0]) and torch.equal(variant[1], paper[1]))
+
+
+# ------------------------------------------------------------------------------ path by capability
+class WrappedKernel(Matcher):
+    """A user's matcher around the kernel matcher, declaring itself exact L1 and delegable."""
+
+    def __init__(self, *, seed: int = 0, declare: bool = True) -> None:
+        super().__init__(seed=seed)
+        self.inner, self.declare = KernelMatcher(seed=seed), declare
+
+    @property
+    def capabilities(self) -> MatcherCapabilities:
+        if self.declare:
+            return MatcherCapabilities(exact=True, metric="l1", engine="kernel", device="cpu", delegate=True)
+        return super().capabilities
+
+    def _add(self, keys):
+        self.inner.add(keys)
+
+    def _search_raw(self, queries, k):
+        return self.inner._search_raw(queries, k)
+
+    def _reset(self):
+        self.inner.reset()
+
+
+@pytest.mark.parametrize(("matcher", "path"), [
+    ("cdist", "compiled"), ("kernel", "compiled"), ("auto", "compiled"), ("faiss_flat", "torch, generic"),
+    ("faiss_ivf", "torch, generic"), ("kernel_ivf", "torch, generic"),
+    (partial(WrappedKernel, declare=True), "compiled"), (partial(WrappedKernel, declare=False), "torch, generic"),
+    (partial(make_matcher, "cdist", p=2.0), "torch, generic"),
+])
+def test_the_path_follows_the_matchers_capabilities(matcher, path, team_memory):
+    policy = LazyQPolicy(team_memory, matcher=matcher, seed=1)
+    policy.act(situations_of(1))
+    expected = path if native.available() or path != "compiled" else "torch, fused"
+    assert policy.path == expected
+
+
+def test_auto_picks_the_kernel_on_cpu():
+    matcher = make_matcher("auto")
+    matcher.add(torch.rand(20, 4))
+    caps = matcher.capabilities
+    assert caps.exact and caps.metric == "l1" and caps.delegate
+    assert isinstance(matcher.backend, KernelMatcher) == native.available()
+    assert make_matcher("faiss_flat").capabilities.delegate is False
+    assert make_matcher("faiss_ivf").capabilities.exact is False
+
+
+def test_fused_true_needs_a_delegating_matcher(team_memory):
+    with pytest.raises(ValueError, match="delegate"):
+        LazyQPolicy(team_memory, matcher="faiss_flat", fused=True)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("name", LAZY_CONFIGS)
+def test_every_lazy_config_on_cuda(name, team_memory):
+    check_policy(lambda: lazy(name, team_memory.to("cuda")), situations_of().to("cuda"))
