@@ -1,29 +1,32 @@
-"""Lazy-Q decisions of B robots: ``LazyQPolicy.decide`` against a two-FAISS-search baseline.
+"""Lazy-Q decisions of B robots against a two-FAISS-search baseline, per matcher and per variant.
 
 Memory: N = 600 (the Fig. 11 team memory: 5 robots re-drawing their action every step among 10
 moving targets, radius 3) and N = 10,000 (the same exploration, longer); D = 32, K = 10
 candidates, k = 5, min aggregator. Queries: situations of B robots of a fresh world of the same
-kind (many robots sense nothing: exact ties).
+kind (some robots sense nothing: exact ties).
 
 Baseline: what one writes with FAISS: ``IndexFlat(32, L1).search(s, K)`` for the candidates,
 then ``IndexFlat(34, L1).search([s, a_c], k)`` for the B x K similar sets, min over the
-utilities, argmax (no tie-breaking at all). Ours: ``LazyQPolicy(memory).decide`` (cdist matcher,
-fused path: the compiled kernel where it builds), which also breaks every tie at random as
-DESIGN.md section 4 requires.
+utilities, argmax (no tie-breaking at all). Ours: ``LazyQPolicy(memory, matcher=...).act(s)``
+(one decision step, as the experiments' loop calls it), which also breaks every tie at random
+as DESIGN.md section 4 requires. The path follows the matcher's capabilities: ``auto``,
+``kernel`` and ``cdist`` delegate their exact L1 searches (the compiled decision where the
+kernels build); with ``faiss_flat`` FAISS does every search (``k + 1`` wide, and again for the
+rows tied at the k-th distance). "torch path": ``cdist`` with the compiled kernels off
+(``LAZYQ_KERNELS=0``; timed up to ``--torch-max-batch``).
 
-Also "ours, torch path": the same policy with the compiled kernels off (``LAZYQ_KERNELS=0``:
-torch.cdist + topk, as before the kernels; timed up to ``--torch-max-batch``). Both run with the
-same number of threads; ``--threads 1`` is the setting of simulation loops and parallel sweeps
-(DESIGN §8).
+Second table: every variant config of ``conf/policy/`` on its path (``act``), against the
+paper's rule (``lazy_q``) in the same run.
 
 Usage::
 
-    python benchmarks/bench_decision.py [--threads 1] [--repeat 5]
+    python benchmarks/bench_decision.py [--threads 1] [--repeat 5] [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import _common  # noqa: F401
 import numpy as np
@@ -83,17 +86,35 @@ def without_kernels(function, *args):
         native.set_enabled(True)
 
 
+def variant(name: str, memory):
+    """The policy of ``conf/policy/<name>.yaml`` over ``memory`` (cdist matcher, min aggregator)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from lazyq_torch.app import CONFIG_DIR
+
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[f"policy={name}", "matcher=cdist", "aggregator=min"])
+    build = instantiate(cfg.policy, _partial_=True)
+    return build(memory=memory, matcher=instantiate(cfg.matcher), aggregator=instantiate(cfg.aggregator), seed=0)
+
+
+MATCHERS = ("auto", "kernel", "cdist", "faiss_flat")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="B up to 300")
     parser.add_argument("--torch-max-batch", type=int, default=300, help="time the torch path up to this B")
+    parser.add_argument("--no-variants", action="store_true", help="skip the variants table")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
     import faiss
 
+    from lazyq_torch.app import CONFIG_DIR
     from lazyq_torch.policies import LazyQPolicy
 
     if args.threads:
@@ -104,32 +125,51 @@ def main() -> None:
     print_machine(info)
     batches = [30, 300] if args.quick else [30, 300, 10_000]
     all_queries = situations(max(batches))
-    rows = []
+    rows, variant_rows = [], []
+    names = sorted(p.stem for p in (Path(CONFIG_DIR) / "policy").glob("lazy_*.yaml"))
     for n_entries in (600, 10_000):
         memory = team_memory(n_entries)
-        ours = LazyQPolicy(memory, n_candidates=10, set_size=5, aggregator="min")
+        policies = {name: LazyQPolicy(memory, matcher=name, n_candidates=10, set_size=5, aggregator="min")
+                    for name in MATCHERS}
         torch_only = LazyQPolicy(memory, n_candidates=10, set_size=5, aggregator="min")
         baseline = TwoFaissSearches(memory, n_candidates=10, set_size=5)
+        variants = {} if args.no_variants else {name: variant(name, memory) for name in names}
         for n_queries in batches:
             queries = all_queries[:n_queries].contiguous()
             queries_np = queries.numpy()
-            candidates = {"baseline": lambda: baseline.decide(queries_np), "ours": lambda: ours.decide(queries)}
+            candidates = {"baseline": lambda: baseline.decide(queries_np)}
+            for name, policy in policies.items():
+                candidates[name] = lambda policy=policy: policy.act(queries)
             if n_queries <= args.torch_max_batch:
-                candidates["torch path"] = lambda: without_kernels(torch_only.decide, queries)
+                candidates["torch path"] = lambda: without_kernels(torch_only.act, queries)
             times = interleaved(candidates, repeat=args.repeat)
             zero = float((queries == 0).all(dim=1).float().mean())
             row = {"N": n_entries, "B": n_queries, "robots sensing nothing": f"{zero:.0%}",
-                   "baseline (ms)": fmt_ms(times["baseline"]), "ours (ms)": fmt_ms(times["ours"]),
-                   "speed-up": f"{times['baseline'] / times['ours']:.1f}x",
-                   "ours, torch path (ms)": fmt_ms(times.get("torch path")),
-                   "ours per robot (us)": f"{times['ours'] / n_queries * 1e6:.1f}"}
+                   "baseline (ms)": fmt_ms(times["baseline"])}
+            for name in MATCHERS:
+                row[f"{name} (ms)"] = fmt_ms(times[name])
+                row[f"{name} speed-up"] = f"{times['baseline'] / times[name]:.1f}x"
+            row["torch path (ms)"] = fmt_ms(times.get("torch path"))
+            row["paths"] = ", ".join(f"{name}: {policies[name].path}" for name in MATCHERS)
             rows.append(row)
             print(markdown_table([row]).splitlines()[-1], flush=True)
+            if variants and n_queries <= 300:
+                vtimes = interleaved({name: (lambda p=p: p.act(queries)) for name, p in variants.items()},
+                                     repeat=args.repeat)
+                for name, policy in variants.items():
+                    variant_rows.append({"N": n_entries, "B": n_queries, "config": name, "path": policy.path,
+                                         "act (ms)": fmt_ms(vtimes[name]),
+                                         "vs lazy_q": f"{vtimes[name] / vtimes['lazy_q']:.2f}x"})
+                print(markdown_table(variant_rows[-len(variants):]), flush=True)
     print()
-    print(f"D = 32, K = 10, k = 5, min aggregator; {threads} threads; path: {ours.path}; "
+    print(f"D = 32, K = 10, k = 5, min aggregator; {threads} threads; act of B robots; "
           f"median of {args.repeat} interleaved rounds")
     print(markdown_table(rows))
-    save_json(args.json, {"machine": info, "threads": threads, "rows": rows})
+    if variant_rows:
+        print()
+        print("Variants (conf/policy/lazy_*.yaml, cdist matcher), act time relative to lazy_q in the same run:")
+        print(markdown_table(variant_rows))
+    save_json(args.json, {"machine": info, "threads": threads, "rows": rows, "variants": variant_rows})
 
 
 if __name__ == "__main__":

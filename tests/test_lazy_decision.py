@@ -77,7 +77,7 @@ def test_every_lazy_config_acts_as_it_decides(name, kernels, team_memory):
         check_policy(lambda: lazy(name, team_memory), situations_of())
         policy = lazy(name, team_memory)
         policy.act(situations_of(1))
-        if kernels == "off" or name == "lazy_grid":
+        if kernels == "off":
             assert policy.path == "torch, fused"
         elif native.available():
             assert policy.path == "compiled"
@@ -109,9 +109,8 @@ def test_compiled_path_equals_the_generic_path_over_kernel_matchers(name, team_m
         actions_c, bounds_c = compiled.decide(queries)
         actions_r, bounds_r = reference.decide(queries)
         assert reference.path == "torch, generic"
-        assert compiled.path == ("torch, fused" if name == "lazy_grid" else "compiled")
-        if name != "lazy_grid":
-            assert torch.equal(compiled.values, reference.values)
+        assert compiled.path == "compiled"
+        assert torch.equal(compiled.values, reference.values)
         assert torch.equal(bounds_c, bounds_r) and torch.equal(actions_c, actions_r)
 
 

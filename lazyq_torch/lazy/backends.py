@@ -10,8 +10,9 @@
   matchers' tie rules and one seed draw from each matcher's generator, in one call of
   :class:`~lazyq_torch.lazy.kernel.LazyKernel`, equal bit for bit to the generic path over
   kernel matchers (key distances summed exactly as a plain L1 search of ``[s, w a_c]``). It
-  supports (:meth:`CompiledStages.supports`): exact L1 matchers that delegate, memory
-  candidates, any finite per-entry values, any situation transform (applied before it), K and
+  supports (:meth:`CompiledStages.supports`): exact L1 matchers that delegate, memory candidates
+  (grid candidates: their keys searched by the kernel k-NN, scored by torch), any finite
+  per-entry values, any situation transform (applied before it), K and
   k below :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`. The built-in aggregations with the
   ``nearest`` order are scored in the same call (``mean`` only over integer values, whose sums
   are exact in any order) (and ``act`` takes
@@ -30,7 +31,7 @@ from torch import Tensor
 
 from lazyq_torch.aggregators import masked_max, masked_mean, masked_min
 from lazyq_torch.lazy import rule as lazy_rule
-from lazyq_torch.lazy.candidates import grid_order
+from lazyq_torch.lazy.candidates import grid_candidates
 from lazyq_torch.lazy.rule import LazyRule, Sets
 from lazyq_torch.matchers import Matcher, kernels
 from lazyq_torch.matchers.base import all_finite
@@ -98,12 +99,8 @@ class TorchStages:
 
     def candidates(self, situations: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Stage 2: candidate ids (B, K), actions (B, K, 2), validity (B, K)."""
-        B = situations.shape[0]
         if self.rule.candidates == "grid":
-            matcher = self.situation_matcher
-            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else None
-            order = grid_order(B, self.grid.shape[0], matcher.tie_break, seeds, situations.device)
-            return order, self.grid[order], torch.ones(order.shape, dtype=torch.bool, device=situations.device)
+            return grid_candidates(self.grid, situations.shape[0], self.situation_matcher, situations.device)
         _, ids = self.situation_matcher.search(situations, self.rule.n_candidates)  # nearest first
         return ids, self.memory.actions[ids.clamp_min(0)], ids >= 0
 
@@ -180,8 +177,6 @@ class CompiledStages:
             return f"the compiled kernels run on CPU, the queries are on {device}"
         if not (delegates(situation_matcher) and delegates(key_matcher)):
             return "the matchers do not delegate exact L1 searches (e.g. FAISS, IVF, p != 1, a user's matcher)"
-        if rule.candidates != "memory":
-            return f"candidates={rule.candidates!r} (the kernel proposes the memory's actions)"
         if not (rule.width < kernels.HEAP_MAX_WIDTH and rule.set_size < kernels.HEAP_MAX_WIDTH):
             return f"n_candidates and set_size must be below {kernels.HEAP_MAX_WIDTH}"
         if not kernels.available():
@@ -203,6 +198,13 @@ class CompiledStages:
         self.weighted_actions = rule.action_weight * memory.actions
         self.kernel = LazyKernel(memory.situations, self.weighted_actions, neighbours=self.neighbours)
         self.aggregation = builtin_aggregation(rule) if rule.order == "nearest" else None
+        self.grid = self.packed_keys = None
+        if rule.candidates == "grid":
+            # Grid actions are no memory entry's: their keys are searched by the kernel k-NN over
+            # the packed keys [s_i, w a_i] (the sums of a plain L1 search, as the fused scans).
+            self.grid = rule.grid.to(torch.float32)
+            self.packed_keys = kernels.pack(memory.keys(rule.action_weight))
+            self.aggregation = None
         self.values: Optional[Tensor] = None
 
     def set_values(self, values: Tensor) -> None:
@@ -255,8 +257,28 @@ class CompiledStages:
                                       key_rule=rules[1], aggregation=aggregation, n_threads=threads)
 
     def sets(self, situations: Tensor) -> Sets:
+        if self.grid is not None:
+            return self._grid_sets(situations)
         candidates, similar, _, _ = self._search(situations, None)
         return Sets(candidates, self.memory.actions[candidates.clamp_min(0)], candidates >= 0, similar)
+
+    def _grid_sets(self, situations: Tensor) -> Sets:
+        ids, actions, valid = grid_candidates(self.grid, situations.shape[0], self.situation_matcher,
+                                              situations.device)
+        B, K, _ = actions.shape
+        keys = torch.cat((situations[:, None, :].expand(B, K, -1), self.rule.action_weight * actions), dim=-1)
+        keys = keys.reshape(B * K, keys.shape[-1]).to(torch.float32).contiguous()
+        packed, n_keys, threads = self.packed_keys, self.kernel.n_keys, self._threads()
+
+        def raw_search(rows: Tensor, width: int) -> tuple[Tensor, Tensor]:
+            return kernels.l1_topk(rows, packed, n_keys, width, n_threads=threads)
+
+        if B == 0:
+            similar = torch.empty((0, K, self.rule.set_size), dtype=torch.int64)
+        else:
+            similar = search_with_ties(raw_search, keys, self.rule.set_size, n_keys, tie_break=self.key_matcher.tie_break,
+                                       generator=self.key_matcher.generator)[1].reshape(B, K, self.rule.set_size)
+        return Sets(ids, actions, valid, similar)
 
     def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
         if self.aggregation is None:  # a custom aggregator or order: torch scoring of the kernel's sets

@@ -7,7 +7,7 @@ from typing import Union
 import torch
 from torch import Tensor
 
-from lazyq_torch.matchers.ties import TieSeeds, order_rows
+from lazyq_torch.matchers.ties import TieSeeds, draw_tie_seeds, order_rows
 
 
 def action_grid(n_rotations: int, n_forwards: int, device: Union[str, torch.device] = "cpu") -> Tensor:
@@ -43,4 +43,13 @@ def grid_order(n_rows: int, n_grid: int, tie_break: str, seeds: TieSeeds | None,
     return ordered
 
 
-__all__ = ["action_grid", "grid_order"]
+def grid_candidates(grid: Tensor, n_rows: int, matcher, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """Stage 2 with grid candidates: ids (B, G) (grid rows in each robot's order), actions
+    (B, G, 2), validity (B, G), ordered by ``matcher``'s tie rule (one seed draw from its
+    generator per call, as a search of the situations draws)."""
+    seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else None
+    order = grid_order(n_rows, grid.shape[0], matcher.tie_break, seeds, device)
+    return order, grid[order], torch.ones(order.shape, dtype=torch.bool, device=device)
+
+
+__all__ = ["action_grid", "grid_candidates", "grid_order"]
