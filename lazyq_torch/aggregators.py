@@ -37,8 +37,17 @@ def masked_min(values: Tensor, valid: Tensor) -> Tensor:
 
 
 def masked_mean(values: Tensor, valid: Tensor) -> Tensor:
-    """Mean over the valid entries of the last axis."""
-    return values.masked_fill(~valid, 0.0).sum(dim=-1) / valid.sum(dim=-1).clamp(min=1)
+    """Mean over the valid entries of the last axis.
+
+    The sum runs in order along k (``acc = 0; acc = acc + v_j``), not in ``torch.sum``'s
+    unspecified order, so it is a fixed function of the set in its similar-set order, and the
+    compiled decision kernel, which sums the same way, gives the same bits on any values.
+    """
+    kept = values.masked_fill(~valid, 0.0)
+    total = torch.zeros_like(kept[..., 0])
+    for j in range(kept.shape[-1]):
+        total = total + kept[..., j]
+    return total / valid.sum(dim=-1).clamp(min=1)
 
 
 def masked_max(values: Tensor, valid: Tensor) -> Tensor:

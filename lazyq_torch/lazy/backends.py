@@ -14,8 +14,8 @@
   (grid candidates: their keys searched by the kernel k-NN, scored by torch), any finite
   per-entry values, any situation transform (applied before it), K and
   k below :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`. The built-in aggregations with the
-  ``nearest`` order are scored in the same call (``mean`` only over integer values, whose sums
-  are exact in any order) (and ``act`` takes
+  ``nearest`` order are scored in the same call (``mean`` summed in similar-set order, as
+  :func:`~lazyq_torch.aggregators.masked_mean`) (and ``act`` takes
   :meth:`~lazyq_torch.lazy.kernel.LazyKernel.choose`, which prunes hopeless candidates under
   ``min``); other aggregators and orders are scored by the torch stages over its sets.
 
@@ -208,17 +208,9 @@ class CompiledStages:
         self.values: Optional[Tensor] = None
 
     def set_values(self, values: Tensor) -> None:
-        """The per-entry values the kernel aggregates (rebuilds the prepared memory with them).
-
-        ``min`` and ``max`` are exact on any values; the kernel's ``mean`` sums in order, equal to
-        torch's sum only when every partial sum is exact: integer values (utilities, counts) with
-        ``k max|v| < 2**24``. Other values are scored by the torch stages over the kernel's sets.
-        """
+        """The per-entry values the kernel aggregates (rebuilds the prepared memory with them;
+        its ``mean`` sums in similar-set order, as :func:`~lazyq_torch.aggregators.masked_mean`)."""
         self.values = values
-        if self.aggregation == "mean":
-            integral = bool((values == values.round()).all())
-            if not (integral and float(values.abs().max()) * self.rule.set_size < 2**24):
-                self.aggregation = None
         self.kernel = LazyKernel(self.memory.situations, self.weighted_actions, utilities=values,
                                  neighbours=self.neighbours)
 

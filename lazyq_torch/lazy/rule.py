@@ -40,7 +40,7 @@ from typing import NamedTuple, Optional, Protocol
 import torch
 from torch import Tensor
 
-from lazyq_torch.aggregators import Aggregator
+from lazyq_torch.aggregators import Aggregator, masked_mean
 
 CANDIDATES = ("memory", "grid")
 """Candidate sources: the K nearest memory entries' actions, or a fixed action grid."""
@@ -144,8 +144,7 @@ def compare(bounds: Tensor, sets: Sets, values: Tensor, order: str) -> Tensor:
     """
     if order == "mean":
         similar = sets.similar
-        valid = similar >= 0
-        means = values[similar.clamp_min(0)].masked_fill(~valid, 0.0).sum(-1) / valid.sum(-1).clamp_min(1)
+        means = masked_mean(values[similar.clamp_min(0)], similar >= 0)
         best_bound = bounds.amax(dim=1, keepdim=True)
         bounds = torch.where(bounds == best_bound, means, torch.full_like(means, float("-inf")))
     return bounds.argmax(dim=1)
