@@ -31,7 +31,7 @@ from typing import Any, Mapping, Optional, Union
 import torch
 import safetensors.torch
 
-from lazyq_torch.matchers.base import all_finite
+from lazyq_torch.checks import all_finite
 
 __all__ = ["LazyMemory", "MemoryFileError", "explore", "FORMAT_NAME", "FORMAT_VERSION"]
 

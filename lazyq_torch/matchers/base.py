@@ -9,7 +9,6 @@ the same contract.
 from __future__ import annotations
 
 import abc
-import math
 import numbers
 from typing import Any
 
@@ -17,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lazyq_torch.checks import all_finite
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES, check_tie_break, search_with_ties
 
 ArrayLike = Any
@@ -56,18 +56,6 @@ def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None) -> Tensor:
     if not all_finite(tensor):
         raise ValueError(f"{name} of shape {tuple(tensor.shape)} contain NaN or infinite values")
     return tensor
-
-
-def all_finite(tensor: Tensor) -> bool:
-    """Whether every value of a tensor is finite (no NaN, no +-inf); True for integer tensors.
-
-    One reduction (``aminmax`` propagates NaN, and an infinity is an extreme):
-    ``torch.isfinite(t).all()`` builds boolean tensors in several passes, ~10x slower on CPU.
-    """
-    if not tensor.is_floating_point() or tensor.numel() == 0:
-        return True
-    low, high = torch.aminmax(tensor)
-    return math.isfinite(float(low)) and math.isfinite(float(high))
 
 
 def check_k(k: int) -> int:

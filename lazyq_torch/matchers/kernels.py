@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import native
-from lazyq_torch.matchers.base import all_finite
+from lazyq_torch.checks import all_finite
 
 LANES = 16
 """Keys per packed block (one AVX-512 register of float32)."""

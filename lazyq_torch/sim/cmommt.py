@@ -14,7 +14,7 @@ from typing import Optional, Union
 import torch
 
 from lazyq_torch.matchers import native
-from lazyq_torch.matchers.base import all_finite
+from lazyq_torch.checks import all_finite
 from lazyq_torch.matchers.cdist import torch_threads
 from lazyq_torch.sim.rng import counter_prefix, counter_uniform
 
