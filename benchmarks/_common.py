@@ -40,7 +40,8 @@ def machine() -> dict[str, Any]:
     import numpy
     import torch
 
-    from lazyq_torch.matchers import native
+    from lazyq_torch import native
+    from lazyq_torch.matchers import kernels
 
     info: dict[str, Any] = {
         "date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"),
@@ -50,7 +51,7 @@ def machine() -> dict[str, Any]:
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "numpy": numpy.__version__,
-        "kernels": "built" + (" (AVX-512)" if native.has_avx512() else "") if native.available()
+        "kernels": "built" + (" (AVX-512)" if kernels.has_avx512() else "") if kernels.available()
         else f"unavailable: {native.failure()}",
         "load_average": " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "?",
     }

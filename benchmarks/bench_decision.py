@@ -74,7 +74,7 @@ class TwoFaissSearches:
 
 
 def without_kernels(function, *args):
-    from lazyq_torch.matchers import native
+    from lazyq_torch import native
 
     native.set_enabled(False)
     try:

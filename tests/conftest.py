@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lazyq_torch.matchers import native
+from lazyq_torch import native
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

@@ -20,16 +20,21 @@ from functools import partial
 import pytest
 import torch
 
-from lazyq_torch.matchers import native
+from lazyq_torch import hashing, native
+from lazyq_torch.lazy import kernel as lazy_kernel
+from lazyq_torch.lazy.kernel import LazyKernel, lazy_sets
 from lazyq_torch.matchers import AutoMatcher, CdistMatcher, kernels
 from lazyq_torch.matchers.ties import _unique_rows
 from lazyq_torch.memory import LazyMemory, explore
 from lazyq_torch.policies import LazyQPolicy, RandomPolicy
 from lazyq_torch.sim import CMOMMT, counter_hash, counter_uniform
+from lazyq_torch.sim import cmommt
 from lazyq_torch.sim.cmommt import TWO_PI, wrap_angle
 from lazyq_torch.testing import check_matcher, check_search_result
 
-needs_kernels = pytest.mark.skipif(not native.available(), reason=f"no compiled kernels: {native.failure()}")
+needs_kernels = pytest.mark.skipif(
+    not (kernels.available() and lazy_kernel.available() and hashing.library() and cmommt.library()),
+    reason=f"no compiled kernels: {native.failure()}")
 
 
 def sparse_data(n: int, dim: int, n_queries: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -119,7 +124,7 @@ def test_dense_memo_is_transparent():
 
 
 def two_kernel_searches(queries, situations, weighted, K, k, tie_break, seed):
-    """The reference of kernels.lazy_sets: a kernel-backed search of the situations, then of the
+    """The reference of lazy_sets: a kernel-backed search of the situations, then of the
     keys [s, y_c] among [s_i, y_i], each through ties.search_with_ties with its own generator."""
     from lazyq_torch.matchers.ties import search_with_ties
 
@@ -159,7 +164,7 @@ def test_lazy_sets_equal_two_kernel_searches(tie_break, n_entries, K, k, bound):
         neighbours = torch.stack([torch.randperm(n_entries, generator=generator)[:k] for _ in range(n_entries)])
     rules = [(tie_break, draw_tie_seeds(torch.Generator().manual_seed(seed)) if tie_break == "random" else (0, 0))
              for seed in (5, 6)]
-    candidates, similar = kernels.lazy_sets(queries, situations, weighted, K, k, candidate_rule=rules[0],
+    candidates, similar = lazy_sets(queries, situations, weighted, K, k, candidate_rule=rules[0],
                                             key_rule=rules[1], neighbours=neighbours)
     expected_candidates, expected_similar = two_kernel_searches(queries, situations, weighted, K, k, tie_break, 5)
     assert torch.equal(candidates, expected_candidates)
@@ -187,7 +192,7 @@ def test_lazy_sets_skip_only_zero_components(dim):
     from lazyq_torch.matchers.ties import draw_tie_seeds
 
     rules = [("random", draw_tie_seeds(torch.Generator().manual_seed(seed))) for seed in (5, 6)]
-    candidates, similar = kernels.lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
+    candidates, similar = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
                                             key_rule=rules[1])
     expected_candidates, expected_similar = two_kernel_searches(queries, situations, weighted, 10, 5, "random", 5)
     assert torch.equal(candidates, expected_candidates)
@@ -235,7 +240,7 @@ def test_choose_equals_the_searched_decision(n, K, k, levels):
     utilities = (torch.multinomial(weights, n, replacement=True, generator=generator).float() - 1) * 0.5
     keys = torch.cat([situations, actions], dim=1)
     for neighbours in (None, kernels.l1_topk(keys, kernels.pack(keys), n, k)[1]):
-        kernel = kernels.LazyKernel(situations, actions, utilities=utilities, neighbours=neighbours)
+        kernel = LazyKernel(situations, actions, utilities=utilities, neighbours=neighbours)
         for draw in range(3):
             rules = [("random", draw_tie_seeds(torch.Generator().manual_seed(10 * draw + j))) for j in (1, 2)]
             candidates, _, bounds, best = kernel.search(queries, K, k, candidate_rule=rules[0], key_rule=rules[1],
@@ -251,15 +256,15 @@ def test_lazy_sets_split_over_threads_is_identical():
     situations, queries = sparse_data(500, 32, 400, seed=3)
     weighted = torch.rand(500, 2)
     rules = [("random", (1, 2)), ("random", (3, 4))]
-    one = kernels.lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
+    one = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
                             key_rule=rules[1], n_threads=1)
-    native_parts = kernels._parts
+    native_parts = lazy_kernel._parts
     try:
-        kernels._parts = lambda work, n_items, n_threads: min(3, n_items)
-        split = kernels.lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
+        lazy_kernel._parts = lambda work, n_items, n_threads: min(3, n_items)
+        split = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
                                   key_rule=rules[1], n_threads=3)
     finally:
-        kernels._parts = native_parts
+        lazy_kernel._parts = native_parts
     assert torch.equal(one[0], split[0]) and torch.equal(one[1], split[1])
 
 
@@ -387,10 +392,10 @@ def test_a_library_that_does_not_build_warns_once_and_falls_back():
 def test_lazy_kernel_checks_its_inputs():
     situations, queries = sparse_data(50, 8, 4, seed=0)
     with pytest.raises(ValueError, match="weighted_actions"):
-        kernels.LazyKernel(situations, torch.zeros(49, 2))
+        LazyKernel(situations, torch.zeros(49, 2))
     with pytest.raises(ValueError, match="neighbours"):
-        kernels.LazyKernel(situations, torch.zeros(50, 2), neighbours=torch.full((50, 3), 50))
-    kernel = kernels.LazyKernel(situations, torch.zeros(50, 2), neighbours=torch.zeros(50, 3, dtype=torch.int64))
+        LazyKernel(situations, torch.zeros(50, 2), neighbours=torch.full((50, 3), 50))
+    kernel = LazyKernel(situations, torch.zeros(50, 2), neighbours=torch.zeros(50, 3, dtype=torch.int64))
     rules = {"candidate_rule": ("index", (0, 0)), "key_rule": ("index", (0, 0))}
     with pytest.raises(ValueError, match="columns"):
         kernel.search(queries, 4, 2, **rules)
@@ -400,13 +405,13 @@ def test_lazy_kernel_checks_its_inputs():
     bad[1, 3] = float("inf")
     with pytest.raises(ValueError, match="finite"):
         kernel.search(bad, 4, 3, **rules)
-    scored = kernels.LazyKernel(situations, torch.zeros(50, 2), utilities=torch.zeros(50))
+    scored = LazyKernel(situations, torch.zeros(50, 2), utilities=torch.zeros(50))
     with pytest.raises(ValueError, match="finite"):
         scored.choose(bad, 4, 3, aggregation="min", action_table=torch.zeros(50, 2), **rules)
     with pytest.raises(ValueError, match="action_table"):
         scored.choose(queries, 4, 3, aggregation="min", action_table=torch.zeros(49, 2), **rules)
     with pytest.raises(ValueError, match="utilities must be finite"):
-        kernels.LazyKernel(situations, torch.zeros(50, 2), utilities=torch.full((50,), float("nan")))
+        LazyKernel(situations, torch.zeros(50, 2), utilities=torch.full((50,), float("nan")))
 
 
 def test_fused_path_without_kernels_equals_kernel_path_on_exact_data(team_memory, kernels_off):
@@ -419,7 +424,7 @@ def test_fused_path_without_kernels_equals_kernel_path_on_exact_data(team_memory
     out_torch = torch_path.decide(queries)
     assert not torch_path._kernel
     native.set_enabled(True)
-    if not native.available():
+    if not kernels.available():
         pytest.skip("no compiled kernels")
     kernel_path = LazyQPolicy(exact, matcher=partial(CdistMatcher, tie_break="index"))
     out_kernel = kernel_path.decide(queries)

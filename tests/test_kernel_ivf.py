@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lazyq_torch.matchers import CdistMatcher, KernelIVFMatcher, kernel_ivf, kernels, make_matcher, native
+from lazyq_torch import native
+from lazyq_torch.matchers import CdistMatcher, KernelIVFMatcher, kernel_ivf, kernels, make_matcher
 from lazyq_torch.testing import check_matcher, check_search_result
 
 needs_kernels = pytest.mark.skipif(not kernel_ivf.available(), reason=f"no compiled kernels: {native.failure()}")

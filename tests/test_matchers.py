@@ -554,7 +554,7 @@ def test_random_ties_follow_the_documented_keys():
     """Row r keeps its first k entries by (distance, key(r, i), index), with the keys of
     counter_hash and the seeds of one (2,) draw from the generator per call."""
     from lazyq_torch.matchers.ties import search_with_ties
-    from lazyq_torch.sim.rng import counter_hash
+    from lazyq_torch.hashing import counter_hash
 
     raw_search, queries = _tied_raw_search(50)
     generator = torch.Generator().manual_seed(4)

@@ -3,33 +3,13 @@ the compiled CPU kernel of :mod:`lazyq_torch.matchers.kernels` (``kernel=True``)
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
-
 import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher, joined
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
-
-
-@contextlib.contextmanager
-def torch_threads(n_threads: int | None) -> Iterator[None]:
-    """Run the block with ``n_threads`` torch intra-op threads, restoring the setting after.
-
-    None leaves the global setting alone (DESIGN §8: tiny searches stall with 2 threads when
-    another process holds a core).
-    """
-    if n_threads is None:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n_threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
+from lazyq_torch.native import torch_threads  # also importable from here (its former home)
 
 
 def block_shape(n_queries: int, n_keys: int, max_block_bytes: int) -> tuple[int, int]:

@@ -19,11 +19,11 @@ less. Probing per query matters: scanning, for a group of queries sharing a list
 nearest to that list's centroid (so that one kernel call serves the group) drops recall@10 on
 the Fig. 4 memory from 0.95 to 0.75 (nlist 1024, nprobe 16, k-means centroids).
 
-The compiled function lives here (it is specific to this index) and is built like the library
-of :mod:`lazyq_torch.matchers.native`, with the same compiler, flags and cache directories; it
-is used only when that library is available (not with ``LAZYQ_KERNELS=0`` or after
-``native.set_enabled(False)``). Otherwise a torch path gives the same results bit for bit
-(slowly: it computes every distance).
+The compiled function is specific to this index (``matchers/csrc/ivf.c``, on the vector ops and
+heaps of ``lazyq_torch/csrc/lazyq_simd.h``) and is built by :mod:`lazyq_torch.native` like every
+library, with the same compiler, flags and cache directories; it is not used with
+``LAZYQ_KERNELS=0`` or after ``native.set_enabled(False)``. Otherwise a torch path gives the same
+results bit for bit (slowly: it computes every distance).
 """
 
 from __future__ import annotations
@@ -36,214 +36,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch.matchers import kernels, native
+from lazyq_torch import native
+from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher, joined
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
-
-SOURCE = r"""
-#include <stdint.h>
-#include <stdlib.h>
-#include <string.h>
-#include <math.h>
-#if defined(__AVX512F__)
-#include <immintrin.h>
-#endif
-
-#define LANES 16
-#define NO_INDEX INT64_MAX
-#define GROUP 8
-
-/* The vector type and operations of the library's other kernels (native.VECTOR_OPS), plus an
-   expand of a sparse key's stored components and a <= comparison. */""" + native.VECTOR_OPS + r"""
-#if defined(__AVX512F__)
-/* A full load then an expand in registers: faster than the memory form (V is padded for the over-read). */
-#define VEXPAND(m, p) _mm512_maskz_expand_ps((__mmask16)(m), _mm512_loadu_ps(p))
-#define VLESS_EQ(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LE_OQ)
-#else
-static inline vec VEXPAND(unsigned m, const float* p) {
-    vec r; int c = 0; for (int l = 0; l < LANES; l++) r.v[l] = (m >> l) & 1u ? p[c++] : 0.0f; return r;
-}
-static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) {
-    lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] <= x) m |= 1u << l; return m & valid;
-}
-#endif
-
-/* Max-heap of w (distance, index) entries ordered lexicographically: the root is the worst. */
-static inline int entry_gt(float da, int64_t ia, float db, int64_t ib) {
-    return da > db || (da == db && ia > ib);
-}
-
-static inline void sift_down(float* hd, int64_t* hi, int64_t size, int64_t pos, float d, int64_t i) {
-    for (;;) {
-        int64_t child = 2 * pos + 1;
-        if (child >= size) break;
-        if (child + 1 < size && entry_gt(hd[child + 1], hi[child + 1], hd[child], hi[child])) child++;
-        if (!entry_gt(hd[child], hi[child], d, i)) break;
-        hd[pos] = hd[child]; hi[pos] = hi[child];
-        pos = child;
-    }
-    hd[pos] = d; hi[pos] = i;
-}
-
-typedef struct { float* hd; int64_t* hi; int64_t w; float bound; int64_t bound_index; } topw;
-
-/* Offer the lanes of `acc` (keys ids[0..15]) whose distance may enter the top-w. */
-static inline void offer(topw* t, vec acc, lanemask valid, const int64_t* ids) {
-    lanemask m = VLESS_EQ(valid, acc, t->bound);
-    if (!m) return;
-    float tmp[LANES];
-    VSTORE(tmp, acc);
-    do {
-        int l = __builtin_ctz((unsigned)m);
-        m &= m - 1;
-        float d = tmp[l];
-        int64_t index = ids[l];
-        if (d < t->bound || (d == t->bound && index < t->bound_index)) {
-            sift_down(t->hd, t->hi, t->w, 0, d, index);
-            t->bound = t->hd[0]; t->bound_index = t->hi[0];
-        }
-    } while (m);
-}
-
-/* Top-w by (distance, original index) of each query over the keys of its probed lists.
-
-   Keys are in blocks of 16, list L in blocks [list_blocks[L], list_blocks[L + 1]) holding
-   list_sizes[L] keys (lanes past them are never offered); ids[16 b + l]: the original index of
-   lane l of block b. Dense layout: P (blocks, D, 16). Sparse layout (keys mostly zero): for
-   block b and component j a 16-bit mask M[b D + j] of the lanes that are not zero, whose values
-   are V[voff[b] ...] in (component, lane) order; the zeros are expanded back, so both layouts
-   give the same sums. probes: (nq, nprobe) list ids (negative: skipped). The distance is
-   acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j| in float32, in that order (the order of the
-   library's other L1 kernels); GROUP blocks are summed side by side, each key still in that
-   order. out_d, out_i: (nq, w) ascending by (distance, index), padded with (+inf, -1). */
-/* Sums of G blocks side by side (G independent chains of additions hide their latency), then
-   offers of their lanes. */
-static inline __attribute__((always_inline)) void scan_group(
-    const int G, const int sparse, const float* q, int64_t D, const float* P, const uint16_t* M, const float* V,
-    const int64_t* voff, const int64_t* blocks, const lanemask* valid, const int64_t* ids, topw* t)
-{
-    vec acc[GROUP];
-    for (int g = 0; g < G; g++) acc[g] = VZERO();
-    if (sparse) {
-        const uint16_t* mk[GROUP];
-        const float* vp[GROUP];
-        for (int g = 0; g < G; g++) { mk[g] = M + blocks[g] * D; vp[g] = V + voff[blocks[g]]; }
-        for (int64_t j = 0; j < D; j++) {
-            vec qj = VSET1(q[j]);
-            for (int g = 0; g < G; g++) {
-                unsigned m = mk[g][j];
-                acc[g] = VADD(acc[g], VABSDIFF(qj, VEXPAND(m, vp[g])));
-                vp[g] += __builtin_popcount(m);
-            }
-        }
-    } else {
-        const float* kb[GROUP];
-        for (int g = 0; g < G; g++) kb[g] = P + blocks[g] * D * LANES;
-        for (int64_t j = 0; j < D; j++) {
-            vec qj = VSET1(q[j]);
-            for (int g = 0; g < G; g++) acc[g] = VADD(acc[g], VABSDIFF(qj, VLOAD(kb[g] + j * LANES)));
-        }
-    }
-    for (int g = 0; g < G; g++) offer(t, acc[g], valid[g], ids + blocks[g] * LANES);
-}
-
-/* Distances of q to the nc centroids packed in PC (blocks of 16), GROUP blocks at a time. */
-static void centroid_distances(const float* q, int64_t D, const float* PC, int64_t nc, float* out) {
-    int64_t nb = (nc + LANES - 1) / LANES, b = 0;
-    for (; b + GROUP <= nb; b += GROUP) {
-        vec acc[GROUP];
-        for (int g = 0; g < GROUP; g++) acc[g] = VZERO();
-        const float* kb = PC + b * D * LANES;
-        for (int64_t j = 0; j < D; j++) {
-            vec qj = VSET1(q[j]);
-            for (int g = 0; g < GROUP; g++) acc[g] = VADD(acc[g], VABSDIFF(qj, VLOAD(kb + (g * D + j) * LANES)));
-        }
-        for (int g = 0; g < GROUP; g++) VSTORE(out + (b + g) * LANES, acc[g]);
-    }
-    for (; b < nb; b++) {
-        vec acc = VZERO();
-        const float* kb = PC + b * D * LANES;
-        for (int64_t j = 0; j < D; j++) acc = VADD(acc, VABSDIFF(VSET1(q[j]), VLOAD(kb + j * LANES)));
-        VSTORE(out + b * LANES, acc);
-    }
-}
-
-static inline __attribute__((always_inline)) int64_t ivf_search(
-    const int sparse, const float* Q, int64_t nq, int64_t D, const float* PC, int64_t nlist, int64_t nprobe,
-    const float* P, const uint16_t* M, const float* V, const int64_t* voff, const int64_t* list_blocks,
-    const int64_t* list_sizes, const int64_t* ids, int64_t w, float* out_d, int64_t* out_i)
-{
-    if (nprobe > nlist) nprobe = nlist;
-    int64_t total_blocks = list_blocks[nlist] > 0 ? list_blocks[nlist] : 1;
-    int64_t* blocks = (int64_t*)malloc(sizeof(int64_t) * total_blocks);
-    lanemask* valid = (lanemask*)malloc(sizeof(lanemask) * total_blocks);
-    float* cd = (float*)malloc(sizeof(float) * ((nlist + LANES - 1) / LANES) * LANES);
-    float* pd = (float*)malloc(sizeof(float) * nprobe);
-    int64_t* probes = (int64_t*)malloc(sizeof(int64_t) * nprobe);
-    if (!blocks || !valid || !cd || !pd || !probes) {
-        free(blocks); free(valid); free(cd); free(pd); free(probes);
-        return -1;
-    }
-    for (int64_t r = 0; r < nq; r++) {
-        const float* q = Q + r * D;
-        /* The nprobe lists of the nearest centroids, ties to the lower list (as l1_topk): centroids
-           are offered in index order and enter only when strictly nearer than the worst kept. */
-        if (nprobe == nlist) {
-            for (int64_t p = 0; p < nprobe; p++) probes[p] = p;
-        } else {
-            centroid_distances(q, D, PC, nlist, cd);
-            for (int64_t p = 0; p < nprobe; p++) { pd[p] = INFINITY; probes[p] = NO_INDEX; }
-            for (int64_t c = 0; c < nlist; c++)
-                if (cd[c] < pd[0]) sift_down(pd, probes, nprobe, 0, cd[c], c);
-        }
-        /* The blocks of the probed lists, whatever list they belong to, are summed GROUP at a time. */
-        int64_t count = 0, candidates = 0;
-        for (int64_t p = 0; p < nprobe; p++) {
-            int64_t list = probes[p];
-            if (list == NO_INDEX) continue;
-            int64_t b0 = list_blocks[list], b1 = list_blocks[list + 1], n = list_sizes[list];
-            candidates += n;
-            for (int64_t b = b0; b < b1; b++) {
-                int64_t left = n - (b - b0) * LANES;
-                blocks[count] = b;
-                valid[count++] = left >= LANES ? (lanemask)0xFFFF : (lanemask)((1u << left) - 1u);
-            }
-        }
-        /* A heap wider than the candidates would only sort padding (re-searches of tie sets ask
-           for widths up to N): keep min(w, candidates) entries, pad the rest. */
-        int64_t keep = candidates < w ? candidates : w;
-        topw t = {out_d + r * w, out_i + r * w, keep, INFINITY, NO_INDEX};
-        for (int64_t j = 0; j < w; j++) { t.hd[j] = INFINITY; t.hi[j] = NO_INDEX; }
-        int64_t i = 0;
-        for (; i + GROUP <= count; i += GROUP)
-            scan_group(GROUP, sparse, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t);
-        if (i + 4 <= count) { scan_group(4, sparse, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t); i += 4; }
-        if (i + 2 <= count) { scan_group(2, sparse, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t); i += 2; }
-        if (i < count) scan_group(1, sparse, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t);
-        for (int64_t size = keep - 1; size > 0; size--) {  /* heap -> ascending rows */
-            float d = t.hd[size]; int64_t ix = t.hi[size];
-            t.hd[size] = t.hd[0]; t.hi[size] = t.hi[0];
-            sift_down(t.hd, t.hi, size, 0, d, ix);
-        }
-        for (int64_t j = 0; j < w; j++) if (t.hi[j] == NO_INDEX) t.hi[j] = -1;
-    }
-    free(blocks); free(valid); free(cd); free(pd); free(probes);
-    return 0;
-}
-
-/* Top-w rows (see above) of queries Q (nq, D): each probes the nprobe lists of its nearest
-   centroids (packed in PC) and scans them, dense (P) or sparse (M, V, voff) keys. */
-int64_t lq_ivf_search(const float* Q, int64_t nq, int64_t D, const float* PC, int64_t nlist, int64_t nprobe,
-                      int64_t sparse, const float* P, const uint16_t* M, const float* V, const int64_t* voff,
-                      const int64_t* list_blocks, const int64_t* list_sizes, const int64_t* ids, int64_t w,
-                      float* out_d, int64_t* out_i) {
-    if (sparse)
-        return ivf_search(1, Q, nq, D, PC, nlist, nprobe, NULL, M, V, voff, list_blocks, list_sizes, ids, w, out_d,
-                          out_i);
-    return ivf_search(0, Q, nq, D, PC, nlist, nprobe, P, NULL, NULL, NULL, list_blocks, list_sizes, ids, w, out_d,
-                      out_i);
-}
-"""
 
 _I64 = ctypes.c_int64
 _PTR = ctypes.c_void_p
@@ -257,22 +53,21 @@ _SMALL_WORK = 1 << 22
 :mod:`~lazyq_torch.matchers.kernels`)."""
 
 
-def _build() -> ctypes.CDLL:
-    """Compile :data:`SOURCE` with :func:`~lazyq_torch.matchers.native.compile_library` (same flags and cache)."""
-    lib = native.compile_library(SOURCE, "lazyq_ivf")
+def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_ivf_search.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR,
                                   _PTR, _I64, _PTR, _PTR]
     lib.lq_ivf_search.restype = _I64
-    return lib
 
 
-_scan = native.BuildOnce(_build, "the KernelIVFMatcher scan does not build, using torch")
+_LIBRARY = native.Library("lazyq_ivf", [kernels.CSRC / "ivf.c"], declare=_declare,
+                          fallback="the KernelIVFMatcher scan does not build, using torch")
 
 
 def library() -> Optional[ctypes.CDLL]:
-    """The compiled list scan, built on first use; None when the library kernels are unavailable
-    (disabled, or no compiler) or this one does not build (reported once as a ``RuntimeWarning``)."""
-    return _scan.get() if native.available() else None
+    """The compiled list scan (``matchers/csrc/ivf.c``), built on first use; None when the kernels
+    are disabled (``LAZYQ_KERNELS=0``, ``native.set_enabled(False)``) or it does not build
+    (reported once as a ``RuntimeWarning``)."""
+    return _LIBRARY.get()
 
 
 def available() -> bool:

@@ -1,6 +1,7 @@
 """Fast exact L1 kernels on CPU and their torch references (DESIGN §4, §8).
 
-The compiled kernels (:mod:`lazyq_torch.matchers.native`) compute every L1 distance as the sequential
+The compiled kernels (``matchers/csrc/knn.c``, built by :mod:`lazyq_torch.native`) compute every L1
+distance as the sequential
 float32 sum ``acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j|``, for every key alike, so
 bit-equal keys give bit-equal distances (the tie-breaking of :mod:`~lazyq_torch.matchers.ties`
 compares distances exactly). :func:`reference_l1_distances` computes the same sums with torch
@@ -17,19 +18,24 @@ per query and never materialises the (B, N) distance matrix. Widths above
 :data:`HEAP_MAX_WIDTH` (re-searches of huge tie sets) compute dense distance blocks of at most
 ``max_bytes`` and sort them.
 
-Every function here needs :func:`lazyq_torch.matchers.native.available`; callers test it and use torch
-otherwise.
+Every function here needs :func:`available`; callers test it and use torch otherwise. The lazy-Q
+decision in one call (:class:`lazyq_torch.lazy.kernel.LazyKernel`) reuses these distance scans.
 """
 
 from __future__ import annotations
 
+import ctypes
 import weakref
+from pathlib import Path
+from typing import Optional
 
 import torch
 from torch import Tensor
 
-from lazyq_torch.matchers import native
-from lazyq_torch.checks import all_finite
+from lazyq_torch import native
+
+CSRC = Path(__file__).resolve().parent / "csrc"
+"""The C files of the matchers' kernels (``knn.c``, ``ivf.c``) and their header ``knn.h``."""
 
 LANES = 16
 """Keys per packed block (one AVX-512 register of float32)."""
@@ -45,9 +51,53 @@ _SMALL_WORK = 1 << 22
 stall with two threads when another process holds a core)."""
 
 
+_I64 = ctypes.c_int64
+_PTR = ctypes.c_void_p
+
+
+def declare(lib: ctypes.CDLL) -> None:
+    """The ctypes signatures of knn.c's functions (also linked into the lazy-Q decision's library)."""
+    lib.lq_has_avx512.restype = _I64
+    lib.lq_l1_topk.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR]
+    lib.lq_l1_topk.restype = _I64
+    lib.lq_l1_dense.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR]
+    lib.lq_l1_dense.restype = _I64
+    lib.lq_l1_select.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _PTR, _PTR]
+    lib.lq_l1_select.restype = _I64
+    lib.lq_unique_rows.argtypes = [_PTR, _I64, _I64, _PTR, _PTR]
+    lib.lq_unique_rows.restype = _I64
+    lib.lq_unique_rows_sorted.argtypes = [_PTR, _I64, _I64, _PTR, _PTR]
+    lib.lq_unique_rows_sorted.restype = _I64
+    lib.lq_block_columns.argtypes = [_PTR, _I64, _I64, _PTR]
+    lib.lq_block_columns.restype = _I64
+
+
+_LIBRARY = native.Library("lazyq_knn", [CSRC / "knn.c"], declare=declare, include_dirs=[CSRC],
+                          fallback="compiled kernels unavailable, using torch fallbacks")
+
+
+def library() -> Optional[ctypes.CDLL]:
+    """The loaded k-NN library, building it on the first call; None when disabled or unbuildable.
+
+    A build failure is reported once as a ``RuntimeWarning`` and remembered (:func:`failure`).
+    """
+    return _LIBRARY.get()
+
+
 def available() -> bool:
     """Whether the compiled kernels can be used in this process."""
-    return native.available()
+    return _LIBRARY.available()
+
+
+def failure() -> Optional[str]:
+    """Why the k-NN library could not be built or loaded, or None."""
+    return _LIBRARY.failure
+
+
+def has_avx512() -> bool:
+    """Whether the built library uses AVX-512 (False when unavailable)."""
+    lib = library()
+    return bool(lib is not None and lib.lq_has_avx512())
 
 
 def pack(keys: Tensor) -> Tensor:
@@ -91,7 +141,7 @@ def l1_topk(
     Returns:
         distances (B, width) float32 and indices (B, width) int64, on CPU.
     """
-    lib = native.library()
+    lib = library()
     dim = packed.shape[1]
     queries = _as_queries(queries, dim)
     n_queries = queries.shape[0]
@@ -148,7 +198,7 @@ def merge_canonical(distances: Tensor, indices: Tensor, width: int) -> tuple[Ten
 
 def l1_distances(queries: Tensor, packed: Tensor, n_keys: int, *, n_threads: int | None = None) -> Tensor:
     """Every distance (B, N) float32, the kernel's summation order (= :func:`reference_l1_distances`)."""
-    lib = native.library()
+    lib = library()
     dim = packed.shape[1]
     queries = _as_queries(queries, dim)
     n_queries = queries.shape[0]
@@ -180,7 +230,7 @@ def _dense_topk(queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_t
     later call takes its prefix instead of searching again. A pure memo: results are unchanged.
     """
     global _memo
-    lib = native.library()
+    lib = library()
     n_queries, dim = queries.shape
     if n_keys >= 2**31:
         raise ValueError("the wide selection kernel packs indices in 32 bits: N must be < 2**31")
@@ -227,183 +277,8 @@ def _dense_topk(queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_t
 
 
 AGGREGATIONS = {"min": 1, "mean": 2, "max": 3}
-"""The aggregations :class:`LazyKernel` computes in the kernel (codes of ``lq_lazy_sets``)."""
-
-
-class LazyKernel:
-    """A frozen memory prepared for the one-call lazy-Q decision (``lq_lazy_sets``), checked once.
-
-    Args:
-        situations: (N, D) memory situations.
-        weighted_actions: (N, 2) the memory's weighted actions y.
-        utilities: optional (N,) utilities, for the aggregation in the kernel.
-        neighbours: optional (N, k) int64, for each entry e some k entries near its own key
-            ``[s_e, y_e]`` (e.g. its k nearest, :func:`l1_topk` of the keys): their distances to a
-            query key ``[s, y_e]`` bound that key's k-th distance, so the similar-set scans
-            admit only entries below the bound. Any k distinct entries give exact results;
-            near ones make the scans cheap. ``-1`` anywhere in a row: no bound for it.
-    """
-
-    def __init__(self, situations: Tensor, weighted_actions: Tensor, utilities: Tensor | None = None,
-                 neighbours: Tensor | None = None) -> None:
-        situations = situations.detach().to("cpu", torch.float32).contiguous()
-        self.n_keys, self.dim = situations.shape
-        self.packed = pack(situations)
-        # per block of 16, the components some of its keys use (the situation distances skip the rest)
-        self.block_columns = None
-        lib = native.library()
-        if lib is not None and self.dim <= 64:
-            self.block_columns = torch.empty(self.packed.shape[0], dtype=torch.int64)
-            native.check(lib.lq_block_columns(self.packed.data_ptr(), self.dim, self.packed.shape[0],
-                                                           self.block_columns.data_ptr()), "lq_block_columns")
-        self.actions = weighted_actions.detach().to("cpu", torch.float32).contiguous()
-        if tuple(self.actions.shape) != (self.n_keys, 2):
-            raise ValueError(f"weighted_actions must have shape (N, 2) = {(self.n_keys, 2)}")
-        self.columns = self.actions.t().contiguous()
-        self.utilities = None
-        if utilities is not None:
-            self.utilities = utilities.detach().to("cpu", torch.float32).contiguous()
-            if tuple(self.utilities.shape) != (self.n_keys,):
-                raise ValueError(f"utilities must have shape (N,) = ({self.n_keys},)")
-            if not all_finite(self.utilities):
-                raise ValueError("utilities must be finite (got NaN or inf)")
-        self.neighbours = None
-        if neighbours is not None:
-            neighbours = neighbours.detach().to("cpu", torch.int64).contiguous()
-            if neighbours.ndim != 2 or neighbours.shape[0] != self.n_keys:
-                raise ValueError(f"neighbours must have shape (N, k) with N = {self.n_keys}, got {tuple(neighbours.shape)}")
-            if self.n_keys and not bool(((neighbours >= -1) & (neighbours < self.n_keys)).all()):
-                raise ValueError("neighbours must hold entry indices in [0, N) or -1")
-            self.neighbours = neighbours
-
-    def search(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
-               key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None,
-               n_threads: int | None = None) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
-        """Both searches of a lazy-Q decision in one call, ties broken as the matchers break them.
-
-        Candidates: the K nearest entries of each situation; similar sets: for each (robot,
-        candidate c) the k nearest entries to the key ``[s, y_max(c, 0)]`` in the key space
-        ``[s_i, y_i]``. Each search breaks its ties as
-        :func:`lazyq_torch.matchers.ties.search_with_ties` does with its rule and seeds (key rows
-        numbered ``b K + c``), over the kernel's distances: equal bit for bit to a
-        :func:`l1_topk`-backed matcher searching the situations, then the keys.
-
-        Args:
-            queries: (B, D) situations s.
-            n_candidates: K >= 1; set_size: k >= 1 (both <= :data:`HEAP_MAX_WIDTH` - 1; the
-                neighbours, if any, must have k columns).
-            candidate_rule, key_rule: ``(tie_break, seeds)`` of each search (seeds of
-                :func:`~lazyq_torch.matchers.ties.draw_tie_seeds`; ignored for ``"index"``).
-            aggregation: ``"min"``, ``"mean"`` or ``"max"`` to also compute the bounds and the
-                comparator's choice in the kernel (needs the utilities), as
-                :class:`~lazyq_torch.aggregators.Aggregator` and ``LazyQPolicy`` do.
-
-        Returns:
-            candidates (B, K) and similar (B, K, k) int64 entry indices, padded with -1; with an
-            aggregation, the bounds (B, K) float32 (``-inf`` for padding) and best (B,) int64,
-            the first candidate of the greatest bound; else None, None.
-        """
-        lib = native.library()
-        queries = _as_queries(queries, self.dim)
-        n_queries, n_keys = queries.shape[0], self.n_keys
-        K, k, code = self._check_call(n_candidates, set_size, aggregation)
-        candidates = torch.empty((n_queries, K), dtype=torch.int64)
-        similar = torch.empty((n_queries, K, k), dtype=torch.int64)
-        bounds = torch.empty((n_queries, K), dtype=torch.float32) if code else None
-        best = torch.empty(n_queries, dtype=torch.int64) if code else None
-        if n_queries == 0:
-            return candidates, similar, bounds, best
-        (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
-        neighbours = None if self.neighbours is None else native.pointer(self.neighbours)
-        utilities = None if self.utilities is None else native.pointer(self.utilities)
-        block_columns = None if self.block_columns is None else self.block_columns.data_ptr()
-
-        def task(start: int, stop: int) -> None:
-            _check_lazy(lib.lq_lazy_sets(
-                native.pointer(queries[start:stop]), stop - start, self.dim, native.pointer(self.packed),
-                native.pointer(self.actions), native.pointer(self.columns), neighbours, n_keys, K, k,
-                int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, start,
-                native.pointer(candidates[start:]), native.pointer(similar[start:]), utilities, code,
-                native.pointer(bounds[start:]) if code else None, native.pointer(best[start:]) if code else None,
-                None, None, block_columns))
-
-        native.run_parallel(task, n_queries, self.parts(n_queries, K, n_threads))
-        return candidates, similar, bounds, best
-
-    def _check_call(self, n_candidates: int, set_size: int, aggregation: str | None) -> tuple[int, int, int]:
-        """K, k and the aggregation's code (0: none) of a call, or ``ValueError``."""
-        K, k = int(n_candidates), int(set_size)
-        if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
-            raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
-        if self.neighbours is not None and self.neighbours.shape[1] != k:
-            raise ValueError(f"the neighbours have {self.neighbours.shape[1]} columns, set_size is {k}")
-        if aggregation is None:
-            return K, k, 0
-        if aggregation not in AGGREGATIONS or self.utilities is None:
-            raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got {aggregation!r}")
-        return K, k, AGGREGATIONS[aggregation]
-
-    def parts(self, n_queries: int, n_candidates: int, n_threads: int | None = None) -> int:
-        """How many threads :meth:`search` splits a batch of ``n_queries`` over (1: one call,
-        what :meth:`choose` always makes)."""
-        work = self.n_keys * n_queries * (self.dim + 4 * int(n_candidates))
-        return _parts(work, max(int(n_queries), 1), n_threads)
-
-    def choose(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
-               key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor) -> Tensor:
-        """Only the decision of :meth:`search` with an aggregation: ``action_table[candidates[b,
-        best[b]].clamp(min=0)]`` (B, 2), gathered in the call, in one thread, nothing else returned
-        (the per-step path of ``LazyQPolicy.act``). With ``"min"``, a robot's candidates are
-        taken nearest first and a candidate's similar set is searched only when its bound could
-        beat the best bound so far: it cannot when fewer than k entries have a greater utility,
-        or when an entry of utility <= the best (the candidate itself or one of its precomputed
-        near keys) is strictly nearer than the k-th nearest entry of greater utility. Same
-        choice as :meth:`search`, most scans skipped (rewards are mostly 0).
-
-        Args:
-            queries: (B, D) float32 CPU, contiguous (not copied: checked for finiteness in the call).
-            action_table: (N, 2) float32 CPU contiguous, e.g. the memory's (unweighted) actions.
-        """
-        lib = native.library()
-        n_queries = queries.shape[0]
-        if aggregation is None:
-            raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got None")
-        K, k, code = self._check_call(n_candidates, set_size, aggregation)
-        if not (queries.dtype == torch.float32 and queries.device.type == "cpu" and queries.is_contiguous()
-                and queries.ndim == 2 and queries.shape[1] == self.dim):
-            raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")
-        if not (action_table.dtype == torch.float32 and action_table.is_contiguous()
-                and tuple(action_table.shape) == (self.n_keys, 2)):
-            raise ValueError(f"action_table must be a contiguous float32 tensor of shape ({self.n_keys}, 2)")
-        chosen = torch.empty((n_queries, 2), dtype=torch.float32)
-        if n_queries == 0:
-            return chosen
-        (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
-        _check_lazy(lib.lq_lazy_sets(
-            queries.data_ptr(), n_queries, self.dim, self.packed.data_ptr(), self.actions.data_ptr(),
-            self.columns.data_ptr(), None if self.neighbours is None else self.neighbours.data_ptr(), self.n_keys, K, k,
-            int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, 0, None, None,
-            self.utilities.data_ptr(), code, None, None, action_table.data_ptr(),
-            chosen.data_ptr(), None if self.block_columns is None else self.block_columns.data_ptr()))
-        return chosen
-
-
-def _check_lazy(status: int) -> None:
-    if status == -2:
-        raise ValueError("queries must be finite (got NaN or inf)")
-    native.check(status, "lq_lazy_sets")
-
-
-def lazy_sets(
-    queries: Tensor, situations: Tensor, weighted_actions: Tensor, n_candidates: int, set_size: int, *,
-    candidate_rule: tuple[str, tuple[int, int]], key_rule: tuple[str, tuple[int, int]],
-    neighbours: Tensor | None = None, n_threads: int | None = None,
-) -> tuple[Tensor, Tensor]:
-    """:meth:`LazyKernel.search` of a memory prepared for this one call: (candidates, similar)."""
-    kernel = LazyKernel(situations, weighted_actions, neighbours=neighbours)
-    candidates, similar, _, _ = kernel.search(queries, n_candidates, set_size, candidate_rule=candidate_rule,
-                                              key_rule=key_rule, n_threads=n_threads)
-    return candidates, similar
+"""The aggregations :class:`lazyq_torch.lazy.kernel.LazyKernel` computes in the kernel (codes of
+``lq_lazy_sets``)."""
 
 
 def unique_rows(rows: Tensor, return_first: bool = False):
@@ -416,7 +291,7 @@ def unique_rows(rows: Tensor, return_first: bool = False):
     Returns:
         unique (U, D) and inverse (B,) int64 with ``unique[inverse] == rows`` (and first (U,)).
     """
-    lib = native.library()
+    lib = library()
     rows = rows.detach().to("cpu", torch.float32).contiguous()
     inverse = torch.empty(rows.shape[0], dtype=torch.int64)
     first = torch.empty(rows.shape[0], dtype=torch.int64)
@@ -436,7 +311,7 @@ def unique_rows_sorted(rows: Tensor) -> tuple[Tensor, Tensor]:
     Distinct rows sorted lexicographically by value (``-0 == +0``), and the inverse map (B,).
     torch's CPU ``unique_dim`` compares rows with one tensor op each (tens of ms for 10k rows).
     """
-    lib = native.library()
+    lib = library()
     rows = rows.detach().contiguous()
     inverse = torch.empty(rows.shape[0], dtype=torch.int64)
     first = torch.empty(rows.shape[0], dtype=torch.int64)
@@ -478,16 +353,17 @@ def reference_l1_topk(queries: Tensor, keys: Tensor, width: int) -> tuple[Tensor
 __all__ = [
     "AGGREGATIONS",
     "HEAP_MAX_WIDTH",
-    "LazyKernel",
     "LANES",
     "available",
+    "failure",
+    "has_avx512",
     "l1_distances",
     "l1_topk",
+    "library",
     "merge_canonical",
     "pack",
     "reference_l1_distances",
     "reference_l1_topk",
-    "lazy_sets",
     "unique_rows",
     "unique_rows_sorted",
 ]

@@ -8,7 +8,7 @@ turns that into the matcher contract:
 * ``"random"``: each search call draws one pair of 32-bit seeds from the generator; row ``r`` of
   the call gives entry ``i`` the 63-bit tie key
   ``key(r, i) = counter_hash(seed_a, r, i) << 31 | counter_hash(seed_b, r, i) >> 1``
-  (:func:`lazyq_torch.sim.rng.counter_hash`), and returns the first k entries by
+  (:func:`lazyq_torch.hashing.counter_hash`), and returns the first k entries by
   ``(distance, key, index)``. Among entries of equal distance the keys are an independent
   random permutation per row, so when more entries than fit tie with the k-th distance the
   returned ones are a uniform random subset of them, drawn independently per query, and
@@ -36,6 +36,9 @@ from typing import Optional
 
 import torch
 from torch import Tensor
+
+from lazyq_torch.hashing import counter_hash
+from lazyq_torch.matchers import kernels
 
 TIE_BREAKS = ("random", "index")
 """Accepted values of a matcher's ``tie_break``."""
@@ -80,8 +83,6 @@ def tie_keys(seeds: TieSeeds, rows: Tensor, indices: Tensor) -> Tensor:
     ``key = counter_hash(seed_a, row, index) << 31 | counter_hash(seed_b, row, index) >> 1``;
     rows and indices are taken modulo 2**32 (padding ``-1`` gets a key like any index).
     """
-    from lazyq_torch.sim.rng import counter_hash
-
     device = indices.device
     rows = rows.to(device=device, dtype=torch.int64)[:, None]
     indices = indices.to(torch.int64)
@@ -210,11 +211,8 @@ def _select_at_boundary(
 def _unique_rows(rows: Tensor) -> tuple[Tensor, Tensor]:
     """``torch.unique(rows, dim=0, return_inverse=True)``; on CPU by the compiled kernel when it
     builds (same result: torch's CPU ``unique_dim`` compares rows one tensor op at a time)."""
-    if rows.device.type == "cpu" and rows.dtype == torch.float32:
-        from lazyq_torch.matchers import kernels
-
-        if kernels.available():
-            return kernels.unique_rows_sorted(rows)
+    if rows.device.type == "cpu" and rows.dtype == torch.float32 and kernels.available():
+        return kernels.unique_rows_sorted(rows)
     return torch.unique(rows, dim=0, return_inverse=True)
 
 

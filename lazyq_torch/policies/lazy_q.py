@@ -21,6 +21,7 @@ from typing import Callable, Optional, Union
 import torch
 
 from lazyq_torch.aggregators import Aggregator, masked_max, masked_mean, masked_min
+from lazyq_torch.lazy.kernel import LazyKernel
 from lazyq_torch.matchers import CdistMatcher, Matcher, kernels, make_matcher
 from lazyq_torch.matchers.base import all_finite, as_matrix
 from lazyq_torch.matchers.cdist import torch_threads
@@ -163,8 +164,8 @@ class LazyQPolicy(Policy):
                 # that entry's action, so the similar-set scans skip most entries (exact results).
                 keys = self.memory.keys(self.action_weight)
                 neighbours = kernels.l1_topk(keys, kernels.pack(keys), len(self.memory), self.set_size)[1]
-            self._lazy_kernel = kernels.LazyKernel(self.memory.situations, self._weighted_actions, self._utilities,
-                                                   neighbours)
+            self._lazy_kernel = LazyKernel(self.memory.situations, self._weighted_actions, self._utilities,
+                                           neighbours)
             # The built-in reductions run in the kernel too (same values); a custom one in torch.
             name = self.aggregator.name
             builtin = self.aggregator.reduction is {"min": masked_min, "mean": masked_mean, "max": masked_max}.get(name)

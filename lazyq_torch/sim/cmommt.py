@@ -6,21 +6,50 @@ environment dimension, no Python loop over environments, robots or targets.
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Optional, Union
 
 import torch
 
-from lazyq_torch.matchers import native
+from lazyq_torch import native
 from lazyq_torch.checks import all_finite
-from lazyq_torch.matchers.cdist import torch_threads
+from lazyq_torch.native import torch_threads
 from lazyq_torch.sim.rng import counter_prefix, counter_uniform
 
 TensorLike = Union[float, int, torch.Tensor]
 
 TWO_PI = 2.0 * math.pi
+
+_I64 = ctypes.c_int64
+_PTR = ctypes.c_void_p
+_F32 = ctypes.c_float
+_U32 = ctypes.c_uint32
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    lib.lq_sense.argtypes = [_I64, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _F32, _F32, _PTR, _PTR, _PTR, _PTR,
+                             _PTR]
+    lib.lq_sense.restype = _I64
+    lib.lq_step_headings.argtypes = [_I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _U32, _U32, _I64, _F32, _PTR,
+                                     _PTR, _F32, _F32]
+    lib.lq_step_headings.restype = _I64
+    lib.lq_step_positions.argtypes = [_I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR, _PTR, _PTR,
+                                      _PTR, _PTR, _PTR, _PTR, _PTR]
+    lib.lq_step_positions.restype = _I64
+
+
+_LIBRARY = native.Library("lazyq_cmommt", [Path(__file__).resolve().parent / "csrc" / "cmommt.c"], declare=_declare,
+                          fallback="the compiled simulator kernels are unavailable, using torch")
+
+
+def library() -> Optional[ctypes.CDLL]:
+    """The simulator's compiled sensing and motion (``sim/csrc/cmommt.c``), built on first use;
+    None when disabled or unbuildable (then :class:`CMOMMT` runs in torch, with the same results)."""
+    return _LIBRARY.get()
 
 # Random streams of the counter-based generator (lazyq_torch.sim.rng): one per use, so that
 # adding a draw for one quantity never shifts the draws of another.
@@ -314,7 +343,7 @@ class CMOMMT:
         if not all_finite(actions):
             raise ValueError("actions must be finite (got NaN or inf)")
         if self.device.type == "cpu":
-            lib = native.library()
+            lib = library()
             if lib is not None:
                 # The kernels split large steps over the threads themselves; torch's few small ops
                 # here run on one (two OpenMP threads stall when another process holds a core).
@@ -464,7 +493,7 @@ class CMOMMT:
         tests/test_fast_paths.py).
         """
         if self.device.type == "cpu":
-            lib = native.library()
+            lib = library()
             if lib is not None:
                 return self._sense_native(lib)
         return self._sense_torch()

@@ -1,0 +1,1 @@
+"""The lazy-Q decision rule, its stages and backends."""

@@ -1,0 +1,282 @@
+/* Exact L1 k-nearest-neighbours (lazyq_torch.matchers.kernels): top-w searches that keep a
+   running top-width per query (the (B, N) distance matrix never exists), dense distances, wide
+   selections by radix sort, duplicate rows, and the block-column masks of packed keys. The
+   distance scans are in knn.h. */
+#include "knn.h"
+
+/* Keys of one tile stay in L2 while every query group of a thread scans them. */
+#define TILE_BYTES (192 * 1024)
+
+int64_t lq_has_avx512(void) {
+#if defined(__AVX512F__)
+    return 1;
+#else
+    return 0;
+#endif
+}
+
+/* ------------------------------------------------------------------ top-w state
+   Per-slot top-w state: sorted lists for w <= 16, heaps written in place otherwise. */
+typedef struct {
+    int64_t w;
+    float* ld; int32_t* li;      /* sorted lists, SL per slot (w <= 16) */
+    float* hd; int64_t* hi;      /* heaps, w per slot (w > 16): the output arrays */
+} topw;
+
+static int topw_init(topw* t, int64_t slots, int64_t w, float* out_d, int64_t* out_i) {
+    t->w = w; t->hd = out_d; t->hi = out_i; t->ld = NULL; t->li = NULL;
+    if (w <= SL) {
+        t->ld = (float*)malloc(sizeof(float) * SL * (slots > 0 ? slots : 1));
+        t->li = (int32_t*)malloc(sizeof(int32_t) * SL * (slots > 0 ? slots : 1));
+        if (!t->ld || !t->li) { free(t->ld); free(t->li); return -1; }
+        for (int64_t s = 0; s < slots; s++) sl_init(t->ld + s * SL, t->li + s * SL);
+    } else {
+        for (int64_t s = 0; s < slots; s++) heap_init(out_d + s * w, out_i + s * w, w);
+    }
+    return 0;
+}
+
+/* Offer (v, index) to slot s; returns the slot's new admission bound. */
+static inline float topw_offer(const topw* t, int64_t s, float v, int64_t index) {
+    if (t->ld) return sl_offer(t->ld + s * SL, t->li + s * SL, t->w, v, (int32_t)index);
+    heap_offer(t->hd + s * t->w, t->hi + s * t->w, t->w, v, index);
+    return t->hd[s * t->w];
+}
+
+static void topw_finish(topw* t, int64_t slots) {
+    for (int64_t s = 0; s < slots; s++) {
+        if (t->ld) sl_finish(t->ld + s * SL, t->li + s * SL, t->w, t->hd + s * t->w, t->hi + s * t->w);
+        else heap_finish(t->hd + s * t->w, t->hi + s * t->w, t->w);
+    }
+    free(t->ld); free(t->li);
+}
+
+static int64_t tile_blocks(int64_t row_floats) {
+    int64_t t = TILE_BYTES / (row_floats * LANES * 4);
+    return t < 1 ? 1 : t;
+}
+
+/* ------------------------------------------------------------------ block-column masks
+   Bit j set when component j of some key of block b is nonzero (D <= 64): cols[b] (a memory's
+   constant: LazyKernel computes it once). */
+int64_t lq_block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* cols) {
+    for (int64_t b = 0; b < nblocks; b++) {
+        const float* kb = P + b * D * LANES;
+        uint64_t m = 0;
+        for (int64_t j = 0; j < D; j++) {
+            int any = 0;
+            for (int l = 0; l < LANES; l++) any |= kb[j * LANES + l] != 0.0f;
+            m |= (uint64_t)any << j;
+        }
+        cols[b] = m;
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ top-w searches */
+static inline __attribute__((always_inline)) void topk_scan(
+    int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1,
+    const topw* t, int64_t s0, float* worst)
+{
+    vec acc[8];
+    float tmp[LANES];
+    for (int64_t b = b0; b < b1; b++) {
+        block_l1(q, D, P + b * D * LANES, G, acc);
+        int64_t base = b * LANES;
+        lanemask valid = valid_lanes(base, n);
+        for (int g = 0; g < G; g++) {
+            lanemask m = VLESS(valid, acc[g], worst[g]);
+            if (!m) continue;
+            VSTORE(tmp, acc[g]);
+            float bound = worst[g];
+            do {
+                int l = __builtin_ctz((unsigned)m);
+                m &= m - 1;
+                if (tmp[l] < bound) bound = topw_offer(t, s0 + g, tmp[l], base + l);
+            } while (m);
+            worst[g] = bound;
+        }
+    }
+}
+
+/* Exact top-w by (distance, index) of queries Q (nq, D) over key blocks [b0, b1) of P (n keys).
+   out_d, out_i: (nq, w) ascending, padded with (+inf, -1). */
+int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
+                   int64_t b0, int64_t b1, int64_t w, float* out_d, int64_t* out_i) {
+    topw t;
+    float* worst = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
+    if (!worst || topw_init(&t, nq, w, out_d, out_i)) { free(worst); return -1; }
+    for (int64_t r = 0; r < nq; r++) worst[r] = INFINITY;
+    int64_t tile = tile_blocks(D);
+    for (int64_t t0 = b0; t0 < b1; t0 += tile) {
+        int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
+        int64_t r = 0;
+        for (; r + 8 <= nq; r += 8) topk_scan(8, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
+        for (; r + 4 <= nq; r += 4) topk_scan(4, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
+        for (; r < nq; r++) topk_scan(1, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
+    }
+    topw_finish(&t, nq);
+    free(worst);
+    return 0;
+}
+
+/* ------------------------------------------------------------------ dense distances */
+/* Every distance: out (nq, n). */
+int64_t lq_l1_dense(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n, float* out) {
+    int64_t nblocks = (n + LANES - 1) / LANES, tile = tile_blocks(D);
+    for (int64_t t0 = 0; t0 < nblocks; t0 += tile) {
+        int64_t t1 = t0 + tile < nblocks ? t0 + tile : nblocks;
+        int64_t r = 0;
+        for (; r + 8 <= nq; r += 8) dense_scan(8, Q + r * D, D, P, n, t0, t1, out + r * n);
+        for (; r < nq; r++) dense_scan(1, Q + r * D, D, P, n, t0, t1, out + r * n);
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ wide selections
+   For widths that are a large share of N (re-searches of big tie sets): each row's distances
+   are computed densely (in index order) and sorted by a stable LSD radix sort on their bit
+   patterns (distances are >= +0, so the bits sort like the values): the canonical
+   (distance, index) order, whatever the number of equal distances. */
+static int64_t radix_sort(uint32_t* keys, int32_t* index, uint32_t* keys2, int32_t* index2, int64_t n) {
+    /* Returns 0 if the result is in (keys, index), 1 if in (keys2, index2). */
+    int64_t count[256];
+    int where = 0;
+    for (int shift = 0; shift < 32; shift += 8) {
+        uint32_t* src_k = where ? keys2 : keys; int32_t* src_i = where ? index2 : index;
+        uint32_t* dst_k = where ? keys : keys2; int32_t* dst_i = where ? index : index2;
+        memset(count, 0, sizeof count);
+        for (int64_t i = 0; i < n; i++) count[(src_k[i] >> shift) & 255u]++;
+        int skip = 0;
+        for (int b = 0; b < 256; b++) if (count[b] == n) { skip = 1; break; }
+        if (skip) continue;  /* every key has this byte: the pass would not move anything */
+        int64_t total = 0;
+        for (int b = 0; b < 256; b++) { int64_t c = count[b]; count[b] = total; total += c; }
+        for (int64_t i = 0; i < n; i++) {
+            int64_t pos = count[(src_k[i] >> shift) & 255u]++;
+            dst_k[pos] = src_k[i]; dst_i[pos] = src_i[i];
+        }
+        where ^= 1;
+    }
+    return where;
+}
+
+int64_t lq_l1_select(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n, int64_t w,
+                     float* out_d, int64_t* out_i) {
+    int64_t nblocks = (n + LANES - 1) / LANES, keep = w < n ? w : n, m = n > 0 ? n : 1;
+    float* rows = (float*)malloc(sizeof(float) * 8 * m);
+    uint32_t* keys = (uint32_t*)malloc(sizeof(uint32_t) * 2 * m);
+    int32_t* index = (int32_t*)malloc(sizeof(int32_t) * 2 * m);
+    if (!rows || !keys || !index) { free(rows); free(keys); free(index); return -1; }
+    for (int64_t r0 = 0; r0 < nq; r0 += 8) {
+        int64_t g_count = nq - r0 < 8 ? nq - r0 : 8;
+        if (g_count == 8) dense_scan(8, Q + r0 * D, D, P, n, 0, nblocks, rows);
+        else for (int64_t g = 0; g < g_count; g++) dense_scan(1, Q + (r0 + g) * D, D, P, n, 0, nblocks, rows + g * n);
+        for (int64_t g = 0; g < g_count; g++) {
+            memcpy(keys, rows + g * n, sizeof(uint32_t) * n);
+            for (int64_t i = 0; i < n; i++) index[i] = (int32_t)i;
+            int64_t where = radix_sort(keys, index, keys + m, index + m, n);
+            const uint32_t* sorted_k = keys + where * m; const int32_t* sorted_i = index + where * m;
+            float* d = out_d + (r0 + g) * w; int64_t* ix = out_i + (r0 + g) * w;
+            memcpy(d, sorted_k, sizeof(float) * keep);
+            for (int64_t j = 0; j < keep; j++) ix[j] = sorted_i[j];
+            for (int64_t j = keep; j < w; j++) { d[j] = INFINITY; ix[j] = -1; }
+        }
+    }
+    free(rows); free(keys); free(index);
+    return 0;
+}
+
+/* ------------------------------------------------------------------ duplicate rows
+   Identical queries have identical raw results: search each distinct row once. inverse[i] =
+   the distinct row of row i, in order of first occurrence; returns the number of distinct rows
+   (first[j] = the first row of distinct row j). Rows are compared bit for bit. */
+static inline uint64_t row_hash(const uint32_t* row, int64_t d) {
+    uint64_t h = 0x9E3779B97F4A7C15ull;
+    for (int64_t j = 0; j < d; j++) { h ^= row[j]; h *= 0xBF58476D1CE4E5B9ull; h ^= h >> 29; }
+    return h;
+}
+
+int64_t lq_unique_rows(const float* X, int64_t n, int64_t d, int64_t* inverse, int64_t* first) {
+    int64_t size = 16;
+    while (size < 2 * n) size <<= 1;
+    int64_t* table = (int64_t*)malloc(sizeof(int64_t) * size);
+    if (!table) return -1;
+    for (int64_t s = 0; s < size; s++) table[s] = -1;
+    const uint32_t* bits = (const uint32_t*)X;
+    int64_t n_unique = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const uint32_t* row = bits + i * d;
+        int64_t slot = (int64_t)(row_hash(row, d) & (uint64_t)(size - 1));
+        for (;;) {
+            int64_t u = table[slot];
+            if (u < 0) { table[slot] = n_unique; first[n_unique] = i; inverse[i] = n_unique++; break; }
+            if (memcmp(bits + first[u] * d, row, sizeof(uint32_t) * d) == 0) { inverse[i] = u; break; }
+            slot = (slot + 1) & (size - 1);
+        }
+    }
+    free(table);
+    return n_unique;
+}
+
+/* torch.unique(rows, dim=0, return_inverse=True) on CPU compares rows one tensor op at a time:
+   this gives the same result (distinct rows sorted lexicographically by value, -0 == +0, and
+   the inverse map) by hashing, then a merge sort of the distinct rows only. */
+static inline int row_cmp(const float* a, const float* b, int64_t d) {
+    for (int64_t j = 0; j < d; j++) {
+        if (a[j] < b[j]) return -1;
+        if (a[j] > b[j]) return 1;
+    }
+    return 0;
+}
+
+static inline uint64_t value_hash(const float* row, int64_t d) {
+    uint64_t h = 0x9E3779B97F4A7C15ull;
+    for (int64_t j = 0; j < d; j++) {
+        uint32_t bits; float v = row[j] + 0.0f;  /* -0 + 0 = +0: equal values, equal bits */
+        memcpy(&bits, &v, 4);
+        h ^= bits; h *= 0xBF58476D1CE4E5B9ull; h ^= h >> 29;
+    }
+    return h;
+}
+
+int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inverse, int64_t* first) {
+    int64_t size = 16;
+    while (size < 2 * n) size <<= 1;
+    int64_t* table = (int64_t*)malloc(sizeof(int64_t) * size);
+    int64_t* order = (int64_t*)malloc(sizeof(int64_t) * (n > 0 ? n : 1));
+    int64_t* spare = (int64_t*)malloc(sizeof(int64_t) * (n > 0 ? n : 1));
+    if (!table || !order || !spare) { free(table); free(order); free(spare); return -1; }
+    for (int64_t s = 0; s < size; s++) table[s] = -1;
+    int64_t n_unique = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const float* row = X + i * d;
+        int64_t slot = (int64_t)(value_hash(row, d) & (uint64_t)(size - 1));
+        for (;;) {
+            int64_t u = table[slot];
+            if (u < 0) { table[slot] = n_unique; first[n_unique] = i; inverse[i] = n_unique++; break; }
+            if (row_cmp(X + first[u] * d, row, d) == 0) { inverse[i] = u; break; }
+            slot = (slot + 1) & (size - 1);
+        }
+    }
+    /* bottom-up merge sort of the distinct ids by their rows */
+    for (int64_t u = 0; u < n_unique; u++) order[u] = u;
+    for (int64_t width = 1; width < n_unique; width *= 2) {
+        for (int64_t lo = 0; lo < n_unique; lo += 2 * width) {
+            int64_t mid = lo + width < n_unique ? lo + width : n_unique;
+            int64_t hi = lo + 2 * width < n_unique ? lo + 2 * width : n_unique;
+            int64_t a = lo, b = mid, o = lo;
+            while (a < mid && b < hi)
+                spare[o++] = row_cmp(X + first[order[b]] * d, X + first[order[a]] * d, d) < 0 ? order[b++] : order[a++];
+            while (a < mid) spare[o++] = order[a++];
+            while (b < hi) spare[o++] = order[b++];
+        }
+        int64_t* t = order; order = spare; spare = t;
+    }
+    /* rank of each distinct id; first[] in sorted order */
+    for (int64_t r = 0; r < n_unique; r++) { table[order[r]] = r; spare[r] = first[order[r]]; }
+    for (int64_t r = 0; r < n_unique; r++) first[r] = spare[r];
+    for (int64_t i = 0; i < n; i++) inverse[i] = table[inverse[i]];
+    free(table); free(order); free(spare);
+    return n_unique;
+}

@@ -1,0 +1,321 @@
+"""The loader of the compiled CPU kernels: C files built at first use with the system compiler
+(DESIGN §8).
+
+It imports nothing from the rest of the package. Each package that has kernels keeps their C
+files in its own ``csrc`` folder and declares its :class:`Library`:
+
+* :mod:`lazyq_torch.hashing`: the counter-based hash (``lazyq_torch/csrc/hash.c``);
+* :mod:`lazyq_torch.matchers.kernels`: exact L1 k-nearest-neighbours, where the cost is the
+  *selection*, not the arithmetic (``torch.topk`` on a (B, N) matrix costs more than computing
+  it): distances block by block and a running top-width per query, so the (B, N) matrix never
+  exists (``matchers/csrc/knn.c``); :mod:`lazyq_torch.matchers.kernel_ivf`: the inverted-file
+  scan (``matchers/csrc/ivf.c``);
+* :mod:`lazyq_torch.sim.cmommt`: the simulator's sensing and motion (``sim/csrc/cmommt.c``);
+* :mod:`lazyq_torch.lazy.kernel`: the lazy-Q decision in one call (``lazy/csrc/decision.c``).
+
+What they share (the vector type and its operations, the top-w heaps and sorted lists, the
+32-bit mix) is ``lazyq_torch/csrc/lazyq_simd.h``, on every library's include path.
+
+A library is compiled once per machine with ``cc -O3 -march=native`` into a cache directory
+(``$LAZYQ_KERNEL_CACHE``, else ``~/.cache/lazyq_torch``, else a temporary directory) and loaded
+with :mod:`ctypes`, which releases the GIL during a call, so large calls are split over
+``torch.get_num_threads()`` Python threads (:func:`run_parallel`). Nothing is built at import
+time.
+
+Where no compiler works, or with ``LAZYQ_KERNELS=0`` in the environment, or after
+:func:`set_enabled(False) <set_enabled>`, every :meth:`Library.get` returns None and every
+caller uses its torch path. The arithmetic is IEEE float32 in a fixed order (see
+:mod:`lazyq_torch.matchers.kernels`), with or without AVX-512, so results are the same bit for
+bit on every machine that builds them.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Optional, Union
+
+import torch
+
+CSRC = Path(__file__).resolve().parent / "csrc"
+"""The C headers every library includes (``lazyq_simd.h``)."""
+
+_FLAGS = ["-O3", "-march=native", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
+
+_lock = threading.Lock()
+_enabled = os.environ.get("LAZYQ_KERNELS", "1").strip().lower() not in ("0", "false", "no", "off")
+_pool: Optional[concurrent.futures.ThreadPoolExecutor] = None
+_pool_size = 0
+
+PathLike = Union[str, os.PathLike]
+
+
+def set_enabled(enabled: bool) -> None:
+    """Turn every compiled kernel on or off for this process (off: every caller uses torch)."""
+    global _enabled
+    _enabled = bool(enabled)
+
+
+def enabled() -> bool:
+    """Whether the kernels may be used (they may still fail to build: see :meth:`Library.get`)."""
+    return _enabled
+
+
+class BuildOnce:
+    """A compiled library built on first use, once per process (thread-safe).
+
+    Args:
+        build: returns the loaded, declared library; any exception means "use torch".
+        fallback: what the ``RuntimeWarning`` says when the build fails (once; the reason is
+            kept in :attr:`failure`).
+    """
+
+    instances: list["BuildOnce"] = []
+    """Every loader made (module-level singletons), for the after-fork reset and :func:`failure`."""
+
+    def __init__(self, build: Callable[[], ctypes.CDLL], fallback: str) -> None:
+        BuildOnce.instances.append(self)
+        self._build, self._fallback = build, fallback
+        self._lock = threading.Lock()
+        self._tried = False
+        self.library: Optional[ctypes.CDLL] = None
+        self.failure: Optional[str] = None
+
+    def get(self) -> Optional[ctypes.CDLL]:
+        """The library, building it on the first call; None when it does not build."""
+        if self._tried:
+            return self.library
+        with self._lock:
+            if not self._tried:
+                try:
+                    self.library = self._build()
+                except Exception as error:  # any failure means: use torch
+                    self.failure = str(error)
+                    warnings.warn(f"lazyq_torch: {self._fallback} ({error})", RuntimeWarning, stacklevel=3)
+                self._tried = True
+        return self.library
+
+    def after_fork(self) -> None:
+        """In a forked child: a fresh lock (another thread may have held the parent's)."""
+        self._lock = threading.Lock()
+
+
+class Library:
+    """One package's compiled library: its C files, built on first use (:func:`compile_library`).
+
+    Args:
+        name: the library's file name in the cache (``<name>_<digest>.so``).
+        sources: its ``.c`` files, compiled together into one shared object.
+        declare: sets the ctypes signatures of the loaded library's functions.
+        fallback: what the ``RuntimeWarning`` says when it does not build.
+        include_dirs: header folders besides :data:`CSRC` (always on the include path).
+    """
+
+    def __init__(self, name: str, sources: Sequence[PathLike], *, declare: Callable[[ctypes.CDLL], None],
+                 fallback: str, include_dirs: Sequence[PathLike] = ()) -> None:
+        self.name = name
+        self.sources = [Path(source) for source in sources]
+        self.include_dirs = [CSRC, *(Path(directory) for directory in include_dirs)]
+        self._declare = declare
+        self._loader = BuildOnce(self._build, fallback)
+
+    def _build(self) -> ctypes.CDLL:
+        lib = compile_library(self.sources, self.name, self.include_dirs)
+        self._declare(lib)
+        return lib
+
+    def get(self) -> Optional[ctypes.CDLL]:
+        """The loaded library, building it on the first call; None when disabled or unbuildable.
+
+        A build failure is reported once as a ``RuntimeWarning`` and remembered (:attr:`failure`).
+        """
+        return self._loader.get() if _enabled else None
+
+    def available(self) -> bool:
+        """True when the kernels are enabled and this library built."""
+        return self.get() is not None
+
+    @property
+    def failure(self) -> Optional[str]:
+        """Why the library could not be built or loaded, or None."""
+        return self._loader.failure
+
+
+def failure() -> Optional[str]:
+    """Why a library could not be built or loaded (the first that failed), or None."""
+    return next((loader.failure for loader in BuildOnce.instances if loader.failure), None)
+
+
+def _cpu_signature() -> str:
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("flags"):
+                    return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _cache_dirs() -> list[Path]:
+    dirs = []
+    if os.environ.get("LAZYQ_KERNEL_CACHE"):
+        dirs.append(Path(os.environ["LAZYQ_KERNEL_CACHE"]))
+    dirs.append(Path.home() / ".cache" / "lazyq_torch")
+    dirs.append(Path(tempfile.gettempdir()) / f"lazyq_torch_kernels_{os.getuid() if hasattr(os, 'getuid') else 0}")
+    return dirs
+
+
+def _compiler() -> Optional[str]:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _digest(sources: Sequence[Path], include_dirs: Sequence[Path], version: str) -> str:
+    """Over every source and header (each include folder's ``.h`` files), by name and content, the
+    flags, the compiler's version, the CPU and the platform."""
+    headers = sorted({header for directory in include_dirs for header in Path(directory).glob("*.h")})
+    parts = []
+    for path in [*sources, *headers]:
+        parts += [path.name, path.read_text()]
+    parts += [" ".join(_FLAGS), version, _cpu_signature(), platform.machine(), sys.platform]
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
+
+
+def compile_library(sources: Sequence[PathLike], name: str, include_dirs: Sequence[PathLike] = ()) -> ctypes.CDLL:
+    """Compile the C files ``sources`` into ``<cache>/<name>_<digest>.so`` (once) and load it.
+
+    The digest covers the sources and the headers of ``include_dirs``, the flags, the compiler's
+    version and the CPU, so a changed file or machine builds anew; the build is atomic (a
+    temporary file renamed into place), so concurrent builders never see half a file. The first
+    writable cache directory is used. The files are compiled where they are, so the compiler's
+    errors (kept in the exception) name the real file and line.
+    """
+    compiler = _compiler()
+    if compiler is None:
+        raise RuntimeError("no C compiler found (set CC, or install gcc)")
+    sources = [Path(source).resolve() for source in sources]
+    include_dirs = [Path(directory).resolve() for directory in include_dirs]
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
+    digest = _digest(sources, include_dirs, version)
+    includes = [f"-I{directory}" for directory in include_dirs]
+    errors = []
+    for directory in _cache_dirs():
+        target = directory / f"{name}_{digest}.so"
+        try:
+            if not target.exists():
+                directory.mkdir(parents=True, exist_ok=True)
+                with tempfile.TemporaryDirectory(dir=directory) as scratch:
+                    built = Path(scratch) / f"{name}.so"
+                    result = subprocess.run([compiler, *_FLAGS, *includes, *map(str, sources), "-o", str(built), "-lm"],
+                                            capture_output=True, text=True, timeout=300)
+                    if result.returncode != 0:
+                        raise RuntimeError(f"{compiler} failed:\n{result.stderr[-2000:]}")
+                    os.replace(built, target)  # atomic: concurrent builders never see half a file
+            return ctypes.CDLL(str(target))
+        except (OSError, RuntimeError, subprocess.SubprocessError) as error:
+            errors.append(f"{directory}: {error}")
+            if "failed:" in str(error):
+                break  # the source does not compile here: another directory will not help
+    raise RuntimeError("; ".join(errors))
+
+
+def pointer(tensor: torch.Tensor) -> ctypes.c_void_p:
+    """Address of a contiguous CPU tensor's data for a kernel argument."""
+    return ctypes.c_void_p(tensor.data_ptr())
+
+
+def n_threads() -> int:
+    """Threads a large kernel call is split over: torch's intra-op setting."""
+    return max(1, torch.get_num_threads())
+
+
+@contextlib.contextmanager
+def torch_threads(n_threads: int | None) -> Iterator[None]:
+    """Run the block with ``n_threads`` torch intra-op threads, restoring the setting after.
+
+    None leaves the global setting alone (DESIGN §8: tiny searches stall with 2 threads when
+    another process holds a core).
+    """
+    if n_threads is None:
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def run_parallel(task: Callable[[int, int], None], n_items: int, n_parts: int) -> None:
+    """Run ``task(start, stop)`` over ``n_parts`` contiguous slices of ``range(n_items)``.
+
+    One part runs inline; more run on a shared thread pool (the kernels release the GIL).
+    """
+    global _pool, _pool_size
+    n_parts = max(1, min(n_parts, n_items))
+    if n_parts == 1:
+        task(0, n_items)
+        return
+    bounds = [n_items * part // n_parts for part in range(n_parts + 1)]
+    with _lock:
+        if _pool is None or _pool_size < n_parts - 1:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool = concurrent.futures.ThreadPoolExecutor(max_workers=n_parts - 1,
+                                                          thread_name_prefix="lazyq_kernel")
+            _pool_size = n_parts - 1
+        pool = _pool
+    futures = [pool.submit(task, bounds[part], bounds[part + 1]) for part in range(1, n_parts)]
+    task(bounds[0], bounds[1])
+    for future in futures:
+        future.result()
+
+
+def _after_fork_in_child() -> None:
+    """A forked process (parallel sweeps) has none of the parent's pool threads: start afresh."""
+    global _pool, _pool_size, _lock
+    _pool, _pool_size, _lock = None, 0, threading.Lock()
+    for loader in BuildOnce.instances:
+        loader.after_fork()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+def check(status: int, name: str) -> None:
+    """Raise ``MemoryError`` unless a kernel's status is 0 (its work buffers did not allocate)."""
+    if status != 0:
+        raise MemoryError(f"lazyq_torch kernel {name} could not allocate its work buffers")
+
+
+__all__: Sequence[str] = [
+    "CSRC",
+    "BuildOnce",
+    "Library",
+    "check",
+    "compile_library",
+    "enabled",
+    "failure",
+    "n_threads",
+    "pointer",
+    "run_parallel",
+    "set_enabled",
+    "torch_threads",
+]
