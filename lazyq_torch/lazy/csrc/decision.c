@@ -1,6 +1,8 @@
 /* The lazy-Q decision in one call (lazyq_torch.lazy.kernel): both searches of a decision, their
    tie-breaking and the aggregation, equal bit for bit to two searches of the kernel matchers
-   (DESIGN §4). The distance scans and lq_unique_rows are knn.c's. */
+   (DESIGN §4). lq_lazy_sets runs its stages over one workspace: distinct_situations,
+   situation_distances, candidates_of, pair_table, then scan_pairs and aggregate (or
+   pruned_choice), and gather_chosen. The distance scans and lq_unique_rows are knn.c's. */
 #include "knn.h"
 
 /* ------------------------------------------------------------------ random tie keys
@@ -87,6 +89,12 @@ static void row_topw(const float* row, int64_t n, int64_t w, float* out_d, int64
     heap_finish(out_d, out_i, w);
 }
 
+/* The key distance of entry i to the key [s, (x0, x1)]: (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| (ds: the
+   situation distances to s, Y0, Y1: the weighted actions by column). */
+static inline float key_distance(const float* ds, const float* Y0, const float* Y1, float x0, float x1, int64_t i) {
+    return (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+}
+
 /* Canonical top-w, among the entries whose key distance (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| is
    below admit, of the n entries (ds: their situation distances, Y0, Y1: their weighted actions):
    ascending by (distance, index), padded with (+inf, -1). ds, Y0 and Y1 are readable up to a
@@ -109,7 +117,7 @@ static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t 
     }
     heap_init(out_d, out_i, w);
     for (int64_t i = 0; i < n; i++) {
-        float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+        float v = key_distance(ds, Y0, Y1, x0, x1, i);
         if (v < admit) heap_offer(out_d, out_i, w, v, i);
     }
     heap_finish(out_d, out_i, w);
@@ -268,11 +276,10 @@ static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) 
     order_entries(s->rd, s->ri, n, w, t, buf, out);
 }
 
-/* lazyq_torch.aggregators over the utilities U of each (robot, candidate)'s similar set and the
-   action comparator, as LazyQPolicy computes them with torch: aggregation 1 = min, 2 = mean
-   (sum / count; exact sums of the integer utilities), 3 = max; -inf for a set without a valid
-   entry and for a padded candidate; best = the first candidate of the greatest bound. */
-/* The bound of one similar set (k entries, -1 padding): -inf without a valid entry. */
+/* ------------------------------------------------------------------ aggregation
+   lazyq_torch.aggregators over the utilities U of a similar set, as LazyQPolicy computes them
+   with torch: aggregation 1 = min, 2 = mean (sum / count; exact sums of the integer utilities),
+   3 = max. The bound of one similar set (k entries, -1 padding): -inf without a valid entry. */
 static inline float set_bound(const int64_t* set, int64_t k, const float* U, int64_t aggregation) {
     float acc = aggregation == 1 ? INFINITY : (aggregation == 3 ? -INFINITY : 0.0f);
     int64_t count = 0;
@@ -287,47 +294,148 @@ static inline float set_bound(const int64_t* set, int64_t k, const float* U, int
     return count ? (aggregation == 2 ? acc / (float)count : acc) : -INFINITY;
 }
 
-static void aggregate_rows(const int64_t* rows, int64_t n_rows, int64_t K, int64_t k, const int64_t* candidates,
-                           const int64_t* similar, const float* U, int64_t aggregation, float* bounds, int64_t* best) {
-    for (int64_t r = 0; r < n_rows; r++) {
-        int64_t b = rows[r], choice = 0;
-        for (int64_t c = 0; c < K; c++) {
-            float value = candidates[b * K + c] >= 0 ? set_bound(similar + (b * K + c) * k, k, U, aggregation) : -INFINITY;
-            bounds[b * K + c] = value;
-            if (value > bounds[b * K + choice]) choice = c;
-        }
-        best[b] = choice;
-    }
+/* ------------------------------------------------------------------ the call and its workspace
+   The arguments of lq_lazy_sets (see there). */
+typedef struct {
+    const float* Q; int64_t B, D;                 /* the robots' situations (B, D) */
+    const float* P;                               /* the N entries' situations, packed (knn.h) */
+    const float* A; const float* Y;               /* weighted actions (N, 2) and by column (2, N) */
+    const int64_t* neighbours;                    /* (N, k) or NULL */
+    int64_t N, K, k;
+    int random_c, random_s;                       /* each search's tie rule: 1 random, 0 index */
+    uint32_t ca, cb, sa, sb;                      /* and its seeds */
+    int64_t row0;                                 /* the call's first row */
+    int64_t* candidates; int64_t* similar;        /* (B, K), (B, K, k) or NULL */
+    const float* utilities; int64_t aggregation;  /* (N,) or NULL; 0 none, 1 min, 2 mean, 3 max */
+    float* bounds; int64_t* best;                 /* (B, K), (B,) or NULL */
+    const float* action_table; float* chosen;     /* (N, 2), (B, 2) or NULL */
+    const uint64_t* block_cols;                   /* lq_block_columns of P or NULL */
+} lq_lazy_args;
+
+#define MAX_LEVELS 4
+
+/* Every buffer of a call (workspace_init / workspace_free) and what the stages share. Outputs
+   the caller did not ask for (NULL in the arguments) are allocated here, in a.candidates etc. */
+typedef struct {
+    lq_lazy_args a;
+    int64_t wc, ws, wmax;               /* widths: candidates' list (K + 1, at most N), key list, buffers */
+    int64_t nblocks, Np;                /* key blocks, entries padded to a multiple of LANES */
+    uint32_t hca, hcb, hsa, hsb;        /* the seeds' hash states */
+    int prune;                          /* the pruned choice (pruned_choice) */
+    const uint64_t* cols;               /* block columns (a.block_cols or own_cols), NULL: dense scans */
+    const float *Y0, *Y1;               /* the weighted actions by column, padded to Np with zeros (Yp) */
+    /* distinct situations: U of them, Qu (U, D); rows of situation u: row_list[row_start[u] ..) */
+    int64_t U;
+    int64_t *inverse, *first, *row_start, *row_list;
+    float* Qu;
+    /* the situation distances of 8 situations (8, Np); a situation's canonical top-wc (cd, ci) */
+    float *ds8, *cd;
+    int64_t* ci;
+    /* a situation's pairs (its distinct candidate entries) and their slots (its rows' (b, c)) */
+    int64_t *stamp, *pair_of, *pair_entry, *slot_pair, *slot_start, *slot_list;
+    /* a key search: its canonical list (sd, si), the dense key distances of a boundary tie (keyd),
+       and the tie search's buffers */
+    float *sd, *keyd, *list_d;
+    int64_t *si, *list_i;
+    uint32_t *tied, *hashes, *sel_id;
+    uint64_t* sel_key;
+    tentry* buf;
+    /* the pruned choice: utility levels and each pair's scan, done once */
+    int64_t n_levels, *level_count;
+    float *level_value, *level_y, *pair_d;
+    int64_t* pair_i;
+    int32_t* level_list;
+    uint8_t* pair_done;
+    int8_t* pair_refuted;
+    /* owned */
+    float* Yp;
+    uint64_t* own_cols;
+    int64_t *own_candidates, *own_similar, *own_best;
+    float* own_bounds;
+} lq_workspace;
+
+#define WS_ALLOC(p, type, count) \
+    do { if (!((p) = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)))) return -1; } while (0)
+
+static void workspace_free(lq_workspace* w) {
+    free(w->inverse); free(w->first); free(w->row_start); free(w->row_list); free(w->Qu);
+    free(w->ds8); free(w->cd); free(w->ci);
+    free(w->stamp); free(w->pair_of); free(w->pair_entry); free(w->slot_pair); free(w->slot_start); free(w->slot_list);
+    free(w->sd); free(w->keyd); free(w->list_d); free(w->si); free(w->list_i);
+    free(w->tied); free(w->hashes); free(w->sel_id); free(w->sel_key); free(w->buf);
+    free(w->level_count); free(w->level_value); free(w->level_y); free(w->pair_d); free(w->pair_i);
+    free(w->level_list); free(w->pair_done); free(w->pair_refuted);
+    free(w->Yp); free(w->own_cols);
+    free(w->own_candidates); free(w->own_similar); free(w->own_best); free(w->own_bounds);
 }
 
-/* A key search's tie state from its canonical list (sd, si); on a boundary tie, its pool: the key
-   distances of every entry to [s, y_e] (keyd). */
-static void pair_ties(tie_search* ks, const float* sd, const int64_t* si, int64_t ws, int64_t k, const float* ds,
-                      const float* Y0, const float* Y1, const float* A, int64_t N, int64_t e, float* keyd,
-                      float* list_d, int64_t* list_i, uint32_t* tied, uint32_t* hashes, uint64_t* sel_key,
-                      uint32_t* sel_id) {
-    tie_search_init(ks, sd, si, ws < N ? ws : N, k, list_d, list_i, tied, hashes, sel_key, sel_id);
-    if (ks->boundary) {
-        float x0 = A[2 * e], x1 = A[2 * e + 1];
-        for (int64_t i = 0; i < N; i++) keyd[i] = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
-        ks->pool_d = keyd; ks->n_pool = N;
+/* Returns 0, or -1 without memory (then workspace_free still frees what was allocated). */
+static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
+    *w = (lq_workspace){0};
+    w->a = *args;
+    lq_lazy_args* a = &w->a;
+    int64_t B = a->B, N = a->N, K = a->K, k = a->k;
+    w->wc = K + 1 < N ? K + 1 : N; w->ws = k + 1; w->wmax = K > k ? K : k;
+    w->nblocks = (N + LANES - 1) / LANES; w->Np = w->nblocks * LANES;
+    w->hca = seed_state(a->ca); w->hcb = seed_state(a->cb); w->hsa = seed_state(a->sa); w->hsb = seed_state(a->sb);
+    /* The decision alone with the min aggregation (no sets or bounds asked for): candidates
+       whose bound cannot beat the best so far are not searched (bound_refuted). */
+    w->prune = a->aggregation == 1 && a->chosen && a->utilities && !a->similar && !a->bounds && N > k && k <= 64;
+    int64_t Np = w->Np, ws = w->ws, wc = w->wc, wmax = w->wmax;
+    if (!a->candidates) { WS_ALLOC(w->own_candidates, int64_t, B * K); a->candidates = w->own_candidates; }
+    if (!a->similar) { WS_ALLOC(w->own_similar, int64_t, B * K * k); a->similar = w->own_similar; }
+    if (a->aggregation && !a->bounds) { WS_ALLOC(w->own_bounds, float, B * K); a->bounds = w->own_bounds; }
+    if (a->aggregation && !a->best) { WS_ALLOC(w->own_best, int64_t, B); a->best = w->own_best; }
+    if (w->prune) {
+        WS_ALLOC(w->level_count, int64_t, MAX_LEVELS); WS_ALLOC(w->level_value, float, MAX_LEVELS);
+        WS_ALLOC(w->level_list, int32_t, MAX_LEVELS * Np); WS_ALLOC(w->level_y, float, 2 * MAX_LEVELS * Np);
+        WS_ALLOC(w->pair_done, uint8_t, B * K); WS_ALLOC(w->pair_d, float, B * K * ws);
+        WS_ALLOC(w->pair_i, int64_t, B * K * ws); WS_ALLOC(w->pair_refuted, int8_t, B * K * MAX_LEVELS);
     }
+    WS_ALLOC(w->inverse, int64_t, B); WS_ALLOC(w->first, int64_t, B);
+    WS_ALLOC(w->row_start, int64_t, B + 1); WS_ALLOC(w->row_list, int64_t, B); WS_ALLOC(w->Qu, float, B * a->D);
+    WS_ALLOC(w->ds8, float, 8 * Np); WS_ALLOC(w->Yp, float, 2 * Np);
+    WS_ALLOC(w->list_d, float, N); WS_ALLOC(w->list_i, int64_t, N);
+    WS_ALLOC(w->tied, uint32_t, N); WS_ALLOC(w->hashes, uint32_t, 2 * N);
+    WS_ALLOC(w->keyd, float, N); WS_ALLOC(w->stamp, int64_t, N); WS_ALLOC(w->pair_of, int64_t, N);
+    WS_ALLOC(w->cd, float, wc); WS_ALLOC(w->ci, int64_t, wc); WS_ALLOC(w->sd, float, ws); WS_ALLOC(w->si, int64_t, ws);
+    WS_ALLOC(w->buf, tentry, wmax + 1); WS_ALLOC(w->sel_key, uint64_t, wmax + 1); WS_ALLOC(w->sel_id, uint32_t, wmax + 1);
+    WS_ALLOC(w->pair_entry, int64_t, B * K); WS_ALLOC(w->slot_pair, int64_t, B * K);
+    WS_ALLOC(w->slot_start, int64_t, B * K + 1); WS_ALLOC(w->slot_list, int64_t, B * K);
+    w->cols = a->block_cols;
+    if (!w->cols && a->D <= 64) {
+        WS_ALLOC(w->own_cols, uint64_t, w->nblocks);
+        lq_block_columns(a->P, a->D, w->nblocks, w->own_cols);
+        w->cols = w->own_cols;
+    }
+    for (int64_t i = 0; i < 2 * Np; i++) w->Yp[i] = 0.0f;
+    memcpy(w->Yp, a->Y, sizeof(float) * N); memcpy(w->Yp + Np, a->Y + N, sizeof(float) * N);
+    w->Y0 = w->Yp; w->Y1 = w->Yp + Np;
+    return 0;
 }
 
-/* The canonical top-ws (sd, si) of the key [s, y_e] for a situation s with distances ds to the
-   entries and canonical top-wc (cd, ci): only entries below a bound of the k-th distance are
-   admitted (the largest key distance of e's precomputed near entries), and when that bound is
-   below the situation's (K+1)-th distance only the wc candidates are checked. */
-static void pair_scan(const float* ds, const float* Y0, const float* Y1, const float* A, const int64_t* neighbours,
-                      int64_t N, int64_t k, int64_t ws, int64_t wc, const float* cd, const int64_t* ci, int64_t e,
-                      float* sd, int64_t* si) {
-    float x0 = A[2 * e], x1 = A[2 * e + 1];
+#undef WS_ALLOC
+
+/* ------------------------------------------------------------------ key searches of a pair
+   A pair: a situation s (distances ds to the entries) and a candidate entry e, whose key is
+   [s, y_e]. */
+
+/* The canonical top-ws (sd, si) of the key [s, y_e], given the situation's canonical top-wc
+   (w->cd, w->ci): only entries below a bound of the k-th distance are admitted (the largest key
+   distance of e's precomputed near entries), and when that bound is below the situation's
+   (K+1)-th distance only the wc candidates are checked. */
+static void pair_scan(const lq_workspace* w, const float* ds, int64_t e, float* sd, int64_t* si) {
+    const int64_t* neighbours = w->a.neighbours;
+    const float *Y0 = w->Y0, *Y1 = w->Y1, *cd = w->cd;
+    const int64_t* ci = w->ci;
+    int64_t N = w->a.N, k = w->a.k, ws = w->ws, wc = w->wc;
+    float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
     /* k entries at key distances <= bound: the k-th distance is at most bound */
     float bound = neighbours ? -INFINITY : INFINITY;
     for (int64_t j = 0; neighbours && j < k; j++) {
         int64_t i = neighbours[e * k + j];
         if (i < 0) { bound = INFINITY; break; }
-        float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+        float v = key_distance(ds, Y0, Y1, x0, x1, i);
         if (v > bound) bound = v;
     }
     float admit = isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY;
@@ -339,7 +447,7 @@ static void pair_scan(const float* ds, const float* Y0, const float* Y1, const f
         for (int64_t j = 0; j < wc; j++) {
             int64_t i = ci[j];
             if (i < 0) continue;
-            float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+            float v = key_distance(ds, Y0, Y1, x0, x1, i);
             if (v < admit) canonical_offer(sd, si, ws, v, i);
         }
     } else {
@@ -347,43 +455,66 @@ static void pair_scan(const float* ds, const float* Y0, const float* Y1, const f
     }
 }
 
-#define MAX_LEVELS 4
+/* A key search's tie state from its canonical list (sd, si); on a boundary tie, its pool: the key
+   distances of every entry to [s, y_e] (w->keyd). */
+static void pair_ties(tie_search* ks, const lq_workspace* w, const float* ds, int64_t e, const float* sd,
+                      const int64_t* si) {
+    int64_t N = w->a.N;
+    tie_search_init(ks, sd, si, w->ws < N ? w->ws : N, w->a.k, w->list_d, w->list_i, w->tied, w->hashes, w->sel_key,
+                    w->sel_id);
+    if (ks->boundary) {
+        float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
+        for (int64_t i = 0; i < N; i++) w->keyd[i] = key_distance(ds, w->Y0, w->Y1, x0, x1, i);
+        ks->pool_d = w->keyd; ks->n_pool = N;
+    }
+}
 
-/* The index of the utility level vstar: the g entries of utility > vstar (their indices at
+/* The similar set (k entries) of row b's candidate c, from its pair's tie state ks (pair_ties). */
+static void similar_set(const lq_workspace* w, tie_search* ks, int64_t b, int64_t c) {
+    int64_t K = w->a.K, slot = b * K + c;
+    tie_search_row(ks, tie_row_of(w->a.random_s, w->hsa, w->hsb, (uint64_t)(w->a.row0 * K + slot)), w->buf,
+                   w->a.similar + slot * w->a.k);
+}
+
+/* ------------------------------------------------------------------ pruning (min aggregation)
+   The index of the utility level vstar: the g entries of utility > vstar (their indices at
    level_list + level Np, their weighted actions at level_y + 2 level Np and + (2 level + 1) Np,
    zero padded to Np), made on first use; -1 when MAX_LEVELS levels are in use. */
-static int64_t utility_level(float vstar, const float* U, const float* Y0, const float* Y1, int64_t N, int64_t Np,
-                             int64_t* n_levels, float* level_value, int64_t* level_count, int32_t* level_list,
-                             float* level_y) {
-    for (int64_t level = 0; level < *n_levels; level++) if (level_value[level] == vstar) return level;
-    if (*n_levels == MAX_LEVELS) return -1;
-    int64_t level = (*n_levels)++, g = 0;
-    int32_t* gl = level_list + level * Np;
-    float *gy0 = level_y + 2 * level * Np, *gy1 = gy0 + Np;
+static int64_t utility_level(lq_workspace* w, float vstar) {
+    const float *U = w->a.utilities, *Y0 = w->Y0, *Y1 = w->Y1;
+    int64_t N = w->a.N, Np = w->Np;
+    for (int64_t level = 0; level < w->n_levels; level++) if (w->level_value[level] == vstar) return level;
+    if (w->n_levels == MAX_LEVELS) return -1;
+    int64_t level = w->n_levels++, g = 0;
+    int32_t* gl = w->level_list + level * Np;
+    float *gy0 = w->level_y + 2 * level * Np, *gy1 = gy0 + Np;
     for (int64_t i = 0; i < N; i++)
         if (U[i] > vstar) { gy0[g] = Y0[i]; gy1[g] = Y1[i]; gl[g++] = (int32_t)i; }
     for (int64_t q = g; q < Np; q++) { gy0[q] = 0.0f; gy1[q] = 0.0f; gl[q] = 0; }
-    level_value[level] = vstar; level_count[level] = g;
+    w->level_value[level] = vstar; w->level_count[level] = g;
     return level;
 }
 
-/* For the min aggregation: whether candidate entry e's bound (the least utility of its k nearest
-   keys) is certainly <= vstar, without its scan. G = the g entries of utility > vstar (gl, their
-   weighted actions gy0, gy1, each padded to a multiple of LANES); the bound exceeds vstar only if
-   all k nearest keys are in G: impossible when g < k, or when an entry outside G (e itself, or
-   one of its precomputed near entries) is strictly nearer than the k-th nearest member of G,
-   i.e. when fewer than k members of G are within the distance dw of the nearest such witness
-   (a witness nearer than the k-th member comes before it in any tie order). */
-static int bound_refuted(const float* ds, const float* Y0, const float* Y1, const float* A, const float* U,
-                         const int64_t* neighbours, int64_t k, int64_t e, float vstar, const int32_t* gl,
-                         const float* gy0, const float* gy1, int64_t g) {
+/* Whether candidate entry e's bound (the least utility of its k nearest keys) is certainly
+   <= vstar, without its scan. G = the g entries of utility > vstar (utility level `level`: gl,
+   their weighted actions gy0, gy1, each padded to a multiple of LANES); the bound exceeds vstar
+   only if all k nearest keys are in G: impossible when g < k, or when an entry outside G (e
+   itself, or one of its precomputed near entries) is strictly nearer than the k-th nearest
+   member of G, i.e. when fewer than k members of G are within the distance dw of the nearest
+   such witness (a witness nearer than the k-th member comes before it in any tie order). */
+static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, float vstar, int64_t level) {
+    const float *U = w->a.utilities, *Y0 = w->Y0, *Y1 = w->Y1;
+    const int64_t* neighbours = w->a.neighbours;
+    int64_t k = w->a.k, Np = w->Np, g = w->level_count[level];
+    const int32_t* gl = w->level_list + level * Np;
+    const float *gy0 = w->level_y + 2 * level * Np, *gy1 = gy0 + Np;
     if (g < k) return 1;
-    float x0 = A[2 * e], x1 = A[2 * e + 1];
+    float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
     float dw = U[e] > vstar ? INFINITY : ds[e];  /* e's own key distance: ds[e] + 0 + 0 */
     for (int64_t j = 0; neighbours && j < k; j++) {
         int64_t i = neighbours[e * k + j];
         if (i < 0 || U[i] > vstar) continue;
-        float v = (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+        float v = key_distance(ds, Y0, Y1, x0, x1, i);
         if (v < dw) dw = v;
     }
     if (!(dw < INFINITY)) return 0;
@@ -408,7 +539,164 @@ static int bound_refuted(const float* ds, const float* Y0, const float* Y1, cons
     return 1;
 }
 
-/* The two searches of a lazy-Q decision (DESIGN §4) for robots Q (B, D), rows row0 .. row0 + B - 1
+/* ------------------------------------------------------------------ stages */
+
+/* The distinct situations (robots with bit-equal situations share everything but their tie
+   keys): Qu, and the rows of each (CSR: row_start, row_list). Returns 0, or -1 without memory. */
+static int distinct_situations(lq_workspace* w) {
+    const lq_lazy_args* a = &w->a;
+    int64_t B = a->B, D = a->D, U;
+    U = w->U = lq_unique_rows(a->Q, B, D, w->inverse, w->first);
+    if (U < 0) return -1;
+    for (int64_t u = 0; u < U; u++) memcpy(w->Qu + u * D, a->Q + w->first[u] * D, sizeof(float) * D);
+    int64_t *row_start = w->row_start, *first = w->first;
+    for (int64_t u = 0; u <= U; u++) row_start[u] = 0;
+    for (int64_t b = 0; b < B; b++) row_start[w->inverse[b] + 1]++;
+    for (int64_t u = 0; u < U; u++) row_start[u + 1] += row_start[u];
+    for (int64_t u = 0; u < U; u++) first[u] = row_start[u];
+    for (int64_t b = 0; b < B; b++) w->row_list[first[w->inverse[b]]++] = b;
+    for (int64_t i = 0; i < a->N; i++) w->stamp[i] = -1;
+    return 0;
+}
+
+/* The dense situation distances of the G (<= 8) distinct situations g0 .. g0 + G - 1: w->ds8
+   (G, Np), lanes N .. Np - 1 the distances to the zero padding. */
+static void situation_distances(lq_workspace* w, int64_t g0, int64_t G) {
+    int64_t D = w->a.D, Np = w->Np, nblocks = w->nblocks;
+    const float *P = w->a.P, *Qg = w->Qu + g0 * D;
+    float* ds8 = w->ds8;
+    if (w->cols) {
+        if (G == 8) sparse_scan(8, Qg, D, P, Np, 0, nblocks, w->cols, ds8);
+        else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qg + g * D, D, P, Np, 0, nblocks, w->cols, ds8 + g * Np);
+    } else if (G == 8) dense_scan(8, Qg, D, P, Np, 0, nblocks, ds8);
+    else for (int64_t g = 0; g < G; g++) dense_scan(1, Qg + g * D, D, P, Np, 0, nblocks, ds8 + g * Np);
+}
+
+/* The candidates of the rows of situation u (distances ds): its canonical top-wc (w->cd, w->ci),
+   then each row's K by the candidates' tie rule. */
+static void candidates_of(lq_workspace* w, int64_t u, const float* ds) {
+    const lq_lazy_args* a = &w->a;
+    row_topw(ds, a->N, w->wc, w->cd, w->ci);
+    tie_search cs;
+    tie_search_init(&cs, w->cd, w->ci, w->wc, a->K, w->list_d, w->list_i, w->tied, w->hashes, w->sel_key, w->sel_id);
+    cs.pool_d = ds; cs.n_pool = a->N;
+    for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
+        int64_t b = w->row_list[r];
+        tie_search_row(&cs, tie_row_of(a->random_c, w->hca, w->hcb, (uint64_t)(a->row0 + b)), w->buf,
+                       a->candidates + b * a->K);
+    }
+}
+
+/* The pairs of situation u: its distinct candidate entries (a padded candidate counts as entry
+   0), numbered in order of first appearance (pair_entry), and the pair of each local slot
+   (r - row_start[u]) K + c (slot_pair). Returns the number of pairs. */
+static int64_t pair_table(lq_workspace* w, int64_t u) {
+    int64_t K = w->a.K, n_pairs = 0;
+    for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
+        int64_t b = w->row_list[r];
+        for (int64_t c = 0; c < K; c++) {
+            int64_t e = w->a.candidates[b * K + c];
+            if (e < 0) e = 0;
+            if (w->stamp[e] != u) { w->stamp[e] = u; w->pair_of[e] = n_pairs; w->pair_entry[n_pairs++] = e; }
+            w->slot_pair[(r - w->row_start[u]) * K + c] = w->pair_of[e];
+        }
+    }
+    return n_pairs;
+}
+
+/* Every similar set of situation u: one scan and one tie state per pair, then the sets of its
+   slots (each by its own tie keys). */
+static void scan_pairs(lq_workspace* w, int64_t u, const float* ds, int64_t n_pairs) {
+    int64_t K = w->a.K;
+    int64_t *slot_start = w->slot_start, *slot_list = w->slot_list, *slot_pair = w->slot_pair;
+    /* slots of each pair (CSR over the local slots (r - row_start[u]) K + c) */
+    int64_t n_slots = (w->row_start[u + 1] - w->row_start[u]) * K;
+    for (int64_t p = 0; p <= n_pairs; p++) slot_start[p] = 0;
+    for (int64_t s = 0; s < n_slots; s++) slot_start[slot_pair[s] + 1]++;
+    for (int64_t p = 0; p < n_pairs; p++) slot_start[p + 1] += slot_start[p];
+    for (int64_t s = 0; s < n_slots; s++) slot_list[slot_start[slot_pair[s]]++] = s;
+    for (int64_t p = n_pairs; p > 0; p--) slot_start[p] = slot_start[p - 1];
+    slot_start[0] = 0;
+    for (int64_t p = 0; p < n_pairs; p++) {
+        int64_t e = w->pair_entry[p];
+        pair_scan(w, ds, e, w->sd, w->si);
+        tie_search ks;
+        pair_ties(&ks, w, ds, e, w->sd, w->si);
+        for (int64_t q = slot_start[p]; q < slot_start[p + 1]; q++) {
+            int64_t local = slot_list[q], b = w->row_list[w->row_start[u] + local / K], c = local % K;
+            similar_set(w, &ks, b, c);
+        }
+    }
+}
+
+/* The bounds of the rows of situation u and the action comparator: -inf for a set without a
+   valid entry and for a padded candidate; best = the first candidate of the greatest bound. */
+static void aggregate(lq_workspace* w, int64_t u) {
+    const lq_lazy_args* a = &w->a;
+    int64_t K = a->K, k = a->k;
+    for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
+        int64_t b = w->row_list[r], choice = 0;
+        for (int64_t c = 0; c < K; c++) {
+            float value = a->candidates[b * K + c] >= 0
+                ? set_bound(a->similar + (b * K + c) * k, k, a->utilities, a->aggregation) : -INFINITY;
+            a->bounds[b * K + c] = value;
+            if (value > a->bounds[b * K + choice]) choice = c;
+        }
+        a->best[b] = choice;
+    }
+}
+
+/* The min aggregation's choice for the rows of situation u, row by row, candidates in order: a
+   candidate is searched only when its bound could beat the best so far (bound_refuted); its
+   pair's scan is done once. The same best as scan_pairs then aggregate. */
+static void pruned_choice(lq_workspace* w, int64_t u, const float* ds, int64_t n_pairs) {
+    const lq_lazy_args* a = &w->a;
+    int64_t K = a->K, N = a->N, ws = w->ws;
+    memset(w->pair_done, 0, (size_t)n_pairs);
+    memset(w->pair_refuted, -1, (size_t)(n_pairs * MAX_LEVELS));
+    for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
+        int64_t b = w->row_list[r], choice = 0;
+        float vstar = -INFINITY;
+        for (int64_t c = 0; c < K; c++) {
+            int64_t e = a->candidates[b * K + c];
+            if (e < 0) continue;  /* padding: -inf, never above the best */
+            int64_t p = w->pair_of[e];
+            if (c > 0 && vstar > -INFINITY) {
+                int64_t level = utility_level(w, vstar);
+                if (level >= 0 && w->level_count[level] * 4 <= N) {
+                    int8_t* known = w->pair_refuted + p * MAX_LEVELS + level;
+                    if (*known < 0) *known = (int8_t)bound_refuted(w, ds, e, vstar, level);
+                    if (*known) continue;
+                }
+            }
+            float* sd = w->pair_d + p * ws;
+            int64_t* si = w->pair_i + p * ws;
+            if (!w->pair_done[p]) {
+                pair_scan(w, ds, e, sd, si);
+                w->pair_done[p] = 1;
+            }
+            tie_search ks;
+            pair_ties(&ks, w, ds, e, sd, si);
+            similar_set(w, &ks, b, c);
+            float value = set_bound(a->similar + (b * K + c) * a->k, a->k, a->utilities, 1);
+            if (value > vstar) { choice = c; vstar = value; }  /* the first greatest bound */
+        }
+        a->best[b] = choice;
+    }
+}
+
+/* The chosen candidate's action (the first candidate when none is valid): chosen (B, 2). */
+static void gather_chosen(const lq_workspace* w) {
+    const lq_lazy_args* a = &w->a;
+    for (int64_t b = 0; b < a->B; b++) {
+        int64_t e = a->candidates[b * a->K + a->best[b]];
+        e = e < 0 ? 0 : e;
+        a->chosen[2 * b] = a->action_table[2 * e]; a->chosen[2 * b + 1] = a->action_table[2 * e + 1];
+    }
+}
+
+/* ------------------------------------------------------------------ the decision
+   The two searches of a lazy-Q decision (DESIGN §4) for robots Q (B, D), rows row0 .. row0 + B - 1
    of the call: candidates (B, K), the K nearest entries by situation; similar (B, K, k), for each
    (robot, candidate c) the k nearest entries to the key [s, A[max(c, 0)]] in the key space
    [s_i, A_i] (A: the weighted actions, (N, 2)). Each search breaks ties by its rule and seeds as
@@ -428,179 +716,48 @@ static int bound_refuted(const float* ds, const float* Y0, const float* Y1, cons
    in order and one is searched only when its bound could exceed the best so far (see
    bound_refuted): the same choice, most scans skipped. Returns 0, -1 without memory, -2 for a
    non-finite query. */
+static int64_t lazy_sets(const lq_lazy_args* args) {
+    if (args->B <= 0) return 0;
+    for (int64_t i = 0; i < args->B * args->D; i++) if (!isfinite(args->Q[i])) return -2;
+    lq_workspace w;
+    int64_t status = -1;
+    if (workspace_init(&w, args) == 0 && distinct_situations(&w) == 0) {
+        for (int64_t g0 = 0; g0 < w.U; g0 += 8) {
+            int64_t G = w.U - g0 < 8 ? w.U - g0 : 8;
+            situation_distances(&w, g0, G);
+            for (int64_t g = 0; g < G; g++) {
+                int64_t u = g0 + g;
+                const float* ds = w.ds8 + g * w.Np;
+                candidates_of(&w, u, ds);
+                int64_t n_pairs = pair_table(&w, u);
+                if (w.prune) {
+                    pruned_choice(&w, u, ds, n_pairs);
+                } else {
+                    scan_pairs(&w, u, ds, n_pairs);
+                    if (w.a.aggregation) aggregate(&w, u);
+                }
+            }
+        }
+        if (w.a.aggregation && w.a.chosen) gather_chosen(&w);
+        status = 0;
+    }
+    workspace_free(&w);
+    return status;
+}
+
+/* The exported call: lazy_sets with its arguments one by one (the ctypes signature of
+   lazyq_torch.lazy.kernel). */
 int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const float* A, const float* Y,
                      const int64_t* neighbours, int64_t N, int64_t K, int64_t k, int64_t random_c, uint32_t ca, uint32_t cb,
                      int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
                      int64_t* candidates, int64_t* similar, const float* utilities, int64_t aggregation,
                      float* bounds, int64_t* best, const float* action_table, float* chosen,
                      const uint64_t* block_cols) {
-    if (B <= 0) return 0;
-    for (int64_t i = 0; i < B * D; i++) if (!isfinite(Q[i])) return -2;
-    int64_t wc = K + 1 < N ? K + 1 : N, ws = k + 1, wmax = K > k ? K : k;
-    int64_t nblocks = (N + LANES - 1) / LANES, Np = nblocks * LANES, status = -1, U = 0;
-    uint32_t hca = seed_state(ca), hcb = seed_state(cb), hsa = seed_state(sa), hsb = seed_state(sb);
-    int64_t *inverse = NULL, *first = NULL, *row_start = NULL, *row_list = NULL, *stamp = NULL, *pair_of = NULL,
-            *pair_entry = NULL, *slot_pair = NULL, *slot_start = NULL, *slot_list = NULL, *list_i = NULL,
-            *ci = NULL, *si = NULL;
-    float *Qu = NULL, *ds8 = NULL, *list_d = NULL, *keyd = NULL, *cd = NULL, *sd = NULL;
-    uint32_t *tied = NULL, *hashes = NULL;
-    uint64_t *own_cols = NULL, *sel_key = NULL;
-    const uint64_t* cols = block_cols;
-    uint32_t* sel_id = NULL;
-    float* Yp = NULL;  /* the weighted actions by column, each padded to Np with zeros */
-    const float *Y0 = NULL, *Y1 = NULL;
-    tentry* buf = NULL;
-#define LQ_ALLOC(p, type, count) do { p = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)); if (!p) goto done; } while (0)
-    int64_t *own_candidates = NULL, *own_similar = NULL, *own_best = NULL;
-    float* own_bounds = NULL;
-    /* The decision alone with the min aggregation (no sets or bounds asked for): candidates
-       whose bound cannot beat the best so far are not searched (bound_refuted). */
-    int prune = aggregation == 1 && chosen && utilities && !similar && !bounds && N > k && k <= 64;
-    int64_t n_levels = 0, *level_count = NULL;
-    float *level_value = NULL, *level_y = NULL, *pair_d = NULL;
-    int64_t* pair_i = NULL;
-    int32_t* level_list = NULL;
-    uint8_t* pair_done = NULL;
-    int8_t* pair_refuted = NULL;
-    if (!candidates) { LQ_ALLOC(own_candidates, int64_t, B * K); candidates = own_candidates; }
-    if (!similar) { LQ_ALLOC(own_similar, int64_t, B * K * k); similar = own_similar; }
-    if (aggregation && !bounds) { LQ_ALLOC(own_bounds, float, B * K); bounds = own_bounds; }
-    if (aggregation && !best) { LQ_ALLOC(own_best, int64_t, B); best = own_best; }
-    if (prune) {
-        LQ_ALLOC(level_count, int64_t, MAX_LEVELS); LQ_ALLOC(level_value, float, MAX_LEVELS);
-        LQ_ALLOC(level_list, int32_t, MAX_LEVELS * Np); LQ_ALLOC(level_y, float, 2 * MAX_LEVELS * Np);
-        LQ_ALLOC(pair_done, uint8_t, B * K); LQ_ALLOC(pair_d, float, B * K * ws); LQ_ALLOC(pair_i, int64_t, B * K * ws);
-        LQ_ALLOC(pair_refuted, int8_t, B * K * MAX_LEVELS);
-    }
-    LQ_ALLOC(inverse, int64_t, B); LQ_ALLOC(first, int64_t, B);
-    LQ_ALLOC(ds8, float, 8 * Np); LQ_ALLOC(Yp, float, 2 * Np); LQ_ALLOC(list_d, float, N); LQ_ALLOC(list_i, int64_t, N);
-    LQ_ALLOC(tied, uint32_t, N); LQ_ALLOC(hashes, uint32_t, 2 * N);
-    LQ_ALLOC(keyd, float, N); LQ_ALLOC(stamp, int64_t, N); LQ_ALLOC(pair_of, int64_t, N);
-    LQ_ALLOC(cd, float, wc); LQ_ALLOC(ci, int64_t, wc); LQ_ALLOC(sd, float, ws); LQ_ALLOC(si, int64_t, ws);
-    LQ_ALLOC(buf, tentry, wmax + 1); LQ_ALLOC(sel_key, uint64_t, wmax + 1); LQ_ALLOC(sel_id, uint32_t, wmax + 1);
-    LQ_ALLOC(pair_entry, int64_t, B * K); LQ_ALLOC(slot_pair, int64_t, B * K);
-    LQ_ALLOC(slot_start, int64_t, B * K + 1); LQ_ALLOC(slot_list, int64_t, B * K);
-    if (!cols && D <= 64) { LQ_ALLOC(own_cols, uint64_t, nblocks); lq_block_columns(P, D, nblocks, own_cols); cols = own_cols; }
-    for (int64_t i = 0; i < 2 * Np; i++) Yp[i] = 0.0f;
-    memcpy(Yp, Y, sizeof(float) * N); memcpy(Yp + Np, Y + N, sizeof(float) * N);
-    Y0 = Yp; Y1 = Yp + Np;
-    U = lq_unique_rows(Q, B, D, inverse, first);
-    if (U < 0) goto done;
-    LQ_ALLOC(Qu, float, U * D);
-    for (int64_t u = 0; u < U; u++) memcpy(Qu + u * D, Q + first[u] * D, sizeof(float) * D);
-    /* rows of each distinct situation (CSR) */
-    LQ_ALLOC(row_start, int64_t, U + 1); LQ_ALLOC(row_list, int64_t, B);
-    for (int64_t u = 0; u <= U; u++) row_start[u] = 0;
-    for (int64_t b = 0; b < B; b++) row_start[inverse[b] + 1]++;
-    for (int64_t u = 0; u < U; u++) row_start[u + 1] += row_start[u];
-    for (int64_t u = 0; u < U; u++) first[u] = row_start[u];
-    for (int64_t b = 0; b < B; b++) row_list[first[inverse[b]]++] = b;
-    for (int64_t i = 0; i < N; i++) stamp[i] = -1;
-
-    for (int64_t g0 = 0; g0 < U; g0 += 8) {
-        int64_t G = U - g0 < 8 ? U - g0 : 8;
-        if (cols) {
-            if (G == 8) sparse_scan(8, Qu + g0 * D, D, P, Np, 0, nblocks, cols, ds8);
-            else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qu + (g0 + g) * D, D, P, Np, 0, nblocks, cols, ds8 + g * Np);
-        } else if (G == 8) dense_scan(8, Qu + g0 * D, D, P, Np, 0, nblocks, ds8);
-        else for (int64_t g = 0; g < G; g++) dense_scan(1, Qu + (g0 + g) * D, D, P, Np, 0, nblocks, ds8 + g * Np);
-        for (int64_t g = 0; g < G; g++) {
-            int64_t u = g0 + g;
-            const float* ds = ds8 + g * Np;  /* lanes N .. Np - 1: distances to the zero padding */
-            /* candidates of the rows of u */
-            row_topw(ds, N, wc, cd, ci);
-            tie_search cs;
-            tie_search_init(&cs, cd, ci, wc, K, list_d, list_i, tied, hashes, sel_key, sel_id);
-            cs.pool_d = ds; cs.n_pool = N;
-            int64_t n_pairs = 0;
-            for (int64_t r = row_start[u]; r < row_start[u + 1]; r++) {
-                int64_t b = row_list[r];
-                tie_search_row(&cs, tie_row_of((int)random_c, hca, hcb, (uint64_t)(row0 + b)), buf, candidates + b * K);
-                for (int64_t c = 0; c < K; c++) {
-                    int64_t e = candidates[b * K + c];
-                    if (e < 0) e = 0;
-                    if (stamp[e] != u) { stamp[e] = u; pair_of[e] = n_pairs; pair_entry[n_pairs++] = e; }
-                    slot_pair[(r - row_start[u]) * K + c] = pair_of[e];
-                }
-            }
-            if (prune) {
-                /* Row by row, candidates in order: a candidate is searched only when its bound
-                   could beat the best so far (bound_refuted); its pair's scan is done once. */
-                memset(pair_done, 0, (size_t)n_pairs);
-                memset(pair_refuted, -1, (size_t)(n_pairs * MAX_LEVELS));
-                for (int64_t r = row_start[u]; r < row_start[u + 1]; r++) {
-                    int64_t b = row_list[r], choice = 0;
-                    float vstar = -INFINITY;
-                    for (int64_t c = 0; c < K; c++) {
-                        int64_t e = candidates[b * K + c];
-                        if (e < 0) continue;  /* padding: -inf, never above the best */
-                        int64_t p = pair_of[e];
-                        if (c > 0 && vstar > -INFINITY) {
-                            int64_t level = utility_level(vstar, utilities, Y0, Y1, N, Np, &n_levels, level_value,
-                                                          level_count, level_list, level_y);
-                            if (level >= 0 && level_count[level] * 4 <= N) {
-                                int8_t* known = pair_refuted + p * MAX_LEVELS + level;
-                                if (*known < 0)
-                                    *known = (int8_t)bound_refuted(ds, Y0, Y1, A, utilities, neighbours, k, e, vstar,
-                                                                   level_list + level * Np, level_y + 2 * level * Np,
-                                                                   level_y + (2 * level + 1) * Np, level_count[level]);
-                                if (*known) continue;
-                            }
-                        }
-                        if (!pair_done[p]) {
-                            pair_scan(ds, Y0, Y1, A, neighbours, N, k, ws, wc, cd, ci, e, pair_d + p * ws, pair_i + p * ws);
-                            pair_done[p] = 1;
-                        }
-                        tie_search ks;
-                        pair_ties(&ks, pair_d + p * ws, pair_i + p * ws, ws, k, ds, Y0, Y1, A, N, e, keyd, list_d, list_i,
-                                  tied, hashes, sel_key, sel_id);
-                        int64_t* set = similar + (b * K + c) * k;
-                        tie_search_row(&ks, tie_row_of((int)random_s, hsa, hsb, (uint64_t)(row0 * K + b * K + c)), buf, set);
-                        float value = set_bound(set, k, utilities, 1);
-                        if (value > vstar) { choice = c; vstar = value; }  /* the first greatest bound */
-                    }
-                    best[b] = choice;
-                }
-                continue;
-            }
-            /* slots of each pair (CSR over the local slots (r - row_start[u]) K + c) */
-            int64_t n_slots = (row_start[u + 1] - row_start[u]) * K;
-            for (int64_t p = 0; p <= n_pairs; p++) slot_start[p] = 0;
-            for (int64_t s = 0; s < n_slots; s++) slot_start[slot_pair[s] + 1]++;
-            for (int64_t p = 0; p < n_pairs; p++) slot_start[p + 1] += slot_start[p];
-            for (int64_t s = 0; s < n_slots; s++) slot_list[slot_start[slot_pair[s]]++] = s;
-            for (int64_t p = n_pairs; p > 0; p--) slot_start[p] = slot_start[p - 1];
-            slot_start[0] = 0;
-            for (int64_t p = 0; p < n_pairs; p++) {
-                int64_t e = pair_entry[p];
-                pair_scan(ds, Y0, Y1, A, neighbours, N, k, ws, wc, cd, ci, e, sd, si);
-                tie_search ks;
-                pair_ties(&ks, sd, si, ws, k, ds, Y0, Y1, A, N, e, keyd, list_d, list_i, tied, hashes, sel_key, sel_id);
-                for (int64_t q = slot_start[p]; q < slot_start[p + 1]; q++) {
-                    int64_t local = slot_list[q], b = row_list[row_start[u] + local / K], c = local % K;
-                    int64_t slot = b * K + c;
-                    tie_search_row(&ks, tie_row_of((int)random_s, hsa, hsb, (uint64_t)(row0 * K + slot)), buf,
-                                   similar + slot * k);
-                }
-            }
-            if (aggregation) aggregate_rows(row_list + row_start[u], row_start[u + 1] - row_start[u], K, k,
-                                            candidates, similar, utilities, aggregation, bounds, best);
-        }
-    }
-    if (aggregation && chosen)  /* the chosen candidate's action (the first candidate when none is valid) */
-        for (int64_t b = 0; b < B; b++) {
-            int64_t e = candidates[b * K + best[b]];
-            e = e < 0 ? 0 : e;
-            chosen[2 * b] = action_table[2 * e]; chosen[2 * b + 1] = action_table[2 * e + 1];
-        }
-    status = 0;
-done:
-#undef LQ_ALLOC
-    free(inverse); free(first); free(row_start); free(row_list); free(stamp); free(pair_of); free(pair_entry);
-    free(slot_pair); free(slot_start); free(slot_list); free(list_i); free(ci); free(si);
-    free(Qu); free(ds8); free(list_d); free(keyd); free(cd); free(sd); free(buf); free(tied); free(hashes); free(own_cols);
-    free(sel_key); free(sel_id); free(Yp);
-    free(own_candidates); free(own_similar); free(own_bounds); free(own_best);
-    free(level_count); free(level_value); free(level_list); free(pair_done); free(pair_d); free(pair_i); free(pair_refuted); free(level_y);
-    return status;
+    lq_lazy_args args = {
+        .Q = Q, .B = B, .D = D, .P = P, .A = A, .Y = Y, .neighbours = neighbours, .N = N, .K = K, .k = k,
+        .random_c = (int)random_c, .random_s = (int)random_s, .ca = ca, .cb = cb, .sa = sa, .sb = sb, .row0 = row0,
+        .candidates = candidates, .similar = similar, .utilities = utilities, .aggregation = aggregation,
+        .bounds = bounds, .best = best, .action_table = action_table, .chosen = chosen, .block_cols = block_cols,
+    };
+    return lazy_sets(&args);
 }
