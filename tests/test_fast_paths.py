@@ -14,6 +14,7 @@ Tests of compiled code skip where no C compiler works.
 from __future__ import annotations
 
 import math
+import re
 import warnings
 from functools import partial
 
@@ -387,6 +388,16 @@ def test_a_library_that_does_not_build_warns_once_and_falls_back():
         assert loader.get() is None  # remembered: no second build, no second warning
     assert calls == [1] and loader.failure == "no compiler"
     native.BuildOnce.instances.remove(loader)  # a test-only loader: keep it out of the after-fork reset
+
+
+def test_a_compiler_error_names_the_c_file_and_line(tmp_path, monkeypatch):
+    if native._compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("LAZYQ_KERNEL_CACHE", str(tmp_path / "cache"))
+    source = tmp_path / "broken.c"
+    source.write_text('#include "lazyq_simd.h"\n\nint64_t lq_broken(void) { return undeclared_name; }\n')
+    with pytest.raises(RuntimeError, match=re.escape(f"{source}:3:") + ".*undeclared_name"):
+        native.compile_library([source], "broken", [native.CSRC])
 
 
 def test_lazy_kernel_checks_its_inputs():
