@@ -19,6 +19,8 @@ pytest.importorskip("gymnasium")
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "mfec_cartpole.py"
 ALLOWED = ("lazyq_torch.matchers", "lazyq_torch.aggregators")
+GROUND_FLOOR = ("lazyq_torch.native", "lazyq_torch.checks", "lazyq_torch.hashing")
+"""What the matchers themselves stand on (they import nothing else of the package)."""
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +114,8 @@ def test_imports_only_matchers_and_aggregators_from_lazyq_torch():
     assert ours == set(ALLOWED), ours
 
     # Dynamically: loading the example must not pull in the simulator, memory, policies, ...
-    # (that proves the matchers and aggregators stand alone, not only that the file says so).
+    # (that proves the matchers and aggregators stand alone, on the ground floor only, not only
+    # that the file says so).
     code = textwrap.dedent(
         f"""
         import importlib.util, json, sys
@@ -126,6 +129,7 @@ def test_imports_only_matchers_and_aggregators_from_lazyq_torch():
     assert result.returncode == 0, result.stderr
     loaded = json.loads(result.stdout.strip().splitlines()[-1])
     unexpected = [
-        name for name in loaded if name != "lazyq_torch" and not any(name == a or name.startswith(a + ".") for a in ALLOWED)
+        name for name in loaded
+        if name != "lazyq_torch" and not any(name == a or name.startswith(a + ".") for a in ALLOWED + GROUND_FLOOR)
     ]
     assert not unexpected, f"the example pulled in {unexpected}"
