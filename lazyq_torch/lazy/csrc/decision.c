@@ -3,7 +3,16 @@
    (DESIGN §4). lq_lazy_sets runs its stages over one workspace: distinct_situations,
    situation_distances, candidates_of, pair_table, then scan_pairs and aggregate (or
    pruned_choice), and gather_chosen. The distance scans and lq_unique_rows are knn.c's. */
+#include <stddef.h>
+
 #include "knn.h"
+
+/* The workspace's buffers come from malloc (aligned for any type) and a situation's rows are
+   LANES floats apart: ALIGNED(p) says so where the vector loops read them (row_topw, key_topw,
+   bound_refuted, the situation distances). Without it GCC 12 compiles the portable vector code
+   (no AVX-512) of key_topw with spills that make the similar-set scans 2-3x slower once the
+   stages no longer pass malloc's results directly; the values are the same either way. */
+#define ALIGNED(p) __builtin_assume_aligned((p), _Alignof(max_align_t))
 
 /* ------------------------------------------------------------------ random tie keys
    lazyq_torch.matchers.ties: row r of a search call with seeds (a, b) gives entry i the key
@@ -69,8 +78,9 @@ static inline float sl_offer_lanes(float* ld, int32_t* li, int64_t w, vec v, lan
 }
 
 /* Canonical top-w of a dense row of n values: ascending by (value, index), padded (+inf, -1).
-   row is readable up to a multiple of LANES (lanes past n are ignored). */
+   row is aligned (ALIGNED) and readable up to a multiple of LANES (lanes past n are ignored). */
 static void row_topw(const float* row, int64_t n, int64_t w, float* out_d, int64_t* out_i) {
+    row = ALIGNED(row);
     if (w <= SL) {
         float ld[SL]; int32_t li[SL];
         sl_init(ld, li);
@@ -97,10 +107,11 @@ static inline float key_distance(const float* ds, const float* Y0, const float* 
 
 /* Canonical top-w, among the entries whose key distance (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| is
    below admit, of the n entries (ds: their situation distances, Y0, Y1: their weighted actions):
-   ascending by (distance, index), padded with (+inf, -1). ds, Y0 and Y1 are readable up to a
-   multiple of LANES (lanes past n are ignored). */
+   ascending by (distance, index), padded with (+inf, -1). ds, Y0 and Y1 are aligned (ALIGNED) and
+   readable up to a multiple of LANES (lanes past n are ignored). */
 static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t n, float x0, float x1,
                      int64_t w, float admit, float* out_d, int64_t* out_i) {
+    ds = ALIGNED(ds); Y0 = ALIGNED(Y0); Y1 = ALIGNED(Y1);
     vec vx0 = VSET1(x0), vx1 = VSET1(x1);
     if (w <= SL) {
         float ld[SL]; int32_t li[SL];
@@ -463,9 +474,10 @@ static void pair_ties(tie_search* ks, const lq_workspace* w, const float* ds, in
     tie_search_init(ks, sd, si, w->ws < N ? w->ws : N, w->a.k, w->list_d, w->list_i, w->tied, w->hashes, w->sel_key,
                     w->sel_id);
     if (ks->boundary) {
-        float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
-        for (int64_t i = 0; i < N; i++) w->keyd[i] = key_distance(ds, w->Y0, w->Y1, x0, x1, i);
-        ks->pool_d = w->keyd; ks->n_pool = N;
+        float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1], *keyd = w->keyd;
+        const float *Y0 = w->Y0, *Y1 = w->Y1;
+        for (int64_t i = 0; i < N; i++) keyd[i] = key_distance(ds, Y0, Y1, x0, x1, i);
+        ks->pool_d = keyd; ks->n_pool = N;
     }
 }
 
@@ -506,8 +518,9 @@ static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, floa
     const float *U = w->a.utilities, *Y0 = w->Y0, *Y1 = w->Y1;
     const int64_t* neighbours = w->a.neighbours;
     int64_t k = w->a.k, Np = w->Np, g = w->level_count[level];
-    const int32_t* gl = w->level_list + level * Np;
-    const float *gy0 = w->level_y + 2 * level * Np, *gy1 = gy0 + Np;
+    const int32_t* gl = ALIGNED(w->level_list + level * Np);
+    const float *gy0 = ALIGNED(w->level_y + 2 * level * Np), *gy1 = ALIGNED(gy0 + Np);
+    ds = ALIGNED(ds);
     if (g < k) return 1;
     float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
     float dw = U[e] > vstar ? INFINITY : ds[e];  /* e's own key distance: ds[e] + 0 + 0 */
@@ -544,18 +557,19 @@ static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, floa
 /* The distinct situations (robots with bit-equal situations share everything but their tie
    keys): Qu, and the rows of each (CSR: row_start, row_list). Returns 0, or -1 without memory. */
 static int distinct_situations(lq_workspace* w) {
-    const lq_lazy_args* a = &w->a;
-    int64_t B = a->B, D = a->D, U;
-    U = w->U = lq_unique_rows(a->Q, B, D, w->inverse, w->first);
+    const float* Q = w->a.Q;
+    int64_t B = w->a.B, D = w->a.D, N = w->a.N;
+    int64_t *inverse = w->inverse, *first = w->first, *row_start = w->row_start, *row_list = w->row_list;
+    int64_t *stamp = w->stamp, U = lq_unique_rows(Q, B, D, inverse, first);
+    w->U = U;
     if (U < 0) return -1;
-    for (int64_t u = 0; u < U; u++) memcpy(w->Qu + u * D, a->Q + w->first[u] * D, sizeof(float) * D);
-    int64_t *row_start = w->row_start, *first = w->first;
+    for (int64_t u = 0; u < U; u++) memcpy(w->Qu + u * D, Q + first[u] * D, sizeof(float) * D);
     for (int64_t u = 0; u <= U; u++) row_start[u] = 0;
-    for (int64_t b = 0; b < B; b++) row_start[w->inverse[b] + 1]++;
+    for (int64_t b = 0; b < B; b++) row_start[inverse[b] + 1]++;
     for (int64_t u = 0; u < U; u++) row_start[u + 1] += row_start[u];
     for (int64_t u = 0; u < U; u++) first[u] = row_start[u];
-    for (int64_t b = 0; b < B; b++) w->row_list[first[w->inverse[b]]++] = b;
-    for (int64_t i = 0; i < a->N; i++) w->stamp[i] = -1;
+    for (int64_t b = 0; b < B; b++) row_list[first[inverse[b]]++] = b;
+    for (int64_t i = 0; i < N; i++) stamp[i] = -1;
     return 0;
 }
 
@@ -564,7 +578,7 @@ static int distinct_situations(lq_workspace* w) {
 static void situation_distances(lq_workspace* w, int64_t g0, int64_t G) {
     int64_t D = w->a.D, Np = w->Np, nblocks = w->nblocks;
     const float *P = w->a.P, *Qg = w->Qu + g0 * D;
-    float* ds8 = w->ds8;
+    float* ds8 = ALIGNED(w->ds8);
     if (w->cols) {
         if (G == 8) sparse_scan(8, Qg, D, P, Np, 0, nblocks, w->cols, ds8);
         else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qg + g * D, D, P, Np, 0, nblocks, w->cols, ds8 + g * Np);
@@ -575,15 +589,18 @@ static void situation_distances(lq_workspace* w, int64_t g0, int64_t G) {
 /* The candidates of the rows of situation u (distances ds): its canonical top-wc (w->cd, w->ci),
    then each row's K by the candidates' tie rule. */
 static void candidates_of(lq_workspace* w, int64_t u, const float* ds) {
-    const lq_lazy_args* a = &w->a;
-    row_topw(ds, a->N, w->wc, w->cd, w->ci);
+    int64_t N = w->a.N, K = w->a.K, row0 = w->a.row0, r0 = w->row_start[u], r1 = w->row_start[u + 1];
+    int64_t *candidates = w->a.candidates, *row_list = w->row_list;
+    int random = w->a.random_c;
+    uint32_t ha = w->hca, hb = w->hcb;
+    tentry* buf = w->buf;
+    row_topw(ds, N, w->wc, w->cd, w->ci);
     tie_search cs;
-    tie_search_init(&cs, w->cd, w->ci, w->wc, a->K, w->list_d, w->list_i, w->tied, w->hashes, w->sel_key, w->sel_id);
-    cs.pool_d = ds; cs.n_pool = a->N;
-    for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
-        int64_t b = w->row_list[r];
-        tie_search_row(&cs, tie_row_of(a->random_c, w->hca, w->hcb, (uint64_t)(a->row0 + b)), w->buf,
-                       a->candidates + b * a->K);
+    tie_search_init(&cs, w->cd, w->ci, w->wc, K, w->list_d, w->list_i, w->tied, w->hashes, w->sel_key, w->sel_id);
+    cs.pool_d = ds; cs.n_pool = N;
+    for (int64_t r = r0; r < r1; r++) {
+        int64_t b = row_list[r];
+        tie_search_row(&cs, tie_row_of(random, ha, hb, (uint64_t)(row0 + b)), buf, candidates + b * K);
     }
 }
 
@@ -591,14 +608,16 @@ static void candidates_of(lq_workspace* w, int64_t u, const float* ds) {
    0), numbered in order of first appearance (pair_entry), and the pair of each local slot
    (r - row_start[u]) K + c (slot_pair). Returns the number of pairs. */
 static int64_t pair_table(lq_workspace* w, int64_t u) {
-    int64_t K = w->a.K, n_pairs = 0;
-    for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
-        int64_t b = w->row_list[r];
+    int64_t K = w->a.K, n_pairs = 0, r0 = w->row_start[u], r1 = w->row_start[u + 1];
+    const int64_t *candidates = w->a.candidates, *row_list = w->row_list;
+    int64_t *stamp = w->stamp, *pair_of = w->pair_of, *pair_entry = w->pair_entry, *slot_pair = w->slot_pair;
+    for (int64_t r = r0; r < r1; r++) {
+        int64_t b = row_list[r];
         for (int64_t c = 0; c < K; c++) {
-            int64_t e = w->a.candidates[b * K + c];
+            int64_t e = candidates[b * K + c];
             if (e < 0) e = 0;
-            if (w->stamp[e] != u) { w->stamp[e] = u; w->pair_of[e] = n_pairs; w->pair_entry[n_pairs++] = e; }
-            w->slot_pair[(r - w->row_start[u]) * K + c] = w->pair_of[e];
+            if (stamp[e] != u) { stamp[e] = u; pair_of[e] = n_pairs; pair_entry[n_pairs++] = e; }
+            slot_pair[(r - r0) * K + c] = pair_of[e];
         }
     }
     return n_pairs;
@@ -607,10 +626,11 @@ static int64_t pair_table(lq_workspace* w, int64_t u) {
 /* Every similar set of situation u: one scan and one tie state per pair, then the sets of its
    slots (each by its own tie keys). */
 static void scan_pairs(lq_workspace* w, int64_t u, const float* ds, int64_t n_pairs) {
-    int64_t K = w->a.K;
+    int64_t K = w->a.K, r0 = w->row_start[u];
     int64_t *slot_start = w->slot_start, *slot_list = w->slot_list, *slot_pair = w->slot_pair;
+    const int64_t *row_list = w->row_list, *pair_entry = w->pair_entry;
     /* slots of each pair (CSR over the local slots (r - row_start[u]) K + c) */
-    int64_t n_slots = (w->row_start[u + 1] - w->row_start[u]) * K;
+    int64_t n_slots = (w->row_start[u + 1] - r0) * K;
     for (int64_t p = 0; p <= n_pairs; p++) slot_start[p] = 0;
     for (int64_t s = 0; s < n_slots; s++) slot_start[slot_pair[s] + 1]++;
     for (int64_t p = 0; p < n_pairs; p++) slot_start[p + 1] += slot_start[p];
@@ -618,12 +638,12 @@ static void scan_pairs(lq_workspace* w, int64_t u, const float* ds, int64_t n_pa
     for (int64_t p = n_pairs; p > 0; p--) slot_start[p] = slot_start[p - 1];
     slot_start[0] = 0;
     for (int64_t p = 0; p < n_pairs; p++) {
-        int64_t e = w->pair_entry[p];
+        int64_t e = pair_entry[p];
         pair_scan(w, ds, e, w->sd, w->si);
         tie_search ks;
         pair_ties(&ks, w, ds, e, w->sd, w->si);
         for (int64_t q = slot_start[p]; q < slot_start[p + 1]; q++) {
-            int64_t local = slot_list[q], b = w->row_list[w->row_start[u] + local / K], c = local % K;
+            int64_t local = slot_list[q], b = row_list[r0 + local / K], c = local % K;
             similar_set(w, &ks, b, c);
         }
     }
@@ -632,17 +652,19 @@ static void scan_pairs(lq_workspace* w, int64_t u, const float* ds, int64_t n_pa
 /* The bounds of the rows of situation u and the action comparator: -inf for a set without a
    valid entry and for a padded candidate; best = the first candidate of the greatest bound. */
 static void aggregate(lq_workspace* w, int64_t u) {
-    const lq_lazy_args* a = &w->a;
-    int64_t K = a->K, k = a->k;
-    for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
-        int64_t b = w->row_list[r], choice = 0;
+    int64_t K = w->a.K, k = w->a.k, aggregation = w->a.aggregation, r0 = w->row_start[u], r1 = w->row_start[u + 1];
+    const int64_t *candidates = w->a.candidates, *similar = w->a.similar, *row_list = w->row_list;
+    const float* U = w->a.utilities;
+    float* bounds = w->a.bounds;
+    int64_t* best = w->a.best;
+    for (int64_t r = r0; r < r1; r++) {
+        int64_t b = row_list[r], choice = 0;
         for (int64_t c = 0; c < K; c++) {
-            float value = a->candidates[b * K + c] >= 0
-                ? set_bound(a->similar + (b * K + c) * k, k, a->utilities, a->aggregation) : -INFINITY;
-            a->bounds[b * K + c] = value;
-            if (value > a->bounds[b * K + choice]) choice = c;
+            float value = candidates[b * K + c] >= 0 ? set_bound(similar + (b * K + c) * k, k, U, aggregation) : -INFINITY;
+            bounds[b * K + c] = value;
+            if (value > bounds[b * K + choice]) choice = c;
         }
-        a->best[b] = choice;
+        best[b] = choice;
     }
 }
 
@@ -687,11 +709,14 @@ static void pruned_choice(lq_workspace* w, int64_t u, const float* ds, int64_t n
 
 /* The chosen candidate's action (the first candidate when none is valid): chosen (B, 2). */
 static void gather_chosen(const lq_workspace* w) {
-    const lq_lazy_args* a = &w->a;
-    for (int64_t b = 0; b < a->B; b++) {
-        int64_t e = a->candidates[b * a->K + a->best[b]];
+    int64_t B = w->a.B, K = w->a.K;
+    const int64_t *candidates = w->a.candidates, *best = w->a.best;
+    const float* table = w->a.action_table;
+    float* chosen = w->a.chosen;
+    for (int64_t b = 0; b < B; b++) {
+        int64_t e = candidates[b * K + best[b]];
         e = e < 0 ? 0 : e;
-        a->chosen[2 * b] = a->action_table[2 * e]; a->chosen[2 * b + 1] = a->action_table[2 * e + 1];
+        chosen[2 * b] = table[2 * e]; chosen[2 * b + 1] = table[2 * e + 1];
     }
 }
 
