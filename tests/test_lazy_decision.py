@@ -23,7 +23,9 @@ from hydra.utils import instantiate
 from lazyq_torch.aggregators import Aggregator
 from lazyq_torch.app import CONFIG_DIR
 from lazyq_torch.experiments.runner import rollout
-from lazyq_torch.matchers import KernelMatcher, Matcher, MatcherCapabilities, make_matcher, native
+from lazyq_torch import native
+from lazyq_torch.lazy import kernel as decision_kernel
+from lazyq_torch.matchers import KernelMatcher, Matcher, MatcherCapabilities, kernels, make_matcher
 from lazyq_torch.memory import LazyMemory, explore
 from lazyq_torch.policies import LazyQPolicy, RandomPolicy
 from lazyq_torch.sim import CMOMMT
@@ -31,7 +33,13 @@ from lazyq_torch.testing import check_policy
 
 POLICY_CONFIGS = sorted(p.stem for p in (Path(CONFIG_DIR) / "policy").glob("*.yaml"))
 LAZY_CONFIGS = [name for name in POLICY_CONFIGS if name.startswith("lazy_")]
-needs_kernels = pytest.mark.skipif(not native.available(), reason="compiled kernels unavailable")
+
+
+def compiled_available() -> bool:
+    return kernels.available() and decision_kernel.available()
+
+
+needs_kernels = pytest.mark.skipif(not compiled_available(), reason="compiled kernels unavailable")
 
 
 @functools.lru_cache(maxsize=None)
@@ -79,7 +87,7 @@ def test_every_lazy_config_acts_as_it_decides(name, kernels, team_memory):
         policy.act(situations_of(1))
         if kernels == "off":
             assert policy.path == "torch, fused"
-        elif native.available():
+        elif compiled_available():
             assert policy.path == "compiled"
     finally:
         native.set_enabled(True)
@@ -204,7 +212,7 @@ class WrappedKernel(Matcher):
 def test_the_path_follows_the_matchers_capabilities(matcher, path, team_memory):
     policy = LazyQPolicy(team_memory, matcher=matcher, seed=1)
     policy.act(situations_of(1))
-    expected = path if native.available() or path != "compiled" else "torch, fused"
+    expected = path if compiled_available() or path != "compiled" else "torch, fused"
     assert policy.path == expected
 
 
@@ -213,7 +221,7 @@ def test_auto_picks_the_kernel_on_cpu():
     matcher.add(torch.rand(20, 4))
     caps = matcher.capabilities
     assert caps.exact and caps.metric == "l1" and caps.delegate
-    assert isinstance(matcher.backend, KernelMatcher) == native.available()
+    assert isinstance(matcher.backend, KernelMatcher) == compiled_available()
     assert make_matcher("faiss_flat").capabilities.delegate is False
     assert make_matcher("faiss_ivf").capabilities.exact is False
 

@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import lazyq_torch.matchers
+import lazyq_torch.native
 import lazyq_torch.matchers.cdist
 from lazyq_torch.matchers import (
     MATCHERS,
@@ -324,19 +325,19 @@ def test_cdist_keeps_keys_on_their_device(device):
 @pytest.mark.parametrize("kernels", ["on", "off"])
 def test_auto_rule(device, kernels):
     """CPU keys: the compiled kernel where it builds, else FAISS flat; accelerator keys: cdist."""
-    lazyq_torch.matchers.native.set_enabled(kernels == "on")
+    lazyq_torch.native.set_enabled(kernels == "on")
     try:
         matcher = AutoMatcher()
         assert matcher.backend is None
         matcher.add(torch.rand(4, 3, device=device))
-        on_cpu_kernel = kernels == "on" and lazyq_torch.matchers.native.available()
+        on_cpu_kernel = kernels == "on" and lazyq_torch.matchers.kernels.available()
         expected = (KernelMatcher if on_cpu_kernel else FaissFlatMatcher) if device == "cpu" else CdistMatcher
         assert type(matcher.backend) is expected
         assert AutoMatcher(kernel=False).capabilities.engine == "faiss"  # no device given: CPU
         matcher.reset()
         assert matcher.backend is None
     finally:
-        lazyq_torch.matchers.native.set_enabled(True)
+        lazyq_torch.native.set_enabled(True)
 
 
 # --- cdist chunking -----------------------------------------------------------------------------
@@ -564,7 +565,7 @@ def test_random_ties_follow_the_documented_keys():
     """Row r keeps its first k entries by (distance, key(r, i), index), with the keys of
     counter_hash and the seeds of one (2,) draw from the generator per call."""
     from lazyq_torch.matchers.ties import search_with_ties
-    from lazyq_torch.sim.rng import counter_hash
+    from lazyq_torch.hashing import counter_hash
 
     raw_search, queries = _tied_raw_search(50)
     generator = torch.Generator().manual_seed(4)

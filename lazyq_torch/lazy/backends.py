@@ -33,12 +33,13 @@ from lazyq_torch.aggregators import masked_max, masked_mean, masked_min
 from lazyq_torch.lazy import rule as lazy_rule
 from lazyq_torch.lazy.candidates import grid_candidates
 from lazyq_torch.lazy.rule import LazyRule, Sets
+from lazyq_torch.checks import all_finite
+from lazyq_torch.lazy import kernel as decision_kernel
+from lazyq_torch.lazy.kernel import LazyKernel
 from lazyq_torch.matchers import Matcher, kernels
-from lazyq_torch.matchers.base import all_finite
-from lazyq_torch.matchers.cdist import torch_threads
-from lazyq_torch.matchers.kernels import LazyKernel
 from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 from lazyq_torch.memory import LazyMemory
+from lazyq_torch.native import torch_threads
 
 NEIGHBOUR_BOUND_MAX_ENTRIES = 20_000
 """Largest memory whose entries' k nearest keys the compiled path computes once (an N x N
@@ -179,7 +180,7 @@ class CompiledStages:
             return "the matchers do not delegate exact L1 searches (e.g. FAISS, IVF, p != 1, a user's matcher)"
         if not (rule.width < kernels.HEAP_MAX_WIDTH and rule.set_size < kernels.HEAP_MAX_WIDTH):
             return f"n_candidates and set_size must be below {kernels.HEAP_MAX_WIDTH}"
-        if not kernels.available():
+        if not (kernels.available() and decision_kernel.available()):
             return "the compiled kernels are unavailable (LAZYQ_KERNELS=0 or no C compiler)"
         return None
 

@@ -1,0 +1,788 @@
+/* The lazy-Q decision in one call (lazyq_torch.lazy.kernel): both searches of a decision, their
+   tie-breaking and the aggregation, equal bit for bit to two searches of the kernel matchers
+   (DESIGN §4). lq_lazy_sets runs its stages over one workspace: distinct_situations,
+   situation_distances, candidates_of, pair_table, then scan_pairs and aggregate (or
+   pruned_choice), and gather_chosen. The distance scans and lq_unique_rows are knn.c's. */
+#include <stddef.h>
+
+#include "knn.h"
+
+/* The workspace's buffers come from malloc (aligned for any type) and a situation's rows are
+   LANES floats apart: ALIGNED(p) says so where the vector loops read them (row_topw, key_topw,
+   bound_refuted, the situation distances). Without it GCC 12 compiles the portable vector code
+   (no AVX-512) of key_topw with spills that make the similar-set scans 2-3x slower once the
+   stages no longer pass malloc's results directly; the values are the same either way. */
+#define ALIGNED(p) __builtin_assume_aligned((p), _Alignof(max_align_t))
+
+/* ------------------------------------------------------------------ random tie keys
+   lazyq_torch.matchers.ties: row r of a search call with seeds (a, b) gives entry i the key
+     key = sponge(a, r, i) << 31 | sponge(b, r, i) >> 1,  sponge(s, r, i) = mix32(mix32(h(s) ^ r) ^ i),
+   h(s) = mix32(s * 0x9E3779B9 + 0x632BE5AB) (lazyq_torch.hashing.counter_hash), rows and indices
+   modulo 2^32; each row returns its first w entries by (distance, key, index) ("random") or by
+   (distance, index) ("index"). */
+static inline uint32_t seed_state(uint32_t s) { return mix32(s * 0x9E3779B9u + 0x632BE5ABu); }
+
+typedef struct { uint32_t a, b; int random; } tie_row;
+
+static inline tie_row tie_row_of(int random, uint32_t ha, uint32_t hb, uint64_t r) {
+    tie_row t = { mix32(ha ^ (uint32_t)r), mix32(hb ^ (uint32_t)r), random };
+    return t;
+}
+
+static inline uint64_t tie_key(tie_row t, int64_t i) {
+    uint32_t u = (uint32_t)i;
+    return ((uint64_t)mix32(t.a ^ u) << 31) | (uint64_t)(mix32(t.b ^ u) >> 1);
+}
+
+typedef struct { float d; int64_t i; uint64_t key; } tentry;
+
+static inline int tentry_lt(tentry x, tentry y) {
+    if (x.d != y.d) return x.d < y.d;
+    if (x.key != y.key) return x.key < y.key;
+    return x.i < y.i;
+}
+
+/* Insert e into the ascending buf[lo..m) (m < capacity). */
+static inline void tentry_insert(tentry* buf, int64_t lo, int64_t m, tentry e) {
+    int64_t j = m;
+    while (j > lo && tentry_lt(e, buf[j - 1])) { buf[j] = buf[j - 1]; j--; }
+    buf[j] = e;
+}
+
+/* out[0..w) = the n (<= w) entries (ld, li) ordered by the tie rule; padding -1. buf: w entries. */
+static void order_entries(const float* ld, const int64_t* li, int64_t n, int64_t w, tie_row t, tentry* buf,
+                          int64_t* out) {
+    for (int64_t j = 0; j < n; j++) {
+        tentry e = { ld[j], li[j], t.random ? tie_key(t, li[j]) : 0 };
+        tentry_insert(buf, 0, j, e);
+    }
+    for (int64_t j = 0; j < n; j++) out[j] = buf[j].i;
+    for (int64_t j = n; j < w; j++) out[j] = -1;
+}
+
+/* Offer the lanes m of v (entries base + l, the largest indices so far) to the sorted list
+   (w <= SL) while they stay below the admission bound; returns the new bound, at most cap. */
+static inline float sl_offer_lanes(float* ld, int32_t* li, int64_t w, vec v, lanemask m, int64_t base,
+                                   float worst, float cap) {
+    float tmp[LANES];
+    VSTORE(tmp, v);
+    do {
+        int l = __builtin_ctz((unsigned)m);
+        m &= m - 1;
+        if (tmp[l] < worst) {
+            worst = sl_offer(ld, li, w, tmp[l], (int32_t)(base + l));
+            if (worst > cap) worst = cap;
+        }
+    } while (m);
+    return worst;
+}
+
+/* Canonical top-w of a dense row of n values: ascending by (value, index), padded (+inf, -1).
+   row is aligned (ALIGNED) and readable up to a multiple of LANES (lanes past n are ignored). */
+static void row_topw(const float* row, int64_t n, int64_t w, float* out_d, int64_t* out_i) {
+    row = ALIGNED(row);
+    if (w <= SL) {
+        float ld[SL]; int32_t li[SL];
+        sl_init(ld, li);
+        float worst = INFINITY;
+        for (int64_t base = 0; base < n; base += LANES) {
+            lanemask valid = valid_lanes(base, n);
+            vec v = VLOAD(row + base);
+            lanemask m = VLESS(valid, v, worst);
+            if (m) worst = sl_offer_lanes(ld, li, w, v, m, base, worst, INFINITY);
+        }
+        sl_finish(ld, li, w, out_d, out_i);
+        return;
+    }
+    heap_init(out_d, out_i, w);
+    for (int64_t j = 0; j < n; j++) heap_offer(out_d, out_i, w, row[j], j);
+    heap_finish(out_d, out_i, w);
+}
+
+/* The key distance of entry i to the key [s, (x0, x1)]: (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| (ds: the
+   situation distances to s, Y0, Y1: the weighted actions by column). */
+static inline float key_distance(const float* ds, const float* Y0, const float* Y1, float x0, float x1, int64_t i) {
+    return (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
+}
+
+/* Canonical top-w, among the entries whose key distance (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| is
+   below admit, of the n entries (ds: their situation distances, Y0, Y1: their weighted actions):
+   ascending by (distance, index), padded with (+inf, -1). ds, Y0 and Y1 are aligned (ALIGNED) and
+   readable up to a multiple of LANES (lanes past n are ignored). */
+static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t n, float x0, float x1,
+                     int64_t w, float admit, float* out_d, int64_t* out_i) {
+    ds = ALIGNED(ds); Y0 = ALIGNED(Y0); Y1 = ALIGNED(Y1);
+    vec vx0 = VSET1(x0), vx1 = VSET1(x1);
+    if (w <= SL) {
+        float ld[SL]; int32_t li[SL];
+        sl_init(ld, li);
+        float worst = admit;
+        for (int64_t base = 0; base < n; base += LANES) {
+            lanemask valid = valid_lanes(base, n);
+            vec v = VADD(VADD(VLOAD(ds + base), VABSDIFF(vx0, VLOAD(Y0 + base))), VABSDIFF(vx1, VLOAD(Y1 + base)));
+            lanemask m = VLESS(valid, v, worst);
+            if (m) worst = sl_offer_lanes(ld, li, w, v, m, base, worst, admit);
+        }
+        sl_finish(ld, li, w, out_d, out_i);
+        return;
+    }
+    heap_init(out_d, out_i, w);
+    for (int64_t i = 0; i < n; i++) {
+        float v = key_distance(ds, Y0, Y1, x0, x1, i);
+        if (v < admit) heap_offer(out_d, out_i, w, v, i);
+    }
+    heap_finish(out_d, out_i, w);
+}
+
+/* Merge (d, i) into the canonical ascending list (ld, li) of w entries (padding +inf / -1). */
+static inline void canonical_offer(float* ld, int64_t* li, int64_t w, float d, int64_t i) {
+    if (!(d < ld[w - 1] || (d == ld[w - 1] && (li[w - 1] < 0 || i < li[w - 1])))) return;
+    int64_t j = w - 1;
+    while (j > 0 && (ld[j - 1] > d || (ld[j - 1] == d && (li[j - 1] < 0 || li[j - 1] > i)))) {
+        ld[j] = ld[j - 1]; li[j] = li[j - 1]; j--;
+    }
+    ld[j] = d; li[j] = i;
+}
+
+/* The tie state of one top-w search of a distinct query: its canonical top-(w + 1) (rd, ri:
+   width entries) and, when the (w + 1)-th distance ties with the w-th (kth), the entries nearer
+   than kth (near_d, near_i) and those at kth (tied, in index order), built on first use from the
+   dense distances pool_d of entries 0 .. n_pool - 1. */
+typedef struct {
+    const float* rd; const int64_t* ri; int64_t width, w;
+    const float* pool_d; int64_t n_pool;
+    int boundary, runs, built;
+    int64_t n_near, n_tied; float* near_d; int64_t* near_i; uint32_t* tied; uint32_t* hashes;
+    uint64_t* sel_key; uint32_t* sel_id;  /* w entries each */
+} tie_search;
+
+static void tie_search_init(tie_search* s, const float* rd, const int64_t* ri, int64_t width, int64_t w,
+                            float* near_d, int64_t* near_i, uint32_t* tied, uint32_t* hashes,
+                            uint64_t* sel_key, uint32_t* sel_id) {
+    s->rd = rd; s->ri = ri; s->width = width; s->w = w;
+    s->sel_key = sel_key; s->sel_id = sel_id;
+    s->pool_d = NULL; s->n_pool = 0;
+    s->near_d = near_d; s->near_i = near_i; s->tied = tied; s->hashes = hashes;
+    s->built = 0; s->n_near = 0; s->n_tied = 0;
+    s->boundary = width > w && rd[w] == rd[w - 1] && isfinite(rd[w - 1]);
+    int64_t have = width < w ? width : w;
+    s->runs = 0;
+    for (int64_t j = 1; j < have; j++) if (rd[j] == rd[j - 1] && isfinite(rd[j])) { s->runs = 1; break; }
+}
+
+/* Split the dense row v[0..n) at kth: the entries below it (values and indices) and those equal
+   to it (indices), both in index order. */
+static void split_at(const float* v, int64_t n, float kth, float* near_d, int64_t* near_i, int64_t* n_near,
+                     uint32_t* tied, int64_t* n_tied) {
+    int64_t nn = 0, nt = 0, j = 0;
+#if defined(__AVX512F__)
+    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    const __m512 vk = _mm512_set1_ps(kth);
+    for (; j < n; j += LANES) {
+        __mmask16 valid = n - j >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (n - j)) - 1u);
+        __m512 x = _mm512_maskz_loadu_ps(valid, v + j);
+        __mmask16 lt = _mm512_mask_cmp_ps_mask(valid, x, vk, _CMP_LT_OQ);
+        __mmask16 eq = _mm512_mask_cmp_ps_mask(valid, x, vk, _CMP_EQ_OQ);
+        while (lt) {
+            int l = __builtin_ctz((unsigned)lt);
+            lt &= lt - 1;
+            near_d[nn] = v[j + l]; near_i[nn++] = j + l;
+        }
+        _mm512_mask_compressstoreu_epi32(tied + nt, eq, _mm512_add_epi32(lane, _mm512_set1_epi32((int)j)));
+        nt += __builtin_popcount((unsigned)eq);
+    }
+#else
+    for (; j < n; j++) {
+        if (v[j] < kth) { near_d[nn] = v[j]; near_i[nn++] = j; }
+        else if (v[j] == kth) tied[nt++] = (uint32_t)j;
+    }
+#endif
+    *n_near = nn; *n_tied = nt;
+}
+
+/* pass[0..) = the positions j < T with h[j] < cut (cut <= 2^32 - 1), in order; returns their count. */
+static int64_t below_cut(const uint32_t* h, int64_t T, uint32_t cut, int32_t* pass) {
+    int64_t count = 0, j = 0;
+#if defined(__AVX512F__)
+    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    const __m512i vc = _mm512_set1_epi32((int)cut);
+    for (; j < T; j += LANES) {
+        __mmask16 valid = T - j >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (T - j)) - 1u);
+        __m512i x = _mm512_maskz_loadu_epi32(valid, h + j);
+        __mmask16 m = _mm512_mask_cmplt_epu32_mask(valid, x, vc);
+        _mm512_mask_compressstoreu_epi32(pass + count, m, _mm512_add_epi32(lane, _mm512_set1_epi32((int)j)));
+        count += __builtin_popcount((unsigned)m);
+    }
+#else
+    for (; j < T; j++) { pass[count] = (int32_t)j; count += h[j] < cut; }
+#endif
+    return count;
+}
+
+/* Boundary rows: every entry nearer than kth, then the w - n_near tied entries of smallest
+   (key, index) ("random") or index ("index"). The keys' high halves are hashed in one
+   vectorisable pass; the low half is computed only for entries that can enter. */
+static void select_boundary(tie_search* s, tie_row t, tentry* buf, int64_t* out) {
+    int64_t w = s->w, near = s->n_near, m = w - near, T = s->n_tied, count = 0;
+    float kth = s->rd[w - 1];
+    const uint32_t* tied = s->tied;
+    tentry* chosen = buf + near;
+    if (t.random) {
+        uint32_t* h = s->hashes;
+        uint32_t a = t.a;
+        for (int64_t j = 0; j < T; j++) h[j] = mix32(a ^ tied[j]);
+        /* The m smallest keys have the m smallest high halves (up to equal ones): keep only the
+           entries below a cut that about m + 2 sqrt(m) + 4 of the T uniform hashes pass (exact
+           whenever at least m pass; otherwise every entry is examined). */
+        int64_t expect = m + 2 * (int64_t)sqrt((double)m) + 4;
+        uint64_t cut = T > 2 * expect ? ((uint64_t)expect << 32) / (uint64_t)T : (1ull << 32);
+        int64_t n_pass = 0;
+        int32_t* pass = (int32_t*)(h + T);
+        if (cut < (1ull << 32)) n_pass = below_cut(h, T, (uint32_t)cut, pass);
+        if (n_pass < m) { n_pass = T; for (int64_t j = 0; j < T; j++) pass[j] = (int32_t)j; }
+        /* the m smallest (key, index), ascending, by insertion into (sk, si) */
+        uint64_t* sk = s->sel_key;
+        uint32_t* si = s->sel_id;
+        for (int64_t q = 0; q < n_pass; q++) {
+            int64_t j = pass[q];
+            uint64_t high = (uint64_t)h[j] << 31;
+            if (count == m && high > sk[m - 1]) continue;  /* the low half is < 2^31 */
+            uint64_t key = high | (uint64_t)(mix32(t.b ^ tied[j]) >> 1);
+            uint32_t id = tied[j];
+            int64_t pos;
+            if (count < m) pos = count++;
+            else if (key < sk[m - 1] || (key == sk[m - 1] && id < si[m - 1])) pos = m - 1;
+            else continue;
+            while (pos > 0 && (key < sk[pos - 1] || (key == sk[pos - 1] && id < si[pos - 1]))) {
+                sk[pos] = sk[pos - 1]; si[pos] = si[pos - 1]; pos--;
+            }
+            sk[pos] = key; si[pos] = id;
+        }
+        for (int64_t j = 0; j < m; j++) { tentry e = { kth, (int64_t)si[j], sk[j] }; chosen[j] = e; }
+    } else {
+        for (int64_t j = 0; j < m; j++) { tentry e = { kth, (int64_t)tied[j], 0 }; chosen[j] = e; }
+    }
+    order_entries(s->near_d, s->near_i, near, near, t, buf, out);  /* buf[near..w): the chosen, in order */
+    for (int64_t j = near; j < w; j++) out[j] = buf[j].i;
+}
+
+/* out (w,) = the row's entries by the tie rule t. */
+static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) {
+    int64_t w = s->w, have = s->width < w ? s->width : w;
+    if (s->boundary) {
+        if (!s->built) {
+            split_at(s->pool_d, s->n_pool, s->rd[w - 1], s->near_d, s->near_i, &s->n_near, s->tied, &s->n_tied);
+            s->built = 1;
+        }
+        select_boundary(s, t, buf, out);
+        return;
+    }
+    if (!s->runs || !t.random) {  /* canonical order is the rule's order */
+        for (int64_t j = 0; j < have; j++) out[j] = s->ri[j];
+        for (int64_t j = have; j < w; j++) out[j] = -1;
+        return;
+    }
+    int64_t n = 0;
+    for (int64_t j = 0; j < have; j++) if (s->ri[j] >= 0) n++;
+    order_entries(s->rd, s->ri, n, w, t, buf, out);
+}
+
+/* ------------------------------------------------------------------ aggregation
+   lazyq_torch.aggregators over the utilities U of a similar set, as LazyQPolicy computes them
+   with torch: aggregation 1 = min, 2 = mean (sum / count; exact sums of the integer utilities),
+   3 = max. The bound of one similar set (k entries, -1 padding): -inf without a valid entry. */
+static inline float set_bound(const int64_t* set, int64_t k, const float* U, int64_t aggregation) {
+    float acc = aggregation == 1 ? INFINITY : (aggregation == 3 ? -INFINITY : 0.0f);
+    int64_t count = 0;
+    for (int64_t j = 0; j < k; j++) {
+        if (set[j] < 0) continue;
+        float v = U[set[j]];
+        if (aggregation == 1) acc = v < acc ? v : acc;
+        else if (aggregation == 3) acc = v > acc ? v : acc;
+        else acc = acc + v;
+        count++;
+    }
+    return count ? (aggregation == 2 ? acc / (float)count : acc) : -INFINITY;
+}
+
+/* ------------------------------------------------------------------ the call and its workspace
+   The arguments of lq_lazy_sets (see there). */
+typedef struct {
+    const float* Q; int64_t B, D;                 /* the robots' situations (B, D) */
+    const float* P;                               /* the N entries' situations, packed (knn.h) */
+    const float* A; const float* Y;               /* weighted actions (N, 2) and by column (2, N) */
+    const int64_t* neighbours;                    /* (N, k) or NULL */
+    int64_t N, K, k;
+    int random_c, random_s;                       /* each search's tie rule: 1 random, 0 index */
+    uint32_t ca, cb, sa, sb;                      /* and its seeds */
+    int64_t row0;                                 /* the call's first row */
+    int64_t* candidates; int64_t* similar;        /* (B, K), (B, K, k) or NULL */
+    const float* utilities; int64_t aggregation;  /* (N,) or NULL; 0 none, 1 min, 2 mean, 3 max */
+    float* bounds; int64_t* best;                 /* (B, K), (B,) or NULL */
+    const float* action_table; float* chosen;     /* (N, 2), (B, 2) or NULL */
+    const uint64_t* block_cols;                   /* lq_block_columns of P or NULL */
+} lq_lazy_args;
+
+#define MAX_LEVELS 4
+
+/* Every buffer of a call (workspace_init / workspace_free) and what the stages share. Outputs
+   the caller did not ask for (NULL in the arguments) are allocated here, in a.candidates etc. */
+typedef struct {
+    lq_lazy_args a;
+    int64_t wc, ws, wmax;               /* widths: candidates' list (K + 1, at most N), key list, buffers */
+    int64_t nblocks, Np;                /* key blocks, entries padded to a multiple of LANES */
+    uint32_t hca, hcb, hsa, hsb;        /* the seeds' hash states */
+    int prune;                          /* the pruned choice (pruned_choice) */
+    const uint64_t* cols;               /* block columns (a.block_cols or own_cols), NULL: dense scans */
+    const float *Y0, *Y1;               /* the weighted actions by column, padded to Np with zeros (Yp) */
+    /* distinct situations: U of them, Qu (U, D); rows of situation u: row_list[row_start[u] ..) */
+    int64_t U;
+    int64_t *inverse, *first, *row_start, *row_list;
+    float* Qu;
+    /* the situation distances of 8 situations (8, Np); a situation's canonical top-wc (cd, ci) */
+    float *ds8, *cd;
+    int64_t* ci;
+    /* a situation's pairs (its distinct candidate entries) and their slots (its rows' (b, c)) */
+    int64_t *stamp, *pair_of, *pair_entry, *slot_pair, *slot_start, *slot_list;
+    /* a key search: its canonical list (sd, si), the dense key distances of a boundary tie (keyd),
+       and the tie search's buffers */
+    float *sd, *keyd, *list_d;
+    int64_t *si, *list_i;
+    uint32_t *tied, *hashes, *sel_id;
+    uint64_t* sel_key;
+    tentry* buf;
+    /* the pruned choice: utility levels and each pair's scan, done once */
+    int64_t n_levels, *level_count;
+    float *level_value, *level_y, *pair_d;
+    int64_t* pair_i;
+    int32_t* level_list;
+    uint8_t* pair_done;
+    int8_t* pair_refuted;
+    /* owned */
+    float* Yp;
+    uint64_t* own_cols;
+    int64_t *own_candidates, *own_similar, *own_best;
+    float* own_bounds;
+} lq_workspace;
+
+#define WS_ALLOC(p, type, count) \
+    do { if (!((p) = (type*)malloc(sizeof(type) * ((count) > 0 ? (count) : 1)))) return -1; } while (0)
+
+static void workspace_free(lq_workspace* w) {
+    free(w->inverse); free(w->first); free(w->row_start); free(w->row_list); free(w->Qu);
+    free(w->ds8); free(w->cd); free(w->ci);
+    free(w->stamp); free(w->pair_of); free(w->pair_entry); free(w->slot_pair); free(w->slot_start); free(w->slot_list);
+    free(w->sd); free(w->keyd); free(w->list_d); free(w->si); free(w->list_i);
+    free(w->tied); free(w->hashes); free(w->sel_id); free(w->sel_key); free(w->buf);
+    free(w->level_count); free(w->level_value); free(w->level_y); free(w->pair_d); free(w->pair_i);
+    free(w->level_list); free(w->pair_done); free(w->pair_refuted);
+    free(w->Yp); free(w->own_cols);
+    free(w->own_candidates); free(w->own_similar); free(w->own_best); free(w->own_bounds);
+}
+
+/* Returns 0, or -1 without memory (then workspace_free still frees what was allocated). */
+static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
+    *w = (lq_workspace){0};
+    w->a = *args;
+    lq_lazy_args* a = &w->a;
+    int64_t B = a->B, N = a->N, K = a->K, k = a->k;
+    w->wc = K + 1 < N ? K + 1 : N; w->ws = k + 1; w->wmax = K > k ? K : k;
+    w->nblocks = (N + LANES - 1) / LANES; w->Np = w->nblocks * LANES;
+    w->hca = seed_state(a->ca); w->hcb = seed_state(a->cb); w->hsa = seed_state(a->sa); w->hsb = seed_state(a->sb);
+    /* The decision alone with the min aggregation (no sets or bounds asked for): candidates
+       whose bound cannot beat the best so far are not searched (bound_refuted). */
+    w->prune = a->aggregation == 1 && a->chosen && a->utilities && !a->similar && !a->bounds && N > k && k <= 64;
+    int64_t Np = w->Np, ws = w->ws, wc = w->wc, wmax = w->wmax;
+    if (!a->candidates) { WS_ALLOC(w->own_candidates, int64_t, B * K); a->candidates = w->own_candidates; }
+    if (!a->similar) { WS_ALLOC(w->own_similar, int64_t, B * K * k); a->similar = w->own_similar; }
+    if (a->aggregation && !a->bounds) { WS_ALLOC(w->own_bounds, float, B * K); a->bounds = w->own_bounds; }
+    if (a->aggregation && !a->best) { WS_ALLOC(w->own_best, int64_t, B); a->best = w->own_best; }
+    if (w->prune) {
+        WS_ALLOC(w->level_count, int64_t, MAX_LEVELS); WS_ALLOC(w->level_value, float, MAX_LEVELS);
+        WS_ALLOC(w->level_list, int32_t, MAX_LEVELS * Np); WS_ALLOC(w->level_y, float, 2 * MAX_LEVELS * Np);
+        WS_ALLOC(w->pair_done, uint8_t, B * K); WS_ALLOC(w->pair_d, float, B * K * ws);
+        WS_ALLOC(w->pair_i, int64_t, B * K * ws); WS_ALLOC(w->pair_refuted, int8_t, B * K * MAX_LEVELS);
+    }
+    WS_ALLOC(w->inverse, int64_t, B); WS_ALLOC(w->first, int64_t, B);
+    WS_ALLOC(w->row_start, int64_t, B + 1); WS_ALLOC(w->row_list, int64_t, B); WS_ALLOC(w->Qu, float, B * a->D);
+    WS_ALLOC(w->ds8, float, 8 * Np); WS_ALLOC(w->Yp, float, 2 * Np);
+    WS_ALLOC(w->list_d, float, N); WS_ALLOC(w->list_i, int64_t, N);
+    WS_ALLOC(w->tied, uint32_t, N); WS_ALLOC(w->hashes, uint32_t, 2 * N);
+    WS_ALLOC(w->keyd, float, N); WS_ALLOC(w->stamp, int64_t, N); WS_ALLOC(w->pair_of, int64_t, N);
+    WS_ALLOC(w->cd, float, wc); WS_ALLOC(w->ci, int64_t, wc); WS_ALLOC(w->sd, float, ws); WS_ALLOC(w->si, int64_t, ws);
+    WS_ALLOC(w->buf, tentry, wmax + 1); WS_ALLOC(w->sel_key, uint64_t, wmax + 1); WS_ALLOC(w->sel_id, uint32_t, wmax + 1);
+    WS_ALLOC(w->pair_entry, int64_t, B * K); WS_ALLOC(w->slot_pair, int64_t, B * K);
+    WS_ALLOC(w->slot_start, int64_t, B * K + 1); WS_ALLOC(w->slot_list, int64_t, B * K);
+    w->cols = a->block_cols;
+    if (!w->cols && a->D <= 64) {
+        WS_ALLOC(w->own_cols, uint64_t, w->nblocks);
+        lq_block_columns(a->P, a->D, w->nblocks, w->own_cols);
+        w->cols = w->own_cols;
+    }
+    for (int64_t i = 0; i < 2 * Np; i++) w->Yp[i] = 0.0f;
+    memcpy(w->Yp, a->Y, sizeof(float) * N); memcpy(w->Yp + Np, a->Y + N, sizeof(float) * N);
+    w->Y0 = w->Yp; w->Y1 = w->Yp + Np;
+    return 0;
+}
+
+#undef WS_ALLOC
+
+/* ------------------------------------------------------------------ key searches of a pair
+   A pair: a situation s (distances ds to the entries) and a candidate entry e, whose key is
+   [s, y_e]. */
+
+/* The canonical top-ws (sd, si) of the key [s, y_e], given the situation's canonical top-wc
+   (w->cd, w->ci): only entries below a bound of the k-th distance are admitted (the largest key
+   distance of e's precomputed near entries), and when that bound is below the situation's
+   (K+1)-th distance only the wc candidates are checked. */
+static void pair_scan(const lq_workspace* w, const float* ds, int64_t e, float* sd, int64_t* si) {
+    const int64_t* neighbours = w->a.neighbours;
+    const float *Y0 = w->Y0, *Y1 = w->Y1, *cd = w->cd;
+    const int64_t* ci = w->ci;
+    int64_t N = w->a.N, k = w->a.k, ws = w->ws, wc = w->wc;
+    float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
+    /* k entries at key distances <= bound: the k-th distance is at most bound */
+    float bound = neighbours ? -INFINITY : INFINITY;
+    for (int64_t j = 0; neighbours && j < k; j++) {
+        int64_t i = neighbours[e * k + j];
+        if (i < 0) { bound = INFINITY; break; }
+        float v = key_distance(ds, Y0, Y1, x0, x1, i);
+        if (v > bound) bound = v;
+    }
+    float admit = isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY;
+    if (wc == N || admit <= cd[wc - 1]) {
+        /* Every entry outside the situation's canonical top-wc has a situation distance
+           >= cd[wc - 1] >= admit, hence a key distance >= admit: only those wc entries
+           can enter (with k = 1 the bound is the candidate's own distance: the usual case). */
+        for (int64_t j = 0; j < ws; j++) { sd[j] = INFINITY; si[j] = -1; }
+        for (int64_t j = 0; j < wc; j++) {
+            int64_t i = ci[j];
+            if (i < 0) continue;
+            float v = key_distance(ds, Y0, Y1, x0, x1, i);
+            if (v < admit) canonical_offer(sd, si, ws, v, i);
+        }
+    } else {
+        key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, sd, si);
+    }
+}
+
+/* A key search's tie state from its canonical list (sd, si); on a boundary tie, its pool: the key
+   distances of every entry to [s, y_e] (w->keyd). */
+static void pair_ties(tie_search* ks, const lq_workspace* w, const float* ds, int64_t e, const float* sd,
+                      const int64_t* si) {
+    int64_t N = w->a.N;
+    tie_search_init(ks, sd, si, w->ws < N ? w->ws : N, w->a.k, w->list_d, w->list_i, w->tied, w->hashes, w->sel_key,
+                    w->sel_id);
+    if (ks->boundary) {
+        float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1], *keyd = w->keyd;
+        const float *Y0 = w->Y0, *Y1 = w->Y1;
+        for (int64_t i = 0; i < N; i++) keyd[i] = key_distance(ds, Y0, Y1, x0, x1, i);
+        ks->pool_d = keyd; ks->n_pool = N;
+    }
+}
+
+/* The similar set (k entries) of row b's candidate c, from its pair's tie state ks (pair_ties). */
+static void similar_set(const lq_workspace* w, tie_search* ks, int64_t b, int64_t c) {
+    int64_t K = w->a.K, slot = b * K + c;
+    tie_search_row(ks, tie_row_of(w->a.random_s, w->hsa, w->hsb, (uint64_t)(w->a.row0 * K + slot)), w->buf,
+                   w->a.similar + slot * w->a.k);
+}
+
+/* ------------------------------------------------------------------ pruning (min aggregation)
+   The index of the utility level vstar: the g entries of utility > vstar (their indices at
+   level_list + level Np, their weighted actions at level_y + 2 level Np and + (2 level + 1) Np,
+   zero padded to Np), made on first use; -1 when MAX_LEVELS levels are in use. */
+static int64_t utility_level(lq_workspace* w, float vstar) {
+    const float *U = w->a.utilities, *Y0 = w->Y0, *Y1 = w->Y1;
+    int64_t N = w->a.N, Np = w->Np;
+    for (int64_t level = 0; level < w->n_levels; level++) if (w->level_value[level] == vstar) return level;
+    if (w->n_levels == MAX_LEVELS) return -1;
+    int64_t level = w->n_levels++, g = 0;
+    int32_t* gl = w->level_list + level * Np;
+    float *gy0 = w->level_y + 2 * level * Np, *gy1 = gy0 + Np;
+    for (int64_t i = 0; i < N; i++)
+        if (U[i] > vstar) { gy0[g] = Y0[i]; gy1[g] = Y1[i]; gl[g++] = (int32_t)i; }
+    for (int64_t q = g; q < Np; q++) { gy0[q] = 0.0f; gy1[q] = 0.0f; gl[q] = 0; }
+    w->level_value[level] = vstar; w->level_count[level] = g;
+    return level;
+}
+
+/* Whether candidate entry e's bound (the least utility of its k nearest keys) is certainly
+   <= vstar, without its scan. G = the g entries of utility > vstar (utility level `level`: gl,
+   their weighted actions gy0, gy1, each padded to a multiple of LANES); the bound exceeds vstar
+   only if all k nearest keys are in G: impossible when g < k, or when an entry outside G (e
+   itself, or one of its precomputed near entries) is strictly nearer than the k-th nearest
+   member of G, i.e. when fewer than k members of G are within the distance dw of the nearest
+   such witness (a witness nearer than the k-th member comes before it in any tie order). */
+static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, float vstar, int64_t level) {
+    const float *U = w->a.utilities, *Y0 = w->Y0, *Y1 = w->Y1;
+    const int64_t* neighbours = w->a.neighbours;
+    int64_t k = w->a.k, Np = w->Np, g = w->level_count[level];
+    const int32_t* gl = ALIGNED(w->level_list + level * Np);
+    const float *gy0 = ALIGNED(w->level_y + 2 * level * Np), *gy1 = ALIGNED(gy0 + Np);
+    ds = ALIGNED(ds);
+    if (g < k) return 1;
+    float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
+    float dw = U[e] > vstar ? INFINITY : ds[e];  /* e's own key distance: ds[e] + 0 + 0 */
+    for (int64_t j = 0; neighbours && j < k; j++) {
+        int64_t i = neighbours[e * k + j];
+        if (i < 0 || U[i] > vstar) continue;
+        float v = key_distance(ds, Y0, Y1, x0, x1, i);
+        if (v < dw) dw = v;
+    }
+    if (!(dw < INFINITY)) return 0;
+    int64_t within = 0;
+#if defined(__AVX512F__)
+    const __m512 vx0 = _mm512_set1_ps(x0), vx1 = _mm512_set1_ps(x1), vdw = _mm512_set1_ps(dw);
+    for (int64_t q = 0; q < g; q += LANES) {
+        __mmask16 valid = g - q >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (g - q)) - 1u);
+        __m512i idx = _mm512_maskz_loadu_epi32(valid, gl + q);
+        __m512 d = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), valid, idx, ds, 4);
+        d = _mm512_add_ps(_mm512_add_ps(d, _mm512_abs_ps(_mm512_sub_ps(vx0, _mm512_loadu_ps(gy0 + q)))),
+                          _mm512_abs_ps(_mm512_sub_ps(vx1, _mm512_loadu_ps(gy1 + q))));
+        within += __builtin_popcount((unsigned)_mm512_mask_cmp_ps_mask(valid, d, vdw, _CMP_LE_OQ));
+        if (within >= k) return 0;
+    }
+#else
+    for (int64_t q = 0; q < g; q++) {
+        int64_t i = gl[q];
+        if ((ds[i] + fabsf(x0 - gy0[q])) + fabsf(x1 - gy1[q]) <= dw && ++within >= k) return 0;
+    }
+#endif
+    return 1;
+}
+
+/* ------------------------------------------------------------------ stages */
+
+/* The distinct situations (robots with bit-equal situations share everything but their tie
+   keys): Qu, and the rows of each (CSR: row_start, row_list). Returns 0, or -1 without memory. */
+static int distinct_situations(lq_workspace* w) {
+    const float* Q = w->a.Q;
+    int64_t B = w->a.B, D = w->a.D, N = w->a.N;
+    int64_t *inverse = w->inverse, *first = w->first, *row_start = w->row_start, *row_list = w->row_list;
+    int64_t *stamp = w->stamp, U = lq_unique_rows(Q, B, D, inverse, first);
+    w->U = U;
+    if (U < 0) return -1;
+    for (int64_t u = 0; u < U; u++) memcpy(w->Qu + u * D, Q + first[u] * D, sizeof(float) * D);
+    for (int64_t u = 0; u <= U; u++) row_start[u] = 0;
+    for (int64_t b = 0; b < B; b++) row_start[inverse[b] + 1]++;
+    for (int64_t u = 0; u < U; u++) row_start[u + 1] += row_start[u];
+    for (int64_t u = 0; u < U; u++) first[u] = row_start[u];
+    for (int64_t b = 0; b < B; b++) row_list[first[inverse[b]]++] = b;
+    for (int64_t i = 0; i < N; i++) stamp[i] = -1;
+    return 0;
+}
+
+/* The dense situation distances of the G (<= 8) distinct situations g0 .. g0 + G - 1: w->ds8
+   (G, Np), lanes N .. Np - 1 the distances to the zero padding. */
+static void situation_distances(lq_workspace* w, int64_t g0, int64_t G) {
+    int64_t D = w->a.D, Np = w->Np, nblocks = w->nblocks;
+    const float *P = w->a.P, *Qg = w->Qu + g0 * D;
+    float* ds8 = ALIGNED(w->ds8);
+    if (w->cols) {
+        if (G == 8) sparse_scan(8, Qg, D, P, Np, 0, nblocks, w->cols, ds8);
+        else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qg + g * D, D, P, Np, 0, nblocks, w->cols, ds8 + g * Np);
+    } else if (G == 8) dense_scan(8, Qg, D, P, Np, 0, nblocks, ds8);
+    else for (int64_t g = 0; g < G; g++) dense_scan(1, Qg + g * D, D, P, Np, 0, nblocks, ds8 + g * Np);
+}
+
+/* The candidates of the rows of situation u (distances ds): its canonical top-wc (w->cd, w->ci),
+   then each row's K by the candidates' tie rule. */
+static void candidates_of(lq_workspace* w, int64_t u, const float* ds) {
+    int64_t N = w->a.N, K = w->a.K, row0 = w->a.row0, r0 = w->row_start[u], r1 = w->row_start[u + 1];
+    int64_t *candidates = w->a.candidates, *row_list = w->row_list;
+    int random = w->a.random_c;
+    uint32_t ha = w->hca, hb = w->hcb;
+    tentry* buf = w->buf;
+    row_topw(ds, N, w->wc, w->cd, w->ci);
+    tie_search cs;
+    tie_search_init(&cs, w->cd, w->ci, w->wc, K, w->list_d, w->list_i, w->tied, w->hashes, w->sel_key, w->sel_id);
+    cs.pool_d = ds; cs.n_pool = N;
+    for (int64_t r = r0; r < r1; r++) {
+        int64_t b = row_list[r];
+        tie_search_row(&cs, tie_row_of(random, ha, hb, (uint64_t)(row0 + b)), buf, candidates + b * K);
+    }
+}
+
+/* The pairs of situation u: its distinct candidate entries (a padded candidate counts as entry
+   0), numbered in order of first appearance (pair_entry), and the pair of each local slot
+   (r - row_start[u]) K + c (slot_pair). Returns the number of pairs. */
+static int64_t pair_table(lq_workspace* w, int64_t u) {
+    int64_t K = w->a.K, n_pairs = 0, r0 = w->row_start[u], r1 = w->row_start[u + 1];
+    const int64_t *candidates = w->a.candidates, *row_list = w->row_list;
+    int64_t *stamp = w->stamp, *pair_of = w->pair_of, *pair_entry = w->pair_entry, *slot_pair = w->slot_pair;
+    for (int64_t r = r0; r < r1; r++) {
+        int64_t b = row_list[r];
+        for (int64_t c = 0; c < K; c++) {
+            int64_t e = candidates[b * K + c];
+            if (e < 0) e = 0;
+            if (stamp[e] != u) { stamp[e] = u; pair_of[e] = n_pairs; pair_entry[n_pairs++] = e; }
+            slot_pair[(r - r0) * K + c] = pair_of[e];
+        }
+    }
+    return n_pairs;
+}
+
+/* Every similar set of situation u: one scan and one tie state per pair, then the sets of its
+   slots (each by its own tie keys). */
+static void scan_pairs(lq_workspace* w, int64_t u, const float* ds, int64_t n_pairs) {
+    int64_t K = w->a.K, r0 = w->row_start[u];
+    int64_t *slot_start = w->slot_start, *slot_list = w->slot_list, *slot_pair = w->slot_pair;
+    const int64_t *row_list = w->row_list, *pair_entry = w->pair_entry;
+    /* slots of each pair (CSR over the local slots (r - row_start[u]) K + c) */
+    int64_t n_slots = (w->row_start[u + 1] - r0) * K;
+    for (int64_t p = 0; p <= n_pairs; p++) slot_start[p] = 0;
+    for (int64_t s = 0; s < n_slots; s++) slot_start[slot_pair[s] + 1]++;
+    for (int64_t p = 0; p < n_pairs; p++) slot_start[p + 1] += slot_start[p];
+    for (int64_t s = 0; s < n_slots; s++) slot_list[slot_start[slot_pair[s]]++] = s;
+    for (int64_t p = n_pairs; p > 0; p--) slot_start[p] = slot_start[p - 1];
+    slot_start[0] = 0;
+    for (int64_t p = 0; p < n_pairs; p++) {
+        int64_t e = pair_entry[p];
+        pair_scan(w, ds, e, w->sd, w->si);
+        tie_search ks;
+        pair_ties(&ks, w, ds, e, w->sd, w->si);
+        for (int64_t q = slot_start[p]; q < slot_start[p + 1]; q++) {
+            int64_t local = slot_list[q], b = row_list[r0 + local / K], c = local % K;
+            similar_set(w, &ks, b, c);
+        }
+    }
+}
+
+/* The bounds of the rows of situation u and the action comparator: -inf for a set without a
+   valid entry and for a padded candidate; best = the first candidate of the greatest bound. */
+static void aggregate(lq_workspace* w, int64_t u) {
+    int64_t K = w->a.K, k = w->a.k, aggregation = w->a.aggregation, r0 = w->row_start[u], r1 = w->row_start[u + 1];
+    const int64_t *candidates = w->a.candidates, *similar = w->a.similar, *row_list = w->row_list;
+    const float* U = w->a.utilities;
+    float* bounds = w->a.bounds;
+    int64_t* best = w->a.best;
+    for (int64_t r = r0; r < r1; r++) {
+        int64_t b = row_list[r], choice = 0;
+        for (int64_t c = 0; c < K; c++) {
+            float value = candidates[b * K + c] >= 0 ? set_bound(similar + (b * K + c) * k, k, U, aggregation) : -INFINITY;
+            bounds[b * K + c] = value;
+            if (value > bounds[b * K + choice]) choice = c;
+        }
+        best[b] = choice;
+    }
+}
+
+/* The min aggregation's choice for the rows of situation u, row by row, candidates in order: a
+   candidate is searched only when its bound could beat the best so far (bound_refuted); its
+   pair's scan is done once. The same best as scan_pairs then aggregate. */
+static void pruned_choice(lq_workspace* w, int64_t u, const float* ds, int64_t n_pairs) {
+    const lq_lazy_args* a = &w->a;
+    int64_t K = a->K, N = a->N, ws = w->ws;
+    memset(w->pair_done, 0, (size_t)n_pairs);
+    memset(w->pair_refuted, -1, (size_t)(n_pairs * MAX_LEVELS));
+    for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
+        int64_t b = w->row_list[r], choice = 0;
+        float vstar = -INFINITY;
+        for (int64_t c = 0; c < K; c++) {
+            int64_t e = a->candidates[b * K + c];
+            if (e < 0) continue;  /* padding: -inf, never above the best */
+            int64_t p = w->pair_of[e];
+            if (c > 0 && vstar > -INFINITY) {
+                int64_t level = utility_level(w, vstar);
+                if (level >= 0 && w->level_count[level] * 4 <= N) {
+                    int8_t* known = w->pair_refuted + p * MAX_LEVELS + level;
+                    if (*known < 0) *known = (int8_t)bound_refuted(w, ds, e, vstar, level);
+                    if (*known) continue;
+                }
+            }
+            float* sd = w->pair_d + p * ws;
+            int64_t* si = w->pair_i + p * ws;
+            if (!w->pair_done[p]) {
+                pair_scan(w, ds, e, sd, si);
+                w->pair_done[p] = 1;
+            }
+            tie_search ks;
+            pair_ties(&ks, w, ds, e, sd, si);
+            similar_set(w, &ks, b, c);
+            float value = set_bound(a->similar + (b * K + c) * a->k, a->k, a->utilities, 1);
+            if (value > vstar) { choice = c; vstar = value; }  /* the first greatest bound */
+        }
+        a->best[b] = choice;
+    }
+}
+
+/* The chosen candidate's action (the first candidate when none is valid): chosen (B, 2). */
+static void gather_chosen(const lq_workspace* w) {
+    int64_t B = w->a.B, K = w->a.K;
+    const int64_t *candidates = w->a.candidates, *best = w->a.best;
+    const float* table = w->a.action_table;
+    float* chosen = w->a.chosen;
+    for (int64_t b = 0; b < B; b++) {
+        int64_t e = candidates[b * K + best[b]];
+        e = e < 0 ? 0 : e;
+        chosen[2 * b] = table[2 * e]; chosen[2 * b + 1] = table[2 * e + 1];
+    }
+}
+
+/* ------------------------------------------------------------------ the decision
+   The two searches of a lazy-Q decision (DESIGN §4) for robots Q (B, D), rows row0 .. row0 + B - 1
+   of the call: candidates (B, K), the K nearest entries by situation; similar (B, K, k), for each
+   (robot, candidate c) the k nearest entries to the key [s, A[max(c, 0)]] in the key space
+   [s_i, A_i] (A: the weighted actions, (N, 2)). Each search breaks ties by its rule and seeds as
+   lazyq_torch.matchers.ties does (key rows: (row0 + b) K + c), over the distances the kernel
+   searches compute, so the result equals two searches of the kernel matchers bit for bit.
+
+   Per distinct situation (robots with bit-equal situations share everything but their tie
+   keys): the dense situation distances ds (8 queries at a time), the candidates from them, and
+   for each distinct candidate entry e one scan of the key distances ds_i + |y_e - y_i|_1 that
+   admits only entries below a bound of the k-th distance: the largest key distance of e's
+   precomputed near entries (neighbours (N, k), or NULL for no bound). A boundary tie gathers
+   every entry at the k-th distance once per distinct search; each row then picks its own.
+   Y: the weighted actions by column (2, N). block_cols: lq_block_columns of P, or NULL (then
+   computed here when D <= 64). candidates, similar, bounds, best may be NULL (then
+   allocated here); with chosen (B, 2) given, the chosen candidates' rows of action_table. With
+   the min aggregation and neither similar nor bounds asked for, a robot's candidates are taken
+   in order and one is searched only when its bound could exceed the best so far (see
+   bound_refuted): the same choice, most scans skipped. Returns 0, -1 without memory, -2 for a
+   non-finite query. */
+static int64_t lazy_sets(const lq_lazy_args* args) {
+    if (args->B <= 0) return 0;
+    for (int64_t i = 0; i < args->B * args->D; i++) if (!isfinite(args->Q[i])) return -2;
+    lq_workspace w;
+    int64_t status = -1;
+    if (workspace_init(&w, args) == 0 && distinct_situations(&w) == 0) {
+        for (int64_t g0 = 0; g0 < w.U; g0 += 8) {
+            int64_t G = w.U - g0 < 8 ? w.U - g0 : 8;
+            situation_distances(&w, g0, G);
+            for (int64_t g = 0; g < G; g++) {
+                int64_t u = g0 + g;
+                const float* ds = w.ds8 + g * w.Np;
+                candidates_of(&w, u, ds);
+                int64_t n_pairs = pair_table(&w, u);
+                if (w.prune) {
+                    pruned_choice(&w, u, ds, n_pairs);
+                } else {
+                    scan_pairs(&w, u, ds, n_pairs);
+                    if (w.a.aggregation) aggregate(&w, u);
+                }
+            }
+        }
+        if (w.a.aggregation && w.a.chosen) gather_chosen(&w);
+        status = 0;
+    }
+    workspace_free(&w);
+    return status;
+}
+
+/* The exported call: lazy_sets with its arguments one by one (the ctypes signature of
+   lazyq_torch.lazy.kernel). */
+int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const float* A, const float* Y,
+                     const int64_t* neighbours, int64_t N, int64_t K, int64_t k, int64_t random_c, uint32_t ca, uint32_t cb,
+                     int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
+                     int64_t* candidates, int64_t* similar, const float* utilities, int64_t aggregation,
+                     float* bounds, int64_t* best, const float* action_table, float* chosen,
+                     const uint64_t* block_cols) {
+    lq_lazy_args args = {
+        .Q = Q, .B = B, .D = D, .P = P, .A = A, .Y = Y, .neighbours = neighbours, .N = N, .K = K, .k = k,
+        .random_c = (int)random_c, .random_s = (int)random_s, .ca = ca, .cb = cb, .sa = sa, .sb = sb, .row0 = row0,
+        .candidates = candidates, .similar = similar, .utilities = utilities, .aggregation = aggregation,
+        .bounds = bounds, .best = best, .action_table = action_table, .chosen = chosen, .block_cols = block_cols,
+    };
+    return lazy_sets(&args);
+}
