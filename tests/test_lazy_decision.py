@@ -235,3 +235,35 @@ def test_fused_true_needs_a_delegating_matcher(team_memory):
 @pytest.mark.parametrize("name", LAZY_CONFIGS)
 def test_every_lazy_config_on_cuda(name, team_memory):
     check_policy(lambda: lazy(name, team_memory.to("cuda")), situations_of().to("cuda"))
+
+
+@needs_kernels
+@pytest.mark.parametrize("aggregation", ["min", "mean", "max"])
+def test_kernel_mean_order_equals_the_torch_comparator(aggregation):
+    """LazyKernel with order="mean" (search and choose) picks rule.compare's candidate, on
+    few utility levels (most bounds tie) and non-integer values (means summed in set order)."""
+    from lazyq_torch.lazy.kernel import LazyKernel
+    from lazyq_torch.lazy.rule import Sets, compare
+    from lazyq_torch.aggregators import Aggregator
+    from lazyq_torch.testing import sensor_situations
+
+    generator = torch.Generator().manual_seed(7)
+    situations = sensor_situations((400,), 16, seed=3)
+    queries = torch.cat([sensor_situations((60,), 16, seed=4), situations[:20]])
+    actions = torch.rand((400, 2), generator=generator)
+    values = torch.randint(-1, 2, (400,), generator=generator).float() + 0.1 * torch.rand(400, generator=generator)
+    kernel = LazyKernel(situations, actions, utilities=values)
+    rules = [("random", (11, 12)), ("random", (13, 14))]
+    candidates, similar, bounds, best = kernel.search(queries, 8, 4, candidate_rule=rules[0], key_rule=rules[1],
+                                                      aggregation=aggregation, order="mean")
+    sets = Sets(candidates, actions[candidates.clamp_min(0)], candidates >= 0, similar)
+    from lazyq_torch.lazy.rule import bounds_of
+
+    expected_bounds = bounds_of(values, sets, Aggregator(aggregation))
+    assert torch.equal(bounds, expected_bounds)
+    assert torch.equal(best, compare(expected_bounds, sets, values, "mean"))
+    chosen = kernel.choose(queries, 8, 4, candidate_rule=rules[0], key_rule=rules[1], aggregation=aggregation,
+                           action_table=actions, order="mean")
+    assert torch.equal(chosen, actions[candidates.gather(1, best[:, None]).squeeze(1)])
+    if aggregation != "mean":  # (with mean bounds the mean order changes nothing)
+        assert not torch.equal(best, bounds.argmax(1))  # the order mattered somewhere

@@ -13,8 +13,8 @@
   supports (:meth:`CompiledStages.supports`): exact L1 matchers that delegate, memory candidates
   (grid candidates: their keys searched by the kernel k-NN, scored by torch), any finite
   per-entry values, any situation transform (applied before it), K and
-  k below :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`. The built-in aggregations with the
-  ``nearest`` order are scored in the same call (``mean`` summed in similar-set order, as
+  k below :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`. The built-in aggregations with either
+  comparator order are scored in the same call (``mean`` summed in similar-set order, as
   :func:`~lazyq_torch.aggregators.masked_mean`) (and ``act`` takes
   :meth:`~lazyq_torch.lazy.kernel.LazyKernel.choose`, which prunes hopeless candidates under
   ``min``); other aggregators and orders are scored by the torch stages over its sets.
@@ -198,7 +198,7 @@ class CompiledStages:
             self.neighbours = kernels.l1_topk(keys, kernels.pack(keys), len(memory), rule.set_size)[1]
         self.weighted_actions = rule.action_weight * memory.actions
         self.kernel = LazyKernel(memory.situations, self.weighted_actions, neighbours=self.neighbours)
-        self.aggregation = builtin_aggregation(rule) if rule.order == "nearest" else None
+        self.aggregation = builtin_aggregation(rule)
         self.grid = self.packed_keys = None
         if rule.candidates == "grid":
             # Grid actions are no memory entry's: their keys are searched by the kernel k-NN over
@@ -247,7 +247,8 @@ class CompiledStages:
         # run faster on one (DESIGN §8: two threads stall when another process holds a core).
         with torch_threads(1 if torch.get_num_threads() > 1 else None):
             return self.kernel.search(situations, self.rule.width, self.rule.set_size, candidate_rule=rules[0],
-                                      key_rule=rules[1], aggregation=aggregation, n_threads=threads)
+                                      key_rule=rules[1], aggregation=aggregation, order=self.rule.order,
+                                      n_threads=threads)
 
     def sets(self, situations: Tensor) -> Sets:
         if self.grid is not None:
@@ -295,7 +296,7 @@ class CompiledStages:
         try:
             return self.kernel.choose(situations.contiguous(), self.rule.width, self.rule.set_size,
                                       candidate_rule=rules[0], key_rule=rules[1], aggregation=self.aggregation,
-                                      action_table=self.memory.actions)
+                                      action_table=self.memory.actions, order=self.rule.order)
         except ValueError:
             if not all_finite(situations):
                 raise ValueError("situations must be finite (got NaN or inf)") from None

@@ -29,6 +29,11 @@ from lazyq_torch.matchers.kernels import AGGREGATIONS, HEAP_MAX_WIDTH, _as_queri
 CSRC = Path(__file__).resolve().parent / "csrc"
 """The C file of the decision (``decision.c``)."""
 
+ORDERS = ("nearest", "mean")
+"""The comparator orders among equal bounds the kernel computes."""
+ORDER_MEAN = 8
+"""Added to an aggregation's code for the ``"mean"`` order (``decision.c``)."""
+
 _I64 = ctypes.c_int64
 _PTR = ctypes.c_void_p
 
@@ -102,7 +107,7 @@ class LazyKernel:
             self.neighbours = neighbours
 
     def search(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
-               key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None,
+               key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None, order: str = "nearest",
                n_threads: int | None = None) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """Both searches of a lazy-Q decision in one call, ties broken as the matchers break them.
 
@@ -122,6 +127,9 @@ class LazyKernel:
             aggregation: ``"min"``, ``"mean"`` or ``"max"`` to also compute the bounds and the
                 comparator's choice in the kernel (needs the utilities), as
                 :class:`~lazyq_torch.aggregators.Aggregator` and ``LazyQPolicy`` do.
+            order: the comparator's order among equal bounds, ``"nearest"`` (the first) or
+                ``"mean"`` (the greatest mean of the similar set first, as
+                :func:`lazyq_torch.lazy.rule.compare`).
 
         Returns:
             candidates (B, K) and similar (B, K, k) int64 entry indices, padded with -1; with an
@@ -131,7 +139,7 @@ class LazyKernel:
         lib = library()
         queries = _as_queries(queries, self.dim)
         n_queries, n_keys = queries.shape[0], self.n_keys
-        K, k, code = self._check_call(n_candidates, set_size, aggregation)
+        K, k, code = self._check_call(n_candidates, set_size, aggregation, order)
         candidates = torch.empty((n_queries, K), dtype=torch.int64)
         similar = torch.empty((n_queries, K, k), dtype=torch.int64)
         bounds = torch.empty((n_queries, K), dtype=torch.float32) if code else None
@@ -155,8 +163,10 @@ class LazyKernel:
         native.run_parallel(task, n_queries, self.parts(n_queries, K, n_threads))
         return candidates, similar, bounds, best
 
-    def _check_call(self, n_candidates: int, set_size: int, aggregation: str | None) -> tuple[int, int, int]:
-        """K, k and the aggregation's code (0: none) of a call, or ``ValueError``."""
+    def _check_call(self, n_candidates: int, set_size: int, aggregation: str | None,
+                    order: str = "nearest") -> tuple[int, int, int]:
+        """K, k and the aggregation's code (0: none; + 8 for the ``"mean"`` order) of a call, or
+        ``ValueError``."""
         K, k = int(n_candidates), int(set_size)
         if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
             raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
@@ -166,7 +176,9 @@ class LazyKernel:
             return K, k, 0
         if aggregation not in AGGREGATIONS or self.utilities is None:
             raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got {aggregation!r}")
-        return K, k, AGGREGATIONS[aggregation]
+        if order not in ORDERS:
+            raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
+        return K, k, AGGREGATIONS[aggregation] | (ORDER_MEAN if order == "mean" else 0)
 
     def parts(self, n_queries: int, n_candidates: int, n_threads: int | None = None) -> int:
         """How many threads :meth:`search` splits a batch of ``n_queries`` over (1: one call,
@@ -175,7 +187,8 @@ class LazyKernel:
         return _parts(work, max(int(n_queries), 1), n_threads)
 
     def choose(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
-               key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor) -> Tensor:
+               key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor,
+               order: str = "nearest") -> Tensor:
         """Only the decision of :meth:`search` with an aggregation: ``action_table[candidates[b,
         best[b]].clamp(min=0)]`` (B, 2), gathered in the call, in one thread, nothing else returned
         (the per-step path of ``LazyQPolicy.act``). With ``"min"``, a robot's candidates are
@@ -193,7 +206,7 @@ class LazyKernel:
         n_queries = queries.shape[0]
         if aggregation is None:
             raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got None")
-        K, k, code = self._check_call(n_candidates, set_size, aggregation)
+        K, k, code = self._check_call(n_candidates, set_size, aggregation, order)
         if not (queries.dtype == torch.float32 and queries.device.type == "cpu" and queries.is_contiguous()
                 and queries.ndim == 2 and queries.shape[1] == self.dim):
             raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")

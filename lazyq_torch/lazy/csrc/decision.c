@@ -289,8 +289,11 @@ static void tie_search_row(tie_search* s, tie_row t, tentry* buf, int64_t* out) 
 
 /* ------------------------------------------------------------------ aggregation
    lazyq_torch.aggregators over the utilities U of a similar set, as LazyQPolicy computes them
-   with torch: aggregation 1 = min, 2 = mean (sum / count; exact sums of the integer utilities),
-   3 = max. The bound of one similar set (k entries, -1 padding): -inf without a valid entry. */
+   with torch: aggregation 1 = min, 2 = mean (sum in set order / count, as masked_mean),
+   3 = max; plus ORDER_MEAN: the comparator orders equal bounds by the set's mean (the "mean"
+   order of lazyq_torch.lazy.rule.compare). The bound of one similar set (k entries, -1
+   padding): -inf without a valid entry. */
+#define ORDER_MEAN 8
 static inline float set_bound(const int64_t* set, int64_t k, const float* U, int64_t aggregation) {
     float acc = aggregation == 1 ? INFINITY : (aggregation == 3 ? -INFINITY : 0.0f);
     int64_t count = 0;
@@ -652,17 +655,28 @@ static void scan_pairs(lq_workspace* w, int64_t u, const float* ds, int64_t n_pa
 /* The bounds of the rows of situation u and the action comparator: -inf for a set without a
    valid entry and for a padded candidate; best = the first candidate of the greatest bound. */
 static void aggregate(lq_workspace* w, int64_t u) {
-    int64_t K = w->a.K, k = w->a.k, aggregation = w->a.aggregation, r0 = w->row_start[u], r1 = w->row_start[u + 1];
+    int64_t K = w->a.K, k = w->a.k, r0 = w->row_start[u], r1 = w->row_start[u + 1];
+    int64_t aggregation = w->a.aggregation & ~(int64_t)ORDER_MEAN, by_mean = (w->a.aggregation & ORDER_MEAN) != 0;
     const int64_t *candidates = w->a.candidates, *similar = w->a.similar, *row_list = w->row_list;
     const float* U = w->a.utilities;
     float* bounds = w->a.bounds;
     int64_t* best = w->a.best;
     for (int64_t r = r0; r < r1; r++) {
         int64_t b = row_list[r], choice = 0;
+        float choice_mean = -INFINITY;
         for (int64_t c = 0; c < K; c++) {
-            float value = candidates[b * K + c] >= 0 ? set_bound(similar + (b * K + c) * k, k, U, aggregation) : -INFINITY;
+            const int64_t* set = similar + (b * K + c) * k;
+            float value = candidates[b * K + c] >= 0 ? set_bound(set, k, U, aggregation) : -INFINITY;
             bounds[b * K + c] = value;
-            if (value > bounds[b * K + choice]) choice = c;
+            if (!by_mean) {
+                if (value > bounds[b * K + choice]) choice = c;
+                continue;
+            }
+            /* the first candidate of the greatest (bound, mean), lexicographically */
+            float mean = set_bound(set, k, U, 2);
+            if (c == 0 || value > bounds[b * K + choice] || (value == bounds[b * K + choice] && mean > choice_mean)) {
+                choice = c; choice_mean = mean;
+            }
         }
         best[b] = choice;
     }
