@@ -214,6 +214,7 @@ class CompiledStages:
         self.values = values
         self.kernel = LazyKernel(self.memory.situations, self.weighted_actions, utilities=values,
                                  neighbours=self.neighbours)
+        self._one_call: dict[tuple[int, int], bool] = {}
 
     def _rules(self) -> list[tuple[str, tuple[int, int]]]:
         """Each matcher's tie rule and the seeds of this call (one draw from its generator)."""
@@ -283,9 +284,14 @@ class CompiledStages:
     def chooses_in_one_call(self, n_queries: int) -> bool:
         """Whether ``act`` takes :meth:`LazyKernel.choose` for this many robots: scoring in the
         kernel, float32 contiguous actions, and a batch the kernel would run in one part."""
-        actions = self.memory.actions
-        return (self.aggregation is not None and actions.dtype == torch.float32 and actions.is_contiguous()
-                and self.kernel.parts(n_queries, self.rule.width, self._threads()) == 1)
+        key = (n_queries, self._threads())
+        known = self._one_call.get(key)
+        if known is None:
+            actions = self.memory.actions
+            known = (self.aggregation is not None and actions.dtype == torch.float32 and actions.is_contiguous()
+                     and self.kernel.parts(n_queries, self.rule.width, key[1]) == 1)
+            self._one_call[key] = known
+        return known
 
     def act(self, situations: Tensor) -> Tensor:
         if not self.chooses_in_one_call(situations.shape[0]):
@@ -294,7 +300,7 @@ class CompiledStages:
             return self.decide(situations)[0]
         rules = self._rules()
         try:
-            return self.kernel.choose(situations.contiguous(), self.rule.width, self.rule.set_size,
+            return self.kernel.choose(situations if situations.is_contiguous() else situations.contiguous(), self.rule.width, self.rule.set_size,
                                       candidate_rule=rules[0], key_rule=rules[1], aggregation=self.aggregation,
                                       action_table=self.memory.actions, order=self.rule.order)
         except ValueError:

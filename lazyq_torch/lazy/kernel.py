@@ -105,6 +105,10 @@ class LazyKernel:
             if self.n_keys and not bool(((neighbours >= -1) & (neighbours < self.n_keys)).all()):
                 raise ValueError("neighbours must hold entry indices in [0, N) or -1")
             self.neighbours = neighbours
+        # The addresses of the frozen tensors, for the per-step calls (the tensors live as long as self).
+        self._pointers = tuple(None if t is None else t.data_ptr() for t in (
+            self.packed, self.actions, self.columns, self.neighbours, self.utilities, self.block_columns))
+        self._checked_table: Tensor | None = None
 
     def search(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
                key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None, order: str = "nearest",
@@ -210,19 +214,20 @@ class LazyKernel:
         if not (queries.dtype == torch.float32 and queries.device.type == "cpu" and queries.is_contiguous()
                 and queries.ndim == 2 and queries.shape[1] == self.dim):
             raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")
-        if not (action_table.dtype == torch.float32 and action_table.is_contiguous()
-                and tuple(action_table.shape) == (self.n_keys, 2)):
-            raise ValueError(f"action_table must be a contiguous float32 tensor of shape ({self.n_keys}, 2)")
+        if action_table is not self._checked_table:
+            if not (action_table.dtype == torch.float32 and action_table.device.type == "cpu"
+                    and action_table.is_contiguous() and tuple(action_table.shape) == (self.n_keys, 2)):
+                raise ValueError(f"action_table must be a contiguous float32 tensor of shape ({self.n_keys}, 2)")
+            self._checked_table = action_table
         chosen = torch.empty((n_queries, 2), dtype=torch.float32)
         if n_queries == 0:
             return chosen
         (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
+        packed, actions, columns, neighbours, utilities, block_columns = self._pointers
         _check_lazy(lib.lq_lazy_sets(
-            queries.data_ptr(), n_queries, self.dim, self.packed.data_ptr(), self.actions.data_ptr(),
-            self.columns.data_ptr(), None if self.neighbours is None else self.neighbours.data_ptr(), self.n_keys, K, k,
-            int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, 0, None, None,
-            self.utilities.data_ptr(), code, None, None, action_table.data_ptr(),
-            chosen.data_ptr(), None if self.block_columns is None else self.block_columns.data_ptr()))
+            queries.data_ptr(), n_queries, self.dim, packed, actions, columns, neighbours, self.n_keys, K, k,
+            int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, 0, None, None, utilities, code, None,
+            None, action_table.data_ptr(), chosen.data_ptr(), block_columns))
         return chosen
 
 

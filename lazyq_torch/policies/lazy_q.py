@@ -254,6 +254,10 @@ class LazyQPolicy(Policy):
         """Args: situations (..., D). Returns: actions (..., 2), normalised (what ``decide``
         chooses; on the compiled path in one call that also checks finiteness)."""
         situations = torch.as_tensor(situations)
+        if (self._device == situations.device and situations.dtype == torch.float32 and situations.ndim >= 1
+                and situations.shape[-1] == self.memory.dim and self.situation_dim is None
+                and self.rule.ring_smoothing == 0):  # the per-step case: nothing to convert
+            return self.backend.act(situations.reshape(-1, situations.shape[-1])).view(*situations.shape[:-1], 2)
         queries = self._queries(situations)
         self._prepare(queries.device)
         return self.backend.act(queries).reshape(*situations.shape[:-1], 2)
