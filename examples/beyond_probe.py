@@ -10,7 +10,7 @@ hopeless one in minutes, before the full study (``lazyq experiment=beyond``) jud
     python examples/beyond_probe.py --runs 8 \\
         --variant '{}' --variant '{"ring_smoothing": 2.0, "utility": "count", "aggregation": "mean"}'
 
-Each ``--variant`` is a JSON object of :class:`~lazyq_torch.policies.lazy_variants.VariantLazyQPolicy`
+Each ``--variant`` is a JSON object of :class:`~lazyq_torch.policies.LazyQPolicy`
 keyword arguments (``{}`` is the paper's rule).
 """
 
@@ -24,7 +24,7 @@ import torch
 from lazyq_torch.experiments.runner import rollout
 from lazyq_torch.memory import explore
 from lazyq_torch.policies import CenterOfGravityPolicy, RandomPolicy
-from lazyq_torch.policies.lazy_variants import VariantLazyQPolicy
+from lazyq_torch.policies import LazyQPolicy
 from lazyq_torch.sim import CMOMMT
 
 
@@ -45,7 +45,7 @@ def probe(variants: list[dict], n_runs: int, n_steps: int = 1000, seed: int = 7)
         results["center_of_gravity"].append(float(cog[0]))
         memory = fig9_memory(run)
         for options in variants:
-            policy = VariantLazyQPolicy(memory, **options)
+            policy = LazyQPolicy(memory, **options)
             performance = rollout(world, policy, n_steps, seed=seed).performance
             results.setdefault(json.dumps(options, sort_keys=True), []).append(float(performance[0]))
         print(f"run {run}: " + ", ".join(f"{v[-1]:.3f}" for v in results.values()), flush=True)
@@ -57,7 +57,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=8)
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--variant", action="append", type=json.loads, default=None,
-                        help="JSON keyword arguments of VariantLazyQPolicy (repeatable)")
+                        help="JSON keyword arguments of LazyQPolicy (repeatable)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     results = probe(args.variant or [{}], args.runs, args.steps)

@@ -110,7 +110,7 @@ RULES: dict[str, Rule] = {
     "robot_weight": Rule("float", low=0),
     "shared_target_weight": _PROB,
     "progress": Rule("choice", choices=("auto", True, False)),
-    # lazy variants (lazyq_torch.policies.lazy_variants, docs/beyond.md)
+    # lazy variants: stage options of LazyQPolicy (lazyq_torch/lazy, docs/beyond.md)
     "utility": Rule("choice", choices=("sign", "count")),
     "discount": Rule("float", low=0, high=1, high_open=True),
     "n_sweeps": Rule("int", low=0),
