@@ -11,8 +11,8 @@
   :class:`~lazyq_torch.lazy.kernel.LazyKernel`, equal bit for bit to the generic path over
   kernel matchers (key distances summed exactly as a plain L1 search of ``[s, w a_c]``). It
   supports (:meth:`CompiledStages.supports`): exact L1 matchers that delegate, memory candidates
-  (grid candidates: their keys searched by the kernel k-NN, scored by torch), any finite
-  per-entry values, any situation transform (applied before it), K and
+  or given ones (an action grid, each robot's order drawn as the torch stages draw it), any
+  finite per-entry values, any situation transform (applied before it), K and
   k below :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`. The built-in aggregations with either
   comparator order are scored in the same call (``mean`` summed in similar-set order, as
   :func:`~lazyq_torch.aggregators.masked_mean`) (and ``act`` takes
@@ -199,13 +199,12 @@ class CompiledStages:
         self.weighted_actions = rule.action_weight * memory.actions
         self.kernel = LazyKernel(memory.situations, self.weighted_actions, neighbours=self.neighbours)
         self.aggregation = builtin_aggregation(rule)
-        self.grid = self.packed_keys = None
+        self.grid = self.weighted_grid = None
         if rule.candidates == "grid":
-            # Grid actions are no memory entry's: their keys are searched by the kernel k-NN over
-            # the packed keys [s_i, w a_i] (the sums of a plain L1 search, as the fused scans).
-            self.grid = rule.grid.to(torch.float32)
-            self.packed_keys = kernels.pack(memory.keys(rule.action_weight))
-            self.aggregation = None
+            # Grid actions are no memory entry's: the kernel takes them as given candidates (in
+            # each robot's order, drawn here with the situation matcher's tie rule).
+            self.grid = rule.grid.to(torch.float32).contiguous()
+            self.weighted_grid = (rule.action_weight * self.grid).contiguous()
         self.values: Optional[Tensor] = None
 
     def set_values(self, values: Tensor) -> None:
@@ -215,14 +214,6 @@ class CompiledStages:
         self.kernel = LazyKernel(self.memory.situations, self.weighted_actions, utilities=values,
                                  neighbours=self.neighbours)
         self._one_call: dict[tuple[int, int], bool] = {}
-
-    def _rules(self) -> list[tuple[str, tuple[int, int]]]:
-        """Each matcher's tie rule and the seeds of this call (one draw from its generator)."""
-        rules = []
-        for matcher in (self.situation_matcher, self.key_matcher):
-            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
-            rules.append((matcher.tie_break, seeds))
-        return rules
 
     def _threads(self) -> int:
         """Threads of a large call: the situation matcher's setting, else the caller's torch setting."""
@@ -241,7 +232,25 @@ class CompiledStages:
         return search_with_ties(raw_search, queries, int(width), n_keys, tie_break=matcher.tie_break,
                                 generator=matcher.generator)[1]
 
+    def _given(self, n_rows: int) -> tuple[Optional[Tensor], Optional[Tensor]]:
+        """Grid candidates: each robot's order (one seed draw of the situation matcher), as the
+        torch stages draw it; else (None, None)."""
+        if self.grid is None:
+            return None, None
+        order, _, _ = grid_candidates(self.grid, n_rows, self.situation_matcher, torch.device("cpu"))
+        return order, self.weighted_grid
+
+    def _rules(self) -> list[tuple[str, tuple[int, int]]]:
+        """Each matcher's tie rule and the seeds of this call (one draw from its generator; with
+        grid candidates the situation matcher's draw orders the grid instead, see :meth:`_given`)."""
+        rules = []
+        for matcher in (self.situation_matcher, self.key_matcher)[1 if self.grid is not None else 0:]:
+            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
+            rules.append((matcher.tie_break, seeds))
+        return rules if self.grid is None else [("index", (0, 0))] + rules
+
     def _search(self, situations: Tensor, aggregation: Optional[str]):
+        given, candidate_actions = self._given(situations.shape[0])
         rules = self._rules()
         threads = self._threads()
         # The kernel splits a large call over the threads itself; the small torch ops around it
@@ -249,37 +258,19 @@ class CompiledStages:
         with torch_threads(1 if torch.get_num_threads() > 1 else None):
             return self.kernel.search(situations, self.rule.width, self.rule.set_size, candidate_rule=rules[0],
                                       key_rule=rules[1], aggregation=aggregation, order=self.rule.order,
-                                      n_threads=threads)
+                                      n_threads=threads, given=given, candidate_actions=candidate_actions)
 
     def sets(self, situations: Tensor) -> Sets:
-        if self.grid is not None:
-            return self._grid_sets(situations)
         candidates, similar, _, _ = self._search(situations, None)
-        return Sets(candidates, self.memory.actions[candidates.clamp_min(0)], candidates >= 0, similar)
-
-    def _grid_sets(self, situations: Tensor) -> Sets:
-        ids, actions, valid = grid_candidates(self.grid, situations.shape[0], self.situation_matcher,
-                                              situations.device)
-        B, K, _ = actions.shape
-        keys = torch.cat((situations[:, None, :].expand(B, K, -1), self.rule.action_weight * actions), dim=-1)
-        keys = keys.reshape(B * K, keys.shape[-1]).to(torch.float32).contiguous()
-        packed, n_keys, threads = self.packed_keys, self.kernel.n_keys, self._threads()
-
-        def raw_search(rows: Tensor, width: int) -> tuple[Tensor, Tensor]:
-            return kernels.l1_topk(rows, packed, n_keys, width, n_threads=threads)
-
-        if B == 0:
-            similar = torch.empty((0, K, self.rule.set_size), dtype=torch.int64)
-        else:
-            similar = search_with_ties(raw_search, keys, self.rule.set_size, n_keys, tie_break=self.key_matcher.tie_break,
-                                       generator=self.key_matcher.generator)[1].reshape(B, K, self.rule.set_size)
-        return Sets(ids, actions, valid, similar)
+        actions = (self.grid if self.grid is not None else self.memory.actions)[candidates.clamp_min(0)]
+        return Sets(candidates, actions, candidates >= 0, similar)
 
     def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
         if self.aggregation is None:  # a custom aggregator or order: torch scoring of the kernel's sets
             return lazy_rule.decide(self, self.rule, self.values, situations)
         candidates, _, bounds, best = self._search(situations, self.aggregation)
-        return self.memory.actions[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)], bounds
+        table = self.grid if self.grid is not None else self.memory.actions
+        return table[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)], bounds
 
     def chooses_in_one_call(self, n_queries: int) -> bool:
         """Whether ``act`` takes :meth:`LazyKernel.choose` for this many robots: scoring in the
@@ -298,11 +289,14 @@ class CompiledStages:
             if not all_finite(situations):
                 raise ValueError("situations must be finite (got NaN or inf)")
             return self.decide(situations)[0]
+        given, candidate_actions = self._given(situations.shape[0])
         rules = self._rules()
         try:
-            return self.kernel.choose(situations if situations.is_contiguous() else situations.contiguous(), self.rule.width, self.rule.set_size,
-                                      candidate_rule=rules[0], key_rule=rules[1], aggregation=self.aggregation,
-                                      action_table=self.memory.actions, order=self.rule.order)
+            return self.kernel.choose(situations if situations.is_contiguous() else situations.contiguous(),
+                                      self.rule.width, self.rule.set_size, candidate_rule=rules[0], key_rule=rules[1],
+                                      aggregation=self.aggregation, order=self.rule.order,
+                                      action_table=self.memory.actions if self.grid is None else self.grid,
+                                      given=given, candidate_actions=candidate_actions)
         except ValueError:
             if not all_finite(situations):
                 raise ValueError("situations must be finite (got NaN or inf)") from None

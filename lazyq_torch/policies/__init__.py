@@ -3,13 +3,7 @@
 from lazyq_torch.policies.acmommt import ACMOMMTPolicy
 from lazyq_torch.policies.base import Policy
 from lazyq_torch.policies.center_of_gravity import CenterOfGravityPolicy
+from lazyq_torch.policies.lazy_q import LazyQPolicy
 from lazyq_torch.policies.random import RandomPolicy
 
-__all__ = ["Policy", "RandomPolicy", "CenterOfGravityPolicy", "ACMOMMTPolicy"]
-
-try:  # the lazy learner needs the matchers and the memory, written alongside
-    from lazyq_torch.policies.lazy_q import LazyQPolicy  # noqa: F401
-
-    __all__.append("LazyQPolicy")
-except ImportError:  # pragma: no cover - transitional
-    pass
+__all__ = ["Policy", "RandomPolicy", "CenterOfGravityPolicy", "ACMOMMTPolicy", "LazyQPolicy"]

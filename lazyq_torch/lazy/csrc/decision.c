@@ -324,6 +324,9 @@ typedef struct {
     float* bounds; int64_t* best;                 /* (B, K), (B,) or NULL */
     const float* action_table; float* chosen;     /* (N, 2), (B, 2) or NULL */
     const uint64_t* block_cols;                   /* lq_block_columns of P or NULL */
+    const int64_t* given; int64_t n_actions;      /* given candidates (B, K) into A (n_actions, 2),
+                                                     e.g. an action grid; NULL: the K nearest entries
+                                                     (A = the entries' weighted actions, n_actions = N) */
 } lq_lazy_args;
 
 #define MAX_LEVELS 4
@@ -336,6 +339,7 @@ typedef struct {
     int64_t nblocks, Np;                /* key blocks, entries padded to a multiple of LANES */
     uint32_t hca, hcb, hsa, hsb;        /* the seeds' hash states */
     int prune;                          /* the pruned choice (pruned_choice) */
+    int64_t n_ids;                      /* candidate ids: entries (N) or given actions (a.n_actions) */
     const uint64_t* cols;               /* block columns (a.block_cols or own_cols), NULL: dense scans */
     const float *Y0, *Y1;               /* the weighted actions by column, padded to Np with zeros (Yp) */
     /* distinct situations: U of them, Qu (U, D); rows of situation u: row_list[row_start[u] ..) */
@@ -394,7 +398,9 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
     w->hca = seed_state(a->ca); w->hcb = seed_state(a->cb); w->hsa = seed_state(a->sa); w->hsb = seed_state(a->sb);
     /* The decision alone with the min aggregation (no sets or bounds asked for): candidates
        whose bound cannot beat the best so far are not searched (bound_refuted). */
-    w->prune = a->aggregation == 1 && a->chosen && a->utilities && !a->similar && !a->bounds && N > k && k <= 64;
+    w->prune = a->aggregation == 1 && a->chosen && a->utilities && !a->similar && !a->bounds && N > k && k <= 64
+               && !a->given;
+    w->n_ids = a->given && a->n_actions > N ? a->n_actions : N;
     int64_t Np = w->Np, ws = w->ws, wc = w->wc, wmax = w->wmax;
     if (!a->candidates) { WS_ALLOC(w->own_candidates, int64_t, B * K); a->candidates = w->own_candidates; }
     if (!a->similar) { WS_ALLOC(w->own_similar, int64_t, B * K * k); a->similar = w->own_similar; }
@@ -411,7 +417,7 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
     WS_ALLOC(w->ds8, float, 8 * Np); WS_ALLOC(w->Yp, float, 2 * Np);
     WS_ALLOC(w->list_d, float, N); WS_ALLOC(w->list_i, int64_t, N);
     WS_ALLOC(w->tied, uint32_t, N); WS_ALLOC(w->hashes, uint32_t, 2 * N);
-    WS_ALLOC(w->keyd, float, N); WS_ALLOC(w->stamp, int64_t, N); WS_ALLOC(w->pair_of, int64_t, N);
+    WS_ALLOC(w->keyd, float, N); WS_ALLOC(w->stamp, int64_t, w->n_ids); WS_ALLOC(w->pair_of, int64_t, w->n_ids);
     WS_ALLOC(w->cd, float, wc); WS_ALLOC(w->ci, int64_t, wc); WS_ALLOC(w->sd, float, ws); WS_ALLOC(w->si, int64_t, ws);
     WS_ALLOC(w->buf, tentry, wmax + 1); WS_ALLOC(w->sel_key, uint64_t, wmax + 1); WS_ALLOC(w->sel_id, uint32_t, wmax + 1);
     WS_ALLOC(w->pair_entry, int64_t, B * K); WS_ALLOC(w->slot_pair, int64_t, B * K);
@@ -434,6 +440,24 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
    A pair: a situation s (distances ds to the entries) and a candidate entry e, whose key is
    [s, y_e]. */
 
+/* A bound of the k-th key distance of [s, (x0, x1)]: the k-th smallest key distance among the
+   situation's canonical top-wc entries (k of them are within it); +inf with fewer than k. */
+static float nearest_kth(const lq_workspace* w, const float* ds, float x0, float x1) {
+    int64_t k = w->a.k, wc = w->wc, n = 0;
+    float kept[64];
+    if (k > 64) return INFINITY;
+    for (int64_t j = 0; j < wc; j++) {
+        int64_t i = w->ci[j];
+        if (i < 0) continue;
+        float v = key_distance(ds, w->Y0, w->Y1, x0, x1, i);
+        if (n == k && !(v < kept[k - 1])) continue;
+        int64_t pos = n < k ? n++ : k - 1;
+        while (pos > 0 && kept[pos - 1] > v) { kept[pos] = kept[pos - 1]; pos--; }
+        kept[pos] = v;
+    }
+    return n == k ? kept[k - 1] : INFINITY;
+}
+
 /* The canonical top-ws (sd, si) of the key [s, y_e], given the situation's canonical top-wc
    (w->cd, w->ci): only entries below a bound of the k-th distance are admitted (the largest key
    distance of e's precomputed near entries), and when that bound is below the situation's
@@ -452,6 +476,7 @@ static void pair_scan(const lq_workspace* w, const float* ds, int64_t e, float* 
         float v = key_distance(ds, Y0, Y1, x0, x1, i);
         if (v > bound) bound = v;
     }
+    if (!neighbours && w->a.given) bound = nearest_kth(w, ds, x0, x1);
     float admit = isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY;
     if (wc == N || admit <= cd[wc - 1]) {
         /* Every entry outside the situation's canonical top-wc has a situation distance
@@ -561,7 +586,7 @@ static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, floa
    keys): Qu, and the rows of each (CSR: row_start, row_list). Returns 0, or -1 without memory. */
 static int distinct_situations(lq_workspace* w) {
     const float* Q = w->a.Q;
-    int64_t B = w->a.B, D = w->a.D, N = w->a.N;
+    int64_t B = w->a.B, D = w->a.D;
     int64_t *inverse = w->inverse, *first = w->first, *row_start = w->row_start, *row_list = w->row_list;
     int64_t *stamp = w->stamp, U = lq_unique_rows(Q, B, D, inverse, first);
     w->U = U;
@@ -572,7 +597,7 @@ static int distinct_situations(lq_workspace* w) {
     for (int64_t u = 0; u < U; u++) row_start[u + 1] += row_start[u];
     for (int64_t u = 0; u < U; u++) first[u] = row_start[u];
     for (int64_t b = 0; b < B; b++) row_list[first[inverse[b]]++] = b;
-    for (int64_t i = 0; i < N; i++) stamp[i] = -1;
+    for (int64_t i = 0; i < w->n_ids; i++) stamp[i] = -1;
     return 0;
 }
 
@@ -598,6 +623,11 @@ static void candidates_of(lq_workspace* w, int64_t u, const float* ds) {
     uint32_t ha = w->hca, hb = w->hcb;
     tentry* buf = w->buf;
     row_topw(ds, N, w->wc, w->cd, w->ci);
+    if (w->a.given) {  /* the caller's candidates (their order drawn with the candidates' tie rule) */
+        for (int64_t r = r0; r < r1; r++) memcpy(candidates + row_list[r] * K, w->a.given + row_list[r] * K,
+                                                 sizeof(int64_t) * K);
+        return;
+    }
     tie_search cs;
     tie_search_init(&cs, w->cd, w->ci, w->wc, K, w->list_d, w->list_i, w->tied, w->hashes, w->sel_key, w->sel_id);
     cs.pool_d = ds; cs.n_pool = N;
@@ -791,12 +821,13 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                      int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
                      int64_t* candidates, int64_t* similar, const float* utilities, int64_t aggregation,
                      float* bounds, int64_t* best, const float* action_table, float* chosen,
-                     const uint64_t* block_cols) {
+                     const uint64_t* block_cols, const int64_t* given, int64_t n_actions) {
     lq_lazy_args args = {
         .Q = Q, .B = B, .D = D, .P = P, .A = A, .Y = Y, .neighbours = neighbours, .N = N, .K = K, .k = k,
         .random_c = (int)random_c, .random_s = (int)random_s, .ca = ca, .cb = cb, .sa = sa, .sb = sb, .row0 = row0,
         .candidates = candidates, .similar = similar, .utilities = utilities, .aggregation = aggregation,
         .bounds = bounds, .best = best, .action_table = action_table, .chosen = chosen, .block_cols = block_cols,
+        .given = given, .n_actions = given ? n_actions : N,
     };
     return lazy_sets(&args);
 }
