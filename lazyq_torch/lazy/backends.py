@@ -199,6 +199,7 @@ class CompiledStages:
         self.weighted_actions = rule.action_weight * memory.actions
         self.kernel = LazyKernel(memory.situations, self.weighted_actions, neighbours=self.neighbours)
         self.aggregation = builtin_aggregation(rule)
+        self._seeds = torch.empty(2, dtype=torch.int64, device=situation_matcher.generator.device)
         self.grid = self.weighted_grid = None
         if rule.candidates == "grid":
             # Grid actions are no memory entry's: the kernel takes them as given candidates (in
@@ -245,7 +246,7 @@ class CompiledStages:
         grid candidates the situation matcher's draw orders the grid instead, see :meth:`_given`)."""
         rules = []
         for matcher in (self.situation_matcher, self.key_matcher)[1 if self.grid is not None else 0:]:
-            seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else (0, 0)
+            seeds = draw_tie_seeds(matcher.generator, self._seeds) if matcher.tie_break == "random" else (0, 0)
             rules.append((matcher.tie_break, seeds))
         return rules if self.grid is None else [("index", (0, 0))] + rules
 

@@ -69,11 +69,16 @@ def check_tie_break(tie_break: str) -> str:
     return tie_break
 
 
-def draw_tie_seeds(generator: torch.Generator) -> TieSeeds:
+def draw_tie_seeds(generator: torch.Generator, out: Optional[Tensor] = None) -> TieSeeds:
     """The seeds of one search call: two 32-bit integers drawn from ``generator`` (one draw of
-    shape (2,), whatever the data, so the generator's state after a call never depends on it)."""
-    seeds = torch.randint(0, 2**32, (2,), generator=generator, device=generator.device, dtype=torch.int64)
-    first, second = seeds.tolist()
+    shape (2,), whatever the data, so the generator's state after a call never depends on it).
+
+    ``out``: an int64 tensor of shape (2,) on the generator's device to draw into (the same
+    numbers as ``torch.randint``, without allocating one per call).
+    """
+    if out is None:
+        out = torch.empty(2, dtype=torch.int64, device=generator.device)
+    first, second = out.random_(0, 2**32, generator=generator).tolist()
     return int(first), int(second)
 
 

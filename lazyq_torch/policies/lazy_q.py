@@ -217,6 +217,9 @@ class LazyQPolicy(Policy):
         backend.set_values(entry_values(self.memory, self.value_spec, self.rule, backend.sets,
                                         backend.situation_search))
         self.backend = backend
+        # situations of this dimension go to the backend as they are (no slice, no transform)
+        plain = self.situation_dim is None and self.rule.ring_smoothing == 0
+        self._plain_dim = self.memory.dim if plain else -1
         self._device = device
 
     @property
@@ -255,8 +258,7 @@ class LazyQPolicy(Policy):
         chooses; on the compiled path in one call that also checks finiteness)."""
         situations = torch.as_tensor(situations)
         if (self._device == situations.device and situations.dtype == torch.float32 and situations.ndim >= 1
-                and situations.shape[-1] == self.memory.dim and self.situation_dim is None
-                and self.rule.ring_smoothing == 0):  # the per-step case: nothing to convert
+                and situations.shape[-1] == self._plain_dim):  # the per-step case: nothing to convert
             return self.backend.act(situations.reshape(-1, situations.shape[-1])).view(*situations.shape[:-1], 2)
         queries = self._queries(situations)
         self._prepare(queries.device)
