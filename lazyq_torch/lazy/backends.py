@@ -267,7 +267,7 @@ class CompiledStages:
         return Sets(candidates, actions, candidates >= 0, similar)
 
     def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
-        if self.aggregation is None:  # a custom aggregator or order: torch scoring of the kernel's sets
+        if self.aggregation is None:  # a custom aggregator: torch scoring of the kernel's sets
             return lazy_rule.decide(self, self.rule, self.values, situations)
         candidates, _, bounds, best = self._search(situations, self.aggregation)
         table = self.grid if self.grid is not None else self.memory.actions
