@@ -267,3 +267,71 @@ def test_kernel_mean_order_equals_the_torch_comparator(aggregation):
     assert torch.equal(chosen, actions[candidates.gather(1, best[:, None]).squeeze(1)])
     if aggregation != "mean":  # (with mean bounds the mean order changes nothing)
         assert not torch.equal(best, bounds.argmax(1))  # the order mattered somewhere
+
+
+@needs_kernels
+@pytest.mark.parametrize(("n", "k"), [(300, 5), (300, 1), (40, 3), (6, 5)])
+def test_kernel_given_candidates_choose_equals_search(n, k):
+    """Given candidates (an action grid in each robot's order): choose (min, pruned with the
+    situation's nearest entries as witnesses) picks search()'s candidate, and search's sets are
+    the generic key search's (the kernel k-NN over the keys [s_i, w a_i], the key rule's ties)."""
+    from lazyq_torch.lazy.candidates import action_grid, grid_order
+    from lazyq_torch.lazy.kernel import LazyKernel
+    from lazyq_torch.matchers.ties import search_with_ties
+    from lazyq_torch.testing import sensor_situations
+
+    generator = torch.Generator().manual_seed(n + k)
+    situations = sensor_situations((n,), 16, seed=n)
+    queries = torch.cat([sensor_situations((50,), 16, seed=k), situations[: min(n, 10)]])
+    actions = torch.rand((n, 2), generator=generator) * 2 - 1
+    utilities = torch.multinomial(torch.tensor([0.2, 1.0, 0.1]), n, replacement=True, generator=generator).float() - 1
+    grid = action_grid(5, 3)
+    order = grid_order(queries.shape[0], grid.shape[0], "random", (3, 4), torch.device("cpu"))
+    kernel = LazyKernel(situations, actions, utilities=utilities)
+    from lazyq_torch.matchers.ties import draw_tie_seeds
+
+    rules = [("index", (0, 0)), ("random", draw_tie_seeds(torch.Generator().manual_seed(9)))]
+    candidates, similar, bounds, best = kernel.search(queries, grid.shape[0], k, candidate_rule=rules[0],
+                                                      key_rule=rules[1], aggregation="min", given=order,
+                                                      candidate_actions=grid)
+    assert torch.equal(candidates, order)
+    keys = torch.cat((queries[:, None, :].expand(-1, grid.shape[0], -1), grid[order]), dim=-1).reshape(-1, 18)
+    memory_keys = torch.cat((situations, actions), dim=1)
+    packed = kernels.pack(memory_keys)
+    expected = search_with_ties(lambda rows, w: kernels.l1_topk(rows, packed, n, w), keys, k, n, tie_break="random",
+                                generator=torch.Generator().manual_seed(9))[1]  # draws the key rule's seeds
+    assert torch.equal(similar.reshape(-1, k), expected)
+    chosen = kernel.choose(queries, grid.shape[0], k, candidate_rule=rules[0], key_rule=rules[1], aggregation="min",
+                           action_table=grid, given=order, candidate_actions=grid)
+    assert torch.equal(chosen, grid[order.gather(1, best[:, None]).squeeze(1)])
+
+
+
+@needs_kernels
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+def test_kernel_grid_orders_the_grid_as_grid_order(tie_break):
+    """grid=... : the kernel orders the grid per robot by the candidates' tie rule exactly as
+    lazy.candidates.grid_order does, and then decides as with those candidates given."""
+    from lazyq_torch.lazy.candidates import action_grid, grid_order
+    from lazyq_torch.lazy.kernel import LazyKernel
+    from lazyq_torch.testing import sensor_situations
+
+    generator = torch.Generator().manual_seed(2)
+    situations = sensor_situations((200,), 16, seed=1)
+    queries = sensor_situations((70,), 16, seed=2)
+    actions = torch.rand((200, 2), generator=generator)
+    utilities = torch.randint(-1, 2, (200,), generator=generator).float()
+    grid = action_grid(4, 3) * 0.5
+    kernel = LazyKernel(situations, actions, utilities=utilities)
+    seeds = (123, 456) if tie_break == "random" else (0, 0)
+    rules = {"candidate_rule": (tie_break, seeds), "key_rule": ("random", (7, 8))}
+    on_grid = kernel.search(queries, 12, 3, aggregation="min", grid=grid, **rules)
+    order = grid_order(70, 12, tie_break, seeds if tie_break == "random" else None, torch.device("cpu"))
+    given = kernel.search(queries, 12, 3, aggregation="min", given=order, candidate_actions=grid, **rules)
+    assert torch.equal(on_grid[0], order)
+    for a, b in zip(on_grid, given):
+        assert torch.equal(a, b)
+    chosen = kernel.choose(queries, 12, 3, aggregation="min", action_table=grid, grid=grid, **rules)
+    assert torch.equal(chosen, grid[order.gather(1, on_grid[3][:, None]).squeeze(1)])
+    with pytest.raises(ValueError, match="n_candidates"):
+        kernel.search(queries, 10, 3, grid=grid, **rules)

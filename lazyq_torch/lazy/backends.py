@@ -11,7 +11,7 @@
   :class:`~lazyq_torch.lazy.kernel.LazyKernel`, equal bit for bit to the generic path over
   kernel matchers (key distances summed exactly as a plain L1 search of ``[s, w a_c]``). It
   supports (:meth:`CompiledStages.supports`): exact L1 matchers that delegate, memory candidates
-  or given ones (an action grid, each robot's order drawn as the torch stages draw it), any
+  or an action grid (each robot's order drawn in the call as the torch stages draw it), any
   finite per-entry values, any situation transform (applied before it), K and
   k below :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`. The built-in aggregations with either
   comparator order are scored in the same call (``mean`` summed in similar-set order, as
@@ -202,8 +202,8 @@ class CompiledStages:
         self._seeds = torch.empty(2, dtype=torch.int64, device=situation_matcher.generator.device)
         self.grid = self.weighted_grid = None
         if rule.candidates == "grid":
-            # Grid actions are no memory entry's: the kernel takes them as given candidates (in
-            # each robot's order, drawn here with the situation matcher's tie rule).
+            # Grid actions are no memory entry's: the kernel proposes them to every robot, in an
+            # order drawn by the situation matcher's tie rule (as the torch stages' grid_order).
             self.grid = rule.grid.to(torch.float32).contiguous()
             self.weighted_grid = (rule.action_weight * self.grid).contiguous()
         self.values: Optional[Tensor] = None
@@ -233,25 +233,16 @@ class CompiledStages:
         return search_with_ties(raw_search, queries, int(width), n_keys, tie_break=matcher.tie_break,
                                 generator=matcher.generator)[1]
 
-    def _given(self, n_rows: int) -> tuple[Optional[Tensor], Optional[Tensor]]:
-        """Grid candidates: each robot's order (one seed draw of the situation matcher), as the
-        torch stages draw it; else (None, None)."""
-        if self.grid is None:
-            return None, None
-        order, _, _ = grid_candidates(self.grid, n_rows, self.situation_matcher, torch.device("cpu"))
-        return order, self.weighted_grid
-
     def _rules(self) -> list[tuple[str, tuple[int, int]]]:
         """Each matcher's tie rule and the seeds of this call (one draw from its generator; with
-        grid candidates the situation matcher's draw orders the grid instead, see :meth:`_given`)."""
+        grid candidates the situation matcher's rule orders the grid, as the torch stages do)."""
         rules = []
-        for matcher in (self.situation_matcher, self.key_matcher)[1 if self.grid is not None else 0:]:
+        for matcher in (self.situation_matcher, self.key_matcher):
             seeds = draw_tie_seeds(matcher.generator, self._seeds) if matcher.tie_break == "random" else (0, 0)
             rules.append((matcher.tie_break, seeds))
-        return rules if self.grid is None else [("index", (0, 0))] + rules
+        return rules
 
     def _search(self, situations: Tensor, aggregation: Optional[str]):
-        given, candidate_actions = self._given(situations.shape[0])
         rules = self._rules()
         threads = self._threads()
         # The kernel splits a large call over the threads itself; the small torch ops around it
@@ -259,7 +250,7 @@ class CompiledStages:
         with torch_threads(1 if torch.get_num_threads() > 1 else None):
             return self.kernel.search(situations, self.rule.width, self.rule.set_size, candidate_rule=rules[0],
                                       key_rule=rules[1], aggregation=aggregation, order=self.rule.order,
-                                      n_threads=threads, given=given, candidate_actions=candidate_actions)
+                                      n_threads=threads, grid=self.weighted_grid)
 
     def sets(self, situations: Tensor) -> Sets:
         candidates, similar, _, _ = self._search(situations, None)
@@ -290,14 +281,13 @@ class CompiledStages:
             if not all_finite(situations):
                 raise ValueError("situations must be finite (got NaN or inf)")
             return self.decide(situations)[0]
-        given, candidate_actions = self._given(situations.shape[0])
         rules = self._rules()
         try:
             return self.kernel.choose(situations if situations.is_contiguous() else situations.contiguous(),
                                       self.rule.width, self.rule.set_size, candidate_rule=rules[0], key_rule=rules[1],
                                       aggregation=self.aggregation, order=self.rule.order,
                                       action_table=self.memory.actions if self.grid is None else self.grid,
-                                      given=given, candidate_actions=candidate_actions)
+                                      grid=self.weighted_grid)
         except ValueError:
             if not all_finite(situations):
                 raise ValueError("situations must be finite (got NaN or inf)") from None

@@ -42,7 +42,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     kernels.declare(lib)  # knn.c is linked in: lq_block_columns, lq_unique_rows, ...
     lib.lq_lazy_sets.argtypes = [_PTR, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32,
                                  ctypes.c_uint32, _I64, ctypes.c_uint32, ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _I64,
-                                 _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, _I64]
+                                 _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _I64]
     lib.lq_lazy_sets.restype = _I64
 
 
@@ -113,7 +113,8 @@ class LazyKernel:
     def search(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
                key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None, order: str = "nearest",
                n_threads: int | None = None, given: Tensor | None = None,
-               candidate_actions: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+               candidate_actions: Tensor | None = None,
+               grid: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """Both searches of a lazy-Q decision in one call, ties broken as the matchers break them.
 
         Candidates: the K nearest entries of each situation; similar sets: for each (robot,
@@ -139,6 +140,9 @@ class LazyKernel:
                 ``candidate_actions`` (G, 2) weighted actions (e.g. an action grid, in each robot's
                 order), whose keys ``[s, candidate_actions[c]]`` are searched; ``candidate_rule``
                 is then unused, and the neighbours are not (they bound memory entries' keys).
+            grid: (K, 2) weighted actions proposed to every robot, each robot's order drawn in
+                the call by ``candidate_rule`` (all at distance 0: by tie key, then index), as
+                :func:`lazyq_torch.lazy.candidates.grid_order` draws it; candidates are grid rows.
 
         Returns:
             candidates (B, K) and similar (B, K, k) int64 entry indices, padded with -1; with an
@@ -149,7 +153,7 @@ class LazyKernel:
         queries = _as_queries(queries, self.dim)
         n_queries, n_keys = queries.shape[0], self.n_keys
         K, k, code = self._check_call(n_candidates, set_size, aggregation, order)
-        given, table, n_actions = self._given(given, candidate_actions, n_queries, K)
+        given, table, n_actions, on_grid = self._given(given, candidate_actions, grid, n_queries, K)
         candidates = torch.empty((n_queries, K), dtype=torch.int64)
         similar = torch.empty((n_queries, K, k), dtype=torch.int64)
         bounds = torch.empty((n_queries, K), dtype=torch.float32) if code else None
@@ -157,7 +161,7 @@ class LazyKernel:
         if n_queries == 0:
             return candidates, similar, bounds, best
         (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
-        neighbours = None if self.neighbours is None or given is not None else native.pointer(self.neighbours)
+        neighbours = None if self.neighbours is None or n_actions != -1 else native.pointer(self.neighbours)
         utilities = None if self.utilities is None else native.pointer(self.utilities)
         block_columns = None if self.block_columns is None else self.block_columns.data_ptr()
 
@@ -168,7 +172,8 @@ class LazyKernel:
                 int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, start,
                 native.pointer(candidates[start:]), native.pointer(similar[start:]), utilities, code,
                 native.pointer(bounds[start:]) if code else None, native.pointer(best[start:]) if code else None,
-                None, None, block_columns, None if given is None else native.pointer(given[start:]), n_actions))
+                None, None, block_columns, None if given is None else native.pointer(given[start:]), n_actions,
+                on_grid))
 
         native.run_parallel(task, n_queries, self.parts(n_queries, K, n_threads))
         return candidates, similar, bounds, best
@@ -190,23 +195,36 @@ class LazyKernel:
             raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
         return K, k, AGGREGATIONS[aggregation] | (ORDER_MEAN if order == "mean" else 0)
 
-    def _given(self, given: Tensor | None, candidate_actions: Tensor | None, n_queries: int,
-               K: int) -> tuple[Tensor | None, Tensor, int]:
-        """The given candidates (B, K) and their action table, checked; else (None, the memory's
-        weighted actions, N)."""
-        if given is None and candidate_actions is None:
-            return None, self.actions, self.n_keys
+    def _given(self, given: Tensor | None, candidate_actions: Tensor | None, grid: Tensor | None, n_queries: int,
+               K: int) -> tuple[Tensor | None, Tensor, int, int]:
+        """The candidates other than the memory's, checked: (given (B, K) or None, their action
+        table, its rows, 1 for a grid ordered in the call); for the memory's own candidates
+        (None, the weighted actions, -1, 0)."""
+        if given is None and candidate_actions is None and grid is None:
+            return None, self.actions, -1, 0
+        if grid is not None:
+            if given is not None or candidate_actions is not None:
+                raise ValueError("pass either grid or given with candidate_actions, not both")
+            table = self._table(grid, "grid")
+            if table.shape[0] != K:
+                raise ValueError(f"a grid of {table.shape[0]} actions needs n_candidates = {table.shape[0]}, got {K}")
+            return None, table, int(table.shape[0]), 1
         if given is None or candidate_actions is None:
             raise ValueError("given candidates need candidate_actions, and candidate_actions need given")
-        table = candidate_actions.detach().to("cpu", torch.float32).contiguous()
-        if table.ndim != 2 or table.shape[1] != 2 or table.shape[0] < 1 or not all_finite(table):
-            raise ValueError(f"candidate_actions must be finite, of shape (G, 2), got {tuple(table.shape)}")
+        table = self._table(candidate_actions, "candidate_actions")
         given = given.detach().to("cpu", torch.int64).contiguous()
         if tuple(given.shape) != (n_queries, K):
             raise ValueError(f"given must have shape (B, K) = {(n_queries, K)}, got {tuple(given.shape)}")
         if given.numel() and not bool(((given >= 0) & (given < table.shape[0])).all()):
             raise ValueError(f"given must hold rows of candidate_actions, in [0, {table.shape[0]})")
-        return given, table, int(table.shape[0])
+        return given, table, int(table.shape[0]), 0
+
+    @staticmethod
+    def _table(actions: Tensor, name: str) -> Tensor:
+        table = actions.detach().to("cpu", torch.float32).contiguous()
+        if table.ndim != 2 or table.shape[1] != 2 or table.shape[0] < 1 or not all_finite(table):
+            raise ValueError(f"{name} must be finite, of shape (G, 2), got {tuple(table.shape)}")
+        return table
 
     def parts(self, n_queries: int, n_candidates: int, n_threads: int | None = None) -> int:
         """How many threads :meth:`search` splits a batch of ``n_queries`` over (1: one call,
@@ -216,7 +234,8 @@ class LazyKernel:
 
     def choose(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
                key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor,
-               order: str = "nearest", given: Tensor | None = None, candidate_actions: Tensor | None = None) -> Tensor:
+               order: str = "nearest", given: Tensor | None = None, candidate_actions: Tensor | None = None,
+               grid: Tensor | None = None) -> Tensor:
         """Only the decision of :meth:`search` with an aggregation: ``action_table[candidates[b,
         best[b]].clamp(min=0)]`` (B, 2), gathered in the call, in one thread, nothing else returned
         (the per-step path of ``LazyQPolicy.act``). With ``"min"``, a robot's candidates are
@@ -230,7 +249,7 @@ class LazyKernel:
             queries: (B, D) float32 CPU, contiguous (not copied: checked for finiteness in the call).
             action_table: (N, 2) float32 CPU contiguous, e.g. the memory's (unweighted) actions;
                 with given candidates, (G, 2): the rows the chosen candidates index.
-            given, candidate_actions: as :meth:`search` (no pruning with them).
+            given, candidate_actions, grid: as :meth:`search`.
         """
         lib = library()
         n_queries = queries.shape[0]
@@ -240,24 +259,25 @@ class LazyKernel:
         if not (queries.dtype == torch.float32 and queries.device.type == "cpu" and queries.is_contiguous()
                 and queries.ndim == 2 and queries.shape[1] == self.dim):
             raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")
-        given, table, n_actions = self._given(given, candidate_actions, n_queries, K)
-        if self._checked_table is None or action_table is not self._checked_table[0] or n_actions != self._checked_table[1]:
+        given, table, n_actions, on_grid = self._given(given, candidate_actions, grid, n_queries, K)
+        width = self.n_keys if n_actions < 0 else n_actions
+        if self._checked_table is None or action_table is not self._checked_table[0] or width != self._checked_table[1]:
             if not (action_table.dtype == torch.float32 and action_table.device.type == "cpu"
-                    and action_table.is_contiguous() and tuple(action_table.shape) == (n_actions, 2)):
-                raise ValueError(f"action_table must be a contiguous float32 tensor of shape ({n_actions}, 2)")
-            self._checked_table = (action_table, n_actions)
+                    and action_table.is_contiguous() and tuple(action_table.shape) == (width, 2)):
+                raise ValueError(f"action_table must be a contiguous float32 tensor of shape ({width}, 2)")
+            self._checked_table = (action_table, width)
         chosen = torch.empty((n_queries, 2), dtype=torch.float32)
         if n_queries == 0:
             return chosen
         (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
         packed, actions, columns, neighbours, utilities, block_columns = self._pointers
-        if given is not None:
+        if n_actions >= 0:
             actions, neighbours = table.data_ptr(), None
         _check_lazy(lib.lq_lazy_sets(
             queries.data_ptr(), n_queries, self.dim, packed, actions, columns, neighbours, self.n_keys, K, k,
             int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, 0, None, None, utilities, code, None,
             None, action_table.data_ptr(), chosen.data_ptr(), block_columns,
-            None if given is None else given.data_ptr(), n_actions))
+            None if given is None else given.data_ptr(), n_actions, on_grid))
         return chosen
 
 

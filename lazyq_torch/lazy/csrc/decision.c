@@ -324,9 +324,12 @@ typedef struct {
     float* bounds; int64_t* best;                 /* (B, K), (B,) or NULL */
     const float* action_table; float* chosen;     /* (N, 2), (B, 2) or NULL */
     const uint64_t* block_cols;                   /* lq_block_columns of P or NULL */
-    const int64_t* given; int64_t n_actions;      /* given candidates (B, K) into A (n_actions, 2),
-                                                     e.g. an action grid; NULL: the K nearest entries
-                                                     (A = the entries' weighted actions, n_actions = N) */
+    const int64_t* given; int64_t n_actions;      /* given candidates (B, K) into A (n_actions, 2);
+                                                     NULL: the K nearest entries (A = the entries'
+                                                     weighted actions, n_actions = N) */
+    int64_t grid;                                 /* 1: the candidates are the K = n_actions rows of A
+                                                     (an action grid), in each row's order by the
+                                                     candidates' tie rule (all at distance 0) */
 } lq_lazy_args;
 
 #define MAX_LEVELS 4
@@ -340,6 +343,7 @@ typedef struct {
     uint32_t hca, hcb, hsa, hsb;        /* the seeds' hash states */
     int prune;                          /* the pruned choice (pruned_choice) */
     int64_t n_ids;                      /* candidate ids: entries (N) or given actions (a.n_actions) */
+    int fixed;                          /* candidates given or a grid: not memory entries */
     const uint64_t* cols;               /* block columns (a.block_cols or own_cols), NULL: dense scans */
     const float *Y0, *Y1;               /* the weighted actions by column, padded to Np with zeros (Yp) */
     /* distinct situations: U of them, Qu (U, D); rows of situation u: row_list[row_start[u] ..) */
@@ -398,9 +402,10 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
     w->hca = seed_state(a->ca); w->hcb = seed_state(a->cb); w->hsa = seed_state(a->sa); w->hsb = seed_state(a->sb);
     /* The decision alone with the min aggregation (no sets or bounds asked for): candidates
        whose bound cannot beat the best so far are not searched (bound_refuted). */
-    w->prune = a->aggregation == 1 && a->chosen && a->utilities && !a->similar && !a->bounds && N > k && k <= 64
-               && !a->given;
-    w->n_ids = a->given && a->n_actions > N ? a->n_actions : N;
+    w->prune = a->aggregation == 1 && a->chosen && a->utilities && !a->similar && !a->bounds && N > k && k <= 64;
+    w->fixed = a->given != NULL || a->grid;
+    if (w->fixed) a->neighbours = NULL;  /* they bound memory entries' keys, not these */
+    w->n_ids = w->fixed && a->n_actions > N ? a->n_actions : N;
     int64_t Np = w->Np, ws = w->ws, wc = w->wc, wmax = w->wmax;
     if (!a->candidates) { WS_ALLOC(w->own_candidates, int64_t, B * K); a->candidates = w->own_candidates; }
     if (!a->similar) { WS_ALLOC(w->own_similar, int64_t, B * K * k); a->similar = w->own_similar; }
@@ -476,7 +481,7 @@ static void pair_scan(const lq_workspace* w, const float* ds, int64_t e, float* 
         float v = key_distance(ds, Y0, Y1, x0, x1, i);
         if (v > bound) bound = v;
     }
-    if (!neighbours && w->a.given) bound = nearest_kth(w, ds, x0, x1);
+    if (!neighbours && w->fixed) bound = nearest_kth(w, ds, x0, x1);
     float admit = isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY;
     if (wc == N || admit <= cd[wc - 1]) {
         /* Every entry outside the situation's canonical top-wc has a situation distance
@@ -550,13 +555,23 @@ static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, floa
     const float *gy0 = ALIGNED(w->level_y + 2 * level * Np), *gy1 = ALIGNED(gy0 + Np);
     ds = ALIGNED(ds);
     if (g < k) return 1;
-    float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
-    float dw = U[e] > vstar ? INFINITY : ds[e];  /* e's own key distance: ds[e] + 0 + 0 */
-    for (int64_t j = 0; neighbours && j < k; j++) {
-        int64_t i = neighbours[e * k + j];
-        if (i < 0 || U[i] > vstar) continue;
-        float v = key_distance(ds, Y0, Y1, x0, x1, i);
-        if (v < dw) dw = v;
+    float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1], dw = INFINITY;
+    if (w->fixed) {
+        /* a given candidate is no entry: the witnesses are the situation's nearest entries */
+        for (int64_t j = 0; j < w->wc; j++) {
+            int64_t i = w->ci[j];
+            if (i < 0 || U[i] > vstar) continue;
+            float v = key_distance(ds, Y0, Y1, x0, x1, i);
+            if (v < dw) dw = v;
+        }
+    } else {
+        dw = U[e] > vstar ? INFINITY : ds[e];  /* e's own key distance: ds[e] + 0 + 0 */
+        for (int64_t j = 0; neighbours && j < k; j++) {
+            int64_t i = neighbours[e * k + j];
+            if (i < 0 || U[i] > vstar) continue;
+            float v = key_distance(ds, Y0, Y1, x0, x1, i);
+            if (v < dw) dw = v;
+        }
     }
     if (!(dw < INFINITY)) return 0;
     int64_t within = 0;
@@ -626,6 +641,18 @@ static void candidates_of(lq_workspace* w, int64_t u, const float* ds) {
     if (w->a.given) {  /* the caller's candidates (their order drawn with the candidates' tie rule) */
         for (int64_t r = r0; r < r1; r++) memcpy(candidates + row_list[r] * K, w->a.given + row_list[r] * K,
                                                  sizeof(int64_t) * K);
+        return;
+    }
+    if (w->a.grid) {  /* the K grid rows, each row's order by (key, index): all are at distance 0 */
+        for (int64_t r = r0; r < r1; r++) {
+            int64_t b = row_list[r];
+            tie_row t = tie_row_of(random, ha, hb, (uint64_t)(row0 + b));
+            for (int64_t g = 0; g < K; g++) {
+                tentry e = { 0.0f, g, random ? tie_key(t, g) : 0 };
+                tentry_insert(buf, 0, g, e);
+            }
+            for (int64_t g = 0; g < K; g++) candidates[b * K + g] = buf[g].i;
+        }
         return;
     }
     tie_search cs;
@@ -821,13 +848,13 @@ int64_t lq_lazy_sets(const float* Q, int64_t B, int64_t D, const float* P, const
                      int64_t random_s, uint32_t sa, uint32_t sb, int64_t row0,
                      int64_t* candidates, int64_t* similar, const float* utilities, int64_t aggregation,
                      float* bounds, int64_t* best, const float* action_table, float* chosen,
-                     const uint64_t* block_cols, const int64_t* given, int64_t n_actions) {
+                     const uint64_t* block_cols, const int64_t* given, int64_t n_actions, int64_t grid) {
     lq_lazy_args args = {
         .Q = Q, .B = B, .D = D, .P = P, .A = A, .Y = Y, .neighbours = neighbours, .N = N, .K = K, .k = k,
         .random_c = (int)random_c, .random_s = (int)random_s, .ca = ca, .cb = cb, .sa = sa, .sb = sb, .row0 = row0,
         .candidates = candidates, .similar = similar, .utilities = utilities, .aggregation = aggregation,
         .bounds = bounds, .best = best, .action_table = action_table, .chosen = chosen, .block_cols = block_cols,
-        .given = given, .n_actions = given ? n_actions : N,
+        .given = given, .n_actions = given || grid ? n_actions : N, .grid = grid && !given,
     };
     return lazy_sets(&args);
 }
