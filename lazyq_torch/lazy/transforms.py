@@ -5,7 +5,20 @@ from __future__ import annotations
 import torch
 
 
-def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int) -> torch.Tensor:
+def ring_weights(sigma: float, n_sectors: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """The (S, S) circulant blur of :func:`smooth_rings`: ``exp(-d(i, j)^2 / (2 sigma^2))``,
+    columns normalised to sum 1, ``d(i, j) = min(|i - j|, S - |i - j|)``."""
+    if not sigma > 0:
+        raise ValueError(f"ring_smoothing must be > 0, got {sigma}")
+    i = torch.arange(n_sectors, device=device)
+    gap = (i[:, None] - i[None, :]).abs()
+    gap = torch.minimum(gap, n_sectors - gap).to(torch.float32)
+    weights = torch.exp(-0.5 * (gap / float(sigma)) ** 2)
+    return weights / weights.sum(0, keepdim=True)
+
+
+def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int,
+                 weights: torch.Tensor | None = None) -> torch.Tensor:
     """Circular Gaussian blur of every ring of ``n_sectors`` sectors (a ring-sensor similarity).
 
     Each ring of the situation (D = n_rings * n_sectors) is multiplied by the (S, S) circulant
@@ -19,6 +32,7 @@ def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int) -> torc
         situations: (..., D) float32, D a multiple of ``n_sectors``.
         sigma: the blur's width in sectors (> 0).
         n_sectors: S.
+        weights: :func:`ring_weights` ``(sigma, n_sectors)`` on the situations' device, if at hand.
 
     Returns:
         (..., D) float32.
@@ -26,18 +40,13 @@ def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int) -> torc
     >>> smooth_rings(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), 1.0, 4).sum().item()
     1.0
     """
-    if not sigma > 0:
-        raise ValueError(f"ring_smoothing must be > 0, got {sigma}")
     D = situations.shape[-1]
     if n_sectors < 1 or D % n_sectors:
         raise ValueError(f"situation dimension {D} is not a multiple of the ring's {n_sectors} sectors")
-    i = torch.arange(n_sectors, device=situations.device)
-    gap = (i[:, None] - i[None, :]).abs()
-    gap = torch.minimum(gap, n_sectors - gap).to(torch.float32)
-    weights = torch.exp(-0.5 * (gap / float(sigma)) ** 2)
-    weights = weights / weights.sum(0, keepdim=True)
+    if weights is None:
+        weights = ring_weights(sigma, n_sectors, situations.device)
     rings = situations.to(torch.float32).reshape(*situations.shape[:-1], D // n_sectors, n_sectors)
     return (rings @ weights).reshape(situations.shape)
 
 
-__all__ = ["smooth_rings"]
+__all__ = ["ring_weights", "smooth_rings"]

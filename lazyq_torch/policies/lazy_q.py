@@ -28,7 +28,7 @@ from lazyq_torch.aggregators import Aggregator
 from lazyq_torch.lazy.backends import NEIGHBOUR_BOUND_MAX_ENTRIES, CompiledStages, TorchStages, delegates
 from lazyq_torch.lazy.candidates import action_grid
 from lazyq_torch.lazy.rule import LazyRule
-from lazyq_torch.lazy.transforms import smooth_rings
+from lazyq_torch.lazy.transforms import ring_weights, smooth_rings
 from lazyq_torch.lazy.values import SET_SIZE_RULES, ValueSpec, coherent_set_size, entry_values
 from lazyq_torch.matchers import Matcher, make_matcher
 from lazyq_torch.memory import LazyMemory
@@ -159,6 +159,7 @@ class LazyQPolicy(Policy):
             raise ValueError("fused=True needs exact L1 matchers that delegate their searches (cdist, kernel, auto)")
         self.fused = fusable if fused == "auto" else bool(fused)
         self.backend: Optional[Union[CompiledStages, TorchStages]] = None
+        self._ring_weights: Optional[torch.Tensor] = None
         self._device: Optional[torch.device] = None
 
     # ------------------------------------------------------------------ options, for reading
@@ -250,7 +251,10 @@ class LazyQPolicy(Policy):
 
     def _transform(self, queries: torch.Tensor) -> torch.Tensor:
         if self.rule.ring_smoothing > 0:
-            return smooth_rings(queries, self.rule.ring_smoothing, self.n_sectors)
+            weights = self._ring_weights
+            if weights is None or weights.device != queries.device:
+                weights = self._ring_weights = ring_weights(self.rule.ring_smoothing, self.n_sectors, queries.device)
+            return smooth_rings(queries, self.rule.ring_smoothing, self.n_sectors, weights)
         return queries
 
     def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
