@@ -335,3 +335,24 @@ def test_kernel_grid_orders_the_grid_as_grid_order(tie_break):
     assert torch.equal(chosen, grid[order.gather(1, on_grid[3][:, None]).squeeze(1)])
     with pytest.raises(ValueError, match="n_candidates"):
         kernel.search(queries, 10, 3, grid=grid, **rules)
+
+
+@needs_kernels
+def test_with_utilities_shares_the_prepared_memory_and_checks_the_values():
+    from lazyq_torch.lazy.kernel import LazyKernel
+    from lazyq_torch.testing import sensor_situations
+
+    situations = sensor_situations((50,), 8, seed=0)
+    kernel = LazyKernel(situations, torch.rand(50, 2, generator=torch.Generator().manual_seed(0)))
+    scored = kernel.with_utilities(torch.arange(50.0))
+    assert scored.packed is kernel.packed and kernel.utilities is None and torch.equal(scored.utilities,
+                                                                                       torch.arange(50.0))
+    fresh = LazyKernel(situations, kernel.actions, utilities=torch.arange(50.0))
+    rules = {"candidate_rule": ("random", (1, 2)), "key_rule": ("random", (3, 4)), "aggregation": "min"}
+    queries = sensor_situations((20,), 8, seed=1)
+    for a, b in zip(scored.search(queries, 4, 3, **rules), fresh.search(queries, 4, 3, **rules)):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="finite"):
+        kernel.with_utilities(torch.full((50,), float("nan")))
+    with pytest.raises(ValueError, match="shape"):
+        kernel.with_utilities(torch.zeros(49))

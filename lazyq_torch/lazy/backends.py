@@ -30,12 +30,12 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.aggregators import masked_max, masked_mean, masked_min
-from lazyq_torch.lazy import rule as lazy_rule
-from lazyq_torch.lazy.candidates import grid_candidates
-from lazyq_torch.lazy.rule import LazyRule, Sets
 from lazyq_torch.checks import all_finite
 from lazyq_torch.lazy import kernel as decision_kernel
+from lazyq_torch.lazy import rule as lazy_rule
+from lazyq_torch.lazy.candidates import grid_candidates
 from lazyq_torch.lazy.kernel import LazyKernel
+from lazyq_torch.lazy.rule import LazyRule, Sets
 from lazyq_torch.matchers import Matcher, kernels
 from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 from lazyq_torch.memory import LazyMemory
@@ -55,6 +55,12 @@ def delegates(matcher: Matcher) -> bool:
     return caps.exact and caps.metric == "l1" and caps.delegate
 
 
+def require_finite(situations: Tensor) -> None:
+    """``ValueError`` unless every situation component is finite (what ``act`` promises)."""
+    if not all_finite(situations):
+        raise ValueError("situations must be finite (got NaN or inf)")
+
+
 def builtin_aggregation(rule: LazyRule) -> Optional[str]:
     """The name of the rule's aggregation when it is one of the built-in reductions, else None."""
     name = rule.aggregator.name
@@ -70,8 +76,6 @@ class TorchStages:
         situation_matcher, key_matcher: the two matchers (filled here).
         fused: factorised similar-set distances (needs :func:`delegates` for both matchers).
     """
-
-    name = "torch"
 
     def __init__(self, memory: LazyMemory, rule: LazyRule, situation_matcher: Matcher, key_matcher: Matcher,
                  fused: bool) -> None:
@@ -157,8 +161,7 @@ class TorchStages:
         return lazy_rule.decide(self, self.rule, self.values, situations)
 
     def act(self, situations: Tensor) -> Tensor:
-        if not all_finite(situations):
-            raise ValueError("situations must be finite (got NaN or inf)")
+        require_finite(situations)
         return self.decide(situations)[0]
 
 
@@ -168,7 +171,6 @@ class CompiledStages:
     Args as :class:`TorchStages`; the memory is on CPU.
     """
 
-    name = "compiled"
     path = "compiled"
 
     @staticmethod
@@ -212,8 +214,7 @@ class CompiledStages:
         """The per-entry values the kernel aggregates (rebuilds the prepared memory with them;
         its ``mean`` sums in similar-set order, as :func:`~lazyq_torch.aggregators.masked_mean`)."""
         self.values = values
-        self.kernel = LazyKernel(self.memory.situations, self.weighted_actions, utilities=values,
-                                 neighbours=self.neighbours)
+        self.kernel = self.kernel.with_utilities(values)
         self._one_call: dict[tuple[int, int], bool] = {}
 
     def _threads(self) -> int:
@@ -278,8 +279,7 @@ class CompiledStages:
 
     def act(self, situations: Tensor) -> Tensor:
         if not self.chooses_in_one_call(situations.shape[0]):
-            if not all_finite(situations):
-                raise ValueError("situations must be finite (got NaN or inf)")
+            require_finite(situations)
             return self.decide(situations)[0]
         rules = self._rules()
         try:
@@ -288,10 +288,10 @@ class CompiledStages:
                                       aggregation=self.aggregation, order=self.rule.order,
                                       action_table=self.memory.actions if self.grid is None else self.grid,
                                       grid=self.weighted_grid)
-        except ValueError:
-            if not all_finite(situations):
-                raise ValueError("situations must be finite (got NaN or inf)") from None
-            raise
+        except ValueError as error:
+            failure = error
+        require_finite(situations)  # the kernel's own message names its queries, not the situations
+        raise failure
 
 
 __all__ = ["NEIGHBOUR_BOUND_MAX_ENTRIES", "CompiledStages", "TorchStages", "builtin_aggregation", "delegates"]

@@ -14,6 +14,7 @@ Every method needs :func:`available`; callers test it (``LazyQPolicy`` tests
 
 from __future__ import annotations
 
+import copy
 import ctypes
 from pathlib import Path
 from typing import Optional
@@ -90,13 +91,7 @@ class LazyKernel:
         if tuple(self.actions.shape) != (self.n_keys, 2):
             raise ValueError(f"weighted_actions must have shape (N, 2) = {(self.n_keys, 2)}")
         self.columns = self.actions.t().contiguous()
-        self.utilities = None
-        if utilities is not None:
-            self.utilities = utilities.detach().to("cpu", torch.float32).contiguous()
-            if tuple(self.utilities.shape) != (self.n_keys,):
-                raise ValueError(f"utilities must have shape (N,) = ({self.n_keys},)")
-            if not all_finite(self.utilities):
-                raise ValueError("utilities must be finite (got NaN or inf)")
+        self.utilities = None if utilities is None else self._checked_utilities(utilities)
         self.neighbours = None
         if neighbours is not None:
             neighbours = neighbours.detach().to("cpu", torch.int64).contiguous()
@@ -105,10 +100,29 @@ class LazyKernel:
             if self.n_keys and not bool(((neighbours >= -1) & (neighbours < self.n_keys)).all()):
                 raise ValueError("neighbours must hold entry indices in [0, N) or -1")
             self.neighbours = neighbours
+        self._frozen()
+
+    def _frozen(self) -> None:
         # The addresses of the frozen tensors, for the per-step calls (the tensors live as long as self).
         self._pointers = tuple(None if t is None else t.data_ptr() for t in (
             self.packed, self.actions, self.columns, self.neighbours, self.utilities, self.block_columns))
         self._checked_table: tuple[Tensor, int] | None = None  # the last action table checked, for its width
+
+    def _checked_utilities(self, utilities: Tensor) -> Tensor:
+        utilities = utilities.detach().to("cpu", torch.float32).contiguous()
+        if tuple(utilities.shape) != (self.n_keys,):
+            raise ValueError(f"utilities must have shape (N,) = ({self.n_keys},)")
+        if not all_finite(utilities):
+            raise ValueError("utilities must be finite (got NaN or inf)")
+        return utilities
+
+    def with_utilities(self, utilities: Tensor) -> "LazyKernel":
+        """The same prepared memory (packed situations, actions, neighbours shared, not rebuilt)
+        with other per-entry utilities (N,), checked as the constructor checks them."""
+        other = copy.copy(self)
+        other.utilities = self._checked_utilities(utilities)
+        other._frozen()
+        return other
 
     def search(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
                key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None, order: str = "nearest",

@@ -96,11 +96,6 @@ class LazyRule:
         """K, the number of candidates of a robot."""
         return int(self.grid.shape[0]) if self.candidates == "grid" else int(self.n_candidates)
 
-    @property
-    def is_papers(self) -> bool:
-        """Whether the candidates, order and transform are the paper's (values and aggregator aside)."""
-        return self.candidates == "memory" and self.order == "nearest" and self.ring_smoothing == 0
-
 
 class Sets(NamedTuple):
     """The two searches of a decision for B robots.

@@ -61,10 +61,6 @@ class ValueSpec:
         if float(self.discount) > 0 and int(self.n_sweeps) == 0:
             raise ValueError("discount > 0 needs n_sweeps >= 1 (the value is computed by sweeps)")
 
-    @property
-    def is_papers(self) -> bool:
-        return self.utility == "sign" and self.n_sweeps == 0 and self.baseline == "none"
-
     def check_memory(self, memory: LazyMemory) -> None:
         if self.utility == "count" and memory.counts is None:
             raise ValueError("utility='count' needs a memory with counts")
