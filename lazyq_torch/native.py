@@ -16,11 +16,14 @@ files in its own ``csrc`` folder and declares its :class:`Library`:
 What they share (the vector type and its operations, the top-w heaps and sorted lists, the
 32-bit mix) is ``lazyq_torch/csrc/lazyq_simd.h``, on every library's include path.
 
-A library is compiled once per machine with ``cc -O3 -march=native`` into a cache directory
-(``$LAZYQ_KERNEL_CACHE``, else ``~/.cache/lazyq_torch``, else a temporary directory) and loaded
-with :mod:`ctypes`, which releases the GIL during a call, so large calls are split over
-``torch.get_num_threads()`` Python threads (:func:`run_parallel`). Nothing is built at import
-time.
+A library is compiled once per machine with ``cc -O3 -march=native`` (``$LAZYQ_MARCH`` replaces
+``native``, ``$LAZYQ_CFLAGS`` adds flags: :func:`build_flags`) into a cache directory
+(``$LAZYQ_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/lazyq_torch`` or ``~/.cache/lazyq_torch``, else
+a private temporary directory: :func:`cache_dirs`), loaded only from a directory and a file of
+this user's that nobody else may write, with :mod:`ctypes`, which releases the GIL during a
+call, so large calls are split over ``torch.get_num_threads()`` Python threads
+(:func:`run_parallel`). Nothing is built at import time; a library in the cache is used without
+a compiler.
 
 Where no compiler works, or with ``LAZYQ_KERNELS=0`` in the environment, or after
 :func:`set_enabled(False) <set_enabled>`, every :meth:`Library.get` returns None and every
@@ -31,13 +34,16 @@ bit on every machine that builds them.
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import contextlib
 import ctypes
 import hashlib
 import os
 import platform
+import shlex
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
@@ -51,8 +57,6 @@ import torch
 
 CSRC = Path(__file__).resolve().parent / "csrc"
 """The C headers every library includes (``lazyq_simd.h``)."""
-
-_FLAGS = ["-O3", "-march=native", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
 
 _lock = threading.Lock()
 _enabled = os.environ.get("LAZYQ_KERNELS", "1").strip().lower() not in ("0", "false", "no", "off")
@@ -101,6 +105,9 @@ class BuildOnce:
             if not self._tried:
                 try:
                     self.library = self._build()
+                except NoCompilerError as error:  # one warning for every library: what it costs, what to do
+                    self.failure = str(error)
+                    _warn_once("no compiler", str(error))
                 except Exception as error:  # any failure means: use torch
                     self.failure = str(error)
                     warnings.warn(f"lazyq_torch: {self._fallback} ({error})", RuntimeWarning, stacklevel=3)
@@ -162,20 +169,170 @@ def _cpu_signature() -> str:
     try:
         with open("/proc/cpuinfo") as handle:
             for line in handle:
-                if line.startswith("flags"):
+                if line.startswith("flags") or line.startswith("Features"):
                     return line
     except OSError:
         pass
     return platform.processor()
 
 
-def _cache_dirs() -> list[Path]:
+def build_flags() -> list[str]:
+    """The compiler flags of every library: ``-O3 -march=$LAZYQ_MARCH`` (default ``native``) and
+    ``$LAZYQ_CFLAGS`` appended.
+
+    ``LAZYQ_MARCH=x86-64-v3`` builds the AVX2 code a CPU without AVX-512 runs (to measure it on
+    any x86-64 machine), ``x86-64`` the SSE2 baseline; both are in the cache key, so each setting
+    has its own libraries. The arithmetic does not depend on them (``-fno-fast-math
+    -ffp-contract=off``): every setting gives the same results bit for bit.
+    """
+    march = os.environ.get("LAZYQ_MARCH", "").strip() or "native"
+    return [*_FLAGS_BASE, f"-march={march}", *shlex.split(os.environ.get("LAZYQ_CFLAGS", ""))]
+
+
+_FLAGS_BASE = ["-O3", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
+
+NO_COMPILER = ("no C compiler found, so the compiled kernels are off and torch runs instead: exact kNN "
+               "(matcher=kernel/auto), the lazy-Q decision and the simulator are 2-15x slower (the default "
+               "job about 2x, a Fig. 11 sweep about 10x). Install gcc or clang (Debian/Ubuntu: apt install "
+               "gcc; Fedora: dnf install gcc; macOS: xcode-select --install) or point CC at one; libraries "
+               "already built in the cache are used without it. LAZYQ_KERNELS=0 turns the kernels off "
+               "without this warning")
+
+
+class NoCompilerError(RuntimeError):
+    """No C compiler, and the library is not in the cache (:data:`NO_COMPILER` says what it costs)."""
+
+
+def _uid() -> int:
+    return os.getuid() if hasattr(os, "getuid") else -1
+
+
+def _untrusted(path: Path, *, directory: bool) -> Optional[str]:
+    """Why ``path`` may not be trusted with a library, or None: it must be a directory (or, for
+    a file, a regular file, not a link) owned by this user and writable by nobody else."""
+    try:
+        info = os.stat(path) if directory else os.lstat(path)
+    except OSError as error:
+        return f"cannot stat it ({error.strerror})"
+    if directory and not stat.S_ISDIR(info.st_mode):
+        return "not a directory"
+    if not directory and not stat.S_ISREG(info.st_mode):
+        return "not a regular file"
+    if _uid() >= 0 and info.st_uid != _uid():
+        return f"owned by uid {info.st_uid}, not by this user (uid {_uid()})"
+    if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return f"writable by group or others (mode {stat.S_IMODE(info.st_mode):o})"
+    return None
+
+
+def cache_dirs() -> list[Path]:
+    """Where libraries are looked for and built, in order: ``$LAZYQ_KERNEL_CACHE``, then
+    ``$XDG_CACHE_HOME/lazyq_torch`` (``~/.cache/lazyq_torch`` without it), then
+    ``<tmp>/lazyq_torch_kernels_<uid>``. A directory is used only when it is this user's and
+    writable by nobody else (:func:`compile_library`)."""
     dirs = []
     if os.environ.get("LAZYQ_KERNEL_CACHE"):
-        dirs.append(Path(os.environ["LAZYQ_KERNEL_CACHE"]))
-    dirs.append(Path.home() / ".cache" / "lazyq_torch")
-    dirs.append(Path(tempfile.gettempdir()) / f"lazyq_torch_kernels_{os.getuid() if hasattr(os, 'getuid') else 0}")
+        dirs.append(Path(os.environ["LAZYQ_KERNEL_CACHE"]).expanduser())
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".cache"  # the XDG spec: relative is invalid
+    dirs.append(base / "lazyq_torch")
+    dirs.append(Path(tempfile.gettempdir()) / f"lazyq_torch_kernels_{max(_uid(), 0)}")
     return dirs
+
+
+_private_dir: Optional[Path] = None
+_warned: set[str] = set()
+
+
+def _warn_once(key: str, message: str) -> None:
+    if key not in _warned:
+        _warned.add(key)
+        warnings.warn(f"lazyq_torch: {message}", RuntimeWarning, stacklevel=4)
+
+
+def _process_private_dir() -> Path:
+    """A fresh directory of this process (``mkdtemp``: mode 0700), removed at exit: the last
+    resort when no cache directory can be trusted."""
+    global _private_dir
+    if _private_dir is None or not _private_dir.is_dir():
+        _private_dir = Path(tempfile.mkdtemp(prefix="lazyq_torch_kernels_"))
+        atexit.register(shutil.rmtree, _private_dir, True)
+    return _private_dir
+
+
+def _usable_dir(directory: Path, create: bool) -> tuple[Optional[Path], Optional[str]]:
+    """(the directory resolved, None) when a library may be loaded from and built in it, else
+    (None, why not). With ``create`` a missing one is made (mode 0700)."""
+    if create and not os.path.lexists(directory):
+        try:
+            directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+        except OSError as error:
+            return None, f"cannot create it ({error.strerror})"
+    elif not os.path.lexists(directory):
+        return None, "missing"
+    resolved = Path(os.path.realpath(directory))  # checked and used as one path: no link swapped between
+    problem = _untrusted(resolved, directory=True)
+    return (None, problem) if problem else (resolved, None)
+
+
+def compile_library(sources: Sequence[PathLike], name: str, include_dirs: Sequence[PathLike] = ()) -> ctypes.CDLL:
+    """Load ``<cache>/<name>_<digest>.so``, compiling the C files ``sources`` into it first when
+    no cache directory has it.
+
+    The digest covers the sources and the headers of ``include_dirs``, the flags
+    (:func:`build_flags`), the CPU and the platform, not the compiler, so a library already
+    built is used where no compiler exists. A library is loaded only from a directory and a
+    file that belong to this user and that nobody else may write; any other (say a library
+    planted in a world-writable directory) is never loaded: a warning names it, and the library
+    is built in the next trusted directory (:func:`cache_dirs`), or in a private temporary one.
+    The build is atomic (a private temporary file renamed into place), so concurrent builders
+    never see half a file. The files are compiled where they are, so the compiler's errors
+    (kept in the exception) name the real file and line.
+
+    Raises:
+        NoCompilerError: the library is in no trusted cache directory and no compiler exists.
+        RuntimeError: it does not compile, or no directory can hold it.
+    """
+    sources = [Path(source).resolve() for source in sources]
+    include_dirs = [Path(directory).resolve() for directory in include_dirs]
+    flags = build_flags()
+    filename = f"{name}_{_digest(sources, include_dirs, flags)}.so"
+    problems = []
+    for directory in cache_dirs():  # first: is it built already?
+        resolved, problem = _usable_dir(directory, create=False)
+        if resolved is None:
+            if problem != "missing":
+                problems.append(f"{directory}: {problem}")
+                _warn_once(str(directory), f"not using the kernel cache {directory}: {problem}")
+            continue
+        target = resolved / filename
+        if os.path.lexists(target):
+            problem = _untrusted(target, directory=False)
+            if problem is None:
+                return ctypes.CDLL(str(target))
+            problems.append(f"{target}: {problem}")
+            _warn_once(str(target), f"not loading {target}: {problem}; building it elsewhere")
+    compiler = _compiler()
+    if compiler is None:
+        raise NoCompilerError(NO_COMPILER)
+    includes = [f"-I{directory}" for directory in include_dirs]
+    for directory in [*cache_dirs(), None]:  # then: build it in the first trusted directory
+        resolved, problem = (_process_private_dir(), None) if directory is None else _usable_dir(directory, True)
+        if resolved is None or os.path.lexists(resolved / filename):
+            continue  # not trusted, or holds an untrusted file of that name (reported above)
+        try:
+            with tempfile.TemporaryDirectory(dir=resolved) as scratch:  # mode 0700
+                built = Path(scratch) / filename
+                result = subprocess.run([compiler, *flags, *includes, *map(str, sources), "-o", str(built), "-lm"],
+                                        capture_output=True, text=True, timeout=300)
+                if result.returncode != 0:
+                    raise RuntimeError(f"{compiler} failed:\n{result.stderr[-2000:]}")
+                os.chmod(built, 0o755)  # whatever the umask: writable by this user only
+                os.replace(built, resolved / filename)  # atomic: concurrent builders never see half a file
+            return ctypes.CDLL(str(resolved / filename))
+        except (OSError, subprocess.SubprocessError) as error:
+            problems.append(f"{resolved}: {error}")
+    raise RuntimeError("no kernel cache directory could hold the library: " + "; ".join(problems))
 
 
 def _compiler() -> Optional[str]:
@@ -185,53 +342,15 @@ def _compiler() -> Optional[str]:
     return None
 
 
-def _digest(sources: Sequence[Path], include_dirs: Sequence[Path], version: str) -> str:
+def _digest(sources: Sequence[Path], include_dirs: Sequence[Path], flags: Sequence[str]) -> str:
     """Over every source and header (each include folder's ``.h`` files), by name and content, the
-    flags, the compiler's version, the CPU and the platform."""
+    flags, the CPU and the platform (not the compiler: a built library needs none)."""
     headers = sorted({header for directory in include_dirs for header in Path(directory).glob("*.h")})
     parts = []
     for path in [*sources, *headers]:
         parts += [path.name, path.read_text()]
-    parts += [" ".join(_FLAGS), version, _cpu_signature(), platform.machine(), sys.platform]
+    parts += [" ".join(flags), _cpu_signature(), platform.machine(), sys.platform]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
-
-
-def compile_library(sources: Sequence[PathLike], name: str, include_dirs: Sequence[PathLike] = ()) -> ctypes.CDLL:
-    """Compile the C files ``sources`` into ``<cache>/<name>_<digest>.so`` (once) and load it.
-
-    The digest covers the sources and the headers of ``include_dirs``, the flags, the compiler's
-    version and the CPU, so a changed file or machine builds anew; the build is atomic (a
-    temporary file renamed into place), so concurrent builders never see half a file. The first
-    writable cache directory is used. The files are compiled where they are, so the compiler's
-    errors (kept in the exception) name the real file and line.
-    """
-    compiler = _compiler()
-    if compiler is None:
-        raise RuntimeError("no C compiler found (set CC, or install gcc)")
-    sources = [Path(source).resolve() for source in sources]
-    include_dirs = [Path(directory).resolve() for directory in include_dirs]
-    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
-    digest = _digest(sources, include_dirs, version)
-    includes = [f"-I{directory}" for directory in include_dirs]
-    errors = []
-    for directory in _cache_dirs():
-        target = directory / f"{name}_{digest}.so"
-        try:
-            if not target.exists():
-                directory.mkdir(parents=True, exist_ok=True)
-                with tempfile.TemporaryDirectory(dir=directory) as scratch:
-                    built = Path(scratch) / f"{name}.so"
-                    result = subprocess.run([compiler, *_FLAGS, *includes, *map(str, sources), "-o", str(built), "-lm"],
-                                            capture_output=True, text=True, timeout=300)
-                    if result.returncode != 0:
-                        raise RuntimeError(f"{compiler} failed:\n{result.stderr[-2000:]}")
-                    os.replace(built, target)  # atomic: concurrent builders never see half a file
-            return ctypes.CDLL(str(target))
-        except (OSError, RuntimeError, subprocess.SubprocessError) as error:
-            errors.append(f"{directory}: {error}")
-            if "failed:" in str(error):
-                break  # the source does not compile here: another directory will not help
-    raise RuntimeError("; ".join(errors))
 
 
 def pointer(tensor: torch.Tensor) -> ctypes.c_void_p:
@@ -307,8 +426,12 @@ def check(status: int, name: str) -> None:
 
 __all__: Sequence[str] = [
     "CSRC",
+    "NO_COMPILER",
     "BuildOnce",
     "Library",
+    "NoCompilerError",
+    "build_flags",
+    "cache_dirs",
     "check",
     "compile_library",
     "enabled",
