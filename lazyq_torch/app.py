@@ -7,6 +7,7 @@ One job = one experiment: validate the config, build the components, run, write 
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import logging
 import os
@@ -26,7 +27,10 @@ from lazyq_torch.experiments.common import Context, config_yaml
 
 OmegaConf.register_new_resolver("range", lambda start, stop, step=1: list(range(start, stop, step)), replace=True)
 
-CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+CONFIG_PACKAGE = "lazyq_torch.conf"
+"""The app's configs: the repository's ``conf/`` folder, installed as this package."""
+CONFIG_DIR = str(Path(importlib.import_module(CONFIG_PACKAGE).__file__).resolve().parent)
+"""Where they are on disk (the repository's ``conf/`` in an editable install, site-packages in a wheel)."""
 
 
 def _progress(setting: Any) -> bool:
@@ -213,7 +217,7 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     return result
 
 
-@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="config")
+@hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config")
 def _hydra_main(cfg: DictConfig) -> Optional[float]:
     out_dir, overrides, multirun = _hydra_runtime()
     try:
