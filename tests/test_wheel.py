@@ -1,10 +1,10 @@
 """The wheel, installed as users install it (``pip install .``, no ``-e``), runs from anywhere.
 
-One module-scoped fixture builds the wheel from a copy of the project's files (so nothing is
-written into the checkout), installs it with ``--no-deps`` into a fresh virtual environment
-outside the repository, whose dependencies are this environment's site-packages (a ``.pth``
-line: nothing is downloaded), and every test runs that environment's ``lazyq`` or ``python``
-from an unrelated directory.
+One module-scoped fixture builds the wheel (pip's isolated build, as ``pip install .`` does)
+from a copy of the project's files (so nothing is written into the checkout), installs it with
+``--no-deps`` into a fresh virtual environment outside the repository, whose dependencies are
+this environment's site-packages (a ``.pth`` line: nothing big is downloaded), and every test
+runs that environment's ``lazyq`` or ``python`` from an unrelated directory.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def installed(tmp_path_factory):
             shutil.copytree(path, source / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "*.so"))
         else:
             shutil.copy2(path, source / name)
-    built = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", base / "dist",
+    built = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-w", base / "dist",
                   source], cwd=base)
     assert built.returncode == 0, built.stdout[-2000:] + built.stderr[-3000:]
     (wheel,) = (base / "dist").glob("lazyq_torch-*.whl")
