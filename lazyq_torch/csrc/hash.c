@@ -4,6 +4,9 @@
    hashes, 1: float32 uniforms (h >> 8) * 2^-24. */
 #include "lazyq_simd.h"
 
+/* The SIMD path compiled (lazyq_simd.h). */
+LQ_DEFINE_SIMD_PATH
+
 int64_t lq_counter_hash(uint32_t h0, int64_t n_rounds, const int64_t* kinds, const int64_t* scalars,
                         const int64_t* const* ptrs, const int64_t* strides, const int64_t* shape,
                         int64_t mode, void* out) {

@@ -12,16 +12,48 @@
 #include <stdlib.h>
 #include <string.h>
 #include <math.h>
-#if defined(__AVX512F__)
+/* ------------------------------------------------------------------ the SIMD path
+   Chosen at build time by the preprocessor, best first (lq_simd_path() names it):
+     avx512  one AVX-512 register of 16 lanes (__AVX512F__);
+     avx2    two AVX2 registers of 8 lanes (__AVX2__), lane masks by compare + movemask;
+     vector  GCC / clang vector extensions (16 lanes, parts of 4), which compilers map to SSE2
+             on plain x86-64, NEON on ARM, ...;
+     scalar  a plain struct of 16 floats and loops (any C11 compiler).
+   -DLQ_FORCE_VECTOR or -DLQ_FORCE_SCALAR (in LAZYQ_CFLAGS) picks a lower path, to test that
+   every path gives the same results bit for bit. */
+#if defined(__AVX512F__) && !defined(LQ_FORCE_VECTOR) && !defined(LQ_FORCE_SCALAR) && !defined(LQ_FORCE_AVX2)
+#define LQ_SIMD_AVX512 1
+#define LQ_SIMD_PATH "avx512"
+#elif defined(__AVX2__) && !defined(LQ_FORCE_VECTOR) && !defined(LQ_FORCE_SCALAR)
+#define LQ_SIMD_AVX2 1
+#define LQ_SIMD_PATH "avx2"
+#elif defined(__GNUC__) && !defined(LQ_FORCE_SCALAR)
+#define LQ_SIMD_VECTOR 1
+#define LQ_SIMD_PATH "vector"
+#else
+#define LQ_SIMD_SCALAR 1
+#define LQ_SIMD_PATH "scalar"
+#endif
+#if defined(LQ_SIMD_AVX512) || defined(LQ_SIMD_AVX2)
 #include <immintrin.h>
 #endif
+#if defined(LQ_SIMD_VECTOR) && defined(__GNUC__) && !defined(__clang__)
+/* 64-byte vectors without AVX-512: GCC notes an ABI change for non-inline functions; every
+   function taking them here is static inline. */
+#pragma GCC diagnostic ignored "-Wpsabi"
+#endif
+
+/* Each library defines, in one of its files, the function naming the path it was built with. */
+#define LQ_DEFINE_SIMD_PATH const char* lq_simd_path(void) { return LQ_SIMD_PATH; }
 
 #define LANES 16
 #define NO_INDEX INT64_MAX
 
 /* ------------------------------------------------------------------ vectors
-   One AVX-512 register of 16 float32 lanes, or a plain array the compiler may vectorize. */
-#if defined(__AVX512F__)
+   vec: 16 float32 lanes; lanemask: one bit per lane. VABSDIFF(a, b) = |a - b| (the rounded
+   difference, its sign bit cleared), VLESS(valid, a, x) = the valid lanes with a < x, VLESS_EQ
+   with a <= x (ordered: NaN lanes are never set). */
+#if defined(LQ_SIMD_AVX512)
 typedef __m512 vec;
 #define VZERO() _mm512_setzero_ps()
 #define VLOAD(p) _mm512_loadu_ps(p)
@@ -30,7 +62,51 @@ typedef __m512 vec;
 #define VADD(a, b) _mm512_add_ps((a), (b))
 typedef __mmask16 lanemask;
 #define VLESS(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LT_OQ)
+#define VLESS_EQ(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LE_OQ)
 #define VSTORE(p, a) _mm512_storeu_ps((p), (a))
+#elif defined(LQ_SIMD_AVX2)
+typedef struct { __m256 lo, hi; } vec;
+typedef uint32_t lanemask;
+static inline __m256 abs256(__m256 a) { return _mm256_andnot_ps(_mm256_set1_ps(-0.0f), a); }
+static inline vec VZERO(void) { vec r = { _mm256_setzero_ps(), _mm256_setzero_ps() }; return r; }
+static inline vec VLOAD(const float* p) { vec r = { _mm256_loadu_ps(p), _mm256_loadu_ps(p + 8) }; return r; }
+static inline vec VSET1(float x) { vec r = { _mm256_set1_ps(x), _mm256_set1_ps(x) }; return r; }
+static inline vec VABSDIFF(vec a, vec b) {
+    vec r = { abs256(_mm256_sub_ps(a.lo, b.lo)), abs256(_mm256_sub_ps(a.hi, b.hi)) }; return r;
+}
+static inline vec VADD(vec a, vec b) { vec r = { _mm256_add_ps(a.lo, b.lo), _mm256_add_ps(a.hi, b.hi) }; return r; }
+static inline lanemask vmask256(__m256 lo, __m256 hi) {
+    return (lanemask)_mm256_movemask_ps(lo) | ((lanemask)_mm256_movemask_ps(hi) << 8);
+}
+static inline lanemask VLESS(lanemask valid, vec a, float x) {
+    __m256 vx = _mm256_set1_ps(x);
+    return vmask256(_mm256_cmp_ps(a.lo, vx, _CMP_LT_OQ), _mm256_cmp_ps(a.hi, vx, _CMP_LT_OQ)) & valid;
+}
+static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) {
+    __m256 vx = _mm256_set1_ps(x);
+    return vmask256(_mm256_cmp_ps(a.lo, vx, _CMP_LE_OQ), _mm256_cmp_ps(a.hi, vx, _CMP_LE_OQ)) & valid;
+}
+static inline void VSTORE(float* p, vec a) { _mm256_storeu_ps(p, a.lo); _mm256_storeu_ps(p + 8, a.hi); }
+#elif defined(LQ_SIMD_VECTOR)
+typedef float vec __attribute__((vector_size(64)));
+typedef uint32_t vecu __attribute__((vector_size(64)));
+typedef int32_t veci __attribute__((vector_size(64)));
+typedef uint32_t lanemask;
+static inline vec VZERO(void) { vec r = {0}; return r; }
+static inline vec VLOAD(const float* p) { vec r; memcpy(&r, p, sizeof r); return r; }
+static inline vec VSET1(float x) { vec r = {x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; return r; }
+static inline vec VABSDIFF(vec a, vec b) { return (vec)((vecu)(a - b) & 0x7FFFFFFFu); }
+static inline vec VADD(vec a, vec b) { return a + b; }
+static inline lanemask vmask(veci m) {  /* lanes of -1 -> bits */
+    const veci bit = {1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768};
+    veci b = m & bit;
+    lanemask r = 0;
+    for (int l = 0; l < LANES; l++) r |= (lanemask)b[l];
+    return r;
+}
+static inline lanemask VLESS(lanemask valid, vec a, float x) { return vmask(a < VSET1(x)) & valid; }
+static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) { return vmask(a <= VSET1(x)) & valid; }
+static inline void VSTORE(float* p, vec a) { memcpy(p, &a, sizeof a); }
 #else
 typedef struct { float v[LANES]; } vec;
 static inline vec VZERO(void) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = 0.0f; return r; }
@@ -44,7 +120,61 @@ typedef uint32_t lanemask;
 static inline lanemask VLESS(lanemask valid, vec a, float x) {
     lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] < x) m |= 1u << l; return m & valid;
 }
+static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) {
+    lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] <= x) m |= 1u << l; return m & valid;
+}
 static inline void VSTORE(float* p, vec a) { memcpy(p, a.v, sizeof a.v); }
+#endif
+
+/* ------------------------------------------------------------------ parts
+   A block's 16 lanes as LANES / PART_LANES registers of the machine (one AVX-512 register, two
+   AVX2 ones, four 128-bit ones (SSE2, NEON), or single floats), so that the distance scans keep
+   one accumulator per query and part in registers (knn.h: block_l1): part = the register type,
+   PLOAD / PSTORE at any float address, PSUB_ABS(q, k) = |q - k|, PADD. */
+#if defined(LQ_SIMD_AVX512)
+typedef __m512 part;
+#define PART_LANES 16
+#define PZERO() _mm512_setzero_ps()
+#define PLOAD(p) _mm512_loadu_ps(p)
+#define PSET1(x) _mm512_set1_ps(x)
+#define PSUB_ABS(a, b) _mm512_abs_ps(_mm512_sub_ps((a), (b)))
+#define PADD(a, b) _mm512_add_ps((a), (b))
+#define PSTORE(p, a) _mm512_storeu_ps((p), (a))
+#elif defined(LQ_SIMD_AVX2)
+typedef __m256 part;
+#define PART_LANES 8
+#define PZERO() _mm256_setzero_ps()
+#define PLOAD(p) _mm256_loadu_ps(p)
+#define PSET1(x) _mm256_set1_ps(x)
+#if defined(__FMA__)
+/* a - b as fma(b, -1, a): the exact product -b plus a, rounded once, is a - b rounded, bit for
+   bit (zeros included: both give +0 for a == b, -0 only for a = -0, b = +0). It runs on the
+   multiply pipes, leaving the add pipes to the sums (Zen 3: 15-20% faster scans than vsubps). */
+#define PSUB_ABS(a, b) abs256(_mm256_fmadd_ps((b), _mm256_set1_ps(-1.0f), (a)))
+#else
+#define PSUB_ABS(a, b) abs256(_mm256_sub_ps((a), (b)))
+#endif
+#define PADD(a, b) _mm256_add_ps((a), (b))
+#define PSTORE(p, a) _mm256_storeu_ps((p), (a))
+#elif defined(LQ_SIMD_VECTOR)
+typedef float part __attribute__((vector_size(16)));
+typedef uint32_t partu __attribute__((vector_size(16)));
+#define PART_LANES 4
+static inline part PZERO(void) { part r = {0}; return r; }
+static inline part PLOAD(const float* p) { part r; memcpy(&r, p, sizeof r); return r; }
+static inline part PSET1(float x) { part r = {x, x, x, x}; return r; }
+static inline part PSUB_ABS(part a, part b) { return (part)((partu)(a - b) & 0x7FFFFFFFu); }
+static inline part PADD(part a, part b) { return a + b; }
+static inline void PSTORE(float* p, part a) { memcpy(p, &a, sizeof a); }
+#else
+typedef float part;
+#define PART_LANES 1
+#define PZERO() 0.0f
+#define PLOAD(p) (*(p))
+#define PSET1(x) (x)
+#define PSUB_ABS(a, b) fabsf((a) - (b))
+#define PADD(a, b) ((a) + (b))
+#define PSTORE(p, a) (*(p) = (a))
 #endif
 
 /* The lanes of a block starting at entry base that hold one of the n entries. */
@@ -107,7 +237,7 @@ static inline void sl_init(float* ld, int32_t* li) {
     for (int j = 0; j < SL; j++) { ld[j] = INFINITY; li[j] = -1; }
 }
 
-#if defined(__AVX512F__)
+#if defined(LQ_SIMD_AVX512)
 static inline float sl_offer(float* ld, int32_t* li, int64_t w, float v, int32_t index) {
     if (!(v < ld[w - 1])) return ld[w - 1];
     const __m512i up = _mm512_set_epi32(14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0, 0);
@@ -122,6 +252,38 @@ static inline float sl_offer(float* ld, int32_t* li, int64_t w, float v, int32_t
     best_index = _mm512_mask_blend_epi32(slot, best_index, _mm512_set1_epi32(index));
     _mm512_storeu_ps(ld, best);
     _mm512_storeu_si512((void*)li, best_index);
+    return ld[w - 1];
+}
+#elif defined(LQ_SIMD_AVX2)
+/* The same insertion in two halves of 8 lanes: the entries after the slot move up one lane
+   (lane 7 of the low half into lane 0 of the high one), the slot gets (v, index). */
+static inline __m256i lanes_of_bits(unsigned bits) {  /* lane l all ones when bit l is set (l < 8) */
+    const __m256i bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    return _mm256_cmpeq_epi32(_mm256_and_si256(_mm256_set1_epi32((int)bits), bit), bit);
+}
+
+static inline float sl_offer(float* ld, int32_t* li, int64_t w, float v, int32_t index) {
+    if (!(v < ld[w - 1])) return ld[w - 1];
+    const __m256i up = _mm256_setr_epi32(0, 0, 1, 2, 3, 4, 5, 6), top = _mm256_set1_epi32(7);
+    __m256 d0 = _mm256_loadu_ps(ld), d1 = _mm256_loadu_ps(ld + 8), value = _mm256_set1_ps(v);
+    __m256i i0 = _mm256_loadu_si256((const __m256i*)li), i1 = _mm256_loadu_si256((const __m256i*)(li + 8));
+    __m256 a0 = _mm256_cmp_ps(d0, value, _CMP_GT_OQ), a1 = _mm256_cmp_ps(d1, value, _CMP_GT_OQ);
+    unsigned after = (unsigned)_mm256_movemask_ps(a0) | ((unsigned)_mm256_movemask_ps(a1) << 8);
+    unsigned slot = after & ~(after << 1);
+    __m256 s0 = _mm256_castsi256_ps(lanes_of_bits(slot & 0xFFu)), s1 = _mm256_castsi256_ps(lanes_of_bits(slot >> 8));
+    __m256 u0 = _mm256_permutevar8x32_ps(d0, up);
+    __m256 u1 = _mm256_blend_ps(_mm256_permutevar8x32_ps(d1, up), _mm256_permutevar8x32_ps(d0, top), 1);
+    __m256i j0 = _mm256_permutevar8x32_epi32(i0, up);
+    __m256i j1 = _mm256_blend_epi32(_mm256_permutevar8x32_epi32(i1, up), _mm256_permutevar8x32_epi32(i0, top), 1);
+    __m256i vi = _mm256_set1_epi32(index);
+    d0 = _mm256_blendv_ps(_mm256_blendv_ps(d0, u0, a0), value, s0);
+    d1 = _mm256_blendv_ps(_mm256_blendv_ps(d1, u1, a1), value, s1);
+    i0 = _mm256_castps_si256(_mm256_blendv_ps(_mm256_blendv_ps(_mm256_castsi256_ps(i0), _mm256_castsi256_ps(j0), a0),
+                                              _mm256_castsi256_ps(vi), s0));
+    i1 = _mm256_castps_si256(_mm256_blendv_ps(_mm256_blendv_ps(_mm256_castsi256_ps(i1), _mm256_castsi256_ps(j1), a1),
+                                              _mm256_castsi256_ps(vi), s1));
+    _mm256_storeu_ps(ld, d0); _mm256_storeu_ps(ld + 8, d1);
+    _mm256_storeu_si256((__m256i*)li, i0); _mm256_storeu_si256((__m256i*)(li + 8), i1);
     return ld[w - 1];
 }
 #else

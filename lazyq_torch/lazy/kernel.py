@@ -61,6 +61,12 @@ def available() -> bool:
     return _LIBRARY.available()
 
 
+def simd_path() -> Optional[str]:
+    """The SIMD path the decision library was built with (:data:`kernels.SIMD_PATHS`), or None."""
+    lib = library()
+    return None if lib is None else lib.lq_simd_path().decode()
+
+
 class LazyKernel:
     """A frozen memory prepared for the one-call lazy-Q decision (``lq_lazy_sets``), checked once.
 
@@ -313,4 +319,4 @@ def lazy_sets(
     return candidates, similar
 
 
-__all__ = ["AGGREGATIONS", "HEAP_MAX_WIDTH", "LazyKernel", "available", "lazy_sets", "library"]
+__all__ = ["AGGREGATIONS", "HEAP_MAX_WIDTH", "LazyKernel", "available", "lazy_sets", "library", "simd_path"]

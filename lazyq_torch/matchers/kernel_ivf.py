@@ -57,6 +57,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_ivf_search.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR,
                                   _PTR, _I64, _PTR, _PTR]
     lib.lq_ivf_search.restype = _I64
+    lib.lq_simd_path.restype = ctypes.c_char_p
 
 
 _LIBRARY = native.Library("lazyq_ivf", [kernels.CSRC / "ivf.c"], declare=_declare,
@@ -73,6 +74,12 @@ def library() -> Optional[ctypes.CDLL]:
 def available() -> bool:
     """Whether :class:`KernelIVFMatcher` searches run compiled in this process."""
     return library() is not None
+
+
+def simd_path() -> Optional[str]:
+    """The SIMD path the list scan was built with (:data:`kernels.SIMD_PATHS`), or None."""
+    lib = library()
+    return None if lib is None else lib.lq_simd_path().decode()
 
 
 def _first_distinct(rows: Tensor) -> Tensor:
@@ -383,4 +390,4 @@ class KernelIVFMatcher(Matcher):
         return distances, indices
 
 
-__all__ = ["KernelIVFMatcher", "available", "library"]
+__all__ = ["KernelIVFMatcher", "available", "library", "simd_path"]

@@ -58,6 +58,7 @@ _PTR = ctypes.c_void_p
 def declare(lib: ctypes.CDLL) -> None:
     """The ctypes signatures of knn.c's functions (also linked into the lazy-Q decision's library)."""
     lib.lq_has_avx512.restype = _I64
+    lib.lq_simd_path.restype = ctypes.c_char_p
     lib.lq_l1_topk.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR]
     lib.lq_l1_topk.restype = _I64
     lib.lq_l1_dense.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR]
@@ -98,6 +99,20 @@ def has_avx512() -> bool:
     """Whether the built library uses AVX-512 (False when unavailable)."""
     lib = library()
     return bool(lib is not None and lib.lq_has_avx512())
+
+
+SIMD_PATHS = ("avx512", "avx2", "vector", "scalar")
+"""The SIMD paths of the C kernels, best first (``csrc/lazyq_simd.h``), chosen when the library is
+built from the compiler's target (``native.build_flags``): AVX-512, AVX2, GCC / clang vector
+extensions (SSE2 on plain x86-64, NEON on ARM), a plain C struct. Each gives the same results bit
+for bit."""
+
+
+def simd_path() -> Optional[str]:
+    """The SIMD path the k-NN library was built with (one of :data:`SIMD_PATHS`), or None when it
+    is unavailable."""
+    lib = library()
+    return None if lib is None else lib.lq_simd_path().decode()
 
 
 def pack(keys: Tensor) -> Tensor:
@@ -357,6 +372,7 @@ __all__ = [
     "available",
     "failure",
     "has_avx512",
+    "simd_path",
     "l1_distances",
     "l1_topk",
     "library",

@@ -40,6 +40,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_step_positions.argtypes = [_I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR, _PTR, _PTR,
                                       _PTR, _PTR, _PTR, _PTR, _PTR]
     lib.lq_step_positions.restype = _I64
+    lib.lq_simd_path.restype = ctypes.c_char_p
 
 
 _LIBRARY = native.Library("lazyq_cmommt", [Path(__file__).resolve().parent / "csrc" / "cmommt.c"], declare=_declare,
@@ -50,6 +51,13 @@ def library() -> Optional[ctypes.CDLL]:
     """The simulator's compiled sensing and motion (``sim/csrc/cmommt.c``), built on first use;
     None when disabled or unbuildable (then :class:`CMOMMT` runs in torch, with the same results)."""
     return _LIBRARY.get()
+
+
+def simd_path() -> Optional[str]:
+    """The SIMD path the simulator library was built with (see
+    :data:`lazyq_torch.matchers.kernels.SIMD_PATHS`), or None when it is unavailable."""
+    lib = library()
+    return None if lib is None else lib.lq_simd_path().decode()
 
 # Random streams of the counter-based generator (lazyq_torch.sim.rng): one per use, so that
 # adding a draw for one quantity never shifts the draws of another.

@@ -170,12 +170,59 @@ static void tie_search_init(tie_search* s, const float* rd, const int64_t* ri, i
     for (int64_t j = 1; j < have; j++) if (rd[j] == rd[j - 1] && isfinite(rd[j])) { s->runs = 1; break; }
 }
 
+#if defined(LQ_SIMD_AVX2)
+/* Compress-stores with AVX2: COMPRESS8[m] holds the lanes of the bits of m in order, 4 bits
+   each; compress8 writes those lanes of x at out (8 int32 written, popcount(m) kept). */
+static const uint32_t COMPRESS8[256] = {
+    0x00000000u, 0x00000000u, 0x00000001u, 0x00000010u, 0x00000002u, 0x00000020u, 0x00000021u, 0x00000210u,
+    0x00000003u, 0x00000030u, 0x00000031u, 0x00000310u, 0x00000032u, 0x00000320u, 0x00000321u, 0x00003210u,
+    0x00000004u, 0x00000040u, 0x00000041u, 0x00000410u, 0x00000042u, 0x00000420u, 0x00000421u, 0x00004210u,
+    0x00000043u, 0x00000430u, 0x00000431u, 0x00004310u, 0x00000432u, 0x00004320u, 0x00004321u, 0x00043210u,
+    0x00000005u, 0x00000050u, 0x00000051u, 0x00000510u, 0x00000052u, 0x00000520u, 0x00000521u, 0x00005210u,
+    0x00000053u, 0x00000530u, 0x00000531u, 0x00005310u, 0x00000532u, 0x00005320u, 0x00005321u, 0x00053210u,
+    0x00000054u, 0x00000540u, 0x00000541u, 0x00005410u, 0x00000542u, 0x00005420u, 0x00005421u, 0x00054210u,
+    0x00000543u, 0x00005430u, 0x00005431u, 0x00054310u, 0x00005432u, 0x00054320u, 0x00054321u, 0x00543210u,
+    0x00000006u, 0x00000060u, 0x00000061u, 0x00000610u, 0x00000062u, 0x00000620u, 0x00000621u, 0x00006210u,
+    0x00000063u, 0x00000630u, 0x00000631u, 0x00006310u, 0x00000632u, 0x00006320u, 0x00006321u, 0x00063210u,
+    0x00000064u, 0x00000640u, 0x00000641u, 0x00006410u, 0x00000642u, 0x00006420u, 0x00006421u, 0x00064210u,
+    0x00000643u, 0x00006430u, 0x00006431u, 0x00064310u, 0x00006432u, 0x00064320u, 0x00064321u, 0x00643210u,
+    0x00000065u, 0x00000650u, 0x00000651u, 0x00006510u, 0x00000652u, 0x00006520u, 0x00006521u, 0x00065210u,
+    0x00000653u, 0x00006530u, 0x00006531u, 0x00065310u, 0x00006532u, 0x00065320u, 0x00065321u, 0x00653210u,
+    0x00000654u, 0x00006540u, 0x00006541u, 0x00065410u, 0x00006542u, 0x00065420u, 0x00065421u, 0x00654210u,
+    0x00006543u, 0x00065430u, 0x00065431u, 0x00654310u, 0x00065432u, 0x00654320u, 0x00654321u, 0x06543210u,
+    0x00000007u, 0x00000070u, 0x00000071u, 0x00000710u, 0x00000072u, 0x00000720u, 0x00000721u, 0x00007210u,
+    0x00000073u, 0x00000730u, 0x00000731u, 0x00007310u, 0x00000732u, 0x00007320u, 0x00007321u, 0x00073210u,
+    0x00000074u, 0x00000740u, 0x00000741u, 0x00007410u, 0x00000742u, 0x00007420u, 0x00007421u, 0x00074210u,
+    0x00000743u, 0x00007430u, 0x00007431u, 0x00074310u, 0x00007432u, 0x00074320u, 0x00074321u, 0x00743210u,
+    0x00000075u, 0x00000750u, 0x00000751u, 0x00007510u, 0x00000752u, 0x00007520u, 0x00007521u, 0x00075210u,
+    0x00000753u, 0x00007530u, 0x00007531u, 0x00075310u, 0x00007532u, 0x00075320u, 0x00075321u, 0x00753210u,
+    0x00000754u, 0x00007540u, 0x00007541u, 0x00075410u, 0x00007542u, 0x00075420u, 0x00075421u, 0x00754210u,
+    0x00007543u, 0x00075430u, 0x00075431u, 0x00754310u, 0x00075432u, 0x00754320u, 0x00754321u, 0x07543210u,
+    0x00000076u, 0x00000760u, 0x00000761u, 0x00007610u, 0x00000762u, 0x00007620u, 0x00007621u, 0x00076210u,
+    0x00000763u, 0x00007630u, 0x00007631u, 0x00076310u, 0x00007632u, 0x00076320u, 0x00076321u, 0x00763210u,
+    0x00000764u, 0x00007640u, 0x00007641u, 0x00076410u, 0x00007642u, 0x00076420u, 0x00076421u, 0x00764210u,
+    0x00007643u, 0x00076430u, 0x00076431u, 0x00764310u, 0x00076432u, 0x00764320u, 0x00764321u, 0x07643210u,
+    0x00000765u, 0x00007650u, 0x00007651u, 0x00076510u, 0x00007652u, 0x00076520u, 0x00076521u, 0x00765210u,
+    0x00007653u, 0x00076530u, 0x00076531u, 0x00765310u, 0x00076532u, 0x00765320u, 0x00765321u, 0x07653210u,
+    0x00007654u, 0x00076540u, 0x00076541u, 0x00765410u, 0x00076542u, 0x00765420u, 0x00765421u, 0x07654210u,
+    0x00076543u, 0x00765430u, 0x00765431u, 0x07654310u, 0x00765432u, 0x07654320u, 0x07654321u, 0x76543210u,
+};
+
+static inline int compress8(int32_t* out, __m256i x, unsigned m) {
+    const __m256i shift = _mm256_setr_epi32(0, 4, 8, 12, 16, 20, 24, 28);
+    __m256i lanes = _mm256_and_si256(_mm256_srlv_epi32(_mm256_set1_epi32((int)COMPRESS8[m]), shift),
+                                     _mm256_set1_epi32(15));
+    _mm256_storeu_si256((__m256i*)out, _mm256_permutevar8x32_epi32(x, lanes));
+    return __builtin_popcount(m);
+}
+#endif
+
 /* Split the dense row v[0..n) at kth: the entries below it (values and indices) and those equal
    to it (indices), both in index order. */
 static void split_at(const float* v, int64_t n, float kth, float* near_d, int64_t* near_i, int64_t* n_near,
                      uint32_t* tied, int64_t* n_tied) {
     int64_t nn = 0, nt = 0, j = 0;
-#if defined(__AVX512F__)
+#if defined(LQ_SIMD_AVX512)
     const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
     const __m512 vk = _mm512_set1_ps(kth);
     for (; j < n; j += LANES) {
@@ -191,6 +238,26 @@ static void split_at(const float* v, int64_t n, float kth, float* near_d, int64_
         _mm512_mask_compressstoreu_epi32(tied + nt, eq, _mm512_add_epi32(lane, _mm512_set1_epi32((int)j)));
         nt += __builtin_popcount((unsigned)eq);
     }
+#elif defined(LQ_SIMD_AVX2)
+    /* whole blocks of 8 (the compress-store writes 8 entries at nt <= j: within tied's n), then
+       the scalar loop */
+    const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    const __m256 vk = _mm256_set1_ps(kth);
+    for (; j + 8 <= n; j += 8) {
+        __m256 x = _mm256_loadu_ps(v + j);
+        unsigned lt = (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(x, vk, _CMP_LT_OQ));
+        unsigned eq = (unsigned)_mm256_movemask_ps(_mm256_cmp_ps(x, vk, _CMP_EQ_OQ));
+        while (lt) {
+            int l = __builtin_ctz(lt);
+            lt &= lt - 1;
+            near_d[nn] = v[j + l]; near_i[nn++] = j + l;
+        }
+        if (eq) nt += compress8((int32_t*)tied + nt, _mm256_add_epi32(lane, _mm256_set1_epi32((int)j)), eq);
+    }
+    for (; j < n; j++) {
+        if (v[j] < kth) { near_d[nn] = v[j]; near_i[nn++] = j; }
+        else if (v[j] == kth) tied[nt++] = (uint32_t)j;
+    }
 #else
     for (; j < n; j++) {
         if (v[j] < kth) { near_d[nn] = v[j]; near_i[nn++] = j; }
@@ -203,7 +270,7 @@ static void split_at(const float* v, int64_t n, float kth, float* near_d, int64_
 /* pass[0..) = the positions j < T with h[j] < cut (cut <= 2^32 - 1), in order; returns their count. */
 static int64_t below_cut(const uint32_t* h, int64_t T, uint32_t cut, int32_t* pass) {
     int64_t count = 0, j = 0;
-#if defined(__AVX512F__)
+#if defined(LQ_SIMD_AVX512)
     const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
     const __m512i vc = _mm512_set1_epi32((int)cut);
     for (; j < T; j += LANES) {
@@ -213,6 +280,17 @@ static int64_t below_cut(const uint32_t* h, int64_t T, uint32_t cut, int32_t* pa
         _mm512_mask_compressstoreu_epi32(pass + count, m, _mm512_add_epi32(lane, _mm512_set1_epi32((int)j)));
         count += __builtin_popcount((unsigned)m);
     }
+#elif defined(LQ_SIMD_AVX2)
+    /* unsigned h < cut as a signed compare of both with the sign bit flipped; whole blocks of 8
+       (8 entries written at count <= j: within pass's T), then the scalar loop */
+    const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), flip = _mm256_set1_epi32(INT32_MIN);
+    const __m256i vc = _mm256_xor_si256(_mm256_set1_epi32((int)cut), flip);
+    for (; j + 8 <= T; j += 8) {
+        __m256i x = _mm256_xor_si256(_mm256_loadu_si256((const __m256i*)(h + j)), flip);
+        unsigned m = (unsigned)_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpgt_epi32(vc, x)));
+        if (m) count += compress8(pass + count, _mm256_add_epi32(lane, _mm256_set1_epi32((int)j)), m);
+    }
+    for (; j < T; j++) { pass[count] = (int32_t)j; count += h[j] < cut; }
 #else
     for (; j < T; j++) { pass[count] = (int32_t)j; count += h[j] < cut; }
 #endif
@@ -575,7 +653,7 @@ static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, floa
     }
     if (!(dw < INFINITY)) return 0;
     int64_t within = 0;
-#if defined(__AVX512F__)
+#if defined(LQ_SIMD_AVX512)
     const __m512 vx0 = _mm512_set1_ps(x0), vx1 = _mm512_set1_ps(x1), vdw = _mm512_set1_ps(dw);
     for (int64_t q = 0; q < g; q += LANES) {
         __mmask16 valid = g - q >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (g - q)) - 1u);
@@ -584,6 +662,18 @@ static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, floa
         d = _mm512_add_ps(_mm512_add_ps(d, _mm512_abs_ps(_mm512_sub_ps(vx0, _mm512_loadu_ps(gy0 + q)))),
                           _mm512_abs_ps(_mm512_sub_ps(vx1, _mm512_loadu_ps(gy1 + q))));
         within += __builtin_popcount((unsigned)_mm512_mask_cmp_ps_mask(valid, d, vdw, _CMP_LE_OQ));
+        if (within >= k) return 0;
+    }
+#elif defined(LQ_SIMD_AVX2)
+    /* gl, gy0, gy1 are padded to a multiple of LANES (indices 0): whole loads and gathers */
+    const __m256 vx0 = _mm256_set1_ps(x0), vx1 = _mm256_set1_ps(x1), vdw = _mm256_set1_ps(dw);
+    const __m256 sign = _mm256_set1_ps(-0.0f);
+    for (int64_t q = 0; q < g; q += 8) {
+        unsigned valid = g - q >= 8 ? 0xFFu : (1u << (g - q)) - 1u;
+        __m256 d = _mm256_i32gather_ps(ds, _mm256_loadu_si256((const __m256i*)(gl + q)), 4);
+        d = _mm256_add_ps(_mm256_add_ps(d, _mm256_andnot_ps(sign, _mm256_sub_ps(vx0, _mm256_loadu_ps(gy0 + q)))),
+                          _mm256_andnot_ps(sign, _mm256_sub_ps(vx1, _mm256_loadu_ps(gy1 + q))));
+        within += __builtin_popcount((unsigned)_mm256_movemask_ps(_mm256_cmp_ps(d, vdw, _CMP_LE_OQ)) & valid);
         if (within >= k) return 0;
     }
 #else

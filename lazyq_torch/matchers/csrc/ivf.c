@@ -7,18 +7,17 @@
 
 #define GROUP 8
 
-#if defined(__AVX512F__)
+#if defined(LQ_SIMD_AVX512)
 /* A full load then an expand in registers: faster than the memory form (V is padded for the over-read). */
 #define VEXPAND(m, p) _mm512_maskz_expand_ps((__mmask16)(m), _mm512_loadu_ps(p))
-#define VLESS_EQ(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LE_OQ)
 #else
 static inline vec VEXPAND(unsigned m, const float* p) {
-    vec r; int c = 0; for (int l = 0; l < LANES; l++) r.v[l] = (m >> l) & 1u ? p[c++] : 0.0f; return r;
-}
-static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) {
-    lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] <= x) m |= 1u << l; return m & valid;
+    float r[LANES]; int c = 0; for (int l = 0; l < LANES; l++) r[l] = (m >> l) & 1u ? p[c++] : 0.0f; return VLOAD(r);
 }
 #endif
+
+/* The SIMD path compiled (lazyq_simd.h). */
+LQ_DEFINE_SIMD_PATH
 
 /* A query's heap of its w best (distance, index) entries (lazyq_simd.h) and its root, the admission bound. */
 typedef struct { float* hd; int64_t* hi; int64_t w; float bound; int64_t bound_index; } probe_top;

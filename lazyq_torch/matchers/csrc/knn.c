@@ -8,12 +8,15 @@
 #define TILE_BYTES (192 * 1024)
 
 int64_t lq_has_avx512(void) {
-#if defined(__AVX512F__)
+#if defined(LQ_SIMD_AVX512)
     return 1;
 #else
     return 0;
 #endif
 }
+
+/* The SIMD path compiled: "avx512", "avx2", "vector" or "scalar" (lazyq_simd.h). */
+LQ_DEFINE_SIMD_PATH
 
 /* ------------------------------------------------------------------ top-w state
    Per-slot top-w state: sorted lists for w <= 16, heaps written in place otherwise. */
@@ -64,24 +67,30 @@ int64_t lq_block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* c
         const float* kb = P + b * D * LANES;
         uint64_t m = 0;
         for (int64_t j = 0; j < D; j++) {
-            int any = 0;
-            for (int l = 0; l < LANES; l++) any |= kb[j * LANES + l] != 0.0f;
-            m |= (uint64_t)any << j;
+            uint32_t bits[LANES], any = 0;  /* x != 0 exactly when a bit besides the sign is set */
+            memcpy(bits, kb + j * LANES, sizeof bits);
+            for (int l = 0; l < LANES; l++) any |= bits[l] & 0x7FFFFFFFu;
+            m |= (uint64_t)(any != 0) << j;
         }
         cols[b] = m;
     }
     return 0;
 }
 
-/* ------------------------------------------------------------------ top-w searches */
+/* ------------------------------------------------------------------ top-w searches
+   With cols (block-column masks, see above), only the components nonzero in the block or in
+   one of the G queries are summed (block_l1_dims: the same sums bit for bit). */
 static inline __attribute__((always_inline)) void topk_scan(
-    int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1,
+    int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1, const uint64_t* cols,
     const topw* t, int64_t s0, float* worst)
 {
     vec acc[8];
     float tmp[LANES];
+    uint64_t qcols = cols ? query_columns(q, D, G) : 0;
+    QUERIES_PREPARE(q, D, G);
     for (int64_t b = b0; b < b1; b++) {
-        block_l1(q, D, P + b * D * LANES, G, acc);
+        if (cols) BLOCK_L1_DIMS(q, D, P + b * D * LANES, G, qcols | cols[b], acc);
+        else BLOCK_L1(q, D, P + b * D * LANES, G, acc);
         int64_t base = b * LANES;
         lanemask valid = valid_lanes(base, n);
         for (int g = 0; g < G; g++) {
@@ -99,6 +108,23 @@ static inline __attribute__((always_inline)) void topk_scan(
     }
 }
 
+/* Block columns of blocks [b0, b1) (in cols[b0 .. b1)) when the keys are sparse enough for the
+   scans to skip components (at most 3/4 of the block columns nonzero), else NULL: the dense
+   scan. D <= 64 only. The caller frees it. */
+static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b1) {
+    if (D > 64 || b1 <= b0) return NULL;
+    uint64_t* cols = (uint64_t*)malloc(sizeof(uint64_t) * (size_t)b1);
+    if (!cols) return NULL;  /* the dense scan needs none */
+    int64_t nonzero = 0;
+    for (int64_t c0 = b0; c0 < b1; c0 += 64) {  /* dense keys are seen in the first chunk */
+        int64_t c1 = c0 + 64 < b1 ? c0 + 64 : b1;
+        lq_block_columns(P + c0 * D * LANES, D, c1 - c0, cols + c0);
+        for (int64_t b = c0; b < c1; b++) nonzero += __builtin_popcountll(cols[b]);
+        if (4 * nonzero > 3 * D * (c1 - b0)) { free(cols); return NULL; }
+    }
+    return cols;
+}
+
 /* Exact top-w by (distance, index) of queries Q (nq, D) over key blocks [b0, b1) of P (n keys).
    out_d, out_i: (nq, w) ascending, padded with (+inf, -1). */
 int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
@@ -107,14 +133,16 @@ int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_
     float* worst = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
     if (!worst || topw_init(&t, nq, w, out_d, out_i)) { free(worst); return -1; }
     for (int64_t r = 0; r < nq; r++) worst[r] = INFINITY;
+    uint64_t* cols = sparse_columns(P, D, b0, b1);
     int64_t tile = tile_blocks(D);
     for (int64_t t0 = b0; t0 < b1; t0 += tile) {
         int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
         int64_t r = 0;
-        for (; r + 8 <= nq; r += 8) topk_scan(8, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
-        for (; r + 4 <= nq; r += 4) topk_scan(4, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
-        for (; r < nq; r++) topk_scan(1, Q + r * D, D, P, n, t0, t1, &t, r, worst + r);
+        for (; r + 8 <= nq; r += 8) topk_scan(8, Q + r * D, D, P, n, t0, t1, cols, &t, r, worst + r);
+        for (; r + 4 <= nq; r += 4) topk_scan(4, Q + r * D, D, P, n, t0, t1, cols, &t, r, worst + r);
+        for (; r < nq; r++) topk_scan(1, Q + r * D, D, P, n, t0, t1, cols, &t, r, worst + r);
     }
+    free(cols);
     topw_finish(&t, nq);
     free(worst);
     return 0;

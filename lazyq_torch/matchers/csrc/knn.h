@@ -12,6 +12,7 @@
 
 /* The exported functions of knn.c. */
 int64_t lq_has_avx512(void);
+const char* lq_simd_path(void);
 int64_t lq_block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* cols);
 int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
                    int64_t b0, int64_t b1, int64_t w, float* out_d, int64_t* out_i);
@@ -22,6 +23,7 @@ int64_t lq_unique_rows(const float* X, int64_t n, int64_t d, int64_t* inverse, i
 int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inverse, int64_t* first);
 
 /* acc[g] = distances of queries q + g D (g < G) to the 16 keys of block kb. */
+#if defined(LQ_SIMD_AVX512)
 static inline __attribute__((always_inline)) void block_l1(const float* q, int64_t D, const float* kb, int G,
                                                            vec* acc) {
     for (int g = 0; g < G; g++) acc[g] = VZERO();
@@ -46,6 +48,93 @@ static inline __attribute__((always_inline)) void block_l1_dims(const float* q, 
         for (int g = 0; g < G; g++) acc[g] = VADD(acc[g], VABSDIFF(VSET1(q[g * D + j]), kv));
     }
 }
+#else
+/* Narrower registers (lazyq_simd.h: parts): the block is summed one part of PART_LANES lanes at
+   a time, so that the G accumulators of a part stay in registers (G whole vectors would not fit
+   in 16 AVX2 or SSE2 registers); every lane's sum is still in dimension order. The queries come
+   broadcast (qb: broadcast_queries), so each term is one load of qb, not a broadcast (which
+   takes a vector pipe on AVX2 machines), and is |k - q|: the same bits as |q - k| (the rounded
+   difference only changes sign; q == k gives +0 either way). */
+#define QB_MAX_D 64
+static inline void broadcast_queries(const float* q, int64_t D, int G, float* qb) {
+    for (int64_t t = 0; t < G * D; t++)
+        for (int l = 0; l < PART_LANES; l++) qb[t * PART_LANES + l] = q[t];
+}
+
+static inline __attribute__((always_inline)) void block_l1_qb(const float* qb, int64_t D, const float* kb, int G,
+                                                              vec* acc) {
+    float sums[8 * LANES];
+    for (int p = 0; p < LANES; p += PART_LANES) {
+        part a[8];
+        for (int g = 0; g < G; g++) a[g] = PZERO();
+        for (int64_t j = 0; j < D; j++) {
+            part kv = PLOAD(kb + j * LANES + p);
+#pragma GCC unroll 8
+            for (int g = 0; g < G; g++) a[g] = PADD(a[g], PSUB_ABS(kv, PLOAD(qb + (g * D + j) * PART_LANES)));
+        }
+        for (int g = 0; g < G; g++) PSTORE(sums + g * LANES + p, a[g]);
+    }
+    for (int g = 0; g < G; g++) acc[g] = VLOAD(sums + g * LANES);
+}
+
+/* block_l1_qb over the components in dims only (a bit set, ascending): exact whenever every
+   component left out is +-0 in all G queries and in all 16 keys (its terms |0 - 0| = +0 would
+   leave acc unchanged). */
+static inline __attribute__((always_inline)) void block_l1_dims_qb(const float* qb, int64_t D, const float* kb,
+                                                                   int G, uint64_t dims, vec* acc) {
+    float sums[8 * LANES];
+    for (int p = 0; p < LANES; p += PART_LANES) {
+        part a[8];
+        for (int g = 0; g < G; g++) a[g] = PZERO();
+        for (uint64_t left = dims; left; left &= left - 1) {
+            int64_t j = __builtin_ctzll(left);
+            part kv = PLOAD(kb + j * LANES + p);
+#pragma GCC unroll 8
+            for (int g = 0; g < G; g++) a[g] = PADD(a[g], PSUB_ABS(kv, PLOAD(qb + (g * D + j) * PART_LANES)));
+        }
+        for (int g = 0; g < G; g++) PSTORE(sums + g * LANES + p, a[g]);
+    }
+    for (int g = 0; g < G; g++) acc[g] = VLOAD(sums + g * LANES);
+}
+
+/* Queries wider than QB_MAX_D: broadcast in the loop. */
+static inline __attribute__((always_inline)) void block_l1_wide(const float* q, int64_t D, const float* kb, int G,
+                                                                vec* acc) {
+    float sums[8 * LANES];
+    for (int p = 0; p < LANES; p += PART_LANES) {
+        part a[8];
+        for (int g = 0; g < G; g++) a[g] = PZERO();
+        for (int64_t j = 0; j < D; j++) {
+            part kv = PLOAD(kb + j * LANES + p);
+#pragma GCC unroll 8
+            for (int g = 0; g < G; g++) a[g] = PADD(a[g], PSUB_ABS(kv, PSET1(q[g * D + j])));
+        }
+        for (int g = 0; g < G; g++) PSTORE(sums + g * LANES + p, a[g]);
+    }
+    for (int g = 0; g < G; g++) acc[g] = VLOAD(sums + g * LANES);
+}
+#endif
+
+/* A scan's queries as block_l1 / block_l1_dims take them (QUERIES_PREPARE in the scan, then
+   BLOCK_L1 / BLOCK_L1_DIMS per block): the G queries themselves with AVX-512, else broadcast
+   into a buffer on the stack when D <= QB_MAX_D. */
+#if defined(LQ_SIMD_AVX512)
+#define QUERIES_PREPARE(q, D, G)
+#define BLOCK_L1(q, D, kb, G, acc) block_l1((q), (D), (kb), (G), (acc))
+#define BLOCK_L1_DIMS(q, D, kb, G, dims, acc) block_l1_dims((q), (D), (kb), (G), (dims), (acc))
+#else
+#define QUERIES_PREPARE(q, D, G) \
+    float qb_[8 * QB_MAX_D * PART_LANES]; \
+    int qb_ok_ = (D) <= QB_MAX_D; \
+    if (qb_ok_) broadcast_queries((q), (D), (G), qb_)
+#define BLOCK_L1(q, D, kb, G, acc) \
+    do { if (qb_ok_) block_l1_qb(qb_, (D), (kb), (G), (acc)); else block_l1_wide((q), (D), (kb), (G), (acc)); } while (0)
+#define BLOCK_L1_DIMS(q, D, kb, G, dims, acc) \
+    do { \
+        if (qb_ok_) block_l1_dims_qb(qb_, (D), (kb), (G), (dims), (acc)); \
+        else block_l1_wide((q), (D), (kb), (G), (acc)); \
+    } while (0)
+#endif
 
 /* Bit j set when component j of some of the G queries q (G, D) is nonzero (D <= 64). */
 static inline uint64_t query_columns(const float* q, int64_t D, int G) {
@@ -60,8 +149,9 @@ static inline __attribute__((always_inline)) void dense_scan(
 {
     vec acc[8];
     float tmp[LANES];
+    QUERIES_PREPARE(q, D, G);
     for (int64_t b = b0; b < b1; b++) {
-        block_l1(q, D, P + b * D * LANES, G, acc);
+        BLOCK_L1(q, D, P + b * D * LANES, G, acc);
         int64_t base = b * LANES, count = n - base < LANES ? n - base : LANES;
         for (int g = 0; g < G; g++) {
             if (count == LANES) { VSTORE(out + g * n + base, acc[g]); continue; }
@@ -81,8 +171,9 @@ static inline __attribute__((always_inline)) void sparse_scan(
     vec acc[8];
     float tmp[LANES];
     uint64_t qcols = query_columns(q, D, G);
+    QUERIES_PREPARE(q, D, G);
     for (int64_t b = b0; b < b1; b++) {
-        block_l1_dims(q, D, P + b * D * LANES, G, qcols | cols[b], acc);
+        BLOCK_L1_DIMS(q, D, P + b * D * LANES, G, qcols | cols[b], acc);
         int64_t base = b * LANES, count = n - base < LANES ? n - base : LANES;
         for (int g = 0; g < G; g++) {
             if (count == LANES) { VSTORE(out + g * n + base, acc[g]); continue; }

@@ -56,7 +56,7 @@ static inline void ring_put(float* ring, float dx, float dy, float d, float head
     if (proximity > ring[sector]) ring[sector] = proximity;
 }
 
-#if defined(__AVX512F__)
+#if defined(LQ_SIMD_AVX512)
 /* sector_of for 16 angles; lanes whose remainder would need fmodf are added to *slow. */
 static inline __m512i sector_lanes(__m512 angle, __m512 heading, int64_t S, float two_pi, float scale,
                                    __mmask16* slow) {
@@ -80,8 +80,9 @@ static inline void sectors_of_lanes(__m512 vx, __m512 vy, __mmask16 in, float he
                                     float scale, int32_t* out) {
     const __m512 sign = _mm512_set1_ps(-0.0f), margin = _mm512_set1_ps(1e-4f);
     __m512 ax = _mm512_abs_ps(vx), ay = _mm512_abs_ps(vy);
-    __mmask16 slow = _mm512_mask_cmp_ps_mask(in, _mm512_add_ps(ax, ay), _mm512_set1_ps(1e-30f), _CMP_LT_OQ);
-    __m512 z = _mm512_div_ps(_mm512_min_ps(ax, ay), _mm512_max_ps(_mm512_max_ps(ax, ay), _mm512_set1_ps(1e-30f)));
+    __mmask16 tiny = _mm512_cmp_ps_mask(_mm512_add_ps(ax, ay), _mm512_set1_ps(1e-30f), _CMP_LT_OQ), slow = tiny & in;
+    /* min / max as atan2_near divides (the tiny lanes, whose max may be 0, take atan2f) */
+    __m512 z = _mm512_div_ps(_mm512_min_ps(ax, ay), _mm512_mask_blend_ps(tiny, _mm512_max_ps(ax, ay), _mm512_set1_ps(1.0f)));
     __m512 s = _mm512_mul_ps(z, z);
     __m512 p = _mm512_sub_ps(_mm512_mul_ps(_mm512_set1_ps(0.0208351f), s), _mm512_set1_ps(0.0851330f));
     p = _mm512_add_ps(_mm512_mul_ps(p, s), _mm512_set1_ps(0.1801410f));
@@ -134,6 +135,110 @@ static inline __mmask16 sensed_lanes(const float* px, const float* py, int64_t n
 }
 #endif
 
+#if defined(LQ_SIMD_AVX2) && defined(__FMA__)
+/* The AVX-512 functions above on 8 lanes (lanemask bits 0..7), with AVX2 and FMA. */
+#define SENSE_LANES 8
+static inline __m256 abs8(__m256 a) { return _mm256_andnot_ps(_mm256_set1_ps(-0.0f), a); }
+static inline unsigned mask8(__m256 m) { return (unsigned)_mm256_movemask_ps(m); }
+
+/* sector_of for 8 angles; lanes whose remainder would need fmodf are added to *slow. */
+static inline __m256i sector_lanes(__m256 angle, __m256 heading, int64_t S, float two_pi, float scale, unsigned* slow) {
+    const __m256 b = _mm256_set1_ps(two_pi), sign = _mm256_set1_ps(-0.0f), zero = _mm256_setzero_ps();
+    __m256 a = _mm256_sub_ps(angle, heading);
+    __m256 aa = abs8(a);
+    *slow |= mask8(_mm256_cmp_ps(aa, _mm256_set1_ps(2.0f * two_pi), _CMP_GE_OQ));
+    __m256 wide = _mm256_cmp_ps(aa, b, _CMP_GE_OQ);
+    __m256 m = _mm256_blendv_ps(a, _mm256_sub_ps(a, _mm256_or_ps(_mm256_and_ps(a, sign), b)), wide);  /* a - copysign(b, a) */
+    m = _mm256_blendv_ps(m, _mm256_add_ps(m, b), _mm256_cmp_ps(m, zero, _CMP_LT_OQ));
+    __m256i sector = _mm256_cvttps_epi32(_mm256_floor_ps(_mm256_mul_ps(m, _mm256_set1_ps(scale))));
+    sector = _mm256_max_epi32(sector, _mm256_setzero_si256());
+    return _mm256_min_epi32(sector, _mm256_set1_epi32((int)(S - 1)));
+}
+
+/* The sectors of the lanes in of bearings (dx, dy) from a robot of heading h: exactly
+   bearing_sector's (see the AVX-512 version). */
+static inline void sectors_of_lanes(__m256 vx, __m256 vy, unsigned in, float heading, int64_t S, float two_pi,
+                                    float scale, int32_t* out) {
+    const __m256 sign = _mm256_set1_ps(-0.0f), margin = _mm256_set1_ps(1e-4f), zero = _mm256_setzero_ps();
+    __m256 ax = abs8(vx), ay = abs8(vy);
+    __m256 tiny = _mm256_cmp_ps(_mm256_add_ps(ax, ay), _mm256_set1_ps(1e-30f), _CMP_LT_OQ);
+    unsigned slow = mask8(tiny) & in;
+    __m256 z = _mm256_div_ps(_mm256_min_ps(ax, ay), _mm256_blendv_ps(_mm256_max_ps(ax, ay), _mm256_set1_ps(1.0f), tiny));
+    __m256 s = _mm256_mul_ps(z, z);
+    __m256 p = _mm256_sub_ps(_mm256_mul_ps(_mm256_set1_ps(0.0208351f), s), _mm256_set1_ps(0.0851330f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(0.1801410f));
+    p = _mm256_sub_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(0.3302995f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(0.9998660f));
+    p = _mm256_mul_ps(p, z);
+    p = _mm256_blendv_ps(p, _mm256_sub_ps(_mm256_set1_ps(1.57079633f), p), _mm256_cmp_ps(ay, ax, _CMP_GT_OQ));
+    p = _mm256_blendv_ps(p, _mm256_sub_ps(_mm256_set1_ps(3.14159265f), p), _mm256_cmp_ps(vx, zero, _CMP_LT_OQ));
+    p = _mm256_xor_ps(p, _mm256_and_ps(_mm256_cmp_ps(vy, zero, _CMP_LT_OQ), sign));
+    __m256 vh = _mm256_set1_ps(heading);
+    __m256i lo = sector_lanes(_mm256_sub_ps(p, margin), vh, S, two_pi, scale, &slow);
+    __m256i hi = sector_lanes(_mm256_add_ps(p, margin), vh, S, two_pi, scale, &slow);
+    slow |= ~mask8(_mm256_castsi256_ps(_mm256_cmpeq_epi32(lo, hi))) & 0xFFu;
+    _mm256_storeu_si256((__m256i*)out, lo);
+    slow &= in;
+    if (slow) {
+        float dx[SENSE_LANES], dy[SENSE_LANES];
+        _mm256_storeu_ps(dx, vx); _mm256_storeu_ps(dy, vy);
+        while (slow) {
+            int l = __builtin_ctz(slow);
+            slow &= slow - 1;
+            out[l] = (int32_t)sector_of(atan2f(dy[l], dx[l]), heading, S, two_pi, scale);
+        }
+    }
+}
+
+/* Each lane l of in: ring[sector[l]] = max(ring[sector[l]], 1 - d[l] / range); marks seen. */
+static inline void ring_lanes(float* ring, __m256 vx, __m256 vy, __m256 vd, unsigned in, float heading, float range,
+                              int64_t S, float two_pi, float scale, uint8_t* seen) {
+    int32_t sector[SENSE_LANES];
+    float proximity[SENSE_LANES];
+    sectors_of_lanes(vx, vy, in, heading, S, two_pi, scale, sector);
+    _mm256_storeu_ps(proximity, _mm256_sub_ps(_mm256_set1_ps(1.0f), _mm256_div_ps(vd, _mm256_set1_ps(range))));
+    while (in) {
+        int l = __builtin_ctz(in);
+        in &= in - 1;
+        if (seen) seen[l] = 1;
+        if (proximity[l] > ring[sector[l]]) ring[sector[l]] = proximity[l];
+    }
+}
+
+/* Offsets (dx, dy) and distances of the n points (px, py) from (x, y); the lanes within range. */
+static inline unsigned sensed_lanes(const float* px, const float* py, int64_t n, float x, float y, float range,
+                                    __m256* vx, __m256* vy, __m256* vd) {
+    unsigned valid = n >= SENSE_LANES ? 0xFFu : (1u << n) - 1u;
+    __m256i load = lanes_of_bits(valid);
+    *vx = _mm256_sub_ps(_mm256_maskload_ps(px, load), _mm256_set1_ps(x));
+    *vy = _mm256_sub_ps(_mm256_maskload_ps(py, load), _mm256_set1_ps(y));
+    *vd = _mm256_sqrt_ps(_mm256_fmadd_ps(*vy, *vy, _mm256_mul_ps(*vx, *vx)));
+    return mask8(_mm256_cmp_ps(*vd, _mm256_set1_ps(range), _CMP_LE_OQ)) & valid;
+}
+#endif
+
+/* The sensing path compiled: the vector one of lazyq_simd.h where it has one here, else the
+   scalar loops (the portable vector extensions have no fma / sqrt / atan2). */
+#if defined(LQ_SIMD_AVX512)
+#define SENSE_VECTOR 1
+#define SENSE_VEC __m512
+#define SENSE_MASK __mmask16
+#define SENSE_PATH "avx512"
+#elif defined(LQ_SIMD_AVX2) && defined(__FMA__)
+#define SENSE_VECTOR 1
+#define SENSE_VEC __m256
+#define SENSE_MASK unsigned
+#define SENSE_PATH "avx2"
+#else
+#define SENSE_PATH "scalar"
+#endif
+#if !defined(SENSE_LANES)
+#define SENSE_LANES LANES
+#endif
+
+/* The SIMD path of the sensing: "avx512", "avx2" or "scalar" (see above). */
+const char* lq_simd_path(void) { return SENSE_PATH; }
+
 /* Environments [e0, e1): situations (E, R, 2S) and observed (E, M) must be zero on entry. With
    count (E,) given, also the observed targets per environment, and with reward (E,) the team
    reward sign(count - previous). Returns 0, or -1 without memory. */
@@ -141,7 +246,7 @@ int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const 
                  const float* robot_heading, const float* target_pos, const float* sensor_range, float two_pi,
                  float scale, float* situations, uint8_t* observed, const int64_t* previous, int64_t* count,
                  int64_t* reward) {
-#if defined(__AVX512F__)
+#if defined(SENSE_VECTOR)
     float* xs = (float*)malloc(sizeof(float) * 2 * (M + R + 1));
     if (!xs) return -1;
     float *txs = xs, *tys = xs + M, *rxs = xs + 2 * M, *rys = xs + 2 * M + R;
@@ -150,22 +255,22 @@ int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const 
         const float* rp = robot_pos + e * R * 2;
         const float* tp = target_pos + e * M * 2;
         uint8_t* seen = observed + e * M;
-#if defined(__AVX512F__)
+#if defined(SENSE_VECTOR)
         for (int64_t m = 0; m < M; m++) { txs[m] = tp[2 * m]; tys[m] = tp[2 * m + 1]; }
         for (int64_t o = 0; o < R; o++) { rxs[o] = rp[2 * o]; rys[o] = rp[2 * o + 1]; }
 #endif
         for (int64_t r = 0; r < R; r++) {
             float x = rp[2 * r], y = rp[2 * r + 1], heading = robot_heading[e * R + r], range = sensor_range[r];
             float* ring = situations + (e * R + r) * 2 * S;
-#if defined(__AVX512F__)
-            __m512 vx, vy, vd;
-            for (int64_t m0 = 0; m0 < M; m0 += LANES) {
-                __mmask16 in = sensed_lanes(txs + m0, tys + m0, M - m0, x, y, range, &vx, &vy, &vd);
+#if defined(SENSE_VECTOR)
+            SENSE_VEC vx, vy, vd;
+            for (int64_t m0 = 0; m0 < M; m0 += SENSE_LANES) {
+                SENSE_MASK in = sensed_lanes(txs + m0, tys + m0, M - m0, x, y, range, &vx, &vy, &vd);
                 if (in) ring_lanes(ring, vx, vy, vd, in, heading, range, S, two_pi, scale, seen + m0);
             }
-            for (int64_t o0 = 0; o0 < R; o0 += LANES) {
-                __mmask16 in = sensed_lanes(rxs + o0, rys + o0, R - o0, x, y, range, &vx, &vy, &vd);
-                if (r >= o0 && r < o0 + LANES) in &= (__mmask16)~(1u << (r - o0));
+            for (int64_t o0 = 0; o0 < R; o0 += SENSE_LANES) {
+                SENSE_MASK in = sensed_lanes(rxs + o0, rys + o0, R - o0, x, y, range, &vx, &vy, &vd);
+                if (r >= o0 && r < o0 + SENSE_LANES) in &= (SENSE_MASK)~(1u << (r - o0));
                 if (in) ring_lanes(ring + S, vx, vy, vd, in, heading, range, S, two_pi, scale, NULL);
             }
 #else
@@ -192,7 +297,7 @@ int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const 
             if (reward) reward[e] = (c > previous[e]) - (c < previous[e]);
         }
     }
-#if defined(__AVX512F__)
+#if defined(SENSE_VECTOR)
     free(xs);
 #endif
     return 0;
