@@ -132,6 +132,8 @@ def test_fig2_and_fig6_8_end_to_end(tmp_path):
     result = run_app(tmp_path / "fig6_8", "experiment=fig6_8", "experiment.robots=[1,3]", "experiment.radii=[1,4]",
                      "experiment.n_runs=2", "experiment.n_steps=20")
     assert result.returncode == 0, result.stderr[-3000:]
+    # its cells ran on worker processes: none forked from this threaded process, nothing leaked
+    assert "fork()" not in result.stderr and "leaked" not in result.stderr, result.stderr[-3000:]
     with open(tmp_path / "fig6_8" / "results.csv") as handle:
         rows = list(csv.DictReader(handle))
     assert len(rows) == 2 * 2 * 2 * 2  # policies x robots x radii x runs

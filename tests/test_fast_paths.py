@@ -601,7 +601,8 @@ def test_simulator_without_kernels_is_identical(kernels_off):
 
 
 def test_parallel_sweep_gives_the_serial_rows(tmp_path, monkeypatch, team_memory):
-    """sweep_grid on forked workers (largest teams first) returns the serial sweep's rows."""
+    """sweep_grid on worker processes (largest teams first) returns the serial sweep's rows."""
+    import functools
     from hydra import compose, initialize_config_dir
 
     from lazyq_torch.app import CONFIG_DIR
@@ -612,7 +613,7 @@ def test_parallel_sweep_gives_the_serial_rows(tmp_path, monkeypatch, team_memory
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose(config_name="config", overrides=["sim.n_targets=6"])
     ctx = Context(cfg=cfg, out_dir=tmp_path, device=torch.device("cpu"))
-    policies = {"lazy": lambda: LazyQPolicy(team_memory), "acmommt": ACMOMMTPolicy}
+    policies = {"lazy": functools.partial(LazyQPolicy, team_memory), "acmommt": ACMOMMTPolicy}
     runs = {}
     previous = torch.get_num_threads()
     torch.set_num_threads(1)

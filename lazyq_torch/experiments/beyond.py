@@ -23,7 +23,7 @@ Outputs in the job directory: ``results.csv`` (one row per run), ``summary.csv``
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing
+import functools
 from typing import Any
 
 import torch
@@ -34,12 +34,11 @@ from lazyq_torch.experiments.common import (
 )
 from lazyq_torch.experiments.fig6_8 import sweep_grid, sweep_workers
 from lazyq_torch.experiments.lazy import get_memory, lazy_policy
+from lazyq_torch.experiments.parallel import map_unordered
 from lazyq_torch.experiments.policies import make_policy
 from lazyq_torch.experiments.runner import rollout
 
 PARTS = ("fig9", "fig11")
-_FIG9: dict = {}
-"""What the forked workers of the fig9 part share with the parent (set just before the fork)."""
 COG = "center_of_gravity"
 
 
@@ -109,26 +108,15 @@ def run_fig9(ctx: Context) -> tuple[list[dict], list[dict], list[dict]]:
 
     variants = exp.variants
     # Memories first (they are recorded in memories.csv and saved by this process), then the
-    # runs, independent of each other, on forked workers like sweep_grid's cells.
+    # runs, independent of each other, on worker processes like sweep_grid's cells.
     memories = [get_memory(ctx, ctx.cfg.memory, seed=seed + 1000 + r, tag=f"memory_fig9_run{r}",
                            n_entries=int(part.memory_size)) for r in range(n_runs)]
-    _FIG9["args"] = (ctx, memories, variants, world, n_steps)
     lazy: dict[int, dict[str, float]] = {}
-    workers = sweep_workers(n_runs)
-    bar = tqdm(total=n_runs, desc="beyond fig9", disable=not ctx.progress)
-    try:
-        if workers == 1:
-            for r in range(n_runs):
-                lazy[r] = _fig9_run(r)[1]
-                bar.update(1)
-        else:
-            with multiprocessing.get_context("fork").Pool(workers) as pool:
-                for r, performance in pool.imap_unordered(_fig9_run, range(n_runs)):
-                    lazy[r] = performance
-                    bar.update(1)
-    finally:
-        _FIG9.clear()
-        bar.close()
+    with tqdm(total=n_runs, desc="beyond fig9", disable=not ctx.progress) as bar:
+        for r, performance in map_unordered(_fig9_run, (ctx, memories, variants, world, n_steps), range(n_runs),
+                                            sweep_workers(n_runs)):
+            lazy[r] = performance
+            bar.update(1)
     for name in variants:
         rows.extend({"part": "fig9", "policy": name, "learner": "lazy", "run": r, "performance": lazy[r][name]}
                     for r in range(n_runs))
@@ -156,15 +144,15 @@ def run_fig9(ctx: Context) -> tuple[list[dict], list[dict], list[dict]]:
     return rows, summary, comparisons
 
 
-def _fig9_run(run_index: int) -> tuple[int, dict[str, float]]:
+def _fig9_run(shared: tuple, run_index: int) -> dict[str, float]:
     """Every variant on world ``run_index`` with memory ``run_index`` (also run in workers)."""
-    ctx, memories, variants, world, n_steps = _FIG9["args"]
+    ctx, memories, variants, world, n_steps = shared
     sim = build_sim(ctx, n_envs=1, env_offset=run_index, **world)
     performance = {}
     for name, node in variants.items():
         result = rollout(sim, _variant(ctx, node, memories[run_index]), n_steps, seed=int(ctx.cfg.seed))
         performance[name] = float(result.performance[0])
-    return run_index, performance
+    return performance
 
 
 def _fig9_figure(summary: list[dict], part: DictConfig):
@@ -203,12 +191,11 @@ def run_fig11(ctx: Context) -> tuple[list[dict], list[dict], list[dict]]:
     collective_overrides = part.collective
     makers: dict = {}
     for name, node in exp.baselines.items():
-        makers[name] = (lambda node=node: make_policy(part_ctx, node))
+        makers[name] = functools.partial(make_policy, part_ctx, node)
     for name, node in exp.variants.items():
         overrides = OmegaConf.to_container(collective_overrides.get(name, collective_overrides.default), resolve=True)
-        makers[f"{name}:cooperative"] = (lambda node=node: _variant(part_ctx, node, memories["cooperative"]))
-        makers[f"{name}:collective"] = (lambda node=node, o=overrides: _variant(part_ctx, node,
-                                                                              memories["collective"], **o))
+        makers[f"{name}:cooperative"] = functools.partial(_variant, part_ctx, node, memories["cooperative"])
+        makers[f"{name}:collective"] = functools.partial(_variant, part_ctx, node, memories["collective"], **overrides)
     grid_rows = sweep_grid(part_ctx, makers, robots, radii, n_runs, int(part.n_steps), desc="beyond fig11")
     rows = []
     for row in grid_rows:

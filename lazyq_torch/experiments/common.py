@@ -107,6 +107,11 @@ class Context:
     def exp(self) -> DictConfig:
         return self.cfg.experiment
 
+    def __getstate__(self) -> dict:
+        """Pickled for sweep workers (:mod:`lazyq_torch.experiments.parallel`) without the
+        TensorBoard writer: the parent logs; a worker only returns its results."""
+        return {**self.__dict__, "writer": None}
+
     def log(self, message: str) -> None:
         print(message, file=sys.stdout, flush=True)
 

@@ -4,6 +4,8 @@ single-robot memory) lazy Q-learning over robots x arena radius, 15 targets.
 
 from __future__ import annotations
 
+import functools
+
 from lazyq_torch.experiments.common import Context, format_table, heatmap_figure, save_figure, summarize, write_csv
 from lazyq_torch.experiments.fig6_8 import grid_of, surface_figure, sweep_grid
 from lazyq_torch.experiments.lazy import get_memory, lazy_policy
@@ -16,7 +18,7 @@ def run(ctx: Context) -> dict:
         "cooperative": get_memory(ctx, exp.memories.cooperative, seed=seed + 1, tag="memory_cooperative"),
         "collective": get_memory(ctx, exp.memories.collective, seed=seed + 2, tag="memory_collective"),
     }
-    makers = {name: (lambda name=name: lazy_policy(ctx, exp.policies[name], memory=memories[name]))
+    makers = {name: functools.partial(lazy_policy, ctx, exp.policies[name], memory=memories[name])
               for name in ("cooperative", "collective")}
     rows = sweep_grid(ctx, makers, robots, radii, int(exp.n_runs), int(exp.n_steps), desc="fig11")
     summary = summarize(rows, by=["policy", "n_robots", "arena_radius"], value="performance")

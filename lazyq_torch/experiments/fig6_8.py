@@ -6,6 +6,8 @@ For each team size the runs and the arena radii of the sweep are batched into th
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from lazyq_torch.experiments.common import (
@@ -18,29 +20,27 @@ from lazyq_torch.experiments.common import (
     write_csv,
     _pyplot,
 )
+from lazyq_torch.experiments.parallel import map_unordered
 from lazyq_torch.experiments.policies import make_policy
 from lazyq_torch.experiments.runner import rollout
 
 
-_SWEEP: dict = {}
-"""What the forked workers of :func:`sweep_grid` share with the parent (set just before the fork)."""
-
-
-def _sweep_cell(task: tuple[int, int, str]) -> tuple[tuple[int, int, str], list[float]]:
+def _sweep_cell(shared: tuple, task: tuple[int, int, str]) -> list[float]:
     """Performance (E,) of one (team size index, team size, policy) cell; also run in workers."""
+    ctx, policies, radius, n_envs, n_steps = shared
     i, n_robots, name = task
-    ctx, policies, radius, n_envs, n_steps = _SWEEP["args"]
     sim = build_sim(ctx, n_envs=n_envs, n_robots=int(n_robots), arena_radius=radius, env_offset=i * n_envs)
     result = rollout(sim, policies[name](), n_steps, seed=int(ctx.cfg.seed))
-    return task, result.performance.tolist()
+    return result.performance.tolist()
 
 
 def sweep_workers(n_tasks: int) -> int:
     """Processes for a sweep: the CPUs of this job, when each runs one torch thread.
 
     One process when torch uses several threads (they would compete), inside a Hydra multirun
-    (its launcher already runs jobs in parallel), off Linux (fork), or with
-    ``LAZYQ_SWEEP_WORKERS=1``; ``LAZYQ_SWEEP_WORKERS=n`` sets the number.
+    (its launcher already runs jobs in parallel), off Linux and macOS (the workers come from a
+    forkserver: :mod:`lazyq_torch.experiments.parallel`), or with ``LAZYQ_SWEEP_WORKERS=1``;
+    ``LAZYQ_SWEEP_WORKERS=n`` sets the number.
     """
     import os
     import sys
@@ -48,7 +48,7 @@ def sweep_workers(n_tasks: int) -> int:
     setting = os.environ.get("LAZYQ_SWEEP_WORKERS")
     if setting:
         return max(1, min(int(setting), n_tasks))
-    if not sys.platform.startswith("linux") or torch.get_num_threads() != 1:
+    if not sys.platform.startswith(("linux", "darwin")) or torch.get_num_threads() != 1:
         return 1
     try:
         from hydra.core.hydra_config import HydraConfig
@@ -71,34 +71,23 @@ def sweep_grid(ctx: Context, policies: dict, robots: list[int], radii: list[floa
     and the same cell gets the same world for every policy.
 
     The (team size, policy) cells are independent (each builds its world and a fresh policy), so
-    they run on :func:`sweep_workers` forked processes, largest teams first; the rows, in the
-    order of a serial sweep, are the same whatever the number of processes.
+    they run on :func:`sweep_workers` processes (:func:`~lazyq_torch.experiments.parallel.map_unordered`:
+    ``policies`` then maps names to picklable makers, e.g. :func:`functools.partial` of
+    :func:`make_policy`), largest teams first; the rows, in the order of a serial sweep, are the
+    same whatever the number of processes.
     """
-    import multiprocessing
-
     from tqdm.auto import tqdm
 
     n_envs = len(radii) * n_runs
     radius = torch.tensor(radii, dtype=torch.float32).repeat_interleave(n_runs)
     tasks = [(i, int(n_robots), name) for i, n_robots in enumerate(robots) for name in policies]
     workers = sweep_workers(len(tasks))
-    bar = tqdm(total=len(tasks), desc=desc, disable=not ctx.progress)
+    order = sorted(tasks, key=lambda task: -task[1]) if workers > 1 else tasks
     results: dict[tuple[int, int, str], list[float]] = {}
-    _SWEEP["args"] = (ctx, policies, radius, n_envs, n_steps)
-    try:
-        if workers == 1:
-            for task in tasks:
-                results[task] = _sweep_cell(task)[1]
-                bar.update(1)
-        else:
-            largest_first = sorted(tasks, key=lambda task: -task[1])
-            with multiprocessing.get_context("fork").Pool(workers) as pool:
-                for task, performance in pool.imap_unordered(_sweep_cell, largest_first):
-                    results[task] = performance
-                    bar.update(1)
-    finally:
-        _SWEEP.clear()
-        bar.close()
+    with tqdm(total=len(tasks), desc=desc, disable=not ctx.progress) as bar:
+        for task, performance in map_unordered(_sweep_cell, (ctx, policies, radius, n_envs, n_steps), order, workers):
+            results[task] = performance
+            bar.update(1)
     rows = []
     for task in tasks:
         _, n_robots, name = task
@@ -133,7 +122,7 @@ def run(ctx: Context) -> dict:
     exp = ctx.exp
     robots, radii = [int(r) for r in exp.robots], [float(a) for a in exp.radii]
     nodes = {"center_of_gravity": exp.policies.center_of_gravity, "acmommt": exp.policies.acmommt}
-    makers = {name: (lambda node=node: make_policy(ctx, node)) for name, node in nodes.items()}
+    makers = {name: functools.partial(make_policy, ctx, node) for name, node in nodes.items()}
     rows = sweep_grid(ctx, makers, robots, radii, int(exp.n_runs), int(exp.n_steps), desc="fig6_8")
     summary = summarize(rows, by=["policy", "n_robots", "arena_radius"], value="performance")
     write_csv(ctx.out_dir / "results.csv", rows)
