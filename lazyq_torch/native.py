@@ -192,8 +192,8 @@ def build_flags() -> list[str]:
 _FLAGS_BASE = ["-O3", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
 
 NO_COMPILER = ("no C compiler found, so the compiled kernels are off and torch runs instead: exact kNN "
-               "(matcher=kernel/auto), the lazy-Q decision and the simulator are 2-15x slower (the default "
-               "job about 2x, a Fig. 11 sweep about 10x). Install gcc or clang (Debian/Ubuntu: apt install "
+               "(matcher=kernel/auto), the lazy-Q decision and the simulator are 2-20x slower (the default "
+               "job 2-3x, a Fig. 11 sweep 10-18x). Install gcc or clang (Debian/Ubuntu: apt install "
                "gcc; Fedora: dnf install gcc; macOS: xcode-select --install) or point CC at one; libraries "
                "already built in the cache are used without it. LAZYQ_KERNELS=0 turns the kernels off "
                "without this warning")

@@ -153,7 +153,7 @@ def test_a_cached_library_loads_without_a_compiler(probe, tmp_path, monkeypatch)
     monkeypatch.setattr(native.subprocess, "run", no_subprocess)
     assert load(source).lq_probe() == 1  # the key needs no compiler
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty"))
-    with pytest.raises(native.NoCompilerError, match="2-15x slower.*apt install gcc"):
+    with pytest.raises(native.NoCompilerError, match="2-20x slower.*apt install gcc"):
         load(source)
 
 
