@@ -11,7 +11,6 @@ from lazyq_torch.experiments.common import (
     Context,
     build_sim,
     format_table,
-    policy_name,
     save_figure,
     summarize,
     trajectory_figure,

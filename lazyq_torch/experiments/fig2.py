@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from lazyq_torch.experiments.common import Context, build_sim, policy_name, save_figure, trajectory_figure, write_csv
+from lazyq_torch.experiments.common import Context, build_sim, save_figure, trajectory_figure, write_csv
 from lazyq_torch.experiments.policies import make_policy, selected_name
 from lazyq_torch.experiments.runner import rollout
 
