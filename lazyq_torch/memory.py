@@ -12,31 +12,36 @@ field               shape     dtype    meaning
 ``counts``          (N,)      int16    team count after the step (optional)
 ==================  ========  =======  ====================================================
 
-Memories are saved as safetensors files with a JSON metadata header and loaded without ever
-unpickling anything; :meth:`LazyMemory.load` validates the whole file before it builds a memory,
-so a damaged or foreign file is refused with a :class:`MemoryFileError` naming the path and the
-reason, and never half-loaded.
+Memories are saved as safetensors files with a JSON metadata header and a sha256 checksum of
+every tensor and of the metadata, and loaded without ever unpickling anything;
+:meth:`LazyMemory.load` checks the header against the file's size before it reads any tensor and
+every checksum before it builds a memory, so a damaged or foreign file is refused with a
+:class:`MemoryFileError` naming the path and the reason, and never half-loaded.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+import secrets
+import stat
 import struct
-import tempfile
+import sys
+import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional, Union
 
 import torch
-import safetensors.torch
 
 from lazyq_torch.checks import all_finite
 
-__all__ = ["LazyMemory", "MemoryFileError", "explore", "FORMAT_NAME", "FORMAT_VERSION"]
+__all__ = ["LazyMemory", "MemoryFileError", "MemoryFileNotFoundError", "explore", "remove_stale_temporaries",
+           "FORMAT_NAME", "FORMAT_VERSION"]
 
 FORMAT_NAME = "lazyq_torch.memory"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 2: a sha256 checksum of every tensor and of the metadata
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -337,22 +342,7 @@ class LazyMemory:
         return {"positive": counts[0] / n, "null": counts[1] / n, "negative": counts[2] / n}
 
     # ------------------------------------------------------------------ persistence
-    def _header(self) -> dict:
-        return {
-            "format": FORMAT_NAME,
-            "format_version": FORMAT_VERSION,
-            "metadata": json.dumps(self.metadata, allow_nan=False, sort_keys=True),
-        }
-
-    def save(self, path: PathLike) -> None:
-        """Write the memory as a safetensors file, atomically.
-
-        The tensors go to a temporary file in the same directory, which is flushed and fsynced,
-        then renamed over ``path`` (``os.replace``) and the directory fsynced: an interrupted
-        save leaves any previous file at ``path`` intact and no temporary file behind.
-        """
-        path = os.fspath(path)
-        directory = os.path.dirname(os.path.abspath(path))
+    def _file_tensors(self) -> dict[str, torch.Tensor]:
         tensors = {
             "situations": self.situations.cpu().contiguous(),
             "actions": self.actions.cpu().contiguous(),
@@ -361,13 +351,39 @@ class LazyMemory:
         }
         if self.counts is not None:
             tensors["counts"] = self.counts.cpu().contiguous()
-        handle, tmp_path = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=directory)
-        os.close(handle)
+        return tensors
+
+    def save(self, path: PathLike) -> None:
+        """Write the memory as a safetensors file, atomically and deterministically.
+
+        The file is a plain safetensors file (any safetensors reader opens it) whose
+        ``__metadata__`` holds the format name and version, the memory's metadata as JSON with
+        sorted keys, and a sha256 checksum of every tensor (its name, dtype, shape and bytes) and
+        of the metadata, so that :meth:`load` refuses a file whose bytes changed. The same memory
+        always gives the same bytes.
+
+        The bytes go to one temporary file of our own in the target's directory, named
+        ``.<name>.lazyq-tmp-<pid>-<random>``, which is fsynced, then renamed over ``path``
+        (``os.replace``) and the directory fsynced: an interrupted save leaves any previous file
+        at ``path`` intact, and the temporary file is removed on any exception. A temporary file
+        left by a save that was killed (its process is gone, or it is older than a day) is
+        removed by the next save to the same path.
+        """
+        path = os.fspath(path)
+        directory = os.path.dirname(os.path.abspath(path))
+        name = os.path.basename(path)
+        metadata_text = json.dumps(self.metadata, allow_nan=False, sort_keys=True)
+        header, views = _encode(self._file_tensors(), metadata_text)
+        remove_stale_temporaries(path)
+        tmp_path = os.path.join(directory, f".{name}{_TMP_MARK}{os.getpid()}-{secrets.token_hex(6)}")
+        handle = os.open(tmp_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600)
         try:
-            safetensors.torch.save_file(tensors, tmp_path, metadata=self._header())
-            with open(tmp_path, "rb+") as written:
-                written.flush()
-                os.fsync(written.fileno())
+            with os.fdopen(handle, "wb") as sink:
+                sink.write(header)
+                for view in views:
+                    sink.write(view)
+                sink.flush()
+                os.fsync(sink.fileno())
             try:
                 mode = os.stat(path).st_mode & 0o777
             except FileNotFoundError:
@@ -383,32 +399,36 @@ class LazyMemory:
         _fsync_directory(directory)
 
     @classmethod
-    def load(cls, path: PathLike, device: Union[str, torch.device] = "cpu") -> "LazyMemory":
+    def load(cls, path: PathLike, device: Union[str, torch.device] = "cpu", *,
+             allow_unverified: bool = False) -> "LazyMemory":
         """Read a memory saved by :meth:`save`; never unpickles anything.
 
-        The whole file is validated (header, format name and version, tensor names, dtypes,
-        shapes, byte ranges, finite values, utilities in {-1, 0, 1}) before the memory is built.
+        The path must be a regular file (a directory, FIFO, socket or device is refused before it
+        is opened, and it is opened non-blocking). The 8-byte header length and the JSON header
+        (at most 16 MiB) are read first and checked in full: format name and version, tensor
+        names, dtypes and shapes, byte ranges contiguous, in the writer's order, matching
+        dtype x shape and the file's size. Only then are the tensors read, each straight into
+        its own buffer (a load takes about the file's size in memory), and every checksum
+        verified; then the values (finite, utilities in {-1, 0, 1}, ...) are validated.
+
+        Files of format version 1 (written before checksums) are refused unless
+        ``allow_unverified=True``; re-save such a file once to upgrade it:
+        ``LazyMemory.load(path, allow_unverified=True).save(path)``.
 
         Raises:
             MemoryFileNotFoundError: if ``path`` does not exist.
             MemoryFileError: a ``ValueError`` whose message contains the path and the reason, for an
-                empty, truncated, corrupt, foreign, newer-version or inconsistent file.
+                empty, truncated, corrupt (checksum mismatch), foreign, newer-version,
+                inconsistent or non-regular file.
         """
         path_str = os.fspath(path)
 
         def fail(reason: str) -> MemoryFileError:
             return MemoryFileError(f"cannot load lazy memory {path_str!r}: {reason}")
 
+        tensors, metadata_text = _read_memory_file(path_str, fail, allow_unverified)
         try:
-            with open(path_str, "rb") as source:
-                data = source.read()
-        except FileNotFoundError:
-            raise MemoryFileNotFoundError(f"cannot load lazy memory {path_str!r}: no such file") from None
-        except OSError as exc:
-            raise fail(f"cannot read the file ({exc.strerror or exc})") from None
-        tensors, header_metadata = _parse_safetensors(data, fail)
-        try:
-            metadata = _loads_strict(header_metadata["metadata"])
+            metadata = _loads_strict(metadata_text)
         except (ValueError, RecursionError) as exc:
             raise fail(f"corrupt metadata JSON ({exc})") from None
         if not isinstance(metadata, dict):
@@ -437,27 +457,211 @@ def _fsync_directory(directory: str) -> None:
         os.close(handle)
 
 
-def _parse_safetensors(data: bytes, fail) -> tuple[dict, dict]:
-    """Validate a safetensors byte string as a lazy memory file; return its tensors and metadata.
+# ---------------------------------------------------------------------------------- file format
+# Temporary files of a save: ".<name>.lazyq-tmp-<pid>-<random>" beside the target.
+_TMP_MARK = ".lazyq-tmp-"
+_STALE_SECONDS = 24 * 3600
+# The data section holds the tensors in this order: by decreasing item size (so that every
+# tensor is aligned to its item size), then by name, which is also the order safetensors uses.
+_FILE_ORDER = ("actions", "next_situations", "situations", "counts", "utilities")
+_CHECKSUM_PREFIX = "sha256_"
+_VERIFIED_VERSION = "2"  # the first version with checksums
+_UNVERIFIED_VERSIONS = ("1",)
 
-    The header is checked here in full (so that the safetensors decoder only ever sees a
-    well-formed file); the tensors are then decoded by ``safetensors.torch.load``.
+
+def tensor_checksum(name: str, st_dtype: str, shape, data) -> str:
+    """sha256 (hex) of a tensor as stored: ``name NUL dtype NUL shape-as-JSON NUL`` then its bytes."""
+    digest = hashlib.sha256(f"{name}\0{st_dtype}\0{json.dumps(list(shape))}\0".encode())
+    digest.update(data)
+    return digest.hexdigest()
+
+
+def metadata_checksum(format_name: str, format_version: str, metadata_text: str) -> str:
+    """sha256 (hex) of ``format NUL format_version NUL metadata`` (the metadata JSON text, UTF-8)."""
+    return hashlib.sha256(f"{format_name}\0{format_version}\0{metadata_text}".encode()).hexdigest()
+
+
+def _byte_view(tensor: torch.Tensor) -> memoryview:
+    """The bytes of a contiguous CPU tensor, without a copy (little-endian, as safetensors)."""
+    return memoryview(tensor.numpy()).cast("B")
+
+
+def _encode(tensors: dict[str, torch.Tensor], metadata_text: str) -> tuple[bytes, list[memoryview]]:
+    """The 8-byte length and JSON header of a memory file, and the tensors' bytes in file order."""
+    if sys.byteorder != "little":  # pragma: no cover
+        raise OSError("lazy memory files are little-endian; this machine is not")
+    known = {**_REQUIRED, **_OPTIONAL}
+    entries: dict[str, dict] = {}
+    checksums: dict[str, str] = {}
+    views = []
+    offset = 0
+    for name in _FILE_ORDER:
+        if name not in tensors:
+            continue
+        st_dtype = known[name][0]
+        view = _byte_view(tensors[name])
+        shape = [int(s) for s in tensors[name].shape]
+        entries[name] = {"dtype": st_dtype, "shape": shape, "data_offsets": [offset, offset + view.nbytes]}
+        checksums[_CHECKSUM_PREFIX + name] = tensor_checksum(name, st_dtype, shape, view)
+        views.append(view)
+        offset += view.nbytes
+    checksums[_CHECKSUM_PREFIX + "metadata"] = metadata_checksum(FORMAT_NAME, FORMAT_VERSION, metadata_text)
+    header_metadata = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": metadata_text,
+                       **dict(sorted(checksums.items()))}
+    text = json.dumps({"__metadata__": header_metadata, **entries}, separators=(",", ":"), allow_nan=False)
+    encoded = text.encode("utf-8")
+    encoded += b" " * (-len(encoded) % 8)  # the data section starts 8-byte aligned, as safetensors pads
+    return struct.pack("<Q", len(encoded)) + encoded, views
+
+
+def remove_stale_temporaries(path: PathLike) -> list[str]:
+    """Remove the temporary files that killed saves to ``path`` left behind; return their paths.
+
+    A temporary file ``.<name>.lazyq-tmp-<pid>-<random>`` is stale when process ``pid`` no
+    longer exists on this machine or the file is older than a day; a live save's file is kept.
     """
-    if len(data) == 0:
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    prefix = f".{os.path.basename(path)}{_TMP_MARK}"
+    removed = []
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return removed
+    now = time.time()
+    for entry in names:
+        if not entry.startswith(prefix):
+            continue
+        pid_text, _, random_part = entry[len(prefix):].partition("-")
+        if not pid_text.isdigit() or not random_part:
+            continue
+        candidate = os.path.join(directory, entry)
+        try:
+            info = os.lstat(candidate)
+        except OSError:
+            continue
+        if not stat.S_ISREG(info.st_mode):
+            continue
+        if _process_alive(int(pid_text)) and now - info.st_mtime < _STALE_SECONDS:
+            continue
+        try:
+            os.unlink(candidate)
+            removed.append(candidate)
+        except OSError:
+            pass
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, OSError):
+        return True  # someone else's live process (or unknowable): keep its file
+    return True
+
+
+def _file_kind(mode: int) -> Optional[str]:
+    """None for a regular file, else what it is."""
+    if stat.S_ISREG(mode):
+        return None
+    for test, what in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return "not a regular file"
+
+
+def _read_exact(source, n: int, fail, what: str) -> bytes:
+    chunks, remaining = [], n
+    while remaining:
+        chunk = source.read(remaining)
+        if not chunk:
+            raise fail(f"truncated file (the file ended while reading {what})")
+        chunks.append(chunk)
+        remaining -= len(chunk)
+    return b"".join(chunks)
+
+
+def _read_into(source, view: memoryview, fail, what: str) -> None:
+    position = 0
+    while position < view.nbytes:
+        count = source.readinto(view[position:])
+        if not count:
+            raise fail(f"truncated file (the file ended while reading {what})")
+        position += count
+
+
+def _read_memory_file(path: str, fail, allow_unverified: bool) -> tuple[dict, str]:
+    """Open, check and read a memory file; return its tensors (CPU) and metadata JSON text."""
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        raise MemoryFileNotFoundError(f"cannot load lazy memory {path!r}: no such file") from None
+    except OSError as exc:
+        raise fail(f"cannot read the file ({exc.strerror or exc})") from None
+    kind = _file_kind(info.st_mode)
+    if kind is not None:  # never opened: a FIFO or a device could block or never end
+        raise fail(f"cannot read {kind} as a memory file (a memory file is a regular file)")
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOCTTY", 0)
+    try:
+        handle = os.open(path, flags)
+    except FileNotFoundError:
+        raise MemoryFileNotFoundError(f"cannot load lazy memory {path!r}: no such file") from None
+    except OSError as exc:
+        raise fail(f"cannot read the file ({exc.strerror or exc})") from None
+    with os.fdopen(handle, "rb", buffering=0) as source:
+        info = os.fstat(source.fileno())  # the path may have been replaced since the stat
+        kind = _file_kind(info.st_mode)
+        if kind is not None:
+            raise fail(f"cannot read {kind} as a memory file (a memory file is a regular file)")
+        return _read_checked(source, info.st_size, fail, allow_unverified)
+
+
+def _read_checked(source, size: int, fail, allow_unverified: bool) -> tuple[dict, str]:
+    if size == 0:
         raise fail("empty file (0 bytes)")
-    if len(data) < 8:
-        raise fail(f"truncated file ({len(data)} bytes, no safetensors header length)")
-    (header_len,) = struct.unpack("<Q", data[:8])
+    if size < 8:
+        raise fail(f"truncated file ({size} bytes, no safetensors header length)")
+    (header_len,) = struct.unpack("<Q", _read_exact(source, 8, fail, "the header length"))
     if header_len == 0 or header_len > _MAX_HEADER_BYTES:
         raise fail(f"corrupt header (header length {header_len})")
-    if 8 + header_len > len(data):
-        raise fail(f"truncated file (header of {header_len} bytes, file of {len(data)} bytes)")
+    if 8 + header_len > size:
+        raise fail(f"truncated file (header of {header_len} bytes, file of {size} bytes)")
+    raw = _read_exact(source, header_len, fail, "the header")
     try:
-        header = _loads_strict(data[8 : 8 + header_len].decode("utf-8"))
+        header = _loads_strict(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise fail(f"corrupt header ({exc})") from None
     if not isinstance(header, dict):
         raise fail("corrupt header (not a JSON object)")
+    layout, header_metadata = _check_header(header, size - 8 - header_len, fail, allow_unverified)
+    tensors = {}
+    known = {**_REQUIRED, **_OPTIONAL}
+    for name, shape in layout:  # in file order: the data section is read once, front to back
+        st_dtype, torch_dtype, _ = known[name]
+        tensor = torch.empty(shape, dtype=torch_dtype)
+        view = _byte_view(tensor)
+        _read_into(source, view, fail, f"tensor {name}")
+        expected = header_metadata.get(_CHECKSUM_PREFIX + name)
+        if expected is not None and tensor_checksum(name, st_dtype, shape, view) != expected:
+            raise fail(f"checksum mismatch for tensor {name} (the file is corrupt)")
+        tensors[name] = tensor
+    if source.read(1):
+        raise fail("corrupt file (it grew while it was read)")
+    return tensors, header_metadata["metadata"]
+
+
+def _check_header(header: dict, data_len: int, fail, allow_unverified: bool) -> tuple[list, dict]:
+    """Validate a parsed safetensors header as a lazy memory file's.
+
+    Returns:
+        ([(tensor name, shape)] in file order, the ``__metadata__`` strings).
+    """
     header_metadata = header.pop("__metadata__", None)
     if not isinstance(header_metadata, dict) or not all(
         isinstance(k, str) and isinstance(v, str) for k, v in header_metadata.items()
@@ -466,10 +670,17 @@ def _parse_safetensors(data: bytes, fail) -> tuple[dict, dict]:
     if header_metadata.get("format") != FORMAT_NAME:
         raise fail(f"not a lazy memory file (format {header_metadata.get('format')!r}, expected {FORMAT_NAME!r})")
     version = header_metadata.get("format_version")
-    if version != FORMAT_VERSION:
+    if version != FORMAT_VERSION and version not in _UNVERIFIED_VERSIONS:
         raise fail(f"unsupported format_version {version!r} (this version reads {FORMAT_VERSION!r})")
     if "metadata" not in header_metadata:
         raise fail("corrupt header (no metadata entry)")
+    verified = version != "1"
+    if not verified and not allow_unverified:
+        raise fail(
+            f"format_version {version!r} has no checksums, so its contents cannot be verified; if you trust "
+            f"this file, re-save it once in format {FORMAT_VERSION!r}: "
+            f"LazyMemory.load(path, allow_unverified=True).save(path)"
+        )
 
     known = {**_REQUIRED, **_OPTIONAL}
     unknown = sorted(set(header) - set(known))
@@ -478,7 +689,6 @@ def _parse_safetensors(data: bytes, fail) -> tuple[dict, dict]:
     missing = sorted(set(_REQUIRED) - set(header))
     if missing:
         raise fail(f"missing tensors {missing}")
-    data_len = len(data) - 8 - header_len
     ranges = []
     shapes = {}
     for name, info in header.items():
@@ -505,15 +715,18 @@ def _parse_safetensors(data: bytes, fail) -> tuple[dict, dict]:
             raise fail(f"corrupt data offsets for {name}: {offsets!r} do not match shape {shape}")
         if offsets[1] > data_len:
             raise fail(f"truncated file (tensor {name} ends at byte {offsets[1]} of a {data_len}-byte data section)")
-        ranges.append((offsets[0], offsets[1], name))
+        ranges.append((offsets[0], offsets[1], _FILE_ORDER.index(name), name))
         shapes[name] = tuple(shape)
     position = 0
-    for start, end, name in sorted(ranges):
+    for start, end, _, name in sorted(ranges):
         if start != position:
             raise fail(f"corrupt data offsets (tensor {name} starts at {start}, expected {position})")
         position = end
     if position != data_len:
         raise fail(f"corrupt file ({data_len - position} unexpected bytes after the tensor data)")
+    order = [name for *_, name in sorted(ranges)]
+    if verified and order != [name for name in _FILE_ORDER if name in shapes]:
+        raise fail(f"corrupt data offsets (tensors stored in the order {order}, expected {list(_FILE_ORDER)})")
 
     n, d = shapes["situations"]
     expected_shapes = {
@@ -528,17 +741,33 @@ def _parse_safetensors(data: bytes, fail) -> tuple[dict, dict]:
             raise fail(f"inconsistent shapes: {name} is {shape}, expected {expected_shapes[name]}")
     if d < 1:
         raise fail(f"inconsistent shapes: situations is {(n, d)}, expected D >= 1")
-    try:
-        tensors = safetensors.torch.load(data)
-    except BaseException as exc:  # safetensors may raise a Rust panic (a BaseException)
-        if isinstance(exc, (KeyboardInterrupt, SystemExit, GeneratorExit, MemoryError)):
-            raise
-        raise fail(f"corrupt safetensors data ({type(exc).__name__}: {exc})") from None
-    for name, (_, torch_dtype, _) in known.items():
-        if name in tensors and (tensors[name].dtype != torch_dtype or tuple(tensors[name].shape) != shapes[name]):
-            raise fail(f"corrupt safetensors data for {name}")
-    return tensors, header_metadata
 
+    if verified:
+        expected_keys = {"format", "format_version", "metadata", _CHECKSUM_PREFIX + "metadata",
+                         *(_CHECKSUM_PREFIX + name for name in shapes)}
+        absent = sorted(expected_keys - set(header_metadata))
+        if absent:
+            raise fail(f"corrupt header (no checksum entries {absent})")
+        extra = sorted(set(header_metadata) - expected_keys)
+        if extra:
+            raise fail(f"corrupt header (unexpected metadata entries {extra})")
+        for key in expected_keys:
+            if key.startswith(_CHECKSUM_PREFIX) and not _is_sha256_hex(header_metadata[key]):
+                raise fail(f"corrupt header ({key} is not a sha256 hex digest)")
+        if metadata_checksum(FORMAT_NAME, version, header_metadata["metadata"]) != header_metadata[
+            _CHECKSUM_PREFIX + "metadata"
+        ]:
+            raise fail("checksum mismatch for the metadata (the file is corrupt)")
+    else:
+        extra = sorted(set(header_metadata) - {"format", "format_version", "metadata"})
+        if extra:
+            raise fail(f"corrupt header (unexpected metadata entries {extra} in a version-1 file)")
+    layout = [(name, shapes[name]) for *_, name in sorted(ranges)]
+    return layout, header_metadata
+
+
+def _is_sha256_hex(text: str) -> bool:
+    return len(text) == 64 and all(c in "0123456789abcdef" for c in text)
 
 def explore(sim, policy, n_steps: int, situation_dim: Optional[int] = None, progress: bool = False) -> LazyMemory:
     """Build a lazy memory by running ``policy`` in ``sim`` for ``n_steps`` (DESIGN.md section 3).
