@@ -253,7 +253,8 @@ def _fig11_figure(gains: dict, robots: list[int], radii: list[float]):
     n = len(gains)
     n_cols = min(4, n)
     n_rows = -(-n // n_cols)
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.3 * n_cols + 1.2, 3.1 * n_rows), squeeze=False)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.3 * n_cols + 1.2, 3.3 * n_rows), squeeze=False,
+                             layout="constrained")  # titles and axis labels never overlap
     vmax = max(float(g.abs().max()) for g in gains.values()) or 1.0
     for ax in axes.flat[n:]:
         ax.set_visible(False)

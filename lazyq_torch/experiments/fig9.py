@@ -45,26 +45,45 @@ def run(ctx: Context) -> dict:
     summary = summarize(rows, by=["policy", "memory_size"], value="performance")
     write_csv(ctx.out_dir / "results.csv", rows)
     write_csv(ctx.out_dir / "summary.csv", summary)
-    lazy_rows = [r for r in summary if r["policy"] == lazy_name]
     for row in summary:
         key = row["policy"] if row["memory_size"] == 0 else f"{row['policy']}_{row['memory_size']}"
         ctx.metrics[f"performance/{key}"] = row["mean"]
         if ctx.writer is not None and row["policy"] == lazy_name:
             ctx.writer.add_scalar(f"fig9/{lazy_name}", row["mean"], row["memory_size"])
 
+    fig = figure(summary, lazy_name, int(exp.n_runs_lazy))
+    save_figure(fig, ctx.out_dir / "fig9.png", ctx, "summary/fig9")
+    ctx.log(format_table(summary, ["policy", "memory_size", "n", "mean", "std", "ci95"]))
+    return {"summary": summary}
+
+
+BASELINE_STYLES = {
+    "random": {"color": "tab:gray", "ls": ":"},
+    "center_of_gravity": {"color": "tab:orange", "ls": "--"},
+    "acmommt": {"color": "tab:green", "ls": "-."},
+}
+"""Each baseline its own colour and line style (a reader tells them apart in grey print too)."""
+
+
+def figure(summary: list[dict], lazy_name: str, n_runs_lazy: int):
+    """Fig. 9 from the summary rows (``summary.csv``): the lazy learner against memory size (mean
+    +- std), each baseline a horizontal line with its +-std band."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.errorbar(sizes, [r["mean"] for r in lazy_rows], yerr=[r["std"] for r in lazy_rows], marker="o", capsize=3,
-                label=f"{lazy_name} ({exp.n_runs_lazy} runs, mean ± std)")
+    lazy_rows = sorted((r for r in summary if r["policy"] == lazy_name), key=lambda r: int(r["memory_size"]))
+    ax.errorbar([int(r["memory_size"]) for r in lazy_rows], [float(r["mean"]) for r in lazy_rows],
+                yerr=[float(r["std"]) for r in lazy_rows], marker="o", capsize=3, color="tab:blue",
+                label=f"{lazy_name} ({n_runs_lazy} runs, mean ± std)")
+    spare = iter(["tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
     for row in summary:
-        if row["memory_size"] == 0:
-            line = ax.axhline(row["mean"], ls="--", lw=1, label=f"{row['policy']} ({row['n']} runs)")
-            ax.axhspan(row["mean"] - row["std"], row["mean"] + row["std"], color=line.get_color(), alpha=0.1)
+        if int(row["memory_size"]) == 0:
+            style = BASELINE_STYLES.get(row["policy"]) or {"color": next(spare, "black"), "ls": (0, (5, 2, 1, 2))}
+            mean, std = float(row["mean"]), float(row["std"])
+            ax.axhline(mean, lw=1.5, label=f"{row['policy']} ({row['n']} runs, ± std band)", **style)
+            ax.axhspan(mean - std, mean + std, color=style["color"], alpha=0.08)
     ax.set_xlabel("memory size (situation-action pairs)")
     ax.set_ylabel("performance (mean fraction of targets observed)")
     ax.set_title("Fig. 9: lazy Q-learning vs memory size", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    save_figure(fig, ctx.out_dir / "fig9.png", ctx, "summary/fig9")
-    ctx.log(format_table(summary, ["policy", "memory_size", "n", "mean", "std", "ci95"]))
-    return {"summary": summary}
+    return fig
