@@ -4,15 +4,18 @@ A multirun (``lazyq -m ...``) writes one directory per job under its sweep direc
 holds ``.hydra/overrides.yaml``, the experiment's tidy ``results.csv`` and, once the job has
 finished, ``done.json``. This module concatenates every finished job's ``results.csv`` rows,
 adds one column per override of the job (``aggregator=min`` becomes a column ``aggregator``
-with the value ``min``) and the job number, writes one CSV, and plots the main metric (mean
-and standard deviation over the job's rows) per job, one bar or line per ``policy`` (or
-``class``) when the results have that column. Jobs without ``done.json`` (still running,
-failed, killed) are skipped and reported.
+with the value ``min``) and the job number, writes one CSV, and summarises the main metric per
+job and *condition*: by default every results column that identifies one (``policy``,
+``memory_size``, ``n_robots``, ...: not the metric, not a replicate such as ``run``), so runs of
+different conditions are never pooled; the table gives n, mean, std and the 95% t-interval, the
+plot one bar or line per condition. Jobs without ``done.json`` (still running, failed, killed)
+are skipped and reported.
 
 Usage::
 
     lazyq-collect multirun/2024-05-01/12-00-00
     lazyq-collect SWEEP_DIR --out ablation.csv --plot ablation.png --metric performance --by policy
+    lazyq-collect SWEEP_DIR --by policy,memory_size      # several columns (or --by a --by b)
 
 Only the standard library, PyYAML (a dependency of OmegaConf) and matplotlib are imported, so
 the command starts in well under a second.
@@ -27,12 +30,14 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Optional, Sequence, Union
+
+from lazyq_torch.stats import mean_std_ci
 
 #: Columns tried, in order, as the main metric when ``--metric`` is not given.
 METRIC_CANDIDATES = ("performance", "difference", "fraction", "value")
-#: Columns tried, in order, as the series of the plot when ``--by`` is not given.
-SERIES_CANDIDATES = ("policy", "class")
+#: Columns that number replicates of one condition (pooled over, never grouped by).
+REPLICATE_COLUMNS = ("run", "seed", "episode", "env", "step", "trial", "repeat")
 #: Columns added by the collector itself.
 JOB_COLUMNS = ("job", "job_dir")
 
@@ -65,7 +70,7 @@ class Collection:
         override_columns: override key -> its column name (``override.<key>`` when the key
             clashes with a results column, e.g. ``policy``).
         metric: the main metric column (None when no numeric column exists).
-        series: the column that splits each job's rows into bars or lines (or None).
+        by: the columns that split each job's rows into conditions (bars or lines), maybe none.
     """
 
     rows: list[dict[str, Any]]
@@ -75,8 +80,14 @@ class Collection:
     swept: list[str]
     override_columns: dict[str, str]
     metric: Optional[str]
-    series: Optional[str]
+    by: list[str]
     labels: dict[int, str] = field(default_factory=dict)
+
+    def condition(self, row: dict[str, Any]) -> str:
+        """A row's condition as a label (``policy=lazy_q, memory_size=300``), "" without ``by``."""
+        if len(self.by) == 1:
+            return str(row.get(self.by[0], ""))
+        return ", ".join(f"{column}={row.get(column, '')}" for column in self.by)
 
 
 def parse_override(text: str) -> tuple[str, str]:
@@ -132,19 +143,35 @@ def _pick(candidates: Sequence[str], columns: Sequence[str]) -> Optional[str]:
     return next((c for c in candidates if c in columns), None)
 
 
-def collect(sweep_dir: Path, metric: Optional[str] = None, series: Optional[str] = None) -> Collection:
+def condition_columns(rows: Sequence[dict[str, Any]], columns: Sequence[str], metric: Optional[str]) -> list[str]:
+    """The results columns that identify a condition: every column but the metric, the other
+    metrics of :data:`METRIC_CANDIDATES`, the replicates (:data:`REPLICATE_COLUMNS`) and
+    measurements (numeric columns with a distinct value in most rows)."""
+    chosen = []
+    for column in columns:
+        if column == metric or column in METRIC_CANDIDATES or column in REPLICATE_COLUMNS:
+            continue
+        values = [row.get(column) for row in rows]
+        if all(_is_number(v) for v in values) and len(set(values)) > max(2, len(values) // 2):
+            continue
+        chosen.append(column)
+    return chosen
+
+
+def collect(sweep_dir: Path, metric: Optional[str] = None, by: Union[None, str, Sequence[str]] = None) -> Collection:
     """Read every finished job of the multirun in ``sweep_dir``.
 
     Args:
         sweep_dir: the multirun's ``hydra.sweep.dir``.
         metric: the value column to plot; default the first of :data:`METRIC_CANDIDATES`
             present, else the last column that is numeric in every row.
-        series: the column splitting a job's rows (``policy``...); default the first of
-            :data:`SERIES_CANDIDATES` present, ``""`` for none.
+        by: the columns splitting a job's rows into conditions (a list, or one string, commas
+            separating several); default every condition column (:func:`condition_columns`),
+            ``""`` for none.
 
     Raises:
         FileNotFoundError: ``sweep_dir`` does not exist or holds no job directory.
-        ValueError: ``metric`` or ``series`` is not a column of the results.
+        ValueError: ``metric`` or a ``by`` column is not a column of the results.
     """
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
@@ -189,34 +216,33 @@ def collect(sweep_dir: Path, metric: Optional[str] = None, series: Optional[str]
             metric = numeric[-1] if numeric else None
     elif metric not in result_columns:
         raise ValueError(f"--metric {metric!r} is not a column of results.csv (columns: {result_columns})")
-    if series is None:
-        series = _pick(SERIES_CANDIDATES, result_columns)
-    elif series == "":
-        series = None
-    elif series not in columns:
-        raise ValueError(f"--by {series!r} is not a column (columns: {columns})")
+    if by is None:
+        by = condition_columns(rows, result_columns, metric)
+    else:
+        by = [c.strip() for part in ([by] if isinstance(by, str) else by) for c in str(part).split(",") if c.strip()]
+        unknown = [c for c in by if c not in columns]
+        if unknown:
+            raise ValueError(f"--by {', '.join(map(repr, unknown))}: not a column (columns: {columns})")
     labels = {job.number: (" ".join(f"{k}={job.overrides.get(k, '')}" for k in swept) or f"job {job.number}")
               for job in collected}
-    return Collection(rows, columns, collected, skipped, swept, override_columns, metric, series, labels)
+    return Collection(rows, columns, collected, skipped, swept, override_columns, metric, list(by), labels)
 
 
 def summary(collection: Collection) -> list[dict[str, Any]]:
-    """Mean and standard deviation of the metric per (job, series value): the plotted numbers."""
+    """n, mean, standard deviation and the 95% t-interval (``ci95`` its half-width, ``low``,
+    ``high``) of the metric per job and condition: the plotted numbers."""
     if collection.metric is None:
         return []
     groups: dict[tuple, list[float]] = {}
     for row in collection.rows:
         if _is_number(row.get(collection.metric)):
-            key = (row["job"], row.get(collection.series, "") if collection.series else "")
+            key = (row["job"], *(row.get(column, "") for column in collection.by))
             groups.setdefault(key, []).append(float(row[collection.metric]))
     out = []
-    for (job, value), values in groups.items():
-        mean = sum(values) / len(values)
-        std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 else 0.0
-        entry = {"job": job, "label": collection.labels[job]}
-        if collection.series:
-            entry[collection.series] = value
-        out.append({**entry, "n": len(values), "mean": mean, "std": std})
+    for (job, *condition), values in groups.items():
+        stats = mean_std_ci(values)
+        out.append({"job": job, "label": collection.labels[job], **dict(zip(collection.by, condition)), **stats,
+                    "low": stats["mean"] - stats["ci95"], "high": stats["mean"] + stats["ci95"]})
     return out
 
 
@@ -241,10 +267,10 @@ def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Pat
     jobs = [job.number for job in collection.jobs]
     series_values: list[str] = []
     for entry in table:
-        value = entry.get(collection.series, "") if collection.series else ""
+        value = collection.condition(entry)
         if value not in series_values:
             series_values.append(value)
-    index = {(e["job"], e.get(collection.series, "") if collection.series else ""): e for e in table}
+    index = {(e["job"], collection.condition(e)): e for e in table}
     # A line only for a numeric sweep of 3+ values (sim.arena_radius=1,3,5); seeds are categories.
     numeric_x = (len(collection.swept) == 1 and collection.swept[0] != "seed" and len(jobs) >= 3
                  and all(_is_number(job.overrides.get(collection.swept[0])) for job in collection.jobs))
@@ -275,8 +301,8 @@ def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Pat
                       ha="right" if len(jobs) > 3 else "center", fontsize=8)
         ax.set_xlabel(" ".join(collection.swept) or "job")
     ax.set_ylabel(f"{collection.metric} (mean ± std over rows)")
-    if collection.series and any(series_values):
-        ax.legend(title=collection.series, fontsize=8)
+    if collection.by and any(series_values):
+        ax.legend(title=", ".join(collection.by) if len(collection.by) == 1 else None, fontsize=8)
     ax.set_title(title or f"{len(jobs)} jobs", fontsize=9)
     fig.tight_layout()
     path = Path(path)
@@ -310,13 +336,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--no-plot", action="store_true", help="write the CSV only")
     parser.add_argument("--metric", default=None,
                         help=f"column to plot (default: first of {', '.join(METRIC_CANDIDATES)} present)")
-    parser.add_argument("--by", default=None,
-                        help=f"column splitting each job's rows into bars (default: first of "
-                             f"{', '.join(SERIES_CANDIDATES)} present; '' for none)")
+    parser.add_argument("--by", action="append", default=None,
+                        help="column(s) splitting each job's rows into conditions, comma-separated or "
+                             "repeated (default: every column that identifies a condition, e.g. policy and "
+                             "memory_size; '' for none)")
     args = parser.parse_args(argv)
 
     try:
-        collection = collect(args.sweep_dir, metric=args.metric, series=args.by)
+        by = None if args.by is None else ("" if args.by == [""] else args.by)
+        collection = collect(args.sweep_dir, metric=args.metric, by=by)
     except (FileNotFoundError, ValueError) as err:
         print(f"lazyq-collect: {err}", file=sys.stderr)
         return 2
@@ -327,7 +355,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 1
     out = write_rows(args.out or args.sweep_dir / "collected.csv", collection.rows, collection.columns)
     print(f"collected {len(collection.rows)} rows from {len(collection.jobs)} jobs "
-          f"({len(collection.skipped)} skipped); swept: {', '.join(collection.swept) or 'nothing'}")
+          f"({len(collection.skipped)} skipped); swept: {', '.join(collection.swept) or 'nothing'}; "
+          f"conditions by: {', '.join(collection.by) or 'nothing'}")
     print(f"wrote {out}")
     if collection.metric is not None:
         print(_format(summary(collection)))

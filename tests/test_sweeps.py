@@ -91,9 +91,9 @@ SWEEP_OVERRIDES = [
     "hydra/launcher=local",
     "experiment=fig9",
     "aggregator=min,max",
-    "experiment.memory_sizes=[30]",
+    "experiment.memory_sizes=[30,60]",
     "experiment.n_runs=2",
-    "experiment.n_runs_lazy=1",
+    "experiment.n_runs_lazy=2",
     "experiment.n_steps=10",
 ]
 
@@ -140,7 +140,7 @@ def test_collect_concatenates_jobs_with_override_columns(sweep, tmp_path):
     assert {r["aggregator"] for r in rows} == {"min", "max"}
     assert {r["job"] for r in rows} == {"0", "1"}
     assert {r["experiment"] for r in rows} == {"fig9"}
-    assert {r["experiment.memory_sizes"] for r in rows} == {"[30]"}
+    assert {r["experiment.memory_sizes"] for r in rows} == {"[30,60]"}
     # The results' own columns come through untouched.
     assert {"policy", "memory_size", "run", "performance"} <= set(rows[0])
     assert {r["policy"] for r in rows} == {"random", "center_of_gravity", "acmommt", "lazy_q"}
@@ -154,11 +154,41 @@ def test_collect_concatenates_jobs_with_override_columns(sweep, tmp_path):
 def test_collect_names_the_swept_override_and_the_metric(sweep):
     collection = collect.collect(sweep)
     assert collection.swept == ["aggregator"]
-    assert collection.metric == "performance" and collection.series == "policy"
+    assert collection.metric == "performance" and collection.by == ["policy", "memory_size"]  # not run
     assert sorted(collection.labels.values()) == ["aggregator=max", "aggregator=min"]
     table = collect.summary(collection)
-    assert len(table) == 2 * 4  # jobs x policies
-    assert all(0.0 <= entry["mean"] <= 1.0 for entry in table)
+    assert len(table) == 2 * (3 + 2)  # jobs x (3 baselines + lazy_q at 2 memory sizes)
+    assert all(0.0 <= entry["mean"] <= 1.0 and entry["low"] <= entry["mean"] <= entry["high"] for entry in table)
+
+
+def test_collect_never_pools_conditions_the_jobs_kept_apart(sweep):
+    """Each (job, policy, memory size) mean is the job's own summary.csv mean, with its interval."""
+    table = collect.summary(collect.collect(sweep))
+    ours = {(e["label"], e["policy"], e["memory_size"]): e for e in table}
+    for job in job_dirs(sweep):
+        label = "aggregator=" + OmegaConf.load(job / ".hydra" / "config.yaml").aggregator.reduction
+        with open(job / "summary.csv", newline="") as handle:
+            for row in csv.DictReader(handle):
+                entry = ours[(label, row["policy"], row["memory_size"])]
+                assert entry["n"] == int(row["n"])
+                assert entry["mean"] == pytest.approx(float(row["mean"]), rel=1e-12)
+                assert entry["ci95"] == pytest.approx(float(row["ci95"]), rel=1e-12, nan_ok=True)
+
+
+@pytest.mark.parametrize("by", [["--by", "policy,memory_size"], ["--by", "policy", "--by", "memory_size"]])
+def test_collect_takes_several_by_columns_and_prints_the_interval(sweep, tmp_path, capsys, by):
+    assert collect.main([str(sweep), "--out", str(tmp_path / "c.csv"), "--no-plot", *by]) == 0
+    out = capsys.readouterr().out
+    header = next(line for line in out.splitlines() if line.startswith("job "))
+    assert header.split() == ["job", "label", "policy", "memory_size", "n", "mean", "std", "ci95", "low", "high"]
+    assert "conditions by: policy, memory_size" in out
+    assert collect.main([str(sweep), "--no-plot", "--by", "policy,nonexistent"]) == 2
+    assert "'nonexistent': not a column" in capsys.readouterr().err
+
+
+def test_collect_by_nothing_pools_a_job(sweep, capsys):
+    collection = collect.collect(sweep, by="")
+    assert collection.by == [] and len(collect.summary(collection)) == 2
 
 
 def test_collect_skips_and_reports_unfinished_jobs(sweep, tmp_path):
