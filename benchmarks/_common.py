@@ -51,8 +51,9 @@ def machine() -> dict[str, Any]:
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "numpy": numpy.__version__,
-        "kernels": "built" + (" (AVX-512)" if kernels.has_avx512() else "") if kernels.available()
+        "kernels": f"built, SIMD path {kernels.simd_path()}" if kernels.available()
         else f"unavailable: {native.failure()}",
+        "build_flags": " ".join(native.build_flags()),
         "load_average": " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "?",
     }
     for name in ("faiss", "scipy", "vmas"):
@@ -84,6 +85,16 @@ def steal_share(before: tuple[float, float] | None, after: tuple[float, float] |
     if before is None or after is None or after[1] <= before[1]:
         return "?"
     return f"{100 * (after[0] - before[0]) / (after[1] - before[1]):.0f}%"
+
+
+def build_line() -> str:
+    """The compiled kernels' SIMD path and compiler flags, for a table's caption."""
+    from lazyq_torch import native
+    from lazyq_torch.matchers import kernels
+
+    if not kernels.available():
+        return "kernels unavailable"
+    return f"kernels: SIMD path {kernels.simd_path()}, cc {' '.join(native.build_flags())}"
 
 
 def print_machine(info: dict[str, Any]) -> None:

@@ -13,7 +13,8 @@ as DESIGN.md section 4 requires. The path follows the matcher's capabilities: ``
 ``kernel`` and ``cdist`` delegate their exact L1 searches (the compiled decision where the
 kernels build); with ``faiss_flat`` FAISS does every search (``k + 1`` wide, and again for the
 rows tied at the k-th distance). "torch path": ``cdist`` with the compiled kernels off
-(``LAZYQ_KERNELS=0``; timed up to ``--torch-max-batch``).
+(``LAZYQ_KERNELS=0``; timed up to ``--torch-max-batch``); "auto vs torch path": its time over
+``auto``'s (the speed-up of the compiled decision).
 
 Second table: every variant config of ``conf/policy/`` on its path (``act``), against the
 paper's rule (``lazy_q``) in the same run.
@@ -32,7 +33,7 @@ import _common  # noqa: F401
 import numpy as np
 import torch
 
-from _common import fmt_ms, interleaved, machine, markdown_table, print_machine, save_json
+from _common import build_line, fmt_ms, interleaved, machine, markdown_table, print_machine, save_json
 
 
 def team_memory(n_entries: int, seed: int = 1):
@@ -150,6 +151,8 @@ def main() -> None:
                 row[f"{name} (ms)"] = fmt_ms(times[name])
                 row[f"{name} speed-up"] = f"{times['baseline'] / times[name]:.1f}x"
             row["torch path (ms)"] = fmt_ms(times.get("torch path"))
+            row["auto vs torch path"] = (f"{times['torch path'] / times['auto']:.1f}x" if "torch path" in times
+                                         else "-")
             row["paths"] = ", ".join(f"{name}: {policies[name].path}" for name in MATCHERS)
             rows.append(row)
             print(markdown_table([row]).splitlines()[-1], flush=True)
@@ -163,7 +166,7 @@ def main() -> None:
                 print(markdown_table(variant_rows[-len(variants):]), flush=True)
     print()
     print(f"D = 32, K = 10, k = 5, min aggregator; {threads} threads; act of B robots; "
-          f"median of {args.repeat} interleaved rounds")
+          f"median of {args.repeat} interleaved rounds; {build_line()}")
     print(markdown_table(rows))
     if variant_rows:
         print()

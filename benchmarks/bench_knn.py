@@ -41,8 +41,8 @@ import _common  # noqa: F401  (puts the checkout on sys.path)
 import numpy as np
 import torch
 
-from _common import exploration_situations, fmt_ms, interleaved, machine, markdown_table, peak_rss_mb, \
-    print_machine, save_json
+from _common import build_line, exploration_situations, fmt_ms, interleaved, machine, markdown_table, \
+    peak_rss_mb, print_machine, save_json
 
 K = 10
 
@@ -108,18 +108,20 @@ def run_cell(kind: str, dim: int, n_keys: int, n_queries: int, pools: dict, args
     }
     if heavy > args.torch_limit:
         matchers.pop("m:cdist")
+    if args.raw_only:
+        matchers = {}
     for matcher in matchers.values():
         matcher.add(keys)
     candidates = dict(raw)
     candidates.update({name: (lambda m=m: m.search(queries, K)) for name, m in matchers.items()})
     times = interleaved(candidates, repeat=args.repeat if heavy < 2e10 else 1, budget_s=args.budget)
-    _, ivf_indices = matchers["m:faiss_ivf"].search(queries, K)
-    _, kernel_ivf_indices = matchers["m:kernel_ivf"].search(queries, K)
     row = {"data": kind, "d": dim, "N": n_keys, "B": n_queries}
     row.update({name: fmt_ms(times.get(name)) for name in list(raw) + list(matchers)})
     row["faiss/kernel"] = f"{times['faiss'] / times['kernel']:.1f}x"
-    row["ivf recall@10"] = f"{recall_at_k(ivf_indices, keys, queries, K):.3f}"
-    row["kernel_ivf recall@10"] = f"{recall_at_k(kernel_ivf_indices, keys, queries, K):.3f}"
+    if matchers:
+        row["ivf recall@10"] = f"{recall_at_k(matchers['m:faiss_ivf'].search(queries, K)[1], keys, queries, K):.3f}"
+        row["kernel_ivf recall@10"] = (
+            f"{recall_at_k(matchers['m:kernel_ivf'].search(queries, K)[1], keys, queries, K):.3f}")
     return row
 
 
@@ -155,6 +157,9 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="also write the results here")
     parser.add_argument("--data", nargs="*", choices=["uniform", "real"], default=["uniform", "real"])
     parser.add_argument("--dims", nargs="*", type=int, choices=[16, 32], default=[16, 32])
+    parser.add_argument("--n-keys", nargs="*", type=int, default=None, help="N values (default: the grid's)")
+    parser.add_argument("--batches", nargs="*", type=int, default=None, help="B values (default: the grid's)")
+    parser.add_argument("--raw-only", action="store_true", help="only the raw searches (kernel, faiss, torch, ...)")
     args = parser.parse_args()
 
     import faiss
@@ -170,6 +175,7 @@ def main() -> None:
     print_machine(info)
     sizes_n = [600, 10_000, 100_000] if args.quick else [600, 10_000, 100_000, 200_000]
     sizes_b = [10, 300] if args.quick else [10, 300, 10_000]
+    sizes_n, sizes_b = args.n_keys or sizes_n, args.batches or sizes_b
     real = exploration_situations(max(sizes_n) + max(sizes_b), seed=7).situations
     pools = {
         "uniform": {"keys": uniform(max(sizes_n), 32, 0), "queries": uniform(max(sizes_b), 32, 1)},
@@ -187,7 +193,7 @@ def main() -> None:
                     print(markdown_table([row]).splitlines()[-1], flush=True)
     print()
     print(f"k = {K}, milliseconds per search (median of {args.repeat} interleaved rounds), "
-          f"{args.threads} threads; faiss/kernel = speed-up of the kernel over FAISS flat")
+          f"{args.threads} threads; faiss/kernel = speed-up of the kernel over FAISS flat; {build_line()}")
     print(markdown_table(rows))
     if args.memory:
         print()
