@@ -6,6 +6,8 @@ One job = one experiment: validate the config, build the components, run, write 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import importlib
 import json
@@ -24,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lazyq_torch.config import ConfigError, validate
 from lazyq_torch.experiments.common import Context, config_yaml
+from lazyq_torch.memory import MemoryFileError
 
 OmegaConf.register_new_resolver("range", lambda start, stop, step=1: list(range(start, stop, step)), replace=True)
 
@@ -124,17 +127,65 @@ def _file_digest(path: Path) -> str:
     return digest.hexdigest()
 
 
-_NOT_OUTPUTS = {"done.json", "failed.json", "app.log", "lazyq_torch.log"}
+LOCK_NAME = ".lazyq.lock"
+"""The job lock's file in a job directory (see :func:`job_lock`)."""
+
+_NOT_OUTPUTS = {"done.json", "failed.json", "app.log", "lazyq_torch.log", LOCK_NAME}
 
 
-def _outputs(out_dir: Path) -> dict[str, dict]:
-    """Every output file of a job (relative path -> size and sha256), Hydra's own files excluded."""
-    files = {}
-    for path in sorted(out_dir.rglob("*")):
+def _is_output(rel: str) -> bool:
+    return (not rel.startswith(".hydra/") and rel not in _NOT_OUTPUTS and not rel.endswith(".tmp")
+            and ".lazyq-tmp-" not in rel)
+
+
+def _file_states(out_dir: Path) -> dict[str, tuple[int, int, int, int]]:
+    """(device, inode, size, mtime in ns) of every candidate output file of a job directory."""
+    states = {}
+    for path in out_dir.rglob("*"):
         rel = path.relative_to(out_dir).as_posix()
-        if path.is_file() and not rel.startswith(".hydra/") and rel not in _NOT_OUTPUTS and not rel.endswith(".tmp"):
-            files[rel] = {"bytes": path.stat().st_size, "sha256": _file_digest(path)}
+        if _is_output(rel) and path.is_file():
+            info = path.stat()
+            states[rel] = (info.st_dev, info.st_ino, info.st_size, info.st_mtime_ns)
+    return states
+
+
+def _outputs(out_dir: Path, before: Optional[dict] = None) -> dict[str, dict]:
+    """The output files of a job (relative path -> size and sha256), Hydra's own files excluded.
+
+    With ``before`` (:func:`_file_states` taken when the run started), only the files this run
+    wrote or replaced: a file left unchanged by an earlier, unfinished run is not this run's output.
+    """
+    files = {}
+    for rel, state in sorted(_file_states(out_dir).items()):
+        if before is None or before.get(rel) != state:
+            files[rel] = {"bytes": state[2], "sha256": _file_digest(out_dir / rel)}
     return files
+
+
+@contextlib.contextmanager
+def job_lock(out_dir: Path):
+    """Hold an exclusive OS lock (``fcntl.flock``) on ``<out_dir>/.lazyq.lock`` for one runner.
+
+    A second runner of the same job directory prints one line saying which process holds it and
+    waits; the kernel releases the lock when its holder exits or dies, so a killed runner never
+    leaves the job locked. The holder's pid is written into the file (for that line only).
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    handle = os.open(out_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(handle, 32, 0).decode(errors="replace").strip()
+            who = f"process {holder}" if holder.isdigit() else "another process"
+            print(f"lazyq: {out_dir} is being run by another runner ({who} holds {LOCK_NAME}); "
+                  f"waiting for it to finish", flush=True)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        os.ftruncate(handle, 0)
+        os.pwrite(handle, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(handle)  # releases the lock
 
 
 def completed(out_dir: Path, cfg: DictConfig) -> bool:
@@ -167,6 +218,8 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     In a multirun, a job whose directory already holds a complete result of the same config
     (``done.json`` with matching config hash and every output file's checksum) is skipped:
     re-running a killed sweep redoes only the unfinished jobs. A single run always runs.
+    ``done.json`` lists the files this run wrote. The app runs each multirun job under
+    :func:`job_lock`, so two sweeps into one directory run every job once.
     """
     hydra_dir, overrides, multirun = _hydra_runtime()
     validate(cfg)
@@ -183,6 +236,7 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     for stale in ("done.json", "failed.json"):
         (out_dir / stale).unlink(missing_ok=True)
     shutil.rmtree(out_dir / "tensorboard", ignore_errors=True)  # a redone job must not append to old events
+    before = _file_states(out_dir)  # files of an earlier, unfinished run are not this run's outputs
 
     if cfg.get("n_threads"):
         torch.set_num_threads(int(cfg.n_threads))
@@ -211,7 +265,7 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
         writer.close()
     done = {"experiment": cfg.experiment.name, "seconds": seconds, "metrics": ctx.metrics,
             "base_seed": base_seed, "seed": int(cfg.seed), "overrides": overrides,
-            "config_sha256": config_hash(cfg), "files": _outputs(out_dir)}
+            "config_sha256": config_hash(cfg), "files": _outputs(out_dir, before)}
     _write_json(out_dir / "done.json", done)
     ctx.log(f"outputs in {out_dir} ({seconds:.1f} s)")
     return result
@@ -220,19 +274,22 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
 @hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config")
 def _hydra_main(cfg: DictConfig) -> Optional[float]:
     out_dir, overrides, multirun = _hydra_runtime()
-    try:
-        run_job(cfg)
-    except ConfigError as err:
-        print(f"lazyq: config error: {err}", file=sys.stderr)
-        if not multirun:
-            sys.exit(2)
-        _write_json(out_dir / "failed.json", {"error": f"config error: {err}", "overrides": overrides})
-    except Exception as err:  # a failed sweep job records why and lets its siblings run
-        if not multirun:
-            raise
-        print(f"lazyq: job {out_dir} failed: {type(err).__name__}: {err}", file=sys.stderr)
-        _write_json(out_dir / "failed.json", {"error": f"{type(err).__name__}: {err}", "overrides": overrides,
-                                              "traceback": traceback.format_exc()})
+    # One runner per multirun job: the lock covers the run and its done.json or failed.json.
+    with job_lock(out_dir) if multirun else contextlib.nullcontext():
+        try:
+            run_job(cfg)
+        except (ConfigError, MemoryFileError) as err:
+            # A memory file named by memory.path that turns out bad while loading is a bad value too.
+            print(f"lazyq: config error: {err}", file=sys.stderr)
+            if not multirun:
+                sys.exit(2)
+            _write_json(out_dir / "failed.json", {"error": f"config error: {err}", "overrides": overrides})
+        except Exception as err:  # a failed sweep job records why and lets its siblings run
+            if not multirun:
+                raise
+            print(f"lazyq: job {out_dir} failed: {type(err).__name__}: {err}", file=sys.stderr)
+            _write_json(out_dir / "failed.json", {"error": f"{type(err).__name__}: {err}", "overrides": overrides,
+                                                  "traceback": traceback.format_exc()})
     return None
 
 
