@@ -191,6 +191,9 @@ class CMOMMT:
         self.count = torch.zeros(E, dtype=torch.int64, device=self.device)
         self.t = 0  # steps since the last reset
         self.episode = -1  # number of resets since the seed was set, minus one
+        # Episode of each environment: a full reset sets them all to ``episode``, reset(mask=...)
+        # advances the selected ones only.
+        self.env_episode = torch.full((E,), -1, dtype=torch.int64, device=self.device)
 
     # ------------------------------------------------------------------ configuration
     def _per(self, name: str, value: TensorLike, n: int, what: str) -> torch.Tensor:
@@ -256,35 +259,85 @@ class CMOMMT:
             device=self.device,
         )
 
-    def _uniform_in_disk(self, stream_r: int, stream_a: int, agent_ids: torch.Tensor) -> torch.Tensor:
-        radius = self.arena_radius[:, None] * self._uniform(stream_r, agent_ids).sqrt()
-        angle = TWO_PI * self._uniform(stream_a, agent_ids)
-        return torch.stack((radius * angle.cos(), radius * angle.sin()), dim=-1)
-
     # ------------------------------------------------------------------ episode
-    def reset(self, seed: Optional[int] = None) -> torch.Tensor:
+    def reset(self, seed: Optional[int] = None, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Place robots and targets uniformly in the disk, with uniform headings.
 
+        The initial state of environment ``e`` in episode ``k`` is a function of ``(seed, k,
+        env_offset + e)`` alone: resetting it by ``mask`` gives, bit for bit, the state that a
+        full reset of any batch with the same seed gives it in episode ``k``.
+
         Args:
-            seed: new seed; ``None`` starts the next episode of the current seed.
+            seed: new seed (a full reset, to episode 0); ``None`` starts the next episode of the
+                current seed, numbered after every episode any environment has had.
+            mask: (E,) or (E, 1) bool (TorchRL's ``"_reset"``), the environments to reset; each
+                selected one starts its next episode (``env_episode[e] + 1``), the others keep
+                their state. The step counter ``t`` and the random streams of the dynamics and
+                policies (keyed by ``episode`` and ``t``) stay those of the batch. A mask that
+                selects every environment is a full reset; ``None`` resets every environment.
 
         Returns:
-            situations (E, R, 2S).
+            situations (E, R, 2S) of every environment.
         """
+        if mask is not None:
+            mask = torch.as_tensor(mask, device=self.device)
+            if mask.dtype != torch.bool or mask.shape not in ((self.n_envs,), (self.n_envs, 1)):
+                raise ValueError(f"mask must be a bool tensor of shape ({self.n_envs},) or ({self.n_envs}, 1), "
+                                 f"got {mask.dtype} {tuple(mask.shape)}")
+            if seed is not None:
+                raise ValueError("seed reseeds the whole batch: call reset(seed=...) without a mask")
+            mask = mask.reshape(self.n_envs)
+            if not bool(mask.all()):
+                return self._reset_some(mask)
         if seed is not None:
             self.seed = int(seed)
             self.episode = 0
         else:
-            self.episode += 1
+            self.episode = max(self.episode, int(self.env_episode.max())) + 1
         self.t = 0
-        self.robot_pos = self._uniform_in_disk(_STREAM_ROBOT_RADIUS, _STREAM_ROBOT_ANGLE, self._robot_ids)
-        self.robot_heading = wrap_angle(TWO_PI * self._uniform(_STREAM_ROBOT_HEADING, self._robot_ids))
-        self.target_pos = self._uniform_in_disk(_STREAM_TARGET_RADIUS, _STREAM_TARGET_ANGLE, self._target_ids)
-        self.target_heading = wrap_angle(TWO_PI * self._uniform(_STREAM_TARGET_HEADING, self._target_ids))
-        self.target_speed = self.target_max_speed * self._uniform(_STREAM_TARGET_SPEED, self._target_ids)
+        self.env_episode = torch.full((self.n_envs,), self.episode, dtype=torch.int64, device=self.device)
+        state = self._initial_state(self.episode)
+        (self.robot_pos, self.robot_heading, self.target_pos, self.target_heading, self.target_speed) = state
         situations, self.observed = self._sense()
         self.count = self.observed.sum(-1)
         return situations
+
+    def _reset_some(self, mask: torch.Tensor) -> torch.Tensor:
+        """Reset the environments of ``mask`` (E,) bool to their next episode (see :meth:`reset`)."""
+        if self.episode < 0:
+            self.episode = 0  # steps before the first full reset draw from episode 0, as after set_state
+        self.env_episode = torch.where(mask, self.env_episode + 1, self.env_episode)
+        state = self._initial_state(self.env_episode[:, None])
+        current = (self.robot_pos, self.robot_heading, self.target_pos, self.target_heading, self.target_speed)
+        merged = []
+        for new, old in zip(state, current):
+            selected = mask.view(-1, *([1] * (new.ndim - 1)))
+            merged.append(torch.where(selected, new, old))
+        (self.robot_pos, self.robot_heading, self.target_pos, self.target_heading, self.target_speed) = merged
+        situations, self.observed = self._sense()
+        self.count = self.observed.sum(-1)
+        return situations
+
+    def _initial_state(self, episode: Union[int, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """Initial robot_pos, robot_heading, target_pos, target_heading, target_speed of every
+        environment for ``episode`` (an int, or (E, 1) int64 per environment); the draws of
+        step 0 of that episode, the same for an int and a tensor of equal values."""
+
+        def uniform(stream: int, agent_ids: torch.Tensor) -> torch.Tensor:
+            return counter_uniform(self.seed, stream, episode, 0, self._env_ids[:, None], agent_ids[None, :], 0,
+                                   device=self.device)
+
+        def in_disk(stream_r: int, stream_a: int, agent_ids: torch.Tensor) -> torch.Tensor:
+            radius = self.arena_radius[:, None] * uniform(stream_r, agent_ids).sqrt()
+            angle = TWO_PI * uniform(stream_a, agent_ids)
+            return torch.stack((radius * angle.cos(), radius * angle.sin()), dim=-1)
+
+        robot_pos = in_disk(_STREAM_ROBOT_RADIUS, _STREAM_ROBOT_ANGLE, self._robot_ids)
+        robot_heading = wrap_angle(TWO_PI * uniform(_STREAM_ROBOT_HEADING, self._robot_ids))
+        target_pos = in_disk(_STREAM_TARGET_RADIUS, _STREAM_TARGET_ANGLE, self._target_ids)
+        target_heading = wrap_angle(TWO_PI * uniform(_STREAM_TARGET_HEADING, self._target_ids))
+        target_speed = self.target_max_speed * uniform(_STREAM_TARGET_SPEED, self._target_ids)
+        return robot_pos, robot_heading, target_pos, target_heading, target_speed
 
     def set_state(
         self,
