@@ -13,7 +13,8 @@ the same input whatever the thread split or the block size, and every fast path 
 results as :func:`reference_l1_topk`.
 
 Keys are packed once in blocks of 16 (:func:`pack`, shape (ceil(N / 16), D, 16)) so one
-AVX-512 register holds one component of 16 keys; a search keeps a max-heap of width entries
+AVX-512 register (two AVX2 ones, four SSE2 / NEON ones: :func:`simd_path`) holds one component
+of 16 keys; a search keeps a max-heap of width entries
 per query and never materialises the (B, N) distance matrix. Widths above
 :data:`HEAP_MAX_WIDTH` (re-searches of huge tie sets) compute dense distance blocks of at most
 ``max_bytes`` and sort them.
