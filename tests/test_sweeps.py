@@ -33,7 +33,28 @@ def composed(*overrides: str):
 
 # ------------------------------------------------------------------------------ launcher configs
 def test_the_project_ships_its_launcher_configs():
-    assert {"local", "slurm", "ray_cluster"} <= set(LAUNCHERS)
+    assert {"local", "slurm", "slurm_local", "ray_cluster"} <= set(LAUNCHERS)
+
+
+def test_slurm_local_has_the_generic_fields_of_slurm():
+    slurm, local = composed("hydra/launcher=slurm").hydra.launcher, composed("hydra/launcher=slurm_local").hydra.launcher
+    assert local._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher.LocalLauncher"
+    generic = ("timeout_min", "cpus_per_task", "tasks_per_node", "mem_gb", "nodes", "name")
+    assert {k: local[k] for k in generic} == {k: slurm[k] for k in generic}
+    assert "partition" not in local and "array_parallelism" not in local
+
+
+def test_a_sweep_runs_on_the_slurm_local_launcher(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    sweep_dir = tmp_path / "multirun"
+    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", "hydra/launcher=slurm_local", "seed=0,1",
+                             "experiment.n_runs=2", "experiment.n_steps=10", "hydra.launcher.cpus_per_task=1",
+                             "hydra.launcher.mem_gb=1", f"hydra.sweep.dir={sweep_dir}", "progress=false"],
+                            capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    jobs = job_dirs(sweep_dir)
+    assert len(jobs) == 2 and all((job / "done.json").exists() and (job / "results.csv").exists() for job in jobs)
+    assert (sweep_dir / ".submitit").is_dir()  # the jobs went through submitit
 
 
 @pytest.mark.parametrize("launcher", LAUNCHERS + ["joblib", "submitit_slurm"])
