@@ -2,9 +2,9 @@
    operations, the top-w heaps and sorted lists of the exact searches, and the 32-bit mix of the
    counter-based hash. Every function is static inline: each library compiles what it uses.
 
-   The arithmetic is IEEE float32 in a fixed order, with or without AVX-512 (the libraries are
-   built with -fno-fast-math -ffp-contract=off), so results are the same bit for bit on every
-   machine that builds them. */
+   The arithmetic is IEEE float32 in a fixed order on every SIMD path (the libraries are built
+   with -fno-fast-math -ffp-contract=off; the one explicit fma, AVX2's q - k, rounds exactly as
+   the subtraction), so results are the same bit for bit on every machine that builds them. */
 #ifndef LAZYQ_SIMD_H
 #define LAZYQ_SIMD_H
 
@@ -19,8 +19,8 @@
      vector  GCC / clang vector extensions (16 lanes, parts of 4), which compilers map to SSE2
              on plain x86-64, NEON on ARM, ...;
      scalar  a plain struct of 16 floats and loops (any C11 compiler).
-   -DLQ_FORCE_VECTOR or -DLQ_FORCE_SCALAR (in LAZYQ_CFLAGS) picks a lower path, to test that
-   every path gives the same results bit for bit. */
+   -DLQ_FORCE_AVX2, -DLQ_FORCE_VECTOR or -DLQ_FORCE_SCALAR (in LAZYQ_CFLAGS) picks a lower path,
+   to test that every path gives the same results bit for bit (tests/test_portability.py). */
 #if defined(__AVX512F__) && !defined(LQ_FORCE_VECTOR) && !defined(LQ_FORCE_SCALAR) && !defined(LQ_FORCE_AVX2)
 #define LQ_SIMD_AVX512 1
 #define LQ_SIMD_PATH "avx512"
