@@ -1,9 +1,10 @@
 """Standard multi-agent environment APIs over the CMOMMT simulator (optional extra ``envs``).
 
-:class:`CMOMMTParallelEnv` is a PettingZoo ``ParallelEnv`` over one CMOMMT environment. PettingZoo
-and Gymnasium are optional: ``import lazyq_torch.envs`` never imports them; the first access to
-``CMOMMTParallelEnv`` (or ``parallel_env``) does, and raises an ``ImportError`` that says
-``pip install 'lazyq_torch[envs]'`` when they are missing.
+:class:`CMOMMTParallelEnv` is a PettingZoo ``ParallelEnv`` over one CMOMMT environment;
+:class:`CMOMMTTorchRLEnv` is a TorchRL ``EnvBase`` over one batched CMOMMT (E environments, a
+group of R robots). PettingZoo, Gymnasium and TorchRL are optional: ``import lazyq_torch.envs``
+never imports them; the first access to a class (or ``parallel_env``) imports what it needs, and
+raises an ``ImportError`` that says ``pip install 'lazyq_torch[envs]'`` when it is missing.
 
 Example:
     >>> from lazyq_torch.envs import CMOMMTParallelEnv  # doctest: +SKIP
@@ -15,15 +16,20 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["CMOMMTParallelEnv", "parallel_env"]
+_MODULES = {
+    "CMOMMTParallelEnv": "pettingzoo_env",
+    "parallel_env": "pettingzoo_env",
+    "CMOMMTTorchRLEnv": "torchrl_env",
+}
+__all__ = list(_MODULES)
 
 
 def __getattr__(name: str) -> Any:
-    # Lazy (PEP 562), so that the core and this package import without PettingZoo installed.
-    if name in __all__:
-        from lazyq_torch.envs import pettingzoo_env
+    # Lazy (PEP 562), so that the core and this package import without PettingZoo or TorchRL installed.
+    if name in _MODULES:
+        import importlib
 
-        return getattr(pettingzoo_env, name)
+        return getattr(importlib.import_module(f"lazyq_torch.envs.{_MODULES[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
