@@ -37,8 +37,8 @@ import torch
 
 from lazyq_torch.checks import all_finite
 
-__all__ = ["LazyMemory", "MemoryFileError", "MemoryFileNotFoundError", "explore", "remove_stale_temporaries",
-           "FORMAT_NAME", "FORMAT_VERSION"]
+__all__ = ["LazyMemory", "MemoryFileError", "MemoryFileNotFoundError", "explore", "inspect_file",
+           "remove_stale_temporaries", "FORMAT_NAME", "FORMAT_VERSION"]
 
 FORMAT_NAME = "lazyq_torch.memory"
 FORMAT_VERSION = "2"  # 2: a sha256 checksum of every tensor and of the metadata
@@ -596,7 +596,29 @@ def _read_into(source, view: memoryview, fail, what: str) -> None:
         position += count
 
 
-def _read_memory_file(path: str, fail, allow_unverified: bool) -> tuple[dict, str]:
+def inspect_file(path: PathLike, allow_unverified: bool = False) -> dict:
+    """Check a memory file's header as :meth:`LazyMemory.load` does, without reading its tensors.
+
+    For a quick refusal before any work (the app's config validation): the file type, the
+    header, the format and version, the tensors' names, dtypes, shapes and byte ranges against
+    the file's size, and the metadata checksum. The tensors' checksums and values are only
+    checked by :meth:`LazyMemory.load`.
+
+    Returns:
+        ``{"n_entries": N, "situation_dim": D, "format_version": str, "counts": bool}``.
+
+    Raises:
+        MemoryFileNotFoundError, MemoryFileError: as :meth:`LazyMemory.load`.
+    """
+    path_str = os.fspath(path)
+
+    def fail(reason: str) -> MemoryFileError:
+        return MemoryFileError(f"cannot load lazy memory {path_str!r}: {reason}")
+
+    return _read_memory_file(path_str, fail, allow_unverified, header_only=True)
+
+
+def _read_memory_file(path: str, fail, allow_unverified: bool, header_only: bool = False):
     """Open, check and read a memory file; return its tensors (CPU) and metadata JSON text."""
     try:
         info = os.stat(path)
@@ -619,10 +641,10 @@ def _read_memory_file(path: str, fail, allow_unverified: bool) -> tuple[dict, st
         kind = _file_kind(info.st_mode)
         if kind is not None:
             raise fail(f"cannot read {kind} as a memory file (a memory file is a regular file)")
-        return _read_checked(source, info.st_size, fail, allow_unverified)
+        return _read_checked(source, info.st_size, fail, allow_unverified, header_only)
 
 
-def _read_checked(source, size: int, fail, allow_unverified: bool) -> tuple[dict, str]:
+def _read_checked(source, size: int, fail, allow_unverified: bool, header_only: bool = False):
     if size == 0:
         raise fail("empty file (0 bytes)")
     if size < 8:
@@ -640,6 +662,11 @@ def _read_checked(source, size: int, fail, allow_unverified: bool) -> tuple[dict
     if not isinstance(header, dict):
         raise fail("corrupt header (not a JSON object)")
     layout, header_metadata = _check_header(header, size - 8 - header_len, fail, allow_unverified)
+    if header_only:
+        shapes = dict(layout)
+        n, d = shapes["situations"]
+        return {"n_entries": n, "situation_dim": d, "format_version": header_metadata["format_version"],
+                "counts": "counts" in shapes}
     tensors = {}
     known = {**_REQUIRED, **_OPTIONAL}
     for name, shape in layout:  # in file order: the data section is read once, front to back

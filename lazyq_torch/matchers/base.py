@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch.checks import all_finite
+from lazyq_torch.checks import all_finite, check_device, check_fits
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES, check_tie_break, search_with_ties
 
 ArrayLike = Any
@@ -42,6 +42,8 @@ def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None) -> Tensor:
         # torch.from_numpy warns on read-only arrays (e.g. np.broadcast_to, memory maps).
         tensor = torch.from_numpy(array if array.flags.writeable else array.copy())
     else:
+        if isinstance(data, Tensor):
+            check_device(data, name)
         tensor = torch.as_tensor(data).detach()
     expected = f"({rows}, {dim if dim is not None else 'D'})"
     if tensor.ndim != 2:
@@ -182,12 +184,18 @@ class Matcher(abc.ABC):
             Both on the device of ``queries`` (CPU for numpy).
 
         Raises:
-            ValueError: k < 1, queries are not 2-D, D differs from the keys', or a value is
-                not finite.
+            ValueError: k < 1, k > ntotal with (B, k) results too large for the available memory,
+                queries are not 2-D or on a device this torch cannot use (CUDA without CUDA),
+                D differs from the keys', or a value is not finite.
         """
         k = check_k(k)
         queries = as_matrix(queries, "queries", "B", self._dim)
         n_queries = queries.shape[0]
+        if k > self._ntotal:  # only padding beyond ntotal: refuse a k whose (B, k) results cannot fit
+            try:
+                check_fits(12.0 * n_queries * k, f"search(k={k}) of B={n_queries} queries among {self._ntotal} keys")
+            except ValueError as err:
+                raise ValueError(f"k={k} is too large: {err} (k > ntotal only pads with +inf / -1)") from None
         if self._ntotal == 0 or n_queries == 0:
             return (
                 torch.full((n_queries, k), float("inf"), device=queries.device),

@@ -20,11 +20,13 @@ else torch. ``act`` and ``decide`` give the same actions on every path.
 
 from __future__ import annotations
 
+import warnings
 from typing import Callable, Optional, Sequence, Union
 
 import torch
 
 from lazyq_torch.aggregators import Aggregator
+from lazyq_torch.checks import check_device
 from lazyq_torch.lazy.backends import NEIGHBOUR_BOUND_MAX_ENTRIES, CompiledStages, TorchStages, delegates
 from lazyq_torch.lazy.candidates import action_grid
 from lazyq_torch.lazy.rule import LazyRule
@@ -53,9 +55,10 @@ class LazyQPolicy(Policy):
             compiled kernel; others (FAISS, IVF, a user's matcher) do the searches themselves.
         aggregator: ``"min"`` (Pessimistic Algorithm), ``"mean"``, ``"max"``, or an
             :class:`~lazyq_torch.aggregators.Aggregator`.
-        n_candidates: K >= 1 (with ``candidates="grid"``, the grid's size is K and this is ignored).
+        n_candidates: K >= 1 (with ``candidates="grid"``, the grid's size is K and this is ignored);
+            K > N is clamped to N with a warning (the same decisions: padding never wins).
         set_size: k >= 1 (k = 1 is plain nearest-neighbour lazy Q-learning; with
-            ``set_size_rule="coherence"`` replaced by the chosen k).
+            ``set_size_rule="coherence"`` replaced by the chosen k); k > N is clamped to N with a warning.
         action_weight: w >= 0, weight of the action in the key space.
         situation_dim: use only the first ``situation_dim`` components of memory and queries
             (16 = the targets ring: the collective learner); None uses all.
@@ -140,6 +143,17 @@ class LazyQPolicy(Policy):
         self.set_size_rule = set_size_rule
         if set_size_rule == "coherence":
             set_size = coherent_set_size(memory, coherence_set_sizes, action_weight, seed)
+        # More candidates or a larger similar set than the memory has entries only pads (padded
+        # entries never win), and a huge K or k made the searches take minutes: clamp to N.
+        n_entries = len(memory)
+        if candidates == "memory" and isinstance(n_candidates, int) and n_candidates > n_entries:
+            warnings.warn(f"n_candidates={n_candidates} is larger than the memory (N={n_entries} entries): "
+                          f"using n_candidates={n_entries} (the same decisions)", stacklevel=2)
+            n_candidates = n_entries
+        if isinstance(set_size, int) and set_size > n_entries:
+            warnings.warn(f"set_size={set_size} is larger than the memory (N={n_entries} entries): "
+                          f"using set_size={n_entries} (the same decisions)", stacklevel=2)
+            set_size = n_entries
         grid = None
         if candidates == "grid":
             grid = action_grid(int(grid_rotations), int(grid_forwards))
@@ -260,6 +274,8 @@ class LazyQPolicy(Policy):
     def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
         """Args: situations (..., D). Returns: actions (..., 2), normalised (what ``decide``
         chooses; on the compiled path in one call that also checks finiteness)."""
+        if isinstance(situations, torch.Tensor):
+            check_device(situations, "situations")
         situations = torch.as_tensor(situations)
         if (self._device == situations.device and situations.dtype == torch.float32 and situations.ndim >= 1
                 and situations.shape[-1] == self._plain_dim):  # the per-step case: nothing to convert
@@ -278,6 +294,8 @@ class LazyQPolicy(Policy):
         Returns:
             actions (B, 2) and the bounds (B, K) of the candidates (``-inf`` for padding).
         """
+        if isinstance(queries, torch.Tensor):
+            check_device(queries, "queries")
         queries = torch.as_tensor(queries)
         if queries.ndim != 2:
             raise ValueError(f"queries must have shape (B, D), got {tuple(queries.shape)}")

@@ -6,6 +6,7 @@ from typing import Optional
 
 import torch
 
+from lazyq_torch.checks import check_device
 from lazyq_torch.policies.base import Policy
 from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
 
@@ -51,6 +52,7 @@ class RandomPolicy(Policy):
 
     def act(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
         """Args: situations (..., D). Returns: actions (..., 2)."""
+        check_device(situations, "situations")
         shape = situations.shape[:-1]
         draws = self._draws(shape, situations.device, sim)
         fresh = torch.stack((2.0 * draws[..., 0] - 1.0, draws[..., 1]), dim=-1)

@@ -16,7 +16,7 @@ from typing import Optional, Union
 import torch
 
 from lazyq_torch import native
-from lazyq_torch.checks import all_finite
+from lazyq_torch.checks import all_finite, check_device
 from lazyq_torch.native import torch_threads
 from lazyq_torch.sim.rng import counter_prefix, counter_uniform
 
@@ -396,6 +396,8 @@ class CMOMMT:
         Returns:
             :class:`StepResult`.
         """
+        if isinstance(actions, torch.Tensor):
+            check_device(actions, "actions")
         actions = torch.as_tensor(actions, device=self.device)
         expected = (self.n_envs, self.n_robots, 2)
         if tuple(actions.shape) != expected:
