@@ -28,8 +28,10 @@ a compiler.
 Where no compiler works, or with ``LAZYQ_KERNELS=0`` in the environment, or after
 :func:`set_enabled(False) <set_enabled>`, every :meth:`Library.get` returns None and every
 caller uses its torch path. The arithmetic is IEEE float32 in a fixed order (see
-:mod:`lazyq_torch.matchers.kernels`), with or without AVX-512, so results are the same bit for
-bit on every machine that builds them.
+:mod:`lazyq_torch.matchers.kernels`) on every SIMD path the preprocessor picks (AVX-512, AVX2,
+GCC/clang vector extensions, which become NEON on ARM, or scalar: ``lq_simd_path()`` in every
+library says which), so the kernels' results are the same bit for bit whatever the build
+(``tests/test_portability.py``).
 """
 
 from __future__ import annotations
