@@ -9,9 +9,8 @@ key                            shape        what
 ============================== ============ ===========================================
 ("agents", "observation")      (E, R, 2S)   float32 situations (targets ring, robots ring) in [0, 1]
 ("agents", "action")           (E, R, 2)    float32 (rotation / pi in [-1, 1], forward / max speed in [0, 1])
-("agents", "reward")           (E, R, 1)    float32 team reward ``sign(count_t - count_{t-1})``, the same for every robot
-"done", "terminated",          (E, 1)       bool; never terminated, truncated after ``max_steps`` steps
-"truncated"
+("agents", "reward")           (E, R, 1)    float32 team reward ``sign(count_t - count_{t-1})``, same for every robot
+done, terminated, truncated    (E, 1)       bool; never terminated, truncated after ``max_steps`` steps
 "count"                        (E, 1)       int64 observed targets
 "observed_fraction"            (E, 1)       float32 fraction of targets observed (the paper's measure per step)
 ============================== ============ ===========================================
