@@ -77,6 +77,10 @@ class Config:
     entropy_coef: float = 1e-3
     hidden: int = 128
     centralised_critic: bool = True  # MAPPO; False is IPPO
+
+    @property
+    def learner(self) -> str:
+        return "MAPPO" if self.centralised_critic else "IPPO"
     reward: str = "team"  # or "observed_fraction"
     eval_envs: int = 50
     eval_steps: int = 200
@@ -187,7 +191,7 @@ def train(config: Config, log: bool = True) -> tuple[ProbabilisticActor, Curve]:
     optimiser = torch.optim.Adam(loss_module.parameters(), config.lr)
 
     # The untrained policy first (frame 0): where learning starts from.
-    curve = Curve([], [], [0], [float(evaluate({"MAPPO": LearnedPolicy(policy)}, config)["MAPPO"].mean())])
+    curve = Curve([], [], [0], [float(evaluate({"learned": LearnedPolicy(policy)}, config)["learned"].mean())])
     start = time.perf_counter()
     for iteration, batch in enumerate(collector):
         # The loss reads per-agent done flags, as the tutorial does with VMAS: expand the
@@ -218,7 +222,7 @@ def train(config: Config, log: bool = True) -> tuple[ProbabilisticActor, Curve]:
                    f"training reward/step {float(batch.get(('next', *env.reward_key)).mean()):+.4f}")
         if (iteration + 1) % config.eval_every == 0 or iteration + 1 == config.n_iters:
             curve.eval_frames.append(frames)
-            curve.eval.append(float(evaluate({"MAPPO": LearnedPolicy(policy)}, config)["MAPPO"].mean()))
+            curve.eval.append(float(evaluate({"learned": LearnedPolicy(policy)}, config)["learned"].mean()))
             message += f"  evaluation {curve.eval[-1]:.3f}"
         if log:
             print(f"{message}  {time.perf_counter() - start:6.1f} s", flush=True)
@@ -259,18 +263,18 @@ def plot(curve: Curve, results: dict[str, torch.Tensor], config: Config, path: P
     from matplotlib.figure import Figure
 
     styles = {  # colour and line style both differ, so the series read apart in grey too
-        "MAPPO": dict(color="tab:blue", linestyle="-", marker="o", hatch=""),
+        config.learner: dict(color="tab:blue", linestyle="-", marker="o", hatch=""),
         "random": dict(color="tab:gray", linestyle=":", marker="s", hatch="//"),
         "center of gravity": dict(color="tab:orange", linestyle="--", marker="^", hatch="\\\\"),
     }
     figure = Figure(figsize=(10, 4))
     FigureCanvasAgg(figure)
     left, right = figure.subplots(1, 2, gridspec_kw=dict(width_ratios=(2, 1)))
-    mappo = styles["MAPPO"]
+    mappo = styles[config.learner]
     left.plot(curve.eval_frames, curve.eval, color=mappo["color"], linestyle=mappo["linestyle"],
-              marker=mappo["marker"], label="MAPPO (evaluation, deterministic)")
+              marker=mappo["marker"], label=f"{config.learner} (evaluation, deterministic)")
     left.plot(curve.frames, curve.train, color="tab:purple", linestyle="-.", marker="x", markersize=3, linewidth=0.8,
-              label="MAPPO (training batches, stochastic)")
+              label=f"{config.learner} (training batches, stochastic)")
     for name in ("random", "center of gravity"):
         mean, _ = summary(results[name])
         left.axhline(mean, color=styles[name]["color"], linestyle=styles[name]["linestyle"],
@@ -319,21 +323,18 @@ def main(argv: Optional[list[str]] = None) -> dict[str, torch.Tensor]:
     train_seconds = time.perf_counter() - start
     results = evaluate(
         {
-            "MAPPO" if config.centralised_critic else "IPPO": LearnedPolicy(actor),
+            config.learner: LearnedPolicy(actor),
             "random": RandomPolicy(p_change=0.05),
             "center of gravity": CenterOfGravityPolicy(wander_p_change=0.05),
         },
         config,
     )
-    if not config.centralised_critic:
-        results = {"MAPPO": results.pop("IPPO"), **results}  # one plotting style for the learner
     print(f"\ntrained {config.n_iters} x {config.frames_per_batch} environment steps in {train_seconds:.1f} s; "
           f"evaluation: {config.eval_envs} environments of seed {config.eval_seed}, {config.eval_steps} steps")
     print(f"{'policy':<20} {'mean observed':>14} {'95% CI':>18}")
     for name, performance in results.items():
         mean, half = summary(performance)
-        label = name if (name != "MAPPO" or config.centralised_critic) else "IPPO"
-        print(f"{label:<20} {mean:>14.4f}   [{mean - half:.4f}, {mean + half:.4f}]")
+        print(f"{name:<20} {mean:>14.4f}   [{mean - half:.4f}, {mean + half:.4f}]")
     plot(curve, results, config, args.out)
     print(f"wrote {args.out}")
     return results
