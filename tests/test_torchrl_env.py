@@ -122,26 +122,22 @@ def test_partial_reset_honours_the_reset_mask(device):
     policy = Replay(seeded_actions(20, 4, 3).to(device))
     first = env.rollout(3, policy=policy, auto_reset=False, tensordict=env.reset())
     last = first[:, -1]["next"].clone()
-    kept = env.sim.situations()
     mask = torch.tensor([[False], [True], [False], [True]], device=device)
-    # As a collector calls it: the current tensordict with "_reset" (TorchRL then keeps the input's
-    # entries where "_reset" is False, so check _reset's own output too).
-    own = env._reset(TensorDict({"_reset": mask}, batch_size=[4], device=device))
-    out = env._reset_proc_data(last.clone().set("_reset", mask), own.clone())
+    # As a collector calls it: the current tensordict with "_reset".
+    out = env.reset(last.clone().set("_reset", mask))
 
     # The reset environments start their episode 1, as a full batch reset gives it...
     reference = make_sim(device=device)
     reference.reset()
     restarted = reference.reset()
-    assert torch.equal(own["agents", "observation"][[1, 3]], restarted[[1, 3]])
     assert torch.equal(out["agents", "observation"][[1, 3]], restarted[[1, 3]])
-    # ...the others keep their state, and each environment counts its own steps.
-    assert torch.equal(own["agents", "observation"][[0, 2]], kept[[0, 2]])
+    # ...the others keep their state (in the simulator too, not only in TorchRL's copy of the
+    # input), and each environment counts its own steps.
     assert torch.equal(out["agents", "observation"][[0, 2]], last["agents", "observation"][[0, 2]])
-    assert torch.equal(own["agents", "observation"], env.sim.situations())
+    assert torch.equal(out["agents", "observation"], env.sim.situations())
     assert env.steps.tolist() == [3, 0, 3, 0]
     assert env.sim.env_episode.tolist() == [0, 1, 0, 1]
-    assert not own["done"].any()
+    assert not out["done"].any()
 
     # Environments 0 and 2 truncate 3 steps later, 1 and 3 six steps later.
     td = out.exclude("_reset")
@@ -188,12 +184,13 @@ def test_set_seed_gives_the_simulators_episode_zero(device):
 
 def test_a_pending_seed_waits_for_a_full_reset(device):
     env = make_env(device=device)
-    env.reset()
+    current = env.reset()
     env.set_seed(9)
-    partial = env._reset(TensorDict({"_reset": torch.tensor([[True], [False], [False], [False]], device=device)}, [4]))
+    partial = env.reset(current.set("_reset", torch.tensor([[True], [False], [False], [False]], device=device)))
     reference = make_sim(device=device)  # the constructor's seed 7, episode 1 for environment 0
     reference.reset()
     assert torch.equal(partial["agents", "observation"][0], reference.reset()[0])
+    assert torch.equal(partial["agents", "observation"], env.sim.situations()) and env.sim.seed == 7
     out = env.reset(TensorDict({"_reset": torch.ones(4, 1, dtype=torch.bool, device=device)}, [4]))
     assert torch.equal(out["agents", "observation"], make_sim(device=device, seed=9).reset())
     assert env.sim.seed == 9 and env.sim.env_episode.tolist() == [0, 0, 0, 0]
@@ -202,6 +199,17 @@ def test_a_pending_seed_waits_for_a_full_reset(device):
 def test_bad_max_steps_is_refused():
     with pytest.raises(ValueError, match="max_steps"):
         make_env(max_steps=0)
+
+
+def test_core_never_imports_torchrl():
+    code = """
+        import sys
+        import lazyq_torch, lazyq_torch.sim, lazyq_torch.envs
+        lazyq_torch.envs.CMOMMTParallelEnv
+        assert "torchrl" not in sys.modules and "tensordict" not in sys.modules, "imported by the core"
+        """
+    result = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
 
 
 def test_clear_import_error_without_torchrl():
