@@ -19,13 +19,23 @@ derive_seed: true  # multirun: each job's seed = hash(seed, the job's overrides)
                    # false gives every job the same worlds (paired comparisons across an ablation)
 
 hydra:
+  job:
+    name: lazyq      # the job's log file (lazyq.log) and SLURM job names
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [hydra/launcher, hydra.launcher.n_jobs]
+  help:
+    app_name: lazyq
+    header: |
+      lazyq: lazy (memory-based) Q-learning for robot teams, Touzet's CMOMMT experiments.
+      `lazyq` runs the default job (random, center-of-gravity, A-CMOMMT side by side);
+      `lazyq experiment=fig9` (fig2, fig3, fig4, fig6_8, fig10, fig11, beyond) reproduces a figure;
+      `lazyq -m ... aggregator=min,mean,max` sweeps; `lazyq --config-dir DIR` adds your own configs.
+    footer: |
+      Docs: README.md and docs/ of lazyq_torch. Hydra's own flags: lazyq --hydra-help
   sweep:
     # Deterministic sweep layout: re-running the same `lazyq -m ...` command resumes it
     # (complete jobs are skipped, checked by checksum; unfinished ones are redone).
     dir: multirun/${experiment.name}
     subdir: ${hydra.job.override_dirname}
-  job:
-    chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [hydra/launcher, hydra.launcher.n_jobs]

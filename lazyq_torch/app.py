@@ -18,7 +18,7 @@ import shutil
 import time
 import traceback
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import hydra
 import torch
@@ -68,18 +68,27 @@ def _group_keys(group: str) -> set[str]:
     return keys
 
 
-def flat_hparams(cfg: DictConfig) -> dict[str, Any]:
+def flat_hparams(cfg: DictConfig, base_seed: Optional[int] = None, overrides: Sequence[str] = ()) -> dict[str, Any]:
     """The hyper-parameters of a job for TensorBoard's HPARAMS view.
 
     TensorBoard shows the jobs of a sweep side by side only when they share one key set, so the
     keys are the job's whole config tree plus, for the groups that a sweep typically varies
     (sim, matcher, aggregator, policy, memory), the fields of every option of the group, with
-    "n/a" where this job's option has no such field. Lists become strings.
+    "n/a" where this job's option has no such field. Lists become strings. ``seed`` is the seed
+    the job ran with (in a multirun, derived from the base seed and the overrides); beside it,
+    ``base_seed`` (the swept or given ``seed``) and one ``override.<key>`` per command-line
+    override of the job (``override.seed`` = 0, 1, 2 for ``seed=0,1,2``).
     """
     from hydra.core.hydra_config import HydraConfig
 
     out: dict[str, Any] = {}
     _flatten(OmegaConf.to_container(cfg, resolve=True), "", out)
+    if base_seed is not None:
+        out["base_seed"] = int(base_seed)
+    for override in overrides:
+        key, sep, value = str(override).partition("=")
+        if sep and not key.lstrip("+~").startswith("hydra"):
+            out[f"override.{key.lstrip('+~')}"] = value
     for group in _UNION_GROUPS:
         for key in _group_keys(group):
             out.setdefault(key, "n/a")
@@ -130,7 +139,7 @@ def _file_digest(path: Path) -> str:
 LOCK_NAME = ".lazyq.lock"
 """The job lock's file in a job directory (see :func:`job_lock`)."""
 
-_NOT_OUTPUTS = {"done.json", "failed.json", "app.log", "lazyq_torch.log", LOCK_NAME}
+_NOT_OUTPUTS = {"done.json", "failed.json", "lazyq.log", "app.log", "lazyq_torch.log", LOCK_NAME}
 
 
 def _is_output(rel: str) -> bool:
@@ -260,7 +269,7 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     seconds = time.perf_counter() - start
     if writer is not None:
         metrics = {f"hparam/{k}": float(v) for k, v in sorted(ctx.metrics.items())}
-        writer.add_hparams(flat_hparams(cfg), metrics, run_name=".")
+        writer.add_hparams(flat_hparams(cfg, base_seed, overrides), metrics, run_name=".")
         writer.add_scalar("charts/job_seconds", seconds, 0)
         writer.close()
     done = {"experiment": cfg.experiment.name, "seconds": seconds, "metrics": ctx.metrics,

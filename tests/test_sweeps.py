@@ -254,7 +254,9 @@ def hparams_of(log_dir: Path) -> dict:
     for tag, content in acc.PluginTagToContent("hparams").items():
         data = plugin_data_pb2.HParamsPluginData.FromString(content)
         if data.HasField("session_start_info"):
-            out["session"] = set(data.session_start_info.hparams)
+            hparams = data.session_start_info.hparams
+            out["session"] = set(hparams)
+            out["values"] = {name: getattr(value, value.WhichOneof("kind")) for name, value in hparams.items()}
         elif data.HasField("experiment"):
             out["experiment"] = {info.name for info in data.experiment.hparam_infos}
             out["metrics"] = {info.name.tag for info in data.experiment.metric_infos}
@@ -280,3 +282,13 @@ def test_tensorboard_shows_the_jobs_side_by_side(sweep):
         assert other["experiment"] == first["experiment"]
         assert other["metrics"] == first["metrics"]
     assert all(d["metrics"] <= d["scalars"] for d in data)
+    # beside the derived seed, the base seed and each job's swept value
+    assert {d["values"]["override.aggregator"] for d in data} == {"min", "max"}
+    assert all(d["values"]["base_seed"] == 0 and d["values"]["seed"] != 0 for d in data)
+
+
+def test_the_app_is_named_lazyq():
+    cfg = composed("hydra/launcher=slurm")
+    assert cfg.hydra.job.name == "lazyq" and cfg.hydra.help.app_name == "lazyq"
+    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "--help"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.startswith("lazyq: ") and "powered by Hydra" not in result.stdout

@@ -14,4 +14,4 @@ gpus_per_node: null      # e.g. 1 with device=cuda
 tasks_per_node: 1
 nodes: 1
 array_parallelism: 64    # jobs of one multirun running at once
-name: lazyq_${hydra.job.name}
+name: ${hydra.job.name}

@@ -12,4 +12,4 @@ mem_gb: 8
 gpus_per_node: 0         # submitit_local takes an int (slurm.yaml's null means "none requested")
 tasks_per_node: 1
 nodes: 1
-name: lazyq_${hydra.job.name}
+name: ${hydra.job.name}
