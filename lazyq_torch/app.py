@@ -32,8 +32,21 @@ OmegaConf.register_new_resolver("range", lambda start, stop, step=1: list(range(
 
 CONFIG_PACKAGE = "lazyq_torch.conf"
 """The app's configs: the repository's ``conf/`` folder, installed as this package."""
-CONFIG_DIR = str(Path(importlib.import_module(CONFIG_PACKAGE).__file__).resolve().parent)
-"""Where they are on disk (the repository's ``conf/`` in an editable install, site-packages in a wheel)."""
+
+
+def _config_location() -> tuple[str, str]:
+    """(Hydra's config path, the folder on disk): the installed package ``lazyq_torch.conf``
+    (the repository's ``conf/`` in an editable install, site-packages in a wheel), or, when the
+    package runs from a checkout that is not installed (``PYTHONPATH=.``), its ``conf/`` folder."""
+    try:
+        return f"pkg://{CONFIG_PACKAGE}", str(Path(importlib.import_module(CONFIG_PACKAGE).__file__).resolve().parent)
+    except ModuleNotFoundError:
+        checkout = Path(__file__).resolve().parent.parent / "conf"
+        return str(checkout), str(checkout)
+
+
+CONFIG_PATH, CONFIG_DIR = _config_location()
+"""Hydra's config path (``pkg://lazyq_torch.conf``, or a checkout's folder) and the folder on disk."""
 
 
 def _progress(setting: Any) -> bool:
@@ -280,7 +293,7 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     return result
 
 
-@hydra.main(version_base="1.3", config_path=f"pkg://{CONFIG_PACKAGE}", config_name="config")
+@hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def _hydra_main(cfg: DictConfig) -> Optional[float]:
     out_dir, overrides, multirun = _hydra_runtime()
     # One runner per multirun job: the lock covers the run and its done.json or failed.json.

@@ -44,6 +44,21 @@ def test_slurm_local_has_the_generic_fields_of_slurm():
     assert "partition" not in local and "array_parallelism" not in local
 
 
+def test_a_sweep_runs_on_a_local_ray_instance(tmp_path):
+    """hydra/launcher=ray_cluster with ray.init.address=null starts a Ray instance on this machine
+    (Ray >= 2.59 makes and uses a token for it itself). Runs where the cluster extra is installed."""
+    pytest.importorskip("ray")
+    pytest.importorskip("hydra_plugins.hydra_ray_launcher")
+    sweep_dir = tmp_path / "multirun"
+    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", "hydra/launcher=ray_cluster",
+                             "hydra.launcher.ray.init.address=null", "seed=0,1", "experiment.n_runs=2",
+                             "experiment.n_steps=10", f"hydra.sweep.dir={sweep_dir}", "progress=false"],
+                            capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    jobs = job_dirs(sweep_dir)
+    assert len(jobs) == 2 and all((job / "done.json").exists() and (job / "results.csv").exists() for job in jobs)
+
+
 def test_a_sweep_runs_on_the_slurm_local_launcher(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     sweep_dir = tmp_path / "multirun"

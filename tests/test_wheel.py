@@ -129,3 +129,16 @@ def test_a_users_config_directory_adds_options(installed, tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     assert '"experiment": "mine"' in (out / "done.json").read_text()
     assert len(_performance_rows(out)) == 6
+
+
+def test_a_checkout_that_is_not_installed_runs_from_its_conf_folder(tmp_path):
+    """``PYTHONPATH=checkout python -m lazyq_torch``: no package lazyq_torch.conf (python -S: no
+    .pth, so no editable finder); the app reads the checkout's conf/ folder instead."""
+    purelib = sysconfig.get_paths()["purelib"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), purelib])}
+    probe = _run([sys.executable, "-S", "-c", "import lazyq_torch.app as a; print(a.CONFIG_PATH)"], cwd=tmp_path, env=env)
+    assert probe.returncode == 0, probe.stderr[-3000:]
+    assert probe.stdout.strip() == str(ROOT / "conf")
+    result = _run([sys.executable, "-S", "-m", "lazyq_torch", "--help"], cwd=tmp_path, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "fig11" in result.stdout
