@@ -7,7 +7,6 @@ One job = one experiment: validate the config, build the components, run, write 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import importlib
 import json
@@ -193,7 +192,13 @@ def job_lock(out_dir: Path):
     leaves the job locked. The holder's pid is written into the file (for that line only).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
-    handle = os.open(out_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        import fcntl
+    except ImportError:  # not POSIX (Windows): run unlocked, and say so
+        print(f"lazyq: no fcntl on this platform: {out_dir} is run without a job lock", file=sys.stderr, flush=True)
+        yield
+        return
+    handle = os.open(out_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
     try:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
