@@ -86,6 +86,7 @@ class CdistMatcher(Matcher):
         self.kernel = bool(kernel)
         self._chunks: list[Tensor] = []
         self._packed: Tensor | None = None
+        self._columns: Tensor | None = None  # kernels.sparse_columns of _packed
 
     @property
     def keys(self) -> Tensor | None:
@@ -125,8 +126,9 @@ class CdistMatcher(Matcher):
         if self.uses_kernel:
             if self._packed is None:
                 self._packed = kernels.pack(keys)
+                self._columns = kernels.sparse_columns(self._packed)  # once per memory, not per search
             return kernels.l1_topk(queries, self._packed, keys.shape[0], k, n_threads=self.n_threads,
-                                   max_bytes=self.max_block_bytes)
+                                   max_bytes=self.max_block_bytes, columns=self._columns)
         queries = queries.to(keys.device)
         n_queries, n_keys = queries.shape[0], keys.shape[0]
         rows, columns = block_shape(n_queries, n_keys, self.max_block_bytes)

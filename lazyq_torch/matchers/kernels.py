@@ -28,7 +28,7 @@ from __future__ import annotations
 import ctypes
 import weakref
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Union
 
 import torch
 from torch import Tensor
@@ -72,6 +72,10 @@ def declare(lib: ctypes.CDLL) -> None:
     lib.lq_unique_rows_sorted.restype = _I64
     lib.lq_block_columns.argtypes = [_PTR, _I64, _I64, _PTR]
     lib.lq_block_columns.restype = _I64
+    lib.lq_l1_topk_cols.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR]
+    lib.lq_l1_topk_cols.restype = _I64
+    lib.lq_tie_flags.argtypes = [_PTR, _I64, _I64, _I64, _PTR]
+    lib.lq_tie_flags.restype = _I64
 
 
 _LIBRARY = native.Library("lazyq_knn", [CSRC / "knn.c"], declare=declare, include_dirs=[CSRC],
@@ -139,9 +143,30 @@ def _parts(work: int, n_items: int, n_threads: int | None) -> int:
     return 1 if work < _SMALL_WORK else min(threads, n_items)
 
 
+FIND_COLUMNS = "find"
+"""``l1_topk(columns=FIND_COLUMNS)``: the kernel finds the block columns of the keys in each call."""
+
+
+def sparse_columns(packed: Tensor) -> Optional[Tensor]:
+    """The block columns of packed keys (int64 (n_blocks,): bit j set when component j is
+    nonzero in some key of the block) when the keys are sparse enough for the scans to skip
+    components (at most 3/4 of the block columns nonzero, D <= 64), else None (the dense scan).
+
+    A constant of the keys: a matcher computes it once and passes it to every
+    :func:`l1_topk` (``columns=``) instead of the kernel finding it in each call.
+    """
+    n_blocks, dim = packed.shape[0], packed.shape[1]
+    if dim > 64 or n_blocks == 0:
+        return None
+    columns = torch.empty(n_blocks, dtype=torch.int64)
+    library().lq_block_columns(native.pointer(packed), dim, n_blocks, native.pointer(columns))
+    nonzero = sum(bin(word & (2**64 - 1)).count("1") for word in columns.tolist())
+    return None if 4 * nonzero > 3 * dim * n_blocks else columns
+
+
 def l1_topk(
     queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_threads: int | None = None,
-    max_bytes: int = 256 * 2**20,
+    max_bytes: int = 256 * 2**20, columns: Union[Tensor, None, str] = FIND_COLUMNS,
 ) -> tuple[Tensor, Tensor]:
     """Exact top-``width`` L1 neighbours, rows ascending by (distance, index).
 
@@ -153,6 +178,9 @@ def l1_topk(
         n_threads: threads for large calls; None = ``torch.get_num_threads()``.
         max_bytes: budget of one dense distance block (only for widths above
             :data:`HEAP_MAX_WIDTH` or above N / 4, which sort dense rows).
+        columns: :func:`sparse_columns` of ``packed`` (a tensor, or None for the dense scan),
+            computed once by the caller; by default the kernel finds them in each call. The
+            results are the same whichever is given.
 
     Returns:
         distances (B, width) float32 and indices (B, width) int64, on CPU.
@@ -173,10 +201,21 @@ def l1_topk(
     if parts > 1 and n_queries < 8 * parts:
         return _topk_split_keys(lib, queries, packed, n_keys, width, parts)
 
+    if isinstance(columns, str):
+        search = lib.lq_l1_topk
+        extra: tuple = ()
+    else:
+        search = lib.lq_l1_topk_cols
+        extra = (None if columns is None else native.pointer(columns),)
+    if parts == 1:  # the per-step size: one call, nothing else
+        native.check(search(native.pointer(queries), n_queries, dim, native.pointer(packed), n_keys, 0, n_blocks,
+                            width, *extra, native.pointer(distances), native.pointer(indices)), "lq_l1_topk")
+        return distances, indices
+
     def task(start: int, stop: int) -> None:
-        native.check(lib.lq_l1_topk(native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed),
-                                    n_keys, 0, n_blocks, width, native.pointer(distances[start:stop]),
-                                    native.pointer(indices[start:stop])), "lq_l1_topk")
+        native.check(search(native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed),
+                            n_keys, 0, n_blocks, width, *extra, native.pointer(distances[start:stop]),
+                            native.pointer(indices[start:stop])), "lq_l1_topk")
 
     native.run_parallel(task, n_queries, parts)
     return distances, indices
@@ -210,6 +249,21 @@ def merge_canonical(distances: Tensor, indices: Tensor, width: int) -> tuple[Ten
     distances, by_distance = distances.sort(dim=1, stable=True)
     indices = indices.gather(1, by_distance)
     return distances[:, :width].contiguous(), indices[:, :width].contiguous()
+
+
+def tie_flags(distances: Tensor, k: int) -> tuple[int, Tensor]:
+    """Which rows of top-w results (B, w) ascending, CPU float32 contiguous, need tie-breaking:
+    (the number of such rows, flags (B,) uint8: 2 when the k-th distance is finite and equals
+    the (k+1)-th, | 1 when two neighbouring finite distances among the first k are equal).
+
+    One pass in C (``lq_tie_flags``); the same tests as the torch expressions of
+    :func:`lazyq_torch.matchers.ties.search_with_ties`, which uses it on CPU.
+    """
+    lib = library()
+    n_rows, width = distances.shape
+    flags = torch.empty(n_rows, dtype=torch.uint8)
+    count = lib.lq_tie_flags(native.pointer(distances), n_rows, width, k, native.pointer(flags))
+    return int(count), flags
 
 
 def l1_distances(queries: Tensor, packed: Tensor, n_keys: int, *, n_threads: int | None = None) -> Tensor:
@@ -367,6 +421,9 @@ def reference_l1_topk(queries: Tensor, keys: Tensor, width: int) -> tuple[Tensor
 
 
 __all__ = [
+    "FIND_COLUMNS",
+    "sparse_columns",
+    "tie_flags",
     "AGGREGATIONS",
     "HEAP_MAX_WIDTH",
     "LANES",

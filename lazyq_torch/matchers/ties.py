@@ -151,9 +151,15 @@ def search_with_ties(
     width = min(k + 1, ntotal)
     distances, indices = raw_search(queries, width)
     n_rows = distances.shape[0]
+    flagged, flags = _tie_flags(distances, min(k, width))
+    if flagged == 0:  # continuous data on CPU: no ties, nothing else runs
+        return _padded(distances[:, :k].contiguous(), indices[:, :k].contiguous(), k)
     if width > k:
-        kth = distances[:, k - 1]
-        boundary = (distances[:, k] == kth) & torch.isfinite(kth)
+        if flags is None:
+            kth = distances[:, k - 1]
+            boundary = (distances[:, k] == kth) & torch.isfinite(kth)
+        else:
+            boundary = (flags & 2).bool()
         first_distances, first_indices = distances, indices
         distances, indices = distances[:, :k].clone(), indices[:, :k].clone()
     else:
@@ -161,7 +167,10 @@ def search_with_ties(
 
     # Equal-distance runs inside rows that need no more candidates: reorder only those rows, so
     # continuous data pays one comparison per entry.
-    runs = ((distances[:, 1:] == distances[:, :-1]) & torch.isfinite(distances[:, 1:])).any(dim=1)
+    if flags is None:
+        runs = ((distances[:, 1:] == distances[:, :-1]) & torch.isfinite(distances[:, 1:])).any(dim=1)
+    else:
+        runs = (flags & 1).bool()
     rows = (runs & ~boundary).nonzero().squeeze(1)
     if rows.numel():
         distances[rows], indices[rows] = order_rows(distances[rows], indices[rows], tie_break, seeds, rows)
@@ -175,8 +184,22 @@ def search_with_ties(
                 candidate_distances, candidate_indices, owner, chunk_rows, k, tie_break, seeds, max_bytes
             )
 
+    return _padded(distances, indices, k)
+
+
+def _tie_flags(distances: Tensor, k: int) -> tuple[int, Optional[Tensor]]:
+    """(rows flagged, the rows' tie flags) by one C pass (:func:`~lazyq_torch.matchers.kernels.tie_flags`)
+    for CPU results where the kernels build, else (-1, None): the torch expressions of
+    search_with_ties decide."""
+    if distances.device.type != "cpu" or distances.dtype != torch.float32 or not kernels.available():
+        return -1, None
+    return kernels.tie_flags(distances.contiguous(), k)
+
+
+def _padded(distances: Tensor, indices: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """Rows (R, <= k) padded to k columns with ``+inf`` / ``-1``."""
     if distances.shape[1] < k:
-        pad = k - distances.shape[1]
+        n_rows, pad = distances.shape[0], k - distances.shape[1]
         distances = torch.cat([distances, distances.new_full((n_rows, pad), float("inf"))], dim=1)
         indices = torch.cat([indices, indices.new_full((n_rows, pad), -1)], dim=1)
     return distances, indices

@@ -125,15 +125,14 @@ static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b
     return cols;
 }
 
-/* Exact top-w by (distance, index) of queries Q (nq, D) over key blocks [b0, b1) of P (n keys).
-   out_d, out_i: (nq, w) ascending, padded with (+inf, -1). */
-int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
-                   int64_t b0, int64_t b1, int64_t w, float* out_d, int64_t* out_i) {
+/* lq_l1_topk with the block columns given (cols[b] for every block b, e.g. lq_block_columns of
+   the whole memory, computed once), or NULL for the dense scan: the same results either way. */
+int64_t lq_l1_topk_cols(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
+                        int64_t b0, int64_t b1, int64_t w, const uint64_t* cols, float* out_d, int64_t* out_i) {
     topw t;
     float* worst = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
     if (!worst || topw_init(&t, nq, w, out_d, out_i)) { free(worst); return -1; }
     for (int64_t r = 0; r < nq; r++) worst[r] = INFINITY;
-    uint64_t* cols = sparse_columns(P, D, b0, b1);
     int64_t tile = tile_blocks(D);
     for (int64_t t0 = b0; t0 < b1; t0 += tile) {
         int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
@@ -142,10 +141,41 @@ int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_
         for (; r + 4 <= nq; r += 4) topk_scan(4, Q + r * D, D, P, n, t0, t1, cols, &t, r, worst + r);
         for (; r < nq; r++) topk_scan(1, Q + r * D, D, P, n, t0, t1, cols, &t, r, worst + r);
     }
-    free(cols);
     topw_finish(&t, nq);
     free(worst);
     return 0;
+}
+
+/* Exact top-w by (distance, index) of queries Q (nq, D) over key blocks [b0, b1) of P (n keys).
+   out_d, out_i: (nq, w) ascending, padded with (+inf, -1). The block columns are found here
+   (sparse_columns); a caller that searches one memory many times passes them once computed
+   (lq_l1_topk_cols). */
+int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
+                   int64_t b0, int64_t b1, int64_t w, float* out_d, int64_t* out_i) {
+    uint64_t* cols = sparse_columns(P, D, b0, b1);
+    int64_t status = lq_l1_topk_cols(Q, nq, D, P, n, b0, b1, w, cols, out_d, out_i);
+    free(cols);
+    return status;
+}
+
+/* ------------------------------------------------------------------ tie flags
+   Of top-w rows D (nq, w) ascending, for the first k <= w columns: flags[r] = 2 when the k-th
+   distance is finite and equal to the (k+1)-th (the row needs more candidates), | 1 when two
+   neighbouring finite distances among the first k are equal (the row's order needs its tie
+   keys); 0 for a row whose first k are final. Returns the number of rows flagged. The same
+   tests as ties.search_with_ties's torch expressions. */
+int64_t lq_tie_flags(const float* D, int64_t nq, int64_t w, int64_t k, uint8_t* flags) {
+    int64_t flagged = 0;
+    for (int64_t r = 0; r < nq; r++) {
+        const float* d = D + r * w;
+        uint8_t f = 0;
+        if (w > k && d[k] == d[k - 1] && isfinite(d[k - 1])) f |= 2;
+        for (int64_t j = 1; j < k; j++)
+            if (d[j] == d[j - 1] && isfinite(d[j])) { f |= 1; break; }
+        flags[r] = f;
+        flagged += f != 0;
+    }
+    return flagged;
 }
 
 /* ------------------------------------------------------------------ dense distances */
