@@ -74,6 +74,8 @@ def declare(lib: ctypes.CDLL) -> None:
     lib.lq_block_columns.restype = _I64
     lib.lq_l1_topk_cols.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR]
     lib.lq_l1_topk_cols.restype = _I64
+    lib.lq_sparse_columns.argtypes = [_PTR, _I64, _I64, _I64, _PTR]
+    lib.lq_sparse_columns.restype = _I64
     lib.lq_tie_flags.argtypes = [_PTR, _I64, _I64, _I64, _PTR]
     lib.lq_tie_flags.restype = _I64
 
@@ -156,12 +158,9 @@ def sparse_columns(packed: Tensor) -> Optional[Tensor]:
     :func:`l1_topk` (``columns=``) instead of the kernel finding it in each call.
     """
     n_blocks, dim = packed.shape[0], packed.shape[1]
-    if dim > 64 or n_blocks == 0:
-        return None
-    columns = torch.empty(n_blocks, dtype=torch.int64)
-    library().lq_block_columns(native.pointer(packed), dim, n_blocks, native.pointer(columns))
-    nonzero = sum(bin(word & (2**64 - 1)).count("1") for word in columns.tolist())
-    return None if 4 * nonzero > 3 * dim * n_blocks else columns
+    columns = torch.empty(max(n_blocks, 1), dtype=torch.int64)
+    sparse = library().lq_sparse_columns(native.pointer(packed), dim, 0, n_blocks, native.pointer(columns))
+    return columns if sparse else None
 
 
 def l1_topk(
@@ -207,11 +206,6 @@ def l1_topk(
     else:
         search = lib.lq_l1_topk_cols
         extra = (None if columns is None else native.pointer(columns),)
-    if parts == 1:  # the per-step size: one call, nothing else
-        native.check(search(native.pointer(queries), n_queries, dim, native.pointer(packed), n_keys, 0, n_blocks,
-                            width, *extra, native.pointer(distances), native.pointer(indices)), "lq_l1_topk")
-        return distances, indices
-
     def task(start: int, stop: int) -> None:
         native.check(search(native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed),
                             n_keys, 0, n_blocks, width, *extra, native.pointer(distances[start:stop]),

@@ -108,20 +108,29 @@ static inline __attribute__((always_inline)) void topk_scan(
     }
 }
 
-/* Block columns of blocks [b0, b1) (in cols[b0 .. b1)) when the keys are sparse enough for the
-   scans to skip components (at most 3/4 of the block columns nonzero), else NULL: the dense
-   scan. D <= 64 only. The caller frees it. */
+/* Block columns of blocks [b0, b1) into cols[b0 .. b1), and 1 when the keys are sparse enough
+   for the scans to skip components (at most 3/4 of the block columns nonzero), else 0: the dense
+   scan (D <= 64 only). Dense keys are seen in the first chunk of 64 blocks. A matcher calls it
+   once per memory (kernels.sparse_columns); lq_l1_topk in every call. */
+int64_t lq_sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b1, uint64_t* cols) {
+    if (D > 64 || b1 <= b0) return 0;
+    int64_t nonzero = 0;
+    for (int64_t c0 = b0; c0 < b1; c0 += 64) {
+        int64_t c1 = c0 + 64 < b1 ? c0 + 64 : b1;
+        lq_block_columns(P + c0 * D * LANES, D, c1 - c0, cols + c0);
+        for (int64_t b = c0; b < c1; b++) nonzero += __builtin_popcountll(cols[b]);
+        if (4 * nonzero > 3 * D * (c1 - b0)) return 0;
+    }
+    return 1;
+}
+
+/* lq_sparse_columns in a buffer of its own (indexed by block, b1 long), or NULL for the dense
+   scan. The caller frees it. */
 static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b1) {
     if (D > 64 || b1 <= b0) return NULL;
     uint64_t* cols = (uint64_t*)malloc(sizeof(uint64_t) * (size_t)b1);
     if (!cols) return NULL;  /* the dense scan needs none */
-    int64_t nonzero = 0;
-    for (int64_t c0 = b0; c0 < b1; c0 += 64) {  /* dense keys are seen in the first chunk */
-        int64_t c1 = c0 + 64 < b1 ? c0 + 64 : b1;
-        lq_block_columns(P + c0 * D * LANES, D, c1 - c0, cols + c0);
-        for (int64_t b = c0; b < c1; b++) nonzero += __builtin_popcountll(cols[b]);
-        if (4 * nonzero > 3 * D * (c1 - b0)) { free(cols); return NULL; }
-    }
+    if (!lq_sparse_columns(P, D, b0, b1, cols)) { free(cols); return NULL; }
     return cols;
 }
 
