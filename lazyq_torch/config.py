@@ -129,6 +129,17 @@ RULES: dict[str, Rule] = {
     "ring_smoothing": Rule("float", low=0),
     "n_runs_baselines": Rule("int", low=1),
     "memory_size": Rule("int", low=1),
+    # experiment=fidelity (lazyq_torch/experiments/fidelity.py): the paper's open choices
+    "max_rotation": Rule("float", low=0, high=1),
+    "sensor_encoding": Rule("choice", choices=("proximity", "distance", "distance_zero")),
+    "explore_arena_radius": _positive(),
+    "team_arena_radius": _positive(),
+    "explore_static_targets": Rule("bool"),
+    "skip_unaffected": Rule("bool"),
+    "n_memories": Rule("int", low=2),
+    "n_replicates": Rule("int", low=1),
+    "positive_set_size": Rule("int", low=2),
+    "n_bootstrap": Rule("int", low=100),
 }
 
 

@@ -49,4 +49,40 @@ def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int,
     return (rings @ weights).reshape(situations.shape)
 
 
-__all__ = ["ring_weights", "smooth_rings"]
+#: Readings of "each sensor measures the distance to the nearest target" (paper sections 3 and 6.2)
+#: as situation components, for a sector whose nearest entity is at distance d <= range:
+#: ``proximity`` ``1 - d / range``, 0 when nothing is sensed (the simulator's own encoding);
+#: ``distance`` ``d / range``, 1 (the sensor's maximum reading) when nothing is sensed;
+#: ``distance_zero`` ``d / range``, 0 when nothing is sensed (a sensor that reads 0 without echo).
+SENSOR_ENCODINGS = ("proximity", "distance", "distance_zero")
+
+
+def encode_situations(situations: torch.Tensor, encoding: str) -> torch.Tensor:
+    """Re-encode proximity situations (the simulator's ``1 - d / range``, 0 = nothing sensed).
+
+    A situation transform: apply it to the memory's situations and next situations and to every
+    query alike. ``distance`` is ``1 - p`` in every component, so L1 distances, and with them
+    every search, set and decision, are exactly those of ``proximity`` (L1 is invariant under
+    ``x -> 1 - x``); ``distance_zero`` is a different metric: a target at the robot (d = 0) reads
+    like an empty sector, and one at the edge of the range like a near one.
+
+    Args:
+        situations: (..., D) float32 proximities in [0, 1].
+        encoding: one of :data:`SENSOR_ENCODINGS`.
+
+    Returns:
+        (..., D) float32; ``proximity`` returns ``situations`` itself.
+
+    >>> encode_situations(torch.tensor([0.0, 0.25, 1.0]), "distance_zero").tolist()
+    [0.0, 0.75, 0.0]
+    """
+    if encoding == "proximity":
+        return situations
+    if encoding == "distance":
+        return 1.0 - situations
+    if encoding == "distance_zero":
+        return torch.where(situations > 0, 1.0 - situations, torch.zeros_like(situations))
+    raise ValueError(f"sensor_encoding must be one of {', '.join(SENSOR_ENCODINGS)}, got {encoding!r}")
+
+
+__all__ = ["SENSOR_ENCODINGS", "encode_situations", "ring_weights", "smooth_rings"]

@@ -14,12 +14,16 @@ from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
 class RandomPolicy(Policy):
     """Held random action, re-drawn with probability ``p_change`` each step.
 
-    A new action is uniform: rotation / pi in [-1, 1], forward / max speed in [0, 1]. With
-    ``p_change = 0.05`` a robot follows circle arcs for about 20 steps (the paper's Fig. 9
-    exploration); with ``p_change = 1`` it re-draws every step (Fig. 11's exploration).
+    A new action is uniform: rotation / pi in [-max_rotation, max_rotation], forward / max speed
+    in [0, 1]. With ``p_change = 0.05`` a robot follows circle arcs for about 20 steps (the
+    paper's Fig. 9 exploration); with ``p_change = 1`` it re-draws every step (Fig. 11's
+    exploration).
 
     Args:
         p_change: probability of drawing a new action, in [0, 1].
+        max_rotation: the rotation range as a fraction of pi, in [0, 1] (the paper gives none:
+            "the robot actions are rotation and forward move distance"); 1 draws rotations in
+            [-pi, pi] (tight circles when held), smaller values give wider arcs.
         stream: random stream id of the simulator's counter-based generator; two policies
             acting in one simulator (e.g. a wander fallback) use different streams.
         seed: seed of the fallback ``torch.Generator`` used when no simulator is passed.
@@ -28,16 +32,22 @@ class RandomPolicy(Policy):
     world's own; without one, from a seeded ``torch.Generator``.
     """
 
-    def __init__(self, p_change: float = 1.0, stream: int = STREAM_POLICY_BASE, seed: int = 0) -> None:
+    def __init__(self, p_change: float = 1.0, stream: int = STREAM_POLICY_BASE, seed: int = 0,
+                 max_rotation: float = 1.0) -> None:
         if not (0.0 <= p_change <= 1.0):
             raise ValueError(f"p_change must be in [0, 1], got {p_change}")
+        if not (0.0 <= max_rotation <= 1.0):
+            raise ValueError(f"max_rotation must be in [0, 1] (a fraction of pi), got {max_rotation}")
         self.p_change = float(p_change)
+        self.max_rotation = float(max_rotation)
         self.stream = int(stream)
         self.seed = int(seed)
         self._held: Optional[torch.Tensor] = None
         self._generator: Optional[torch.Generator] = None
 
     def __repr__(self) -> str:
+        if self.max_rotation != 1.0:
+            return f"RandomPolicy(p_change={self.p_change}, max_rotation={self.max_rotation})"
         return f"RandomPolicy(p_change={self.p_change})"
 
     def reset(self) -> None:
@@ -55,7 +65,10 @@ class RandomPolicy(Policy):
         check_device(situations, "situations")
         shape = situations.shape[:-1]
         draws = self._draws(shape, situations.device, sim)
-        fresh = torch.stack((2.0 * draws[..., 0] - 1.0, draws[..., 1]), dim=-1)
+        rotation = 2.0 * draws[..., 0] - 1.0
+        if self.max_rotation != 1.0:  # (the default keeps the draws bit for bit)
+            rotation = rotation * self.max_rotation
+        fresh = torch.stack((rotation, draws[..., 1]), dim=-1)
         restart = self._held is None or self._held.shape != fresh.shape or (sim is not None and sim.t == 0)
         if restart:
             self._held = fresh
