@@ -89,6 +89,7 @@ class TorchStages:
         self.weighted_actions = rule.action_weight * memory.actions
         self.grid = None if rule.grid is None else rule.grid.to(memory.device, torch.float32)
         self.values: Optional[Tensor] = None
+        self.pruning: Optional[PessimisticPruning] = None
 
     @property
     def path(self) -> str:
@@ -96,6 +97,7 @@ class TorchStages:
 
     def set_values(self, values: Tensor) -> None:
         self.values = values
+        self.pruning = PessimisticPruning.build(self.memory, self.rule, values, self.key_matcher, self.fused)
 
     # ------------------------------------------------------------------ stages 2 and 3
     def situation_search(self, situations: Tensor, width: int) -> Tensor:
@@ -162,7 +164,122 @@ class TorchStages:
 
     def act(self, situations: Tensor) -> Tensor:
         require_finite(situations)
-        return self.decide(situations)[0]
+        if self.pruning is None or situations.shape[0] == 0:
+            return self.decide(situations)[0]
+        ids, actions, valid = self.candidates(situations)
+        best = self.pruning.choose(self, situations, ids, actions, valid)
+        return actions[torch.arange(best.shape[0], device=best.device), best]
+
+
+class PessimisticPruning:
+    """``act`` of the generic path (the key matcher does the searches) under ``min``, searching
+    only the similar sets that could change the choice; the same actions as :func:`decide`.
+
+    With the comparator's ``nearest`` order the choice is the first candidate of greatest bound,
+    so a candidate whose bound cannot exceed the best bound of the candidates before it never
+    matters. Upper bounds come from the values: a ``min`` over a set is at most ``max(v)``, and at
+    most ``t`` (the most common value) when the set surely holds an entry of value ``<= t``: when
+    fewer than k entries have a value above ``t``, or when the candidate's own entry (value
+    ``<= t``, at key distance ``|s - s_c|_1``: its action term is 0) is nearer than the k-th
+    nearest of the entries above ``t`` (the set then cannot consist of k of them). Distances for
+    these bounds are computed here in torch, factorised as ``|s - s_i|_1 + w |a_c - a_i|_1``, and
+    compared with a relative margin far above float32 rounding, so they only decide what to skip.
+    The similar sets searched are rows of the one call :func:`decide` would make (its tie seeds,
+    drawn once, and row numbers ``b K + j``: :meth:`~lazyq_torch.matchers.Matcher.search`'s
+    ``seeds`` / ``rows``), in three rounds: every robot's first candidate, then each robot's next
+    candidate that could beat its best, then all that still could.
+
+    Used when the key matcher is exact L1 and does its own searches (FAISS flat, a user's exact
+    matcher), the candidates are memory entries, the aggregation is the built-in ``min`` with
+    the ``nearest`` order, and at most a quarter of the entries have a value above the most
+    common one (sign and count utilities: the entries with a positive reward).
+    """
+
+    ROUNDS = (1, 1, None)
+    """Candidates per robot searched in each round (None: every remaining one)."""
+
+    MAX_ABOVE_SHARE = 0.25
+    """Largest share of entries above the most common value for which pruning is used."""
+
+    def __init__(self, memory: LazyMemory, rule: LazyRule, values: Tensor, threshold: float) -> None:
+        self.rule, self.values = rule, values
+        self.threshold = threshold
+        self.top = float(values.max())
+        self.memory_situations = memory.situations
+        self.low = values <= threshold  # (N,) entries that cap a set's min at t
+        above = ~self.low
+        self.n_above = int(above.sum())
+        self.above_situations = memory.situations[above]
+        self.above_actions = (rule.action_weight * memory.actions)[above]
+        self.margin = 1e-4 + (memory.dim + 2) * 2.0**-22  # relative, >> float32 rounding of a sum
+        # similar sets of k <= N entries are never padded: min is then a plain amin
+        self.full_sets = rule.set_size <= len(memory)
+
+    @classmethod
+    def build(cls, memory: LazyMemory, rule: LazyRule, values: Optional[Tensor], key_matcher: Matcher,
+              fused: bool) -> Optional["PessimisticPruning"]:
+        """The pruning of this configuration, or None where it does not apply."""
+        caps = key_matcher.capabilities
+        if (fused or values is None or builtin_aggregation(rule) != "min" or rule.order != "nearest"
+                or rule.candidates != "memory" or not (caps.exact and caps.metric == "l1")
+                or values.numel() == 0 or not all_finite(values)):
+            return None
+        distinct, counts = torch.unique(values, return_counts=True)
+        threshold = distinct[counts.argmax()]
+        if float((values > threshold).float().mean()) > cls.MAX_ABOVE_SHARE:
+            return None
+        return cls(memory, rule, values, float(threshold))
+
+    def upper_bounds(self, situations: Tensor, ids: Tensor, weighted: Tensor, valid: Tensor) -> Tensor:
+        """(B, K) upper bounds of the candidates' ``min`` bounds (``-inf`` for padding);
+        ``weighted``: (B, K, 2) the candidates' actions times w."""
+        B, K = ids.shape
+        k = self.rule.set_size
+        if self.n_above < k:  # no similar set can be k entries above t
+            surely = valid
+        else:
+            own = ids.clamp_min(0)
+            own_distance = (situations[:, None, :] - self.memory_situations[own]).abs().sum(-1)  # (B, K)
+            chunk = max(1, (4 * 2**20) // max(1, K * self.n_above))
+            kth = []
+            for start in range(0, B, chunk):
+                stop = min(B, start + chunk)
+                situation_part = torch.cdist(situations[start:stop], self.above_situations, p=1.0)  # (b, P)
+                action_part = torch.cdist(weighted[start:stop], self.above_actions[None], p=1.0)  # (b, K, P)
+                kth.append((action_part + situation_part[:, None, :]).kthvalue(k, dim=-1).values)
+            kth = kth[0] if len(kth) == 1 else torch.cat(kth)
+            surely = valid & self.low[own] & (own_distance * (1 + self.margin) < kth * (1 - self.margin))
+        bounds = torch.where(surely, self.threshold, self.top)
+        return bounds.masked_fill_(~valid, float("-inf"))
+
+    def choose(self, stages: "TorchStages", situations: Tensor, ids: Tensor, actions: Tensor, valid: Tensor) -> Tensor:
+        """(B,) the index of each robot's chosen candidate, as ``compare`` of the full bounds."""
+        B, K = ids.shape
+        k, matcher, w = self.rule.set_size, stages.key_matcher, self.rule.action_weight
+        seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else None  # decide's one draw
+        weighted = w * actions
+        upper = self.upper_bounds(situations, ids, weighted, valid).view(-1)  # flat: row b K + j
+        bounds = torch.full_like(upper, float("-inf"))
+        pending = valid.reshape(-1).clone()
+        for quota in self.ROUNDS:
+            if quota is None:
+                chosen = pending & (upper > bounds.view(B, K).amax(dim=1).repeat_interleave(K))
+            else:  # each robot's first `quota` pending candidates (nearest first) that could win
+                best = bounds.view(B, K).amax(dim=1, keepdim=True)
+                pending &= (upper.view(B, K) > best).view(-1)
+                chosen = pending & (pending.view(B, K).cumsum(dim=1) <= quota).view(-1)
+            rows = chosen.nonzero().squeeze(1)
+            if rows.numel() == 0:
+                break
+            robot = rows // K
+            keys = torch.cat((situations[robot], weighted.view(-1, 2)[rows]), dim=-1)
+            _, similar = matcher.search(keys, k, seeds=seeds, rows=rows)
+            if self.full_sets:
+                bounds[rows] = self.values[similar].amin(dim=-1)
+            else:
+                bounds[rows] = self.rule.aggregator(self.values[similar.clamp_min(0)], similar >= 0)
+            pending[rows] = False
+        return bounds.view(B, K).argmax(dim=1)
 
 
 class CompiledStages:
@@ -294,4 +411,5 @@ class CompiledStages:
         raise failure
 
 
-__all__ = ["NEIGHBOUR_BOUND_MAX_ENTRIES", "CompiledStages", "TorchStages", "builtin_aggregation", "delegates"]
+__all__ = ["NEIGHBOUR_BOUND_MAX_ENTRIES", "CompiledStages", "PessimisticPruning", "TorchStages", "builtin_aggregation",
+           "delegates"]

@@ -18,7 +18,9 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.checks import all_finite, check_device, check_fits
-from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES, check_tie_break, search_with_ties
+from lazyq_torch.matchers import kernels
+from lazyq_torch.matchers.ties import (DEFAULT_MAX_BLOCK_BYTES, TieSeeds, check_tie_break, draw_tie_seeds,
+                                       search_with_ties)
 
 ArrayLike = Any
 """A torch tensor, a numpy array, or anything ``torch.as_tensor`` takes."""
@@ -170,13 +172,19 @@ class Matcher(abc.ABC):
             self._add(keys)
             self._ntotal += int(keys.shape[0])
 
-    def search(self, queries: ArrayLike, k: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    def search(self, queries: ArrayLike, k: int, generator: torch.Generator | None = None, *,
+               seeds: TieSeeds | None = None, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """The k nearest keys of each query by L1 distance.
 
         Args:
             queries: (B, D) tensor or array, converted to float32.
             k: number of neighbours, >= 1; k > ntotal pads.
             generator: source of random tie keys for this call; default the matcher's own.
+            seeds, rows: compute some rows of another search call instead: that call's tie
+                seeds (:func:`~lazyq_torch.matchers.ties.draw_tie_seeds`; nothing is drawn from
+                the generator) and (B,) int64 the queries' row numbers in it. The rows' results
+                equal that call's rows (ties depend only on distances, row numbers and seeds),
+                so a consumer can search only the rows it needs (``LazyQPolicy.act`` does).
 
         Returns:
             distances: (B, k) float32, ascending per row, ``+inf`` for padding.
@@ -191,6 +199,9 @@ class Matcher(abc.ABC):
         k = check_k(k)
         queries = as_matrix(queries, "queries", "B", self._dim)
         n_queries = queries.shape[0]
+        if rows is not None and (not isinstance(rows, Tensor) or rows.shape != (n_queries,)):
+            raise ValueError(f"rows must be a ({n_queries},) tensor of the queries' row numbers, got "
+                             f"{tuple(rows.shape) if isinstance(rows, Tensor) else type(rows).__name__}")
         if k > self._ntotal:  # only padding beyond ntotal: refuse a k whose (B, k) results cannot fit
             try:
                 check_fits(12.0 * n_queries * k, f"search(k={k}) of B={n_queries} queries among {self._ntotal} keys")
@@ -201,6 +212,8 @@ class Matcher(abc.ABC):
                 torch.full((n_queries, k), float("inf"), device=queries.device),
                 torch.full((n_queries, k), -1, dtype=torch.int64, device=queries.device),
             )
+        if queries.device.type == "cpu" and type(self)._distances is not Matcher._distances and kernels.available():
+            return self._search_dense(queries, k, self._generator if generator is None else generator, seeds, rows)
         with torch.no_grad():
             distances, indices = search_with_ties(
                 self._search_raw,
@@ -210,6 +223,8 @@ class Matcher(abc.ABC):
                 tie_break=self.tie_break,
                 generator=self._generator if generator is None else generator,
                 max_bytes=self.max_block_bytes,
+                seeds=seeds,
+                row_ids=rows,
             )
         return distances.to(queries.device), indices.to(queries.device)
 
@@ -243,3 +258,35 @@ class Matcher(abc.ABC):
     @abc.abstractmethod
     def _reset(self) -> None:
         """Drop every stored key."""
+
+    DENSE_BLOCK = 2**20
+    """Distances per block of rows on the dense search path (4 MiB of float32)."""
+
+    def _distances(self, queries: Tensor) -> Tensor:
+        """(B, N) float32 CPU contiguous: every key's distance to each query (B, D) float32 CPU,
+        bit for bit as the backend's raw search computes them. A backend that can compute them
+        cheaply overrides this; :meth:`search` then selects each row's k with the tie rule in one
+        compiled pass (:func:`~lazyq_torch.matchers.kernels.select_ties`) instead of a search of
+        width k + 1 and re-searches of the rows tied at the k-th distance (the same results)."""
+        raise NotImplementedError
+
+    def _search_dense(self, queries: Tensor, k: int, generator: torch.Generator, seeds: TieSeeds | None,
+                      rows: Tensor | None) -> tuple[Tensor, Tensor]:
+        """:meth:`search` by :meth:`_distances` blocks and the compiled tie selection."""
+        if self.tie_break == "random" and seeds is None:
+            seeds = draw_tie_seeds(generator)  # the call's one draw, as search_with_ties's
+        n_queries = queries.shape[0]
+        if rows is None:
+            rows = torch.arange(n_queries)
+        block = max(1, self.DENSE_BLOCK // self._ntotal)
+        out_d, out_i = [], []
+        with torch.no_grad():
+            for start in range(0, n_queries, block):
+                stop = min(n_queries, start + block)
+                distances = self._distances(queries[start:stop])
+                d, i = kernels.select_ties(distances, k, self.tie_break, seeds, rows[start:stop].cpu())
+                out_d.append(d)
+                out_i.append(i)
+        if len(out_d) == 1:
+            return out_d[0], out_i[0]
+        return torch.cat(out_d), torch.cat(out_i)

@@ -92,11 +92,52 @@ class FaissFlatMatcher(_FaissMatcher):
         """Exact L1 on CPU, never delegated: with this matcher FAISS does the searches."""
         return MatcherCapabilities(exact=True, metric="l1", engine="faiss", device="cpu", delegate=False)
 
+    WIDE_SEARCH = 64
+    """From this width on, a search takes FAISS's pairwise L1 distances (``faiss.pairwise_distances``,
+    the same float sums as its search, bit for bit) and selects with ``torch.topk``: FAISS's
+    heap costs ``log(width)`` per key, so its width-N searches (the re-searches of rows tied at
+    the k-th distance) were 10x slower than all the distances."""
+
     def _add(self, keys: Tensor) -> None:
         if self._index is None:
             self._index = self._faiss.IndexFlat(int(keys.shape[1]), self._faiss.METRIC_L1)
         with faiss_threads(self.n_threads):
             self._index.add(_to_numpy(keys))
+        self._keys = None
+
+    def _reset(self) -> None:
+        super()._reset()
+        self._keys = None
+
+    def _stored_keys(self) -> np.ndarray:
+        """(N, D) a numpy view of the index's own key storage."""
+        if getattr(self, "_keys", None) is None:
+            index = self._index
+            self._keys = self._faiss.rev_swig_ptr(index.get_xb(), index.ntotal * index.d).reshape(index.ntotal, index.d)
+        return self._keys
+
+    def _distances(self, queries: Tensor) -> Tensor:
+        """FAISS's pairwise L1 distances (``faiss.pairwise_distances``: the same float sums as its
+        search, bit for bit); :meth:`search` then selects with the compiled tie rule, one pass
+        per row, instead of FAISS's heap and a wide re-search of the tied rows."""
+        with faiss_threads(self.n_threads):
+            distances = self._faiss.pairwise_distances(_to_numpy(queries), self._stored_keys(),
+                                                       metric=self._faiss.METRIC_L1)
+        return torch.from_numpy(distances)
+
+    def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        """FAISS's search; from :attr:`WIDE_SEARCH` on, its pairwise distances and ``torch.topk``
+        (the raw search of the torch tie path, taken when the compiled kernels are off)."""
+        if k < self.WIDE_SEARCH:
+            return super()._search_raw(queries, k)
+        block = max(1, (64 * 2**20) // (4 * self._index.ntotal))  # (rows, N) distances: <= 64 MiB
+        out_d, out_i = [], []
+        for start in range(0, queries.shape[0], block):
+            distances = self._distances(queries[start:start + block])
+            values, indices = torch.topk(distances, k, dim=1, largest=False, sorted=True)
+            out_d.append(values)
+            out_i.append(indices)
+        return torch.cat(out_d), torch.cat(out_i)
 
 
 class FaissIVFMatcher(_FaissMatcher):

@@ -26,6 +26,7 @@ decision in one call (:class:`lazyq_torch.lazy.kernel.LazyKernel`) reuses these 
 from __future__ import annotations
 
 import ctypes
+import functools
 import weakref
 from pathlib import Path
 from typing import Optional, Union
@@ -78,6 +79,8 @@ def declare(lib: ctypes.CDLL) -> None:
     lib.lq_sparse_columns.restype = _I64
     lib.lq_tie_flags.argtypes = [_PTR, _I64, _I64, _I64, _PTR]
     lib.lq_tie_flags.restype = _I64
+    lib.lq_select_ties.argtypes = [_PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32, ctypes.c_uint32, _PTR, _PTR, _PTR]
+    lib.lq_select_ties.restype = _I64
 
 
 _LIBRARY = native.Library("lazyq_knn", [CSRC / "knn.c"], declare=declare, include_dirs=[CSRC],
@@ -258,6 +261,44 @@ def tie_flags(distances: Tensor, k: int) -> tuple[int, Tensor]:
     flags = torch.empty(n_rows, dtype=torch.uint8)
     count = lib.lq_tie_flags(native.pointer(distances), n_rows, width, k, native.pointer(flags))
     return int(count), flags
+
+
+@functools.lru_cache(maxsize=64)
+def _seed_states(seeds: tuple[int, int]) -> tuple[int, int]:
+    """The hash states h(a), h(b) of a call's tie seeds (a consumer's rows of one call reuse them)."""
+    from lazyq_torch.hashing import counter_prefix
+
+    return counter_prefix(seeds[0]), counter_prefix(seeds[1])
+
+
+def select_ties(distances: Tensor, width: int, tie_break: str, seeds: Optional[tuple[int, int]],
+                rows: Tensor) -> tuple[Tensor, Tensor]:
+    """Each row's first ``width`` entries of a full distance matrix by the matchers' tie rule.
+
+    Args:
+        distances: (B, N) CPU float32 contiguous, finite: every key's distance to each query.
+        width: >= 1; past N the rows are padded with ``+inf`` / ``-1``.
+        tie_break: ``"random"`` (by (distance, key, index), the keys of :mod:`~lazyq_torch.matchers.ties`
+            from ``seeds`` and the row numbers ``rows``) or ``"index"`` (by (distance, index)).
+        rows: (B,) int64, the rows' numbers in their search call.
+
+    Returns:
+        distances (B, width) float32 and indices (B, width) int64: what
+        :func:`~lazyq_torch.matchers.ties.search_with_ties` returns for these distances (C
+        ``lq_select_ties``, one pass per row).
+    """
+    lib = library()
+    n_rows, n_keys = distances.shape
+    random = tie_break == "random"
+    ha, hb = _seed_states(seeds) if random else (0, 0)
+    if rows.dtype != torch.int64 or not rows.is_contiguous():
+        rows = rows.to(torch.int64).contiguous()
+    out_d = torch.empty((n_rows, width), dtype=torch.float32)
+    out_i = torch.empty((n_rows, width), dtype=torch.int64)
+    native.check(lib.lq_select_ties(native.pointer(distances), n_rows, n_keys, width, int(random), ha, hb,
+                                    native.pointer(rows), native.pointer(out_d), native.pointer(out_i)),
+                 "lq_select_ties")
+    return out_d, out_i
 
 
 def l1_distances(queries: Tensor, packed: Tensor, n_keys: int, *, n_threads: int | None = None) -> Tensor:

@@ -20,8 +20,8 @@ a compiled kernel can reproduce it exactly (``LazyQPolicy``'s fused decision doe
 
 Algorithm: search k + 1 and look for a tie between the k-th and (k+1)-th distances. Rows without
 one (the common case on continuous data) only have their equal-distance runs reordered. Rows with
-one are searched again with a growing width (at least 256, then x4) until every entry at the
-k-th distance is in the list (or the whole database is); then each row keeps its first k of
+one are searched again with a growing width (at least 256, then x4, the whole database once
+that is within 4x) until every entry at the k-th distance is in the list; then each row keeps its first k of
 that list by ``(distance, key, index)``. Identical queries among the tied rows are searched
 once: all the "nothing sensed" robots of a step share one re-search, yet each gets its own keys.
 
@@ -131,6 +131,8 @@ def search_with_ties(
     tie_break: str,
     generator: torch.Generator,
     max_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+    seeds: Optional[TieSeeds] = None,
+    row_ids: Optional[Tensor] = None,
 ) -> tuple[Tensor, Tensor]:
     """Top-k search with ties broken per query (see the module docstring).
 
@@ -142,12 +144,21 @@ def search_with_ties(
         tie_break: ``"random"`` or ``"index"``.
         generator: source of the call's tie seeds (``"random"``: one draw per call).
         max_bytes: memory budget for the candidates of one re-search chunk.
+        seeds, row_ids: to compute some rows of another call: that call's seeds (then nothing is
+            drawn from ``generator``) and (B,) the queries' row numbers in it (default
+            ``0..B-1``). A row's result depends only on its distances, its row number and the
+            seeds, so these rows equal the other call's.
 
     Returns:
         distances (B, k) float32 ascending and indices (B, k) int64, padded with ``+inf`` / ``-1``
         past the available results, on the device ``raw_search`` returned.
     """
-    seeds = draw_tie_seeds(generator) if tie_break == "random" else None
+    if tie_break == "random" and seeds is None:
+        seeds = draw_tie_seeds(generator)
+
+    def numbers(rows: Tensor) -> Tensor:  # the rows' numbers in the call their tie keys belong to
+        return rows if row_ids is None else row_ids.to(rows.device)[rows]
+
     width = min(k + 1, ntotal)
     distances, indices = raw_search(queries, width)
     n_rows = distances.shape[0]
@@ -173,7 +184,7 @@ def search_with_ties(
         runs = (flags & 1).bool()
     rows = (runs & ~boundary).nonzero().squeeze(1)
     if rows.numel():
-        distances[rows], indices[rows] = order_rows(distances[rows], indices[rows], tie_break, seeds, rows)
+        distances[rows], indices[rows] = order_rows(distances[rows], indices[rows], tie_break, seeds, numbers(rows))
 
     rows = boundary.nonzero().squeeze(1)
     if rows.numel():
@@ -181,7 +192,7 @@ def search_with_ties(
             raw_search, queries, rows, first_distances[rows], first_indices[rows], k, ntotal, max_bytes
         ):
             distances[chunk_rows], indices[chunk_rows] = _select_at_boundary(
-                candidate_distances, candidate_indices, owner, chunk_rows, k, tie_break, seeds, max_bytes
+                candidate_distances, candidate_indices, owner, numbers(chunk_rows), k, tie_break, seeds, max_bytes
             )
 
     return _padded(distances, indices, k)
@@ -269,8 +280,10 @@ def _tied_candidates(
     n_unique = unique_queries.shape[0]
     pending = torch.arange(n_unique, device=queries.device)
     while pending.numel():
-        # Grow fast: a re-search of the few distinct tied queries is cheap even with a large k.
-        width = min(max(4 * width, _MIN_RESEARCH_WIDTH), ntotal)
+        # Grow fast: a re-search of the few distinct tied queries is cheap even with a large k;
+        # and within 4x of every key, take them all (one round instead of two).
+        width = max(4 * width, _MIN_RESEARCH_WIDTH)
+        width = ntotal if 4 * width >= ntotal else width
         chunk = max(1, max_bytes // (_BYTES_PER_CANDIDATE * width))
         still_pending = []
         for start in range(0, pending.numel(), chunk):

@@ -347,3 +347,123 @@ int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inv
     free(table); free(order); free(spare);
     return n_unique;
 }
+
+/* ------------------------------------------------------------------ tie selection from distances
+   Rows of a distance matrix Dm (nq, n): row r's first w entries by (distance, key, index)
+   ("random": keys of row number rows[r] under the seed states ha = h(a), hb = h(b)) or by
+   (distance, index), into out_d / out_i (nq, w), padded with +inf / -1 past n: what
+   ties.search_with_ties returns for a backend with these distances. Per row: the wn = min(w, n)
+   smallest distances by a sorted insertion list (small wn; blocks of 16 with nothing below its
+   last skipped by one vector compare) or a selection, the entries at most
+   the wn-th (all below it enter; of the tied, the smallest keys), then the wn ordered. */
+static float nth_float(float* a, int64_t n, int64_t k) {  /* the k-th smallest (0-based); a is permuted */
+    int64_t lo = 0, hi = n - 1;
+    while (lo < hi) {
+        float x = a[lo + (hi - lo) / 2];
+        int64_t i = lo, j = hi;
+        while (i <= j) {
+            while (a[i] < x) i++;
+            while (a[j] > x) j--;
+            if (i <= j) { float t = a[i]; a[i] = a[j]; a[j] = t; i++; j--; }
+        }
+        if (k <= j) hi = j; else if (k >= i) lo = i; else return a[k];
+    }
+    return a[k];
+}
+
+static int tentry_cmp(const void* x, const void* y) {
+    tentry a = *(const tentry*)x, b = *(const tentry*)y;
+    return tentry_lt(a, b) ? -1 : (tentry_lt(b, a) ? 1 : 0);
+}
+
+static int tied_cmp(const void* x, const void* y) {  /* (key, index) */
+    const tentry* a = (const tentry*)x; const tentry* b = (const tentry*)y;
+    if (a->key != b->key) return a->key < b->key ? -1 : 1;
+    return a->i < b->i ? -1 : (a->i > b->i ? 1 : 0);
+}
+
+int64_t lq_select_ties(const float* Dm, int64_t nq, int64_t n, int64_t w, int64_t random, uint32_t ha, uint32_t hb,
+                       const int64_t* rows, float* out_d, int64_t* out_i) {
+    int64_t wn = w < n ? w : n;
+    float* scratch = (float*)malloc(sizeof(float) * (n > 0 ? n : 1));
+    tentry* sel = (tentry*)malloc(sizeof(tentry) * (n > 0 ? n : 1));
+    int64_t* tied_at = (int64_t*)malloc(sizeof(int64_t) * (n > 0 ? n : 1));
+    if (!scratch || !sel || !tied_at) { free(scratch); free(sel); free(tied_at); return -1; }
+    for (int64_t r = 0; r < nq; r++) {
+        const float* d = Dm + r * n;
+        float* od = out_d + r * w;
+        int64_t* oi = out_i + r * w;
+        for (int64_t j = wn; j < w; j++) { od[j] = INFINITY; oi[j] = -1; }
+        if (wn == 0) continue;
+        float kth;
+        if (wn <= 32) {  /* a sorted list of the wn smallest values */
+            float top[32];
+            int64_t m = 0, i = 0;
+            for (; m < wn; i++) {  /* the first wn values */
+                float x = d[i];
+                int64_t j = m++;
+                while (j > 0 && x < top[j - 1]) { top[j] = top[j - 1]; j--; }
+                top[j] = x;
+            }
+            for (; i < n; i += LANES) {
+                int64_t stop = i + LANES < n ? i + LANES : n;
+                lanemask hit = stop - i == LANES ? VLESS((lanemask)0xFFFF, VLOAD(d + i), top[wn - 1]) : 1;
+                if (!hit) continue;
+                for (int64_t q = i; q < stop; q++) {
+                    float x = d[q];
+                    if (!(x < top[wn - 1])) continue;
+                    int64_t j = wn - 1;
+                    while (j > 0 && x < top[j - 1]) { top[j] = top[j - 1]; j--; }
+                    top[j] = x;
+                }
+            }
+            kth = top[wn - 1];
+        } else {
+            memcpy(scratch, d, sizeof(float) * n);
+            kth = nth_float(scratch, n, wn - 1);
+        }
+        tie_row t = tie_row_of((int)random, ha, hb, (uint64_t)rows[r]);
+        /* the entries below kth (near, at most wn - 1 of them) into sel, the tied after them
+           (their indices gathered in tied_at first); blocks of 16 above kth skipped */
+        int64_t near = 0, T = 0;
+        for (int64_t i = 0; i < n; i += LANES) {
+            int64_t stop = i + LANES < n ? i + LANES : n;
+            lanemask hit = stop - i == LANES ? VLESS_EQ((lanemask)0xFFFF, VLOAD(d + i), kth) : 1;
+            if (!hit) continue;
+            for (int64_t q = i; q < stop; q++) {
+                if (d[q] < kth) { tentry e = { d[q], q, 0 }; sel[near++] = e; }
+                else if (d[q] == kth) tied_at[T++] = q;
+            }
+        }
+        int64_t m = near + T;
+        for (int64_t j = 0; j < T; j++) {
+            int64_t q = tied_at[j];
+            tentry e = { kth, q, random ? tie_key(t, q) : 0 };
+            sel[near + j] = e;
+        }
+        if (m > wn) {  /* the wn - near tied entries of smallest (key, index) */
+            tentry* tied = sel + near;
+            int64_t need = wn - near;
+            if (T > 4 * need + 16) {  /* partial: keep the need smallest by selection */
+                int64_t lo = 0, hi = T - 1, k = need - 1;
+                while (lo < hi) {
+                    tentry x = tied[lo + (hi - lo) / 2];
+                    int64_t i = lo, j = hi;
+                    while (i <= j) {
+                        while (tied_cmp(&tied[i], &x) < 0) i++;
+                        while (tied_cmp(&tied[j], &x) > 0) j--;
+                        if (i <= j) { tentry s = tied[i]; tied[i] = tied[j]; tied[j] = s; i++; j--; }
+                    }
+                    if (k <= j) hi = j; else if (k >= i) lo = i; else break;
+                }
+            } else {
+                qsort(tied, (size_t)T, sizeof(tentry), tied_cmp);
+            }
+        }
+        if (random) for (int64_t j = 0; j < near; j++) sel[j].key = tie_key(t, sel[j].i);
+        qsort(sel, (size_t)wn, sizeof(tentry), tentry_cmp);
+        for (int64_t j = 0; j < wn; j++) { od[j] = sel[j].d; oi[j] = sel[j].i; }
+    }
+    free(scratch); free(sel); free(tied_at);
+    return 0;
+}

@@ -21,6 +21,43 @@ int64_t lq_l1_select(const float* Q, int64_t nq, int64_t D, const float* P, int6
                      float* out_d, int64_t* out_i);
 int64_t lq_unique_rows(const float* X, int64_t n, int64_t d, int64_t* inverse, int64_t* first);
 int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inverse, int64_t* first);
+int64_t lq_select_ties(const float* Dm, int64_t nq, int64_t n, int64_t w, int64_t random, uint32_t ha, uint32_t hb,
+                       const int64_t* rows, float* out_d, int64_t* out_i);
+
+/* ------------------------------------------------------------------ random tie keys
+   lazyq_torch.matchers.ties: row r of a search call with seeds (a, b) gives entry i the key
+     key = sponge(a, r, i) << 31 | sponge(b, r, i) >> 1,  sponge(s, r, i) = mix32(mix32(h(s) ^ r) ^ i),
+   h(s) = mix32(s * 0x9E3779B9 + 0x632BE5AB) (lazyq_torch.hashing.counter_hash), rows and indices
+   modulo 2^32; each row returns its first w entries by (distance, key, index) ("random") or by
+   (distance, index) ("index"). */
+static inline uint32_t seed_state(uint32_t s) { return mix32(s * 0x9E3779B9u + 0x632BE5ABu); }
+
+typedef struct { uint32_t a, b; int random; } tie_row;
+
+static inline tie_row tie_row_of(int random, uint32_t ha, uint32_t hb, uint64_t r) {
+    tie_row t = { mix32(ha ^ (uint32_t)r), mix32(hb ^ (uint32_t)r), random };
+    return t;
+}
+
+static inline uint64_t tie_key(tie_row t, int64_t i) {
+    uint32_t u = (uint32_t)i;
+    return ((uint64_t)mix32(t.a ^ u) << 31) | (uint64_t)(mix32(t.b ^ u) >> 1);
+}
+
+typedef struct { float d; int64_t i; uint64_t key; } tentry;
+
+static inline int tentry_lt(tentry x, tentry y) {
+    if (x.d != y.d) return x.d < y.d;
+    if (x.key != y.key) return x.key < y.key;
+    return x.i < y.i;
+}
+
+/* Insert e into the ascending buf[lo..m) (m < capacity). */
+static inline void tentry_insert(tentry* buf, int64_t lo, int64_t m, tentry e) {
+    int64_t j = m;
+    while (j > lo && tentry_lt(e, buf[j - 1])) { buf[j] = buf[j - 1]; j--; }
+    buf[j] = e;
+}
 
 /* acc[g] = distances of queries q + g D (g < G) to the 16 keys of block kb. */
 #if defined(LQ_SIMD_AVX512)

@@ -1,0 +1,224 @@
+"""The generic path's fast parts: rows of a search call, the dense tie selection, pruned ``act``.
+
+* ``Matcher.search(..., seeds=, rows=)`` returns exactly the given rows of the call whose seeds
+  they are, for every matcher;
+* ``kernels.select_ties`` over a full distance matrix equals ``search_with_ties`` (the torch tie
+  rule) on data full of ties, and FAISS flat's dense search equals its torch tie path;
+* ``LazyQPolicy.act`` on the generic path (FAISS flat, or kernel matchers with ``fused=False``)
+  searches fewer similar sets (:class:`~lazyq_torch.lazy.backends.PessimisticPruning`) and
+  chooses what ``decide`` chooses, step after step, on memories where the pruning's every case
+  occurs; configurations it cannot prune exactly are declined.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import pytest
+import torch
+
+from lazyq_torch import native
+from lazyq_torch.lazy.rule import bounds_of
+from lazyq_torch.matchers import FaissFlatMatcher, KernelMatcher, kernels, make_matcher
+from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
+from lazyq_torch.memory import LazyMemory, explore
+from lazyq_torch.policies import LazyQPolicy, RandomPolicy
+from lazyq_torch.sim import CMOMMT
+
+needs_kernels = pytest.mark.skipif(not kernels.available(), reason="compiled kernels unavailable")
+
+
+def tied_keys(n: int, d: int, seed: int) -> torch.Tensor:
+    """Keys on a coarse grid with many exact duplicates (ties at every distance)."""
+    g = torch.Generator().manual_seed(seed)
+    keys = torch.randint(0, 3, (n, d), generator=g).float() * 0.5
+    keys[: n // 3] = 0.0  # a block of identical keys, like the "nothing sensed" situations
+    return keys
+
+
+@pytest.mark.parametrize("name", ["cdist", "kernel", "faiss_flat", "faiss_ivf", "kernel_ivf", "auto"])
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+def test_rows_of_a_call_equal_that_call(name, tie_break):
+    keys = tied_keys(300, 6, seed=1)
+    queries = torch.cat([keys[:40] + 0.0, tied_keys(40, 6, seed=2)])
+    matcher = make_matcher(name, tie_break=tie_break, seed=4)
+    matcher.add(keys)
+    k = 7
+    full = matcher.search(queries, k, generator=torch.Generator().manual_seed(9))
+    seeds = draw_tie_seeds(torch.Generator().manual_seed(9)) if tie_break == "random" else None
+    rows = torch.tensor([3, 0, 41, 79, 12, 12, 55])
+    state = matcher.generator.get_state()
+    part = matcher.search(queries[rows], k, seeds=seeds, rows=rows)
+    assert torch.equal(matcher.generator.get_state(), state)  # given seeds: nothing drawn
+    assert torch.equal(part[0], full[0][rows]) and torch.equal(part[1], full[1][rows])
+
+
+def test_rows_must_match_the_queries():
+    matcher = make_matcher("faiss_flat")
+    matcher.add(tied_keys(20, 3, seed=0))
+    with pytest.raises(ValueError, match="rows must be a \\(2,\\) tensor"):
+        matcher.search(torch.zeros(2, 3), 2, seeds=(1, 2), rows=torch.arange(3))
+
+
+@needs_kernels
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+def test_select_ties_equals_the_torch_tie_rule(tie_break):
+    g = torch.Generator().manual_seed(0)
+    for trial in range(120):
+        n_rows = int(torch.randint(1, 12, (1,), generator=g))
+        n_keys = int(torch.randint(1, 400, (1,), generator=g))
+        width = int(torch.randint(1, 70, (1,), generator=g))  # also wider than n_keys: padding
+        levels = int(torch.randint(1, 5, (1,), generator=g))
+        if trial % 4 == 0:
+            distances = torch.rand(n_rows, n_keys, generator=g)
+        else:
+            distances = torch.randint(0, levels, (n_rows, n_keys), generator=g).float() * 0.25
+
+        def raw_search(queries, w):
+            return torch.topk(distances[queries[:, 0].long()], w, dim=1, largest=False, sorted=True)
+
+        seeds = tuple(int(x) for x in torch.randint(0, 2**32, (2,), generator=g))
+        rows = torch.randint(0, 2**40, (n_rows,), generator=g)
+        expected = search_with_ties(raw_search, torch.arange(n_rows).float()[:, None], width, n_keys,
+                                    tie_break=tie_break, generator=g, seeds=seeds, row_ids=rows)
+        got = kernels.select_ties(distances.contiguous(), width, tie_break, seeds, rows)
+        assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1]), (trial, n_rows, n_keys, width)
+
+
+@needs_kernels
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+def test_faiss_flat_dense_search_equals_its_torch_tie_path(tie_break):
+    keys = tied_keys(500, 8, seed=3)
+    queries = torch.cat([torch.zeros(5, 8), tied_keys(30, 8, seed=4), torch.rand(10, 8)])
+    results = []
+    for enabled in (True, False):
+        native.set_enabled(enabled)
+        try:
+            matcher = FaissFlatMatcher(n_threads=1, tie_break=tie_break, seed=2)
+            matcher.add(keys)
+            results.append([matcher.search(queries, k) for k in (1, 6, 64, 700)])
+        finally:
+            native.set_enabled(True)
+    for (d1, i1), (d2, i2) in zip(*results):
+        assert torch.equal(d1, d2) and torch.equal(i1, i2)
+
+
+# ------------------------------------------------------------------------------ pruned act
+@pytest.fixture(scope="module")
+def team_memory() -> LazyMemory:
+    return explore(CMOMMT(1, 5, 10, arena_radius=3.0, seed=1), RandomPolicy(1.0), 120)
+
+
+def situations(n_envs: int = 8, seed: int = 5) -> torch.Tensor:
+    return CMOMMT(n_envs, 10, 15, arena_radius=3.0, seed=seed).reset()
+
+
+class CountingFaiss(FaissFlatMatcher):
+    """FAISS flat that counts the query rows its searches were asked for."""
+
+    rows_searched = 0
+
+    def search(self, queries, k, generator=None, **kwargs):
+        CountingFaiss.rows_searched += len(queries)
+        return super().search(queries, k, generator, **kwargs)
+
+
+@pytest.mark.parametrize("memory_kind", ["team", "dense_positives", "few_positives"])
+@pytest.mark.parametrize("set_size", [1, 5])
+def test_pruned_act_chooses_what_decide_chooses(memory_kind, set_size, team_memory):
+    memory = team_memory
+    if memory_kind == "dense_positives":  # many +1 entries: most candidates are not capped at t
+        flip = torch.arange(len(memory)) % 5 == 0
+        memory = memory._replace(utilities=torch.where(flip, torch.ones_like(memory.utilities), memory.utilities))
+    elif memory_kind == "few_positives":  # fewer +1 entries than k: every set is capped at t
+        utilities = memory.utilities.clamp(max=0)
+        utilities[:2] = 1
+        memory = memory._replace(utilities=utilities)
+    make = partial(LazyQPolicy, memory, matcher=partial(CountingFaiss, n_threads=1), set_size=set_size, seed=3)
+    acting, deciding = make(), make()
+    queries = situations().reshape(-1, 32)
+    for step in range(4):
+        CountingFaiss.rows_searched = 0
+        acted = acting.act(queries)
+        searched = CountingFaiss.rows_searched
+        decided, _ = deciding.decide(queries)
+        assert torch.equal(acted, decided), (memory_kind, set_size, step)
+        assert acting.backend.pruning is not None
+        assert searched < len(queries) * (1 + acting.rule.width)  # fewer similar sets than decide's
+        queries = queries.roll(1, dims=0)
+
+
+def toy_memory(seed: int, n: int = 240, dim: int = 2) -> LazyMemory:
+    """Low-dimensional situations, 15% positive and 10% negative entries: keys of other entries
+    often lie nearer than a candidate's own, so every case of the pruning's bound occurs."""
+    g = torch.Generator().manual_seed(seed)
+    situations = torch.rand(n, dim, generator=g)
+    actions = torch.stack([torch.rand(n, generator=g) * 2 - 1, torch.rand(n, generator=g)], dim=1)
+    draw = torch.rand(n, generator=g)
+    utilities = torch.where(draw < 0.15, 1, torch.where(draw < 0.25, -1, 0)).to(torch.int8)
+    return LazyMemory(situations=situations, actions=actions, next_situations=situations.roll(1, 0),
+                      utilities=utilities)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("set_size", [1, 2, 4])
+def test_pruned_act_on_toy_memories(seed, set_size):
+    memory = toy_memory(seed)
+    make = partial(LazyQPolicy, memory, matcher="faiss_flat", set_size=set_size, action_weight=0.5, seed=seed)
+    acting, deciding = make(), make()
+    queries = torch.rand(64, 2, generator=torch.Generator().manual_seed(100 + seed))
+    for step in range(3):
+        assert torch.equal(acting.act(queries), deciding.decide(queries)[0]), (seed, set_size, step)
+        assert acting.backend.pruning is not None
+        queries = queries.flip(0)
+
+
+@pytest.mark.parametrize("action_weight", [0.5, 2.0])
+@pytest.mark.parametrize("set_size", [1, 2, 4])
+def test_pruning_upper_bounds_are_sound_and_cap_most_candidates(set_size, action_weight):
+    """Every candidate's true bound (decide's) is at most its upper bound, over memories where
+    other entries' keys often lie nearer than a candidate's own; most candidates get the cap t."""
+    violations = capped = total = 0
+    for seed in range(10):
+        policy = LazyQPolicy(toy_memory(seed), matcher="faiss_flat", set_size=set_size,
+                             action_weight=action_weight, seed=seed)
+        queries = torch.rand(64, 2, generator=torch.Generator().manual_seed(seed))
+        policy.act(queries)
+        stages, pruning = policy.backend, policy.backend.pruning
+        sets = stages.sets(queries)
+        true_bounds = bounds_of(stages.values, sets, stages.rule.aggregator)
+        upper = pruning.upper_bounds(queries, sets.candidates, action_weight * sets.actions, sets.valid)
+        violations += int((true_bounds > upper).sum())
+        capped += int((upper == pruning.threshold).sum())
+        total += upper.numel()
+    assert violations == 0
+    assert capped > total / 2
+
+
+@needs_kernels
+def test_pruned_act_over_kernel_matchers_equals_the_compiled_choice(team_memory):
+    """The generic path over kernel matchers (pruned act) and the compiled path (its own pruning)
+    choose the same actions, step after step."""
+    generic = LazyQPolicy(team_memory, matcher=partial(KernelMatcher), fused=False, seed=3)
+    compiled = LazyQPolicy(team_memory, seed=3)
+    for step in range(4):
+        queries = situations(seed=step).reshape(-1, 32)
+        assert torch.equal(generic.act(queries), compiled.act(queries)), step
+    assert generic.path == "torch, generic" and generic.backend.pruning is not None
+    assert compiled.path == "compiled"
+
+
+@pytest.mark.parametrize("kwargs", [dict(aggregator="mean"), dict(aggregator="max"), dict(secondary="mean"),
+                                    dict(candidates="grid")])
+def test_pruning_is_declined_where_it_would_not_be_exact(kwargs, team_memory):
+    policy = LazyQPolicy(team_memory, matcher="faiss_flat", seed=0, **kwargs)
+    queries = situations(2).reshape(-1, 32)
+    assert torch.equal(policy.act(queries), LazyQPolicy(team_memory, matcher="faiss_flat", seed=0,
+                                                        **kwargs).decide(queries)[0])
+    assert policy.backend.pruning is None
+
+
+def test_pruning_is_declined_for_approximate_matchers(team_memory):
+    policy = LazyQPolicy(team_memory, matcher="faiss_ivf", seed=0)
+    policy.act(situations(1).reshape(-1, 32))
+    assert policy.backend.pruning is None
