@@ -714,7 +714,7 @@ def map_figure(jobs: Sequence[dict], rows: Sequence[dict]):
     claims = [c for c in CLAIMS if any(row["claim"] == c.name for row in rows)]
     codes = {"yes": 0, "no": 1, "unresolved": 2, "= base": 3, "not run": 4}
     grid = [[codes[cell(by_label, by_key, claim, label)] for label in labels] for claim in claims]
-    fig, ax = plt.subplots(figsize=(1.6 + 0.55 * len(labels), 1.4 + 0.36 * len(claims)))
+    fig, ax = plt.subplots(figsize=(max(6.0, 3.2 + 0.55 * len(labels)), 1.8 + 0.36 * len(claims)))
     cmap = ListedColormap(["#4caf50", "#e53935", "#9e9e9e", "#e0e0e0", "#ffffff"])
     ax.imshow(grid, cmap=cmap, vmin=-0.5, vmax=4.5, aspect="auto")
     text = {0: "yes", 1: "no", 2: "?", 3: "=", 4: ""}
@@ -723,7 +723,8 @@ def map_figure(jobs: Sequence[dict], rows: Sequence[dict]):
             ax.text(j, i, text[code], ha="center", va="center", fontsize=7)
     ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=7)
     ax.set_yticks(range(len(claims)), [f"{c.name} ({c.figure})" for c in claims], fontsize=7)
-    ax.set_title("Does the claim reproduce under this reading? (yes / no / ? unresolved / = as base)", fontsize=8)
+    ax.set_title("Does the claim reproduce under this reading?\nyes / no / ? unresolved (the interval holds 0) / "
+                 "= as base (the reading changes nothing it uses)", fontsize=8)
     fig.tight_layout()
     return fig
 
