@@ -13,6 +13,8 @@ from typing import Optional
 
 import torch
 
+from lazyq_torch.checks import check_device
+from lazyq_torch.policies import baseline_kernels
 from lazyq_torch.policies.base import Policy, heading_action
 from lazyq_torch.policies.random import RandomPolicy
 from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
@@ -82,6 +84,11 @@ class ACMOMMTPolicy(Policy):
         self.robot_weight = float(robot_weight)
         self.shared_target_weight = float(shared_target_weight)
         self.wander = RandomPolicy(p_change=wander_p_change, stream=STREAM_POLICY_BASE + 2)
+        # The Python floats of the torch formulas as the float32 values their ops use, for the kernel.
+        self._kernel_params = torch.tensor(
+            [self.target_repel_until, self.target_full_from, self.target_full_from - self.target_repel_until,
+             self.robot_full_until, self.robot_zero_at - self.robot_full_until, self.robot_weight,
+             self.shared_target_weight], dtype=torch.float32)
 
     def __repr__(self) -> str:
         return "ACMOMMTPolicy()"
@@ -90,9 +97,26 @@ class ACMOMMTPolicy(Policy):
         self.wander.reset()
 
     def act(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
-        """Args: situations (E, R, D) (unused), sim. Returns: actions (E, R, 2)."""
+        """Args: situations (E, R, D) (unused), sim. Returns: actions (E, R, 2).
+
+        On CPU the compiled kernel decides (``policies/csrc/baselines.c``: each robot checks only
+        the robots it senses, no (E, R, R, M) tensor), with the actions of :meth:`act_torch` bit
+        for bit; elsewhere, or without the kernels, :meth:`act_torch`.
+        """
         sim = self._require_sim(sim)
+        check_device(situations, "situations")
+        lib = baseline_kernels.usable(situations, sim)
+        if lib is not None:
+            return baseline_kernels.acmommt(lib, situations, sim, self.wander, self._kernel_params)
         wander = self.wander.act(situations, sim)
+        return self._decide_torch(sim, wander)
+
+    def act_torch(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
+        """:meth:`act` in torch ops on any device: the reference of the compiled path."""
+        sim = self._require_sim(sim)
+        return self._decide_torch(sim, self.wander.act(situations, sim))
+
+    def _decide_torch(self, sim: CMOMMT, wander: torch.Tensor) -> torch.Tensor:
         sensor_range = sim.sensor_range[None, :, None]
         t_off, t_dist, t_sensed = sim.target_offsets()  # (E, R, M, ...)
         r_off, r_dist, r_sensed = sim.robot_offsets()  # (E, R, R, ...)

@@ -6,6 +6,8 @@ from typing import Optional
 
 import torch
 
+from lazyq_torch.checks import check_device
+from lazyq_torch.policies import baseline_kernels
 from lazyq_torch.policies.base import Policy, heading_action
 from lazyq_torch.policies.random import RandomPolicy
 from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
@@ -35,9 +37,25 @@ class CenterOfGravityPolicy(Policy):
         self.wander.reset()
 
     def act(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
-        """Args: situations (E, R, D) (unused), sim. Returns: actions (E, R, 2)."""
+        """Args: situations (E, R, D) (unused), sim. Returns: actions (E, R, 2).
+
+        On CPU the compiled kernel decides (``policies/csrc/baselines.c``), with the actions of
+        :meth:`act_torch` bit for bit; elsewhere, or without the kernels, :meth:`act_torch`.
+        """
         sim = self._require_sim(sim)
+        check_device(situations, "situations")
+        lib = baseline_kernels.usable(situations, sim)
+        if lib is not None:
+            return baseline_kernels.center_of_gravity(lib, situations, sim, self.wander)
         wander = self.wander.act(situations, sim)
+        return self._decide_torch(sim, wander)
+
+    def act_torch(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
+        """:meth:`act` in torch ops on any device: the reference of the compiled path."""
+        sim = self._require_sim(sim)
+        return self._decide_torch(sim, self.wander.act(situations, sim))
+
+    def _decide_torch(self, sim: CMOMMT, wander: torch.Tensor) -> torch.Tensor:
         offsets, _, sensed = sim.target_offsets()
         n_sensed = sensed.sum(-1)
         centroid = (offsets * sensed[..., None]).sum(-2) / n_sensed.clamp_min(1)[..., None]
