@@ -127,6 +127,18 @@ RULES: dict[str, Rule] = {
     "set_size_rule": Rule("choice", choices=("fixed", "coherence")),
     "coherence_set_sizes": Rule("int", low=1),
     "ring_smoothing": Rule("float", low=0),
+    # a learned situation embedding (situation_transform: lazyq_torch/lazy/learned.py)
+    "embedding": Rule("choice", choices=("linear", "mlp", "ring")),
+    "objective": Rule("choice", choices=("count", "utility", "transition", "inverse", "bisimulation")),
+    "scale": Rule("choice", choices=("input", "learned")),
+    "embedding_dim": Rule("int", low=1, nullable=True),
+    "hidden_dim": Rule("int", low=1),
+    "train_steps": Rule("int", low=1),
+    "learning_rate": _positive(),
+    "weight_decay": Rule("float", low=0),
+    "batch_size": Rule("int", low=1),
+    "max_train_entries": Rule("int", low=2),
+    "bandwidth": _positive(),
     "n_runs_baselines": Rule("int", low=1),
     "memory_size": Rule("int", low=1),
     # experiment=fidelity (lazyq_torch/experiments/fidelity.py): the paper's open choices

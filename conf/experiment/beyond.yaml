@@ -26,6 +26,7 @@ defaults:
   - /policy@experiment.variants.lazy_coherence: lazy_coherence
   - /policy@experiment.variants.lazy_smooth: lazy_smooth
   - /policy@experiment.variants.lazy_smooth_count: lazy_smooth_count
+  - /policy@experiment.variants.lazy_learned: lazy_learned
   - /memory@experiment.fig11.memories.cooperative: team
   - /memory@experiment.fig11.memories.collective: team
   - override /memory: single_robot

@@ -3,7 +3,7 @@
 For B robots with situations s (B, D), over a frozen memory of N entries (s_i, a_i) with a
 value v_i per entry (the team reward's sign by default)::
 
-    s        = transform(s)                      # identity (paper) or a ring blur
+    s        = transform(s)                      # identity (paper), a ring blur, a learned embedding
     c, a_c   = candidates(s)                     # K proposals per robot, nearest first
     S        = similar_sets(s, a_c)              # k nearest keys [s_i, w a_i] to [s, w a_c]
     bound    = aggregate(v[S])                   # min = the Pessimistic Algorithm
@@ -29,7 +29,9 @@ declines it, and the torch stages run instead. Each stage is a named, replaceabl
   nearest to s, random among equidistant ones) or ``"mean"`` (the largest mean value of the
   similar set first, then the nearest);
 * ``transform``: ``ring_smoothing`` sigma > 0 blurs each sensor ring of memory and queries alike
-  before any matching (:func:`lazyq_torch.lazy.transforms.smooth_rings`).
+  before any matching (:func:`lazyq_torch.lazy.transforms.smooth_rings`); a learned embedding
+  (``situation_transform``, :mod:`lazyq_torch.lazy.learned`) maps both to a float32 tensor of
+  its own dimension d before any matching (the keys become ``[phi(s), w a]``).
 """
 
 from __future__ import annotations

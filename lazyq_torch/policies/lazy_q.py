@@ -29,6 +29,7 @@ from lazyq_torch.aggregators import Aggregator
 from lazyq_torch.checks import check_device
 from lazyq_torch.lazy.backends import NEIGHBOUR_BOUND_MAX_ENTRIES, CompiledStages, TorchStages, delegates
 from lazyq_torch.lazy.candidates import action_grid
+from lazyq_torch.lazy.learned import FittedEmbedding, LearnedEmbedding, embed_memory
 from lazyq_torch.lazy.rule import LazyRule
 from lazyq_torch.lazy.transforms import ring_weights, smooth_rings
 from lazyq_torch.lazy.values import SET_SIZE_RULES, ValueSpec, coherent_set_size, entry_values
@@ -81,6 +82,10 @@ class LazyQPolicy(Policy):
         ring_smoothing: sigma in sectors of a ring blur of memory and queries before matching
             (:func:`~lazyq_torch.lazy.transforms.smooth_rings`; 0: raw situations); n_sectors:
             sectors per ring (None: the memory's metadata, else 16).
+        situation_transform: a :class:`~lazyq_torch.lazy.learned.LearnedEmbedding` (or None):
+            an embedding learned from this policy's memory when it is set (after ``situation_dim``
+            and the ring blur); memory and queries are matched in the embedding, the keys being
+            ``[phi(s), w a]`` (:mod:`lazyq_torch.lazy.learned`).
 
     ``act(situations (..., D)) -> actions (..., 2)``: any leading shape, e.g. (E, R, D).
     ``decide(queries (B, D)) -> (actions (B, 2), bounds (B, K))``.
@@ -111,6 +116,7 @@ class LazyQPolicy(Policy):
         coherence_set_sizes: Sequence[int] = tuple(range(2, 11)),
         ring_smoothing: float = 0.0,
         n_sectors: Optional[int] = None,
+        situation_transform: Optional[LearnedEmbedding] = None,
     ) -> None:
         if not isinstance(memory, LazyMemory):
             raise TypeError(f"memory must be a LazyMemory, got {type(memory).__name__}")
@@ -140,9 +146,16 @@ class LazyQPolicy(Policy):
                     f"situation_dim={situation_dim} must be in [1, {memory.dim}] (the memory's situation dimension)"
                 )
             memory = memory.select_dims(int(situation_dim))
+        if situation_transform is not None and not isinstance(situation_transform, LearnedEmbedding):
+            raise TypeError(f"situation_transform must be a LearnedEmbedding or None, "
+                            f"got {type(situation_transform).__name__}")
+        # Learned from the memory alone (its own tensors), once, when the memory is set.
+        self.embedding: Optional[FittedEmbedding] = (
+            None if situation_transform is None else situation_transform.fit(memory, float(action_weight)))
+        self._matched_memory = memory if self.embedding is None else embed_memory(memory, self.embedding)
         self.set_size_rule = set_size_rule
         if set_size_rule == "coherence":
-            set_size = coherent_set_size(memory, coherence_set_sizes, action_weight, seed)
+            set_size = coherent_set_size(self._matched_memory, coherence_set_sizes, action_weight, seed)
         # More candidates or a larger similar set than the memory has entries only pads (padded
         # entries never win), and a huge K or k made the searches take minutes: clamp to N.
         n_entries = len(memory)
@@ -197,7 +210,8 @@ class LazyQPolicy(Policy):
                                      ("n_sweeps", spec.n_sweeps, 0), ("baseline", spec.baseline, "none"),
                                      ("candidates", rule.candidates, "memory"), ("secondary", rule.order, "nearest"),
                                      ("ring_smoothing", rule.ring_smoothing, 0.0),
-                                     ("set_size_rule", self.set_size_rule, "fixed")):
+                                     ("set_size_rule", self.set_size_rule, "fixed"),
+                                     ("situation_transform", self.embedding, None)):
             if value != default:
                 options.append(f", {name}={value}")
         return (
@@ -224,16 +238,18 @@ class LazyQPolicy(Policy):
         if self._device == device:
             return
         self.memory = self.memory.to(device)
+        # what the matchers search: the memory, or its embedding (the same entries)
+        matched = self._matched_memory = self._matched_memory.to(device)
         matchers = (self._situation_matcher, self._key_matcher)
         if self.fused and CompiledStages.supports(self.rule, device, *matchers) is None:
-            backend = CompiledStages(self.memory, self.rule, *matchers)
+            backend = CompiledStages(matched, self.rule, *matchers)
         else:
-            backend = TorchStages(self.memory, self.rule, *matchers, fused=self.fused)
-        backend.set_values(entry_values(self.memory, self.value_spec, self.rule, backend.sets,
+            backend = TorchStages(matched, self.rule, *matchers, fused=self.fused)
+        backend.set_values(entry_values(matched, self.value_spec, self.rule, backend.sets,
                                         backend.situation_search))
         self.backend = backend
         # situations of this dimension go to the backend as they are (no slice, no transform)
-        plain = self.situation_dim is None and self.rule.ring_smoothing == 0
+        plain = self.situation_dim is None and self.rule.ring_smoothing == 0 and self.embedding is None
         self._plain_dim = self.memory.dim if plain else -1
         self._device = device
 
@@ -268,7 +284,9 @@ class LazyQPolicy(Policy):
             weights = self._ring_weights
             if weights is None or weights.device != queries.device:
                 weights = self._ring_weights = ring_weights(self.rule.ring_smoothing, self.n_sectors, queries.device)
-            return smooth_rings(queries, self.rule.ring_smoothing, self.n_sectors, weights)
+            queries = smooth_rings(queries, self.rule.ring_smoothing, self.n_sectors, weights)
+        if self.embedding is not None:
+            queries = self.embedding(queries)
         return queries
 
     def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
