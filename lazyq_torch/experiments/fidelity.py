@@ -610,8 +610,14 @@ def load_jobs(sweep_dir: Path) -> list[dict]:
         if labels[job["reading"]] > 1:
             overrides = ",".join(f"{k}={v}" for k, v in sorted(job["choices"].items()))
             job["label"] = f"{job['reading']}[{Path(job['dir']).name or overrides}]"
-    order = {"base": 0}
-    return sorted(jobs, key=lambda job: (order.get(job["reading"], 1), job["label"]))
+    order = {"base": -1}
+    for job in jobs:  # the order of experiment.readings in the jobs' config, where Hydra saved it
+        saved = Path(job["dir"]) / ".hydra" / "config.yaml"
+        if saved.exists():
+            readings = OmegaConf.select(OmegaConf.load(saved), "experiment.readings") or {}
+            order.update({str(name): i for i, name in enumerate(readings) if str(name) not in order})
+            break
+    return sorted(jobs, key=lambda job: (order.get(job["reading"], len(order)), job["label"]))
 
 
 def table(jobs: Sequence[dict]) -> list[dict]:

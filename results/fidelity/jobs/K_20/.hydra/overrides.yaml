@@ -1,0 +1,2 @@
+- experiment.reading=K_20
+- experiment=fidelity

@@ -1,0 +1,2 @@
+- experiment.reading=K_5
+- experiment=fidelity

@@ -1,0 +1,2 @@
+- experiment.reading=arena_2
+- experiment=fidelity

@@ -1,0 +1,2 @@
+- experiment.reading=arena_3
+- experiment=fidelity

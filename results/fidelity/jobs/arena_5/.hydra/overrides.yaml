@@ -1,0 +1,2 @@
+- experiment.reading=arena_5
+- experiment=fidelity

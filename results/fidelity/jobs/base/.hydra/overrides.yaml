@@ -1,0 +1,2 @@
+- experiment.reading=base
+- experiment=fidelity

@@ -1,0 +1,2 @@
+- experiment.reading=encoding_distance_zero
+- experiment=fidelity

@@ -1,0 +1,2 @@
+- experiment.reading=k_1
+- experiment=fidelity

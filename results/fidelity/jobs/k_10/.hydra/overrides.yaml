@@ -1,0 +1,2 @@
+- experiment.reading=k_10
+- experiment=fidelity

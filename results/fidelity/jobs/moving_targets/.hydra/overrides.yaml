@@ -1,0 +1,2 @@
+- experiment.reading=moving_targets
+- experiment=fidelity

@@ -1,0 +1,2 @@
+- experiment.reading=rotation_quarter
+- experiment=fidelity

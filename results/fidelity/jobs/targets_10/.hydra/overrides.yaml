@@ -1,0 +1,2 @@
+- experiment.reading=targets_10
+- experiment=fidelity

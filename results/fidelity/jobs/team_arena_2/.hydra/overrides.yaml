@@ -1,0 +1,2 @@
+- experiment.reading=team_arena_2
+- experiment=fidelity

@@ -1,0 +1,2 @@
+- experiment.reading=w_quarter
+- experiment=fidelity
