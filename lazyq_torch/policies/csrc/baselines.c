@@ -215,9 +215,10 @@ int64_t lq_acmommt(int64_t e0, int64_t e1, int64_t R, int64_t M, const float* ro
     const float repel_until = params[0], full_from = params[1], target_span = params[2];
     const float full_until = params[3], robot_span = params[4], robot_weight = params[5], shared_weight = params[6];
     int64_t terms = padded(M > R ? M : R);
-    float* work = (float*)malloc(sizeof(float) * 10 * terms);
+    float* work = (float*)malloc(sizeof(float) * (10 * terms + (R * M > 0 ? R * M : 1)));
     int64_t* index = (int64_t*)malloc(sizeof(int64_t) * 2 * terms);
     if (!work || !index) { free(work); free(index); return -1; }
+    float* distances = work + 10 * terms;  /* (R, M) of the environment, computed when first needed (< 0: not yet) */
     float *rx = work, *ry = rx + terms, *tx = ry + terms, *ty = tx + terms, *td = ty + terms, *tdist = td + terms;
     float *rxs = tdist + terms, *rys = rxs + terms, *txs = rys + terms, *tys = txs + terms;
     int64_t *neighbours = index, *targets = index + terms;
@@ -226,6 +227,7 @@ int64_t lq_acmommt(int64_t e0, int64_t e1, int64_t R, int64_t M, const float* ro
         uint32_t env_state = mix32(wander_prefix ^ (uint32_t)(env0 + e));
         split_points(rp, R, rxs, rys);
         split_points(tp, M, txs, tys);
+        for (int64_t k = 0; k < R * M; k++) distances[k] = -1.0f;
         for (int64_t r = 0; r < R; r++) {
             int64_t i = e * R + r;
             float x = rp[2 * r], y = rp[2 * r + 1], range = sensor_range[r];
@@ -244,14 +246,19 @@ int64_t lq_acmommt(int64_t e0, int64_t e1, int64_t R, int64_t M, const float* ro
                 ry[k] = magnitude * (ry[k] / safe);
             }
             /* The targets' terms: weight * target_force * unit offset, the weight shared_weight
-               when a robot r senses is nearer to the target (its distance as torch's, (E, R, M)). */
+               when a robot r senses is nearer to the target (its distance as torch's (E, R, M)
+               one; at least each |offset component|, so only robots inside the box of d may be). */
             for (int64_t k = 0; k < n_targets; k++) {
                 int64_t m = targets[k];
                 float d = tdist[k];
                 int shared = 0;
                 for (int64_t l = 0; l < n_neighbours && !shared; l++) {
-                    const float* other = rp + 2 * neighbours[l];
-                    shared = norm2(tp[2 * m] - other[0], tp[2 * m + 1] - other[1]) < d;
+                    int64_t o = neighbours[l];
+                    float ox = tp[2 * m] - rp[2 * o], oy = tp[2 * m + 1] - rp[2 * o + 1];
+                    if ((fabsf(ox) > d || fabsf(oy) > d) && d >= 1.1e-19f) continue;  /* (no underflow) */
+                    float* other = distances + o * M + m;
+                    if (*other < 0.0f) *other = norm2(ox, oy);
+                    shared = *other < d;
                 }
                 float magnitude = (shared ? shared_weight : 1.0f) * target_force(d / range, repel_until, full_from,
                                                                                   target_span);
