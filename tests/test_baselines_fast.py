@@ -204,6 +204,17 @@ def test_split_over_threads_is_identical(policy, monkeypatch):
 
 
 @needs_kernels
+def test_changed_parameters_reach_the_kernel():
+    sim, situations = random_world(6, 8, 15, 1.5, seed=9)
+    policy = ACMOMMTPolicy()
+    before = policy.act(situations, sim)
+    policy.shared_target_weight, policy.robot_weight = 0.9, 0.2
+    changed = ACMOMMTPolicy(shared_target_weight=0.9, robot_weight=0.2)
+    assert_same_bits(policy.act(situations, sim), changed.act_torch(situations, sim))
+    assert not torch.equal(before, changed.act_torch(situations, sim))
+
+
+@needs_kernels
 def test_the_kernel_decides_on_cpu(monkeypatch):
     sim, situations = random_world(3, 4, 5, 2.0, seed=0)
     calls = []

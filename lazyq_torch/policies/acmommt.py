@@ -84,11 +84,7 @@ class ACMOMMTPolicy(Policy):
         self.robot_weight = float(robot_weight)
         self.shared_target_weight = float(shared_target_weight)
         self.wander = RandomPolicy(p_change=wander_p_change, stream=STREAM_POLICY_BASE + 2)
-        # The Python floats of the torch formulas as the float32 values their ops use, for the kernel.
-        self._kernel_params = torch.tensor(
-            [self.target_repel_until, self.target_full_from, self.target_full_from - self.target_repel_until,
-             self.robot_full_until, self.robot_zero_at - self.robot_full_until, self.robot_weight,
-             self.shared_target_weight], dtype=torch.float32)
+        self._kernel_params: tuple[tuple, Optional[torch.Tensor]] = ((), None)
 
     def __repr__(self) -> str:
         return "ACMOMMTPolicy()"
@@ -107,9 +103,19 @@ class ACMOMMTPolicy(Policy):
         check_device(situations, "situations")
         lib = baseline_kernels.usable(situations, sim)
         if lib is not None:
-            return baseline_kernels.acmommt(lib, situations, sim, self.wander, self._kernel_params)
+            return baseline_kernels.acmommt(lib, situations, sim, self.wander, self._params_for_kernel())
         wander = self.wander.act(situations, sim)
         return self._decide_torch(sim, wander)
+
+    def _params_for_kernel(self) -> torch.Tensor:
+        """(7,) the Python floats of the torch formulas (their differences as Python computes
+        them) as the float32 values torch's ops use, rebuilt when an attribute changed."""
+        values = (self.target_repel_until, self.target_full_from, self.target_full_from - self.target_repel_until,
+                  self.robot_full_until, self.robot_zero_at - self.robot_full_until, self.robot_weight,
+                  self.shared_target_weight)
+        if self._kernel_params[0] != values:
+            self._kernel_params = (values, torch.tensor(values, dtype=torch.float32))
+        return self._kernel_params[1]
 
     def act_torch(self, situations: torch.Tensor, sim: Optional[CMOMMT] = None) -> torch.Tensor:
         """:meth:`act` in torch ops on any device: the reference of the compiled path."""
