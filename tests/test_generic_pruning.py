@@ -222,3 +222,25 @@ def test_pruning_is_declined_for_approximate_matchers(team_memory):
     policy = LazyQPolicy(team_memory, matcher="faiss_ivf", seed=0)
     policy.act(situations(1).reshape(-1, 32))
     assert policy.backend.pruning is None
+
+
+@pytest.mark.skipif(not kernels.available(), reason="compiled kernels unavailable")
+@pytest.mark.parametrize("candidates", ["memory", "grid"])
+@pytest.mark.parametrize("positive_share, set_size", [(0.06, 5), (0.14, 1), (0.14, 2)])
+def test_compiled_pruned_choice_equals_the_full_decision(candidates, positive_share, set_size):
+    """The compiled act (pruned, with each utility level's nearest members by situation distance
+    and, past them, the full scan) chooses what the compiled decide (every set scanned) chooses,
+    with more than the 64 members the near lists hold; with k = 1 and ~20% positive entries many
+    candidates could beat a bound of 0, so a wrong refutation changes choices."""
+    memory = explore(CMOMMT(1, 5, 10, arena_radius=3.0, seed=2), RandomPolicy(1.0), 400)  # 2,000 entries
+    g = torch.Generator().manual_seed(7)
+    flip = torch.rand(len(memory), generator=g) < positive_share
+    memory = memory._replace(utilities=torch.where(flip, torch.ones_like(memory.utilities), memory.utilities))
+    make = partial(LazyQPolicy, memory, candidates=candidates, grid_rotations=9, grid_forwards=3,
+                   set_size=set_size, seed=1)
+    acting, deciding = make(), make()
+    with native.torch_threads(1):  # one part: act takes the pruned choice (as in the app, n_threads: 1)
+        for step in range(3):
+            queries = situations(30, seed=20 + step).reshape(-1, 32)
+            assert torch.equal(acting.act(queries), deciding.decide(queries)[0]), (candidates, positive_share, step)
+        assert acting.path == "compiled" and acting.backend.chooses_in_one_call(len(queries))

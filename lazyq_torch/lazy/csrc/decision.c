@@ -61,8 +61,40 @@ static void row_topw(const float* row, int64_t n, int64_t w, float* out_d, int64
         sl_finish(ld, li, w, out_d, out_i);
         return;
     }
+    if (w <= 64) {
+        /* wider lists (grid candidates: K + 1 > SL): a sorted insertion list, offered only the
+           lanes of a block below its last (a new entry has the largest index so far: it goes
+           after equal values, and enters a full list only when strictly below its last) */
+        float ld[64];
+        int64_t li[64], m = 0;
+        float worst = INFINITY;
+        for (int64_t base = 0; base < n; base += LANES) {
+            lanemask msk = VLESS(valid_lanes(base, n), VLOAD(row + base), worst);
+            while (msk) {
+                int l = __builtin_ctz((unsigned)msk);
+                msk &= msk - 1;
+                float x = row[base + l];
+                if (m == w && !(x < worst)) continue;
+                int64_t j = m < w ? m++ : w - 1;
+                while (j > 0 && ld[j - 1] > x) { ld[j] = ld[j - 1]; li[j] = li[j - 1]; j--; }
+                ld[j] = x; li[j] = base + l;
+                if (m == w) worst = ld[w - 1];
+            }
+        }
+        for (int64_t j = 0; j < w; j++) { out_d[j] = j < m ? ld[j] : INFINITY; out_i[j] = j < m ? li[j] : -1; }
+        return;
+    }
+    /* wider still: a heap, offered only the lanes of a block below its top (the others would be
+       refused: the same heap) */
     heap_init(out_d, out_i, w);
-    for (int64_t j = 0; j < n; j++) heap_offer(out_d, out_i, w, row[j], j);
+    for (int64_t base = 0; base < n; base += LANES) {
+        lanemask m = VLESS(valid_lanes(base, n), VLOAD(row + base), out_d[0]);
+        while (m) {
+            int l = __builtin_ctz((unsigned)m);
+            m &= m - 1;
+            heap_offer(out_d, out_i, w, row[base + l], base + l);
+        }
+    }
     heap_finish(out_d, out_i, w);
 }
 
@@ -378,6 +410,7 @@ typedef struct {
 } lq_lazy_args;
 
 #define MAX_LEVELS 4
+#define LEVEL_NEAR 64
 
 /* Every buffer of a call (workspace_init / workspace_free) and what the stages share. Outputs
    the caller did not ask for (NULL in the arguments) are allocated here, in a.candidates etc. */
@@ -414,6 +447,14 @@ typedef struct {
     int32_t* level_list;
     uint8_t* pair_done;
     int8_t* pair_refuted;
+    /* per utility level, for the situation being decided (near_fill; level_kds NAN: not yet):
+       the LEVEL_NEAR members nearest by situation distance, ascending (near_ds, their weighted
+       actions near_y0, near_y1, padded with +inf / 0 to a multiple of 8), the situation
+       distance below which every member is among them (level_cut), and the k-th smallest
+       (level_kds), a lower bound of the members' k-th key distance */
+    float level_kds[MAX_LEVELS], level_cut[MAX_LEVELS];
+    int64_t level_near[MAX_LEVELS];
+    float near_ds[MAX_LEVELS][LEVEL_NEAR], near_y0[MAX_LEVELS][LEVEL_NEAR], near_y1[MAX_LEVELS][LEVEL_NEAR];
     /* owned */
     float* Yp;
     uint64_t* own_cols;
@@ -449,7 +490,14 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
        whose bound cannot beat the best so far are not searched (bound_refuted). */
     w->prune = a->aggregation == 1 && a->chosen && a->utilities && !a->similar && !a->bounds && N > k && k <= 64;
     w->fixed = a->given != NULL || a->grid;
-    if (w->fixed) a->neighbours = NULL;  /* they bound memory entries' keys, not these */
+    if (w->fixed) {
+        a->neighbours = NULL;  /* they bound memory entries' keys, not these */
+        /* The situation's top-wc are then no candidates, only the witnesses and bounds of the
+           key searches (any number of nearest entries gives exact results): SL of them, the
+           vector sorted list's width, at least k + 1. */
+        int64_t width = k + 1 > SL ? k + 1 : SL;
+        w->wc = width < N ? width : N;
+    }
     w->n_ids = w->fixed && a->n_actions > N ? a->n_actions : N;
     int64_t Np = w->Np, ws = w->ws, wc = w->wc, wmax = w->wmax;
     if (!a->candidates) { WS_ALLOC(w->own_candidates, int64_t, B * K); a->candidates = w->own_candidates; }
@@ -592,7 +640,38 @@ static int64_t utility_level(lq_workspace* w, float vstar) {
    itself, or one of its precomputed near entries) is strictly nearer than the k-th nearest
    member of G, i.e. when fewer than k members of G are within the distance dw of the nearest
    such witness (a witness nearer than the k-th member comes before it in any tie order). */
-static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, float vstar, int64_t level) {
+static void near_fill(lq_workspace* w, const float* ds, int64_t level, const int32_t* gl, const float* gy0,
+                      const float* gy1, int64_t g) {
+    int64_t m = g < LEVEL_NEAR ? g : LEVEL_NEAR, k = w->a.k;
+    float *nd = w->near_ds[level], *n0 = w->near_y0[level], *n1 = w->near_y1[level];
+    if (g <= LEVEL_NEAR) {  /* every member, in member order; the k-th smallest by a sorted list */
+        float kept[LEVEL_NEAR];
+        int64_t n = 0;
+        for (int64_t q = 0; q < g; q++) {
+            float v = nd[q] = ds[gl[q]];
+            n0[q] = gy0[q]; n1[q] = gy1[q];
+            if (n == k && !(v < kept[k - 1])) continue;
+            int64_t pos = n < k ? n++ : k - 1;
+            while (pos > 0 && kept[pos - 1] > v) { kept[pos] = kept[pos - 1]; pos--; }
+            kept[pos] = v;
+        }
+        w->level_cut[level] = INFINITY;
+        w->level_kds[level] = n == k ? kept[k - 1] : INFINITY;
+    } else {  /* the LEVEL_NEAR nearest, ascending */
+        float hd[LEVEL_NEAR];
+        int64_t hi[LEVEL_NEAR];
+        heap_init(hd, hi, m);
+        for (int64_t q = 0; q < g; q++) heap_offer(hd, hi, m, ds[gl[q]], q);
+        heap_finish(hd, hi, m);
+        for (int64_t j = 0; j < m; j++) { nd[j] = hd[j]; n0[j] = gy0[hi[j]]; n1[j] = gy1[hi[j]]; }
+        w->level_cut[level] = hd[m - 1];  /* a member left out has ds >= hd[m - 1] */
+        w->level_kds[level] = hd[k - 1];
+    }
+    for (int64_t j = m; j < LEVEL_NEAR; j++) { nd[j] = INFINITY; n0[j] = 0.0f; n1[j] = 0.0f; }
+    w->level_near[level] = m;
+}
+
+static int bound_refuted(lq_workspace* w, const float* ds, int64_t e, float vstar, int64_t level) {
     const float *U = w->a.utilities, *Y0 = w->Y0, *Y1 = w->Y1;
     const int64_t* neighbours = w->a.neighbours;
     int64_t k = w->a.k, Np = w->Np, g = w->level_count[level];
@@ -619,7 +698,23 @@ static int bound_refuted(const lq_workspace* w, const float* ds, int64_t e, floa
         }
     }
     if (!(dw < INFINITY)) return 0;
+    /* A member's key distance is at least its situation distance (a float sum of non-negative
+       terms): with fewer than k members at ds <= dw, fewer than k keys are within dw; and when
+       dw is below the cut, the members within dw are all in the near list (ascending ds). */
+    if (isnan(w->level_kds[level])) near_fill(w, ds, level, gl, gy0, gy1, g);
+    if (dw < w->level_kds[level]) return 1;
     int64_t within = 0;
+    if (dw < w->level_cut[level]) {
+        const float *nd = w->near_ds[level], *n0 = w->near_y0[level], *n1 = w->near_y1[level];
+        /* ascending when the list is a part of the members: stop past dw */
+        int sorted = w->level_cut[level] < INFINITY;
+        for (int64_t q = 0; q < w->level_near[level] && (!sorted || nd[q] <= dw); q += 8) {
+            for (int l = 0; l < 8; l++)
+                within += ((nd[q + l] + fabsf(x0 - n0[q + l])) + fabsf(x1 - n1[q + l])) <= dw;
+            if (within >= k) return 0;
+        }
+        return 1;
+    }
 #if defined(LQ_SIMD_AVX512)
     const __m512 vx0 = _mm512_set1_ps(x0), vx1 = _mm512_set1_ps(x1), vdw = _mm512_set1_ps(dw);
     for (int64_t q = 0; q < g; q += LANES) {
@@ -804,6 +899,7 @@ static void pruned_choice(lq_workspace* w, int64_t u, const float* ds, int64_t n
     int64_t K = a->K, N = a->N, ws = w->ws;
     memset(w->pair_done, 0, (size_t)n_pairs);
     memset(w->pair_refuted, -1, (size_t)(n_pairs * MAX_LEVELS));
+    for (int64_t level = 0; level < MAX_LEVELS; level++) w->level_kds[level] = NAN;  /* near_fill anew */
     for (int64_t r = w->row_start[u]; r < w->row_start[u + 1]; r++) {
         int64_t b = w->row_list[r], choice = 0;
         float vstar = -INFINITY;
