@@ -279,6 +279,8 @@ class Matcher(abc.ABC):
         if rows is None:
             rows = torch.arange(n_queries)
         block = max(1, self.DENSE_BLOCK // self._ntotal)
+        if n_queries <= block:  # one block (every per-step search)
+            return kernels.select_ties(self._distances(queries), k, self.tie_break, seeds, rows.cpu())
         out_d, out_i = [], []
         with torch.no_grad():
             for start in range(0, n_queries, block):
