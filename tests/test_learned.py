@@ -287,6 +287,16 @@ def test_bad_constructor_values_are_refused(kwargs, message):
         LearnedEmbedding(**kwargs)
 
 
+def test_a_transform_may_be_given_as_its_options(team_memory):
+    """As JSON options do (examples/beyond_probe.py --variant '{"situation_transform": {...}}')."""
+    options = {"objective": "utility", "embedding_dim": 8, **FAST}
+    mine = LazyQPolicy(team_memory, situation_transform=options, seed=3)
+    theirs = LazyQPolicy(team_memory, situation_transform=LearnedEmbedding(**options), seed=3)
+    queries = situations_of(2).reshape(-1, 32)
+    assert mine.embedding.spec == LearnedEmbedding(**options)
+    assert torch.equal(mine.decide(queries)[0], theirs.decide(queries)[0])
+
+
 def test_a_transform_must_be_a_learned_embedding(team_memory):
     with pytest.raises(TypeError, match="situation_transform"):
         LazyQPolicy(team_memory, situation_transform=lambda s: s)

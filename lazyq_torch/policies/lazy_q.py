@@ -82,7 +82,8 @@ class LazyQPolicy(Policy):
         ring_smoothing: sigma in sectors of a ring blur of memory and queries before matching
             (:func:`~lazyq_torch.lazy.transforms.smooth_rings`; 0: raw situations); n_sectors:
             sectors per ring (None: the memory's metadata, else 16).
-        situation_transform: a :class:`~lazyq_torch.lazy.learned.LearnedEmbedding` (or None):
+        situation_transform: a :class:`~lazyq_torch.lazy.learned.LearnedEmbedding`, a dict of its
+            options, or None:
             an embedding learned from this policy's memory when it is set (after ``situation_dim``
             and the ring blur); memory and queries are matched in the embedding, the keys being
             ``[phi(s), w a]`` (:mod:`lazyq_torch.lazy.learned`).
@@ -146,6 +147,8 @@ class LazyQPolicy(Policy):
                     f"situation_dim={situation_dim} must be in [1, {memory.dim}] (the memory's situation dimension)"
                 )
             memory = memory.select_dims(int(situation_dim))
+        if isinstance(situation_transform, dict):  # its options, e.g. from JSON (examples/beyond_probe.py)
+            situation_transform = LearnedEmbedding(**situation_transform)
         if situation_transform is not None and not isinstance(situation_transform, LearnedEmbedding):
             raise TypeError(f"situation_transform must be a LearnedEmbedding or None, "
                             f"got {type(situation_transform).__name__}")

@@ -1,0 +1,14 @@
+- experiment=beyond
+- experiment.parts=[fig9]
+- ~policy@experiment.variants.lazy_count
+- ~policy@experiment.variants.lazy_dyna
+- ~policy@experiment.variants.lazy_dyna_count
+- ~policy@experiment.variants.lazy_dyna_pessimistic
+- ~policy@experiment.variants.lazy_advantage
+- ~policy@experiment.variants.lazy_grid
+- ~policy@experiment.variants.lazy_tiebreak
+- ~policy@experiment.variants.lazy_coherence
+- ~policy@experiment.variants.lazy_smooth
+- tensorboard=false
+- progress=false
+- memory.save=false
