@@ -70,3 +70,59 @@ def test_the_c_flags_path_equals_the_torch_path(monkeypatch, tie_break, k):
     slow = run()
     assert torch.equal(fast[0], slow[0]) and torch.equal(fast[1], slow[1])
     assert k == 1 or (fast[0][:, 1:] == fast[0][:, :-1]).any()  # the data did have ties to break
+
+
+def _general(matcher):
+    """The matcher with its one-call small search declined (the general path), same state."""
+    import copy
+
+    general = copy.copy(matcher)
+    general._search_small = lambda *args, **kwargs: None
+    if hasattr(matcher, "_backend") and matcher._backend is not None:
+        general._backend = copy.copy(matcher._backend)
+        general._backend._search_small = lambda *args, **kwargs: None
+    return general
+
+
+@pytest.mark.parametrize("name", ["kernel", "auto", "faiss_flat"])
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+@pytest.mark.parametrize("data", ["continuous", "tied"])
+def test_small_searches_equal_the_general_path(name, tie_break, data):
+    """The one-call small search (kernel: every tie in C; FAISS flat: rows without ties) gives
+    the general path's results and leaves the generator in the same state, call after call."""
+    g = torch.Generator().manual_seed(3)
+    if data == "tied":
+        keys = torch.randint(0, 3, (500, 16), generator=g).float() * 0.5
+        keys[:150] = 0.0
+    else:
+        keys = torch.rand(500, 16, generator=g)
+    small, general = make_matcher(name, tie_break=tie_break, seed=5), make_matcher(name, tie_break=tie_break, seed=5)
+    small.add(keys)
+    general.add(keys)
+    general = _general(general)
+    taken = 0
+    for step in range(12):
+        batch = [1, 3, 10][step % 3]
+        queries = (torch.randint(0, 3, (batch, 16), generator=g).float() * 0.5 if data == "tied"
+                   else torch.rand(batch, 16, generator=g))
+        if data == "tied" and step % 2:
+            queries[0] = 0.0  # the "nothing sensed" query: hundreds of entries tied
+        k = [1, 4, 10, 15][step % 4]
+        taken += small._search_small(queries, k, torch.Generator().manual_seed(0), None, None) is not None
+        a = small.search(queries, k)
+        b = general.search(queries, k)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]), (name, step)
+        assert torch.equal(small.generator.get_state(), general.generator.get_state())
+    assert taken > 0  # the small path did run
+
+
+@pytest.mark.parametrize("name", ["kernel", "faiss_flat"])
+def test_small_searches_refuse_bad_queries_like_the_general_path(name):
+    matcher = make_matcher(name)
+    matcher.add(torch.rand(50, 4))
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        matcher.search(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]), 3)
+    with pytest.raises(ValueError, match="shape"):
+        matcher.search(torch.zeros(1, 5), 3)
+    with pytest.raises(ValueError, match="rows must be"):
+        matcher.search(torch.zeros(2, 4), 3, seeds=(1, 2), rows=torch.arange(3))

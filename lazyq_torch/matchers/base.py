@@ -196,6 +196,9 @@ class Matcher(abc.ABC):
                 queries are not 2-D or on a device this torch cannot use (CUDA without CUDA),
                 D differs from the keys', or a value is not finite.
         """
+        small = self._search_small(queries, k, generator, seeds, rows)
+        if small is not None:
+            return small
         k = check_k(k)
         queries = as_matrix(queries, "queries", "B", self._dim)
         n_queries = queries.shape[0]
@@ -258,6 +261,12 @@ class Matcher(abc.ABC):
     @abc.abstractmethod
     def _reset(self) -> None:
         """Drop every stored key."""
+
+    def _search_small(self, queries: Any, k: int, generator: torch.Generator | None, seeds: TieSeeds | None,
+                      rows: Tensor | None) -> tuple[Tensor, Tensor] | None:
+        """A backend's whole :meth:`search` of a small call in one step, or None (the general
+        path). It must give the general path's results and errors; the default declines."""
+        return None
 
     DENSE_BLOCK = 2**20
     """Distances per block of rows on the dense search path (4 MiB of float32)."""

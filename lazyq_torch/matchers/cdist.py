@@ -3,13 +3,20 @@ the compiled CPU kernel of :mod:`lazyq_torch.matchers.kernels` (``kernel=True``)
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
-from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
+from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES, TieSeeds, draw_tie_seeds
 from lazyq_torch.native import torch_threads  # also importable from here (its former home)
+
+
+SMALL_SEARCH_WORK = 1 << 22
+"""Query-key-component triples below which a kernel search is one compiled call (the kernel's
+own one-thread limit)."""
 
 
 def block_shape(n_queries: int, n_keys: int, max_block_bytes: int) -> tuple[int, int]:
@@ -87,6 +94,8 @@ class CdistMatcher(Matcher):
         self._chunks: list[Tensor] = []
         self._packed: Tensor | None = None
         self._columns: Tensor | None = None  # kernels.sparse_columns of _packed
+        self._small: tuple | None = None  # _search_small's (packed, columns), or (None, None)
+        self._seed_buffer = torch.empty(2, dtype=torch.int64)
 
     @property
     def keys(self) -> Tensor | None:
@@ -112,23 +121,52 @@ class CdistMatcher(Matcher):
         if self.device is None:
             self.device = keys.device
         self._chunks.append(keys.to(self.device).contiguous())
-        self._packed = None
+        self._packed = self._small = None
 
     def _reset(self) -> None:
         self._chunks = []
-        self._packed = None
+        self._packed = self._small = None
 
     def _describe(self) -> str:
         return f"p={self.p}, device={str(self.device) if self.device is not None else None!r}, "
 
+    def _packed_keys(self) -> tuple[Tensor, Tensor | None]:
+        """The kernel's packed keys and their block columns, made once per set of keys."""
+        if self._packed is None:
+            self._packed = kernels.pack(self.keys)
+            self._columns = kernels.sparse_columns(self._packed)  # once per memory, not per search
+        return self._packed, self._columns
+
+    def _search_small(self, queries: Any, k: int, generator: torch.Generator | None, seeds: TieSeeds | None,
+                      rows: Tensor | None) -> tuple[Tensor, Tensor] | None:
+        """A per-step search (CPU float32 queries, few of them, k <= 15) as one compiled call
+        (:func:`~lazyq_torch.matchers.kernels.search_ties`: the same results as the general
+        path, its checks included); None where it does not apply."""
+        if not (type(queries) is Tensor and type(k) is int and 1 <= k <= kernels.SMALL_SEARCH_WIDTH
+                and queries.dtype == torch.float32 and queries.ndim == 2):
+            return None
+        small = self._small
+        if small is None:  # the packed keys, once per set of keys (None: the kernel is not used)
+            small = self._small = (self._packed_keys() if self.uses_kernel and self._ntotal else (None, None))
+        packed, columns = small
+        n_queries = queries.shape[0]
+        if (packed is None or queries.device.type != "cpu" or queries.shape[1] != self._dim or not n_queries
+                or n_queries * self._ntotal * self._dim >= SMALL_SEARCH_WORK or not queries.is_contiguous()
+                or (rows is not None and (type(rows) is not Tensor or rows.shape != (n_queries,)))):
+            return None
+        if seeds is None and self.tie_break == "random":
+            seeds = draw_tie_seeds(self._generator if generator is None else generator, self._seed_buffer)
+        found = kernels.search_ties(queries, packed, self._ntotal, k, columns, self.tie_break, seeds, rows)
+        if found is None:
+            raise ValueError(f"queries of shape {tuple(queries.shape)} contain NaN or infinite values")
+        return found
+
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
         keys = self.keys
         if self.uses_kernel:
-            if self._packed is None:
-                self._packed = kernels.pack(keys)
-                self._columns = kernels.sparse_columns(self._packed)  # once per memory, not per search
-            return kernels.l1_topk(queries, self._packed, keys.shape[0], k, n_threads=self.n_threads,
-                                   max_bytes=self.max_block_bytes, columns=self._columns)
+            packed, columns = self._packed_keys()
+            return kernels.l1_topk(queries, packed, keys.shape[0], k, n_threads=self.n_threads,
+                                   max_bytes=self.max_block_bytes, columns=columns)
         queries = queries.to(keys.device)
         n_queries, n_keys = queries.shape[0], keys.shape[0]
         rows, columns = block_shape(n_queries, n_keys, self.max_block_bytes)

@@ -15,7 +15,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
+from lazyq_torch.matchers.cdist import SMALL_SEARCH_WORK
+from lazyq_torch.matchers.ties import draw_tie_seeds
 
 
 def import_faiss() -> Any:
@@ -86,6 +89,7 @@ class FaissFlatMatcher(_FaissMatcher):
 
     def __init__(self, *, n_threads: int | None = None, tie_break: str = "random", seed: int = 0) -> None:
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
+        self._seed_buffer = torch.empty(2, dtype=torch.int64)
 
     @property
     def capabilities(self) -> MatcherCapabilities:
@@ -108,6 +112,32 @@ class FaissFlatMatcher(_FaissMatcher):
     def _reset(self) -> None:
         super()._reset()
         self._keys = None
+
+    def _search_small(self, queries, k, generator, seeds, rows):
+        """A per-step search (CPU float32 queries, few of them, k <= 15) without ties: FAISS's
+        top k + 1 and the compiled tie test, then the call's one seed draw; a row with a tie
+        (or anything else) goes the general way, which draws the seeds itself."""
+        if not (type(queries) is Tensor and type(k) is int and 1 <= k <= kernels.SMALL_SEARCH_WIDTH
+                and queries.dtype == torch.float32 and queries.ndim == 2 and queries.device.type == "cpu"
+                and queries.shape[1] == self._dim and 0 < queries.shape[0] and k < self._ntotal and rows is None
+                and queries.shape[0] * self._ntotal * self._dim < SMALL_SEARCH_WORK and queries.is_contiguous()
+                and not queries.requires_grad and kernels.available()):
+            return None
+        array = queries.numpy()
+        if not np.isfinite(array).all():
+            return None  # the general path's message
+        if self.n_threads is None:
+            distances, indices = self._index.search(array, k + 1)
+        else:
+            with faiss_threads(self.n_threads):
+                distances, indices = self._index.search(array, k + 1)
+        if kernels.tie_flags(torch.from_numpy(distances), k)[0]:
+            return None
+        if seeds is None and self.tie_break == "random":
+            draw_tie_seeds(self._generator if generator is None else generator, self._seed_buffer)
+        # numpy's slices (a torch slice costs several microseconds here)
+        return (torch.from_numpy(np.ascontiguousarray(distances[:, :k])),
+                torch.from_numpy(np.ascontiguousarray(indices[:, :k])))
 
     def _stored_keys(self) -> np.ndarray:
         """(N, D) a numpy view of the index's own key storage."""

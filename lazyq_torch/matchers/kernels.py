@@ -26,7 +26,6 @@ decision in one call (:class:`lazyq_torch.lazy.kernel.LazyKernel`) reuses these 
 from __future__ import annotations
 
 import ctypes
-import functools
 import weakref
 from pathlib import Path
 from typing import Optional, Union
@@ -81,6 +80,9 @@ def declare(lib: ctypes.CDLL) -> None:
     lib.lq_tie_flags.restype = _I64
     lib.lq_select_ties.argtypes = [_PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32, ctypes.c_uint32, _PTR, _PTR, _PTR]
     lib.lq_select_ties.restype = _I64
+    lib.lq_search_ties.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR, _I64, _I64, ctypes.c_uint32, ctypes.c_uint32,
+                                   _PTR, _PTR, _PTR]
+    lib.lq_search_ties.restype = _I64
 
 
 _LIBRARY = native.Library("lazyq_knn", [CSRC / "knn.c"], declare=declare, include_dirs=[CSRC],
@@ -263,14 +265,6 @@ def tie_flags(distances: Tensor, k: int) -> tuple[int, Tensor]:
     return int(count), flags
 
 
-@functools.lru_cache(maxsize=64)
-def _seed_states(seeds: tuple[int, int]) -> tuple[int, int]:
-    """The hash states h(a), h(b) of a call's tie seeds (a consumer's rows of one call reuse them)."""
-    from lazyq_torch.hashing import counter_prefix
-
-    return counter_prefix(seeds[0]), counter_prefix(seeds[1])
-
-
 def select_ties(distances: Tensor, width: int, tie_break: str, seeds: Optional[tuple[int, int]],
                 rows: Tensor) -> tuple[Tensor, Tensor]:
     """Each row's first ``width`` entries of a full distance matrix by the matchers' tie rule.
@@ -290,14 +284,55 @@ def select_ties(distances: Tensor, width: int, tie_break: str, seeds: Optional[t
     lib = library()
     n_rows, n_keys = distances.shape
     random = tie_break == "random"
-    ha, hb = _seed_states(seeds) if random else (0, 0)
+    sa, sb = seeds if random else (0, 0)
     if rows.dtype != torch.int64 or not rows.is_contiguous():
         rows = rows.to(torch.int64).contiguous()
     out_d = torch.empty((n_rows, width), dtype=torch.float32)
     out_i = torch.empty((n_rows, width), dtype=torch.int64)
-    native.check(lib.lq_select_ties(native.pointer(distances), n_rows, n_keys, width, int(random), ha, hb,
+    native.check(lib.lq_select_ties(native.pointer(distances), n_rows, n_keys, width, int(random), sa, sb,
                                     native.pointer(rows), native.pointer(out_d), native.pointer(out_i)),
                  "lq_select_ties")
+    return out_d, out_i
+
+
+SMALL_SEARCH_WIDTH = SORTED_LIST_WIDTH - 1
+"""Largest k of :func:`search_ties` (its k + 1 fit the sorted lists)."""
+
+
+def search_ties(queries: Tensor, packed: Tensor, n_keys: int, k: int, columns: Optional[Tensor], tie_break: str,
+                seeds: Optional[tuple[int, int]], rows: Optional[Tensor] = None) -> Optional[tuple[Tensor, Tensor]]:
+    """A whole ``Matcher.search`` of a few queries in one compiled call (C ``lq_search_ties``).
+
+    The top k + 1 by the fused scan; a row whose k + 1 show a tie (the tests of
+    :func:`tie_flags`) is selected again from all its distances by the tie rule
+    (:func:`select_ties`'s). The same results as :func:`~lazyq_torch.matchers.ties.search_with_ties`
+    over :func:`l1_topk`, without its Python steps: what a per-step search of one robot costs.
+
+    Args:
+        queries: (B, D) CPU float32 contiguous.
+        packed, n_keys, columns: the keys (:func:`pack`, N, :func:`sparse_columns` or None).
+        k: 1 <= k <= :data:`SMALL_SEARCH_WIDTH`.
+        tie_break, seeds, rows: the tie rule, the call's seeds (``"random"``) and the rows'
+            numbers (None: 0 .. B-1).
+
+    Returns:
+        (distances (B, k), indices (B, k)), or None when a query is not finite (the caller
+        raises its own message).
+    """
+    lib = library()
+    n_rows = queries.shape[0]
+    random = tie_break == "random"
+    sa, sb = seeds if random else (0, 0)
+    out_d = torch.empty((n_rows, k), dtype=torch.float32)
+    out_i = torch.empty((n_rows, k), dtype=torch.int64)
+    if rows is not None and (rows.dtype != torch.int64 or not rows.is_contiguous()):
+        rows = rows.to(torch.int64).contiguous()
+    status = lib.lq_search_ties(queries.data_ptr(), n_rows, queries.shape[1], packed.data_ptr(), n_keys,
+                                None if columns is None else columns.data_ptr(), k, int(random), sa, sb,
+                                None if rows is None else rows.data_ptr(), out_d.data_ptr(), out_i.data_ptr())
+    if status == -2:
+        return None
+    native.check(status, "lq_search_ties")
     return out_d, out_i
 
 

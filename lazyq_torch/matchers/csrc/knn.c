@@ -350,7 +350,7 @@ int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inv
 
 /* ------------------------------------------------------------------ tie selection from distances
    Rows of a distance matrix Dm (nq, n): row r's first w entries by (distance, key, index)
-   ("random": keys of row number rows[r] under the seed states ha = h(a), hb = h(b)) or by
+   ("random": keys of row number rows[r] under the call's seeds sa, sb) or by
    (distance, index), into out_d / out_i (nq, w), padded with +inf / -1 past n: what
    ties.search_with_ties returns for a backend with these distances. Per row: the wn = min(w, n)
    smallest distances by a sorted insertion list (small wn; blocks of 16 with nothing below its
@@ -382,88 +382,140 @@ static int tied_cmp(const void* x, const void* y) {  /* (key, index) */
     return a->i < b->i ? -1 : (a->i > b->i ? 1 : 0);
 }
 
-int64_t lq_select_ties(const float* Dm, int64_t nq, int64_t n, int64_t w, int64_t random, uint32_t ha, uint32_t hb,
-                       const int64_t* rows, float* out_d, int64_t* out_i) {
+/* Row d (n distances) -> its first w entries by the tie rule t into od / oi, padded past n.
+   Buffers: scratch (n floats), sel (n entries), tied_at (n indices). */
+static void select_row(const float* d, int64_t n, int64_t w, int random, tie_row t, float* scratch, tentry* sel,
+                       int64_t* tied_at, float* od, int64_t* oi) {
     int64_t wn = w < n ? w : n;
+    for (int64_t j = wn; j < w; j++) { od[j] = INFINITY; oi[j] = -1; }
+    if (wn == 0) return;
+    float kth;
+    if (wn <= 32) {  /* a sorted list of the wn smallest values */
+        float top[32];
+        int64_t m = 0, i = 0;
+        for (; m < wn; i++) {  /* the first wn values */
+            float x = d[i];
+            int64_t j = m++;
+            while (j > 0 && x < top[j - 1]) { top[j] = top[j - 1]; j--; }
+            top[j] = x;
+        }
+        for (; i < n; i += LANES) {
+            int64_t stop = i + LANES < n ? i + LANES : n;
+            lanemask hit = stop - i == LANES ? VLESS((lanemask)0xFFFF, VLOAD(d + i), top[wn - 1]) : 1;
+            if (!hit) continue;
+            for (int64_t q = i; q < stop; q++) {
+                float x = d[q];
+                if (!(x < top[wn - 1])) continue;
+                int64_t j = wn - 1;
+                while (j > 0 && x < top[j - 1]) { top[j] = top[j - 1]; j--; }
+                top[j] = x;
+            }
+        }
+        kth = top[wn - 1];
+    } else {
+        memcpy(scratch, d, sizeof(float) * n);
+        kth = nth_float(scratch, n, wn - 1);
+    }
+    /* the entries below kth (near, at most wn - 1 of them) into sel, the tied after them
+       (their indices gathered in tied_at first); blocks of 16 above kth skipped */
+    int64_t near = 0, T = 0;
+    for (int64_t i = 0; i < n; i += LANES) {
+        int64_t stop = i + LANES < n ? i + LANES : n;
+        lanemask hit = stop - i == LANES ? VLESS_EQ((lanemask)0xFFFF, VLOAD(d + i), kth) : 1;
+        if (!hit) continue;
+        for (int64_t q = i; q < stop; q++) {
+            if (d[q] < kth) { tentry e = { d[q], q, 0 }; sel[near++] = e; }
+            else if (d[q] == kth) tied_at[T++] = q;
+        }
+    }
+    int64_t m = near + T;
+    for (int64_t j = 0; j < T; j++) {
+        int64_t q = tied_at[j];
+        tentry e = { kth, q, random ? tie_key(t, q) : 0 };
+        sel[near + j] = e;
+    }
+    if (m > wn) {  /* the wn - near tied entries of smallest (key, index) */
+        tentry* tied = sel + near;
+        int64_t need = wn - near;
+        if (T > 4 * need + 16) {  /* partial: keep the need smallest by selection */
+            int64_t lo = 0, hi = T - 1, k = need - 1;
+            while (lo < hi) {
+                tentry x = tied[lo + (hi - lo) / 2];
+                int64_t i = lo, j = hi;
+                while (i <= j) {
+                    while (tied_cmp(&tied[i], &x) < 0) i++;
+                    while (tied_cmp(&tied[j], &x) > 0) j--;
+                    if (i <= j) { tentry s = tied[i]; tied[i] = tied[j]; tied[j] = s; i++; j--; }
+                }
+                if (k <= j) hi = j; else if (k >= i) lo = i; else break;
+            }
+        } else {
+            qsort(tied, (size_t)T, sizeof(tentry), tied_cmp);
+        }
+    }
+    if (random) for (int64_t j = 0; j < near; j++) sel[j].key = tie_key(t, sel[j].i);
+    qsort(sel, (size_t)wn, sizeof(tentry), tentry_cmp);
+    for (int64_t j = 0; j < wn; j++) { od[j] = sel[j].d; oi[j] = sel[j].i; }
+}
+
+int64_t lq_select_ties(const float* Dm, int64_t nq, int64_t n, int64_t w, int64_t random, uint32_t sa, uint32_t sb,
+                       const int64_t* rows, float* out_d, int64_t* out_i) {
+    uint32_t ha = seed_state(sa), hb = seed_state(sb);
     float* scratch = (float*)malloc(sizeof(float) * (n > 0 ? n : 1));
     tentry* sel = (tentry*)malloc(sizeof(tentry) * (n > 0 ? n : 1));
     int64_t* tied_at = (int64_t*)malloc(sizeof(int64_t) * (n > 0 ? n : 1));
     if (!scratch || !sel || !tied_at) { free(scratch); free(sel); free(tied_at); return -1; }
-    for (int64_t r = 0; r < nq; r++) {
-        const float* d = Dm + r * n;
-        float* od = out_d + r * w;
-        int64_t* oi = out_i + r * w;
-        for (int64_t j = wn; j < w; j++) { od[j] = INFINITY; oi[j] = -1; }
-        if (wn == 0) continue;
-        float kth;
-        if (wn <= 32) {  /* a sorted list of the wn smallest values */
-            float top[32];
-            int64_t m = 0, i = 0;
-            for (; m < wn; i++) {  /* the first wn values */
-                float x = d[i];
-                int64_t j = m++;
-                while (j > 0 && x < top[j - 1]) { top[j] = top[j - 1]; j--; }
-                top[j] = x;
-            }
-            for (; i < n; i += LANES) {
-                int64_t stop = i + LANES < n ? i + LANES : n;
-                lanemask hit = stop - i == LANES ? VLESS((lanemask)0xFFFF, VLOAD(d + i), top[wn - 1]) : 1;
-                if (!hit) continue;
-                for (int64_t q = i; q < stop; q++) {
-                    float x = d[q];
-                    if (!(x < top[wn - 1])) continue;
-                    int64_t j = wn - 1;
-                    while (j > 0 && x < top[j - 1]) { top[j] = top[j - 1]; j--; }
-                    top[j] = x;
-                }
-            }
-            kth = top[wn - 1];
-        } else {
-            memcpy(scratch, d, sizeof(float) * n);
-            kth = nth_float(scratch, n, wn - 1);
-        }
-        tie_row t = tie_row_of((int)random, ha, hb, (uint64_t)rows[r]);
-        /* the entries below kth (near, at most wn - 1 of them) into sel, the tied after them
-           (their indices gathered in tied_at first); blocks of 16 above kth skipped */
-        int64_t near = 0, T = 0;
-        for (int64_t i = 0; i < n; i += LANES) {
-            int64_t stop = i + LANES < n ? i + LANES : n;
-            lanemask hit = stop - i == LANES ? VLESS_EQ((lanemask)0xFFFF, VLOAD(d + i), kth) : 1;
-            if (!hit) continue;
-            for (int64_t q = i; q < stop; q++) {
-                if (d[q] < kth) { tentry e = { d[q], q, 0 }; sel[near++] = e; }
-                else if (d[q] == kth) tied_at[T++] = q;
-            }
-        }
-        int64_t m = near + T;
-        for (int64_t j = 0; j < T; j++) {
-            int64_t q = tied_at[j];
-            tentry e = { kth, q, random ? tie_key(t, q) : 0 };
-            sel[near + j] = e;
-        }
-        if (m > wn) {  /* the wn - near tied entries of smallest (key, index) */
-            tentry* tied = sel + near;
-            int64_t need = wn - near;
-            if (T > 4 * need + 16) {  /* partial: keep the need smallest by selection */
-                int64_t lo = 0, hi = T - 1, k = need - 1;
-                while (lo < hi) {
-                    tentry x = tied[lo + (hi - lo) / 2];
-                    int64_t i = lo, j = hi;
-                    while (i <= j) {
-                        while (tied_cmp(&tied[i], &x) < 0) i++;
-                        while (tied_cmp(&tied[j], &x) > 0) j--;
-                        if (i <= j) { tentry s = tied[i]; tied[i] = tied[j]; tied[j] = s; i++; j--; }
-                    }
-                    if (k <= j) hi = j; else if (k >= i) lo = i; else break;
-                }
-            } else {
-                qsort(tied, (size_t)T, sizeof(tentry), tied_cmp);
-            }
-        }
-        if (random) for (int64_t j = 0; j < near; j++) sel[j].key = tie_key(t, sel[j].i);
-        qsort(sel, (size_t)wn, sizeof(tentry), tentry_cmp);
-        for (int64_t j = 0; j < wn; j++) { od[j] = sel[j].d; oi[j] = sel[j].i; }
-    }
+    for (int64_t r = 0; r < nq; r++)
+        select_row(Dm + r * n, n, w, (int)random, tie_row_of((int)random, ha, hb, (uint64_t)rows[r]), scratch, sel,
+                   tied_at, out_d + r * w, out_i + r * w);
     free(scratch); free(sel); free(tied_at);
     return 0;
+}
+
+/* ------------------------------------------------------------------ a whole small search
+   Matcher.search of nq queries in one call, for a width k with k + 1 <= SL: the top k + 1 of
+   lq_l1_topk_cols (cols may be NULL), and each row whose k + 1 show a tie (lq_tie_flags' tests)
+   again from its dense distances (lq_l1_dense: the same sums) by the tie rule (select_row);
+   rows: the rows' numbers in the call (NULL: 0 .. nq - 1), sa, sb: its seeds. out (nq, k),
+   padded past n.
+   Returns 0, -1 out of memory, -2 for a non-finite query. */
+int64_t lq_search_ties(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n, const uint64_t* cols,
+                       int64_t k, int64_t random, uint32_t sa, uint32_t sb, const int64_t* rows, float* out_d,
+                       int64_t* out_i) {
+    uint32_t ha = seed_state(sa), hb = seed_state(sb);
+    for (int64_t i = 0; i < nq * D; i++) if (!isfinite(Q[i])) return -2;
+    int64_t w = k + 1 < n ? k + 1 : n, nblocks = (n + LANES - 1) / LANES;
+    if (w > SL || k < 1) return -1;
+    float td[SL * 8];
+    int64_t ti[SL * 8];
+    float* dense = NULL; tentry* sel = NULL; int64_t* tied_at = NULL; float* scratch = NULL;
+    int64_t status = 0;
+    for (int64_t r0 = 0; r0 < nq && status == 0; r0 += 8) {
+        int64_t G = nq - r0 < 8 ? nq - r0 : 8;
+        if (lq_l1_topk_cols(Q + r0 * D, G, D, P, n, 0, nblocks, w, cols, td, ti) != 0) { status = -1; break; }
+        for (int64_t g = 0; g < G; g++) {
+            int64_t r = r0 + g;
+            const float* d = td + g * w;
+            const int64_t* ix = ti + g * w;
+            int64_t kk = k < w ? k : w, tie = w > k && d[k] == d[k - 1] && isfinite(d[k - 1]);
+            for (int64_t j = 1; !tie && j < kk; j++) if (d[j] == d[j - 1] && isfinite(d[j])) tie = 1;
+            float* od = out_d + r * k;
+            int64_t* oi = out_i + r * k;
+            if (!tie) {
+                for (int64_t j = 0; j < k; j++) { od[j] = j < kk ? d[j] : INFINITY; oi[j] = j < kk ? ix[j] : -1; }
+                continue;
+            }
+            if (!dense) {
+                int64_t np_ = nblocks * LANES;
+                dense = (float*)malloc(sizeof(float) * np_); scratch = (float*)malloc(sizeof(float) * np_);
+                sel = (tentry*)malloc(sizeof(tentry) * np_); tied_at = (int64_t*)malloc(sizeof(int64_t) * np_);
+                if (!dense || !scratch || !sel || !tied_at) { status = -1; break; }
+            }
+            if (lq_l1_dense(Q + r * D, 1, D, P, n, dense) != 0) { status = -1; break; }
+            select_row(dense, n, k, (int)random, tie_row_of((int)random, ha, hb, (uint64_t)(rows ? rows[r] : r)),
+                       scratch, sel, tied_at, od, oi);
+        }
+    }
+    free(dense); free(scratch); free(sel); free(tied_at);
+    return status;
 }
