@@ -1,9 +1,18 @@
 # @package _global_
 # Paper Fig. 4: (memory - incoherent) coherence vs memory size 10,000..200,000 and k = 1..10.
-# The exact self-join at 200,000 entries takes minutes; matcher=kernel_ivf is the fast approximate option
-# (recall@10 0.97 in ~11 s at 200,000 entries, benchmarks/README.md), matcher=faiss_ivf the FAISS one.
+# The exact self-joins run on `auto` (the compiled kernel on CPU: ~50 s at 200,000 entries;
+# matcher=cdist, torch, takes many minutes there); matcher=kernel_ivf is the fast approximate
+# option (recall@10 0.97 in ~11 s at 200,000 entries, benchmarks/README.md), matcher=faiss_ivf
+# the FAISS one. The memory: one robot per world (the paper's single-robot exploration), 100
+# independent worlds explored side by side (2,000 steps each for 200,000 entries; one world
+# would take 200,000 sequential steps, ~90 s); the sizes are prefixes of it.
 defaults:
   - override /memory: single_robot
+  - override /matcher: auto
+
+memory:
+  sim:
+    n_envs: 100
 
 experiment:
   name: fig4
