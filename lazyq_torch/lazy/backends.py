@@ -164,7 +164,7 @@ class TorchStages:
 
     def act(self, situations: Tensor) -> Tensor:
         require_finite(situations)
-        if self.pruning is None or situations.shape[0] == 0:
+        if self.pruning is None or situations.shape[0] * self.rule.width <= PessimisticPruning.MIN_ROWS:
             return self.decide(situations)[0]
         ids, actions, valid = self.candidates(situations)
         best = self.pruning.choose(self, situations, ids, actions, valid)
@@ -197,6 +197,10 @@ class PessimisticPruning:
 
     ROUNDS = (1, 1, None)
     """Candidates per robot searched in each round (None: every remaining one)."""
+
+    MIN_ROWS = 64
+    """Up to this many similar sets (B K) ``act`` searches them all in one call: the rounds'
+    per-call costs would exceed what they skip."""
 
     MAX_ABOVE_SHARE = 0.25
     """Largest share of entries above the most common value for which pruning is used."""
