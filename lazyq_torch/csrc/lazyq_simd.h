@@ -183,6 +183,18 @@ static inline lanemask valid_lanes(int64_t base, int64_t n) {
     return left >= LANES ? (lanemask)0xFFFF : (lanemask)((1u << left) - 1u);
 }
 
+/* ------------------------------------------------------------------ Python's remainder
+   a % b for b > 0 as torch.remainder computes it (the simulator's and the baselines' headings):
+   fmodf, exact, taken directly when |a| < 2b (Sterbenz: |a| - b is exact for b <= |a| < 2b). */
+static inline float py_remainder(float a, float b) {
+    float m, aa = fabsf(a);
+    if (aa < b) m = a;
+    else if (aa < 2.0f * b) m = a - copysignf(b, a);
+    else m = fmodf(a, b);
+    if (m != 0.0f && ((b < 0.0f) != (m < 0.0f))) m += b;
+    return m;
+}
+
 /* ------------------------------------------------------------------ 32-bit mix
    lowbias32 (lazyq_torch.hashing.mix32): the round of the counter-based hash, h = mix32(h ^ c). */
 static inline uint32_t mix32(uint32_t x) {

@@ -18,16 +18,6 @@
    proportional to what it senses, so no (E, R, R, M) "is another robot nearer" array exists. */
 #include "lazyq_simd.h"
 
-/* Python's a % b for b > 0 as torch.remainder computes it (fmodf, exact): sim/csrc/cmommt.c's. */
-static inline float py_remainder(float a, float b) {
-    float m, aa = fabsf(a);
-    if (aa < b) m = a;
-    else if (aa < 2.0f * b) m = a - copysignf(b, a);
-    else m = fmodf(a, b);
-    if (m != 0.0f && ((b < 0.0f) != (m < 0.0f))) m += b;
-    return m;
-}
-
 static inline float clampf(float x, float lo, float hi) { return x < lo ? lo : (x > hi ? hi : x); }
 static inline float norm2(float x, float y) { return sqrtf(fmaf(y, y, x * x)); }
 

@@ -8,16 +8,7 @@
    bearing atan2f (torch's scalar atan2 on strided views is the C library's), Python-style
    remainder (exact fmod), sector floor(bearing * (S / 2 pi)) clamped, proximity 1 - d / range,
    max per sector. tests/test_fast_paths.py checks it against torch bit for bit. */
-static inline float py_remainder(float a, float b) {
-    /* Python's a % b for b > 0 as torch.remainder computes it: fmodf, exact, taken directly
-       when |a| < 2b (Sterbenz: |a| - b is exact for b <= |a| < 2b). */
-    float m, aa = fabsf(a);
-    if (aa < b) m = a;
-    else if (aa < 2.0f * b) m = a - copysignf(b, a);
-    else m = fmodf(a, b);
-    if (m != 0.0f && ((b < 0.0f) != (m < 0.0f))) m += b;
-    return m;
-}
+/* py_remainder: lazyq_simd.h. */
 
 static inline int64_t sector_of(float bearing_world, float heading, int64_t S, float two_pi, float scale) {
     float bearing = py_remainder(bearing_world - heading, two_pi);
