@@ -1,14 +1,16 @@
-"""The per-call path of the exact CPU searches (issue 18, item 3): the C tie flags and the
-block columns computed once give exactly what the general path gives."""
+"""The per-call path of the exact CPU searches (issue 18, item 3): the C tie flags, the block
+columns computed once and every matcher's one-call small search give exactly what the general
+path gives (results, generator state, errors)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from lazyq_torch.matchers import kernels, make_matcher
+from lazyq_torch.matchers import CdistMatcher, kernels, make_matcher
+from lazyq_torch.matchers import cdist as cdist_module
 from lazyq_torch.matchers import ties as ties_module
-from lazyq_torch.matchers.ties import search_with_ties
+from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="the compiled kernels do not build here")
 
@@ -84,19 +86,35 @@ def _general(matcher):
     return general
 
 
-@pytest.mark.parametrize("name", ["kernel", "auto", "faiss_flat"])
-@pytest.mark.parametrize("tie_break", ["random", "index"])
-@pytest.mark.parametrize("data", ["continuous", "tied"])
-def test_small_searches_equal_the_general_path(name, tie_break, data):
-    """The one-call small search (kernel: every tie in C; FAISS flat: rows without ties) gives
-    the general path's results and leaves the generator in the same state, call after call."""
-    g = torch.Generator().manual_seed(3)
+SMALL_MATCHERS = {
+    "kernel": lambda **kw: make_matcher("kernel", **kw),
+    "auto": lambda **kw: make_matcher("auto", **kw),
+    "faiss_flat": lambda **kw: make_matcher("faiss_flat", **kw),
+    "faiss_flat_1_thread": lambda **kw: make_matcher("faiss_flat", n_threads=1, **kw),
+    "cdist": lambda **kw: make_matcher("cdist", **kw),
+}
+"""Every exact CPU matcher with a one-call small search."""
+
+
+def _keys(data: str, g: torch.Generator) -> torch.Tensor:
     if data == "tied":
         keys = torch.randint(0, 3, (500, 16), generator=g).float() * 0.5
         keys[:150] = 0.0
-    else:
-        keys = torch.rand(500, 16, generator=g)
-    small, general = make_matcher(name, tie_break=tie_break, seed=5), make_matcher(name, tie_break=tie_break, seed=5)
+        return keys
+    return torch.rand(500, 16, generator=g)
+
+
+@pytest.mark.parametrize("name", sorted(SMALL_MATCHERS))
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+@pytest.mark.parametrize("data", ["continuous", "tied"])
+def test_small_searches_equal_the_general_path(name, tie_break, data):
+    """The one-call small search (kernel and cdist: every tie in C, the kernel's sums being
+    torch's; FAISS flat: its pairwise distances and the C tie selection) gives the general
+    path's results and leaves the generator in the same state, call after call."""
+    g = torch.Generator().manual_seed(3)
+    keys = _keys(data, g)
+    make = SMALL_MATCHERS[name]
+    small, general = make(tie_break=tie_break, seed=5), make(tie_break=tie_break, seed=5)
     small.add(keys)
     general.add(keys)
     general = _general(general)
@@ -116,13 +134,144 @@ def test_small_searches_equal_the_general_path(name, tie_break, data):
     assert taken > 0  # the small path did run
 
 
-@pytest.mark.parametrize("name", ["kernel", "faiss_flat"])
+@pytest.mark.parametrize("name", sorted(SMALL_MATCHERS))
+@pytest.mark.parametrize("data", ["continuous", "tied"])
+def test_small_searches_of_some_rows_equal_the_whole_call(name, data):
+    """With a call's seeds and row numbers (how the generic lazy-Q path searches a few similar
+    sets), the small search gives those rows of the whole call and draws nothing."""
+    g = torch.Generator().manual_seed(4)
+    keys = _keys(data, g)
+    matcher = SMALL_MATCHERS[name](seed=1)
+    matcher.add(keys)
+    queries = torch.rand(12, 16, generator=g) if data == "continuous" else keys[torch.randint(0, 500, (12,), generator=g)]
+    state = matcher.generator.get_state()
+    whole = _general(matcher).search(queries, 6, generator=torch.Generator().manual_seed(9))
+    seeds = draw_tie_seeds(torch.Generator().manual_seed(9))
+    rows = torch.tensor([11, 0, 7])
+    assert matcher._search_small(queries[rows], 6, None, seeds, rows) is not None
+    part = matcher.search(queries[rows], 6, seeds=seeds, rows=rows)
+    assert torch.equal(part[0], whole[0][rows]) and torch.equal(part[1], whole[1][rows])
+    assert torch.equal(matcher.generator.get_state(), state)
+
+
+@pytest.mark.parametrize("name", sorted(SMALL_MATCHERS))
 def test_small_searches_refuse_bad_queries_like_the_general_path(name):
-    matcher = make_matcher(name)
+    matcher = SMALL_MATCHERS[name]()
     matcher.add(torch.rand(50, 4))
+    state = matcher.generator.get_state()
     with pytest.raises(ValueError, match="NaN or infinite"):
         matcher.search(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]), 3)
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        matcher.search(torch.tensor([[0.0, 0.0, 0.0, 0.0]] * 2 + [[0.0, 0.0, float("-inf"), 0.0]]), 3)
+    with pytest.raises(ValueError, match="NaN or infinite"):  # seeds and rows given: the same check
+        matcher.search(torch.tensor([[float("inf"), 0.0, 0.0, 0.0]]), 3, seeds=(1, 2), rows=torch.tensor([4]))
+    assert torch.equal(matcher.generator.get_state(), state)  # a refused call draws nothing
     with pytest.raises(ValueError, match="shape"):
         matcher.search(torch.zeros(1, 5), 3)
+    with pytest.raises(ValueError, match="shape"):
+        matcher.search(torch.zeros(4), 3)
     with pytest.raises(ValueError, match="rows must be"):
         matcher.search(torch.zeros(2, 4), 3, seeds=(1, 2), rows=torch.arange(3))
+    for k in (0, -1, True, 2.0):
+        with pytest.raises(ValueError, match="k must be"):
+            matcher.search(torch.zeros(1, 4), k)
+    # k > N pads, as the general path does
+    distances, indices = matcher.search(torch.zeros(1, 4), 53)
+    assert bool(torch.isinf(distances[:, 50:]).all()) and bool((indices[:, 50:] == -1).all())
+    assert sorted(indices[0, :50].tolist()) == list(range(50))
+
+
+@pytest.mark.parametrize("name", sorted(SMALL_MATCHERS))
+def test_small_searches_decline_what_the_general_path_must_see(name):
+    """Queries off the CPU, of another dtype or layout, and a k or rows the general path checks
+    go the general way (which raises, converts or searches)."""
+    matcher = SMALL_MATCHERS[name]()
+    matcher.add(torch.rand(50, 4))
+    queries = torch.rand(3, 4)
+    assert matcher._search_small(queries, 3, None, None, None) is not None
+    declined = [
+        (torch.zeros(3, 4, device="meta"), 3, None),
+        (queries.double(), 3, None),
+        (queries.t().contiguous().t(), 3, None),
+        (queries.numpy(), 3, None),
+        (queries, 0, None),
+        (queries, True, None),
+        (queries, 3.0, None),
+        (queries, 3, torch.arange(2)),
+        (queries, 3, torch.arange(3, device="meta")),
+    ]
+    for bad, k, rows in declined:
+        assert matcher._search_small(bad, k, None, (1, 2) if rows is not None else None, rows) is None
+    float_rows = matcher.search(queries, 3, seeds=(1, 2), rows=torch.arange(3).float())  # the general way
+    assert torch.equal(float_rows[1], matcher.search(queries, 3, seeds=(1, 2), rows=torch.arange(3))[1])
+
+
+# --- the cdist matcher (torch's distances) ------------------------------------------------------
+
+
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+@pytest.mark.parametrize("data", ["continuous", "tied"])
+def test_cdist_dense_path_equals_its_torch_search(tie_break, data):
+    """On CPU the cdist matcher selects from torch.cdist's whole rows by the C tie rule (the
+    dense path, in blocks); that is what its torch search (top-k blocks, re-searches of tied
+    rows) gives, bit for bit, generator state included."""
+    g = torch.Generator().manual_seed(6)
+    keys = _keys(data, g)
+    for max_block_bytes in (256 * 2**20, 4 * 500 * 7):  # one block; blocks of 7 rows
+        matcher = CdistMatcher(tie_break=tie_break, seed=2, max_block_bytes=max_block_bytes)
+        matcher.add(keys)
+        assert matcher._dense()
+        queries = torch.cat([keys[:40], torch.rand(40, 16, generator=g), torch.zeros(3, 16)])
+        for k in (1, 5, 30):
+            reference_generator = torch.Generator().manual_seed(11)
+            reference = search_with_ties(matcher._search_raw, queries, k, 500, tie_break=tie_break,
+                                         generator=reference_generator)
+            generator = torch.Generator().manual_seed(11)
+            found = _general(matcher).search(queries, k, generator=generator)
+            assert torch.equal(found[0], reference[0]) and torch.equal(found[1], reference[1]), (max_block_bytes, k)
+            assert torch.equal(generator.get_state(), reference_generator.get_state())
+        assert data == "continuous" or (found[0][:, 1:] == found[0][:, :-1]).any()
+
+
+def test_cdist_keeps_its_torch_search_for_p_other_than_1_and_tiny_blocks():
+    """p != 1 searches by torch.cdist + topk (no kernel at all); blocks smaller than one query
+    row against every key keep the torch blocks too (the small call's kernel has no blocks)."""
+    keys = torch.randint(0, 3, (60, 4)).float()
+    for matcher in (CdistMatcher(p=2.0), CdistMatcher(p=0.5), CdistMatcher(max_block_bytes=200)):
+        matcher.add(keys)
+        assert not matcher._dense()
+        assert (matcher._search_small(keys[:3], 4, None, None, None) is None) == (matcher.p != 1.0)
+        generator = torch.Generator().manual_seed(1)
+        reference = search_with_ties(matcher._search_raw, keys[:5], 4, 60, tie_break="random",
+                                     generator=torch.Generator().manual_seed(1))
+        found = matcher.search(keys[:5], 4, generator=generator)
+        assert torch.equal(found[0], reference[0]) and torch.equal(found[1], reference[1])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cdist_on_cuda_keeps_its_torch_search():
+    keys = torch.randint(0, 3, (300, 8)).float()
+    matcher = CdistMatcher(device="cuda")
+    matcher.add(keys)
+    assert not matcher._dense() and matcher._search_small(keys[:2], 3, None, None, None) is None
+    distances, indices = matcher.search(keys[:2].cuda(), 3)
+    assert distances.device.type == "cuda" and bool((distances == 0).all())
+
+
+def test_cdist_small_search_needs_torch_sums(monkeypatch):
+    """The cdist matcher's small call runs in the kernel only where the kernel's sums are
+    torch.cdist's; a torch summing otherwise is detected, and the call goes the general way."""
+    dims = (1, 3, 5, 16, 32, 34)
+    monkeypatch.setattr(cdist_module, "_SUMS_AS_KERNELS", {})
+    assert all(cdist_module.cdist_sums_as_kernels(dim) for dim in dims)  # this torch: one loop per pair
+    original = torch.cdist
+
+    def pairwise_sums(queries, keys, p=2.0, compute_mode=None):  # torch.sum's order, not a loop
+        return (queries[:, None, :] - keys[None, :, :]).abs().sum(-1) if p == 1.0 else original(queries, keys, p=p)
+
+    monkeypatch.setattr(cdist_module, "_SUMS_AS_KERNELS", {})
+    monkeypatch.setattr(torch, "cdist", pairwise_sums)
+    assert not any(cdist_module.cdist_sums_as_kernels(dim) for dim in (5, 16, 32, 34))  # (D <= 4: the same order)
+    matcher = CdistMatcher()
+    matcher.add(torch.rand(50, 16))
+    assert matcher._search_small(torch.rand(2, 16), 3, None, None, None) is None

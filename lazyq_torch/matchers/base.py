@@ -80,6 +80,45 @@ def joined(chunks: list[Tensor]) -> Tensor | None:
     return chunks[0]
 
 
+_ROW_NUMBERS = torch.arange(256)
+"""Row numbers 0, 1, ... of a call, shared (read only) by the small searches' tie selections."""
+
+
+def row_numbers(n_rows: int) -> Tensor:
+    """(>= n_rows,) int64 CPU contiguous: 0, 1, ..., the rows' numbers of a call of ``n_rows``
+    queries (a shared tensor, grown when needed; read it, never write it)."""
+    global _ROW_NUMBERS
+    if _ROW_NUMBERS.shape[0] < n_rows:
+        _ROW_NUMBERS = torch.arange(max(n_rows, 2 * _ROW_NUMBERS.shape[0]))
+    return _ROW_NUMBERS
+
+
+def select_ties_small(lib: Any, distances: int, n_rows: int, n_keys: int, k: int, tie_break: str,
+                      seeds: TieSeeds | None, rows: int) -> tuple[Tensor, Tensor]:
+    """:func:`~lazyq_torch.matchers.kernels.select_ties` of a small call, by raw addresses: the
+    same C pass (``lq_select_ties``) and results, without its per-call Python (the outputs
+    allocated by numpy, a third cheaper than ``torch.empty`` here).
+
+    Args:
+        lib: :func:`~lazyq_torch.matchers.kernels.library`.
+        distances: the address of (n_rows, n_keys) float32 C-contiguous finite distances.
+        n_rows, n_keys, k: B, N and the width (>= 1; past N padded with ``+inf`` / ``-1``).
+        tie_break, seeds: the tie rule and, for ``"random"``, the call's seeds.
+        rows: the address of (n_rows,) int64, the rows' numbers in their call.
+
+    Returns:
+        distances (B, k) float32 and indices (B, k) int64, on CPU.
+    """
+    random = tie_break == "random"
+    seed_a, seed_b = seeds if random else (0, 0)
+    out_d = torch.from_numpy(np.empty((n_rows, k), np.float32))
+    out_i = torch.from_numpy(np.empty((n_rows, k), np.int64))
+    if lib.lq_select_ties(distances, n_rows, n_keys, k, int(random), seed_a, seed_b, rows, out_d.data_ptr(),
+                          out_i.data_ptr()) != 0:
+        raise MemoryError("lazyq_torch kernel lq_select_ties could not allocate its work buffers")
+    return out_d, out_i
+
+
 @dataclasses.dataclass(frozen=True)
 class MatcherCapabilities:
     """What a matcher's searches are, for consumers that choose their path from it (the lazy
@@ -215,7 +254,7 @@ class Matcher(abc.ABC):
                 torch.full((n_queries, k), float("inf"), device=queries.device),
                 torch.full((n_queries, k), -1, dtype=torch.int64, device=queries.device),
             )
-        if queries.device.type == "cpu" and type(self)._distances is not Matcher._distances and kernels.available():
+        if queries.device.type == "cpu" and self._dense() and kernels.available():
             return self._search_dense(queries, k, self._generator if generator is None else generator, seeds, rows)
         with torch.no_grad():
             distances, indices = search_with_ties(
@@ -271,6 +310,15 @@ class Matcher(abc.ABC):
     DENSE_BLOCK = 2**20
     """Distances per block of rows on the dense search path (4 MiB of float32)."""
 
+    def _dense(self) -> bool:
+        """Whether :meth:`search` on CPU takes the dense path (:meth:`_distances` and the compiled
+        tie selection); by default when the backend overrides :meth:`_distances`."""
+        return type(self)._distances is not Matcher._distances
+
+    def _dense_rows(self) -> int:
+        """Query rows per block of the dense path (:data:`DENSE_BLOCK` distances, at least one row)."""
+        return max(1, self.DENSE_BLOCK // self._ntotal)
+
     def _distances(self, queries: Tensor) -> Tensor:
         """(B, N) float32 CPU contiguous: every key's distance to each query (B, D) float32 CPU,
         bit for bit as the backend's raw search computes them. A backend that can compute them
@@ -287,7 +335,7 @@ class Matcher(abc.ABC):
         n_queries = queries.shape[0]
         if rows is None:
             rows = torch.arange(n_queries)
-        block = max(1, self.DENSE_BLOCK // self._ntotal)
+        block = self._dense_rows()
         if n_queries <= block:  # one block (every per-step search)
             return kernels.select_ties(self._distances(queries), k, self.tie_break, seeds, rows.cpu())
         out_d, out_i = [], []

@@ -18,6 +18,32 @@ SMALL_SEARCH_WORK = 1 << 22
 """Query-key-component triples below which a kernel search is one compiled call (the kernel's
 own one-thread limit)."""
 
+_SUMS_AS_KERNELS: dict[int, bool] = {}
+
+
+def cdist_sums_as_kernels(dim: int) -> bool:
+    """Whether this torch's CPU ``torch.cdist(p=1)`` of D = ``dim`` components gives the compiled
+    kernels' distances bit for bit: each pair summed ``acc = acc + |q_j - k_j|`` for j = 0..D-1
+    (:func:`~lazyq_torch.matchers.kernels.reference_l1_distances`).
+
+    Torch's CPU cdist runs one sequential loop per pair (``aten/src/ATen/native/cpu/
+    DistanceOpsKernel.cpp``, ``run_parallel_cdist``: the sum of a pair does not depend on how many
+    keys or queries a call has, nor on blocks or threads), so it does; this checks it once per D
+    on probe data whose sums differ in any other order (values spread over six decades), so that
+    a torch summing otherwise keeps torch's distances. False where the kernels do not build.
+    """
+    known = _SUMS_AS_KERNELS.get(dim)
+    if known is None:
+        if not kernels.available():
+            return False
+        generator = torch.Generator().manual_seed(20261217)
+        scale = 10.0 ** (6 * torch.rand(2, 48, dim, generator=generator) - 3)
+        queries, keys = (torch.randn(2, 48, dim, generator=generator) * scale).unbind(0)
+        ours = kernels.l1_distances(queries, kernels.pack(keys), keys.shape[0], n_threads=1)
+        theirs = torch.cdist(queries, keys, p=1.0, compute_mode="donot_use_mm_for_euclid_dist")
+        known = _SUMS_AS_KERNELS[dim] = bool(torch.equal(ours, theirs))
+    return known
+
 
 def block_shape(n_queries: int, n_keys: int, max_block_bytes: int) -> tuple[int, int]:
     """(query rows, key columns) of a float32 distance block within ``max_block_bytes``.
@@ -39,6 +65,13 @@ class CdistMatcher(Matcher):
     against N = 200k keys never materialises the (B, N) matrix. ``torch.cdist`` computes each
     pair with the same reduction order whatever its position, so bit-equal keys give bit-equal
     distances, which exact tie detection needs.
+
+    On CPU for ``p = 1`` where the compiled kernels build, the distances are still
+    ``torch.cdist``'s, but each row's k are selected by the compiled tie rule in one pass
+    (:func:`~lazyq_torch.matchers.kernels.select_ties`, the same results as the top-k and
+    re-searches of tied rows), in blocks within ``max_block_bytes``; and a small call (a few
+    queries, k <= 15) is one compiled call of the kernel, whose sums are torch's bit for bit
+    (:func:`cdist_sums_as_kernels`). Other ``p`` and accelerators keep ``torch.cdist`` + ``topk``.
 
     With ``kernel=True``, on CPU and for ``p = 1``, searches run in the compiled kernel of
     :mod:`lazyq_torch.matchers.kernels` instead: distances and running top-k selection fused
@@ -137,27 +170,58 @@ class CdistMatcher(Matcher):
             self._columns = kernels.sparse_columns(self._packed)  # once per memory, not per search
         return self._packed, self._columns
 
+    def _on_cpu_l1(self) -> bool:
+        """p = 1 with the keys on CPU (and the compiled kernels built)."""
+        return (self.p == 1.0 and (self.device is None or self.device.type == "cpu") and kernels.available())
+
+    def _dense(self) -> bool:
+        """The dense search path (torch's distances, the compiled tie selection) for the torch
+        searches of p = 1 on CPU, when one query row against every key fits ``max_block_bytes``;
+        p != 1, accelerators and the kernel keep their own searches."""
+        return (not self.uses_kernel and self._on_cpu_l1()
+                and 4 * max(1, self._ntotal) <= self.max_block_bytes)
+
+    def _dense_rows(self) -> int:
+        return max(1, min(self.DENSE_BLOCK, self.max_block_bytes // 4) // self._ntotal)
+
+    def _distances(self, queries: Tensor) -> Tensor:
+        """``torch.cdist(p=1)`` of the queries and every key (the torch search's own distances:
+        cdist sums each pair alone, whatever the block), for the dense path."""
+        with torch_threads(self.n_threads):
+            return torch.cdist(queries, self.keys, p=1.0, compute_mode="donot_use_mm_for_euclid_dist")
+
     def _search_small(self, queries: Any, k: int, generator: torch.Generator | None, seeds: TieSeeds | None,
                       rows: Tensor | None) -> tuple[Tensor, Tensor] | None:
         """A per-step search (CPU float32 queries, few of them, k <= 15) as one compiled call
         (:func:`~lazyq_torch.matchers.kernels.search_ties`: the same results as the general
-        path, its checks included); None where it does not apply."""
+        path, its checks included); None where it does not apply. With ``kernel=False`` only
+        where the kernels' sums are torch's (:func:`cdist_sums_as_kernels`): the call then
+        computes the torch search's distances bit for bit."""
         if not (type(queries) is Tensor and type(k) is int and 1 <= k <= kernels.SMALL_SEARCH_WIDTH
                 and queries.dtype == torch.float32 and queries.ndim == 2):
             return None
         small = self._small
         if small is None:  # the packed keys, once per set of keys (None: the kernel is not used)
-            small = self._small = (self._packed_keys() if self.uses_kernel and self._ntotal else (None, None))
+            fused = self.uses_kernel or (self._on_cpu_l1() and self._dim is not None
+                                         and cdist_sums_as_kernels(self._dim))
+            small = self._small = (self._packed_keys() if fused and self._ntotal else (None, None))
         packed, columns = small
         n_queries = queries.shape[0]
         if (packed is None or queries.device.type != "cpu" or queries.shape[1] != self._dim or not n_queries
                 or n_queries * self._ntotal * self._dim >= SMALL_SEARCH_WORK or not queries.is_contiguous()
-                or (rows is not None and (type(rows) is not Tensor or rows.shape != (n_queries,)))):
+                or (rows is not None and (type(rows) is not Tensor or rows.shape != (n_queries,)
+                                          or rows.device.type != "cpu"))
+                or not kernels.available()):
             return None
+        drawn = None  # the generator and its state before the call's draw
         if seeds is None and self.tie_break == "random":
-            seeds = draw_tie_seeds(self._generator if generator is None else generator, self._seed_buffer)
+            generator = self._generator if generator is None else generator
+            drawn = (generator, generator.get_state())  # 1 us, cheaper than a finiteness pass first
+            seeds = draw_tie_seeds(generator, self._seed_buffer)
         found = kernels.search_ties(queries, packed, self._ntotal, k, columns, self.tie_break, seeds, rows)
-        if found is None:
+        if found is None:  # the general path refuses before its draw: so does this one
+            if drawn is not None:
+                drawn[0].set_state(drawn[1])
             raise ValueError(f"queries of shape {tuple(queries.shape)} contain NaN or infinite values")
         return found
 

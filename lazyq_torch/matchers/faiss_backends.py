@@ -8,6 +8,7 @@ its ``FLT_MAX`` padding is turned into ``+inf``.
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator
 from typing import Any
 
@@ -16,8 +17,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
-from lazyq_torch.matchers.cdist import SMALL_SEARCH_WORK
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, row_numbers, select_ties_small
 from lazyq_torch.matchers.ties import draw_tie_seeds
 
 
@@ -90,6 +90,8 @@ class FaissFlatMatcher(_FaissMatcher):
     def __init__(self, *, n_threads: int | None = None, tie_break: str = "random", seed: int = 0) -> None:
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
         self._seed_buffer = torch.empty(2, dtype=torch.int64)
+        self._keys: np.ndarray | None = None  # a numpy view of the index's key storage
+        self._stored_pointer: Any = None  # its SWIG pointer
 
     @property
     def capabilities(self) -> MatcherCapabilities:
@@ -107,41 +109,68 @@ class FaissFlatMatcher(_FaissMatcher):
             self._index = self._faiss.IndexFlat(int(keys.shape[1]), self._faiss.METRIC_L1)
         with faiss_threads(self.n_threads):
             self._index.add(_to_numpy(keys))
-        self._keys = None
+        self._keys = self._stored_pointer = None  # the index's storage may have moved
 
     def _reset(self) -> None:
         super()._reset()
-        self._keys = None
+        self._keys = self._stored_pointer = None
 
     def _search_small(self, queries, k, generator, seeds, rows):
-        """A per-step search (CPU float32 queries, few of them, k <= 15) without ties: FAISS's
-        top k + 1 and the compiled tie test, then the call's one seed draw; a row with a tie
-        (or anything else) goes the general way, which draws the seeds itself."""
-        if not (type(queries) is Tensor and type(k) is int and 1 <= k <= kernels.SMALL_SEARCH_WIDTH
-                and queries.dtype == torch.float32 and queries.ndim == 2 and queries.device.type == "cpu"
-                and queries.shape[1] == self._dim and 0 < queries.shape[0] and k < self._ntotal and rows is None
-                and queries.shape[0] * self._ntotal * self._dim < SMALL_SEARCH_WORK and queries.is_contiguous()
-                and not queries.requires_grad and kernels.available()):
+        """A search of one dense block (B N <= :attr:`DENSE_BLOCK` distances: every per-step
+        search, and the rows :class:`~lazyq_torch.lazy.backends.PessimisticPruning` asks for) in
+        three direct calls: FAISS's pairwise L1 distances (:meth:`_distances`'s), the call's seed
+        draw, the compiled tie selection. Exactly the general path's dense search of one block,
+        without its Python steps; None where it does not apply (the general path then checks,
+        raises or searches)."""
+        if not (type(queries) is Tensor and type(k) is int and 1 <= k <= self._ntotal
+                and queries.dtype == torch.float32 and queries.ndim == 2 and queries.is_cpu
+                and queries.shape[1] == self._dim and queries.is_contiguous() and not queries.requires_grad
+                and not queries.is_neg()):
             return None
+        n_queries, n_keys = queries.shape[0], self._ntotal
+        size = n_queries * n_keys
+        if not 0 < size <= self.DENSE_BLOCK:
+            return None
+        if rows is None:
+            rows = row_numbers(n_queries)
+        elif not (type(rows) is Tensor and rows.shape == (n_queries,) and rows.dtype == torch.int64 and rows.is_cpu
+                  and rows.is_contiguous()):
+            return None
+        lib = kernels.library()
+        if lib is None:
+            return None
+        faiss = self._faiss
+        # A distance buffer kept between calls (taken out while in use: dict.pop is atomic, so a
+        # search in another thread allocates its own instead of sharing it).
+        scratch = self.__dict__.pop("_scratch", None)
+        if scratch is None or scratch[0].shape[0] < size:
+            buffer = np.empty(max(size, 4096), np.float32)
+            scratch = (buffer, faiss.swig_ptr(buffer), torch.from_numpy(buffer).data_ptr())
+        buffer, pointer, address = scratch
+        keys = self._stored_pointer
+        if keys is None:
+            keys = self._stored_pointer = faiss.swig_ptr(self._stored_keys())
         array = queries.numpy()
-        if not np.isfinite(array).all():
-            return None  # the general path's message
         if self.n_threads is None:
-            distances, indices = self._index.search(array, k + 1)
+            faiss.pairwise_extra_distances(self._dim, n_queries, faiss.swig_ptr(array), n_keys, keys,
+                                           faiss.METRIC_L1, 0, pointer)
         else:
             with faiss_threads(self.n_threads):
-                distances, indices = self._index.search(array, k + 1)
-        if kernels.tie_flags(torch.from_numpy(distances), k)[0]:
-            return None
+                faiss.pairwise_extra_distances(self._dim, n_queries, faiss.swig_ptr(array), n_keys, keys,
+                                               faiss.METRIC_L1, 0, pointer)
+        # A query with a NaN or an infinity has no finite distance: the first key's tells.
+        if not math.isfinite(buffer.item(0) if n_queries == 1 else buffer[:size:n_keys].sum()):
+            self._scratch = scratch
+            return None  # the general path's message (or its search of distances that overflowed)
         if seeds is None and self.tie_break == "random":
-            draw_tie_seeds(self._generator if generator is None else generator, self._seed_buffer)
-        # numpy's slices (a torch slice costs several microseconds here)
-        return (torch.from_numpy(np.ascontiguousarray(distances[:, :k])),
-                torch.from_numpy(np.ascontiguousarray(indices[:, :k])))
+            seeds = draw_tie_seeds(self._generator if generator is None else generator, self._seed_buffer)
+        found = select_ties_small(lib, address, n_queries, n_keys, k, self.tie_break, seeds, rows.data_ptr())
+        self._scratch = scratch
+        return found
 
     def _stored_keys(self) -> np.ndarray:
         """(N, D) a numpy view of the index's own key storage."""
-        if getattr(self, "_keys", None) is None:
+        if self._keys is None:
             index = self._index
             self._keys = self._faiss.rev_swig_ptr(index.get_xb(), index.ntotal * index.d).reshape(index.ntotal, index.d)
         return self._keys
