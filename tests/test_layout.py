@@ -48,17 +48,48 @@ FORBIDDEN = {
 """For each module, the packages it must not pull in (directly or not)."""
 
 
-def imported_after(module: str) -> list[str]:
-    """``sys.modules`` of a fresh interpreter after ``import module``."""
-    code = f"import json, sys\nimport {module}\nprint(json.dumps(sorted(sys.modules)))"
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+# One fresh interpreter imports the third-party packages once (none of lazyq_torch), then forks a
+# child per module: each child imports its module and reports sys.modules, as a fresh interpreter
+# would (the parent holds no module of the package), at a fraction of 19 interpreter starts.
+_IMPORTER = """
+import json, os, sys
+import numpy, torch
+assert not [name for name in sys.modules if name.startswith("lazyq_torch")]
+for module in sys.argv[1:]:
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.close(read)
+        try:
+            __import__(module)
+            report = {"module": module, "loaded": sorted(sys.modules)}
+        except BaseException as err:
+            report = {"module": module, "error": repr(err)}
+        with os.fdopen(write, "w") as out:
+            json.dump(report, out)
+        os._exit(0)
+    os.close(write)
+    with os.fdopen(read) as source:
+        print(source.read(), flush=True)
+    os.waitpid(pid, 0)
+"""
+
+
+@pytest.fixture(scope="module")
+def imports() -> dict[str, dict]:
+    """For each module of FORBIDDEN: ``sys.modules`` of a fresh interpreter after ``import module``."""
+    result = subprocess.run([sys.executable, "-c", _IMPORTER, *sorted(FORBIDDEN)], capture_output=True, text=True,
+                            cwd=ROOT, timeout=600)
     assert result.returncode == 0, result.stderr
-    return json.loads(result.stdout.strip().splitlines()[-1])
+    reports = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    return {report["module"]: report for report in reports}
 
 
 @pytest.mark.parametrize("module", sorted(FORBIDDEN))
-def test_module_imports_only_what_its_layer_allows(module):
-    loaded = imported_after(module)
+def test_module_imports_only_what_its_layer_allows(module, imports):
+    report = imports[module]
+    assert "error" not in report, report.get("error")
+    loaded = report["loaded"]
     assert module in loaded
     pulled = [name for name in loaded for banned in FORBIDDEN[module] if name == banned or name.startswith(banned + ".")]
     assert not pulled, f"{module} pulls in {pulled}"

@@ -47,3 +47,22 @@ def test_one_worker_runs_in_order_here():
 def test_a_failing_cell_fails_the_sweep():
     with pytest.raises(TypeError):
         list(map_unordered(_report, None, ["a", "b"], workers=2))
+
+
+def test_a_small_sweep_runs_here_and_a_large_one_on_the_cpus(monkeypatch):
+    """Workers cost seconds to start: below SERIAL_WORK robot-steps a sweep runs in this process,
+    above it on one worker per CPU (one torch thread each); LAZYQ_SWEEP_WORKERS overrides both."""
+    from lazyq_torch.experiments.fig6_8 import SERIAL_WORK, sweep_workers
+
+    monkeypatch.delenv("LAZYQ_SWEEP_WORKERS", raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    with native.torch_threads(1):
+        assert sweep_workers(8, work=SERIAL_WORK - 1) == 1
+        assert sweep_workers(8, work=SERIAL_WORK) == 4
+        assert sweep_workers(3, work=10 * SERIAL_WORK) == 3
+        assert sweep_workers(8) == 4  # no estimate: the CPUs
+        monkeypatch.setenv("LAZYQ_SWEEP_WORKERS", "2")
+        assert sweep_workers(8, work=1) == 2
+    with native.torch_threads(2):
+        monkeypatch.delenv("LAZYQ_SWEEP_WORKERS")
+        assert sweep_workers(8, work=10 * SERIAL_WORK) == 1  # threads would compete with workers

@@ -114,7 +114,8 @@ def run_fig9(ctx: Context) -> tuple[list[dict], list[dict], list[dict]]:
     lazy: dict[int, dict[str, float]] = {}
     with tqdm(total=n_runs, desc="beyond fig9", disable=not ctx.progress) as bar:
         for r, performance in map_unordered(_fig9_run, (ctx, memories, variants, world, n_steps), range(n_runs),
-                                            sweep_workers(n_runs)):
+                                            sweep_workers(n_runs, work=n_runs * len(variants) * n_steps
+                                                          * int(world["n_robots"]))):
             lazy[r] = performance
             bar.update(1)
     for name in variants:

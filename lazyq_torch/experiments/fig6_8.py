@@ -34,13 +34,20 @@ def _sweep_cell(shared: tuple, task: tuple[int, int, str]) -> list[float]:
     return result.performance.tolist()
 
 
-def sweep_workers(n_tasks: int) -> int:
+SERIAL_WORK = 200_000
+"""Robot-steps (robots x environments x steps, summed over a sweep's tasks) below which a sweep
+runs in this process: starting the workers (a forkserver, torch imported in each) costs seconds,
+more than such a sweep takes serially (the rows are the same either way)."""
+
+
+def sweep_workers(n_tasks: int, work: int | None = None) -> int:
     """Processes for a sweep: the CPUs of this job, when each runs one torch thread.
 
     One process when torch uses several threads (they would compete), inside a Hydra multirun
     (its launcher already runs jobs in parallel), off Linux and macOS (the workers come from a
-    forkserver: :mod:`lazyq_torch.experiments.parallel`), or with ``LAZYQ_SWEEP_WORKERS=1``;
-    ``LAZYQ_SWEEP_WORKERS=n`` sets the number.
+    forkserver: :mod:`lazyq_torch.experiments.parallel`), when the sweep's ``work`` (robot-steps)
+    is below :data:`SERIAL_WORK`, or with ``LAZYQ_SWEEP_WORKERS=1``; ``LAZYQ_SWEEP_WORKERS=n``
+    sets the number whatever the work.
     """
     import os
     import sys
@@ -49,6 +56,8 @@ def sweep_workers(n_tasks: int) -> int:
     if setting:
         return max(1, min(int(setting), n_tasks))
     if not sys.platform.startswith(("linux", "darwin")) or torch.get_num_threads() != 1:
+        return 1
+    if work is not None and work < SERIAL_WORK:
         return 1
     try:
         from hydra.core.hydra_config import HydraConfig
@@ -81,7 +90,7 @@ def sweep_grid(ctx: Context, policies: dict, robots: list[int], radii: list[floa
     n_envs = len(radii) * n_runs
     radius = torch.tensor(radii, dtype=torch.float32).repeat_interleave(n_runs)
     tasks = [(i, int(n_robots), name) for i, n_robots in enumerate(robots) for name in policies]
-    workers = sweep_workers(len(tasks))
+    workers = sweep_workers(len(tasks), work=sum(n_robots for _, n_robots, _ in tasks) * n_envs * n_steps)
     order = sorted(tasks, key=lambda task: -task[1]) if workers > 1 else tasks
     results: dict[tuple[int, int, str], list[float]] = {}
     with tqdm(total=len(tasks), desc=desc, disable=not ctx.progress) as bar:

@@ -59,6 +59,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.memory import LazyMemory
+from lazyq_torch.native import torch_threads
 
 EMBEDDINGS = ("linear", "mlp", "ring")
 OBJECTIVES = ("count", "utility", "transition", "inverse", "bisimulation")
@@ -267,6 +268,13 @@ class LearnedEmbedding:
         return fitted
 
     def _fit(self, memory: LazyMemory, action_weight: float) -> FittedEmbedding:
+        # One torch thread on CPU: the same weights whatever the caller's setting (torch's CPU
+        # reductions split by thread count), those of the app's runs (n_threads: 1), and no stall
+        # of these small ops when another process holds a core (2 threads: 5-8x slower then).
+        with torch_threads(1 if memory.device.type == "cpu" else None):
+            return self._fit_here(memory, action_weight)
+
+    def _fit_here(self, memory: LazyMemory, action_weight: float) -> FittedEmbedding:
         device = memory.device
         generator = torch.Generator().manual_seed(int(self.seed))
         n = len(memory)
