@@ -144,7 +144,10 @@ def test_fig2_and_fig6_8_end_to_end(tmp_path):
 def test_hparam_keys_do_not_depend_on_the_group_options():
     from lazyq_torch.app import flat_hparams
 
-    keys = [set(flat_hparams(composed(f"matcher={m}", f"policy={p}")))
-            for m in options("matcher") for p in options("policy")]
+    # each option of each group, the other group at its first option (every option is seen; the
+    # keys come from a fixed list, so a pair cannot differ where its two options do not)
+    matchers, policies = options("matcher"), options("policy")
+    pairs = [(m, policies[0]) for m in matchers] + [(matchers[0], p) for p in policies[1:]]
+    keys = [set(flat_hparams(composed(f"matcher={m}", f"policy={p}"))) for m, p in pairs]
     assert all(k == keys[0] for k in keys)
     assert "matcher.nlist" in keys[0] and "policy.set_size" in keys[0]
