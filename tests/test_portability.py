@@ -4,7 +4,7 @@ bit for bit, and C sources that compile for other machines.
 * Each build setting (``LAZYQ_MARCH`` native, x86-64-v3, x86-64; x86-64 with
   ``-DLQ_FORCE_SCALAR``) builds every library in its own cache directory, in a subprocess, and
   runs a fixed workload: exact kNN searches with ties (sorted lists, heaps, dense selections,
-  sparse and dense keys), a kernel IVF search, a simulator rollout and lazy-Q ``act`` steps
+  sparse and dense keys) and on continuous keys (the AVX2 build's min filter), a kernel IVF search, a simulator rollout and lazy-Q ``act`` steps
   (random ties, min aggregation: the pruned choice). The hashes of the outputs must agree, and
   each library must report the SIMD path its setting selects.
 * Every ``.c`` of the package compiles for aarch64 (``python -m ziglang cc``, a cross compiler
@@ -61,6 +61,11 @@ for name, keys in (("dense", dense), ("sparse", sparse)):
     add(f"distances_{name}", kernels.l1_distances(queries, packed, keys.shape[0]))
     for d in (7, 16):
         add(f"topk_{name}_d{d}", *kernels.l1_topk(queries[:, :d].contiguous(), kernels.pack(keys[:, :d]), 701, 10))
+# continuous keys, signed and far from the origin: batched searches through the AVX2 build's min filter
+u = torch.Generator().manual_seed(1)
+uniform, uniform_queries = torch.rand(1500, 32, generator=u) * 2 - 1, torch.rand(41, 32, generator=u) * 2 - 1
+add("topk_uniform_10", *kernels.l1_topk(uniform_queries, kernels.pack(uniform), 1500, 10))
+add("topk_uniform_shifted_16", *kernels.l1_topk(uniform_queries + 1000, kernels.pack(uniform + 1000), 1500, 16))
 ivf = KernelIVFMatcher(nlist=8, nprobe=3, seed=0)
 ivf.add(dense)
 add("ivf", *ivf.search(queries, 7))
@@ -162,7 +167,7 @@ def test_every_simd_path_gives_the_same_results_bit_for_bit(tmp_path):
         built = sorted(p.name.split("_")[1] for p in (tmp_path / f"cache{i}").glob("lazyq_*.so"))
         assert built == ["cmommt", "decision", "hash", "ivf", "knn"], (name, built)  # its own builds, none shared
     reference = results[settings[0][0]]["hashes"]
-    assert len(reference) == 22  # every output above
+    assert len(reference) == 24  # every output above
     for name, result in results.items():
         differing = sorted(key for key in reference if result["hashes"].get(key) != reference[key])
         assert not differing, f"{name} differs from {settings[0][0]} in {differing}"

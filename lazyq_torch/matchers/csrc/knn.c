@@ -134,6 +134,264 @@ static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b
     return cols;
 }
 
+/* ------------------------------------------------------------------ the min filter (AVX2 + FMA)
+   |k - q| = k + q - 2 min(k, q), so a key's distance is S(k) + S(q) - 2 sum_j min(k_j, q_j)
+   (S: the sum of the components): one min and one add per 8 terms instead of the exact scan's
+   sub (an fma), andnot and add. Zen 3 runs min and add on the same two pipes, the fma on the
+   other two, so the sum is taken by fma(min, 1, acc) (= acc + min, one rounding): 2 operations
+   on 4 pipes per 8 terms instead of 3. Those sums are not the exact distances (another order,
+   another rounding), so they only filter: per query, every key whose approximate distance
+   A = S(k) - 2 M (S(q) dropped: the same for every key of a query) could be among the w
+   nearest by exact distance is kept, then the kept keys' exact distances (the fixed-order sum,
+   knn.h) are offered to the top-w lists in index order: the same results bit for bit.
+
+   The margin. With u = 2^-24, g = D u / (1 - D u) (gamma_D), L1(x) = sum |x_j|, E the real
+   distance of a key, R its exact (fixed-order float) distance and E' = E - S(q):
+     |A - E'| <= g (3 L1(k) + 2 L1(q)) =: dA   (S(k): g_{D-1} L1(k); M: g_{D-1} (L1(k) + L1(q)),
+                                                |min(a, b)| <= |a| + |b|, twice; the fma's one
+                                                rounding of S(k) - 2 M, |S(k) - 2 M| <= 3 L1(k) +
+                                                2 L1(q) up to g: its u folds into g_D);
+     |R - E| <= g E <= g (L1(k) + L1(q)) =: dR  (D roundings of nonnegative terms).
+   If key i is among the exact top w (by (R, index)) but not among the w smallest A, one of
+   those w, j, comes after i: R_j >= R_i, so A_i <= E'_i + dA <= E'_j + 2 dR + dA <= A_j + 2 dA +
+   2 dR: A_i <= (w-th smallest A) + 2 (dA + dR) <= tau + g (8 L1max + 6 L1(q)), tau the running
+   w-th smallest A (never below the final one), L1max the largest L1(k) of the call. The margin
+   taken is twice that with g_{D+2} (covering the float sums of the L1s and the double
+   arithmetic), and the threshold tau + margin is rounded up to a float. Additions and
+   subtractions are exact when their result is subnormal, so the bounds hold at any scale down
+   to zero; up: the filter is used only when every L1 is at most FILTER_LIMIT (no sum can
+   overflow) and finite (no NaN or inf: else the exact scan, for the whole call (keys) or the
+   row (a query)). A row whose kept keys overflow FILTER_CAP (many keys within the margin of
+   each other: ties, discrete data) is scanned again exactly. */
+#if defined(LQ_SIMD_AVX2) && defined(__FMA__)
+#define LQ_L1_FILTER 1
+#define FILTER_G 5          /* queries per group: 10 accumulators, 2 key parts, a query, a temporary, 1.0 */
+#define FILTER_CAP 64       /* kept keys per row before it falls back to the exact scan */
+#define FILTER_MIN_QUERIES 16  /* below this the per-call key sums are not repaid */
+#define FILTER_LIMIT 0x1p100f
+#define FILTER_ROWS 320    /* rows searched together (their state: 200 kB) */
+
+typedef struct {
+    int64_t w;
+    float* thr;              /* per row: the admission threshold (-inf: the row is searched exactly) */
+    float* margin;           /* per row */
+    float* smallest;         /* per row: the SL smallest A seen, ascending (+inf past them) */
+    float* kept_a; int32_t* kept_i; int32_t* count;  /* per row: up to FILTER_CAP kept keys (A, index), in index order */
+} l1_filter;
+
+static inline float float_up(double x) {  /* the least float >= x */
+    float f = (float)x;
+    if ((double)f < x) f = nextafterf(f, INFINITY);
+    return f;
+}
+
+/* Keep only the row's kept keys at most its threshold; returns how many are left. */
+static int32_t filter_compact(l1_filter* f, int64_t r) {
+    float* a = f->kept_a + r * FILTER_CAP;
+    int32_t* ix = f->kept_i + r * FILTER_CAP;
+    float thr = f->thr[r];
+    int32_t m = 0;
+    for (int32_t j = 0; j < f->count[r]; j++) {
+        a[m] = a[j]; ix[m] = ix[j];
+        m += a[j] <= thr;
+    }
+    f->count[r] = m;
+    return m;
+}
+
+/* Keep the lanes m of a block (A in v, keys base..) that are at most the row's threshold; each
+   below the w-th smallest A seen enters the sorted values (branch-free: lane i becomes
+   min(s_i, max(s_{i-1}, x)), s_{-1} = -inf), and the threshold follows it. */
+static void filter_hits(l1_filter* f, int64_t r, const float* v, int64_t base, lanemask m) {
+    float* a = f->kept_a + r * FILTER_CAP;
+    int32_t* ix = f->kept_i + r * FILTER_CAP;
+    float* sm = f->smallest + r * SL;
+    int32_t count = f->count[r];
+    float thr = f->thr[r], margin = f->margin[r], tau = sm[f->w - 1];
+    if (thr == -INFINITY) return;  /* a row searched exactly (its A are never -inf: not worth the doubt) */
+    const __m256i up = _mm256_setr_epi32(0, 0, 1, 2, 3, 4, 5, 6), top = _mm256_set1_epi32(7);
+    const __m256 minus_inf = _mm256_set1_ps(-INFINITY);
+    do {
+        int l = __builtin_ctz((unsigned)m);
+        m &= m - 1;
+        float x = v[l];
+        if (!(x <= thr)) continue;
+        if (count == FILTER_CAP) {
+            f->count[r] = count;
+            /* too many keys within the margin of the w-th (ties): the row is searched exactly */
+            if (filter_compact(f, r) > FILTER_CAP - LANES) { f->thr[r] = -INFINITY; return; }
+            count = f->count[r];
+        }
+        a[count] = x; ix[count] = (int32_t)(base + l);
+        count++;
+        if (x < tau) {
+            __m256 s0 = _mm256_loadu_ps(sm), s1 = _mm256_loadu_ps(sm + 8), vx = _mm256_set1_ps(x);
+            __m256 u0 = _mm256_blend_ps(_mm256_permutevar8x32_ps(s0, up), minus_inf, 1);
+            __m256 u1 = _mm256_blend_ps(_mm256_permutevar8x32_ps(s1, up), _mm256_permutevar8x32_ps(s0, top), 1);
+            _mm256_storeu_ps(sm, _mm256_min_ps(s0, _mm256_max_ps(u0, vx)));
+            _mm256_storeu_ps(sm + 8, _mm256_min_ps(s1, _mm256_max_ps(u1, vx)));
+            tau = sm[f->w - 1];
+            thr = tau + margin;
+            f->thr[r] = thr;
+        }
+    } while (m);
+    f->count[r] = count;
+}
+
+/* A of G queries (broadcast in qb) to the keys of blocks [t0, t1), offered to rows r0.. of f.
+   Sk: S(k) of every key from block 0 of the call (sb0). */
+static inline __attribute__((always_inline)) void filter_scan(
+    int G, const float* qb, int64_t D, const float* P, int64_t n, const float* Sk, int64_t sb0, int64_t t0,
+    int64_t t1, l1_filter* f, int64_t r0)
+{
+    const __m256 one = _mm256_set1_ps(1.0f), minus2 = _mm256_set1_ps(-2.0f);
+    float a[FILTER_G * LANES];
+    for (int64_t b = t0; b < t1; b++) {
+        const float* kb = P + b * D * LANES;
+        __m256 m0[FILTER_G], m1[FILTER_G];
+        for (int g = 0; g < G; g++) { m0[g] = _mm256_setzero_ps(); m1[g] = _mm256_setzero_ps(); }
+        for (int64_t j = 0; j < D; j++) {
+            __m256 k0 = _mm256_loadu_ps(kb + j * LANES), k1 = _mm256_loadu_ps(kb + j * LANES + 8);
+#pragma GCC unroll 8
+            for (int g = 0; g < G; g++) {
+                __m256 qv = _mm256_loadu_ps(qb + (g * D + j) * PART_LANES);
+                __asm__("" : "+x"(qv));  /* one load of the query for both parts, not one folded into each min */
+                m0[g] = _mm256_fmadd_ps(_mm256_min_ps(k0, qv), one, m0[g]);
+                m1[g] = _mm256_fmadd_ps(_mm256_min_ps(k1, qv), one, m1[g]);
+            }
+        }
+        const float* s = Sk + (b - sb0) * LANES;
+        __m256 s0 = _mm256_loadu_ps(s), s1 = _mm256_loadu_ps(s + 8);
+        /* A, and whether any lane is at most its row's threshold: few blocks have one, so the
+           lanes are only looked at then (and no call is made while the sums are in registers) */
+        __m256 a0[FILTER_G], a1[FILTER_G], c0[FILTER_G], c1[FILTER_G], any = _mm256_setzero_ps();
+        for (int g = 0; g < G; g++) {
+            __m256 t = _mm256_set1_ps(f->thr[r0 + g]);
+            a0[g] = _mm256_fmadd_ps(m0[g], minus2, s0); a1[g] = _mm256_fmadd_ps(m1[g], minus2, s1);
+            c0[g] = _mm256_cmp_ps(a0[g], t, _CMP_LE_OQ); c1[g] = _mm256_cmp_ps(a1[g], t, _CMP_LE_OQ);
+            any = _mm256_or_ps(any, _mm256_or_ps(c0[g], c1[g]));
+        }
+        if (_mm256_testz_ps(any, any)) continue;
+        int64_t base = b * LANES;
+        lanemask valid = valid_lanes(base, n), hits[FILTER_G];
+        for (int g = 0; g < G; g++) {
+            hits[g] = vmask256(c0[g], c1[g]) & valid;
+            _mm256_storeu_ps(a + g * LANES, a0[g]); _mm256_storeu_ps(a + g * LANES + 8, a1[g]);
+        }
+        for (int g = 0; g < G; g++) if (hits[g]) filter_hits(f, r0 + g, a + g * LANES, base, hits[g]);
+    }
+}
+
+/* The exact distances of query q to keys ix[0 .. m) (m <= 8), in the fixed order of knn.h's
+   scans (the same bits): the components of the m keys in turn, so that their loads (a cache
+   line each, far apart) are in flight together. */
+static inline void exact_l1(const float* q, int64_t D, const float* P, const int32_t* ix, int m, float* out) {
+    const float* k[8];
+    float acc[8];
+    for (int c = 0; c < m; c++) { k[c] = P + (ix[c] / LANES) * D * LANES + ix[c] % LANES; acc[c] = 0.0f; }
+    for (int64_t j = 0; j < D; j++)
+        for (int c = 0; c < m; c++) acc[c] = acc[c] + fabsf(k[c][j * LANES] - q[j]);
+    for (int c = 0; c < m; c++) out[c] = acc[c];
+}
+
+/* lq_l1_topk_cols's dense search (cols NULL, w <= SL) through the filter into t; returns 1
+   when done, 0 when the filter does not apply (keys not all finite and below FILTER_LIMIT), -1
+   out of memory. */
+static int64_t filter_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n, int64_t b0,
+                           int64_t b1, int64_t w, topw* t) {
+    int64_t nb = b1 - b0;
+    float* Sk = (float*)malloc(sizeof(float) * LANES * nb);
+    if (!Sk) return -1;
+    /* S(k) and L1(k) of every key; the largest L1 */
+    __m256 top = _mm256_setzero_ps(), limit = _mm256_set1_ps(FILTER_LIMIT);
+    const __m256 sign = _mm256_set1_ps(-0.0f);
+    int ok = 1;
+    for (int64_t b = b0; b < b1 && ok; b++) {
+        const float* kb = P + b * D * LANES;
+        __m256 s0 = _mm256_setzero_ps(), s1 = s0, l0 = s0, l1 = s0;
+        for (int64_t j = 0; j < D; j++) {
+            __m256 k0 = _mm256_loadu_ps(kb + j * LANES), k1 = _mm256_loadu_ps(kb + j * LANES + 8);
+            s0 = _mm256_add_ps(s0, k0); s1 = _mm256_add_ps(s1, k1);
+            l0 = _mm256_add_ps(l0, _mm256_andnot_ps(sign, k0)); l1 = _mm256_add_ps(l1, _mm256_andnot_ps(sign, k1));
+        }
+        lanemask valid = valid_lanes(b * LANES, n);
+        lanemask fine = vmask256(_mm256_cmp_ps(l0, limit, _CMP_LE_OQ), _mm256_cmp_ps(l1, limit, _CMP_LE_OQ));
+        if ((fine & valid) != valid) { ok = 0; break; }
+        if (valid != 0xFFFF) {  /* lanes past n: zero, whatever the padding */
+            __m256 v0 = _mm256_castsi256_ps(lanes_of_bits(valid & 0xFFu)), v1 = _mm256_castsi256_ps(lanes_of_bits(valid >> 8));
+            l0 = _mm256_and_ps(l0, v0); l1 = _mm256_and_ps(l1, v1);
+        }
+        top = _mm256_max_ps(top, _mm256_max_ps(l0, l1));
+        _mm256_storeu_ps(Sk + (b - b0) * LANES, s0); _mm256_storeu_ps(Sk + (b - b0) * LANES + 8, s1);
+    }
+    if (!ok) { free(Sk); return 0; }
+    float tops[8], l1max = 0.0f;
+    _mm256_storeu_ps(tops, top);
+    for (int l = 0; l < 8; l++) l1max = tops[l] > l1max ? tops[l] : l1max;
+
+    l1_filter f;
+    int64_t rows = nq < FILTER_ROWS ? nq : FILTER_ROWS;
+    f.w = w;
+    f.thr = (float*)malloc(sizeof(float) * rows); f.margin = (float*)malloc(sizeof(float) * rows);
+    f.kept_a = (float*)malloc(sizeof(float) * FILTER_CAP * rows); f.kept_i = (int32_t*)malloc(sizeof(int32_t) * FILTER_CAP * rows);
+    f.count = (int32_t*)malloc(sizeof(int32_t) * rows); f.smallest = (float*)malloc(sizeof(float) * SL * rows);
+    int64_t status = 1;
+    if (!f.thr || !f.margin || !f.kept_a || !f.kept_i || !f.count || !f.smallest) { status = -1; goto done; }
+    const double u = 0x1p-24, g = (double)(D + 2) * u / (1.0 - (double)(D + 2) * u);
+    int64_t tile = tile_blocks(D);
+    for (int64_t c0 = 0; c0 < nq; c0 += rows) {  /* rows c0 .. c1 of Q, rows 0 .. c1 - c0 of f */
+        int64_t c1 = c0 + rows < nq ? c0 + rows : nq;
+        for (int64_t r = 0; r < c1 - c0; r++) {
+            const float* q = Q + (c0 + r) * D;
+            float l1q = 0.0f;
+            for (int64_t j = 0; j < D; j++) l1q = l1q + fabsf(q[j]);
+            /* the margin above, and what the float sum threshold = tau + margin may round off
+               (|tau| <= 2 (3 L1max + 2 L1(q))) */
+            double margin = 2.0 * g * (8.0 * (double)l1max + 6.0 * (double)l1q);
+            f.margin[r] = float_up(margin + 4.0 * u * (3.0 * (double)l1max + 2.0 * (double)l1q + margin));
+            f.count[r] = 0;
+            for (int j = 0; j < SL; j++) f.smallest[r * SL + j] = INFINITY;
+            f.thr[r] = l1q <= FILTER_LIMIT ? INFINITY : -INFINITY;  /* a NaN, inf or huge query: exact */
+        }
+        for (int64_t t0 = b0; t0 < b1; t0 += tile) {
+            int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
+            for (int64_t r = 0; r < c1 - c0; r += FILTER_G) {
+                int G = c1 - c0 - r < FILTER_G ? (int)(c1 - c0 - r) : FILTER_G;
+                float qb[FILTER_G * QB_MAX_D * PART_LANES];
+                broadcast_queries(Q + (c0 + r) * D, D, G, qb);
+                switch (G) {
+                    case 5: filter_scan(5, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    case 4: filter_scan(4, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    case 3: filter_scan(3, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    case 2: filter_scan(2, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    default: filter_scan(1, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                }
+            }
+        }
+        /* the kept keys' exact distances, in index order; a row that fell back: the exact scan */
+        for (int64_t r = 0; r < c1 - c0; r++) {
+            const float* q = Q + (c0 + r) * D;
+            if (f.thr[r] == -INFINITY) {
+                float worst = INFINITY;
+                topk_scan(1, q, D, P, n, b0, b1, NULL, t, c0 + r, &worst);
+                continue;
+            }
+            filter_compact(&f, r);
+            const int32_t* ix = f.kept_i + r * FILTER_CAP;
+            float bound = INFINITY, d[8];
+            for (int32_t k0 = 0; k0 < f.count[r]; k0 += 8) {
+                int m = f.count[r] - k0 < 8 ? (int)(f.count[r] - k0) : 8;
+                exact_l1(q, D, P, ix + k0, m, d);
+                for (int k = 0; k < m; k++) if (d[k] < bound) bound = topw_offer(t, c0 + r, d[k], ix[k0 + k]);
+            }
+        }
+    }
+done:
+    free(Sk); free(f.thr); free(f.margin); free(f.kept_a); free(f.kept_i); free(f.count); free(f.smallest);
+    return status;
+}
+#endif
+
 /* lq_l1_topk with the block columns given (cols[b] for every block b, e.g. lq_block_columns of
    the whole memory, computed once), or NULL for the dense scan: the same results either way. */
 int64_t lq_l1_topk_cols(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
@@ -142,6 +400,16 @@ int64_t lq_l1_topk_cols(const float* Q, int64_t nq, int64_t D, const float* P, i
     float* worst = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
     if (!worst || topw_init(&t, nq, w, out_d, out_i)) { free(worst); return -1; }
     for (int64_t r = 0; r < nq; r++) worst[r] = INFINITY;
+#if defined(LQ_L1_FILTER)
+    if (!cols && w <= SL && D >= 1 && D <= QB_MAX_D && nq >= FILTER_MIN_QUERIES && b1 > b0) {
+        int64_t done = filter_topk(Q, nq, D, P, n, b0, b1, w, &t);
+        if (done != 0) {
+            topw_finish(&t, nq);
+            free(worst);
+            return done < 0 ? -1 : 0;
+        }
+    }
+#endif
     int64_t tile = tile_blocks(D);
     for (int64_t t0 = b0; t0 < b1; t0 += tile) {
         int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
