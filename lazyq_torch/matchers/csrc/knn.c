@@ -358,7 +358,8 @@ static int64_t filter_topk(const float* Q, int64_t nq, int64_t D, const float* P
             for (int64_t r = 0; r < c1 - c0; r += FILTER_G) {
                 int G = c1 - c0 - r < FILTER_G ? (int)(c1 - c0 - r) : FILTER_G;
                 float qb[FILTER_G * QB_MAX_D * PART_LANES];
-                broadcast_queries(Q + (c0 + r) * D, D, G, qb);
+                const float* q = Q + (c0 + r) * D;
+                for (int64_t i = 0; i < G * D; i++) _mm256_storeu_ps(qb + i * PART_LANES, _mm256_set1_ps(q[i]));
                 switch (G) {
                     case 5: filter_scan(5, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
                     case 4: filter_scan(4, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
