@@ -19,6 +19,13 @@ per query and never materialises the (B, N) distance matrix. Widths above
 :data:`HEAP_MAX_WIDTH` (re-searches of huge tie sets) compute dense distance blocks of at most
 ``max_bytes`` and sort them.
 
+On AVX2 + FMA builds (no AVX-512), a search of 16 queries or more over dense keys with a width of
+at most 16 first ranks every key by the cheaper ``S(k) - 2 sum_j min(k_j, q_j)`` (``|k - q| =
+k + q - 2 min(k, q)``; S the sum of the components), keeps the keys within a rigorous float error
+margin of the running w-th, and sums only those in the fixed order above (``knn.c``: the min
+filter; rows with too many keys within the margin, non-finite or huge values take the exact
+scan): the same results bit for bit, about 1.3x faster on Zen 3.
+
 Every function here needs :func:`available`; callers test it and use torch otherwise. The lazy-Q
 decision in one call (:class:`lazyq_torch.lazy.kernel.LazyKernel`) reuses these distance scans.
 """
