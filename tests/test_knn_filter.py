@@ -183,3 +183,14 @@ def test_rows_in_several_chunks():
     """More rows than the filter keeps state for at once (320): the chunks scan the keys in turn."""
     keys, queries = near_ties(700, 16, per_query=3, n_far=600, scale=1.0, seed=4)
     assert_same_as_reference(queries, keys, 10)
+
+
+@needs_kernels
+def test_queries_split_between_threads():
+    """A call large enough for two threads: each filters its own rows (20 of them)."""
+    keys, queries = near_ties(N_QUERIES, 32, per_query=20, n_far=4200, scale=1.0, seed=9)
+    packed = kernels.pack(keys)
+    assert N_QUERIES * keys.shape[0] * 32 >= kernels._SMALL_WORK
+    expected = kernels.reference_l1_topk(queries, keys, 11)
+    got = kernels.l1_topk(queries, packed, keys.shape[0], 11, n_threads=2)
+    assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1])
