@@ -194,3 +194,23 @@ def test_queries_split_between_threads():
     expected = kernels.reference_l1_topk(queries, keys, 11)
     got = kernels.l1_topk(queries, packed, keys.shape[0], 11, n_threads=2)
     assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1])
+
+
+@needs_kernels
+@pytest.mark.parametrize("dim", [32, 8])
+def test_most_rows_falling_back_end_the_filter_for_all(dim):
+    """21 of the 40 rows find 66 copies of their nearest key in the first tile of keys (more than
+    their kept lists hold): after that tile every row is searched exactly, the others from their
+    kept keys so far and the keys after the tile."""
+    generator = torch.Generator().manual_seed(dim)
+    queries = torch.rand((N_QUERIES, dim), generator=generator)
+    tied = queries[:21] + 0.01
+    first = torch.cat([tied.repeat(66, 1), torch.rand((100, dim), generator=generator) + 0.02])
+    first = first[torch.randperm(first.shape[0], generator=generator)]
+    tile = 192 * 1024 // (dim * 16 * 4) * 16  # knn.c's TILE_BYTES in keys
+    assert first.shape[0] <= tile
+    keys = torch.cat([first, torch.rand((tile - first.shape[0], dim), generator=generator) + 3,
+                      queries[21:] + 0.005,  # the others' nearest, just after the tile
+                      torch.rand((3000, dim), generator=generator) * 1.5 - 0.2])
+    for width in (1, 10, 16):
+        assert_same_as_reference(queries, keys, width)

@@ -177,6 +177,7 @@ typedef struct {
     float* margin;           /* per row */
     float* smallest;         /* per row: the SL smallest A seen, ascending (+inf past them) */
     float* kept_a; int32_t* kept_i; int32_t* count;  /* per row: up to FILTER_CAP kept keys (A, index), in index order */
+    int64_t* resume;         /* per row: -1, or the block from which the row is searched exactly */
 } l1_filter;
 
 static inline float float_up(double x) {  /* the least float >= x */
@@ -218,8 +219,9 @@ static void filter_hits(l1_filter* f, int64_t r, const float* v, int64_t base, l
         if (!(x <= thr)) continue;
         if (count == FILTER_CAP) {
             f->count[r] = count;
-            /* too many keys within the margin of the w-th (ties): the row is searched exactly */
-            if (filter_compact(f, r) > FILTER_CAP - LANES) { f->thr[r] = -INFINITY; return; }
+            /* too many keys within the margin of the w-th (ties): the row is searched exactly from
+               this block on, its kept keys of the blocks before it summed exactly */
+            if (filter_compact(f, r) > FILTER_CAP - LANES) { f->thr[r] = -INFINITY; f->resume[r] = base / LANES; return; }
             count = f->count[r];
         }
         a[count] = x; ix[count] = (int32_t)(base + l);
@@ -294,6 +296,36 @@ static inline void exact_l1(const float* q, int64_t D, const float* P, const int
     for (int c = 0; c < m; c++) out[c] = acc[c];
 }
 
+/* When most of the rows (rows of f) fell back (ties), the others too, from block resume on (the
+   filter would only cost); returns whether it gave up. */
+static __attribute__((noinline)) int filter_give_up(l1_filter* f, int64_t rows, int64_t resume) {
+    int64_t fell = 0;
+    for (int64_t r = 0; r < rows; r++) fell += f->resume[r] >= 0;
+    if (2 * fell <= rows) return 0;
+    for (int64_t r = 0; r < rows; r++)
+        if (f->resume[r] < 0) { f->resume[r] = resume; f->thr[r] = -INFINITY; }
+    return 1;
+}
+
+/* Row r of f (query q, row s of t) into t: the kept keys' exact distances, in index order; a
+   row that fell back at block b: its kept keys before b (a superset of its w nearest there: each
+   was at most every threshold of the row until then), then the exact scan from b. */
+static __attribute__((noinline)) void filter_finish(l1_filter* f, int64_t r, const float* q, int64_t D,
+                                                    const float* P, int64_t n, int64_t b1, topw* t, int64_t s) {
+    int64_t resume = f->resume[r];
+    if (resume < 0) filter_compact(f, r);
+    int32_t count = f->count[r];
+    const int32_t* ix = f->kept_i + r * FILTER_CAP;
+    if (resume >= 0) while (count > 0 && ix[count - 1] >= resume * LANES) count--;
+    float bound = INFINITY, d[8];
+    for (int32_t k0 = 0; k0 < count; k0 += 8) {
+        int m = count - k0 < 8 ? (int)(count - k0) : 8;
+        exact_l1(q, D, P, ix + k0, m, d);
+        for (int k = 0; k < m; k++) if (d[k] < bound) bound = topw_offer(t, s, d[k], ix[k0 + k]);
+    }
+    if (resume >= 0 && resume < b1) topk_scan(1, q, D, P, n, resume, b1, NULL, t, s, &bound);
+}
+
 /* lq_l1_topk_cols's dense search (cols NULL, w <= SL) through the filter into t; returns 1
    when done, 0 when the filter does not apply (keys not all finite and below FILTER_LIMIT), -1
    out of memory. */
@@ -335,8 +367,9 @@ static int64_t filter_topk(const float* Q, int64_t nq, int64_t D, const float* P
     f.thr = (float*)malloc(sizeof(float) * rows); f.margin = (float*)malloc(sizeof(float) * rows);
     f.kept_a = (float*)malloc(sizeof(float) * FILTER_CAP * rows); f.kept_i = (int32_t*)malloc(sizeof(int32_t) * FILTER_CAP * rows);
     f.count = (int32_t*)malloc(sizeof(int32_t) * rows); f.smallest = (float*)malloc(sizeof(float) * SL * rows);
+    f.resume = (int64_t*)malloc(sizeof(int64_t) * rows);
     int64_t status = 1;
-    if (!f.thr || !f.margin || !f.kept_a || !f.kept_i || !f.count || !f.smallest) { status = -1; goto done; }
+    if (!f.thr || !f.margin || !f.kept_a || !f.kept_i || !f.count || !f.smallest || !f.resume) { status = -1; goto done; }
     const double u = 0x1p-24, g = (double)(D + 2) * u / (1.0 - (double)(D + 2) * u);
     int64_t tile = tile_blocks(D);
     for (int64_t c0 = 0; c0 < nq; c0 += rows) {  /* rows c0 .. c1 of Q, rows 0 .. c1 - c0 of f */
@@ -351,7 +384,9 @@ static int64_t filter_topk(const float* Q, int64_t nq, int64_t D, const float* P
             f.margin[r] = float_up(margin + 4.0 * u * (3.0 * (double)l1max + 2.0 * (double)l1q + margin));
             f.count[r] = 0;
             for (int j = 0; j < SL; j++) f.smallest[r * SL + j] = INFINITY;
-            f.thr[r] = l1q <= FILTER_LIMIT ? INFINITY : -INFINITY;  /* a NaN, inf or huge query: exact */
+            int fine = l1q <= FILTER_LIMIT;  /* else a NaN, inf or huge query: exact */
+            f.thr[r] = fine ? INFINITY : -INFINITY;
+            f.resume[r] = fine ? -1 : b0;
         }
         for (int64_t t0 = b0; t0 < b1; t0 += tile) {
             int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
@@ -368,27 +403,12 @@ static int64_t filter_topk(const float* Q, int64_t nq, int64_t D, const float* P
                     default: filter_scan(1, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
                 }
             }
+            if (t1 < b1 && filter_give_up(&f, c1 - c0, t1)) break;
         }
-        /* the kept keys' exact distances, in index order; a row that fell back: the exact scan */
-        for (int64_t r = 0; r < c1 - c0; r++) {
-            const float* q = Q + (c0 + r) * D;
-            if (f.thr[r] == -INFINITY) {
-                float worst = INFINITY;
-                topk_scan(1, q, D, P, n, b0, b1, NULL, t, c0 + r, &worst);
-                continue;
-            }
-            filter_compact(&f, r);
-            const int32_t* ix = f.kept_i + r * FILTER_CAP;
-            float bound = INFINITY, d[8];
-            for (int32_t k0 = 0; k0 < f.count[r]; k0 += 8) {
-                int m = f.count[r] - k0 < 8 ? (int)(f.count[r] - k0) : 8;
-                exact_l1(q, D, P, ix + k0, m, d);
-                for (int k = 0; k < m; k++) if (d[k] < bound) bound = topw_offer(t, c0 + r, d[k], ix[k0 + k]);
-            }
-        }
+        for (int64_t r = 0; r < c1 - c0; r++) filter_finish(&f, r, Q + (c0 + r) * D, D, P, n, b1, t, c0 + r);
     }
 done:
-    free(Sk); free(f.thr); free(f.margin); free(f.kept_a); free(f.kept_i); free(f.count); free(f.smallest);
+    free(Sk); free(f.thr); free(f.margin); free(f.kept_a); free(f.kept_i); free(f.count); free(f.smallest); free(f.resume);
     return status;
 }
 #endif
