@@ -52,7 +52,8 @@
 /* ------------------------------------------------------------------ vectors
    vec: 16 float32 lanes; lanemask: one bit per lane. VABSDIFF(a, b) = |a - b| (the rounded
    difference, its sign bit cleared), VLESS(valid, a, x) = the valid lanes with a < x, VLESS_EQ
-   with a <= x (ordered: NaN lanes are never set). */
+   with a <= x (ordered: NaN lanes are never set); VMIN(a, b) = a < b ? a : b lane by lane (as
+   minps: b when they are equal or one is NaN). */
 #if defined(LQ_SIMD_AVX512)
 typedef __m512 vec;
 #define VZERO() _mm512_setzero_ps()
@@ -64,6 +65,7 @@ typedef __mmask16 lanemask;
 #define VLESS(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LT_OQ)
 #define VLESS_EQ(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LE_OQ)
 #define VSTORE(p, a) _mm512_storeu_ps((p), (a))
+#define VMIN(a, b) _mm512_min_ps((a), (b))
 #elif defined(LQ_SIMD_AVX2)
 typedef struct { __m256 lo, hi; } vec;
 typedef uint32_t lanemask;
@@ -87,6 +89,7 @@ static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) {
     return vmask256(_mm256_cmp_ps(a.lo, vx, _CMP_LE_OQ), _mm256_cmp_ps(a.hi, vx, _CMP_LE_OQ)) & valid;
 }
 static inline void VSTORE(float* p, vec a) { _mm256_storeu_ps(p, a.lo); _mm256_storeu_ps(p + 8, a.hi); }
+static inline vec VMIN(vec a, vec b) { vec r = { _mm256_min_ps(a.lo, b.lo), _mm256_min_ps(a.hi, b.hi) }; return r; }
 #elif defined(LQ_SIMD_VECTOR)
 typedef float vec __attribute__((vector_size(64)));
 typedef uint32_t vecu __attribute__((vector_size(64)));
@@ -107,6 +110,10 @@ static inline lanemask vmask(veci m) {  /* lanes of -1 -> bits */
 static inline lanemask VLESS(lanemask valid, vec a, float x) { return vmask(a < VSET1(x)) & valid; }
 static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) { return vmask(a <= VSET1(x)) & valid; }
 static inline void VSTORE(float* p, vec a) { memcpy(p, &a, sizeof a); }
+static inline vec VMIN(vec a, vec b) {  /* a < b ? a : b, lane by lane (as minps) */
+    veci m = a < b;
+    return (vec)(((veci)a & m) | ((veci)b & ~m));
+}
 #else
 typedef struct { float v[LANES]; } vec;
 static inline vec VZERO(void) { vec r; for (int l = 0; l < LANES; l++) r.v[l] = 0.0f; return r; }
@@ -124,6 +131,9 @@ static inline lanemask VLESS_EQ(lanemask valid, vec a, float x) {
     lanemask m = 0; for (int l = 0; l < LANES; l++) if (a.v[l] <= x) m |= 1u << l; return m & valid;
 }
 static inline void VSTORE(float* p, vec a) { memcpy(p, a.v, sizeof a.v); }
+static inline vec VMIN(vec a, vec b) {
+    vec r; for (int l = 0; l < LANES; l++) r.v[l] = a.v[l] < b.v[l] ? a.v[l] : b.v[l]; return r;
+}
 #endif
 
 /* ------------------------------------------------------------------ parts

@@ -104,14 +104,38 @@ static inline float key_distance(const float* ds, const float* Y0, const float* 
     return (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
 }
 
+static inline int64_t compress_lanes(int32_t* out, lanemask m, int64_t base);
+/* Largest n for key_topw's branch-free gathering (it compresses every block: a cost per entry
+   that larger memories do not repay) */
+#define COMPRESS_MAX_ENTRIES 1024
+
 /* Canonical top-w, among the entries whose key distance (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| is
    below admit, of the n entries (ds: their situation distances, Y0, Y1: their weighted actions):
    ascending by (distance, index), padded with (+inf, -1). ds, Y0 and Y1 are aligned (ALIGNED) and
-   readable up to a multiple of LANES (lanes past n are ignored). */
+   readable up to a multiple of LANES (lanes past n are ignored). few: the bound is tight (few
+   entries below it); pass: room for n + LANES entry indices. */
 static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t n, float x0, float x1,
-                     int64_t w, float admit, float* out_d, int64_t* out_i) {
+                     int64_t w, float admit, int few, float* out_d, int64_t* out_i, int32_t* pass) {
     ds = ALIGNED(ds); Y0 = ALIGNED(Y0); Y1 = ALIGNED(Y1);
     vec vx0 = VSET1(x0), vx1 = VSET1(x1);
+    if (w <= SL && few && admit < INFINITY && n <= COMPRESS_MAX_ENTRIES) {
+        /* few entries below a tight bound (e.g. the pair's neighbours' in a small memory): gather
+           them without branches (a branch per block that holds one mispredicts about as often
+           as it is taken), then merge them in index order (the sorted list's rule) */
+        int64_t count = 0;
+        for (int64_t base = 0; base < n; base += LANES) {
+            vec v = VADD(VADD(VLOAD(ds + base), VABSDIFF(vx0, VLOAD(Y0 + base))), VABSDIFF(vx1, VLOAD(Y1 + base)));
+            count += compress_lanes(pass + count, VLESS(valid_lanes(base, n), v, admit), base);
+        }
+        float ld[SL]; int32_t li[SL];
+        sl_init(ld, li);
+        for (int64_t j = 0; j < count; j++) {
+            int32_t i = pass[j];
+            sl_offer(ld, li, w, key_distance(ds, Y0, Y1, x0, x1, i), i);
+        }
+        sl_finish(ld, li, w, out_d, out_i);
+        return;
+    }
     if (w <= SL) {
         float ld[SL]; int32_t li[SL];
         sl_init(ld, li);
@@ -215,6 +239,28 @@ static inline int compress8(int32_t* out, __m256i x, unsigned m) {
     return __builtin_popcount(m);
 }
 #endif
+
+/* out[0..) = base + l for the lanes l of m, in order (out has room for LANES more); returns how many. */
+static inline int64_t compress_lanes(int32_t* out, lanemask m, int64_t base) {
+#if defined(LQ_SIMD_AVX512)
+    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    _mm512_mask_compressstoreu_epi32(out, m, _mm512_add_epi32(lane, _mm512_set1_epi32((int)base)));
+    return __builtin_popcount((unsigned)m);
+#elif defined(LQ_SIMD_AVX2)
+    const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    __m256i first = _mm256_add_epi32(lane, _mm256_set1_epi32((int)base));
+    int n = compress8(out, first, m & 0xFFu);
+    return n + compress8(out + n, _mm256_add_epi32(first, _mm256_set1_epi32(8)), (m >> 8) & 0xFFu);
+#else
+    int64_t n = 0;
+    while (m) {
+        int l = __builtin_ctz((unsigned)m);
+        m &= m - 1;
+        out[n++] = (int32_t)(base + l);
+    }
+    return n;
+#endif
+}
 
 /* Split the dense row v[0..n) at kth: the entries below it (values and indices) and those equal
    to it (indices), both in index order. */
@@ -440,6 +486,13 @@ typedef struct {
     uint32_t *tied, *hashes, *sel_id;
     uint64_t* sel_key;
     tentry* buf;
+    int32_t* pass;                      /* key_topw's entries below its bound (Np + LANES) */
+    /* fixed candidates: the situation's top-wc as witnesses, by field (their situation
+       distances wit_d, weighted actions wit_y0, wit_y1, utilities wit_u; padded to wcp, a
+       multiple of LANES, with +inf distances and utilities) */
+    int64_t wcp;
+    float *wit_d, *wit_y0, *wit_y1, *wit_u;
+    float *pair_x0, *pair_x1, *pair_dw;  /* refute_pairs: each pair's action and nearest witness */
     /* the pruned choice: utility levels and each pair's scan, done once */
     int64_t n_levels, *level_count;
     float *level_value, *level_y, *pair_d;
@@ -470,7 +523,9 @@ static void workspace_free(lq_workspace* w) {
     free(w->ds8); free(w->cd); free(w->ci);
     free(w->stamp); free(w->pair_of); free(w->pair_entry); free(w->slot_pair); free(w->slot_start); free(w->slot_list);
     free(w->sd); free(w->keyd); free(w->list_d); free(w->si); free(w->list_i);
-    free(w->tied); free(w->hashes); free(w->sel_id); free(w->sel_key); free(w->buf);
+    free(w->tied); free(w->hashes); free(w->sel_id); free(w->sel_key); free(w->buf); free(w->pass);
+    free(w->wit_d); free(w->wit_y0); free(w->wit_y1); free(w->wit_u);
+    free(w->pair_x0); free(w->pair_x1); free(w->pair_dw);
     free(w->level_count); free(w->level_value); free(w->level_y); free(w->pair_d); free(w->pair_i);
     free(w->level_list); free(w->pair_done); free(w->pair_refuted);
     free(w->Yp); free(w->own_cols);
@@ -517,6 +572,14 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
     WS_ALLOC(w->tied, uint32_t, N); WS_ALLOC(w->hashes, uint32_t, 2 * N);
     WS_ALLOC(w->keyd, float, N); WS_ALLOC(w->stamp, int64_t, w->n_ids); WS_ALLOC(w->pair_of, int64_t, w->n_ids);
     WS_ALLOC(w->cd, float, wc); WS_ALLOC(w->ci, int64_t, wc); WS_ALLOC(w->sd, float, ws); WS_ALLOC(w->si, int64_t, ws);
+    WS_ALLOC(w->pass, int32_t, Np + LANES);
+    w->wcp = (wc + LANES - 1) / LANES * LANES;
+    if (w->fixed) {
+        WS_ALLOC(w->wit_d, float, w->wcp); WS_ALLOC(w->wit_y0, float, w->wcp);
+        WS_ALLOC(w->wit_y1, float, w->wcp); WS_ALLOC(w->wit_u, float, w->wcp);
+        WS_ALLOC(w->pair_x0, float, B * K + LANES); WS_ALLOC(w->pair_x1, float, B * K + LANES);
+        WS_ALLOC(w->pair_dw, float, B * K + LANES);
+    }
     WS_ALLOC(w->buf, tentry, wmax + 1); WS_ALLOC(w->sel_key, uint64_t, wmax + 1); WS_ALLOC(w->sel_id, uint32_t, wmax + 1);
     WS_ALLOC(w->pair_entry, int64_t, B * K); WS_ALLOC(w->slot_pair, int64_t, B * K);
     WS_ALLOC(w->slot_start, int64_t, B * K + 1); WS_ALLOC(w->slot_list, int64_t, B * K);
@@ -539,15 +602,20 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
    [s, y_e]. */
 
 /* A bound of the k-th key distance of [s, (x0, x1)]: the k-th smallest key distance among the
-   situation's canonical top-wc entries (k of them are within it); +inf with fewer than k. */
+   situation's canonical top-wc entries (k of them are within it); +inf with fewer than k. Fixed
+   candidates only (it reads the witnesses of candidates_of). */
 static float nearest_kth(const lq_workspace* w, const float* ds, float x0, float x1) {
-    int64_t k = w->a.k, wc = w->wc, n = 0;
-    float kept[64];
+    int64_t k = w->a.k, wcp = w->wcp, n = 0;
+    float kept[64], v16[LANES];
     if (k > 64) return INFINITY;
-    for (int64_t j = 0; j < wc; j++) {
-        int64_t i = w->ci[j];
-        if (i < 0) continue;
-        float v = key_distance(ds, w->Y0, w->Y1, x0, x1, i);
+    (void)ds;
+    vec vx0 = VSET1(x0), vx1 = VSET1(x1);
+    for (int64_t j = 0; j < wcp; j++) {
+        if (j % LANES == 0)
+            VSTORE(v16, VADD(VADD(VLOAD(w->wit_d + j), VABSDIFF(vx0, VLOAD(w->wit_y0 + j))),
+                             VABSDIFF(vx1, VLOAD(w->wit_y1 + j))));
+        float v = v16[j % LANES];
+        if (!(v < INFINITY)) continue;  /* padding */
         if (n == k && !(v < kept[k - 1])) continue;
         int64_t pos = n < k ? n++ : k - 1;
         while (pos > 0 && kept[pos - 1] > v) { kept[pos] = kept[pos - 1]; pos--; }
@@ -588,7 +656,7 @@ static void pair_scan(const lq_workspace* w, const float* ds, int64_t e, float* 
             if (v < admit) canonical_offer(sd, si, ws, v, i);
         }
     } else {
-        key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, sd, si);
+        key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, neighbours != NULL, sd, si, w->pass);
     }
 }
 
@@ -637,7 +705,8 @@ static int64_t utility_level(lq_workspace* w, float vstar) {
    <= vstar, without its scan. G = the g entries of utility > vstar (utility level `level`: gl,
    their weighted actions gy0, gy1, each padded to a multiple of LANES); the bound exceeds vstar
    only if all k nearest keys are in G: impossible when g < k, or when an entry outside G (e
-   itself, or one of its precomputed near entries) is strictly nearer than the k-th nearest
+   itself, or one of its precomputed near entries; for fixed candidates, one of the situation's
+   nearest entries: refute_pairs) is strictly nearer than the k-th nearest
    member of G, i.e. when fewer than k members of G are within the distance dw of the nearest
    such witness (a witness nearer than the k-th member comes before it in any tie order). */
 static void near_fill(lq_workspace* w, const float* ds, int64_t level, const int32_t* gl, const float* gy0,
@@ -671,32 +740,13 @@ static void near_fill(lq_workspace* w, const float* ds, int64_t level, const int
     w->level_near[level] = m;
 }
 
-static int bound_refuted(lq_workspace* w, const float* ds, int64_t e, float vstar, int64_t level) {
-    const float *U = w->a.utilities, *Y0 = w->Y0, *Y1 = w->Y1;
-    const int64_t* neighbours = w->a.neighbours;
+/* Whether fewer than k members of utility level `level` (see bound_refuted) are within dw of the key
+   [s, (x0, x1)] (dw: the nearest witness' key distance; ds: the situation distances). */
+static int refuted_within(lq_workspace* w, const float* ds, float x0, float x1, float dw, int64_t level) {
     int64_t k = w->a.k, Np = w->Np, g = w->level_count[level];
     const int32_t* gl = ALIGNED(w->level_list + level * Np);
     const float *gy0 = ALIGNED(w->level_y + 2 * level * Np), *gy1 = ALIGNED(gy0 + Np);
     ds = ALIGNED(ds);
-    if (g < k) return 1;
-    float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1], dw = INFINITY;
-    if (w->fixed) {
-        /* a given candidate is no entry: the witnesses are the situation's nearest entries */
-        for (int64_t j = 0; j < w->wc; j++) {
-            int64_t i = w->ci[j];
-            if (i < 0 || U[i] > vstar) continue;
-            float v = key_distance(ds, Y0, Y1, x0, x1, i);
-            if (v < dw) dw = v;
-        }
-    } else {
-        dw = U[e] > vstar ? INFINITY : ds[e];  /* e's own key distance: ds[e] + 0 + 0 */
-        for (int64_t j = 0; neighbours && j < k; j++) {
-            int64_t i = neighbours[e * k + j];
-            if (i < 0 || U[i] > vstar) continue;
-            float v = key_distance(ds, Y0, Y1, x0, x1, i);
-            if (v < dw) dw = v;
-        }
-    }
     if (!(dw < INFINITY)) return 0;
     /* A member's key distance is at least its situation distance (a float sum of non-negative
        terms): with fewer than k members at ds <= dw, fewer than k keys are within dw; and when
@@ -708,9 +758,10 @@ static int bound_refuted(lq_workspace* w, const float* ds, int64_t e, float vsta
         const float *nd = w->near_ds[level], *n0 = w->near_y0[level], *n1 = w->near_y1[level];
         /* ascending when the list is a part of the members: stop past dw */
         int sorted = w->level_cut[level] < INFINITY;
-        for (int64_t q = 0; q < w->level_near[level] && (!sorted || nd[q] <= dw); q += 8) {
-            for (int l = 0; l < 8; l++)
-                within += ((nd[q + l] + fabsf(x0 - n0[q + l])) + fabsf(x1 - n1[q + l])) <= dw;
+        vec vx0 = VSET1(x0), vx1 = VSET1(x1);
+        for (int64_t q = 0; q < w->level_near[level] && (!sorted || nd[q] <= dw); q += LANES) {
+            vec v = VADD(VADD(VLOAD(nd + q), VABSDIFF(vx0, VLOAD(n0 + q))), VABSDIFF(vx1, VLOAD(n1 + q)));
+            within += __builtin_popcount((unsigned)VLESS_EQ((lanemask)0xFFFF, v, dw));
             if (within >= k) return 0;
         }
         return 1;
@@ -747,6 +798,53 @@ static int bound_refuted(lq_workspace* w, const float* ds, int64_t e, float vsta
     return 1;
 }
 
+/* The refutation above for a memory entry e as candidate (its witnesses: e and its neighbours). */
+static int bound_refuted(lq_workspace* w, const float* ds, int64_t e, float vstar, int64_t level) {
+    const float *U = w->a.utilities, *Y0 = w->Y0, *Y1 = w->Y1;
+    const int64_t* neighbours = w->a.neighbours;
+    int64_t k = w->a.k;
+    ds = ALIGNED(ds);
+    if (w->level_count[level] < k) return 1;
+    float x0 = w->a.A[2 * e], x1 = w->a.A[2 * e + 1];
+    float dw = U[e] > vstar ? INFINITY : ds[e];  /* e's own key distance: ds[e] + 0 + 0 */
+    for (int64_t j = 0; neighbours && j < k; j++) {
+        int64_t i = neighbours[e * k + j];
+        if (i < 0 || U[i] > vstar) continue;
+        float v = key_distance(ds, Y0, Y1, x0, x1, i);
+        if (v < dw) dw = v;
+    }
+    return refuted_within(w, ds, x0, x1, dw, level);
+}
+
+/* Fixed candidates: bound_refuted of every pair of the situation at utility level `level` (vstar)
+   at once, into w->pair_refuted. The witnesses are the same for every pair (the situation's
+   nearest entries): the nearest one's key distance dw of each pair is taken LANES pairs at a
+   time, the same minimum of the same sums as bound_refuted's. */
+static void refute_pairs(lq_workspace* w, const float* ds, int64_t n_pairs, float vstar, int64_t level) {
+    const float* A = w->a.A;
+    int64_t np = (n_pairs + LANES - 1) / LANES * LANES;
+    int8_t* known = w->pair_refuted + level;
+    if (w->level_count[level] < w->a.k) {
+        for (int64_t p = 0; p < n_pairs; p++) known[p * MAX_LEVELS] = 1;
+        return;
+    }
+    float *px0 = w->pair_x0, *px1 = w->pair_x1, *dw = w->pair_dw;
+    for (int64_t p = 0; p < np; p++) {
+        int64_t e = w->pair_entry[p < n_pairs ? p : 0];
+        px0[p] = A[2 * e]; px1[p] = A[2 * e + 1];
+    }
+    const float *wd = w->wit_d, *w0 = w->wit_y0, *w1 = w->wit_y1, *wu = w->wit_u;
+    for (int64_t p0 = 0; p0 < np; p0 += LANES) {
+        vec x0 = VLOAD(px0 + p0), x1 = VLOAD(px1 + p0), d = VSET1(INFINITY);
+        for (int64_t j = 0; j < w->wcp; j++) {
+            if (!(wu[j] <= vstar)) continue;  /* a member of the level (or padding): no witness */
+            d = VMIN(d, VADD(VADD(VSET1(wd[j]), VABSDIFF(x0, VSET1(w0[j]))), VABSDIFF(x1, VSET1(w1[j]))));
+        }
+        VSTORE(dw + p0, d);
+    }
+    for (int64_t p = 0; p < n_pairs; p++) known[p * MAX_LEVELS] = (int8_t)refuted_within(w, ds, px0[p], px1[p], dw[p], level);
+}
+
 /* ------------------------------------------------------------------ stages */
 
 /* The distinct situations (robots with bit-equal situations share everything but their tie
@@ -774,11 +872,32 @@ static void situation_distances(lq_workspace* w, int64_t g0, int64_t G) {
     int64_t D = w->a.D, Np = w->Np, nblocks = w->nblocks;
     const float *P = w->a.P, *Qg = w->Qu + g0 * D;
     float* ds8 = ALIGNED(w->ds8);
-    if (w->cols) {
+    /* sparse_scan skips the components zero in every one of the G situations and a block; with
+       none (e.g. blurred rings: lazyq_torch.lazy.transforms.smooth_rings) dense_scan gives the
+       same values without the per-block column test */
+    int dense = 1;
+    for (int64_t j = 0; j < D && dense; j++) {
+        int zero = 1;
+        for (int64_t g = 0; g < G && zero; g++) zero = Qg[g * D + j] == 0.0f;
+        dense = !zero;
+    }
+    if (w->cols && !dense) {
         if (G == 8) sparse_scan(8, Qg, D, P, Np, 0, nblocks, w->cols, ds8);
         else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qg + g * D, D, P, Np, 0, nblocks, w->cols, ds8 + g * Np);
     } else if (G == 8) dense_scan(8, Qg, D, P, Np, 0, nblocks, ds8);
     else for (int64_t g = 0; g < G; g++) dense_scan(1, Qg + g * D, D, P, Np, 0, nblocks, ds8 + g * Np);
+}
+
+/* Fixed candidates: the situation's top-wc (w->ci) by field, for nearest_kth and refute_pairs. */
+static void witnesses(lq_workspace* w, const float* ds) {
+    const float* U = w->a.utilities;
+    for (int64_t j = 0; j < w->wcp; j++) {
+        int64_t i = j < w->wc ? w->ci[j] : -1;
+        w->wit_d[j] = i < 0 ? INFINITY : ds[i];
+        w->wit_y0[j] = i < 0 ? 0.0f : w->Y0[i];
+        w->wit_y1[j] = i < 0 ? 0.0f : w->Y1[i];
+        w->wit_u[j] = i < 0 || !U ? INFINITY : U[i];
+    }
 }
 
 /* The candidates of the rows of situation u (distances ds): its canonical top-wc (w->cd, w->ci),
@@ -790,6 +909,7 @@ static void candidates_of(lq_workspace* w, int64_t u, const float* ds) {
     uint32_t ha = w->hca, hb = w->hcb;
     tentry* buf = w->buf;
     row_topw(ds, N, w->wc, w->cd, w->ci);
+    if (w->fixed) witnesses(w, ds);
     if (w->a.given) {  /* the caller's candidates (their order drawn with the candidates' tie rule) */
         for (int64_t r = r0; r < r1; r++) memcpy(candidates + row_list[r] * K, w->a.given + row_list[r] * K,
                                                  sizeof(int64_t) * K);
@@ -911,7 +1031,10 @@ static void pruned_choice(lq_workspace* w, int64_t u, const float* ds, int64_t n
                 int64_t level = utility_level(w, vstar);
                 if (level >= 0 && w->level_count[level] * 4 <= N) {
                     int8_t* known = w->pair_refuted + p * MAX_LEVELS + level;
-                    if (*known < 0) *known = (int8_t)bound_refuted(w, ds, e, vstar, level);
+                    if (*known < 0) {
+                        if (w->fixed) refute_pairs(w, ds, n_pairs, vstar, level);  /* every pair's at once */
+                        else *known = (int8_t)bound_refuted(w, ds, e, vstar, level);
+                    }
                     if (*known) continue;
                 }
             }
