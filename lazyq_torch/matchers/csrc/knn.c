@@ -162,7 +162,9 @@ static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b
    to zero; up: the filter is used only when every L1 is at most FILTER_LIMIT (no sum can
    overflow) and finite (no NaN or inf: else the exact scan, for the whole call (keys) or the
    row (a query)). A row whose kept keys overflow FILTER_CAP (many keys within the margin of
-   each other: ties, discrete data) is scanned again exactly. */
+   each other: ties, discrete data) at block b is searched exactly from b on, after its kept keys
+   before b (the same argument on the keys seen so far); when most rows of a chunk fell back
+   after a tile, all do. */
 #if defined(LQ_SIMD_AVX2) && defined(__FMA__)
 #define LQ_L1_FILTER 1
 #define FILTER_G 5          /* queries per group: 10 accumulators, 2 key parts, a query, a temporary, 1.0 */
