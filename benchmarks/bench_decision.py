@@ -22,6 +22,7 @@ paper's rule (``lazy_q``) in the same run.
 Usage::
 
     python benchmarks/bench_decision.py [--threads 1] [--repeat 5] [--quick]
+    python benchmarks/bench_decision.py --threads 1 --matchers faiss_flat --batches 1 30 --no-variants --no-torch-path
 """
 
 from __future__ import annotations
@@ -110,6 +111,12 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="B up to 300")
     parser.add_argument("--torch-max-batch", type=int, default=300, help="time the torch path up to this B")
     parser.add_argument("--no-variants", action="store_true", help="skip the variants table")
+    parser.add_argument("--matchers", nargs="+", default=list(MATCHERS), choices=MATCHERS,
+                        help="the matchers timed (default: all)")
+    parser.add_argument("--batches", nargs="+", type=int, default=None,
+                        help="the B timed (default: 30 300 10000, or 30 300 with --quick)")
+    parser.add_argument("--sizes", nargs="+", type=int, default=[600, 10_000], help="the memory sizes N")
+    parser.add_argument("--no-torch-path", action="store_true", help="skip the torch path (LAZYQ_KERNELS=0)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
@@ -124,14 +131,15 @@ def main() -> None:
     faiss.omp_set_num_threads(threads)
     info = machine()
     print_machine(info)
-    batches = [30, 300] if args.quick else [30, 300, 10_000]
+    batches = args.batches or ([30, 300] if args.quick else [30, 300, 10_000])
+    matchers = tuple(args.matchers)
     all_queries = situations(max(batches))
     rows, variant_rows = [], []
     names = sorted(p.stem for p in (Path(CONFIG_DIR) / "policy").glob("lazy_*.yaml"))
-    for n_entries in (600, 10_000):
+    for n_entries in args.sizes:
         memory = team_memory(n_entries)
         policies = {name: LazyQPolicy(memory, matcher=name, n_candidates=10, set_size=5, aggregator="min")
-                    for name in MATCHERS}
+                    for name in matchers}
         torch_only = LazyQPolicy(memory, n_candidates=10, set_size=5, aggregator="min")
         baseline = TwoFaissSearches(memory, n_candidates=10, set_size=5)
         variants = {} if args.no_variants else {name: variant(name, memory) for name in names}
@@ -141,22 +149,22 @@ def main() -> None:
             candidates = {"baseline": lambda: baseline.decide(queries_np)}
             for name, policy in policies.items():
                 candidates[name] = lambda policy=policy: policy.act(queries)
-            if n_queries <= args.torch_max_batch:
+            if n_queries <= args.torch_max_batch and not args.no_torch_path:
                 candidates["torch path"] = lambda: without_kernels(torch_only.act, queries)
             times = interleaved(candidates, repeat=args.repeat)
             zero = float((queries == 0).all(dim=1).float().mean())
             row = {"N": n_entries, "B": n_queries, "robots sensing nothing": f"{zero:.0%}",
                    "baseline (ms)": fmt_ms(times["baseline"])}
-            for name in MATCHERS:
+            for name in matchers:
                 row[f"{name} (ms)"] = fmt_ms(times[name])
                 row[f"{name} speed-up"] = f"{times['baseline'] / times[name]:.1f}x"
             row["torch path (ms)"] = fmt_ms(times.get("torch path"))
-            row["auto vs torch path"] = (f"{times['torch path'] / times['auto']:.1f}x" if "torch path" in times
-                                         else "-")
-            row["paths"] = ", ".join(f"{name}: {policies[name].path}" for name in MATCHERS)
+            row["auto vs torch path"] = (f"{times['torch path'] / times['auto']:.1f}x"
+                                         if "torch path" in times and "auto" in times else "-")
+            row["paths"] = ", ".join(f"{name}: {policies[name].path}" for name in matchers)
             rows.append(row)
             print(markdown_table([row]).splitlines()[-1], flush=True)
-            if variants and n_queries <= 300:
+            if variants and 30 <= n_queries <= 300:
                 vtimes = interleaved({name: (lambda p=p: p.act(queries)) for name, p in variants.items()},
                                      repeat=args.repeat)
                 for name, policy in variants.items():

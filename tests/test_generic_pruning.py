@@ -19,7 +19,8 @@ import torch
 
 from lazyq_torch import native
 from lazyq_torch.lazy.rule import bounds_of
-from lazyq_torch.matchers import FaissFlatMatcher, KernelMatcher, kernels, make_matcher
+from lazyq_torch.matchers import FaissFlatMatcher, FaissIVFMatcher, KernelMatcher, kernels, make_matcher
+from lazyq_torch.matchers.base import MatcherCapabilities
 from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 from lazyq_torch.memory import LazyMemory, explore
 from lazyq_torch.policies import LazyQPolicy, RandomPolicy
@@ -148,6 +149,32 @@ def test_pruned_act_chooses_what_decide_chooses(memory_kind, set_size, team_memo
         queries = queries.roll(1, dims=0)
 
 
+def test_pruned_act_with_tied_sets_equals_decide():
+    """Half the memory is two entries repeated (the same situation, two actions) with mixed
+    utilities, and the robots sense nothing: every similar set is a random draw among the copies
+    of its action, so the bounds, and which action wins, depend on the tie keys of each searched
+    row (its row number b K + j in decide's call and decide's seeds), in both implementations of
+    the pruned act."""
+    g = torch.Generator().manual_seed(2)
+    memory = toy_memory(2, n=400)
+    situations_ = memory.situations.clone()
+    actions = memory.actions.clone()
+    situations_[:200], actions[:100], actions[100:200] = 0.0, memory.actions[0], memory.actions[1]
+    draw = torch.rand(400, generator=g)
+    utilities = torch.where(draw < 0.12, 1, torch.where(draw < 0.5, -1, 0)).to(torch.int8)
+    memory = LazyMemory(situations=situations_, actions=actions, next_situations=situations_, utilities=utilities)
+    queries = torch.cat([torch.zeros(30, 2), torch.rand(10, 2, generator=g)])
+    for glue in ("numpy", "torch"):
+        make = partial(LazyQPolicy, memory, matcher="faiss_flat", set_size=3, seed=5)
+        acting, deciding = make(), make()
+        acting._prepare(torch.device("cpu"))
+        acting.backend.pruning.on_cpu = glue == "numpy"
+        for step in range(3):
+            acted = acting.act(queries)
+            assert torch.equal(acted, deciding.decide(queries)[0]), (glue, step)
+            assert len(set(map(tuple, acted[:30].tolist()))) == 2  # both repeated actions get chosen
+
+
 def toy_memory(seed: int, n: int = 240, dim: int = 2) -> LazyMemory:
     """Low-dimensional situations, 15% positive and 10% negative entries: keys of other entries
     often lie nearer than a candidate's own, so every case of the pruning's bound occurs."""
@@ -160,16 +187,21 @@ def toy_memory(seed: int, n: int = 240, dim: int = 2) -> LazyMemory:
                       utilities=utilities)
 
 
+@pytest.mark.parametrize("glue", ["numpy", "torch"])
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("set_size", [1, 2, 4])
-def test_pruned_act_on_toy_memories(seed, set_size):
+def test_pruned_act_on_toy_memories(seed, set_size, glue):
+    """Both implementations of the pruned act: numpy bookkeeping (CPU) and torch (any device,
+    forced here on CPU)."""
     memory = toy_memory(seed)
     make = partial(LazyQPolicy, memory, matcher="faiss_flat", set_size=set_size, action_weight=0.5, seed=seed)
     acting, deciding = make(), make()
+    acting._prepare(torch.device("cpu"))
+    assert acting.backend.pruning is not None and acting.backend.pruning.on_cpu
+    acting.backend.pruning.on_cpu = glue == "numpy"
     queries = torch.rand(64, 2, generator=torch.Generator().manual_seed(100 + seed))
     for step in range(3):
         assert torch.equal(acting.act(queries), deciding.decide(queries)[0]), (seed, set_size, step)
-        assert acting.backend.pruning is not None
         queries = queries.flip(0)
 
 
@@ -188,6 +220,12 @@ def test_pruning_upper_bounds_are_sound_and_cap_most_candidates(set_size, action
         sets = stages.sets(queries)
         true_bounds = bounds_of(stages.values, sets, stages.rule.aggregator)
         upper = pruning.upper_bounds(queries, sets.candidates, action_weight * sets.actions, sets.valid)
+        # the numpy bounds of act_on_cpu (the own distances: the situation search's)
+        own_distance = (queries[:, None, :] - stages.memory.situations[sets.candidates]).abs().sum(-1)
+        weighted = (action_weight * stages.memory.actions)[sets.candidates].numpy()
+        upper_np = torch.from_numpy(pruning._upper_bounds_np(queries, own_distance.numpy(), sets.candidates.numpy(),
+                                                             weighted, sets.valid.numpy()))
+        assert torch.equal(upper_np, upper.double())  # the same caps, away from the margin's edge
         violations += int((true_bounds > upper).sum())
         capped += int((upper == pruning.threshold).sum())
         total += upper.numel()
@@ -244,3 +282,84 @@ def test_compiled_pruned_choice_equals_the_full_decision(candidates, positive_sh
             queries = situations(30, seed=20 + step).reshape(-1, 32)
             assert torch.equal(acting.act(queries), deciding.decide(queries)[0]), (candidates, positive_share, step)
         assert acting.path == "compiled" and acting.backend.chooses_in_one_call(len(queries))
+
+
+FEW_ROBOT_MATCHERS = {
+    "faiss_flat": "faiss_flat",
+    "kernel": "kernel",
+    "cdist": "cdist",
+    # one probed list of ~6 entries: padded candidates (K = 10) and padded similar sets
+    "ivf_one_probe": partial(FaissIVFMatcher, nlist=100, nprobe=1, min_points_per_list=1),
+}
+
+
+@pytest.mark.parametrize("matcher", sorted(FEW_ROBOT_MATCHERS))
+@pytest.mark.parametrize("aggregator", ["min", "max"])
+def test_act_of_a_few_robots_equals_decide(matcher, aggregator, team_memory):
+    """One robot or a few (B K <= 64) on the generic path: ``act`` searches every similar set in
+    one call with numpy glue between the two searches; the actions, and both matchers'
+    generators, are ``decide``'s, with ties (robots sensing nothing) and, from an approximate
+    matcher, padded candidates and padded similar sets."""
+    make = partial(LazyQPolicy, team_memory, matcher=FEW_ROBOT_MATCHERS[matcher], aggregator=aggregator, seed=4,
+                   fused=False, action_weight=0.5)
+    acting, deciding, inspecting = make(), make(), make()
+    queries = situations(2, seed=8).reshape(-1, 32)
+    queries[::3] = 0.0  # sensing nothing: the zero situation, tied with many entries
+    assert torch.equal(acting.act(queries[:1]), deciding.decide(queries[:1])[0])
+    inspecting.decide(queries[:1])  # (its backend is made on first use)
+    assert acting.backend._few is not None and acting.path == "torch, generic"
+    padded = False
+    for step, batch in enumerate([1, 2, 6, 1, 3, 5, 1]):
+        robots = queries[step:step + batch]
+        assert torch.equal(acting.act(robots), deciding.decide(robots)[0]), (step, batch)
+        for mine, theirs in ((acting.backend.situation_matcher, deciding.backend.situation_matcher),
+                             (acting.backend.key_matcher, deciding.backend.key_matcher)):
+            assert torch.equal(mine.generator.get_state(), theirs.generator.get_state())
+        sets = inspecting.backend.sets(robots)
+        padded |= bool((sets.candidates < 0).any()) and bool((sets.similar < 0).any())
+    assert padded == (matcher == "ivf_one_probe")
+
+
+class HalfFoundFaiss(FaissFlatMatcher):
+    """FAISS flat as an approximate index that found only half of each odd row (the rest padded
+    with +inf / -1): padded candidates and padded similar sets in every call."""
+
+    @property
+    def capabilities(self) -> MatcherCapabilities:
+        return MatcherCapabilities(exact=False, metric="l1", engine="faiss", device="cpu")
+
+    def search(self, queries, k, generator=None, **kwargs):
+        distances, indices = super().search(queries, k, generator, **kwargs)
+        odd = torch.arange(indices.shape[0]) % 2 == 1
+        distances[odd, max(1, k // 2):] = float("inf")
+        indices[odd, max(1, k // 2):] = -1
+        return distances, indices
+
+
+@pytest.mark.parametrize("aggregator", ["min", "max"])
+def test_act_of_a_few_robots_ignores_padding_as_decide(aggregator, team_memory):
+    """Padded candidates never win and padded set entries never count, in ``act`` as in
+    ``decide``: entry 0 (what a padded index points at) is made the extreme value."""
+    utilities = team_memory.utilities.clone()
+    utilities[0] = -1 if aggregator == "min" else 1
+    memory = team_memory._replace(utilities=utilities)
+    # and a memory where entry 0's action (what a padded candidate proposes) has the only good
+    # sets: with a large action weight a set holds entries of the candidate's own action
+    lured = torch.arange(600) >= 590
+    actions = torch.where(lured[:, None], team_memory.actions[0], team_memory.actions)
+    lure = team_memory._replace(actions=actions, utilities=torch.where(lured | (torch.arange(600) == 0), 1, -1).to(torch.int8))
+    queries = situations(1, seed=3).reshape(-1, 32)
+    for memory, weight in ((memory, 1.0), (lure, 100.0)):
+        make = partial(LazyQPolicy, memory, matcher=HalfFoundFaiss, aggregator=aggregator, seed=1, action_weight=weight)
+        acting, deciding = make(), make()
+        for batch in (1, 2, 5, 6, 2):
+            assert torch.equal(acting.act(queries[:batch]), deciding.decide(queries[:batch])[0]), batch
+        assert acting.backend._few is not None
+
+
+def test_act_of_a_few_robots_refuses_what_decide_refuses(team_memory):
+    policy = LazyQPolicy(team_memory, matcher="faiss_flat", seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        policy.act(torch.full((1, 32), float("nan")))
+    with pytest.raises(ValueError, match="shape"):
+        policy.act(torch.zeros(1, 31))

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -90,6 +91,7 @@ class TorchStages:
         self.grid = None if rule.grid is None else rule.grid.to(memory.device, torch.float32)
         self.values: Optional[Tensor] = None
         self.pruning: Optional[PessimisticPruning] = None
+        self._few: Optional[tuple] = None  # _act_few's numpy views, where it applies
 
     @property
     def path(self) -> str:
@@ -98,6 +100,14 @@ class TorchStages:
     def set_values(self, values: Tensor) -> None:
         self.values = values
         self.pruning = PessimisticPruning.build(self.memory, self.rule, values, self.key_matcher, self.fused)
+        aggregation = builtin_aggregation(self.rule)
+        memory = self.memory
+        self._few = None
+        if (not self.fused and self.rule.candidates == "memory" and self.rule.order == "nearest"
+                and aggregation in ("min", "max") and memory.device.type == "cpu" and values.device.type == "cpu"
+                and values.ndim == 1 and values.is_floating_point()):
+            self._few = (memory.actions.detach().numpy(), self.weighted_actions.detach().numpy(),
+                         values.detach().numpy(), aggregation == "min")
 
     # ------------------------------------------------------------------ stages 2 and 3
     def situation_search(self, situations: Tensor, width: int) -> Tensor:
@@ -164,11 +174,51 @@ class TorchStages:
 
     def act(self, situations: Tensor) -> Tensor:
         require_finite(situations)
-        if self.pruning is None or situations.shape[0] * self.rule.width <= PessimisticPruning.MIN_ROWS:
+        if situations.shape[0] * self.rule.width <= PessimisticPruning.MIN_ROWS:  # every set in one call
+            if (self._few is not None and situations.device.type == "cpu" and not situations.requires_grad
+                    and situations.shape[0]):
+                return self._act_few(situations)
             return self.decide(situations)[0]
+        if self.pruning is None:
+            return self.decide(situations)[0]
+        if self.pruning.on_cpu and situations.device.type == "cpu" and not situations.requires_grad:
+            return self.pruning.act_on_cpu(self, situations)
         ids, actions, valid = self.candidates(situations)
         best = self.pruning.choose(self, situations, ids, actions, valid)
         return actions[torch.arange(best.shape[0], device=best.device), best]
+
+    def _act_few(self, situations: Tensor) -> Tensor:
+        """:func:`~lazyq_torch.lazy.rule.decide`'s actions for a few robots (B K <= 64) with the
+        generic searches, a ``min`` or ``max`` aggregation and the ``nearest`` order: the same two
+        searches in the same order (the same draws, the same keys bit for bit), the glue between
+        them in numpy, where a torch op costs microseconds, as much as a FAISS search of a row.
+
+        Args:
+            situations: (B, D) float32 on CPU, finite.
+
+        Returns:
+            actions (B, 2) float32, those of ``decide``.
+        """
+        actions, weighted, values, pessimistic = self._few
+        n_robots, width, k = situations.shape[0], self.rule.n_candidates, self.rule.set_size
+        ids = self.situation_matcher.search(situations, width)[1].numpy()  # (B, K), nearest first
+        padded = ids.min() < 0
+        own = np.maximum(ids, 0) if padded else ids  # padding proposes entry 0's action (clamp_min(0))
+        dim = situations.shape[1]
+        keys = np.empty((n_robots, width, dim + 2), np.float32)  # [s, w a_c], as sets' torch.cat
+        keys[:, :, :dim] = situations.numpy()[:, None, :]
+        keys[:, :, dim:] = weighted[own]
+        similar = self.key_matcher.search(torch.from_numpy(keys.reshape(n_robots * width, dim + 2)), k)[1].numpy()
+        if similar.min() < 0:  # padded set entries do not count (masked_min / masked_max)
+            set_values = values[np.maximum(similar, 0)]
+            set_values[similar < 0] = np.inf if pessimistic else -np.inf
+        else:
+            set_values = values[similar]
+        bounds = (set_values.min(axis=1) if pessimistic else set_values.max(axis=1)).reshape(n_robots, width)
+        if padded:
+            bounds[ids < 0] = -np.inf
+        best = bounds.argmax(axis=1)  # the first greatest bound: the nearest candidate (compare)
+        return torch.from_numpy(actions[own[np.arange(n_robots), best]])
 
 
 class PessimisticPruning:
@@ -182,8 +232,9 @@ class PessimisticPruning:
     fewer than k entries have a value above ``t``, or when the candidate's own entry (value
     ``<= t``, at key distance ``|s - s_c|_1``: its action term is 0) is nearer than the k-th
     nearest of the entries above ``t`` (the set then cannot consist of k of them). Distances for
-    these bounds are computed here in torch, factorised as ``|s - s_i|_1 + w |a_c - a_i|_1``, and
-    compared with a relative margin far above float32 rounding, so they only decide what to skip.
+    these bounds are computed here (numpy and ``torch.cdist`` on CPU, :meth:`act_on_cpu`; torch
+    elsewhere, :meth:`choose`), factorised as ``|s - s_i|_1 + w |a_c - a_i|_1``, and compared
+    with a relative margin far above float32 rounding, so they only decide what to skip.
     The similar sets searched are rows of the one call :func:`decide` would make (its tie seeds,
     drawn once, and row numbers ``b K + j``: :meth:`~lazyq_torch.matchers.Matcher.search`'s
     ``seeds`` / ``rows``), in three rounds: every robot's first candidate, then each robot's next
@@ -218,6 +269,14 @@ class PessimisticPruning:
         self.margin = 1e-4 + (memory.dim + 2) * 2.0**-22  # relative, >> float32 rounding of a sum
         # similar sets of k <= N entries are never padded: min is then a plain amin
         self.full_sets = rule.set_size <= len(memory)
+        # act_on_cpu's numpy views (a CPU memory and values)
+        self.on_cpu = memory.device.type == "cpu" and values.device.type == "cpu"
+        if self.on_cpu:
+            self._actions_np = memory.actions.detach().numpy()
+            self._weighted_np = (rule.action_weight * memory.actions).detach().numpy()
+            self._above_actions_np = self.above_actions.detach().numpy()
+            self._low_np = self.low.numpy()
+            self._values_np = values.detach().numpy()
 
     @classmethod
     def build(cls, memory: LazyMemory, rule: LazyRule, values: Optional[Tensor], key_matcher: Matcher,
@@ -255,6 +314,70 @@ class PessimisticPruning:
             surely = valid & self.low[own] & (own_distance * (1 + self.margin) < kth * (1 - self.margin))
         bounds = torch.where(surely, self.threshold, self.top)
         return bounds.masked_fill_(~valid, float("-inf"))
+
+    def act_on_cpu(self, stages: "TorchStages", situations: Tensor) -> Tensor:
+        """The chosen actions (B, 2) of situations (B, D) on CPU: the candidates and
+        :meth:`choose`'s rounds with their bookkeeping in numpy (where a small op costs a
+        fraction of a torch op's microseconds), the same searches in the same order with the same
+        seeds and rows, so the same actions as :meth:`choose` and ``decide``."""
+        B, K, k = situations.shape[0], self.rule.n_candidates, self.rule.set_size
+        matcher = stages.key_matcher
+        distances, ids = stages.situation_matcher.search(situations, K)  # (B, K), as candidates()
+        ids = ids.numpy()
+        valid = ids >= 0
+        own = np.maximum(ids, 0)
+        seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else None  # decide's one draw
+        queries = situations.numpy()
+        weighted = self._weighted_np[own]  # (B, K, 2): w a_c, bit for bit as w * actions
+        # a candidate's own key distance |s - s_c|_1 is its situation distance (action term 0)
+        upper = self._upper_bounds_np(situations, distances.numpy(), own, weighted, valid).reshape(-1)  # row b K + j
+        bounds = np.full(B * K, -np.inf)  # float64: every value exactly
+        pending = valid.reshape(-1).copy()
+        for quota in self.ROUNDS:
+            if quota is None:
+                chosen = pending & (upper > np.repeat(bounds.reshape(B, K).max(axis=1), K))
+            else:  # each robot's first `quota` pending candidates (nearest first) that could win
+                pending &= (upper.reshape(B, K) > bounds.reshape(B, K).max(axis=1, keepdims=True)).reshape(-1)
+                chosen = pending & (np.cumsum(pending.reshape(B, K), axis=1) <= quota).reshape(-1)
+            rows = np.flatnonzero(chosen)
+            if rows.size == 0:
+                break
+            keys = np.concatenate((queries[rows // K], weighted.reshape(-1, 2)[rows]), axis=1)
+            similar = matcher.search(torch.from_numpy(keys), k, seeds=seeds, rows=torch.from_numpy(rows))[1].numpy()
+            if self.full_sets:
+                bounds[rows] = self._values_np[similar].min(axis=1)
+            else:  # masked_min
+                set_values = self._values_np[np.maximum(similar, 0)]
+                set_values[similar < 0] = np.inf
+                bounds[rows] = set_values.min(axis=1)
+            pending[rows] = False
+        best = bounds.reshape(B, K).argmax(axis=1)
+        return torch.from_numpy(self._actions_np[own[np.arange(B), best]])
+
+    def _upper_bounds_np(self, situations: Tensor, own_distance: np.ndarray, own: np.ndarray, weighted: np.ndarray,
+                         valid: np.ndarray) -> np.ndarray:
+        """:meth:`upper_bounds` in numpy (float64 (B, K)), with the candidates' own distances
+        ``own_distance`` (B, K) given (the situation search's); its distances only decide what
+        to skip, with the margin far above the rounding of any summation order."""
+        B, K = own.shape
+        k = self.rule.set_size
+        if self.n_above < k:
+            surely = valid
+        else:
+            situation_part = torch.cdist(situations, self.above_situations, p=1.0).numpy()  # (B, P)
+            above_rotation, above_forward = self._above_actions_np[:, 0], self._above_actions_np[:, 1]
+            chunk = max(1, (4 * 2**20) // max(1, K * self.n_above))
+            kth = np.empty((B, K), np.float32)
+            for start in range(0, B, chunk):
+                stop = min(B, start + chunk)
+                total = np.abs(weighted[start:stop, :, 0, None] - above_rotation)  # (b, K, P) action part
+                total += np.abs(weighted[start:stop, :, 1, None] - above_forward)
+                total += situation_part[start:stop, None, :]
+                kth[start:stop] = np.partition(total, k - 1, axis=-1)[..., k - 1]
+            surely = valid & self._low_np[own] & (own_distance * (1 + self.margin) < kth * (1 - self.margin))
+        bounds = np.where(surely, self.threshold, self.top)
+        bounds[~valid] = -np.inf
+        return bounds
 
     def choose(self, stages: "TorchStages", situations: Tensor, ids: Tensor, actions: Tensor, valid: Tensor) -> Tensor:
         """(B,) the index of each robot's chosen candidate, as ``compare`` of the full bounds."""
