@@ -18,7 +18,6 @@ from torch import Tensor
 
 from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, row_numbers, select_ties_small
-from lazyq_torch.matchers.ties import draw_tie_seeds
 
 
 def import_faiss() -> Any:
@@ -150,20 +149,21 @@ class FaissFlatMatcher(_FaissMatcher):
         keys = self._stored_pointer
         if keys is None:
             keys = self._stored_pointer = faiss.swig_ptr(self._stored_keys())
-        array = queries.numpy()
+        queries_pointer = faiss.cast_integer_to_float_ptr(queries.data_ptr())
         if self.n_threads is None:
-            faiss.pairwise_extra_distances(self._dim, n_queries, faiss.swig_ptr(array), n_keys, keys,
-                                           faiss.METRIC_L1, 0, pointer)
+            faiss.pairwise_extra_distances(self._dim, n_queries, queries_pointer, n_keys, keys, faiss.METRIC_L1, 0,
+                                           pointer)
         else:
             with faiss_threads(self.n_threads):
-                faiss.pairwise_extra_distances(self._dim, n_queries, faiss.swig_ptr(array), n_keys, keys,
-                                               faiss.METRIC_L1, 0, pointer)
+                faiss.pairwise_extra_distances(self._dim, n_queries, queries_pointer, n_keys, keys, faiss.METRIC_L1,
+                                               0, pointer)
         # A query with a NaN or an infinity has no finite distance: the first key's tells.
         if not math.isfinite(buffer.item(0) if n_queries == 1 else buffer[:size:n_keys].sum()):
             self._scratch = scratch
             return None  # the general path's message (or its search of distances that overflowed)
-        if seeds is None and self.tie_break == "random":
-            seeds = draw_tie_seeds(self._generator if generator is None else generator, self._seed_buffer)
+        if seeds is None and self.tie_break == "random":  # draw_tie_seeds's one draw, inline
+            seeds = self._seed_buffer.random_(0, 2**32, generator=self._generator if generator is None
+                                              else generator).tolist()
         found = select_ties_small(lib, address, n_queries, n_keys, k, self.tie_break, seeds, rows.data_ptr())
         self._scratch = scratch
         return found
