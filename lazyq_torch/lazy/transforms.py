@@ -45,8 +45,10 @@ def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int,
         raise ValueError(f"situation dimension {D} is not a multiple of the ring's {n_sectors} sectors")
     if weights is None:
         weights = ring_weights(sigma, n_sectors, situations.device)
-    rings = situations.to(torch.float32).reshape(*situations.shape[:-1], D // n_sectors, n_sectors)
-    return (rings @ weights).reshape(situations.shape)
+    # one (rings, S) @ (S, S) product: what the batched matmul folds its batch into, in half the
+    # time of its dispatch (act's queries are blurred at every step)
+    rings = situations.to(torch.float32).reshape(-1, n_sectors)
+    return torch.mm(rings, weights).reshape(situations.shape)
 
 
 #: Readings of "each sensor measures the distance to the nearest target" (paper sections 3 and 6.2)

@@ -916,14 +916,24 @@ static void candidates_of(lq_workspace* w, int64_t u, const float* ds) {
         return;
     }
     if (w->a.grid) {  /* the K grid rows, each row's order by (key, index): all are at distance 0 */
+        uint64_t* sorted = w->sel_key;
         for (int64_t r = r0; r < r1; r++) {
             int64_t b = row_list[r];
-            tie_row t = tie_row_of(random, ha, hb, (uint64_t)(row0 + b));
-            for (int64_t g = 0; g < K; g++) {
-                tentry e = { 0.0f, g, random ? tie_key(t, g) : 0 };
-                tentry_insert(buf, 0, g, e);
+            int64_t* out = candidates + b * K;
+            if (!random) {  /* every key 0: index order */
+                for (int64_t g = 0; g < K; g++) out[g] = g;
+                continue;
             }
-            for (int64_t g = 0; g < K; g++) candidates[b * K + g] = buf[g].i;
+            tie_row t = tie_row_of(random, ha, hb, (uint64_t)(row0 + b));
+            /* by the keys' high halves alone (tie_key): mix32 is a bijection, so they differ for
+               distinct rows and order them as their whole keys do; one integer each */
+            for (int64_t g = 0; g < K; g++) {
+                uint64_t x = (uint64_t)mix32(t.a ^ (uint32_t)g) << 32 | (uint64_t)g;
+                int64_t j = g;
+                while (j > 0 && sorted[j - 1] > x) { sorted[j] = sorted[j - 1]; j--; }
+                sorted[j] = x;
+            }
+            for (int64_t g = 0; g < K; g++) out[g] = (int64_t)(uint32_t)sorted[g];
         }
         return;
     }
