@@ -254,6 +254,11 @@ class LazyQPolicy(Policy):
         # situations of this dimension go to the backend as they are (no slice, no transform)
         plain = self.situation_dim is None and self.rule.ring_smoothing == 0 and self.embedding is None
         self._plain_dim = self.memory.dim if plain else -1
+        # ... and those a ring blur is all there is to do to (its weights on the device, once)
+        blurred = self.situation_dim is None and self.rule.ring_smoothing > 0 and self.embedding is None
+        self._blurred_dim = self.memory.dim if blurred else -1
+        if blurred and (self._ring_weights is None or self._ring_weights.device != device):
+            self._ring_weights = ring_weights(self.rule.ring_smoothing, self.n_sectors, device)
         self._device = device
 
     @property
@@ -298,9 +303,14 @@ class LazyQPolicy(Policy):
         if isinstance(situations, torch.Tensor):
             check_device(situations, "situations")
         situations = torch.as_tensor(situations)
-        if (self._device == situations.device and situations.dtype == torch.float32 and situations.ndim >= 1
-                and situations.shape[-1] == self._plain_dim):  # the per-step case: nothing to convert
-            return self.backend.act(situations.reshape(-1, situations.shape[-1])).view(*situations.shape[:-1], 2)
+        if self._device == situations.device and situations.dtype == torch.float32 and situations.ndim >= 1:
+            width = situations.shape[-1]
+            if width == self._plain_dim:  # the per-step case: nothing to convert
+                return self.backend.act(situations.reshape(-1, width)).view(*situations.shape[:-1], 2)
+            if width == self._blurred_dim:  # the per-step case of a ring blur: _queries' one transform
+                queries = smooth_rings(situations.reshape(-1, width), self.rule.ring_smoothing, self.n_sectors,
+                                       self._ring_weights)
+                return self.backend.act(queries).view(*situations.shape[:-1], 2)
         queries = self._queries(situations)
         self._prepare(queries.device)
         return self.backend.act(queries).reshape(*situations.shape[:-1], 2)
