@@ -20,6 +20,7 @@ import torch
 from lazyq_torch import native
 from lazyq_torch.lazy.rule import bounds_of
 from lazyq_torch.matchers import FaissFlatMatcher, FaissIVFMatcher, KernelMatcher, kernels, make_matcher
+from lazyq_torch.lazy.backends import PessimisticPruning
 from lazyq_torch.matchers.base import MatcherCapabilities
 from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 from lazyq_torch.memory import LazyMemory, explore
@@ -355,6 +356,24 @@ def test_act_of_a_few_robots_ignores_padding_as_decide(aggregator, team_memory):
         for batch in (1, 2, 5, 6, 2):
             assert torch.equal(acting.act(queries[:batch]), deciding.decide(queries[:batch])[0]), batch
         assert acting.backend._few is not None
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_few_robots_among_many_entries_are_pruned_as_decide(seed, monkeypatch):
+    """From FEW_ROWS_WORK key components on (one robot at N = 10k), even a call of at most 64
+    similar sets takes the pruned act (here forced on toy memories): decide's actions."""
+    monkeypatch.setattr(PessimisticPruning, "FEW_ROWS_WORK", 0)
+    memory = toy_memory(seed)
+    make = partial(LazyQPolicy, memory, matcher="faiss_flat", set_size=2, action_weight=0.5, seed=seed)
+    acting, deciding = make(), make()
+    calls = []
+    acting._prepare(torch.device("cpu"))
+    original = acting.backend.pruning.act_on_cpu
+    monkeypatch.setattr(acting.backend.pruning, "act_on_cpu", lambda *args: calls.append(1) or original(*args))
+    queries = torch.rand(6, 2, generator=torch.Generator().manual_seed(seed))
+    for batch in (1, 2, 6, 1):
+        assert torch.equal(acting.act(queries[:batch]), deciding.decide(queries[:batch])[0]), batch
+    assert len(calls) == 4
 
 
 def test_act_of_a_few_robots_refuses_what_decide_refuses(team_memory):

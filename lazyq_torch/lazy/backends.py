@@ -174,14 +174,17 @@ class TorchStages:
 
     def act(self, situations: Tensor) -> Tensor:
         require_finite(situations)
-        if situations.shape[0] * self.rule.width <= PessimisticPruning.MIN_ROWS:  # every set in one call
-            if (self._few is not None and situations.device.type == "cpu" and not situations.requires_grad
-                    and situations.shape[0]):
+        n_rows = situations.shape[0] * self.rule.width
+        on_cpu = situations.device.type == "cpu" and not situations.requires_grad
+        pruned_on_cpu = self.pruning is not None and self.pruning.on_cpu and on_cpu
+        work = n_rows * len(self.memory) * (self.memory.dim + 2)  # key components the sets' search scans
+        if n_rows <= PessimisticPruning.MIN_ROWS and not (pruned_on_cpu and work >= PessimisticPruning.FEW_ROWS_WORK):
+            if self._few is not None and on_cpu and n_rows:  # every set in one call
                 return self._act_few(situations)
             return self.decide(situations)[0]
         if self.pruning is None:
             return self.decide(situations)[0]
-        if self.pruning.on_cpu and situations.device.type == "cpu" and not situations.requires_grad:
+        if pruned_on_cpu:
             return self.pruning.act_on_cpu(self, situations)
         ids, actions, valid = self.candidates(situations)
         best = self.pruning.choose(self, situations, ids, actions, valid)
@@ -252,6 +255,12 @@ class PessimisticPruning:
     MIN_ROWS = 64
     """Up to this many similar sets (B K) ``act`` searches them all in one call: the rounds'
     per-call costs would exceed what they skip."""
+
+    FEW_ROWS_WORK = 1 << 21
+    """From this many key components searched (B K N (D + 2)) on, even a call of at most
+    :attr:`MIN_ROWS` similar sets is pruned on CPU (:meth:`act_on_cpu`): each skipped set then
+    saves more than a round costs (one robot at N = 10k: 0.67 vs 0.82 ms; at N = 600 the one call
+    is 3x faster)."""
 
     MAX_ABOVE_SHARE = 0.25
     """Largest share of entries above the most common value for which pruning is used."""
