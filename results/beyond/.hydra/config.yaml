@@ -66,7 +66,7 @@ experiment:
       action_weight: 1.0
       situation_dim: null
     lazy_count:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
@@ -74,7 +74,7 @@ experiment:
       utility: count
       aggregation: mean
     lazy_dyna:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
@@ -83,7 +83,7 @@ experiment:
       discount: 0.9
       n_sweeps: 30
     lazy_dyna_count:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
@@ -93,7 +93,7 @@ experiment:
       discount: 0.9
       n_sweeps: 30
     lazy_dyna_pessimistic:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
@@ -103,7 +103,7 @@ experiment:
       discount: 0.9
       n_sweeps: 30
     lazy_advantage:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
@@ -115,7 +115,7 @@ experiment:
       baseline: situation
       baseline_size: 10
     lazy_grid:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
@@ -124,14 +124,14 @@ experiment:
       grid_rotations: 9
       grid_forwards: 3
     lazy_tiebreak:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
       situation_dim: null
       secondary: mean
     lazy_coherence:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
@@ -148,14 +148,14 @@ experiment:
       - 9
       - 10
     lazy_smooth:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
       situation_dim: null
       ring_smoothing: 2.0
     lazy_smooth_count:
-      _target_: lazyq_torch.policies.lazy_variants.VariantLazyQPolicy
+      _target_: lazyq_torch.policies.LazyQPolicy
       n_candidates: 10
       set_size: 5
       action_weight: 1.0
@@ -163,6 +163,26 @@ experiment:
       utility: count
       aggregation: mean
       ring_smoothing: 2.0
+    lazy_learned:
+      _target_: lazyq_torch.policies.LazyQPolicy
+      n_candidates: 10
+      set_size: 5
+      action_weight: 1.0
+      situation_dim: null
+      situation_transform:
+        _target_: lazyq_torch.lazy.learned.LearnedEmbedding
+        embedding: linear
+        objective: utility
+        embedding_dim: null
+        hidden_dim: 64
+        train_steps: 200
+        learning_rate: 0.01
+        weight_decay: 0.0
+        batch_size: 128
+        max_train_entries: 4000
+        discount: 0.5
+        scale: input
+        seed: 0
   fig11:
     memories:
       cooperative:

@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: results/beyond
+    dir: /tmp/beyond_run2/beyond
   sweep:
     dir: multirun/${experiment.name}
     subdir: ${hydra.job.override_dirname}
@@ -11,13 +11,20 @@ hydra:
     max_batch_size: null
     params: null
   help:
-    app_name: ${hydra.job.name}
-    header: '${hydra.help.app_name} is powered by Hydra.
+    app_name: lazyq
+    header: 'lazyq: lazy (memory-based) Q-learning for robot teams, Touzet''s CMOMMT
+      experiments.
+
+      `lazyq` runs the default job (random, center-of-gravity, A-CMOMMT side by side);
+
+      `lazyq experiment=fig9` (fig2, fig3, fig4, fig6_8, fig10, fig11, beyond) reproduces
+      a figure;
+
+      `lazyq -m ... aggregator=min,mean,max` sweeps; `lazyq --config-dir DIR` adds
+      your own configs.
 
       '
-    footer: 'Powered by Hydra (https://hydra.cc)
-
-      Use --hydra-help to view Hydra specific help
+    footer: 'Docs: README.md and docs/ of lazyq_torch. Hydra''s own flags: lazyq --hydra-help
 
       '
     template: '${hydra.help.header}
@@ -110,13 +117,13 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=results/beyond
+    - hydra.run.dir=/tmp/beyond_run2/beyond
     - hydra.mode=RUN
     task:
     - experiment=beyond
     - progress=false
   job:
-    name: app
+    name: lazyq
     chdir: false
     override_dirname: experiment=beyond,progress=false
     id: ???
@@ -134,22 +141,23 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/main
+    cwd: /tmp/wt
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/conf
-      schema: file
+    - path: lazyq_torch.conf
+      schema: pkg
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/beyond
+    output_dir: /tmp/beyond_run2/beyond
     choices:
       experiment: beyond
       memory@experiment.fig11.memories.collective: team
       memory@experiment.fig11.memories.cooperative: team
+      policy@experiment.variants.lazy_learned: lazy_learned
       policy@experiment.variants.lazy_smooth_count: lazy_smooth_count
       policy@experiment.variants.lazy_smooth: lazy_smooth
       policy@experiment.variants.lazy_coherence: lazy_coherence
