@@ -104,34 +104,44 @@ static inline float key_distance(const float* ds, const float* Y0, const float* 
     return (ds[i] + fabsf(x0 - Y0[i])) + fabsf(x1 - Y1[i]);
 }
 
-static inline int64_t compress_lanes(int32_t* out, lanemask m, int64_t base);
-/* Largest n for key_topw's branch-free gathering (it compresses every block: a cost per entry
-   that larger memories do not repay) */
-#define COMPRESS_MAX_ENTRIES 1024
+/* Largest n for key_topw's two passes (one bit per block of the first in a 64-bit word; larger
+   memories scan in one pass) */
+#define TWO_PASS_MAX_ENTRIES (64 * LANES)
 
 /* Canonical top-w, among the entries whose key distance (ds_i + |x0 - Y0_i|) + |x1 - Y1_i| is
    below admit, of the n entries (ds: their situation distances, Y0, Y1: their weighted actions):
    ascending by (distance, index), padded with (+inf, -1). ds, Y0 and Y1 are aligned (ALIGNED) and
    readable up to a multiple of LANES (lanes past n are ignored). few: the bound is tight (few
-   entries below it); pass: room for n + LANES entry indices. */
+   entries below it). */
 static void key_topw(const float* ds, const float* Y0, const float* Y1, int64_t n, float x0, float x1,
-                     int64_t w, float admit, int few, float* out_d, int64_t* out_i, int32_t* pass) {
+                     int64_t w, float admit, int few, float* out_d, int64_t* out_i) {
     ds = ALIGNED(ds); Y0 = ALIGNED(Y0); Y1 = ALIGNED(Y1);
     vec vx0 = VSET1(x0), vx1 = VSET1(x1);
-    if (w <= SL && few && admit < INFINITY && n <= COMPRESS_MAX_ENTRIES) {
-        /* few entries below a tight bound (e.g. the pair's neighbours' in a small memory): gather
-           them without branches (a branch per block that holds one mispredicts about as often
-           as it is taken), then merge them in index order (the sorted list's rule) */
-        int64_t count = 0;
-        for (int64_t base = 0; base < n; base += LANES) {
+    if (w <= SL && few && admit < INFINITY && n <= TWO_PASS_MAX_ENTRIES) {
+        /* few entries below a tight bound (e.g. the pair's neighbours' in a small memory): first
+           every block's lanes below it, without a branch (one per block that holds such an entry
+           mispredicts about as often as it is taken), then those entries merged in index order
+           (the sorted list's rule) */
+        lanemask masks[TWO_PASS_MAX_ENTRIES / LANES];
+        uint64_t hit = 0;  /* the blocks with an entry below the bound */
+        for (int64_t block = 0, base = 0; base < n; base += LANES, block++) {
             vec v = VADD(VADD(VLOAD(ds + base), VABSDIFF(vx0, VLOAD(Y0 + base))), VABSDIFF(vx1, VLOAD(Y1 + base)));
-            count += compress_lanes(pass + count, VLESS(valid_lanes(base, n), v, admit), base);
+            lanemask m = VLESS(valid_lanes(base, n), v, admit);
+            masks[block] = m;
+            hit |= (uint64_t)(m != 0) << block;
         }
         float ld[SL]; int32_t li[SL];
         sl_init(ld, li);
-        for (int64_t j = 0; j < count; j++) {
-            int32_t i = pass[j];
-            sl_offer(ld, li, w, key_distance(ds, Y0, Y1, x0, x1, i), i);
+        while (hit) {
+            int block = __builtin_ctzll(hit);
+            hit &= hit - 1;
+            lanemask m = masks[block];
+            do {
+                int l = __builtin_ctz((unsigned)m);
+                m &= m - 1;
+                int32_t i = (int32_t)(block * LANES + l);
+                sl_offer(ld, li, w, key_distance(ds, Y0, Y1, x0, x1, i), i);
+            } while (m);
         }
         sl_finish(ld, li, w, out_d, out_i);
         return;
@@ -239,28 +249,6 @@ static inline int compress8(int32_t* out, __m256i x, unsigned m) {
     return __builtin_popcount(m);
 }
 #endif
-
-/* out[0..) = base + l for the lanes l of m, in order (out has room for LANES more); returns how many. */
-static inline int64_t compress_lanes(int32_t* out, lanemask m, int64_t base) {
-#if defined(LQ_SIMD_AVX512)
-    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
-    _mm512_mask_compressstoreu_epi32(out, m, _mm512_add_epi32(lane, _mm512_set1_epi32((int)base)));
-    return __builtin_popcount((unsigned)m);
-#elif defined(LQ_SIMD_AVX2)
-    const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    __m256i first = _mm256_add_epi32(lane, _mm256_set1_epi32((int)base));
-    int n = compress8(out, first, m & 0xFFu);
-    return n + compress8(out + n, _mm256_add_epi32(first, _mm256_set1_epi32(8)), (m >> 8) & 0xFFu);
-#else
-    int64_t n = 0;
-    while (m) {
-        int l = __builtin_ctz((unsigned)m);
-        m &= m - 1;
-        out[n++] = (int32_t)(base + l);
-    }
-    return n;
-#endif
-}
 
 /* Split the dense row v[0..n) at kth: the entries below it (values and indices) and those equal
    to it (indices), both in index order. */
@@ -486,7 +474,6 @@ typedef struct {
     uint32_t *tied, *hashes, *sel_id;
     uint64_t* sel_key;
     tentry* buf;
-    int32_t* pass;                      /* key_topw's entries below its bound (Np + LANES) */
     /* fixed candidates: the situation's top-wc as witnesses, by field (their situation
        distances wit_d, weighted actions wit_y0, wit_y1, utilities wit_u; padded to wcp, a
        multiple of LANES, with +inf distances and utilities) */
@@ -523,7 +510,7 @@ static void workspace_free(lq_workspace* w) {
     free(w->ds8); free(w->cd); free(w->ci);
     free(w->stamp); free(w->pair_of); free(w->pair_entry); free(w->slot_pair); free(w->slot_start); free(w->slot_list);
     free(w->sd); free(w->keyd); free(w->list_d); free(w->si); free(w->list_i);
-    free(w->tied); free(w->hashes); free(w->sel_id); free(w->sel_key); free(w->buf); free(w->pass);
+    free(w->tied); free(w->hashes); free(w->sel_id); free(w->sel_key); free(w->buf);
     free(w->wit_d); free(w->wit_y0); free(w->wit_y1); free(w->wit_u);
     free(w->pair_x0); free(w->pair_x1); free(w->pair_dw);
     free(w->level_count); free(w->level_value); free(w->level_y); free(w->pair_d); free(w->pair_i);
@@ -572,7 +559,6 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
     WS_ALLOC(w->tied, uint32_t, N); WS_ALLOC(w->hashes, uint32_t, 2 * N);
     WS_ALLOC(w->keyd, float, N); WS_ALLOC(w->stamp, int64_t, w->n_ids); WS_ALLOC(w->pair_of, int64_t, w->n_ids);
     WS_ALLOC(w->cd, float, wc); WS_ALLOC(w->ci, int64_t, wc); WS_ALLOC(w->sd, float, ws); WS_ALLOC(w->si, int64_t, ws);
-    WS_ALLOC(w->pass, int32_t, Np + LANES);
     w->wcp = (wc + LANES - 1) / LANES * LANES;
     if (w->fixed) {
         WS_ALLOC(w->wit_d, float, w->wcp); WS_ALLOC(w->wit_y0, float, w->wcp);
@@ -656,7 +642,7 @@ static void pair_scan(const lq_workspace* w, const float* ds, int64_t e, float* 
             if (v < admit) canonical_offer(sd, si, ws, v, i);
         }
     } else {
-        key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, neighbours != NULL, sd, si, w->pass);
+        key_topw(ds, Y0, Y1, N, x0, x1, ws, admit, neighbours != NULL, sd, si);
     }
 }
 
