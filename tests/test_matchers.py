@@ -578,3 +578,41 @@ def test_random_ties_follow_the_documented_keys():
     tied_order = keys[:, 2:].argsort(dim=1) + 2
     assert torch.equal(indices[:, 2:], tied_order[:, :3])
     assert torch.equal(indices[:, :2], torch.tensor([0, 1]).expand(50, 2))
+
+
+def test_boundary_selection_keeps_no_chunk_of_candidates_alive(monkeypatch):
+    """Rows sharing a wide tie list (every "nothing sensed" query of a memory) are ordered a chunk
+    at a time within max_bytes; only each row's k survive a chunk, not the (chunk, L) lists (a B =
+    100k x N = 200k search held ~14 GB when the kept k were views of the chunks)."""
+    import gc
+    import weakref
+
+    from lazyq_torch.matchers import ties
+
+    n_lists, width, k, n_rows = 3, 500, 4, 90
+    generator = torch.Generator().manual_seed(0)
+    distances = torch.zeros(n_lists, width)  # every candidate tied at distance 0
+    indices = torch.stack([torch.randperm(1000, generator=generator)[:width] for _ in range(n_lists)])
+    owner = torch.arange(n_rows) % n_lists
+    rows = torch.arange(n_rows)
+    seeds = ties.draw_tie_seeds(generator)
+    chunks: list[weakref.ref] = []
+    alive_at_each_chunk: list[int] = []
+    order_rows = ties.order_rows
+
+    def recording(d, i, *args):
+        gc.collect()
+        alive_at_each_chunk.append(sum(ref() is not None for ref in chunks))
+        out = order_rows(d, i, *args)
+        chunks.extend(weakref.ref(t) for t in out)
+        return out
+
+    monkeypatch.setattr(ties, "order_rows", recording)
+    max_bytes = 10 * ties._BYTES_PER_CANDIDATE * width  # 10 rows per chunk
+    got_d, got_i = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, max_bytes)
+    assert len(alive_at_each_chunk) == n_rows // 10
+    assert max(alive_at_each_chunk) <= 2  # at most the chunk just ordered, never the earlier ones
+    # and the same rows as one chunk of everything
+    monkeypatch.setattr(ties, "order_rows", order_rows)
+    want_d, want_i = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, 1 << 30)
+    assert torch.equal(got_d, want_d) and torch.equal(got_i, want_i) and got_i.shape == (n_rows, k)

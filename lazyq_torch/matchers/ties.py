@@ -242,8 +242,8 @@ def _select_at_boundary(
     for start in range(0, owner.numel(), chunk):
         lists = owner[start : start + chunk]
         chunk_d, chunk_i = order_rows(distances[lists], indices[lists], tie_break, seeds, rows[start : start + chunk])
-        out_d.append(chunk_d[:, :k])
-        out_i.append(chunk_i[:, :k])
+        out_d.append(chunk_d[:, :k].clone())  # a copy: a view would keep the whole (chunk, L) list alive
+        out_i.append(chunk_i[:, :k].clone())
     return torch.cat(out_d), torch.cat(out_i)
 
 
