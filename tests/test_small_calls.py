@@ -74,6 +74,78 @@ def test_the_c_flags_path_equals_the_torch_path(monkeypatch, tie_break, k):
     assert k == 1 or (fast[0][:, 1:] == fast[0][:, :-1]).any()  # the data did have ties to break
 
 
+def _select_ties_few(distances, width, tie_break, seeds, rows):
+    """C ``lq_select_ties_few`` as FAISS flat's small search calls it: "index" in one pass;
+    "random" first without the seeds (rows whose result needs no tie key), then with them (the
+    marked rows), and checked equal to one pass with the seeds given. Returns (status, d, i)."""
+    lib = kernels.library()
+    n_rows, n_keys = distances.shape
+    seed_buffer = torch.tensor(list(seeds), dtype=torch.int64)
+
+    def call(mode, out_d, out_i):
+        return lib.lq_select_ties_few(distances.data_ptr(), n_rows, n_keys, width, mode,
+                                      seed_buffer.data_ptr() if mode >= 2 else None, rows.data_ptr(),
+                                      out_d.data_ptr(), out_i.data_ptr())
+
+    out_d, out_i = torch.empty(n_rows, width), torch.empty((n_rows, width), dtype=torch.int64)
+    if tie_break == "index":
+        return call(0, out_d, out_i), out_d, out_i
+    status = call(1, out_d, out_i)
+    if status > 0:
+        assert 0 < status <= n_rows and int((out_i[:, 0] == -2).sum()) == status  # the rows it marked
+        status = call(2, out_d, out_i)
+    given_d, given_i = torch.empty(n_rows, width), torch.empty((n_rows, width), dtype=torch.int64)
+    given = call(3, given_d, given_i)
+    assert given == min(status, 0)
+    if status == 0:
+        assert torch.equal(given_d, out_d) and torch.equal(given_i, out_i)
+    return status, out_d, out_i
+
+
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+@pytest.mark.parametrize("data", ["few values", "continuous", "inner ties", "with infinities"])
+@pytest.mark.parametrize("width", [1, 4, 10, 31, 32, 40])
+def test_select_ties_few_is_select_ties(tie_break, data, width):
+    """FAISS flat's small tie selection (the top width + 1 by one pass, the tie rule only where
+    the result depends on it) == lq_select_ties, row for row: ties inside the first width, at
+    the width-th distance, none, +inf distances (overflow), rows of fewer keys than width + 1,
+    widths past its sorted list (32)."""
+    g = torch.Generator().manual_seed(width * 7 + len(data))
+    for n_keys in (1, width, width + 1, 45, 600):
+        n_rows = 9
+        if data == "few values":
+            distances = torch.randint(0, 4, (n_rows, n_keys), generator=g).float()
+        elif data == "continuous":
+            distances = torch.rand(n_rows, n_keys, generator=g) * 10
+        elif data == "inner ties":  # equal pairs among the nearest, none at the width-th
+            distances = torch.rand(n_rows, n_keys, generator=g) + 1
+            distances[:, ::5] = 0.5
+            distances[:, 1::7] = 0.25
+        else:
+            distances = torch.randint(0, 50, (n_rows, n_keys), generator=g).float()
+            distances[torch.rand(n_rows, n_keys, generator=g) < 0.3] = float("inf")
+            distances[:, 0] = torch.rand(n_rows, generator=g)  # a finite first distance
+        rows = torch.randint(0, 1000, (n_rows,), generator=g)
+        seeds = tuple(int(x) for x in torch.randint(0, 2**32, (2,), generator=g))
+        reference = kernels.select_ties(distances.contiguous(), width, tie_break, seeds, rows)
+        status, out_d, out_i = _select_ties_few(distances.contiguous(), width, tie_break, seeds, rows)
+        assert status == 0 and torch.equal(out_d, reference[0]) and torch.equal(out_i, reference[1]), n_keys
+
+
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+@pytest.mark.parametrize("width", [3, 40])
+def test_select_ties_few_reports_what_is_not_finite(tie_break, width):
+    """A row whose first distance is not finite (a query with a NaN or an infinity) or with a
+    NaN anywhere: -2 (FAISS flat's small search then declines), before any seed is read."""
+    g = torch.Generator().manual_seed(width)
+    for row, column, value in [(0, 0, float("nan")), (2, 0, float("inf")), (1, 0, float("-inf")), (2, 37, float("nan")),
+                               (1, 59, float("nan")), (0, 16, float("nan"))]:
+        distances = torch.rand(3, 60, generator=g)
+        distances[:, 16:] += 10  # past the first 16, blocks the vector compare skips whole
+        distances[row, column] = value
+        assert _select_ties_few(distances, width, tie_break, (1, 2), torch.arange(3))[0] == -2, (row, column)
+
+
 def _general(matcher):
     """The matcher with its one-call small search declined (the general path), same state."""
     import copy
@@ -125,7 +197,7 @@ def test_small_searches_equal_the_general_path(name, tie_break, data):
                    else torch.rand(batch, 16, generator=g))
         if data == "tied" and step % 2:
             queries[0] = 0.0  # the "nothing sensed" query: hundreds of entries tied
-        k = [1, 4, 10, 15][step % 4]
+        k = [1, 4, 10, 15, 40][step % 5]  # 40: past the sorted lists
         taken += small._search_small(queries, k, torch.Generator().manual_seed(0), None, None) is not None
         a = small.search(queries, k)
         b = general.search(queries, k)
@@ -152,6 +224,35 @@ def test_small_searches_of_some_rows_equal_the_whole_call(name, data):
     part = matcher.search(queries[rows], 6, seeds=seeds, rows=rows)
     assert torch.equal(part[0], whole[0][rows]) and torch.equal(part[1], whole[1][rows])
     assert torch.equal(matcher.generator.get_state(), state)
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=(
+        "the cdist small call (the kernel's heap) pads a row whose every distance overflows with "
+        "-1, its general path (torch.cdist + the tie rule) returns indices at +inf")))
+    if name == "cdist" else name for name in sorted(SMALL_MATCHERS)])
+@pytest.mark.parametrize("tie_break", ["random", "index"])
+def test_small_searches_of_overflowing_distances_equal_the_general_path(name, tie_break):
+    """Finite keys and queries whose L1 distances overflow to +inf: at the first key (FAISS
+    flat's small search declines, drawing nothing: the general path searches) or at others only
+    (selected like any tie at +inf, here at the k-th distance)."""
+    g = torch.Generator().manual_seed(8)
+    keys = torch.rand(300, 8, generator=g)
+    keys[1::3, :4] = 3e38  # keys 1, 4, 7, ...
+    queries = torch.rand(6, 8, generator=g)
+    queries[1:4, :2] = -3e38  # every distance overflows
+    queries[4, 0] = 2e38  # only the distances to keys 1, 4, 7, ... overflow
+    small, general = SMALL_MATCHERS[name](tie_break=tie_break, seed=2), SMALL_MATCHERS[name](tie_break=tie_break, seed=2)
+    small.add(keys)
+    general.add(keys)
+    general = _general(general)
+    for batch, k in [(slice(0, 6), 5), (slice(1, 2), 3), (slice(0, 1), 7), (slice(1, 4), 120), (slice(4, 5), 20),
+                     (slice(4, 5), 250)]:
+        a = small.search(queries[batch].contiguous(), k)
+        b = general.search(queries[batch].contiguous(), k)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]), (batch, k)
+        assert torch.equal(small.generator.get_state(), general.generator.get_state())
+    assert bool(torch.isinf(a[0]).any()) == (k == 250)
 
 
 @pytest.mark.parametrize("name", sorted(SMALL_MATCHERS))

@@ -93,32 +93,6 @@ def row_numbers(n_rows: int) -> Tensor:
     return _ROW_NUMBERS
 
 
-def select_ties_small(lib: Any, distances: int, n_rows: int, n_keys: int, k: int, tie_break: str,
-                      seeds: TieSeeds | None, rows: int) -> tuple[Tensor, Tensor]:
-    """:func:`~lazyq_torch.matchers.kernels.select_ties` of a small call, by raw addresses: the
-    same C pass (``lq_select_ties``) and results, without its per-call Python (the outputs
-    allocated by numpy, a third cheaper than ``torch.empty`` here).
-
-    Args:
-        lib: :func:`~lazyq_torch.matchers.kernels.library`.
-        distances: the address of (n_rows, n_keys) float32 C-contiguous finite distances.
-        n_rows, n_keys, k: B, N and the width (>= 1; past N padded with ``+inf`` / ``-1``).
-        tie_break, seeds: the tie rule and, for ``"random"``, the call's seeds.
-        rows: the address of (n_rows,) int64, the rows' numbers in their call.
-
-    Returns:
-        distances (B, k) float32 and indices (B, k) int64, on CPU.
-    """
-    random = tie_break == "random"
-    seed_a, seed_b = seeds if random else (0, 0)
-    out_d = torch.from_numpy(np.empty((n_rows, k), np.float32))
-    out_i = torch.from_numpy(np.empty((n_rows, k), np.int64))
-    if lib.lq_select_ties(distances, n_rows, n_keys, k, int(random), seed_a, seed_b, rows, out_d.data_ptr(),
-                          out_i.data_ptr()) != 0:
-        raise MemoryError("lazyq_torch kernel lq_select_ties could not allocate its work buffers")
-    return out_d, out_i
-
-
 @dataclasses.dataclass(frozen=True)
 class MatcherCapabilities:
     """What a matcher's searches are, for consumers that choose their path from it (the lazy

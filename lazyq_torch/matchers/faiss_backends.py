@@ -8,7 +8,6 @@ its ``FLT_MAX`` padding is turned into ``+inf``.
 from __future__ import annotations
 
 import contextlib
-import math
 from collections.abc import Iterator
 from typing import Any
 
@@ -17,7 +16,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, row_numbers, select_ties_small
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, row_numbers
 
 
 def import_faiss() -> Any:
@@ -88,7 +87,6 @@ class FaissFlatMatcher(_FaissMatcher):
 
     def __init__(self, *, n_threads: int | None = None, tie_break: str = "random", seed: int = 0) -> None:
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
-        self._seed_buffer = torch.empty(2, dtype=torch.int64)
         self._keys: np.ndarray | None = None  # a numpy view of the index's key storage
         self._stored_pointer: Any = None  # its SWIG pointer
 
@@ -117,10 +115,12 @@ class FaissFlatMatcher(_FaissMatcher):
     def _search_small(self, queries, k, generator, seeds, rows):
         """A search of one dense block (B N <= :attr:`DENSE_BLOCK` distances: every per-step
         search, and the rows :class:`~lazyq_torch.lazy.backends.PessimisticPruning` asks for) in
-        three direct calls: FAISS's pairwise L1 distances (:meth:`_distances`'s), the call's seed
-        draw, the compiled tie selection. Exactly the general path's dense search of one block,
-        without its Python steps; None where it does not apply (the general path then checks,
-        raises or searches)."""
+        a few direct calls: FAISS's pairwise L1 distances (:meth:`_distances`'s) into a kept
+        buffer, then the compiled tie selection of a few rows (C ``lq_select_ties_few``: the
+        rows whose result does not depend on the tie keys before the call's seed draw, the
+        others after it, so that a query refused for a non-finite distance draws nothing).
+        Exactly the general path's dense search of one block, without its Python steps; None
+        where it does not apply (the general path then checks, raises or searches)."""
         if not (type(queries) is Tensor and type(k) is int and 1 <= k <= self._ntotal
                 and queries.dtype == torch.float32 and queries.ndim == 2 and queries.is_cpu
                 and queries.shape[1] == self._dim and queries.is_contiguous() and not queries.requires_grad
@@ -139,13 +139,15 @@ class FaissFlatMatcher(_FaissMatcher):
         if lib is None:
             return None
         faiss = self._faiss
-        # A distance buffer kept between calls (taken out while in use: dict.pop is atomic, so a
-        # search in another thread allocates its own instead of sharing it).
+        # The distance buffer and the seed buffer, kept between calls (taken out while in use:
+        # dict.pop is atomic, so a search in another thread allocates its own instead of sharing).
         scratch = self.__dict__.pop("_scratch", None)
         if scratch is None or scratch[0].shape[0] < size:
             buffer = np.empty(max(size, 4096), np.float32)
-            scratch = (buffer, faiss.swig_ptr(buffer), torch.from_numpy(buffer).data_ptr())
-        buffer, pointer, address = scratch
+            seed_buffer = torch.empty(2, dtype=torch.int64)
+            scratch = (buffer, faiss.swig_ptr(buffer), torch.from_numpy(buffer).data_ptr(), seed_buffer,
+                       seed_buffer.data_ptr(), seed_buffer.numpy())
+        buffer, pointer, address, seed_buffer, seed_address, seed_values = scratch
         keys = self._stored_pointer
         if keys is None:
             keys = self._stored_pointer = faiss.swig_ptr(self._stored_keys())
@@ -157,16 +159,29 @@ class FaissFlatMatcher(_FaissMatcher):
             with faiss_threads(self.n_threads):
                 faiss.pairwise_extra_distances(self._dim, n_queries, queries_pointer, n_keys, keys, faiss.METRIC_L1,
                                                0, pointer)
-        # A query with a NaN or an infinity has no finite distance: the first key's tells.
-        if not math.isfinite(buffer.item(0) if n_queries == 1 else buffer[:size:n_keys].sum()):
-            self._scratch = scratch
-            return None  # the general path's message (or its search of distances that overflowed)
-        if seeds is None and self.tie_break == "random":  # draw_tie_seeds's one draw, inline
-            seeds = self._seed_buffer.random_(0, 2**32, generator=self._generator if generator is None
-                                              else generator).tolist()
-        found = select_ties_small(lib, address, n_queries, n_keys, k, self.tie_break, seeds, rows.data_ptr())
+        out_d = torch.from_numpy(np.empty((n_queries, k), np.float32))  # numpy's: cheaper than torch.empty
+        out_i = torch.from_numpy(np.empty((n_queries, k), np.int64))
+        out_d_address, out_i_address, rows_address = out_d.data_ptr(), out_i.data_ptr(), rows.data_ptr()
+        select = lib.lq_select_ties_few
+        if self.tie_break != "random":
+            status = select(address, n_queries, n_keys, k, 0, None, rows_address, out_d_address, out_i_address)
+        elif seeds is not None:
+            seed_values[0], seed_values[1] = seeds
+            status = select(address, n_queries, n_keys, k, 3, seed_address, rows_address, out_d_address,
+                            out_i_address)
+        else:
+            status = select(address, n_queries, n_keys, k, 1, None, rows_address, out_d_address, out_i_address)
+            if status >= 0:  # the call's one draw (draw_tie_seeds's), then the rows that need its keys
+                seed_buffer.random_(0, 2**32, generator=self._generator if generator is None else generator)
+                if status:
+                    status = select(address, n_queries, n_keys, k, 2, seed_address, rows_address, out_d_address,
+                                    out_i_address)
         self._scratch = scratch
-        return found
+        if status < 0:
+            if status == -2:  # a query with a NaN or an infinity (or distances that overflowed)
+                return None  # the general path's message (or its search)
+            raise MemoryError("lazyq_torch kernel lq_select_ties_few could not allocate its work buffers")
+        return out_d, out_i
 
     def _stored_keys(self) -> np.ndarray:
         """(N, D) a numpy view of the index's own key storage."""

@@ -91,6 +91,8 @@ def declare(lib: ctypes.CDLL) -> None:
     lib.lq_search_ties.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR, _I64, _I64, ctypes.c_uint32, ctypes.c_uint32,
                                    _PTR, _PTR, _PTR]
     lib.lq_search_ties.restype = _I64
+    lib.lq_select_ties_few.argtypes = [_PTR, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR]
+    lib.lq_select_ties_few.restype = _I64
 
 
 _LIBRARY = native.Library("lazyq_knn", [CSRC / "knn.c"], declare=declare, include_dirs=[CSRC],

@@ -810,3 +810,115 @@ int64_t lq_search_ties(const float* Q, int64_t nq, int64_t D, const float* P, in
     free(dense); free(scratch); free(sel); free(tied_at);
     return status;
 }
+
+/* ------------------------------------------------------------------ tie selection of a few rows
+   lq_select_ties's results for a small call, in (at most) two passes over each row's distances
+   and without the per-call Python around it:
+     mode 0 ("index"), 3 ("random", seeds given): every row resolved;
+     mode 1 ("random", before the call's seed draw): the rows whose result does not depend on
+       the tie keys resolved; each other row marked out_i[r w] = -2 and counted;
+     mode 2 ("random", after the draw): the rows marked by mode 1 resolved.
+   The draw comes between modes 1 and 2 so that a refused call (non-finite) draws nothing, as on
+   the general path. A row's first pass keeps its m = min(w + 1, n) smallest (distance, index)
+   (scan order: stable) by a sorted list and one vector compare per 16 distances; with no two
+   equal distances among the first min(w, n) and the (w + 1)-th above the w-th, those are the
+   result whatever the tie keys; ties among the first w only need their keys ordered; a tie at
+   the w-th distance takes select_row (every entry at that distance). seeds: int64 [2] (the
+   call's draw_tie_seeds, read in modes 2 and 3), rows: the rows' numbers in their call.
+   Returns the marked count (mode 1) or 0; -1 out of memory; -2 when a row's first distance is
+   not finite or a distance is NaN (the general path refuses such queries or searches the
+   overflowed distances itself; outputs then unspecified). */
+#define FEW_LIST 32
+
+typedef struct { float* scratch; tentry* sel; int64_t* tied_at; } few_work;
+
+static int few_work_get(few_work* wk, int64_t n) {
+    if (wk->sel) return 0;
+    char* block = (char*)malloc((sizeof(float) + sizeof(tentry) + sizeof(int64_t)) * (size_t)n);
+    if (!block) return -1;
+    wk->sel = (tentry*)block;
+    wk->tied_at = (int64_t*)(block + sizeof(tentry) * (size_t)n);
+    wk->scratch = (float*)(block + (sizeof(tentry) + sizeof(int64_t)) * (size_t)n);
+    return 0;
+}
+
+/* Row d's result into od / oi; t NULL: no tie keys yet (returns 1 where they are needed). */
+static int64_t few_row(const float* d, int64_t n, int64_t w, int random, const tie_row* t, few_work* wk,
+                       float* od, int64_t* oi) {
+    int64_t wn = w < n ? w : n, m = w < n ? w + 1 : n;
+    for (int64_t j = wn; j < w; j++) { od[j] = INFINITY; oi[j] = -1; }
+    if (wn == 0) return 0;
+    if (!isfinite(d[0])) return -2;
+    if (m > FEW_LIST) {  /* wide: select_row's passes (after a NaN check) */
+        for (int64_t i = 0; i < n; i++) if (d[i] != d[i]) return -2;
+        if (random && !t) return 1;
+        if (few_work_get(wk, n) != 0) return -1;
+        tie_row none = { 0, 0, 0 };
+        select_row(d, n, w, random, t ? *t : none, wk->scratch, wk->sel, wk->tied_at, od, oi);
+        return 0;
+    }
+    float td[FEW_LIST];
+    int64_t ti[FEW_LIST], i = 0;
+    for (; i < m; i++) {
+        float x = d[i];
+        if (x != x) return -2;
+        int64_t j = i;
+        while (j > 0 && x < td[j - 1]) { td[j] = td[j - 1]; ti[j] = ti[j - 1]; j--; }
+        td[j] = x; ti[j] = i;
+    }
+    for (; i < n; i += LANES) {
+        int64_t stop = i + LANES < n ? i + LANES : n;
+        if (stop - i == LANES) {
+            vec v = VLOAD(d + i);
+            if (VLESS_EQ((lanemask)0xFFFF, v, INFINITY) != (lanemask)0xFFFF) return -2;
+            if (!VLESS((lanemask)0xFFFF, v, td[m - 1])) continue;
+        }
+        for (int64_t q = i; q < stop; q++) {
+            float x = d[q];
+            if (x != x) return -2;
+            if (!(x < td[m - 1])) continue;
+            int64_t j = m - 1;
+            while (j > 0 && x < td[j - 1]) { td[j] = td[j - 1]; ti[j] = ti[j - 1]; j--; }
+            td[j] = x; ti[j] = q;
+        }
+    }
+    int inner = 0, boundary = random && m > wn && td[wn] == td[wn - 1];
+    for (int64_t j = 1; random && !inner && j < wn; j++) inner = td[j] == td[j - 1];
+    if (!inner && !boundary) {  /* by (distance, index): the result */
+        for (int64_t j = 0; j < wn; j++) { od[j] = td[j]; oi[j] = ti[j]; }
+        return 0;
+    }
+    if (!t) return 1;
+    if (boundary) {
+        if (few_work_get(wk, n) != 0) return -1;
+        select_row(d, n, w, 1, *t, wk->scratch, wk->sel, wk->tied_at, od, oi);
+        return 0;
+    }
+    tentry sel[FEW_LIST];  /* the first wn are the set; their order by (distance, key, index) */
+    for (int64_t j = 0; j < wn; j++) {
+        tentry e = { td[j], ti[j], tie_key(*t, ti[j]) };
+        tentry_insert(sel, 0, j, e);
+    }
+    for (int64_t j = 0; j < wn; j++) { od[j] = sel[j].d; oi[j] = sel[j].i; }
+    return 0;
+}
+
+int64_t lq_select_ties_few(const float* Dm, int64_t nq, int64_t n, int64_t w, int64_t mode, const int64_t* seeds,
+                           const int64_t* rows, float* out_d, int64_t* out_i) {
+    int random = mode != 0, keyed = mode >= 2;
+    uint32_t ha = 0, hb = 0;
+    if (keyed) { ha = seed_state((uint32_t)seeds[0]); hb = seed_state((uint32_t)seeds[1]); }
+    few_work wk = { NULL, NULL, NULL };
+    int64_t marked = 0, status = 0;
+    for (int64_t r = 0; r < nq && status >= 0; r++) {
+        float* od = out_d + r * w;
+        int64_t* oi = out_i + r * w;
+        if (mode == 2 && oi[0] != -2) continue;
+        tie_row t = tie_row_of(random, ha, hb, (uint64_t)rows[r]);
+        int64_t found = few_row(Dm + r * n, n, w, random, keyed ? &t : NULL, &wk, od, oi);
+        if (found < 0) status = found;
+        else if (found) { oi[0] = -2; marked++; }
+    }
+    free(wk.sel);
+    return status < 0 ? status : marked;
+}

@@ -23,6 +23,8 @@ int64_t lq_unique_rows(const float* X, int64_t n, int64_t d, int64_t* inverse, i
 int64_t lq_unique_rows_sorted(const float* X, int64_t n, int64_t d, int64_t* inverse, int64_t* first);
 int64_t lq_select_ties(const float* Dm, int64_t nq, int64_t n, int64_t w, int64_t random, uint32_t sa, uint32_t sb,
                        const int64_t* rows, float* out_d, int64_t* out_i);
+int64_t lq_select_ties_few(const float* Dm, int64_t nq, int64_t n, int64_t w, int64_t mode, const int64_t* seeds,
+                           const int64_t* rows, float* out_d, int64_t* out_i);
 int64_t lq_search_ties(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n, const uint64_t* cols,
                        int64_t k, int64_t random, uint32_t sa, uint32_t sb, const int64_t* rows, float* out_d,
                        int64_t* out_i);
