@@ -616,3 +616,28 @@ def test_boundary_selection_keeps_no_chunk_of_candidates_alive(monkeypatch):
     monkeypatch.setattr(ties, "order_rows", order_rows)
     want_d, want_i = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, 1 << 30)
     assert torch.equal(got_d, want_d) and torch.equal(got_i, want_i) and got_i.shape == (n_rows, k)
+
+
+@pytest.mark.skipif(not lazyq_torch.matchers.kernels.available(), reason="compiled kernels not built")
+@pytest.mark.parametrize("k", [1, 3, 10])
+def test_wide_tie_lists_selected_from_dense_rows_equal_the_sorted_lists(k):
+    """A list of at least 1/16 of the keys is selected by the compiled pass over dense rows (+inf
+    off the list): the same rows as each row sorting its own copy, padding and near entries too."""
+    from lazyq_torch.matchers import ties
+
+    generator = torch.Generator().manual_seed(k)
+    n_keys, width, n_lists, n_rows = 400, 60, 4, 50
+    indices = torch.stack([torch.randperm(n_keys, generator=generator)[:width] for _ in range(n_lists)])
+    distances = torch.full((n_lists, width), 2.0)  # the tied boundary
+    distances[:, : k // 2] = torch.rand(n_lists, k // 2, generator=generator)  # nearer entries, all kept
+    distances[1, -5:], indices[1, -5:] = float("inf"), -1  # a padded list
+    distances, order = distances.sort(dim=1, stable=True)
+    indices = indices.gather(1, order)
+    owner = torch.randint(0, n_lists, (n_rows,), generator=generator)
+    rows = torch.randperm(1000, generator=generator)[:n_rows]
+    seeds = ties.draw_tie_seeds(generator)
+    for max_bytes in (1 << 20, 4 * n_keys * 7):  # one chunk; chunks of 7 rows
+        dense = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, max_bytes, n_keys)
+        sorted_ = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, max_bytes)
+        assert torch.equal(dense[0], sorted_[0]) and torch.equal(dense[1], sorted_[1])
+    assert (dense[1] >= 0).all() and dense[1].shape == (n_rows, k)
