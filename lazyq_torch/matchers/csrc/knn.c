@@ -868,14 +868,21 @@ static int64_t few_row(const float* d, int64_t n, int64_t w, int random, const t
     }
     for (; i < n; i += LANES) {
         int64_t stop = i + LANES < n ? i + LANES : n;
-        if (stop - i == LANES) {
+        uint32_t hit;
+        if (stop - i == LANES) {  /* the lanes below the list's last (a superset of those that enter) */
             vec v = VLOAD(d + i);
             if (VLESS_EQ((lanemask)0xFFFF, v, INFINITY) != (lanemask)0xFFFF) return -2;
-            if (!VLESS((lanemask)0xFFFF, v, td[m - 1])) continue;
+            hit = (uint32_t)VLESS((lanemask)0xFFFF, v, td[m - 1]);
+        } else {
+            hit = 0;
+            for (int64_t q = i; q < stop; q++) {
+                if (d[q] != d[q]) return -2;
+                hit |= (uint32_t)(d[q] < td[m - 1]) << (q - i);
+            }
         }
-        for (int64_t q = i; q < stop; q++) {
+        for (; hit; hit &= hit - 1) {
+            int64_t q = i + __builtin_ctz(hit);
             float x = d[q];
-            if (x != x) return -2;
             if (!(x < td[m - 1])) continue;
             int64_t j = m - 1;
             while (j > 0 && x < td[j - 1]) { td[j] = td[j - 1]; ti[j] = ti[j - 1]; j--; }
