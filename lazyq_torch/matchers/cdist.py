@@ -273,8 +273,8 @@ class KernelMatcher(CdistMatcher):
     :func:`~lazyq_torch.matchers.kernels.reference_l1_distances`, rows canonical by (distance,
     index), ties then broken by the matcher contract. Several times faster than FAISS flat from
     N = 10k on (``benchmarks/README.md``). Where the kernel does not build (no C compiler,
-    ``LAZYQ_KERNELS=0``) it searches with ``torch.cdist`` (same neighbours up to the rounding of
-    the sums; the build failure is reported once as a ``RuntimeWarning``).
+    ``LAZYQ_KERNELS=0``) it searches with ``torch.cdist`` (whose CPU sums are the kernel's, see
+    :func:`cdist_sums_as_kernels`; the build failure is reported once as a ``RuntimeWarning``).
 
     Args:
         n_threads: threads of large calls (None: ``torch.get_num_threads()``).

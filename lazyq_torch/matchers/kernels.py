@@ -481,7 +481,8 @@ def reference_l1_distances(queries: Tensor, keys: Tensor) -> Tensor:
     """(B, N) float32 L1 distances summed in the kernels' order, with torch ops (any device).
 
     ``acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j|``: the specification the kernels are
-    tested against bit for bit (``torch.cdist`` sums in another order).
+    tested against bit for bit. Torch's CPU ``torch.cdist(p=1)`` sums each pair in this order too
+    (:func:`~lazyq_torch.matchers.cdist.cdist_sums_as_kernels` checks it); other devices need not.
     """
     queries = queries.to(torch.float32)
     keys = keys.to(torch.float32)
