@@ -252,3 +252,26 @@ def test_docstring_examples():
 
     failures, attempted = doctest.testmod(kernel_ivf)
     assert attempted > 0 and failures == 0
+
+
+@needs_kernels
+def test_sparse_expand_of_every_half_mask(monkeypatch):
+    # One list of 16 blocks of 16 keys in index order, 16 components: component j of block b has
+    # the nonzero lanes t = 16 b + j in its low half and 167 t + 89 (mod 256) in its high half, so
+    # each half of a 16-lane mask takes all 256 bit patterns; the values are all distinct.
+    t = torch.arange(256)
+    low, high = t, (167 * t + 89) % 256
+    bits = torch.arange(8)
+    masks = torch.cat([(low[:, None] >> bits) & 1, (high[:, None] >> bits) & 1], dim=1)  # (b 16 + j, lane)
+    nonzero = masks.view(16, 16, 16).permute(0, 2, 1).reshape(256, 16).bool()  # (key, component)
+    keys = (torch.arange(1, 257 * 16 + 1, dtype=torch.float32)[: 256 * 16].view(256, 16) / 64) * nonzero
+    queries = torch.rand((9, 16), generator=torch.Generator().manual_seed(0)) * 40
+    results = {}
+    for fraction in (0.0, 1.1):
+        monkeypatch.setattr(kernel_ivf, "SPARSE_MIN_ZERO_FRACTION", fraction)
+        matcher = raw_pair(1, 1, keys)
+        results[fraction] = matcher._search_raw(queries, 256)
+        assert matcher.sparse == (fraction == 0.0)
+    assert torch.equal(results[0.0][0], results[1.1][0]) and torch.equal(results[0.0][1], results[1.1][1])
+    exact = (queries[:, None, :] - keys[results[0.0][1]]).abs().sum(-1)
+    assert torch.allclose(results[0.0][0], exact)

@@ -7,12 +7,51 @@
 
 #define GROUP 8
 
+/* VEXPAND(m, p): the 16 lanes of a sparse key block's component, lane l = the next stored value
+   where bit l of m is set (p[number of set bits below l]), +0.0 where it is not. Every path reads
+   at most p[0..15], whatever m: V is padded with 16 floats for this over-read. */
 #if defined(LQ_SIMD_AVX512)
-/* A full load then an expand in registers: faster than the memory form (V is padded for the over-read). */
+/* A full load then an expand in registers: faster than the memory form. */
 #define VEXPAND(m, p) _mm512_maskz_expand_ps((__mmask16)(m), _mm512_loadu_ps(p))
-#else
+#elif defined(LQ_SIMD_AVX2)
+/* Each half of 8 lanes with mask b (its bits of m): a permute of the 8 floats from its first
+   value (the low half's at p, the high half's popcount(m & 0xFF) later, so p[0..15] at most),
+   lane l taking expand_index[b]'s byte l: the number of set bits of b below l, or 0x80 where bit l
+   is clear, whose sign (bytes sign-extended to 32 bits) then selects +0.0 for that lane. No
+   branch, no pdep (microcoded on Zen 1/2), no round trip through memory. */
+#define EXP_BIT(b, i) (((b) >> (i)) & 1u)
+#define EXP_RANK(b, l) (((l) > 0 ? EXP_BIT(b, 0) : 0u) + ((l) > 1 ? EXP_BIT(b, 1) : 0u) + ((l) > 2 ? EXP_BIT(b, 2) : 0u) + \
+                        ((l) > 3 ? EXP_BIT(b, 3) : 0u) + ((l) > 4 ? EXP_BIT(b, 4) : 0u) + ((l) > 5 ? EXP_BIT(b, 5) : 0u) + \
+                        ((l) > 6 ? EXP_BIT(b, 6) : 0u))
+#define EXP_BYTE(b, l) ((uint64_t)(EXP_BIT(b, l) ? EXP_RANK(b, l) : 0x80u) << (8 * (l)))
+#define EXP_ENTRY(b) (EXP_BYTE(b, 0) | EXP_BYTE(b, 1) | EXP_BYTE(b, 2) | EXP_BYTE(b, 3) | \
+                      EXP_BYTE(b, 4) | EXP_BYTE(b, 5) | EXP_BYTE(b, 6) | EXP_BYTE(b, 7))
+#define EXP_4(b) EXP_ENTRY(b), EXP_ENTRY((b) + 1u), EXP_ENTRY((b) + 2u), EXP_ENTRY((b) + 3u)
+#define EXP_16(b) EXP_4(b), EXP_4((b) + 4u), EXP_4((b) + 8u), EXP_4((b) + 12u)
+#define EXP_64(b) EXP_16(b), EXP_16((b) + 16u), EXP_16((b) + 32u), EXP_16((b) + 48u)
+static const uint64_t expand_index[256] = { EXP_64(0u), EXP_64(64u), EXP_64(128u), EXP_64(192u) };
+
+static inline __m256 expand8(unsigned b, const float* p) {
+    __m256i index = _mm256_cvtepi8_epi32(_mm_loadl_epi64((const __m128i*)(expand_index + b)));
+    __m256 moved = _mm256_permutevar8x32_ps(_mm256_loadu_ps(p), index);
+    return _mm256_blendv_ps(moved, _mm256_setzero_ps(), _mm256_castsi256_ps(index));
+}
+
 static inline vec VEXPAND(unsigned m, const float* p) {
-    float r[LANES]; int c = 0; for (int l = 0; l < LANES; l++) r[l] = (m >> l) & 1u ? p[c++] : 0.0f; return VLOAD(r);
+    vec r = { expand8(m & 0xFFu, p), expand8((m >> 8) & 0xFFu, p + __builtin_popcount(m & 0xFFu)) };
+    return r;
+}
+#else
+/* Lane by lane without a branch: p[c] is read whatever the bit (c <= l <= 15), then kept or not. */
+static inline vec VEXPAND(unsigned m, const float* p) {
+    float r[LANES]; unsigned c = 0;
+    for (int l = 0; l < LANES; l++) {
+        unsigned bit = (m >> l) & 1u;
+        float x = p[c];
+        r[l] = bit ? x : 0.0f;
+        c += bit;
+    }
+    return VLOAD(r);
 }
 #endif
 
