@@ -382,3 +382,40 @@ def test_act_of_a_few_robots_refuses_what_decide_refuses(team_memory):
         policy.act(torch.full((1, 32), float("nan")))
     with pytest.raises(ValueError, match="shape"):
         policy.act(torch.zeros(1, 31))
+
+
+@pytest.mark.parametrize("matcher", ["faiss_flat", "ivf_one_probe", "kernel"])
+def test_act_of_one_robot_equals_decide(matcher, team_memory):
+    """One robot's situation on CPU ((D,), (1, D), (1, 1, D)) takes ``TorchStages.act_one``:
+    ``decide``'s action, both generators as after ``decide``, a fresh tensor (not a view of the
+    memory), and a non-finite situation refused with ``act``'s message, nothing drawn (FAISS
+    flat's own refusal)."""
+    make = partial(LazyQPolicy, team_memory, matcher=FEW_ROBOT_MATCHERS[matcher], seed=2, fused=False)
+    acting, deciding = make(), make()
+    queries = situations(2, seed=4).reshape(-1, 32)
+    queries[::4] = 0.0  # ties
+    deciding.decide(queries[:1])
+    acting.act(queries[:1])
+    assert acting._one_dim == 32 and acting.backend.acts_on_one
+
+    def generators(policy):
+        return [m.generator.get_state() for m in (policy.backend.situation_matcher, policy.backend.key_matcher)]
+
+    for step in range(1, 12):
+        situation = queries[step:step + 1]
+        shape = [(1, 32), (32,), (1, 1, 32)][step % 3]
+        action = acting.act(situation.reshape(shape))
+        assert action.shape == shape[:-1] + (2,)
+        assert torch.equal(action.reshape(1, 2), deciding.decide(situation)[0]), step
+        assert all(torch.equal(a, b) for a, b in zip(generators(acting), generators(deciding)))
+    before = acting.memory.actions.clone()
+    acting.act(queries[1:2]).add_(100.0)
+    assert torch.equal(acting.memory.actions, before)
+    states = generators(acting)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        situation = queries[3:4].clone()
+        situation[0, 7] = bad
+        with pytest.raises(ValueError, match=r"^situations must be finite \(got NaN or inf\)$") as caught:
+            acting.act(situation)
+        assert caught.value.__context__ is None
+        assert all(torch.equal(a, b) for a, b in zip(generators(acting), states))

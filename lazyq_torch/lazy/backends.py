@@ -37,7 +37,7 @@ from lazyq_torch.lazy import rule as lazy_rule
 from lazyq_torch.lazy.candidates import grid_candidates
 from lazyq_torch.lazy.kernel import LazyKernel
 from lazyq_torch.lazy.rule import LazyRule, Sets
-from lazyq_torch.matchers import Matcher, kernels
+from lazyq_torch.matchers import FaissFlatMatcher, Matcher, kernels
 from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 from lazyq_torch.memory import LazyMemory
 from lazyq_torch.native import torch_threads
@@ -92,6 +92,7 @@ class TorchStages:
         self.values: Optional[Tensor] = None
         self.pruning: Optional[PessimisticPruning] = None
         self._few: Optional[tuple] = None  # _act_few's numpy views, where it applies
+        self._one: Optional[tuple] = None  # act_one's, where act of one robot on CPU takes _act_few
 
     @property
     def path(self) -> str:
@@ -108,6 +109,26 @@ class TorchStages:
                 and values.ndim == 1 and values.is_floating_point()):
             self._few = (memory.actions.detach().numpy(), self.weighted_actions.detach().numpy(),
                          values.detach().numpy(), aggregation == "min")
+        self._one = None
+        if self._few is not None:
+            width = self.rule.width
+            work = width * len(memory) * (memory.dim + 2)
+            pruned = self.pruning is not None and self.pruning.on_cpu
+            if 1 <= width <= PessimisticPruning.MIN_ROWS and not (pruned and work >= PessimisticPruning.FEW_ROWS_WORK):
+                # act's choice for one robot on CPU (the _act_few branch): act_one's tables, the
+                # values with the padded set entry's value appended (index -1: never counts)
+                actions, weighted, entry_values, pessimistic = self._few
+                pad = np.array([np.inf if pessimistic else -np.inf], entry_values.dtype)
+                # FAISS flat refuses a non-finite query before any draw (its small search, else its
+                # checks): act then raises require_finite's error, the generators as they were
+                checked = all(type(m) is FaissFlatMatcher for m in (self.situation_matcher, self.key_matcher))
+                self._one = (actions, weighted, np.concatenate((entry_values, pad)), pessimistic, checked,
+                             self.rule.n_candidates, self.rule.set_size, memory.dim)
+
+    @property
+    def acts_on_one(self) -> bool:
+        """Whether :meth:`act_one` applies (``act`` of one robot on CPU takes :meth:`_act_few`)."""
+        return self._one is not None
 
     # ------------------------------------------------------------------ stages 2 and 3
     def situation_search(self, situations: Tensor, width: int) -> Tensor:
@@ -189,6 +210,48 @@ class TorchStages:
         ids, actions, valid = self.candidates(situations)
         best = self.pruning.choose(self, situations, ids, actions, valid)
         return actions[torch.arange(best.shape[0], device=best.device), best]
+
+    def act_one(self, situation: Tensor) -> Tensor:
+        """``act`` of one robot: situation (1, D) float32, contiguous, on CPU, no gradient; only
+        where :attr:`acts_on_one`. :meth:`_act_few` for B = 1 (the same two searches, the same
+        keys bit for bit, the same draws), with its key buffer kept between calls, and the
+        finiteness check left to FAISS flat's own refusal (before any draw) where both matchers
+        are FAISS flat: the same error as ``act``'s (:func:`require_finite`).
+
+        Returns:
+            action (1, 2) float32, ``decide``'s.
+        """
+        actions, weighted, values, pessimistic, checked, width, k, dim = self._one
+        if not checked:
+            require_finite(situation)
+        try:
+            ids = self.situation_matcher.search(situation, width)[1].numpy()[0]  # (K,), nearest first
+        except ValueError as error:  # a non-finite situation (FAISS's message): act's error
+            failure = error
+        else:
+            failure = None
+        if failure is not None:
+            require_finite(situation)
+            raise failure
+        padded = ids.min() < 0
+        own = np.maximum(ids, 0) if padded else ids  # padding proposes entry 0's action (clamp_min(0))
+        # the key buffer and its tensor, taken out while in use (dict.pop is atomic: a call in
+        # another thread makes its own)
+        scratch = self.__dict__.pop("_one_keys", None)
+        if scratch is None:
+            buffer = np.empty((width, dim + 2), np.float32)
+            scratch = (buffer, torch.from_numpy(buffer))
+        keys, keys_tensor = scratch
+        keys[:, :dim] = situation.numpy()  # [s, w a_c], as sets' torch.cat
+        keys[:, dim:] = weighted[own]
+        similar = self.key_matcher.search(keys_tensor, k)[1].numpy()  # (K, k), -1: padding
+        self._one_keys = scratch
+        bounds = values[similar]  # a padded entry takes the appended value (masked_min / masked_max)
+        bounds = bounds.min(axis=1) if pessimistic else bounds.max(axis=1)
+        if padded:
+            bounds[ids < 0] = -np.inf
+        best = own[bounds.argmax()]  # the first greatest bound: the nearest candidate (compare)
+        return torch.from_numpy(actions[best:best + 1].copy())
 
     def _act_few(self, situations: Tensor) -> Tensor:
         """:func:`~lazyq_torch.lazy.rule.decide`'s actions for a few robots (B K <= 64) with the

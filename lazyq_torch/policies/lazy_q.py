@@ -191,6 +191,7 @@ class LazyQPolicy(Policy):
         self.backend: Optional[Union[CompiledStages, TorchStages]] = None
         self._ring_weights: Optional[torch.Tensor] = None
         self._device: Optional[torch.device] = None
+        self._one_dim = -1  # set by _prepare
 
     # ------------------------------------------------------------------ options, for reading
     n_candidates = property(lambda self: self.rule.n_candidates)
@@ -257,6 +258,9 @@ class LazyQPolicy(Policy):
         # ... and those a ring blur is all there is to do to (its weights on the device, once)
         blurred = self.situation_dim is None and self.rule.ring_smoothing > 0 and self.embedding is None
         self._blurred_dim = self.memory.dim if blurred else -1
+        # ... and one robot's situation on CPU that the torch stages' act_one decides
+        one = plain and device.type == "cpu" and isinstance(backend, TorchStages) and backend.acts_on_one
+        self._one_dim = self.memory.dim if one else -1
         if blurred and (self._ring_weights is None or self._ring_weights.device != device):
             self._ring_weights = ring_weights(self.rule.ring_smoothing, self.n_sectors, device)
         self._device = device
@@ -300,6 +304,12 @@ class LazyQPolicy(Policy):
     def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
         """Args: situations (..., D). Returns: actions (..., 2), normalised (what ``decide``
         chooses; on the compiled path in one call that also checks finiteness)."""
+        if (type(situations) is torch.Tensor and situations.numel() == self._one_dim and situations.is_cpu
+                and situations.dtype == torch.float32 and situations.ndim and situations.shape[-1] == self._one_dim
+                and situations.is_contiguous() and not situations.requires_grad):  # one robot, per step
+            if situations.ndim == 2:
+                return self.backend.act_one(situations)
+            return self.backend.act_one(situations.view(1, self._one_dim)).view(*situations.shape[:-1], 2)
         if isinstance(situations, torch.Tensor):
             check_device(situations, "situations")
         situations = torch.as_tensor(situations)
