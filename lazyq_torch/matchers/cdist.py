@@ -213,15 +213,14 @@ class CdistMatcher(Matcher):
                                           or rows.device.type != "cpu"))
                 or not kernels.available()):
             return None
-        drawn = None  # the generator and its state before the call's draw
         if seeds is None and self.tie_break == "random":
+            # the call's one draw, made by the kernel only once the queries are known finite (the
+            # general path refuses before its draw: so does this one)
             generator = self._generator if generator is None else generator
-            drawn = (generator, generator.get_state())  # 1 us, cheaper than a finiteness pass first
-            seeds = draw_tie_seeds(generator, self._seed_buffer)
+            buffer = self._seed_buffer
+            seeds = lambda: draw_tie_seeds(generator, buffer)  # noqa: E731
         found = kernels.search_ties(queries, packed, self._ntotal, k, columns, self.tie_break, seeds, rows)
-        if found is None:  # the general path refuses before its draw: so does this one
-            if drawn is not None:
-                drawn[0].set_state(drawn[1])
+        if found is None:
             raise ValueError(f"queries of shape {tuple(queries.shape)} contain NaN or infinite values")
         return found
 

@@ -768,8 +768,12 @@ int64_t lq_select_ties(const float* Dm, int64_t nq, int64_t n, int64_t w, int64_
    lq_l1_topk_cols (cols may be NULL), and each row whose k + 1 show a tie (lq_tie_flags' tests)
    again from its dense distances (lq_l1_dense: the same sums) by the tie rule (select_row);
    rows: the rows' numbers in the call (NULL: 0 .. nq - 1), sa, sb: its seeds. out (nq, k),
-   padded past n.
-   Returns 0, -1 out of memory, -2 for a non-finite query. */
+   padded past n. random: 0 "index", 1 "random" with the seeds, 2 "random" before the call's
+   seed draw (sa, sb unused): each row whose result needs the tie keys is marked
+   out_i[r k] = -2 and counted, the others resolved (with no tie among their k + 1 the keys
+   change nothing), so that a refused call (-2) has drawn nothing and the caller draws the seeds
+   only then, for a second call on the marked rows.
+   Returns 0 (random 0, 1) or the marked count (2), -1 out of memory, -2 for a non-finite query. */
 int64_t lq_search_ties(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n, const uint64_t* cols,
                        int64_t k, int64_t random, uint32_t sa, uint32_t sb, const int64_t* rows, float* out_d,
                        int64_t* out_i) {
@@ -780,7 +784,7 @@ int64_t lq_search_ties(const float* Q, int64_t nq, int64_t D, const float* P, in
     float td[SL * 8];
     int64_t ti[SL * 8];
     float* dense = NULL; tentry* sel = NULL; int64_t* tied_at = NULL; float* scratch = NULL;
-    int64_t status = 0;
+    int64_t status = 0, marked = 0;
     for (int64_t r0 = 0; r0 < nq && status == 0; r0 += 8) {
         int64_t G = nq - r0 < 8 ? nq - r0 : 8;
         if (lq_l1_topk_cols(Q + r0 * D, G, D, P, n, 0, nblocks, w, cols, td, ti) != 0) { status = -1; break; }
@@ -796,6 +800,7 @@ int64_t lq_search_ties(const float* Q, int64_t nq, int64_t D, const float* P, in
                 for (int64_t j = 0; j < k; j++) { od[j] = j < kk ? d[j] : INFINITY; oi[j] = j < kk ? ix[j] : -1; }
                 continue;
             }
+            if (random == 2) { oi[0] = -2; marked++; continue; }  /* its tie keys need the seeds: later */
             if (!dense) {
                 int64_t np_ = nblocks * LANES;
                 dense = (float*)malloc(sizeof(float) * np_); scratch = (float*)malloc(sizeof(float) * np_);
@@ -808,7 +813,7 @@ int64_t lq_search_ties(const float* Q, int64_t nq, int64_t D, const float* P, in
         }
     }
     free(dense); free(scratch); free(sel); free(tied_at);
-    return status;
+    return status < 0 ? status : marked;
 }
 
 /* ------------------------------------------------------------------ tie selection of a few rows
