@@ -337,45 +337,26 @@ def search_ties(queries: Tensor, packed: Tensor, n_keys: int, k: int, columns: O
     lib = library()
     n_rows = queries.shape[0]
     random = tie_break == "random"
-    if random and callable(seeds):
-        return _search_ties_deferred(lib, queries, packed, n_keys, k, columns, seeds, rows)
-    sa, sb = seeds if random else (0, 0)
+    deferred = random and callable(seeds)
+    sa, sb = seeds if random and not deferred else (0, 0)
     # numpy allocates a small output in a third less time than torch.empty (a per-step call)
     out_d = torch.from_numpy(np.empty((n_rows, k), np.float32))
     out_i = torch.from_numpy(np.empty((n_rows, k), np.int64))
     if rows is not None and (rows.dtype != torch.int64 or not rows.is_contiguous()):
         rows = rows.to(torch.int64).contiguous()
     status = lib.lq_search_ties(queries.data_ptr(), n_rows, queries.shape[1], packed.data_ptr(), n_keys,
-                                None if columns is None else columns.data_ptr(), k, int(random), sa, sb,
-                                None if rows is None else rows.data_ptr(), out_d.data_ptr(), out_i.data_ptr())
+                                None if columns is None else columns.data_ptr(), k, 2 if deferred else int(random),
+                                sa, sb, None if rows is None else rows.data_ptr(), out_d.data_ptr(), out_i.data_ptr())
     if status == -2:
         return None
-    native.check(status, "lq_search_ties")
-    return out_d, out_i
-
-
-def _search_ties_deferred(lib, queries: Tensor, packed: Tensor, n_keys: int, k: int, columns: Optional[Tensor],
-                          draw, rows: Optional[Tensor]) -> Optional[tuple[Tensor, Tensor]]:
-    """:func:`search_ties` with ``"random"`` ties and the seeds drawn by ``draw()`` between a
-    pass that resolves the rows needing no tie keys and a search of the others with the seeds."""
-    n_rows = queries.shape[0]
-    out_d = torch.from_numpy(np.empty((n_rows, k), np.float32))
-    out_i = torch.from_numpy(np.empty((n_rows, k), np.int64))
-    if rows is not None and (rows.dtype != torch.int64 or not rows.is_contiguous()):
-        rows = rows.to(torch.int64).contiguous()
-    cols = None if columns is None else columns.data_ptr()
-    marked = lib.lq_search_ties(queries.data_ptr(), n_rows, queries.shape[1], packed.data_ptr(), n_keys, cols, k, 2,
-                                0, 0, None if rows is None else rows.data_ptr(), out_d.data_ptr(), out_i.data_ptr())
-    if marked == -2:
-        return None
-    native.check(min(marked, 0), "lq_search_ties")
-    sa, sb = draw()
-    if marked:
-        again = (out_i[:, 0] == -2).nonzero().squeeze(1)
-        numbers = again if rows is None else rows[again]
-        found = search_ties(queries[again].contiguous(), packed, n_keys, k, columns, "random", (sa, sb),
-                            numbers.contiguous())
-        out_d[again], out_i[again] = found
+    native.check(min(status, 0), "lq_search_ties")
+    if deferred:  # the call's draw, then the rows marked for their tie keys (lq_search_ties mode 2)
+        drawn = seeds()
+        if status:
+            again = (out_i[:, 0] == -2).nonzero().squeeze(1)
+            numbers = again if rows is None else rows[again]
+            out_d[again], out_i[again] = search_ties(queries[again].contiguous(), packed, n_keys, k, columns,
+                                                     "random", drawn, numbers.contiguous())
     return out_d, out_i
 
 
