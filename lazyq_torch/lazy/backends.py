@@ -107,23 +107,24 @@ class TorchStages:
         if (not self.fused and self.rule.candidates == "memory" and self.rule.order == "nearest"
                 and aggregation in ("min", "max") and memory.device.type == "cpu" and values.device.type == "cpu"
                 and values.ndim == 1 and values.is_floating_point()):
+            # the values with the padded set entry's value appended (index -1: never counts, as
+            # masked_min / masked_max)
+            pessimistic = aggregation == "min"
+            entry_values = values.detach().numpy()
+            pad = np.array([np.inf if pessimistic else -np.inf], entry_values.dtype)
             self._few = (memory.actions.detach().numpy(), self.weighted_actions.detach().numpy(),
-                         values.detach().numpy(), aggregation == "min")
+                         np.concatenate((entry_values, pad)), pessimistic)
         self._one = None
         if self._few is not None:
             width = self.rule.width
             work = width * len(memory) * (memory.dim + 2)
             pruned = self.pruning is not None and self.pruning.on_cpu
             if 1 <= width <= PessimisticPruning.MIN_ROWS and not (pruned and work >= PessimisticPruning.FEW_ROWS_WORK):
-                # act's choice for one robot on CPU (the _act_few branch): act_one's tables, the
-                # values with the padded set entry's value appended (index -1: never counts)
-                actions, weighted, entry_values, pessimistic = self._few
-                pad = np.array([np.inf if pessimistic else -np.inf], entry_values.dtype)
+                # act's choice for one robot on CPU (the _act_few branch): act_one's tables.
                 # FAISS flat refuses a non-finite query before any draw (its small search, else its
                 # checks): act then raises require_finite's error, the generators as they were
                 checked = all(type(m) is FaissFlatMatcher for m in (self.situation_matcher, self.key_matcher))
-                self._one = (actions, weighted, np.concatenate((entry_values, pad)), pessimistic, checked,
-                             self.rule.n_candidates, self.rule.set_size, memory.dim)
+                self._one = (*self._few, checked, self.rule.n_candidates, self.rule.set_size, memory.dim)
 
     @property
     def acts_on_one(self) -> bool:
@@ -275,11 +276,7 @@ class TorchStages:
         keys[:, :, :dim] = situations.numpy()[:, None, :]
         keys[:, :, dim:] = weighted[own]
         similar = self.key_matcher.search(torch.from_numpy(keys.reshape(n_robots * width, dim + 2)), k)[1].numpy()
-        if similar.min() < 0:  # padded set entries do not count (masked_min / masked_max)
-            set_values = values[np.maximum(similar, 0)]
-            set_values[similar < 0] = np.inf if pessimistic else -np.inf
-        else:
-            set_values = values[similar]
+        set_values = values[similar]  # a padded entry (-1) takes the appended value: it never counts
         bounds = (set_values.min(axis=1) if pessimistic else set_values.max(axis=1)).reshape(n_robots, width)
         if padded:
             bounds[ids < 0] = -np.inf
