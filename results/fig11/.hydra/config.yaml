@@ -1,8 +1,8 @@
 seed: 0
 device: cpu
 n_threads: 1
-progress: auto
-tensorboard: true
+progress: false
+tensorboard: false
 derive_seed: true
 sim:
   _target_: lazyq_torch.sim.CMOMMT

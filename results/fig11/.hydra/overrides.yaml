@@ -1,1 +1,3 @@
 - experiment=fig11
+- tensorboard=false
+- progress=false

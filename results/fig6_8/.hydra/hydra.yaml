@@ -1,9 +1,9 @@
 hydra:
   run:
-    dir: /tmp/runs/fig6_8
+    dir: /tmp/plain_fig68
   sweep:
-    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}
+    dir: multirun/${experiment.name}
+    subdir: ${hydra.job.override_dirname}
   launcher:
     _target_: hydra._internal.core_plugins.basic_launcher.BasicLauncher
   sweeper:
@@ -11,13 +11,20 @@ hydra:
     max_batch_size: null
     params: null
   help:
-    app_name: ${hydra.job.name}
-    header: '${hydra.help.app_name} is powered by Hydra.
+    app_name: lazyq
+    header: 'lazyq: lazy (memory-based) Q-learning for robot teams, Touzet''s CMOMMT
+      experiments.
+
+      `lazyq` runs the default job (random, center-of-gravity, A-CMOMMT side by side);
+
+      `lazyq experiment=fig9` (fig2, fig3, fig4, fig6_8, fig10, fig11, beyond) reproduces
+      a figure;
+
+      `lazyq -m ... aggregator=min,mean,max` sweeps; `lazyq --config-dir DIR` adds
+      your own configs.
 
       '
-    footer: 'Powered by Hydra (https://hydra.cc)
-
-      Use --hydra-help to view Hydra specific help
+    footer: 'Docs: README.md and docs/ of lazyq_torch. Hydra''s own flags: lazyq --hydra-help
 
       '
     template: '${hydra.help.header}
@@ -110,14 +117,16 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/tmp/runs/fig6_8
+    - hydra.run.dir=/tmp/plain_fig68
     - hydra.mode=RUN
     task:
     - experiment=fig6_8
+    - tensorboard=false
+    - progress=false
   job:
-    name: app
+    name: lazyq
     chdir: false
-    override_dirname: experiment=fig6_8
+    override_dirname: experiment=fig6_8,progress=false,tensorboard=false
     id: ???
     num: ???
     config_name: config
@@ -127,22 +136,24 @@ hydra:
       override_dirname:
         kv_sep: '='
         item_sep: ','
-        exclude_keys: []
+        exclude_keys:
+        - hydra/launcher
+        - hydra.launcher.n_jobs
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/runs
+    cwd: /tmp
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/conf
-      schema: file
+    - path: lazyq_torch.conf
+      schema: pkg
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /tmp/runs/fig6_8
+    output_dir: /tmp/plain_fig68
     choices:
       experiment: fig6_8
       policy@experiment.policies.acmommt: acmommt

@@ -1,1 +1,3 @@
 - experiment=fig6_8
+- tensorboard=false
+- progress=false
