@@ -173,3 +173,54 @@ def test_seed_and_mask_together_are_refused():
     sim = CMOMMT(n_envs=2, **WORLD)
     with pytest.raises(ValueError, match="seed"):
         sim.reset(seed=1, mask=torch.tensor([True, False]))
+
+
+def test_a_random_policy_draws_afresh_in_the_environments_a_masked_reset_restarts(device, backend):
+    # p_change = 0 holds every robot's first action for the whole episode; the environments a
+    # masked reset restarts take the step's fresh draws (as every robot does at t = 0), the
+    # others keep theirs.
+    from lazyq_torch.policies import RandomPolicy
+
+    sim = CMOMMT(n_envs=3, device=device, **WORLD)
+    policy = RandomPolicy(p_change=0.0)
+    policy.reset()
+    situations = sim.reset()
+    first = policy.act(situations, sim).clone()
+    for _ in range(3):
+        situations = sim.step(first).situations
+        assert torch.equal(policy.act(situations, sim), first)
+    situations = sim.reset(mask=torch.tensor([False, True, False], device=device))
+    fresh = sim.agent_uniform(policy.stream, 3)
+    actions = policy.act(situations, sim)
+    assert torch.equal(actions[[0, 2]], first[[0, 2]])
+    assert torch.equal(actions[1, :, 0], 2.0 * fresh[1, :, 0] - 1.0) and torch.equal(actions[1, :, 1], fresh[1, :, 1])
+    assert not torch.equal(actions[1], first[1])
+    held = actions.clone()
+    situations = sim.step(held).situations
+    assert torch.equal(policy.act(situations, sim), held)  # held again until the next reset
+
+
+@pytest.mark.parametrize("name", ["center_of_gravity", "acmommt"])
+def test_baselines_wander_afresh_after_a_masked_reset_on_every_path(device, name):
+    # The compiled baselines take their wander step in the kernel, except at the first step
+    # after a masked reset (the torch RandomPolicy draws for the restarted environments): the
+    # actions equal the torch reference's through the reset.
+    from lazyq_torch.policies import ACMOMMTPolicy, CenterOfGravityPolicy
+
+    make = {"center_of_gravity": CenterOfGravityPolicy, "acmommt": ACMOMMTPolicy}[name]
+    world = dict(WORLD, n_robots=4, arena_radius=9.0)  # a wide arena: robots that sense nothing wander
+    sims = [CMOMMT(n_envs=4, device=device, **world) for _ in range(2)]
+    policies = [make(wander_p_change=0.0), make(wander_p_change=0.0)]
+    situations = [sim.reset() for sim in sims]
+    restarted = torch.tensor([True, False, True, False], device=device)
+    for step in range(12):
+        if step == 5:
+            situations = [sim.reset(mask=restarted) for sim in sims]
+            before = policies[0].wander._held.clone()
+        fast = policies[0].act(situations[0], sims[0])
+        reference = policies[1].act_torch(situations[1], sims[1])
+        assert torch.equal(fast, reference), step
+        if step == 5:  # some robot of a restarted environment wanders, with a new action
+            wanders = (fast == policies[0].wander._held).all(-1) & (fast != before).any(-1)
+            assert bool(wanders[restarted].any())
+        situations = [sim.step(fast).situations for sim in sims]

@@ -62,11 +62,13 @@ def _wander_step(situations: torch.Tensor, sim: CMOMMT,
     A :class:`RandomPolicy` with its default draws takes its step in the kernel: its draws
     ``sim.agent_uniform(stream, 3)`` from the hash state after (seed, stream, episode, t), and
     the actions it holds, None when it restarts (as :meth:`RandomPolicy.act` decides). Any other
-    wander policy acts in torch, and the kernel takes its actions as held ones that never change
-    (p_change -1).
+    wander policy, and a :class:`RandomPolicy` at the first step after a masked reset (some
+    environments draw afresh: :meth:`RandomPolicy.new_episodes`), acts in torch, and the kernel
+    takes its actions as held ones that never change (p_change -1).
     """
     E, R = sim.n_envs, sim.n_robots
-    if type(wander) is RandomPolicy and getattr(wander, "max_rotation", 1.0) == 1.0:
+    if (type(wander) is RandomPolicy and getattr(wander, "max_rotation", 1.0) == 1.0
+            and wander.new_episodes(sim) is None):
         held = wander._held
         if held is None or held.shape != (E, R, 2) or sim.t == 0:
             held = None
@@ -95,7 +97,7 @@ def _call(function, situations: torch.Tensor, sim: CMOMMT, per_robot: torch.Tens
     work = E * R * (M + R)
     native.run_parallel(task, E, 1 if work < _PARALLEL_WORK else native.n_threads())
     if in_kernel:
-        wander._held = wander_actions  # what its act would hold now
+        wander._hold(wander_actions, sim)  # what its act would hold now
     return actions
 
 

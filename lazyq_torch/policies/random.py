@@ -29,7 +29,9 @@ class RandomPolicy(Policy):
         seed: seed of the fallback ``torch.Generator`` used when no simulator is passed.
 
     With a simulator, draws come from ``sim.agent_uniform`` and are batch-independent like the
-    world's own; without one, from a seeded ``torch.Generator``.
+    world's own; without one, from a seeded ``torch.Generator``. Every robot draws afresh at the
+    first step of an episode: after a full reset (``sim.t == 0``) and, in the environments it
+    selected, after a masked one (:meth:`new_episodes`).
     """
 
     def __init__(self, p_change: float = 1.0, stream: int = STREAM_POLICY_BASE, seed: int = 0,
@@ -43,6 +45,7 @@ class RandomPolicy(Policy):
         self.stream = int(stream)
         self.seed = int(seed)
         self._held: Optional[torch.Tensor] = None
+        self._episodes: Optional[torch.Tensor] = None  # sim.env_episode when _held was set
         self._generator: Optional[torch.Generator] = None
 
     def __repr__(self) -> str:
@@ -51,7 +54,31 @@ class RandomPolicy(Policy):
         return f"RandomPolicy(p_change={self.p_change})"
 
     def reset(self) -> None:
-        self._held = None
+        self._held = self._episodes = None
+
+    def _hold(self, actions: torch.Tensor, sim: Optional[CMOMMT]) -> None:
+        """Hold ``actions``, drawn in the episodes ``sim.env_episode`` (None without a simulator)."""
+        self._held = actions
+        self._episodes = None if sim is None else sim.env_episode
+
+    def new_episodes(self, sim: Optional[CMOMMT]) -> Optional[torch.Tensor]:
+        """(E, R) bool: the robots of the environments that started an episode since the held
+        actions were drawn (a masked reset, :meth:`CMOMMT.reset` with ``mask``), which draw
+        afresh at this step; None when there are none.
+
+        The simulator replaces ``env_episode`` on every reset, so the usual step costs one
+        identity test.
+        """
+        episodes = self._episodes
+        if sim is None or episodes is None or episodes is sim.env_episode or self._held is None:
+            return None
+        if episodes.shape != sim.env_episode.shape or self._held.shape[:2] != (sim.n_envs, sim.n_robots):
+            return None
+        changed = episodes != sim.env_episode
+        if not bool(changed.any()):
+            self._episodes = sim.env_episode
+            return None
+        return changed[:, None].expand(sim.n_envs, sim.n_robots)
 
     def _draws(self, shape: torch.Size, device: torch.device, sim: Optional[CMOMMT]) -> torch.Tensor:
         if sim is not None and tuple(shape) == (sim.n_envs, sim.n_robots):
@@ -71,8 +98,12 @@ class RandomPolicy(Policy):
         fresh = torch.stack((rotation, draws[..., 1]), dim=-1)
         restart = self._held is None or self._held.shape != fresh.shape or (sim is not None and sim.t == 0)
         if restart:
-            self._held = fresh
+            held = fresh
         else:
             change = draws[..., 2] < self.p_change
-            self._held = torch.where(change[..., None], fresh, self._held)
-        return self._held
+            started = self.new_episodes(sim)
+            if started is not None:
+                change = change | started
+            held = torch.where(change[..., None], fresh, self._held)
+        self._hold(held, sim)
+        return held
