@@ -116,10 +116,14 @@ def test_rows_do_not_depend_on_the_batch_or_the_width(data):
 
 
 @needs_kernels
+@pytest.mark.parametrize("zero_columns", [False, True], ids=["mixed", "zero columns"])
 @pytest.mark.parametrize("nprobe", [3, 16])
-def test_sparse_and_dense_layouts_give_the_same_rows(monkeypatch, nprobe):
+def test_sparse_and_dense_layouts_give_the_same_rows(monkeypatch, nprobe, zero_columns):
     keys, queries = tied_data(2500, 60)
     keys[::5, 2] = -0.0  # a negative zero is a zero of the sparse layout
+    if zero_columns:  # components no key has (a ring no one senses): the sparse scan skips their expands
+        keys[:, 3:6] = 0.0
+        keys[::7, 1] = -0.0
     assert kernel_ivf.SPARSE_MIN_ZERO_FRACTION <= float((keys == 0).float().mean())
     results = {}
     for fraction in (0.0, 1.1):  # every layout sparse, then every layout dense

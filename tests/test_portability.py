@@ -69,6 +69,10 @@ add("topk_uniform_shifted_16", *kernels.l1_topk(uniform_queries + 1000, kernels.
 ivf = KernelIVFMatcher(nlist=8, nprobe=3, seed=0)
 ivf.add(dense)
 add("ivf", *ivf.search(queries, 7))
+sparse_ivf = KernelIVFMatcher(nlist=8, nprobe=3, seed=0)  # the sparse layout (most components zero)
+sparse_ivf.add(sparse)
+add("ivf_sparse", *sparse_ivf.search(queries, 7))
+assert sparse_ivf.sparse
 
 sim = CMOMMT(4, 6, 9, arena_radius=2.0, seed=3, p_turn=0.3)
 records = [sim.reset(seed=3)]
@@ -167,7 +171,7 @@ def test_every_simd_path_gives_the_same_results_bit_for_bit(tmp_path):
         built = sorted(p.name.split("_")[1] for p in (tmp_path / f"cache{i}").glob("lazyq_*.so"))
         assert built == ["cmommt", "decision", "hash", "ivf", "knn"], (name, built)  # its own builds, none shared
     reference = results[settings[0][0]]["hashes"]
-    assert len(reference) == 24  # every output above
+    assert len(reference) == 25  # every output above
     for name, result in results.items():
         differing = sorted(key for key in reference if result["hashes"].get(key) != reference[key])
         assert not differing, f"{name} differs from {settings[0][0]} in {differing}"

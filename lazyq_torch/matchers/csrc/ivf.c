@@ -6,6 +6,14 @@
 #include "lazyq_simd.h"
 
 #define GROUP 8
+/* Sparse blocks summed side by side: their accumulators and value pointers must stay in
+   registers: 8 zmm of the 32 on AVX-512, but on AVX2 (two ymm a vector, 16 registers) 8 blocks
+   spill them to the stack and 4 are 1.3x faster (dense blocks, without the pointers, are not). */
+#if defined(LQ_SIMD_AVX2)
+#define SPARSE_GROUP 4
+#else
+#define SPARSE_GROUP GROUP
+#endif
 
 /* VEXPAND(m, p): the 16 lanes of a sparse key block's component, lane l = the next stored value
    where bit l of m is set (p[number of set bits below l]), +0.0 where it is not. Every path reads
@@ -104,6 +112,16 @@ static inline __attribute__((always_inline)) void scan_group(
         for (int g = 0; g < G; g++) { mk[g] = M + blocks[g] * D; vp[g] = V + voff[blocks[g]]; }
         for (int64_t j = 0; j < D; j++) {
             vec qj = VSET1(q[j]);
+            unsigned any = 0;
+            for (int g = 0; g < G; g++) any |= mk[g][j];
+            if (!any) {
+                /* Component j is zero in every key of the G blocks (a ring a memory never senses,
+                   e.g. the robots ring of one-robot worlds): |q_j - 0| = |q_j| for every lane, the
+                   bits the expand of an empty mask gives, without the expands. */
+                vec zq = VABSDIFF(qj, VZERO());
+                for (int g = 0; g < G; g++) acc[g] = VADD(acc[g], zq);
+                continue;
+            }
             for (int g = 0; g < G; g++) {
                 unsigned m = mk[g][j];
                 acc[g] = VADD(acc[g], VABSDIFF(qj, VEXPAND(m, vp[g])));
@@ -188,8 +206,13 @@ static inline __attribute__((always_inline)) int64_t ivf_search(
         probe_top t = {out_d + r * w, out_i + r * w, keep, INFINITY, NO_INDEX};
         heap_init(t.hd, t.hi, w);
         int64_t i = 0;
-        for (; i + GROUP <= count; i += GROUP)
-            scan_group(GROUP, sparse, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t);
+        if (sparse) {
+            for (; i + SPARSE_GROUP <= count; i += SPARSE_GROUP)
+                scan_group(SPARSE_GROUP, 1, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t);
+        } else {
+            for (; i + GROUP <= count; i += GROUP)
+                scan_group(GROUP, 0, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t);
+        }
         if (i + 4 <= count) { scan_group(4, sparse, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t); i += 4; }
         if (i + 2 <= count) { scan_group(2, sparse, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t); i += 2; }
         if (i < count) scan_group(1, sparse, q, D, P, M, V, voff, blocks + i, valid + i, ids, &t);
