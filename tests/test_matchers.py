@@ -641,3 +641,40 @@ def test_wide_tie_lists_selected_from_dense_rows_equal_the_sorted_lists(k):
         sorted_ = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, max_bytes)
         assert torch.equal(dense[0], sorted_[0]) and torch.equal(dense[1], sorted_[1])
     assert (dense[1] >= 0).all() and dense[1].shape == (n_rows, k)
+
+
+@pytest.mark.skipif(not lazyq_torch.matchers.kernels.available(), reason="compiled kernels not built")
+def test_wide_tie_lists_from_dense_rows_stay_within_max_bytes(monkeypatch):
+    """Each chunk of the dense selection allocates its lists' dense rows, their gather in row
+    order and the lists' entries: together within max_bytes (each alone was, twice over not)."""
+    from lazyq_torch.matchers import kernels, ties
+
+    generator = torch.Generator().manual_seed(3)
+    n_keys, width, n_lists, n_rows, k = 600, 80, 40, 60, 3
+    indices = torch.stack([torch.randperm(n_keys, generator=generator)[:width] for _ in range(n_lists)])
+    distances = torch.full((n_lists, width), 1.0)
+    owner = torch.arange(n_rows) % n_lists  # up to one list per row in a chunk
+    rows = torch.arange(n_rows)
+    seeds = ties.draw_tie_seeds(generator)
+    chunk_bytes: list[int] = []
+    full, select = torch.full, kernels.select_ties
+
+    def recording_full(size, value, **kwargs):
+        out = full(size, value, **kwargs)
+        if len(size) == 2 and size[1] == n_keys:
+            chunk_bytes.append(out.numel() * out.element_size())  # a chunk's dense rows of its lists
+        return out
+
+    def recording_select(dense, *args):
+        lists = chunk_bytes[-1] // (4 * n_keys)
+        chunk_bytes[-1] += dense.numel() * dense.element_size() + 12 * width * lists
+        return select(dense, *args)
+
+    monkeypatch.setattr(torch, "full", recording_full)
+    monkeypatch.setattr(kernels, "select_ties", recording_select)
+    max_bytes = 10 * 4 * n_keys  # 10 dense rows
+    got = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, max_bytes, n_keys)
+    monkeypatch.undo()
+    assert len(chunk_bytes) > 1 and max(chunk_bytes) <= max_bytes
+    want = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, max_bytes)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])

@@ -228,8 +228,11 @@ def _select_dense(distances: Tensor, indices: Tensor, owner: Tensor, rows: Tenso
     list scattered into a dense row over every key, ``+inf`` off the list (every entry within the
     k-th distance is on it, and that distance is finite, so no ``+inf`` is selected), a chunk of
     rows within ``max_bytes`` at a time (:func:`~lazyq_torch.matchers.kernels.select_ties`: one
-    pass per row instead of a sort of the whole list by each row's keys; the same results)."""
-    chunk = max(1, max_bytes // (4 * ntotal))
+    pass per row instead of a sort of the whole list by each row's keys; the same results).
+
+    A chunk of c rows holds at most c lists' dense rows, their gather in row order (4 N bytes a
+    row each) and the lists' entries (12 L bytes a list): c (8 N + 12 L) <= ``max_bytes``."""
+    chunk = max(1, max_bytes // (8 * ntotal + 12 * distances.shape[1]))
     rows = rows.to(torch.int64).contiguous()
     out_d, out_i = [], []
     for start in range(0, owner.numel(), chunk):
