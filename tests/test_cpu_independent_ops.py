@@ -1,0 +1,94 @@
+"""Which torch float ops the default CPU paths of the paper's experiments still run.
+
+The committed `results/` reproduce bit for bit on one machine; across CPUs what can change them
+is a torch CPU kernel whose float results depend on the vector unit (a reduction whose
+accumulation order follows the vector width, a transcendental function approximated per ISA).
+The simulator, the baselines and the lazy-Q decision run in the compiled kernels (the same bits
+on every SIMD path: tests/test_portability.py), so a rollout of each policy the paper's figures
+use may leave torch only the ops below: exact elementwise arithmetic and selections, the
+performance metric's mean over steps (of the fractions k / M), and the cos / sin of the
+headings (torch's vectorised SLEEF functions: the same bits for every tensor layout on this
+AVX2 machine; not compared with an AVX-512 build). A new float op in these loops fails here, so
+its effect on reproducibility is decided, not inherited (the torch formulas of A-CMOMMT, for
+one, would bring sum, vector_norm and atan2).
+"""
+
+from __future__ import annotations
+
+import collections
+
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from lazyq_torch.aggregators import Aggregator
+from lazyq_torch.experiments.runner import rollout
+from lazyq_torch.matchers import kernels
+from lazyq_torch.memory import explore
+from lazyq_torch.policies import ACMOMMTPolicy, CenterOfGravityPolicy, LazyQPolicy, RandomPolicy
+from lazyq_torch.sim import CMOMMT
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="the compiled kernels are not built")
+
+# Exact in IEEE arithmetic whatever the vector width (or no arithmetic at all).
+EXACT = {
+    "add.Tensor", "sub.Tensor", "mul.Tensor", "div.Tensor", "neg.default", "abs.default", "sqrt.default",
+    "where.self", "clamp.Tensor", "clamp.default", "clamp_min.default", "clamp_max.default", "remainder.Scalar",
+    "remainder.Tensor", "lt.Scalar", "lt.Tensor", "le.Scalar", "le.Tensor", "gt.Scalar", "gt.Tensor", "ge.Scalar",
+    "ge.Tensor", "eq.Scalar", "eq.Tensor", "ne.Scalar", "ne.Tensor", "aminmax.default", "min.default",
+    "max.default", "isfinite.default", "isnan.default", "floor.default", "round.default",
+    # data movement and views
+    "copy_.default", "clone.default", "select.int", "slice.Tensor", "view.default", "alias.default",
+    "unsqueeze.default", "expand.default", "stack.default", "cat.default", "t.default", "transpose.int",
+    "detach.default", "lift_fresh.default", "_local_scalar_dense.default", "_to_copy.default", "index.Tensor",
+    "index_put_.default", "new_zeros.default", "new_empty.default", "empty_like.default", "zeros_like.default",
+    "fill_.Scalar", "contiguous.default", "reshape.default", "_unsafe_view.default", "repeat_interleave.self_int",
+}
+# Float ops kept on purpose (see the module docstring).
+KNOWN = {"cos.default", "sin.default", "mean.dim", "mean.default"}
+
+
+class FloatOps(TorchDispatchMode):
+    """Counts the ATen ops that take a floating-point tensor."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ops: collections.Counter = collections.Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        leaves = torch.utils._pytree.tree_leaves((args, kwargs))
+        if any(isinstance(a, torch.Tensor) and a.dtype.is_floating_point for a in leaves):
+            self.ops[str(func).removeprefix("aten.")] += 1
+        return out
+
+
+def _team_memory():
+    return explore(CMOMMT(2, 5, 10, arena_radius=3.0, seed=1), RandomPolicy(1.0), 60)
+
+
+def _policies():
+    memory = _team_memory()
+    return {
+        "random": lambda: RandomPolicy(0.05),
+        "center_of_gravity": CenterOfGravityPolicy,
+        "acmommt": ACMOMMTPolicy,
+        "lazy_q cooperative": lambda: LazyQPolicy(memory, matcher="auto", aggregator=Aggregator("min"),
+                                                  set_size=5, seed=0),
+        "lazy_q collective": lambda: LazyQPolicy(memory, matcher="auto", aggregator=Aggregator("min"),
+                                                 set_size=1, situation_dim=16, seed=0),
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_policies()))
+def test_rollouts_use_only_vector_width_independent_float_ops(name):
+    policy = _policies()[name]()
+    sim = CMOMMT(6, 5, 15, arena_radius=4.0, seed=2)
+    rollout(sim, policy, 3, seed=2)  # builds the kernels and the matcher's indexes outside the count
+    mode = FloatOps()
+    with mode:
+        result = rollout(sim, policy, 12, seed=2)
+    assert result.performance.shape == (6,)
+    used = set(mode.ops)
+    assert used - EXACT - KNOWN == set(), (name, sorted(used - EXACT - KNOWN))
+    assert {"cos.default", "sin.default"} <= used  # the census sees the simulator's torch ops
