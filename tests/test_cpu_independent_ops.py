@@ -10,7 +10,9 @@ performance metric's mean over steps (of the fractions k / M), and the cos / sin
 headings (torch's vectorised SLEEF functions: the same bits for every tensor layout on this
 AVX2 machine; not compared with an AVX-512 build). A new float op in these loops fails here, so
 its effect on reproducibility is decided, not inherited (the torch formulas of A-CMOMMT, for
-one, would bring sum, vector_norm and atan2).
+one, would bring sum, vector_norm and atan2). And the rollouts come out the same with torch's
+generic CPU kernels (``ATEN_CPU_CAPABILITY=default``) as with this machine's vectorised ones,
+which the kernels-off torch path does not (checked by hand: its digests differ).
 """
 
 from __future__ import annotations
@@ -92,3 +94,43 @@ def test_rollouts_use_only_vector_width_independent_float_ops(name):
     used = set(mode.ops)
     assert used - EXACT - KNOWN == set(), (name, sorted(used - EXACT - KNOWN))
     assert {"cos.default", "sin.default"} <= used  # the census sees the simulator's torch ops
+
+
+ROLLOUTS = """
+import hashlib, sys, torch
+sys.path.insert(0, {tests!r})
+import test_cpu_independent_ops as t
+from lazyq_torch.experiments.runner import rollout
+from lazyq_torch.sim import CMOMMT
+torch.set_num_threads(1)
+digest = hashlib.sha256()
+for name, make in sorted(t._policies().items()):
+    sim = CMOMMT(6, 5, 15, arena_radius=4.0, seed=2)
+    result = rollout(sim, make(), 40, seed=2, record_trajectories=True)
+    for tensor in (result.performance, result.robot_pos, result.target_pos):
+        digest.update(tensor.numpy().tobytes())
+print(torch.backends.cpu.get_cpu_capability(), digest.hexdigest())
+"""
+
+
+@pytest.mark.skipif(torch.backends.cpu.get_cpu_capability() == "DEFAULT", reason="no vector ISA to compare with")
+def test_rollouts_are_the_same_with_torch_s_generic_cpu_kernels():
+    """The same rollouts (performance and every position) with torch's CPU kernels built for
+    this machine's vector unit and with its generic ones (``ATEN_CPU_CAPABILITY=default``):
+    what the ops above leave to torch does not follow the vector unit, here at least."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = ROLLOUTS.format(tests=str(Path(__file__).parent))
+    outputs = {}
+    for capability in ("default", None):
+        env = {k: v for k, v in os.environ.items() if k != "ATEN_CPU_CAPABILITY"}
+        if capability:
+            env["ATEN_CPU_CAPABILITY"] = capability
+        run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+        assert run.returncode == 0, run.stderr[-2000:]
+        outputs[capability] = run.stdout.split()
+    assert outputs["default"][0] == "DEFAULT" and outputs[None][0] != "DEFAULT", outputs
+    assert outputs["default"][1] == outputs[None][1]
