@@ -11,7 +11,7 @@ headings (torch's vectorised SLEEF functions: the same bits for every tensor lay
 AVX2 machine; not compared with an AVX-512 build). A new float op in these loops fails here, so
 its effect on reproducibility is decided, not inherited (the torch formulas of A-CMOMMT, for
 one, would bring sum, vector_norm and atan2). And the rollouts come out the same with torch's
-generic CPU kernels (``ATEN_CPU_CAPABILITY=default``) as with this machine's vectorised ones,
+generic CPU kernels (``ATEN_CPU_CAPABILITY=default``) as with its AVX2 ones,
 which the kernels-off torch path does not (checked by hand: its digests differ).
 """
 
@@ -113,11 +113,13 @@ print(torch.backends.cpu.get_cpu_capability(), digest.hexdigest())
 """
 
 
-@pytest.mark.skipif(torch.backends.cpu.get_cpu_capability() == "DEFAULT", reason="no vector ISA to compare with")
+@pytest.mark.skipif(torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"),
+                    reason="torch's AVX2 CPU kernels do not run here")
 def test_rollouts_are_the_same_with_torch_s_generic_cpu_kernels():
-    """The same rollouts (performance and every position) with torch's CPU kernels built for
-    this machine's vector unit and with its generic ones (``ATEN_CPU_CAPABILITY=default``):
-    what the ops above leave to torch does not follow the vector unit, here at least."""
+    """The same rollouts (performance and every position) with torch's AVX2 CPU kernels
+    (``ATEN_CPU_CAPABILITY=avx2``, also on an AVX-512 machine) and with its generic ones
+    (``default``): what the ops above leave to torch does not follow the vector unit, here at
+    least (the kernels-off torch path's rollouts differ between the two)."""
     import os
     import subprocess
     import sys
@@ -125,12 +127,10 @@ def test_rollouts_are_the_same_with_torch_s_generic_cpu_kernels():
 
     script = ROLLOUTS.format(tests=str(Path(__file__).parent))
     outputs = {}
-    for capability in ("default", None):
-        env = {k: v for k, v in os.environ.items() if k != "ATEN_CPU_CAPABILITY"}
-        if capability:
-            env["ATEN_CPU_CAPABILITY"] = capability
+    for capability in ("default", "avx2"):
+        env = dict(os.environ, ATEN_CPU_CAPABILITY=capability)
         run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
         assert run.returncode == 0, run.stderr[-2000:]
         outputs[capability] = run.stdout.split()
-    assert outputs["default"][0] == "DEFAULT" and outputs[None][0] != "DEFAULT", outputs
-    assert outputs["default"][1] == outputs[None][1]
+    assert outputs["default"][0] == "DEFAULT" and outputs["avx2"][0] == "AVX2", outputs
+    assert outputs["default"][1] == outputs["avx2"][1]
