@@ -234,8 +234,7 @@ class TorchStages:
         if failure is not None:
             require_finite(situation)
             raise failure
-        padded = ids.min() < 0
-        own = np.maximum(ids, 0) if padded else ids  # padding proposes entry 0's action (clamp_min(0))
+        own = _proposing(ids)
         # the key buffer and its tensor, taken out while in use (dict.pop is atomic: a call in
         # another thread makes its own)
         scratch = self.__dict__.pop("_one_keys", None)
@@ -247,12 +246,8 @@ class TorchStages:
         keys[:, dim:] = weighted[own]
         similar = self.key_matcher.search(keys_tensor, k)[1].numpy()  # (K, k), -1: padding
         self._one_keys = scratch
-        bounds = values[similar]  # a padded entry takes the appended value (masked_min / masked_max)
-        bounds = bounds.min(axis=1) if pessimistic else bounds.max(axis=1)
-        if padded:
-            bounds[ids < 0] = -np.inf
-        best = own[bounds.argmax()]  # the first greatest bound: the nearest candidate (compare)
-        return torch.from_numpy(actions[best:best + 1].copy())
+        best = _chosen(ids[None], own[None], similar, values, pessimistic, padded=own is not ids)
+        return torch.from_numpy(actions[best])
 
     def _act_few(self, situations: Tensor) -> Tensor:
         """:func:`~lazyq_torch.lazy.rule.decide`'s actions for a few robots (B K <= 64) with the
@@ -269,19 +264,42 @@ class TorchStages:
         actions, weighted, values, pessimistic = self._few
         n_robots, width, k = situations.shape[0], self.rule.n_candidates, self.rule.set_size
         ids = self.situation_matcher.search(situations, width)[1].numpy()  # (B, K), nearest first
-        padded = ids.min() < 0
-        own = np.maximum(ids, 0) if padded else ids  # padding proposes entry 0's action (clamp_min(0))
+        own = _proposing(ids)
         dim = situations.shape[1]
         keys = np.empty((n_robots, width, dim + 2), np.float32)  # [s, w a_c], as sets' torch.cat
         keys[:, :, :dim] = situations.numpy()[:, None, :]
         keys[:, :, dim:] = weighted[own]
         similar = self.key_matcher.search(torch.from_numpy(keys.reshape(n_robots * width, dim + 2)), k)[1].numpy()
-        set_values = values[similar]  # a padded entry (-1) takes the appended value: it never counts
-        bounds = (set_values.min(axis=1) if pessimistic else set_values.max(axis=1)).reshape(n_robots, width)
-        if padded:
-            bounds[ids < 0] = -np.inf
-        best = bounds.argmax(axis=1)  # the first greatest bound: the nearest candidate (compare)
-        return torch.from_numpy(actions[own[np.arange(n_robots), best]])
+        return torch.from_numpy(actions[_chosen(ids, own, similar, values, pessimistic, padded=own is not ids)])
+
+
+def _proposing(ids: np.ndarray) -> np.ndarray:
+    """The memory entries whose actions candidates ``ids`` (-1: padding) propose: padding
+    proposes entry 0's (``clamp_min(0)``, as :func:`~lazyq_torch.lazy.rule.decide`); ``ids``
+    itself when nothing is padded."""
+    return np.maximum(ids, 0) if ids.min() < 0 else ids
+
+
+def _chosen(ids: np.ndarray, own: np.ndarray, similar: np.ndarray, values: np.ndarray,
+            pessimistic: bool, padded: bool) -> np.ndarray:
+    """The chosen entries (B,) of :meth:`TorchStages._act_few` and :meth:`~TorchStages.act_one`.
+
+    Args:
+        ids, own: (B, K) the candidates (-1: padding) and the entries they propose.
+        similar: (B K, k) each candidate's similar set (-1: padding, which takes the value
+            appended to ``values`` and so never counts: ``masked_min`` / ``masked_max``).
+        values: the entries' values, the padding's appended.
+        pessimistic: ``min`` over a set (else ``max``).
+        padded: whether some candidate is padding.
+
+    Each robot's first candidate of greatest bound (the nearest: the comparator's ``nearest``
+    order); a padded candidate never.
+    """
+    set_values = values[similar]
+    bounds = (set_values.min(axis=1) if pessimistic else set_values.max(axis=1)).reshape(ids.shape)
+    if padded:
+        bounds[ids < 0] = -np.inf
+    return own[np.arange(ids.shape[0]), bounds.argmax(axis=1)]
 
 
 class PessimisticPruning:
