@@ -590,11 +590,10 @@ static int workspace_init(lq_workspace* w, const lq_lazy_args* args) {
 /* A bound of the k-th key distance of [s, (x0, x1)]: the k-th smallest key distance among the
    situation's canonical top-wc entries (k of them are within it); +inf with fewer than k. Fixed
    candidates only (it reads the witnesses of candidates_of). */
-static float nearest_kth(const lq_workspace* w, const float* ds, float x0, float x1) {
+static float nearest_kth(const lq_workspace* w, float x0, float x1) {
     int64_t k = w->a.k, wcp = w->wcp, n = 0;
     float kept[64], v16[LANES];
     if (k > 64) return INFINITY;
-    (void)ds;
     vec vx0 = VSET1(x0), vx1 = VSET1(x1);
     for (int64_t j = 0; j < wcp; j++) {
         if (j % LANES == 0)
@@ -628,7 +627,7 @@ static void pair_scan(const lq_workspace* w, const float* ds, int64_t e, float* 
         float v = key_distance(ds, Y0, Y1, x0, x1, i);
         if (v > bound) bound = v;
     }
-    if (!neighbours && w->fixed) bound = nearest_kth(w, ds, x0, x1);
+    if (!neighbours && w->fixed) bound = nearest_kth(w, x0, x1);
     float admit = isfinite(bound) ? nextafterf(bound, INFINITY) : INFINITY;
     if (wc == N || admit <= cd[wc - 1]) {
         /* Every entry outside the situation's canonical top-wc has a situation distance

@@ -847,6 +847,14 @@ static int few_work_get(few_work* wk, int64_t n) {
     return 0;
 }
 
+/* (x, index) into the sorted list td / ti at slot `slot` or before it, after every entry of
+   equal distance (entries from `slot` on are dropped). */
+static inline void few_insert(float* td, int64_t* ti, int64_t slot, float x, int64_t index) {
+    int64_t j = slot;
+    while (j > 0 && x < td[j - 1]) { td[j] = td[j - 1]; ti[j] = ti[j - 1]; j--; }
+    td[j] = x; ti[j] = index;
+}
+
 /* Row d's result into od / oi; t NULL: no tie keys yet (returns 1 where they are needed). */
 static int64_t few_row(const float* d, int64_t n, int64_t w, int random, const tie_row* t, few_work* wk,
                        float* od, int64_t* oi) {
@@ -865,11 +873,8 @@ static int64_t few_row(const float* d, int64_t n, int64_t w, int random, const t
     float td[FEW_LIST];
     int64_t ti[FEW_LIST], i = 0;
     for (; i < m; i++) {
-        float x = d[i];
-        if (x != x) return -2;
-        int64_t j = i;
-        while (j > 0 && x < td[j - 1]) { td[j] = td[j - 1]; ti[j] = ti[j - 1]; j--; }
-        td[j] = x; ti[j] = i;
+        if (d[i] != d[i]) return -2;
+        few_insert(td, ti, i, d[i], i);
     }
     for (; i < n; i += LANES) {
         int64_t stop = i + LANES < n ? i + LANES : n;
@@ -888,10 +893,7 @@ static int64_t few_row(const float* d, int64_t n, int64_t w, int random, const t
         for (; hit; hit &= hit - 1) {
             int64_t q = i + __builtin_ctz(hit);
             float x = d[q];
-            if (!(x < td[m - 1])) continue;
-            int64_t j = m - 1;
-            while (j > 0 && x < td[j - 1]) { td[j] = td[j - 1]; ti[j] = ti[j - 1]; j--; }
-            td[j] = x; ti[j] = q;
+            if (x < td[m - 1]) few_insert(td, ti, m - 1, x, q);
         }
     }
     int inner = 0, boundary = random && m > wn && td[wn] == td[wn - 1];
