@@ -116,10 +116,7 @@ class TorchStages:
                          np.concatenate((entry_values, pad)), pessimistic)
         self._one = None
         if self._few is not None:
-            width = self.rule.width
-            work = width * len(memory) * (memory.dim + 2)
-            pruned = self.pruning is not None and self.pruning.on_cpu
-            if 1 <= width <= PessimisticPruning.MIN_ROWS and not (pruned and work >= PessimisticPruning.FEW_ROWS_WORK):
+            if self.rule.width >= 1 and self._searches_every_set(self.rule.width, on_cpu=True):
                 # act's choice for one robot on CPU (the _act_few branch): act_one's tables.
                 # FAISS flat refuses a non-finite query before any draw (its small search, else its
                 # checks): act then raises require_finite's error, the generators as they were
@@ -194,19 +191,25 @@ class TorchStages:
     def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
         return lazy_rule.decide(self, self.rule, self.values, situations)
 
+    def _searches_every_set(self, n_rows: int, on_cpu: bool) -> bool:
+        """Whether ``act`` searches all ``n_rows`` similar sets (B K) in one call rather than
+        pruning them: few of them, unless the CPU pruning would skip more key components
+        (B K N (D + 2)) than its rounds cost."""
+        pruned_on_cpu = self.pruning is not None and self.pruning.on_cpu and on_cpu
+        work = n_rows * len(self.memory) * (self.memory.dim + 2)
+        return n_rows <= PessimisticPruning.MIN_ROWS and not (pruned_on_cpu and work >= PessimisticPruning.FEW_ROWS_WORK)
+
     def act(self, situations: Tensor) -> Tensor:
         require_finite(situations)
         n_rows = situations.shape[0] * self.rule.width
         on_cpu = situations.device.type == "cpu" and not situations.requires_grad
-        pruned_on_cpu = self.pruning is not None and self.pruning.on_cpu and on_cpu
-        work = n_rows * len(self.memory) * (self.memory.dim + 2)  # key components the sets' search scans
-        if n_rows <= PessimisticPruning.MIN_ROWS and not (pruned_on_cpu and work >= PessimisticPruning.FEW_ROWS_WORK):
+        if self._searches_every_set(n_rows, on_cpu):
             if self._few is not None and on_cpu and n_rows:  # every set in one call
                 return self._act_few(situations)
             return self.decide(situations)[0]
         if self.pruning is None:
             return self.decide(situations)[0]
-        if pruned_on_cpu:
+        if self.pruning.on_cpu and on_cpu:
             return self.pruning.act_on_cpu(self, situations)
         ids, actions, valid = self.candidates(situations)
         best = self.pruning.choose(self, situations, ids, actions, valid)
@@ -412,7 +415,7 @@ class PessimisticPruning:
         distances, ids = stages.situation_matcher.search(situations, K)  # (B, K), as candidates()
         ids = ids.numpy()
         valid = ids >= 0
-        own = np.maximum(ids, 0)
+        own = _proposing(ids)
         seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else None  # decide's one draw
         queries = situations.numpy()
         weighted = self._weighted_np[own]  # (B, K, 2): w a_c, bit for bit as w * actions
