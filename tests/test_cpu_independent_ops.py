@@ -18,6 +18,7 @@ which the kernels-off torch path does not (checked by hand: its digests differ).
 from __future__ import annotations
 
 import collections
+import functools
 
 import pytest
 import torch
@@ -65,11 +66,17 @@ class FloatOps(TorchDispatchMode):
         return out
 
 
+POLICIES = ("acmommt", "center_of_gravity", "lazy_q collective", "lazy_q cooperative", "random")
+
+
+@functools.lru_cache(maxsize=None)
 def _team_memory():
     return explore(CMOMMT(2, 5, 10, arena_radius=3.0, seed=1), RandomPolicy(1.0), 60)
 
 
 def _policies():
+    """Makers of the policies named in :data:`POLICIES` (the memory explored on first use, not
+    while the tests are collected)."""
     memory = _team_memory()
     return {
         "random": lambda: RandomPolicy(0.05),
@@ -82,9 +89,11 @@ def _policies():
     }
 
 
-@pytest.mark.parametrize("name", sorted(_policies()))
+@pytest.mark.parametrize("name", POLICIES)
 def test_rollouts_use_only_vector_width_independent_float_ops(name):
-    policy = _policies()[name]()
+    makers = _policies()
+    assert sorted(makers) == list(POLICIES)
+    policy = makers[name]()
     sim = CMOMMT(6, 5, 15, arena_radius=4.0, seed=2)
     rollout(sim, policy, 3, seed=2)  # builds the kernels and the matcher's indexes outside the count
     mode = FloatOps()
