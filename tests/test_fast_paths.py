@@ -338,18 +338,18 @@ def sim_situations(radius: float, n_envs: int = 40, seed: int = 5) -> torch.Tens
 @needs_kernels
 @pytest.mark.parametrize("radius", [1.5, 3.0, 9.0])
 @pytest.mark.parametrize("learner", ["cooperative", "collective"])
-def test_fused_kernel_path_equals_the_generic_path_with_random_ties(team_memory, radius, learner):
+def test_compiled_path_equals_the_reference_with_random_ties(team_memory, radius, learner):
     """Same raw search results (canonical order) and the same generators: identical decisions,
     random tie-breaking included, over several calls."""
     dim, set_size = (None, 5) if learner == "cooperative" else (16, 1)
     fused = LazyQPolicy(team_memory, situation_dim=dim, set_size=set_size, seed=3)
-    generic = LazyQPolicy(team_memory, matcher=partial(CdistMatcher, kernel=True), fused=False,
+    generic = LazyQPolicy(team_memory, matcher=partial(CdistMatcher, kernel=True), backend="torch",
                           situation_dim=dim, set_size=set_size, seed=3)
     queries = sim_situations(radius)[:, : 32 if dim is None else 16]
     for _ in range(3):
         actions_f, bounds_f = fused.decide(queries)
         actions_g, bounds_g = generic.decide(queries)
-        assert fused.path == "compiled" and generic.path == "torch, generic"
+        assert fused.path == "compiled" and generic.path == "torch"
         assert torch.equal(bounds_f, bounds_g) and torch.equal(actions_f, actions_g)
 
 
@@ -364,7 +364,7 @@ def test_kernel_aggregation_equals_the_torch_aggregation(team_memory, aggregator
     reduction = (lambda values, valid: values.masked_fill(~valid, 0.0).sum(-1)) if aggregator == "custom" else aggregator
     matcher = partial(CdistMatcher, kernel=True, tie_break=tie_break)
     fused = LazyQPolicy(team_memory, matcher=matcher, aggregator=Aggregator(reduction), seed=2)
-    generic = LazyQPolicy(team_memory, matcher=matcher, aggregator=Aggregator(reduction), fused=False, seed=2)
+    generic = LazyQPolicy(team_memory, matcher=matcher, aggregator=Aggregator(reduction), backend="torch", seed=2)
     queries = sim_situations(3.0, n_envs=20)
     for _ in range(2):
         actions_f, bounds_f = fused.decide(queries)
@@ -425,15 +425,15 @@ def test_lazy_kernel_checks_its_inputs():
         LazyKernel(situations, torch.zeros(50, 2), utilities=torch.full((50,), float("nan")))
 
 
-def test_fused_path_without_kernels_equals_kernel_path_on_exact_data(team_memory, kernels_off):
-    """On values whose L1 sums are exact in float32, the torch fused path decides like the kernel."""
+def test_reference_without_kernels_equals_the_compiled_path_on_exact_data(team_memory, kernels_off):
+    """On values whose L1 sums are exact in float32, the torch reference decides like the kernel."""
     memory = team_memory
     exact = LazyMemory(situations=(memory.situations * 8).round() / 8, actions=(memory.actions * 8).round() / 8,
                        next_situations=memory.next_situations, utilities=memory.utilities)
     queries = (sim_situations(3.0) * 8).round() / 8
     torch_path = LazyQPolicy(exact, matcher=partial(CdistMatcher, tie_break="index"))
     out_torch = torch_path.decide(queries)
-    assert torch_path.path == "torch, fused"
+    assert torch_path.path == "torch"
     native.set_enabled(True)
     if not kernels.available():
         pytest.skip("no compiled kernels")

@@ -86,7 +86,7 @@ def test_every_lazy_config_acts_as_it_decides(name, kernels, team_memory):
         policy = lazy(name, team_memory)
         policy.act(situations_of(1))
         if kernels == "off":
-            assert policy.path == "torch, fused"
+            assert policy.path == "torch"
         elif compiled_available():
             assert policy.path == "compiled"
     finally:
@@ -108,15 +108,15 @@ def test_every_matcher_config_acts_as_it_decides(matcher, team_memory):
 # ------------------------------------------------------------------------------ compiled == reference
 @needs_kernels
 @pytest.mark.parametrize("name", LAZY_CONFIGS)
-def test_compiled_path_equals_the_generic_path_over_kernel_matchers(name, team_memory):
+def test_compiled_path_equals_the_reference_over_kernel_matchers(name, team_memory):
     """The reference: the matchers' own searches (kernel sums, their tie rules), torch scoring."""
     compiled = lazy(name, team_memory)
-    reference = lazy(name, team_memory, matcher=partial(KernelMatcher), fused=False)
+    reference = lazy(name, team_memory, matcher=partial(KernelMatcher), backend="torch")
     queries = situations_of(8).reshape(-1, 32)
     for _ in range(3):
         actions_c, bounds_c = compiled.decide(queries)
         actions_r, bounds_r = reference.decide(queries)
-        assert reference.path == "torch, generic"
+        assert reference.path == "torch"
         assert compiled.path == "compiled"
         assert torch.equal(compiled.values, reference.values)
         assert torch.equal(bounds_c, bounds_r) and torch.equal(actions_c, actions_r)
@@ -128,8 +128,8 @@ def test_the_app_loop_is_the_same_on_every_path(name, team_memory):
     """rollout (the experiments' loop: act every step) of the compiled policy and of the
     reference give the same episode, step for step."""
     runs = []
-    for matcher, fused in ((None, "auto"), (partial(KernelMatcher), False)):
-        policy = lazy(name, team_memory, matcher=matcher, fused=fused)
+    for matcher, backend in ((None, "auto"), (partial(KernelMatcher), "torch")):
+        policy = lazy(name, team_memory, matcher=matcher, backend=backend)
         runs.append(rollout(CMOMMT(3, 5, 8, arena_radius=2.5, seed=4), policy, 15, record_trajectories=True))
     assert torch.equal(runs[0].count, runs[1].count)
     assert torch.equal(runs[0].robot_pos, runs[1].robot_pos)
@@ -146,7 +146,7 @@ def test_torch_path_equals_the_compiled_path_on_exact_data(name, team_memory):
     try:
         torch_path = lazy(name, memory)
         out_torch = torch_path.decide(queries)
-        assert torch_path.path == "torch, fused"
+        assert torch_path.path == "torch"
     finally:
         native.set_enabled(True)
     compiled = lazy(name, memory)
@@ -204,15 +204,15 @@ class WrappedKernel(Matcher):
 
 
 @pytest.mark.parametrize(("matcher", "path"), [
-    ("cdist", "compiled"), ("kernel", "compiled"), ("auto", "compiled"), ("faiss_flat", "torch, generic"),
-    ("faiss_ivf", "torch, generic"), ("kernel_ivf", "torch, generic"),
-    (partial(WrappedKernel, declare=True), "compiled"), (partial(WrappedKernel, declare=False), "torch, generic"),
-    (partial(make_matcher, "cdist", p=2.0), "torch, generic"),
+    ("cdist", "compiled"), ("kernel", "compiled"), ("auto", "compiled"), ("faiss_flat", "torch"),
+    ("faiss_ivf", "torch"), ("kernel_ivf", "torch"),
+    (partial(WrappedKernel, declare=True), "compiled"), (partial(WrappedKernel, declare=False), "torch"),
+    (partial(make_matcher, "cdist", p=2.0), "torch"),
 ])
 def test_the_path_follows_the_matchers_capabilities(matcher, path, team_memory):
     policy = LazyQPolicy(team_memory, matcher=matcher, seed=1)
     policy.act(situations_of(1))
-    expected = path if compiled_available() or path != "compiled" else "torch, fused"
+    expected = path if compiled_available() or path != "compiled" else "torch"
     assert policy.path == expected
 
 
@@ -226,9 +226,19 @@ def test_auto_picks_the_kernel_on_cpu():
     assert make_matcher("faiss_ivf").capabilities.exact is False
 
 
-def test_fused_true_needs_a_delegating_matcher(team_memory):
-    with pytest.raises(ValueError, match="delegate"):
-        LazyQPolicy(team_memory, matcher="faiss_flat", fused=True)
+def test_a_required_compiled_backend_needs_a_delegating_matcher(team_memory):
+    with pytest.raises(ValueError, match="^backend='compiled' needs exact L1 matchers that delegate"):
+        LazyQPolicy(team_memory, matcher="faiss_flat", backend="compiled")
+    with pytest.raises(ValueError, match="^backend must be one of"):
+        LazyQPolicy(team_memory, backend="fused")
+    native.set_enabled(False)
+    try:
+        policy = LazyQPolicy(team_memory, backend="compiled")
+        with pytest.raises(ValueError, match="^backend='compiled' cannot run this configuration: the compiled kernels"):
+            policy.act(situations_of(1))
+        assert LazyQPolicy(team_memory).decide(situations_of(1).reshape(-1, 32))[0].shape == (5, 2)
+    finally:
+        native.set_enabled(True)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -32,10 +32,10 @@ def two_candidate_memory(device):
     return memory_of(situations, actions, utilities, device)
 
 
-@pytest.mark.parametrize("fused", [False, True])
-def test_a_set_with_a_negative_loses_to_an_all_null_set(device, fused):
+@pytest.mark.parametrize("backend", ["torch", "auto"])
+def test_a_set_with_a_negative_loses_to_an_all_null_set(device, backend):
     memory = two_candidate_memory(device)
-    policy = LazyQPolicy(memory, n_candidates=2, set_size=3, aggregator="min", fused=fused)
+    policy = LazyQPolicy(memory, n_candidates=2, set_size=3, aggregator="min", backend=backend)
     query = torch.zeros(1, D, device=device)
     actions, bounds = policy.decide(query)
     # candidate nearest first: A (0.1 away) then B (0.2 away)
@@ -87,7 +87,7 @@ def dyadic_memory(n=300, d=8, seed=0, device="cpu") -> LazyMemory:
 
 
 @pytest.mark.parametrize("matcher", ["cdist", "faiss_flat"])
-def test_fused_path_equals_generic_path(device, matcher):
+def test_the_default_backend_equals_the_reference(device, matcher):
     """Same sets and decisions; index tie-breaking makes both paths deterministic to compare."""
     from functools import partial
 
@@ -95,8 +95,8 @@ def test_fused_path_equals_generic_path(device, matcher):
 
     memory = dyadic_memory(device=device)
     queries = dyadic_memory(n=64, seed=1, device=device).situations
-    generic = LazyQPolicy(memory, matcher=partial(MATCHERS[matcher], tie_break="index"), fused=False)
-    fused = LazyQPolicy(memory, matcher=partial(MATCHERS["cdist"], tie_break="index"), fused=True)
+    generic = LazyQPolicy(memory, matcher=partial(MATCHERS[matcher], tie_break="index"), backend="torch")
+    fused = LazyQPolicy(memory, matcher=partial(MATCHERS["cdist"], tie_break="index"))
     actions_g, bounds_g = generic.decide(queries)
     actions_f, bounds_f = fused.decide(queries)
     assert torch.equal(bounds_f, bounds_g)

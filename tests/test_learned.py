@@ -190,7 +190,7 @@ def test_learned_configs_act_as_they_decide(name, kernels_on, team_memory):
         policy = from_config(name, team_memory)
         policy.act(situations_of(1))
         assert policy.path == ("compiled" if kernels_on and kernels.available() and decision_kernel.available()
-                               else "torch, fused")
+                               else "torch")
     finally:
         native.set_enabled(True)
 
@@ -201,21 +201,21 @@ def test_learned_configs_act_as_they_decide(name, kernels_on, team_memory):
                                      {"utility": "count", "aggregation": "mean", "discount": 0.5, "n_sweeps": 2}])
 def test_compiled_equals_generic_and_torch_in_the_embedding(embedding_dim, options, team_memory):
     """The key is [phi(s), w a] of the embedding's dimension: the compiled call, the generic
-    path over kernel matchers and the torch fused path give the same decisions and bounds."""
+    reference over kernel matchers and the reference without kernels give the same decisions and bounds."""
     spec = LearnedEmbedding(objective="utility", embedding_dim=embedding_dim, **FAST)
     queries = situations_of(8).reshape(-1, 32)
     compiled = LazyQPolicy(team_memory, situation_transform=spec, seed=3, **options)
-    generic = LazyQPolicy(team_memory, matcher=partial(KernelMatcher), fused=False, situation_transform=spec, seed=3,
+    generic = LazyQPolicy(team_memory, matcher=partial(KernelMatcher), backend="torch", situation_transform=spec, seed=3,
                           **options)
     native.set_enabled(False)
     try:
         torch_fused = LazyQPolicy(team_memory, situation_transform=spec, seed=3, **options)
         out_torch = torch_fused.decide(queries)
-        assert torch_fused.path == "torch, fused"
+        assert torch_fused.path == "torch"
     finally:
         native.set_enabled(True)
     out_compiled, out_generic = compiled.decide(queries), generic.decide(queries)
-    assert compiled.path == "compiled" and generic.path == "torch, generic"
+    assert compiled.path == "compiled" and generic.path == "torch"
     d = team_memory.dim if options.get("situation_dim") is None else 16
     assert compiled.embedding.input_dim == d
     assert compiled.backend.memory.dim == (d if embedding_dim is None else embedding_dim)

@@ -114,7 +114,7 @@ class FaissFlatMatcher(_FaissMatcher):
 
     def _search_small(self, queries, k, generator, seeds, rows):
         """A search of one dense block (B N <= :attr:`DENSE_BLOCK` distances: every per-step
-        search, and the rows :class:`~lazyq_torch.lazy.backends.PessimisticPruning` asks for) in
+        search, and the rows a consumer asks for with ``rows``) in
         a few direct calls: FAISS's pairwise L1 distances (:meth:`_distances`'s) into a kept
         buffer, then the compiled tie selection of a few rows (C ``lq_select_ties_few``: the
         rows whose result does not depend on the tie keys before the call's seed draw, the

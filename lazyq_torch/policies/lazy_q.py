@@ -1,4 +1,4 @@
-"""Lazy Q-learning with the Pessimistic Algorithm (DESIGN.md section 4; paper sections 2 and 5).
+"""Lazy Q-learning with the Pessimistic Algorithm (docs/design.md §4; paper sections 2 and 5).
 
 For B robots with situations s (B, D):
 
@@ -13,9 +13,9 @@ For B robots with situations s (B, D):
 
 No random action and no stored Q-value: bounds are computed when needed. The rule is written
 once, as stages, in :mod:`lazyq_torch.lazy.rule`; every option of this policy (beyond the paper,
-docs/beyond.md) is a choice of one stage, and a backend (:mod:`lazyq_torch.lazy.backends`)
-computes it: the compiled CPU kernel whenever the configuration is inside what it supports,
-else torch. ``act`` and ``decide`` give the same actions on every path.
+docs/beyond.md) is a choice of one stage, and one of two backends (:mod:`lazyq_torch.lazy.backends`)
+computes it: the compiled CPU engine whenever the configuration is inside what it supports,
+else the torch reference. ``act`` and ``decide`` give the same actions on both.
 """
 
 from __future__ import annotations
@@ -39,7 +39,10 @@ from lazyq_torch.policies.base import Policy
 
 MatcherSpec = Union[str, Callable[..., Matcher]]
 
-__all__ = ["LazyQPolicy", "MatcherSpec", "NEIGHBOUR_BOUND_MAX_ENTRIES"]
+BACKENDS = ("auto", "compiled", "torch")
+"""The ``backend`` choices of :class:`LazyQPolicy`."""
+
+__all__ = ["BACKENDS", "LazyQPolicy", "MatcherSpec", "NEIGHBOUR_BOUND_MAX_ENTRIES"]
 
 
 class LazyQPolicy(Policy):
@@ -51,9 +54,9 @@ class LazyQPolicy(Policy):
             ``kernel_ivf``, ``auto``) or a factory returning a new empty
             :class:`~lazyq_torch.matchers.Matcher` (a Hydra ``_partial_`` node); two matchers are
             built, one over situations (N, D), one over keys (N, D + 2). Their
-            :attr:`~lazyq_torch.matchers.Matcher.capabilities` select the path: exact L1
-            matchers that delegate (cdist, kernel, auto) get the fused searches, on CPU in the
-            compiled kernel; others (FAISS, IVF, a user's matcher) do the searches themselves.
+            :attr:`~lazyq_torch.matchers.Matcher.capabilities` select the backend: with exact L1
+            matchers that delegate (cdist, kernel, auto) the compiled engine computes both
+            searches on CPU; others (FAISS, IVF, a user's matcher) do the searches themselves.
         aggregator: ``"min"`` (Pessimistic Algorithm), ``"mean"``, ``"max"``, or an
             :class:`~lazyq_torch.aggregators.Aggregator`.
         n_candidates: K >= 1 (with ``candidates="grid"``, the grid's size is K and this is ignored);
@@ -63,8 +66,9 @@ class LazyQPolicy(Policy):
         action_weight: w >= 0, weight of the action in the key space.
         situation_dim: use only the first ``situation_dim`` components of memory and queries
             (16 = the targets ring: the collective learner); None uses all.
-        fused: ``"auto"`` (fused searches whenever both matchers delegate), True (required),
-            False (the matchers' own searches: the generic path).
+        backend: ``"auto"`` (the compiled engine wherever it supports the configuration, else the
+            torch reference), ``"compiled"`` (required: refused where unsupported) or ``"torch"``
+            (the reference: the matchers' own searches and the torch stages).
         seed: seed of the matchers' tie-breaking generators (situations: seed, keys: seed + 1).
 
     Beyond the paper (docs/beyond.md; each option is one stage, the defaults are the paper's):
@@ -101,7 +105,7 @@ class LazyQPolicy(Policy):
         set_size: int = 5,
         action_weight: float = 1.0,
         situation_dim: Optional[int] = None,
-        fused: Union[bool, str] = "auto",
+        backend: str = "auto",
         seed: int = 0,
         utility: str = "sign",
         discount: float = 0.0,
@@ -123,8 +127,8 @@ class LazyQPolicy(Policy):
             raise TypeError(f"memory must be a LazyMemory, got {type(memory).__name__}")
         if len(memory) == 0:
             raise ValueError("memory is empty: a lazy policy needs at least one entry")
-        if fused not in (True, False, "auto"):
-            raise ValueError(f"fused must be true, false or 'auto', got {fused!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if set_size_rule not in SET_SIZE_RULES:
             raise ValueError(f"set_size_rule must be one of {SET_SIZE_RULES}, got {set_size_rule!r}")
         self.value_spec = ValueSpec(utility=utility, discount=float(discount), n_sweeps=n_sweeps, baseline=baseline,
@@ -180,18 +184,16 @@ class LazyQPolicy(Policy):
         self.memory = memory
         self.situation_dim = situation_dim
         self.seed = int(seed)
-        self.fused_option = fused
+        self.backend_option = backend
         self._matcher_spec = matcher
         self._situation_matcher = self._make_matcher(0)
         self._key_matcher = self._make_matcher(1)
-        fusable = delegates(self._situation_matcher) and delegates(self._key_matcher)
-        if fused is True and not fusable:
-            raise ValueError("fused=True needs exact L1 matchers that delegate their searches (cdist, kernel, auto)")
-        self.fused = fusable if fused == "auto" else bool(fused)
+        if backend == "compiled" and not (delegates(self._situation_matcher) and delegates(self._key_matcher)):
+            raise ValueError("backend='compiled' needs exact L1 matchers that delegate their searches "
+                             "(cdist, kernel, auto)")
         self.backend: Optional[Union[CompiledStages, TorchStages]] = None
         self._ring_weights: Optional[torch.Tensor] = None
         self._device: Optional[torch.device] = None
-        self._one_dim = -1  # set by _prepare
 
     # ------------------------------------------------------------------ options, for reading
     n_candidates = property(lambda self: self.rule.n_candidates)
@@ -245,30 +247,24 @@ class LazyQPolicy(Policy):
         # what the matchers search: the memory, or its embedding (the same entries)
         matched = self._matched_memory = self._matched_memory.to(device)
         matchers = (self._situation_matcher, self._key_matcher)
-        if self.fused and CompiledStages.supports(self.rule, device, *matchers) is None:
+        why_not = CompiledStages.supports(self.rule, device, *matchers)
+        if self.backend_option == "compiled" and why_not is not None:
+            raise ValueError(f"backend='compiled' cannot run this configuration: {why_not}")
+        if self.backend_option != "torch" and why_not is None:
             backend = CompiledStages(matched, self.rule, *matchers)
         else:
-            backend = TorchStages(matched, self.rule, *matchers, fused=self.fused)
+            backend = TorchStages(matched, self.rule, *matchers)
         backend.set_values(entry_values(matched, self.value_spec, self.rule, backend.sets,
                                         backend.situation_search))
         self.backend = backend
-        # situations of this dimension go to the backend as they are (no slice, no transform)
-        plain = self.situation_dim is None and self.rule.ring_smoothing == 0 and self.embedding is None
-        self._plain_dim = self.memory.dim if plain else -1
-        # ... and those a ring blur is all there is to do to (its weights on the device, once)
-        blurred = self.situation_dim is None and self.rule.ring_smoothing > 0 and self.embedding is None
-        self._blurred_dim = self.memory.dim if blurred else -1
-        # ... and one robot's situation on CPU that the torch stages' act_one decides
-        one = plain and device.type == "cpu" and isinstance(backend, TorchStages) and backend.acts_on_one
-        self._one_dim = self.memory.dim if one else -1
-        if blurred and (self._ring_weights is None or self._ring_weights.device != device):
+        if self.rule.ring_smoothing > 0:
             self._ring_weights = ring_weights(self.rule.ring_smoothing, self.n_sectors, device)
         self._device = device
 
     @property
     def path(self) -> Optional[str]:
-        """Which backend computes the decisions (``"compiled"``, ``"torch, fused"``,
-        ``"torch, generic"``); None before the first decision."""
+        """Which backend computes the decisions (``"compiled"`` or ``"torch"``); None before the
+        first decision."""
         return None if self.backend is None else self.backend.path
 
     @property
@@ -278,8 +274,12 @@ class LazyQPolicy(Policy):
         return self.backend.values
 
     # ------------------------------------------------------------------ decision
-    def _queries(self, situations: torch.Tensor) -> torch.Tensor:
-        """(B, D) float32 queries of the memory's dimension, transformed as the memory was."""
+    def _queries(self, situations: torch.Tensor, name: str = "situations") -> torch.Tensor:
+        """Check: (B, D) float32 queries of the memory's dimension, the backend ready for their
+        device."""
+        if isinstance(situations, torch.Tensor):
+            check_device(situations, name)
+        situations = torch.as_tensor(situations)
         d_memory = self.memory.dim
         d_query = situations.shape[-1] if situations.ndim else 0
         needed = d_memory if self.situation_dim is None else int(self.situation_dim)
@@ -288,42 +288,26 @@ class LazyQPolicy(Policy):
                 f"situations must have shape (..., {d_memory}) to match the memory's situation dimension "
                 f"D={d_memory}, got {tuple(situations.shape)}"
             )
-        queries = situations.reshape(-1, d_query)[:, :d_memory].to(torch.float32)
-        return self._transform(queries)
+        queries = situations.reshape(-1, d_query)
+        if d_query != d_memory:
+            queries = queries[:, :d_memory]
+        self._prepare(queries.device)
+        return queries.to(torch.float32)
 
     def _transform(self, queries: torch.Tensor) -> torch.Tensor:
+        """Transform: the queries as the memory was (the ring blur, then the learned embedding)."""
         if self.rule.ring_smoothing > 0:
-            weights = self._ring_weights
-            if weights is None or weights.device != queries.device:
-                weights = self._ring_weights = ring_weights(self.rule.ring_smoothing, self.n_sectors, queries.device)
-            queries = smooth_rings(queries, self.rule.ring_smoothing, self.n_sectors, weights)
+            queries = smooth_rings(queries, self.rule.ring_smoothing, self.n_sectors, self._ring_weights)
         if self.embedding is not None:
             queries = self.embedding(queries)
         return queries
 
     def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
-        """Args: situations (..., D). Returns: actions (..., 2), normalised (what ``decide``
-        chooses; on the compiled path in one call that also checks finiteness)."""
-        if (type(situations) is torch.Tensor and situations.numel() == self._one_dim and situations.is_cpu
-                and situations.dtype == torch.float32 and situations.ndim and situations.shape[-1] == self._one_dim
-                and situations.is_contiguous() and not situations.requires_grad):  # one robot, per step
-            if situations.ndim == 2:
-                return self.backend.act_one(situations)
-            return self.backend.act_one(situations.view(1, self._one_dim)).view(*situations.shape[:-1], 2)
-        if isinstance(situations, torch.Tensor):
-            check_device(situations, "situations")
+        """Args: situations (..., D). Returns: actions (..., 2), normalised: what ``decide``
+        chooses (check, transform, the backend's ``act``)."""
         situations = torch.as_tensor(situations)
-        if self._device == situations.device and situations.dtype == torch.float32 and situations.ndim >= 1:
-            width = situations.shape[-1]
-            if width == self._plain_dim:  # the per-step case: nothing to convert
-                return self.backend.act(situations.reshape(-1, width)).view(*situations.shape[:-1], 2)
-            if width == self._blurred_dim:  # the per-step case of a ring blur: _queries' one transform
-                queries = smooth_rings(situations.reshape(-1, width), self.rule.ring_smoothing, self.n_sectors,
-                                       self._ring_weights)
-                return self.backend.act(queries).view(*situations.shape[:-1], 2)
-        queries = self._queries(situations)
-        self._prepare(queries.device)
-        return self.backend.act(queries).reshape(*situations.shape[:-1], 2)
+        queries = self._transform(self._queries(situations))
+        return self.backend.act(queries).view(*situations.shape[:-1], 2)
 
     @torch.no_grad()
     def decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -340,6 +324,5 @@ class LazyQPolicy(Policy):
         queries = torch.as_tensor(queries)
         if queries.ndim != 2:
             raise ValueError(f"queries must have shape (B, D), got {tuple(queries.shape)}")
-        queries = self._queries(queries)
-        self._prepare(queries.device)
+        queries = self._transform(self._queries(queries, "queries"))
         return self.backend.decide(queries)
