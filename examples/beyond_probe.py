@@ -8,7 +8,7 @@ center-of-gravity (mean +/- standard error over runs): a few runs tell a promisi
 hopeless one in minutes, before the full study (``lazyq experiment=beyond``) judges it.
 
     python examples/beyond_probe.py --runs 8 \\
-        --variant '{}' --variant '{"ring_smoothing": 2.0, "utility": "count", "aggregation": "mean"}'
+        --variant '{}' --variant '{"ring_smoothing": 2.0, "utility": "count", "aggregator": "mean"}'
 
 Each ``--variant`` is a JSON object of :class:`~lazyq_torch.policies.LazyQPolicy`
 keyword arguments (``{}`` is the paper's rule).

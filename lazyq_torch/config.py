@@ -120,10 +120,10 @@ RULES: dict[str, Rule] = {
     "candidates": Rule("choice", choices=("memory", "grid")),
     "grid_rotations": Rule("int", low=1),
     "grid_forwards": Rule("int", low=1),
-    "secondary": Rule("choice", choices=("nearest", "mean")),
+    "order": Rule("choice", choices=("nearest", "mean")),
     "baseline": Rule("choice", choices=("none", "situation")),
     "baseline_size": Rule("int", low=1),
-    "aggregation": Rule("choice", choices=("min", "mean", "max"), nullable=True),
+    "aggregator": Rule("choice", choices=("min", "mean", "max")),  # a lazy policy's own (a leaf, not the group)
     "set_size_rule": Rule("choice", choices=("fixed", "coherence")),
     "coherence_set_sizes": Rule("int", low=1),
     "ring_smoothing": Rule("float", low=0),

@@ -63,7 +63,9 @@ def exact(memory: LazyMemory) -> LazyMemory:
 def lazy(name: str, memory: LazyMemory, matcher=None, **kwargs) -> LazyQPolicy:
     build = instantiate(policy_node(name), _partial_=True)
     matcher = instantiate(_matcher_node("cdist")) if matcher is None else matcher
-    return build(memory=memory, matcher=matcher, aggregator=Aggregator("min"), seed=3, **kwargs)
+    if "aggregator" not in policy_node(name):  # the job's aggregator group (min), as the experiments give it
+        kwargs.setdefault("aggregator", Aggregator("min"))
+    return build(memory=memory, matcher=matcher, seed=3, **kwargs)
 
 
 @functools.lru_cache(maxsize=None)

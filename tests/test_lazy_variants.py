@@ -17,6 +17,7 @@ from lazyq_torch.config import validate
 from lazyq_torch.experiments.common import Context
 from lazyq_torch.experiments.lazy import lazy_policy
 from lazyq_torch.memory import LazyMemory
+from lazyq_torch.lazy import LazyRule, LazyStages
 from lazyq_torch.policies import LazyQPolicy
 from lazyq_torch.policies.lazy_variants import VariantLazyQPolicy, action_grid, coherent_set_size, smooth_rings
 
@@ -64,7 +65,7 @@ def two_actions_at_one_situation() -> LazyMemory:
 
 def test_count_utility_prefers_the_action_followed_by_more_observed_targets():
     policy = VariantLazyQPolicy(two_actions_at_one_situation(), n_candidates=2, set_size=1, utility="count",
-                                aggregation="mean")
+                                aggregator="mean")
     actions, bounds = policy.decide(torch.tensor([[0.5, 0.0]] * 20))
     assert torch.equal(actions, torch.tensor([[0.0, 1.0]] * 20))
     assert sorted(bounds[0].tolist()) == [1.0, 3.0]
@@ -116,14 +117,14 @@ def test_grid_candidates_propose_actions_the_memory_never_stored_near_the_query(
                                            [1.0, 1.0]]))
 
 
-def test_secondary_mean_breaks_ties_of_the_lower_bound():
+def test_order_mean_breaks_ties_of_the_lower_bound():
     # Action a (3 entries): utilities 0, 1, 1; action b (3 entries): 0, 0, 0. min = 0 for both.
     memory = memory_of(situations=[[0.0]] * 6, actions=[[0.2, 1.0]] * 3 + [[-0.2, 1.0]] * 3,
                        utilities=[0, 1, 1, 0, 0, 0])
     queries = torch.zeros(100, 1)
     nearest = VariantLazyQPolicy(memory, n_candidates=6, set_size=3).decide(queries)[0]
     assert 0 < (nearest[:, 0] == 0.2).sum() < 100  # the paper: a random one of the tied candidates
-    by_mean = VariantLazyQPolicy(memory, n_candidates=6, set_size=3, secondary="mean").decide(queries)[0]
+    by_mean = VariantLazyQPolicy(memory, n_candidates=6, set_size=3, order="mean").decide(queries)[0]
     assert torch.equal(by_mean, torch.tensor([[0.2, 1.0]] * 100))
 
 
@@ -132,7 +133,7 @@ def test_situation_baseline_turns_counts_into_advantages():
     A, B, C, D = [-1.0, 0.0], [-1.0, 1.0], [1.0, 0.0], [1.0, 1.0]
     memory = memory_of(situations=[[0.0], [0.0], [9.0], [9.0]], actions=[A, B, C, D], utilities=[0, 0, 0, 0],
                        counts=[5, 6, 1, 3])
-    options = dict(utility="count", aggregation="mean", set_size=1, candidates="grid", grid_rotations=2,
+    options = dict(utility="count", aggregator="mean", set_size=1, candidates="grid", grid_rotations=2,
                    grid_forwards=2, action_weight=10.0)
     advantage = VariantLazyQPolicy(memory, baseline="situation", baseline_size=2, **options)
     assert torch.allclose(advantage.values, torch.tensor([-0.5, 0.5, -1.0, 1.0]))
@@ -197,13 +198,24 @@ def test_ring_smoothing_lets_a_memory_generalise_across_bearings():
     assert torch.equal(smooth.act(torch.tensor([[one_hot_ring(0)]]))[0, 0], torch.tensor(x))
 
 
-def test_aggregation_overrides_the_injected_aggregator():
-    policy = VariantLazyQPolicy(random_memory(), aggregator="min", aggregation="mean")
-    assert policy.aggregator.name == "mean"
+def test_each_option_belongs_to_one_part_and_unknown_ones_are_refused():
+    policy = VariantLazyQPolicy(random_memory(), set_size=3, utility="count", ring_smoothing=1.0, order="mean")
+    stages = policy.stages
+    assert (stages.rule.set_size, stages.values.utility, stages.transform.ring_smoothing, stages.rule.order) == (
+        3, "count", 1.0, "mean")
+    assert LazyStages.from_options(**stages.options()) == stages
+    base = LazyStages(rule=LazyRule(set_size=2, aggregator="max"))
+    assert VariantLazyQPolicy(random_memory(), base).rule.aggregator.name == "max"
+    replaced = VariantLazyQPolicy(random_memory(), base, set_size=4).rule
+    assert (replaced.set_size, replaced.aggregator.name) == (4, "max")
+    for old in ("secondary", "aggregation", "fused"):
+        with pytest.raises(TypeError, match=f"^unknown lazy-Q option '{old}'"):
+            VariantLazyQPolicy(random_memory(), **{old: "mean"})
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"utility": "reward"}, "utility"), ({"candidates": "all"}, "candidates"), ({"secondary": "max"}, "secondary"),
+    ({"utility": "reward"}, "utility"), ({"candidates": "all"}, "candidates"), ({"order": "max"}, "^order must be one of"), ({"set_size": 0}, "^set_size must be an integer >= 1"),
+    ({"situation_dim": 0}, "^situation_dim must be null or an integer >= 1"), ({"aggregator": "median"}, "median"),
     ({"discount": 1.0, "n_sweeps": 3}, "discount"), ({"discount": 0.5}, "n_sweeps"),
     ({"baseline": "state"}, "baseline"), ({"set_size_rule": "auto"}, "set_size_rule"),
     ({"ring_smoothing": -1.0}, "ring_smoothing"),
@@ -222,7 +234,7 @@ def test_count_utility_needs_counts():
 
 
 def test_batched_shapes_and_the_collective_dimension():
-    policy = VariantLazyQPolicy(random_memory(), situation_dim=16, utility="count", aggregation="mean",
+    policy = VariantLazyQPolicy(random_memory(), situation_dim=16, utility="count", aggregator="mean",
                                 discount=0.5, n_sweeps=3, candidates="grid")
     actions = policy.act(torch.rand(2, 3, 32))
     assert actions.shape == (2, 3, 2)

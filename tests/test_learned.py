@@ -55,8 +55,9 @@ def policy_node(name: str, *overrides: str):
 
 def from_config(name: str, memory: LazyMemory, matcher=None, **kwargs) -> LazyQPolicy:
     build = instantiate(policy_node(name), _partial_=True)
-    return build(memory=memory, matcher="cdist" if matcher is None else matcher, aggregator=Aggregator("min"),
-                 seed=3, **kwargs)
+    if "aggregator" not in policy_node(name):  # the job's aggregator group (min), as the experiments give it
+        kwargs.setdefault("aggregator", Aggregator("min"))
+    return build(memory=memory, matcher="cdist" if matcher is None else matcher, seed=3, **kwargs)
 
 
 def fresh_fit(spec: LearnedEmbedding, memory: LazyMemory, action_weight: float = 1.0):
@@ -198,7 +199,7 @@ def test_learned_configs_act_as_they_decide(name, kernels_on, team_memory):
 @needs_kernels
 @pytest.mark.parametrize("embedding_dim", [None, 3, 70])  # 70 > 64: the kernels' dense column path
 @pytest.mark.parametrize("options", [{}, {"situation_dim": 16}, {"ring_smoothing": 2.0},
-                                     {"utility": "count", "aggregation": "mean", "discount": 0.5, "n_sweeps": 2}])
+                                     {"utility": "count", "aggregator": "mean", "discount": 0.5, "n_sweeps": 2}])
 def test_compiled_equals_generic_and_torch_in_the_embedding(embedding_dim, options, team_memory):
     """The key is [phi(s), w a] of the embedding's dimension: the compiled call, the generic
     reference over kernel matchers and the reference without kernels give the same decisions and bounds."""

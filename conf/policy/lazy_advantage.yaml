@@ -8,7 +8,7 @@ set_size: 5
 action_weight: 1.0
 situation_dim: null
 utility: count
-aggregation: mean
+aggregator: mean
 discount: 0.9
 n_sweeps: 30
 baseline: situation

@@ -8,4 +8,4 @@ set_size: 5
 action_weight: 1.0
 situation_dim: null
 utility: count
-aggregation: mean
+aggregator: mean

@@ -7,6 +7,6 @@ set_size: 5
 action_weight: 1.0
 situation_dim: null
 utility: count
-aggregation: mean
+aggregator: mean
 discount: 0.9
 n_sweeps: 30

@@ -9,6 +9,6 @@ set_size: 5
 action_weight: 1.0
 situation_dim: null
 utility: count
-aggregation: min
+aggregator: min
 discount: 0.9
 n_sweeps: 30

@@ -7,5 +7,5 @@ set_size: 5
 action_weight: 1.0
 situation_dim: null
 utility: count
-aggregation: mean
+aggregator: mean
 ring_smoothing: 2.0

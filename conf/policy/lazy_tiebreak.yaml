@@ -6,4 +6,4 @@ n_candidates: 10
 set_size: 5
 action_weight: 1.0
 situation_dim: null
-secondary: mean
+order: mean

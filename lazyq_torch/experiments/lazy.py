@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 from pathlib import Path
 from typing import Optional
 
@@ -62,9 +64,11 @@ def record_memory(ctx: Context, tag: str, memory: LazyMemory) -> None:
 
 
 def lazy_policy(ctx: Context, node: DictConfig, memory: Optional[LazyMemory] = None) -> Policy:
-    """A lazy-Q policy from its node, with the job's matcher and aggregator groups and a memory."""
+    """A lazy-Q policy from its node (whose ``aggregator`` is the job's group unless the node sets
+    its own), with the job's matcher group and a memory."""
     memory = get_memory(ctx) if memory is None else memory
     # Objects go in at call time: Hydra would turn a dataclass kwarg (the memory) into a config.
     build = instantiate(node, _partial_=True)
-    return build(memory=memory, matcher=instantiate(ctx.cfg.matcher), aggregator=instantiate(ctx.cfg.aggregator),
-                 seed=int(ctx.cfg.seed))
+    if "aggregator" not in node:  # the job's aggregator group, unless the node has its own
+        build = functools.partial(build, aggregator=instantiate(ctx.cfg.aggregator))
+    return build(memory=memory, matcher=instantiate(ctx.cfg.matcher), seed=int(ctx.cfg.seed))

@@ -1,4 +1,4 @@
-"""The lazy-Q decision rule, written once as its stages (DESIGN.md section 4; paper sections 2, 5).
+"""The lazy-Q decision rule, written once as its stages (docs/design.md §4; paper sections 2, 5).
 
 For B robots with situations s (B, D), over a frozen memory of N entries (s_i, a_i) with a
 value v_i per entry (the team reward's sign by default)::
@@ -37,7 +37,8 @@ declines it, and the torch stages run instead. Each stage is a named, replaceabl
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Optional, Protocol
+import functools
+from typing import NamedTuple, Optional, Protocol, Union
 
 import torch
 from torch import Tensor
@@ -51,52 +52,78 @@ ORDERS = ("nearest", "mean")
 """Comparator orders among equal bounds."""
 
 
+SET_SIZE_RULES = ("fixed", "coherence")
+"""How k is chosen: as given, or from the memory's coherence (:func:`~lazyq_torch.lazy.values.coherent_set_size`)."""
+
+
+def _integer(name: str, value, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
 @dataclasses.dataclass(frozen=True)
 class LazyRule:
     """The stage choices of one lazy-Q decision rule (the defaults are the paper's).
 
     Args:
         n_candidates: K >= 1 (ignored with ``candidates="grid"``: K is the grid's size).
-        set_size: k >= 1.
+        set_size: k >= 1 (with ``set_size_rule="coherence"`` the policy replaces it by the
+            memory's most coherent k among ``coherence_set_sizes``).
         action_weight: w >= 0 of the key space ``[s, w a]``.
-        aggregator: the reduction over a similar set's values.
+        aggregator: the reduction over a similar set's values: an
+            :class:`~lazyq_torch.aggregators.Aggregator` or a built-in name (``"min"``: the
+            Pessimistic Algorithm, ``"mean"``, ``"max"``).
         candidates: ``"memory"`` or ``"grid"``.
-        grid: (G, 2) normalised actions for ``candidates="grid"``, else None.
-        order: ``"nearest"`` or ``"mean"``.
-        ring_smoothing: sigma in sectors of the ring blur (0: none); ``n_sectors`` its ring size.
+        grid_rotations, grid_forwards: the action grid of ``candidates="grid"``
+            (:func:`~lazyq_torch.lazy.candidates.action_grid`).
+        order: ``"nearest"`` or ``"mean"``, the comparator's order among equal bounds.
+        set_size_rule: ``"fixed"`` or ``"coherence"``; coherence_set_sizes: the k it chooses among.
     """
 
     n_candidates: int = 10
     set_size: int = 5
     action_weight: float = 1.0
-    aggregator: Aggregator = dataclasses.field(default_factory=lambda: Aggregator("min"))
+    aggregator: Union[Aggregator, str] = "min"
     candidates: str = "memory"
-    grid: Optional[Tensor] = None
+    grid_rotations: int = 9
+    grid_forwards: int = 3
     order: str = "nearest"
-    ring_smoothing: float = 0.0
-    n_sectors: Optional[int] = None
+    set_size_rule: str = "fixed"
+    coherence_set_sizes: tuple[int, ...] = tuple(range(2, 11))
 
     def __post_init__(self) -> None:
-        for name in ("n_candidates", "set_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not (self.action_weight >= 0):
-            raise ValueError(f"action_weight must be >= 0, got {self.action_weight}")
+        for name in ("n_candidates", "set_size", "grid_rotations", "grid_forwards"):
+            object.__setattr__(self, name, _integer(name, getattr(self, name), 1))
+        if isinstance(self.action_weight, bool) or not (float(self.action_weight) >= 0):
+            raise ValueError(f"action_weight must be a number >= 0, got {self.action_weight!r}")
+        object.__setattr__(self, "action_weight", float(self.action_weight))
+        if not isinstance(self.aggregator, Aggregator):
+            object.__setattr__(self, "aggregator", Aggregator(self.aggregator))
         if self.candidates not in CANDIDATES:
             raise ValueError(f"candidates must be one of {CANDIDATES}, got {self.candidates!r}")
-        if self.candidates == "grid" and (self.grid is None or self.grid.ndim != 2 or self.grid.shape[1] != 2
-                                          or self.grid.shape[0] < 1):
-            raise ValueError("candidates='grid' needs a (G, 2) action grid")
         if self.order not in ORDERS:
-            raise ValueError(f"secondary must be one of {ORDERS}, got {self.order!r}")
-        if not (float(self.ring_smoothing) >= 0.0):
-            raise ValueError(f"ring_smoothing must be >= 0 (sectors), got {self.ring_smoothing}")
+            raise ValueError(f"order must be one of {ORDERS}, got {self.order!r}")
+        if self.set_size_rule not in SET_SIZE_RULES:
+            raise ValueError(f"set_size_rule must be one of {SET_SIZE_RULES}, got {self.set_size_rule!r}")
+        sizes = tuple(_integer("coherence_set_sizes", k, 1) for k in self.coherence_set_sizes)
+        if not sizes:
+            raise ValueError("coherence_set_sizes must hold at least one set size >= 1, got none")
+        object.__setattr__(self, "coherence_set_sizes", sizes)
+
+    @functools.cached_property
+    def grid(self) -> Optional[Tensor]:
+        """(G, 2) the normalised actions of ``candidates="grid"`` (CPU float32), else None."""
+        if self.candidates != "grid":
+            return None
+        from lazyq_torch.lazy.candidates import action_grid
+
+        return action_grid(self.grid_rotations, self.grid_forwards)
 
     @property
     def width(self) -> int:
         """K, the number of candidates of a robot."""
-        return int(self.grid.shape[0]) if self.candidates == "grid" else int(self.n_candidates)
+        return self.grid_rotations * self.grid_forwards if self.candidates == "grid" else self.n_candidates
 
 
 class Sets(NamedTuple):
@@ -159,4 +186,4 @@ def decide(stages: Stages, rule: LazyRule, values: Tensor, situations: Tensor) -
     return sets.actions[torch.arange(best.shape[0], device=best.device), best], bounds
 
 
-__all__ = ["CANDIDATES", "ORDERS", "LazyRule", "Sets", "Stages", "bounds_of", "compare", "decide"]
+__all__ = ["CANDIDATES", "ORDERS", "SET_SIZE_RULES", "LazyRule", "Sets", "Stages", "bounds_of", "compare", "decide"]

@@ -25,18 +25,11 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.coherence import coherence, incoherent_analytic
-from lazyq_torch.lazy.rule import LazyRule, Sets, bounds_of
+from lazyq_torch.lazy.rule import SET_SIZE_RULES, LazyRule, Sets, _integer, bounds_of
 from lazyq_torch.memory import LazyMemory
 
 UTILITIES = ("sign", "count")
 BASELINES = ("none", "situation")
-SET_SIZE_RULES = ("fixed", "coherence")
-
-
-def _integer(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or int(value) != value or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
 
 
 @dataclasses.dataclass(frozen=True)
