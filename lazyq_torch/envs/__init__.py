@@ -6,7 +6,7 @@ group of R robots). PettingZoo, Gymnasium and TorchRL are optional: ``import laz
 never imports them; the first access to a class (or ``parallel_env``) imports what it needs, and
 raises an ``ImportError`` that says ``pip install 'lazyq_torch[envs]'`` when it is missing.
 
-Example:
+Examples:
     >>> from lazyq_torch.envs import CMOMMTParallelEnv  # doctest: +SKIP
     >>> env = CMOMMTParallelEnv(n_robots=2, n_targets=3, max_steps=10)  # doctest: +SKIP
     >>> observations, infos = env.reset(seed=0)  # doctest: +SKIP

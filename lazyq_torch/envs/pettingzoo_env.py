@@ -46,17 +46,23 @@ class CMOMMTParallelEnv(ParallelEnv):
     Args:
         n_robots: R, the agents.
         n_targets: M.
-        arena_radius, sensor_range, robot_max_speed, target_max_speed, p_turn, n_sectors,
-            static_targets, device, seed, allow_fast_targets: as in
-            :class:`lazyq_torch.sim.CMOMMT` (``sensor_range`` and ``robot_max_speed`` may be
-            tensors (R,) for heterogeneous teams).
+        arena_radius: the arena radius, as in :class:`lazyq_torch.sim.CMOMMT`.
+        sensor_range: a float or a tensor (R,) (heterogeneous teams).
+        robot_max_speed: a float or a tensor (R,).
+        target_max_speed: the targets' speeds are uniform in [0, target_max_speed].
+        p_turn: per-step probability that a target draws a new heading.
+        n_sectors: S, sectors per sensing ring.
+        static_targets: targets never move.
+        device: device of the simulator's tensors.
+        seed: seed of the counter-based generator.
+        allow_fast_targets: allow targets faster than the slowest robot.
         max_steps: steps per episode before truncation.
         render_mode: None or ``"rgb_array"`` (``render()`` then returns an (H, W, 3) uint8 image).
 
     Attributes:
         sim: the underlying :class:`~lazyq_torch.sim.CMOMMT` with ``n_envs = 1``.
 
-    Example:
+    Examples:
         >>> env = CMOMMTParallelEnv(n_robots=2, n_targets=3, max_steps=5)
         >>> observations, infos = env.reset(seed=0)
         >>> observations["robot_0"].shape, infos["robot_1"]["count"] >= 0

@@ -65,10 +65,16 @@ class CMOMMTTorchRLEnv(EnvBase):
         n_envs: E, environments stepped together.
         n_robots: R, the agents of the group.
         n_targets: M.
-        arena_radius, sensor_range, robot_max_speed, target_max_speed, p_turn, n_sectors,
-            static_targets, seed, allow_fast_targets: as in :class:`lazyq_torch.sim.CMOMMT`
-            (``arena_radius`` may be a tensor (E,), ``sensor_range`` and ``robot_max_speed``
-            tensors (R,)).
+        arena_radius: the arena radius, as in :class:`lazyq_torch.sim.CMOMMT`
+            (a float, or a tensor (E,) of per-environment radii).
+        sensor_range: a float or a tensor (R,) (heterogeneous teams).
+        robot_max_speed: a float or a tensor (R,).
+        target_max_speed: the targets' speeds are uniform in [0, target_max_speed].
+        p_turn: per-step probability that a target draws a new heading.
+        n_sectors: S, sectors per sensing ring.
+        static_targets: targets never move.
+        seed: seed of the counter-based generator.
+        allow_fast_targets: allow targets faster than the slowest robot.
         max_steps: steps per episode before ``truncated`` (and ``done``) becomes True.
         device: device of the simulator and of every tensor the environment returns.
 
@@ -77,7 +83,7 @@ class CMOMMTTorchRLEnv(EnvBase):
         steps: (E,) int64, steps since each environment's last reset.
         group_map: ``{"agents": ["robot_0", ..., "robot_{R-1}"]}`` (TorchRL's MARL convention).
 
-    Example:
+    Examples:
         >>> from torchrl.envs.utils import check_env_specs
         >>> env = CMOMMTTorchRLEnv(n_envs=8, n_robots=3, n_targets=4, max_steps=50)
         >>> check_env_specs(env)  # doctest: +SKIP
