@@ -166,7 +166,7 @@ def save_json(path: str | None, payload: dict[str, Any]) -> None:
 def exploration_situations(n_entries: int, seed: int, arena_radius: float = 5.0, n_envs: int = 100):
     """(n_entries, 32) situations of a team exploration: real sensor data, sparse, many exact
     ties (every "nothing sensed" situation is the zero vector). 10 robots, 15 moving targets,
-    random policy holding its action for ~20 steps (DESIGN.md section 3)."""
+    random policy holding its action for ~20 steps (docs/design.md §3)."""
     from lazyq_torch.memory import explore
     from lazyq_torch.policies import RandomPolicy
     from lazyq_torch.sim import CMOMMT

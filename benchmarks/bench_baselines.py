@@ -10,14 +10,14 @@ A-CMOMMT old/new  the same for ``ACMOMMTPolicy``
 
 Sizes (M = 15 targets, arena radius 5, sensor range 1):
 
-* E = 1000, R = 10: 10,000 robots in small teams (issue 18's size);
+* E = 1000, R = 10: 10,000 robots in small teams (the size the compiled baselines were made for);
 * E = 10, R = 1000: 10,000 robots in large teams (the torch A-CMOMMT builds (E, R, R, M)
   tensors: 150 M elements here);
 * E = 45, R = 30: the largest cell of ``experiment=fig6_8`` (9 radii x 5 runs batched).
 
 The world is first advanced 20 steps under each policy (so the robots sense what that policy
 makes them sense), then that state is timed; every new action is checked to equal the old one
-bit for bit before timing. Ratios: new / sim.step (issue 18's target: <= 2) and old / new.
+bit for bit before timing. Ratios: new / sim.step (target: <= 2) and old / new.
 
 Usage::
 

@@ -9,7 +9,7 @@ Baseline: what one writes with FAISS: ``IndexFlat(32, L1).search(s, K)`` for the
 then ``IndexFlat(34, L1).search([s, a_c], k)`` for the B x K similar sets, min over the
 utilities, argmax (no tie-breaking at all). Ours: ``LazyQPolicy(memory, matcher=...).act(s)``
 (one decision step, as the experiments' loop calls it), which also breaks every tie at random
-as DESIGN.md section 4 requires. The path follows the matcher's capabilities: ``auto``,
+as docs/design.md §4 requires. The path follows the matcher's capabilities: ``auto``,
 ``kernel`` and ``cdist`` delegate their exact L1 searches (the compiled decision where the
 kernels build); with ``faiss_flat`` FAISS does every search (``k + 1`` wide, and again for the
 rows tied at the k-th distance). "torch path": ``cdist`` with the compiled kernels off

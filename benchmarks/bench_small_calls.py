@@ -4,7 +4,7 @@ Per-step searches of one robot or a few (the PettingZoo env, a single-robot lear
 episodic-control agent) are this size: the checks, the tie seeds and the tie-breaking must not
 cost more than the search. N = 600 keys (uniform, d = 32), k = 10, one thread; each matcher
 with random tie-breaking on, timed in turn with ``faiss.IndexFlat(32, METRIC_L1).search`` of
-the same queries (no ties broken) in the same run. Target (issue 18): within 1.2x of FAISS at
+the same queries (no ties broken) in the same run. Target: within 1.2x of FAISS at
 B = 10 and 2x at B = 1 (ratio = ours / FAISS).
 
 Usage::

@@ -1,7 +1,7 @@
 """A plain CMOMMT step, one environment at a time, as a direct reading of the paper writes it.
 
 The baseline of ``bench_sim.py``: numpy arrays for one environment's state and Python loops
-over robots and targets (DESIGN.md section 2; paper section 3), no batching, no tensors. It
+over robots and targets (docs/design.md §2; paper section 3), no batching, no tensors. It
 follows :class:`lazyq_torch.sim.CMOMMT` step for step (robots rotate then move and stop at the
 wall; targets move, bounce off the wall; then sensing rings, observation and team reward), in
 float64, so ``tests/test_reference_sim.py`` checks the two against each other on identical

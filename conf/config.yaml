@@ -1,4 +1,4 @@
-# lazyq: compose simulator, matcher, aggregator, policy and experiment (DESIGN.md section 7).
+# lazyq: compose simulator, matcher, aggregator, policy and experiment (docs/design.md §6).
 # `lazyq` runs the default experiment (random vs center-of-gravity vs A-CMOMMT on one setting);
 # `lazyq experiment=fig9` reproduces a figure; `lazyq -m ...` sweeps.
 defaults:

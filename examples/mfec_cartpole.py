@@ -151,7 +151,7 @@ def train(
         projection_dim: None for the scaled state as embedding, or the output dimension of a
             fixed Gaussian random projection of it.
         matcher_kwargs: matcher constructor arguments; default one thread (tiny per-step
-            searches stall with two, DESIGN.md section 8) and the seed.
+            searches stall with two, docs/design.md §8) and the seed.
 
     Returns:
         list of ``n_episodes`` episode returns (steps balanced, at most 500).

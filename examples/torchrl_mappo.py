@@ -25,8 +25,8 @@ training batches) against the baselines' levels, and the final evaluation.
 
 Needs the optional extra: ``pip install 'lazyq_torch[envs]'`` (TorchRL). Run::
 
-    python examples/torchrl_mappo.py                 # a few minutes on CPU
-    python examples/torchrl_mappo.py --quick         # about 30 s: the pipeline, not a result
+    python examples/torchrl_mappo.py                 # the full run (minutes on CPU)
+    python examples/torchrl_mappo.py --quick         # a short pipeline check, not a result
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ class Config:
 
 
 QUICK = dict(n_envs=40, n_iters=10, epochs=5, minibatch_size=500, eval_envs=20, eval_steps=100, eval_every=2)
-"""``--quick``: a pipeline check of about 30 s on 2 cores."""
+"""``--quick``: a short pipeline check (few iterations)."""
 
 
 def world(config: Config) -> dict:

@@ -1,4 +1,4 @@
-"""Aggregators: reduce the utilities of a similar set to one bound (DESIGN §4, step 3).
+"""Aggregators: reduce the utilities of a similar set to one bound (docs/design.md §4, step 3).
 
 ``Aggregator("min")`` is the paper's Pessimistic Algorithm (the lower bound of the utilities of
 the k most similar situation-action pairs); ``"mean"`` and ``"max"`` are for ablations. The

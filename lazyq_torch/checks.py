@@ -14,7 +14,7 @@ def all_finite(tensor: Tensor) -> bool:
     """Whether every value of a tensor is finite (no NaN, no +-inf); True for integer tensors.
 
     One reduction (``aminmax`` propagates NaN, and an infinity is an extreme):
-    ``torch.isfinite(t).all()`` builds boolean tensors in several passes, ~10x slower on CPU.
+    ``torch.isfinite(t).all()`` builds boolean tensors in several passes, several times slower on CPU.
     """
     if not tensor.is_floating_point() or tensor.numel() == 0:
         return True

@@ -1,4 +1,4 @@
-"""Memory coherence: the section 4 analysis of the paper (Fig. 3 and 4; DESIGN.md section 5).
+"""Memory coherence: the section 4 analysis of the paper (Fig. 3 and 4; docs/design.md §5).
 
 Every memory entry is used as a query. Its *set of size k* is the entry itself plus its k - 1
 nearest other entries in the key space ``[s, w * a]`` (L1; ties broken uniformly at random),
@@ -211,7 +211,7 @@ def _nearest_others(matcher, queries: torch.Tensor, query_index: torch.Tensor, k
 
 
 def incoherent_analytic(p_pos: float, p_null: float, p_neg: float, set_sizes: Iterable[int] = range(1, 11)) -> dict:
-    """Exact class fractions of sets of k independent random entries (DESIGN.md section 5).
+    """Exact class fractions of sets of k independent random entries (docs/design.md §5).
 
     ``P+(k) = p_pos^k``, ``P0(k) = (p_pos + p_null)^k - p_pos^k``, ``P-(k) = 1 - (1 - p_neg)^k``.
 

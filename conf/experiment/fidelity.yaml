@@ -1,9 +1,9 @@
 # @package _global_
-# A reproduction map of the paper's open choices (issue 17; docs/fidelity.md,
+# A reproduction map of the paper's open choices (docs/fidelity.md,
 # lazyq_torch/experiments/fidelity.py). One job = one *reading*: a value for every choice the
 # paper leaves open (experiment.choices, each quoted below with the paper's text), overridden by
-# the reading's entry of experiment.readings. Every job measures every claim of the README's
-# "What reproduces" table with its 95% interval (paired worlds where the claim is a difference)
+# the reading's entry of experiment.readings. Every job measures every claim of docs/reproduction.md
+# ("What reproduces") with its 95% interval (paired worlds where the claim is a difference)
 # and writes claims.csv; the multirun's end (a Hydra callback) gathers every job into
 # <sweep dir>/results.csv, summary.md and one figure per claim.
 #

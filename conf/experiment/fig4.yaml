@@ -1,11 +1,11 @@
 # @package _global_
 # Paper Fig. 4: (memory - incoherent) coherence vs memory size 10,000..200,000 and k = 1..10.
-# The exact self-joins run on `auto` (the compiled kernel on CPU: ~50 s at 200,000 entries;
-# matcher=cdist, torch, takes many minutes there); matcher=kernel_ivf is the fast approximate
-# option (recall@10 0.97 in ~11 s at 200,000 entries, benchmarks/README.md), matcher=faiss_ivf
+# The exact self-joins run on `auto` (the compiled kernel on CPU; matcher=cdist, torch, is much
+# slower there); matcher=kernel_ivf is the fast approximate option (recall@10 about 0.97 at
+# 200,000 entries; timings in benchmarks/README.md), matcher=faiss_ivf
 # the FAISS one. The memory: one robot per world (the paper's single-robot exploration), 100
-# independent worlds explored side by side (2,000 steps each for 200,000 entries; one world
-# would take 200,000 sequential steps, ~90 s); the sizes are prefixes of it.
+# independent worlds explored side by side (2,000 steps each for 200,000 entries, where one world
+# would take 200,000 sequential steps); the sizes are prefixes of it.
 defaults:
   - override /memory: single_robot
   - override /matcher: auto

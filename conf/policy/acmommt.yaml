@@ -1,4 +1,4 @@
-# A-CMOMMT force vectors without communication (DESIGN.md section 6); distances in sensor ranges.
+# A-CMOMMT force vectors without communication (docs/design.md §6, §9); distances in sensor ranges.
 _target_: lazyq_torch.policies.ACMOMMTPolicy
 target_repel_until: 0.4
 target_full_from: 0.64

@@ -1,4 +1,4 @@
-# Lazy Q-learning (DESIGN.md section 4): K candidates by situation, similar sets of size k in
+# Lazy Q-learning (docs/design.md §4): K candidates by situation, similar sets of size k in
 # the key space [s, w a], reduced by the `aggregator` group (min = the Pessimistic Algorithm).
 # The matcher comes from the `matcher` group, the memory from the `memory` node.
 _target_: lazyq_torch.policies.LazyQPolicy

@@ -1,4 +1,4 @@
-# The CMOMMT world (DESIGN.md section 2); fields are lazyq_torch.sim.CMOMMT's arguments.
+# The CMOMMT world (docs/design.md §2); fields are lazyq_torch.sim.CMOMMT's arguments.
 # n_envs, seed and device are set by the experiment and the top-level keys.
 _target_: lazyq_torch.sim.CMOMMT
 n_envs: 1

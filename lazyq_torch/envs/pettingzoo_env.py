@@ -1,4 +1,4 @@
-"""PettingZoo ``ParallelEnv`` over one CMOMMT environment (issue 4; DESIGN.md section 2).
+"""PettingZoo ``ParallelEnv`` over one CMOMMT environment (docs/design.md §2).
 
 Every robot is an agent (``"robot_0"`` .. ``"robot_{R-1}"``) that observes its own situation
 (the two sensing rings, 2S components in [0, 1]), acts with a normalised ``(rotation / pi,

@@ -1,4 +1,4 @@
-"""TorchRL ``EnvBase`` over one batched CMOMMT simulator (issue 16; DESIGN.md section 2).
+"""TorchRL ``EnvBase`` over one batched CMOMMT simulator (docs/design.md §2).
 
 E environments in one tensor step, R robots as one multi-agent group, laid out as TorchRL's
 MARL environments (VMAS, PettingZoo wrappers) do it, so that TorchRL's multi-agent modules

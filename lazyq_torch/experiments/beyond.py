@@ -16,7 +16,7 @@ Two parts, each optional (``experiment.parts``):
 
 Outputs in the job directory: ``results.csv`` (one row per run), ``summary.csv`` (mean, std and
 95% t-interval per part and policy; for fig11 over the per-run grid averages), ``fig11_cells.csv``
-(per cell), ``comparisons.csv`` (the two targets of the issue), ``memories.csv``,
+(per cell), ``comparisons.csv`` (the two targets of docs/beyond.md), ``memories.csv``,
 ``beyond_fig9.png``, ``beyond_fig11.png``.
 """
 

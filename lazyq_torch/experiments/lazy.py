@@ -52,7 +52,7 @@ def get_memory(ctx: Context, node: Optional[DictConfig] = None, *, seed: Optiona
 
 
 def record_memory(ctx: Context, tag: str, memory: LazyMemory) -> None:
-    """Append the memory's p+/p0/p- (DESIGN.md "Memory density") to <job dir>/memories.csv."""
+    """Append the memory's p+/p0/p- (docs/design.md §3.3) to <job dir>/memories.csv."""
     fractions = memory.utility_fractions()
     rows = getattr(ctx, "_memory_rows", [])
     rows.append({"memory": tag, "entries": len(memory), "dim": memory.dim, "p_positive": fractions["positive"],

@@ -1,4 +1,4 @@
-"""A-CMOMMT (Parker & Touzet 2000) as far as a robot that only senses can run it (DESIGN.md section 6).
+"""A-CMOMMT (Parker & Touzet 2000) as far as a robot that only senses can run it (docs/design.md §6, §9).
 
 The move direction is a weighted sum of force vectors: attractive/repulsive unit vectors to
 sensed targets with the piecewise-linear magnitude of A-CMOMMT's local control, and repulsive

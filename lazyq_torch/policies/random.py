@@ -1,4 +1,4 @@
-"""The random exploration policy of DESIGN.md section 3 (paper sections 4 and 6.2)."""
+"""The random exploration policy of docs/design.md §3 (paper sections 4 and 6.2)."""
 
 from __future__ import annotations
 

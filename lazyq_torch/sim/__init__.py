@@ -1,4 +1,4 @@
-"""Batched CMOMMT simulator (DESIGN.md section 2)."""
+"""Batched CMOMMT simulator (docs/design.md §2)."""
 
 from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE, StepResult, wrap_angle
 from lazyq_torch.sim.metrics import observed_fraction, performance

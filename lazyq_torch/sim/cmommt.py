@@ -1,4 +1,4 @@
-"""Batched CMOMMT world (DESIGN.md section 2; paper section 3).
+"""Batched CMOMMT world (docs/design.md §2; paper section 3).
 
 E environments x R robots x M targets, every quantity one tensor with the leading
 environment dimension, no Python loop over environments, robots or targets.
