@@ -1,4 +1,4 @@
-"""Memory coherence (paper section 4, DESIGN.md section 5)."""
+"""Memory coherence (paper section 4, docs/design.md §5)."""
 
 from __future__ import annotations
 

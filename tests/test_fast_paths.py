@@ -1,4 +1,4 @@
-"""Every fast path against its reference, bit for bit (DESIGN §8; benchmarks/README.md).
+"""Every fast path against its reference, bit for bit (docs/design.md §8; benchmarks/README.md).
 
 * the compiled L1 kernels (:mod:`lazyq_torch.matchers.kernels`) against the torch reference that
   sums in the same order, for every width regime (sorted lists, heaps, dense sorts, thread splits);

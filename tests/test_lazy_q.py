@@ -1,4 +1,4 @@
-"""The decision rule of DESIGN.md section 4 on hand-built memories where the answer is known."""
+"""The decision rule of docs/design.md §4 on hand-built memories where the answer is known."""
 
 from __future__ import annotations
 

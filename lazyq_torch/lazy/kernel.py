@@ -1,4 +1,4 @@
-"""The lazy-Q decision in one compiled call (DESIGN §4, §8): :class:`LazyKernel` and :func:`lazy_sets`.
+"""The lazy-Q decision in one compiled call (docs/design.md §4, §8): :class:`LazyKernel` and :func:`lazy_sets`.
 
 Both searches of a decision (the K candidates of each situation, then the k nearest keys of each
 (robot, candidate)), their tie-breaking as :mod:`lazyq_torch.matchers.ties` breaks ties, and the

@@ -25,8 +25,8 @@ def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int,
     matrix ``W[i, j] = exp(-d(i, j)^2 / (2 sigma^2))``, columns normalised to sum 1, with
     ``d(i, j) = min(|i - j|, S - |i - j|)``. Sums of proximities per ring are kept; zero rings
     (nothing sensed) stay zero. L1 over raw rings treats sector i and sector i + 1 as unrelated
-    dimensions; the blur makes nearby bearings near. It uses the ring's layout (DESIGN.md
-    section 2: sector i neighbours i +/- 1, cyclically), a property of the sensor, not of the task.
+    dimensions; the blur makes nearby bearings near. It uses the ring's layout (docs/design.md
+    §2: sector i neighbours i +/- 1, cyclically), a property of the sensor, not of the task.
 
     Args:
         situations: (..., D) float32, D a multiple of ``n_sectors``.
