@@ -20,7 +20,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from lazyq_torch.aggregators import Aggregator
+from lazyq_torch.aggregators import Aggregator, masked_min
 from lazyq_torch.app import CONFIG_DIR
 from lazyq_torch.experiments.runner import rollout
 from lazyq_torch import native
@@ -256,7 +256,7 @@ def test_kernel_mean_order_equals_the_torch_comparator(aggregation):
     few utility levels (most bounds tie) and non-integer values (means summed in set order)."""
     from lazyq_torch.lazy.kernel import LazyKernel
     from lazyq_torch.lazy.rule import Sets, compare
-    from lazyq_torch.aggregators import Aggregator
+    from lazyq_torch.aggregators import Aggregator, masked_min
     from lazyq_torch.testing import sensor_situations
 
     generator = torch.Generator().manual_seed(7)
@@ -283,8 +283,8 @@ def test_kernel_mean_order_equals_the_torch_comparator(aggregation):
 
 @needs_kernels
 @pytest.mark.parametrize(("n", "k"), [(300, 5), (300, 1), (40, 3), (6, 5)])
-def test_kernel_given_candidates_choose_equals_search(n, k):
-    """Given candidates (an action grid in each robot's order): choose (min, pruned with the
+def test_kernel_grid_candidates_choose_equals_search(n, k):
+    """Grid candidates (an action grid in each robot's order): choose (min, pruned with the
     situation's nearest entries as witnesses) picks search()'s candidate, and search's sets are
     the generic key search's (the kernel k-NN over the keys [s_i, w a_i], the key rule's ties)."""
     from lazyq_torch.lazy.candidates import action_grid, grid_order
@@ -302,10 +302,9 @@ def test_kernel_given_candidates_choose_equals_search(n, k):
     kernel = LazyKernel(situations, actions, utilities=utilities)
     from lazyq_torch.matchers.ties import draw_tie_seeds
 
-    rules = [("index", (0, 0)), ("random", draw_tie_seeds(torch.Generator().manual_seed(9)))]
+    rules = [("random", (3, 4)), ("random", draw_tie_seeds(torch.Generator().manual_seed(9)))]
     candidates, similar, bounds, best = kernel.search(queries, grid.shape[0], k, candidate_rule=rules[0],
-                                                      key_rule=rules[1], aggregation="min", given=order,
-                                                      candidate_actions=grid)
+                                                      key_rule=rules[1], aggregation="min", grid=grid)
     assert torch.equal(candidates, order)
     keys = torch.cat((queries[:, None, :].expand(-1, grid.shape[0], -1), grid[order]), dim=-1).reshape(-1, 18)
     memory_keys = torch.cat((situations, actions), dim=1)
@@ -314,7 +313,7 @@ def test_kernel_given_candidates_choose_equals_search(n, k):
                                 generator=torch.Generator().manual_seed(9))[1]  # draws the key rule's seeds
     assert torch.equal(similar.reshape(-1, k), expected)
     chosen = kernel.choose(queries, grid.shape[0], k, candidate_rule=rules[0], key_rule=rules[1], aggregation="min",
-                           action_table=grid, given=order, candidate_actions=grid)
+                           action_table=grid, grid=grid)
     assert torch.equal(chosen, grid[order.gather(1, best[:, None]).squeeze(1)])
 
 
@@ -323,7 +322,7 @@ def test_kernel_given_candidates_choose_equals_search(n, k):
 @pytest.mark.parametrize("tie_break", ["random", "index"])
 def test_kernel_grid_orders_the_grid_as_grid_order(tie_break):
     """grid=... : the kernel orders the grid per robot by the candidates' tie rule exactly as
-    lazy.candidates.grid_order does, and then decides as with those candidates given."""
+    lazy.candidates.grid_order does, and its bounds are the torch bounds of those sets."""
     from lazyq_torch.lazy.candidates import action_grid, grid_order
     from lazyq_torch.lazy.kernel import LazyKernel
     from lazyq_torch.testing import sensor_situations
@@ -339,10 +338,10 @@ def test_kernel_grid_orders_the_grid_as_grid_order(tie_break):
     rules = {"candidate_rule": (tie_break, seeds), "key_rule": ("random", (7, 8))}
     on_grid = kernel.search(queries, 12, 3, aggregation="min", grid=grid, **rules)
     order = grid_order(70, 12, tie_break, seeds if tie_break == "random" else None, torch.device("cpu"))
-    given = kernel.search(queries, 12, 3, aggregation="min", given=order, candidate_actions=grid, **rules)
     assert torch.equal(on_grid[0], order)
-    for a, b in zip(on_grid, given):
-        assert torch.equal(a, b)
+    similar = on_grid[1]
+    expected = masked_min(utilities[similar.clamp_min(0)], similar >= 0)
+    assert torch.equal(on_grid[2], expected) and torch.equal(on_grid[3], expected.argmax(1))
     chosen = kernel.choose(queries, 12, 3, aggregation="min", action_table=grid, grid=grid, **rules)
     assert torch.equal(chosen, grid[order.gather(1, on_grid[3][:, None]).squeeze(1)])
     with pytest.raises(ValueError, match="n_candidates"):

@@ -132,8 +132,7 @@ class LazyKernel:
 
     def search(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
                key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None, order: str = "nearest",
-               n_threads: int | None = None, given: Tensor | None = None,
-               candidate_actions: Tensor | None = None,
+               n_threads: int | None = None,
                grid: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """Both searches of a lazy-Q decision in one call, ties broken as the matchers break them.
 
@@ -156,13 +155,10 @@ class LazyKernel:
             order: the comparator's order among equal bounds, ``"nearest"`` (the first) or
                 ``"mean"`` (the greatest mean of the similar set first, as
                 :func:`lazyq_torch.lazy.rule.compare`).
-            given, candidate_actions: candidates other than the memory's: (B, K) int64 rows of
-                ``candidate_actions`` (G, 2) weighted actions (e.g. an action grid, in each robot's
-                order), whose keys ``[s, candidate_actions[c]]`` are searched; ``candidate_rule``
-                is then unused, and the neighbours are not (they bound memory entries' keys).
-            grid: (K, 2) weighted actions proposed to every robot, each robot's order drawn in
-                the call by ``candidate_rule`` (all at distance 0: by tie key, then index), as
-                :func:`lazyq_torch.lazy.candidates.grid_order` draws it; candidates are grid rows.
+            grid: (K, 2) weighted actions proposed to every robot instead of the memory's, each
+                robot's order drawn in the call by ``candidate_rule`` (all at distance 0: by tie
+                key, then index), as :func:`lazyq_torch.lazy.candidates.grid_order` draws it;
+                candidates are grid rows (the neighbours are not used: they bound memory entries' keys).
 
         Returns:
             candidates (B, K) and similar (B, K, k) int64 entry indices, padded with -1; with an
@@ -173,7 +169,7 @@ class LazyKernel:
         queries = _as_queries(queries, self.dim)
         n_queries, n_keys = queries.shape[0], self.n_keys
         K, k, code = self._check_call(n_candidates, set_size, aggregation, order)
-        given, table, n_actions, on_grid = self._given(given, candidate_actions, grid, n_queries, K)
+        table, n_actions = self._grid(grid, K)
         candidates = torch.empty((n_queries, K), dtype=torch.int64)
         similar = torch.empty((n_queries, K, k), dtype=torch.int64)
         bounds = torch.empty((n_queries, K), dtype=torch.float32) if code else None
@@ -192,8 +188,7 @@ class LazyKernel:
                 int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, start,
                 native.pointer(candidates[start:]), native.pointer(similar[start:]), utilities, code,
                 native.pointer(bounds[start:]) if code else None, native.pointer(best[start:]) if code else None,
-                None, None, block_columns, None if given is None else native.pointer(given[start:]), n_actions,
-                on_grid))
+                None, None, block_columns, None, n_actions, int(n_actions >= 0)))
 
         native.run_parallel(task, n_queries, self.parts(n_queries, K, n_threads))
         return candidates, similar, bounds, best
@@ -215,29 +210,15 @@ class LazyKernel:
             raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
         return K, k, AGGREGATIONS[aggregation] | (ORDER_MEAN if order == "mean" else 0)
 
-    def _given(self, given: Tensor | None, candidate_actions: Tensor | None, grid: Tensor | None, n_queries: int,
-               K: int) -> tuple[Tensor | None, Tensor, int, int]:
-        """The candidates other than the memory's, checked: (given (B, K) or None, their action
-        table, its rows, 1 for a grid ordered in the call); for the memory's own candidates
-        (None, the weighted actions, -1, 0)."""
-        if given is None and candidate_actions is None and grid is None:
-            return None, self.actions, -1, 0
-        if grid is not None:
-            if given is not None or candidate_actions is not None:
-                raise ValueError("pass either grid or given with candidate_actions, not both")
-            table = self._table(grid, "grid")
-            if table.shape[0] != K:
-                raise ValueError(f"a grid of {table.shape[0]} actions needs n_candidates = {table.shape[0]}, got {K}")
-            return None, table, int(table.shape[0]), 1
-        if given is None or candidate_actions is None:
-            raise ValueError("given candidates need candidate_actions, and candidate_actions need given")
-        table = self._table(candidate_actions, "candidate_actions")
-        given = given.detach().to("cpu", torch.int64).contiguous()
-        if tuple(given.shape) != (n_queries, K):
-            raise ValueError(f"given must have shape (B, K) = {(n_queries, K)}, got {tuple(given.shape)}")
-        if given.numel() and not bool(((given >= 0) & (given < table.shape[0])).all()):
-            raise ValueError(f"given must hold rows of candidate_actions, in [0, {table.shape[0]})")
-        return given, table, int(table.shape[0]), 0
+    def _grid(self, grid: Tensor | None, K: int) -> tuple[Tensor, int]:
+        """The candidates' weighted action table and its rows: the grid's (checked), or the
+        memory's (-1: the memory's own candidates)."""
+        if grid is None:
+            return self.actions, -1
+        table = self._table(grid, "grid")
+        if table.shape[0] != K:
+            raise ValueError(f"a grid of {table.shape[0]} actions needs n_candidates = {table.shape[0]}, got {K}")
+        return table, int(table.shape[0])
 
     @staticmethod
     def _table(actions: Tensor, name: str) -> Tensor:
@@ -254,8 +235,7 @@ class LazyKernel:
 
     def choose(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
                key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor,
-               order: str = "nearest", given: Tensor | None = None, candidate_actions: Tensor | None = None,
-               grid: Tensor | None = None) -> Tensor:
+               order: str = "nearest", grid: Tensor | None = None) -> Tensor:
         """Only the decision of :meth:`search` with an aggregation: ``action_table[candidates[b,
         best[b]].clamp(min=0)]`` (B, 2), gathered in the call, in one thread, nothing else returned
         (the per-step path of ``LazyQPolicy.act``). With ``"min"``, a robot's candidates are
@@ -268,8 +248,8 @@ class LazyKernel:
         Args:
             queries: (B, D) float32 CPU, contiguous (not copied: checked for finiteness in the call).
             action_table: (N, 2) float32 CPU contiguous, e.g. the memory's (unweighted) actions;
-                with given candidates, (G, 2): the rows the chosen candidates index.
-            given, candidate_actions, grid: as :meth:`search`.
+                with a grid, (G, 2): the rows the chosen candidates index.
+            grid: as :meth:`search`.
         """
         lib = library()
         n_queries = queries.shape[0]
@@ -279,7 +259,7 @@ class LazyKernel:
         if not (queries.dtype == torch.float32 and queries.device.type == "cpu" and queries.is_contiguous()
                 and queries.ndim == 2 and queries.shape[1] == self.dim):
             raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")
-        given, table, n_actions, on_grid = self._given(given, candidate_actions, grid, n_queries, K)
+        table, n_actions = self._grid(grid, K)
         width = self.n_keys if n_actions < 0 else n_actions
         if self._checked_table is None or action_table is not self._checked_table[0] or width != self._checked_table[1]:
             if not (action_table.dtype == torch.float32 and action_table.device.type == "cpu"
@@ -296,8 +276,7 @@ class LazyKernel:
         _check_lazy(lib.lq_lazy_sets(
             queries.data_ptr(), n_queries, self.dim, packed, actions, columns, neighbours, self.n_keys, K, k,
             int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, 0, None, None, utilities, code, None,
-            None, action_table.data_ptr(), chosen.data_ptr(), block_columns,
-            None if given is None else given.data_ptr(), n_actions, on_grid))
+            None, action_table.data_ptr(), chosen.data_ptr(), block_columns, None, n_actions, int(n_actions >= 0)))
         return chosen
 
 
