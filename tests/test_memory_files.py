@@ -1,8 +1,11 @@
-"""Memory files verified, not trusted (issue 15): checksums, bounded reads, non-regular files,
-deterministic bytes, no temporary file left behind by a killed save, version-1 files."""
+"""Memory files verified, not trusted: checksums, bounded reads, non-regular files, deterministic
+bytes, no temporary file left behind by a killed save, version-1 files, empty memories, deeply nested
+metadata, and a random-mutation fuzz (docs/design.md §3.2)."""
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import json
 import os
 import random
@@ -13,12 +16,24 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 import safetensors.torch
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from lazyq_torch.memory import FORMAT_NAME, FORMAT_VERSION, LazyMemory, MemoryFileError, remove_stale_temporaries
+from lazyq_torch.memory import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MAX_METADATA_DEPTH,
+    LazyMemory,
+    MemoryFileError,
+    remove_stale_temporaries,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
 
 TENSOR_NAMES = ("situations", "actions", "next_situations", "utilities", "counts")
 
@@ -414,3 +429,177 @@ def test_a_save_killed_midway_leaves_the_target_intact_and_the_next_save_cleans_
     assert len(loaded) == 1_000_000 and loaded.metadata["seed"] in (1, 2)
     make_memory().save(path)
     assert os.listdir(tmp_path) == [path.name]
+
+
+# ------------------------------------------------------------------------------ the format, written by safetensors
+DATA = Path(__file__).resolve().parent / "data"
+
+
+@pytest.mark.parametrize("name", ["memory_format2", "memory_format2_no_counts"])
+def test_committed_format_2_files_load_and_save_to_the_same_bytes(tmp_path, name):
+    """Files written by the format-2 writer before safetensors wrote them: the same format, byte for byte."""
+    original = DATA / f"{name}.safetensors"
+    memory = LazyMemory.load(original)
+    assert len(memory) == 5 and memory.dim == 4 and (memory.counts is not None) == (name == "memory_format2")
+    memory.save(tmp_path / "again.safetensors")
+    assert (tmp_path / "again.safetensors").read_bytes() == original.read_bytes()
+
+
+def test_many_metadata_entries_come_out_in_sorted_order(tmp_path):
+    """safetensors writes ``__metadata__`` in hash order; the saved header is in sorted order, every time."""
+    path = tmp_path / "m.safetensors"
+    make_memory().save(path)
+    header, _ = split(path.read_bytes())
+    assert list(header["__metadata__"]) == sorted(header["__metadata__"])
+    assert list(header)[0] == "__metadata__"
+
+
+# ------------------------------------------------------------------------------ an empty memory
+def empty_memory(counts: bool = True) -> LazyMemory:
+    return LazyMemory(situations=torch.zeros(0, 4), actions=torch.zeros(0, 2), next_situations=torch.zeros(0, 4),
+                      utilities=torch.zeros(0), counts=torch.zeros(0) if counts else None, metadata={"n_sectors": 2})
+
+
+@pytest.mark.parametrize("counts", [True, False])
+def test_an_empty_memory_saves_and_loads(tmp_path, counts):
+    path = tmp_path / "empty.safetensors"
+    empty_memory(counts).save(path)
+    loaded = LazyMemory.load(path)
+    assert identical(loaded, empty_memory(counts)) if counts else loaded == empty_memory(counts)
+    assert len(loaded) == 0 and loaded.dim == 4 and (loaded.counts is not None) == counts
+
+
+def test_a_well_formed_empty_file_written_by_safetensors_loads(tmp_path):
+    """N = 0 tensors (shapes [0, 4], [0, 2], [0]) with checksums computed without lazyq_torch."""
+    import hashlib
+
+    tensors = {"situations": torch.zeros(0, 4), "actions": torch.zeros(0, 2), "next_situations": torch.zeros(0, 4),
+               "utilities": torch.zeros(0, dtype=torch.int8)}
+    text = json.dumps({"n_entries": 0})
+    header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": text,
+              "sha256_metadata": hashlib.sha256(f"{FORMAT_NAME}\0{FORMAT_VERSION}\0{text}".encode()).hexdigest()}
+    for name, tensor in tensors.items():
+        dtype = "I8" if name == "utilities" else "F32"
+        header[f"sha256_{name}"] = hashlib.sha256(f"{name}\0{dtype}\0{json.dumps(list(tensor.shape))}\0".encode()).hexdigest()
+    path = tmp_path / "empty.safetensors"
+    safetensors.torch.save_file(tensors, str(path), metadata=header)
+    loaded = LazyMemory.load(path)
+    assert len(loaded) == 0 and loaded.dim == 4 and loaded.counts is None
+
+
+# ------------------------------------------------------------------------------ metadata the writer accepts
+def nested(depth: int, leaf=1):
+    """A dict of ``depth`` levels: depth 1 is {"a": leaf}."""
+    value = leaf
+    for level in range(depth):
+        value = {"a": value} if level % 2 == 0 or level == depth - 1 else [value]
+    return value
+
+
+def test_nested_depth_is_counted_as_documented():
+    from lazyq_torch.memory_file import json_depth
+
+    assert [json_depth(x) for x in (1, {}, {"a": [1]}, nested(7), {"t": torch.zeros(2, 3)})] == [0, 1, 2, 7, 3]
+    cycle: dict = {}
+    cycle["self"] = cycle
+    assert json_depth(cycle, limit=100) == 101
+
+
+@pytest.mark.parametrize("depth", [500, 750, 990])
+def test_metadata_nested_hundreds_of_levels_with_checksums_recomputed_is_a_memory_file_error(tmp_path, depth):
+    path = tmp_path / "deep.safetensors"
+    make_memory().save(path)
+    header, body = split(path.read_bytes())
+    text = '{"a": [' * (depth // 2) + "1" + "]}" * (depth // 2)  # valid JSON, written without recursion
+    header["__metadata__"]["metadata"] = text
+    header["__metadata__"]["sha256_metadata"] = hashlib.sha256(
+        f"{FORMAT_NAME}\0{FORMAT_VERSION}\0{text}".encode()).hexdigest()
+    path.write_bytes(join(header, body))
+    with refuse(path, f"nested more than {MAX_METADATA_DEPTH} levels deep"):
+        LazyMemory.load(path)
+
+
+def test_the_deepest_metadata_the_constructor_accepts_saves_and_loads(tmp_path):
+    path = tmp_path / "m.safetensors"
+    memory = make_memory(n=3)._replace(metadata=nested(MAX_METADATA_DEPTH))
+    memory.save(path)
+    assert LazyMemory.load(path).metadata == memory.metadata
+    for too_deep in (nested(MAX_METADATA_DEPTH + 1), nested(990), {"x": nested(MAX_METADATA_DEPTH - 2, torch.zeros(1, 1))}):
+        with pytest.raises(ValueError, match=f"^metadata must nest dicts and lists at most {MAX_METADATA_DEPTH}"
+                                              "|^metadata must be JSON-serialisable"):
+            make_memory(n=3)._replace(metadata=too_deep)
+    cycle: dict = {}
+    cycle["self"] = cycle
+    with pytest.raises(ValueError, match="^metadata must nest"):
+        make_memory(n=3)._replace(metadata=cycle)
+
+
+def test_metadata_too_large_for_a_header_is_refused_by_the_writer_and_nothing_is_written(tmp_path):
+    path = tmp_path / "m.safetensors"
+    memory = make_memory(n=3)._replace(metadata={"blob": "x" * (16 * 1024 * 1024)})
+    with pytest.raises(ValueError, match="metadata is too large to save"):
+        memory.save(path)
+    assert os.listdir(tmp_path) == []
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=8),
+    lambda children: st.lists(children, max_size=3) | st.dictionaries(st.text(max_size=5), children, max_size=3),
+    max_leaves=20,
+)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(metadata=st.dictionaries(st.text(max_size=6), json_values, max_size=4), depth=st.integers(0, 100))
+def test_any_metadata_the_constructor_accepts_loads_again(tmp_path, metadata, depth):
+    try:
+        memory = make_memory(n=2)._replace(metadata={**metadata, "chain": nested(depth)} if depth else metadata)
+    except ValueError:
+        return  # refused by the writer: nothing to load
+    path = tmp_path / "m.safetensors"
+    memory.save(path)
+    assert LazyMemory.load(path).metadata == memory.metadata
+
+
+# ------------------------------------------------------------------------------ bounded reads
+def test_a_header_length_of_a_gigabyte_is_refused_without_reading_it(tmp_path):
+    """A sparse file of 1 GiB whose header length fits the file but exceeds 16 MiB: never read."""
+    path = tmp_path / "big_header.safetensors"
+    with open(path, "wb") as sink:
+        sink.write(struct.pack("<Q", (1 << 30) - 8) + b"{")
+        sink.truncate(1 << 30)
+    result = _load_in_subprocess(str(path))
+    assert "refused:" in result.stdout and "corrupt header (header length" in result.stdout, result.stdout + result.stderr
+    assert _peak_rss_mb(result.stdout) < 700
+
+
+# ------------------------------------------------------------------------------ the mutation fuzz
+def _fuzz_module():
+    spec = importlib.util.spec_from_file_location("bench_memory_fuzz", ROOT / "benchmarks" / "bench_memory_fuzz.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _check_fuzz(cases: int) -> dict:
+    fuzz = _fuzz_module()
+    result = fuzz.run_fuzz(cases=cases, seed=26, timeout=30.0)
+    table = result["table"]
+    totals = {outcome: sum(counts[outcome] for counts in table.values()) for outcome in fuzz.OUTCOMES}
+    assert sum(totals.values()) == cases, totals
+    assert totals["silent"] == totals["crash"] == totals["hang"] == 0, (fuzz.markdown(table), result["failures"])
+    # every kind of mutation is refused at least once: the fuzz reaches each check
+    assert all(counts["refused"] > 0 for kind, counts in table.items() if kind != "data_edit_rechecksummed"), table
+    return totals
+
+
+def test_fuzz_of_random_mutations_refuses_or_loads_the_truth():
+    """About 100 mutations of every kind (see benchmarks/bench_memory_fuzz.py)."""
+    _check_fuzz(104)
+
+
+@pytest.mark.slow
+def test_fuzz_of_2000_random_mutations_has_no_silent_load_crash_or_hang():
+    totals = _check_fuzz(2000)
+    assert totals["refused"] > 1500
