@@ -1,6 +1,7 @@
-"""Exploration: a lazy memory collected by running a policy in a simulator (docs/design.md §3).
+"""Exploration: the simulator loop that collects a lazy memory (docs/design.md §3).
 
-:func:`explore` is also importable as ``lazyq_torch.memory.explore``.
+:func:`collect` runs a policy in a simulator and returns the memory's fields;
+:func:`lazyq_torch.memory.explore` makes them a :class:`~lazyq_torch.memory.LazyMemory`.
 """
 
 from __future__ import annotations
@@ -9,34 +10,17 @@ from typing import Mapping, Optional
 
 import torch
 
-from lazyq_torch.memory import LazyMemory, jsonable
+from lazyq_torch.memory_file import jsonable
 
-__all__ = ["explore"]
+__all__ = ["collect"]
 
 
-def explore(sim, policy, n_steps: int, situation_dim: Optional[int] = None, progress: bool = False) -> LazyMemory:
-    """Build a lazy memory by running ``policy`` in ``sim`` for ``n_steps`` (docs/design.md §3).
-
-    ``explore`` starts a fresh episode: it calls ``situations = sim.reset()`` (with the
-    simulator's own seed) once, then each step ``actions = policy.act(situations, sim)`` and
-    ``result = sim.step(actions)``. For every env e and robot r it records the situation before
-    the step, the action (normalised, clipped to [-1, 1] x [0, 1]), ``result.situations``, the
-    team reward ``result.reward[e]`` as the utility of every robot of the team (the global
-    reward: the "distribution" problem) and the count ``result.count[e]``. Entries are flattened
-    in (step, env, robot) order into buffers preallocated on ``sim.device``.
-
-    Args:
-        sim: a ``CMOMMT``-like simulator (E envs, R robots, situations (E, R, D_sim)).
-        policy: anything with ``act(situations (E, R, D_sim), sim) -> actions (E, R, 2)``.
-        n_steps: T >= 1, the number of steps.
-        situation_dim: keep only the first d components (16: the targets ring); None keeps D_sim.
-        progress: show a tqdm progress bar.
+def collect(sim, policy, n_steps: int, situation_dim: Optional[int] = None, progress: bool = False) -> dict:
+    """The fields of the memory that :func:`lazyq_torch.memory.explore` builds (see there).
 
     Returns:
-        LazyMemory with N = T * E * R entries, situations (N, D), D = situation_dim or D_sim, and
-        metadata ``{"n_sectors", "situation_dim", "n_entries", "sensor_range" (list of R),
-        "robot_max_speed" (list of R), "exploration": {"n_steps", "n_envs", "n_robots",
-        "n_targets", "arena_radius", "static_targets", "seed", "policy", "sim"}}``.
+        ``{"situations", "actions", "next_situations", "utilities", "counts", "metadata"}``, the
+        keyword arguments of :class:`~lazyq_torch.memory.LazyMemory`, on ``sim.device``.
     """
     if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
         raise ValueError(f"n_steps must be a positive int, got {n_steps!r}")
@@ -82,7 +66,7 @@ def explore(sim, policy, n_steps: int, situation_dim: Optional[int] = None, prog
         situations = next_situations
 
     n = n_steps * n_envs * n_robots
-    return LazyMemory(
+    return dict(
         situations=buffer_situations.reshape(n, dim),
         actions=buffer_actions.reshape(n, 2),
         next_situations=buffer_next.reshape(n, dim),

@@ -17,8 +17,9 @@ every tensor and of the metadata, and loaded without ever unpickling anything;
 :meth:`LazyMemory.load` checks the header against the file's size before it reads any tensor and
 every checksum before it builds a memory, so a damaged or foreign file is refused with a
 :class:`MemoryFileError` naming the path and the reason, and never half-loaded. The file format
-lives in :mod:`lazyq_torch.memory_file` (docs/design.md §3.2), the exploration that collects a
-memory in :mod:`lazyq_torch.exploration`; both are re-exported here.
+lives in :mod:`lazyq_torch.memory_file` (reading) and :mod:`lazyq_torch.memory_write` (saving)
+(docs/design.md §3.2), the simulator loop of :func:`explore` in
+:mod:`lazyq_torch.exploration`; the file format's public names are importable from here too.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from typing import Any, Mapping, Optional, Union
 import torch
 
 from lazyq_torch.checks import all_finite
+from lazyq_torch.exploration import collect
 from lazyq_torch.memory_file import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -40,46 +42,19 @@ from lazyq_torch.memory_file import (
     PathLike,
     inspect_file,
     json_depth,
+    jsonable,
     loads_strict,
     metadata_checksum,
     read_memory_file,
-    remove_stale_temporaries,
     tensor_checksum,
-    write_memory_file,
 )
+from lazyq_torch.memory_write import remove_stale_temporaries, write_memory_file
 
 __all__ = ["LazyMemory", "MemoryFileError", "MemoryFileNotFoundError", "explore", "inspect_file",
            "remove_stale_temporaries", "FORMAT_NAME", "FORMAT_VERSION", "MAX_METADATA_DEPTH",
            "metadata_checksum", "tensor_checksum"]
 
 _INT16_MAX = 32767
-
-
-def __getattr__(name: str):
-    # explore lives in lazyq_torch.exploration, which imports this module: imported on first use.
-    if name == "explore":
-        from lazyq_torch.exploration import explore
-
-        return explore
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def jsonable(value: Any) -> Any:
-    """Plain JSON values (tensors to lists, devices to strings, tuples to lists)."""
-    if isinstance(value, torch.Tensor):
-        return value.detach().cpu().tolist()
-    if isinstance(value, torch.device):
-        return str(value)
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if hasattr(value, "item") and callable(value.item) and not isinstance(value, (str, bytes)):
-        try:  # numpy scalars
-            return value.item()
-        except (TypeError, ValueError):
-            pass
-    return value
 
 
 def _as_tensor(name: str, value: Any, device: Optional[torch.device]) -> torch.Tensor:
@@ -389,3 +364,30 @@ class LazyMemory:
         except ValueError as exc:
             raise MemoryFileError(f"cannot load lazy memory {os.fspath(path)!r}: {exc}") from None
         return memory.to(device) if torch.device(device) != memory.device else memory
+
+
+def explore(sim, policy, n_steps: int, situation_dim: Optional[int] = None, progress: bool = False) -> LazyMemory:
+    """Build a lazy memory by running ``policy`` in ``sim`` for ``n_steps`` (docs/design.md §3).
+
+    ``explore`` starts a fresh episode: it calls ``situations = sim.reset()`` (with the
+    simulator's own seed) once, then each step ``actions = policy.act(situations, sim)`` and
+    ``result = sim.step(actions)``. For every env e and robot r it records the situation before
+    the step, the action (normalised, clipped to [-1, 1] x [0, 1]), ``result.situations``, the
+    team reward ``result.reward[e]`` as the utility of every robot of the team (the global
+    reward: the "distribution" problem) and the count ``result.count[e]``. Entries are flattened
+    in (step, env, robot) order into buffers preallocated on ``sim.device``.
+
+    Args:
+        sim: a ``CMOMMT``-like simulator (E envs, R robots, situations (E, R, D_sim)).
+        policy: anything with ``act(situations (E, R, D_sim), sim) -> actions (E, R, 2)``.
+        n_steps: T >= 1, the number of steps.
+        situation_dim: keep only the first d components (16: the targets ring); None keeps D_sim.
+        progress: show a tqdm progress bar.
+
+    Returns:
+        LazyMemory with N = T * E * R entries, situations (N, D), D = situation_dim or D_sim, and
+        metadata ``{"n_sectors", "situation_dim", "n_entries", "sensor_range" (list of R),
+        "robot_max_speed" (list of R), "exploration": {"n_steps", "n_envs", "n_robots",
+        "n_targets", "arena_radius", "static_targets", "seed", "policy", "sim"}}``.
+    """
+    return LazyMemory(**collect(sim, policy, n_steps, situation_dim, progress))

@@ -6,12 +6,13 @@ sorted keys, and a sha256 checksum of every tensor (its name, dtype, shape and b
 metadata. The tensors are stored in safetensors' own order (by decreasing item size, then by
 name), so the same memory always gives the same bytes.
 
-Reading trusts nothing: the path must be a regular file (anything else is refused before it is
-opened), the 8-byte header length and the header (at most 16 MiB) are read first and checked in
-full against the file's size, then safetensors validates the header and reads each tensor into its
-own buffer (``pread``: a load takes about the file's size in memory), and every checksum is
-verified before a memory is built. Any failure is a :class:`MemoryFileError` that names the path
-and the reason; nothing is half-loaded and nothing is ever unpickled.
+Saving (atomic, deterministic) is :mod:`lazyq_torch.memory_write`. Reading trusts nothing: the
+path must be a regular file (anything else is refused before it is opened), the 8-byte header
+length and the header (at most 16 MiB) are read first and checked in full against the file's size,
+then safetensors validates the header and reads each tensor into its own buffer (``pread``: a load
+takes about the file's size in memory), and every checksum is verified before a memory is built.
+Any failure is a :class:`MemoryFileError` that names the path and the reason; nothing is
+half-loaded and nothing is ever unpickled.
 """
 
 from __future__ import annotations
@@ -20,11 +21,8 @@ import hashlib
 import json
 import math
 import os
-import secrets
 import stat
 import struct
-import sys
-import time
 from typing import Any, Callable, Mapping, Optional, Union
 
 import safetensors
@@ -32,8 +30,7 @@ import safetensors.torch
 import torch
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "MAX_METADATA_DEPTH", "MemoryFileError", "MemoryFileNotFoundError",
-           "inspect_file", "json_depth", "metadata_checksum", "read_memory_file", "remove_stale_temporaries",
-           "tensor_checksum", "write_memory_file"]
+           "inspect_file", "json_depth", "metadata_checksum", "read_memory_file", "tensor_checksum"]
 
 FORMAT_NAME = "lazyq_torch.memory"
 FORMAT_VERSION = "2"  # 2: a sha256 checksum of every tensor and of the metadata
@@ -49,7 +46,7 @@ REQUIRED = {
     "utilities": ("I8", torch.int8, 1),
 }
 OPTIONAL = {"counts": ("I16", torch.int16, 1)}
-_KNOWN = {**REQUIRED, **OPTIONAL}
+KNOWN = {**REQUIRED, **OPTIONAL}
 _ITEMSIZE = {"F32": 4, "I8": 1, "I16": 2}
 # A header longer than this is certainly not ours (ours are a few kB); the writer refuses to make one.
 MAX_HEADER_BYTES = 16 * 1024 * 1024
@@ -59,12 +56,9 @@ MAX_HEADER_BYTES = 16 * 1024 * 1024
 MAX_METADATA_DEPTH = 100
 # The data section holds the tensors in this order: by decreasing item size (so that every tensor
 # is aligned to its item size), then by name, which is the order safetensors writes.
-_FILE_ORDER = ("actions", "next_situations", "situations", "counts", "utilities")
-_CHECKSUM_PREFIX = "sha256_"
+FILE_ORDER = ("actions", "next_situations", "situations", "counts", "utilities")
+CHECKSUM_PREFIX = "sha256_"
 _UNVERIFIED_VERSIONS = ("1",)
-# Temporary files of a save: ".<name>.lazyq-tmp-<pid>-<random>" beside the target.
-_TMP_MARK = ".lazyq-tmp-"
-_STALE_SECONDS = 24 * 3600
 
 
 class MemoryFileError(ValueError):
@@ -120,6 +114,24 @@ def json_depth(value: Any, limit: int = MAX_METADATA_DEPTH) -> int:
     return min(deepest, limit + 1)
 
 
+def jsonable(value: Any) -> Any:
+    """Plain JSON values (tensors to lists, devices to strings, tuples to lists)."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().tolist()
+    if isinstance(value, torch.device):
+        return str(value)
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if hasattr(value, "item") and callable(value.item) and not isinstance(value, (str, bytes)):
+        try:  # numpy scalars
+            return value.item()
+        except (TypeError, ValueError):
+            pass
+    return value
+
+
 # ---------------------------------------------------------------------------------- checksums
 def tensor_checksum(name: str, st_dtype: str, shape, data) -> str:
     """sha256 (hex) of a tensor as stored: ``name NUL dtype NUL shape-as-JSON NUL`` then its bytes."""
@@ -133,146 +145,13 @@ def metadata_checksum(format_name: str, format_version: str, metadata_text: str)
     return hashlib.sha256(f"{format_name}\0{format_version}\0{metadata_text}".encode()).hexdigest()
 
 
-def _tensor_bytes(tensor: torch.Tensor):
+def tensor_bytes(tensor: torch.Tensor):
     """The bytes of a contiguous CPU tensor (any shape, zero-size included), without a copy."""
     return tensor.contiguous().reshape(-1).view(torch.uint8).numpy()
 
 
 def _is_sha256_hex(text: str) -> bool:
     return len(text) == 64 and all(c in "0123456789abcdef" for c in text)
-
-
-# ---------------------------------------------------------------------------------- writing
-def write_memory_file(path: PathLike, tensors: Mapping[str, torch.Tensor], metadata_text: str) -> None:
-    """Write a memory file atomically and deterministically (see :meth:`LazyMemory.save`).
-
-    Args:
-        path: the target; its directory receives the temporary file.
-        tensors: CPU tensors by name, of the dtypes of the format.
-        metadata_text: the metadata as JSON text (sorted keys).
-
-    Raises:
-        ValueError: if the metadata is too large for a header the reader accepts.
-    """
-    if sys.byteorder != "little":  # pragma: no cover
-        raise OSError("lazy memory files are little-endian; this machine is not")
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    name = os.path.basename(path)
-    header_metadata = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": metadata_text,
-                       _CHECKSUM_PREFIX + "metadata": metadata_checksum(FORMAT_NAME, FORMAT_VERSION, metadata_text)}
-    stored = {}
-    for tensor_name in _FILE_ORDER:
-        if tensor_name in tensors:
-            tensor = tensors[tensor_name].detach().cpu().contiguous()
-            stored[tensor_name] = tensor
-            header_metadata[_CHECKSUM_PREFIX + tensor_name] = tensor_checksum(
-                tensor_name, _KNOWN[tensor_name][0], tensor.shape, _tensor_bytes(tensor))
-    encoded = safetensors.torch.save(stored, metadata=header_metadata)
-    header, data = _deterministic_header(encoded)
-    if len(header) - 8 > MAX_HEADER_BYTES:
-        raise ValueError(f"metadata is too large to save: the file's header would take {len(header) - 8} bytes, "
-                         f"more than the {MAX_HEADER_BYTES} a memory file may have")
-    remove_stale_temporaries(path)
-    tmp_path = os.path.join(directory, f".{name}{_TMP_MARK}{os.getpid()}-{secrets.token_hex(6)}")
-    handle = os.open(tmp_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600)
-    try:
-        with os.fdopen(handle, "wb") as sink:
-            sink.write(header)
-            sink.write(data)
-            sink.flush()
-            os.fsync(sink.fileno())
-        try:
-            mode = os.stat(path).st_mode & 0o777
-        except FileNotFoundError:
-            mode = 0o644
-        os.chmod(tmp_path, mode)
-        os.replace(tmp_path, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_path)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_directory(directory)
-
-
-def _deterministic_header(encoded: bytes) -> tuple[bytes, memoryview]:
-    """safetensors' file with its ``__metadata__`` entries in sorted order (the library writes them
-    in hash order, which changes from process to process); the same length, the same data."""
-    (header_len,) = struct.unpack("<Q", encoded[:8])
-    text = encoded[8 : 8 + header_len]
-    parsed = json.loads(text)
-    parsed["__metadata__"] = dict(sorted(parsed["__metadata__"].items()))
-    ordered = {"__metadata__": parsed.pop("__metadata__"), **parsed}
-    canonical = json.dumps(ordered, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
-    if len(canonical) != len(text.rstrip(b" ")) or json.loads(canonical) != json.loads(text):
-        raise RuntimeError("safetensors wrote a header that cannot be put in a deterministic order")
-    canonical += b" " * (header_len - len(canonical))  # safetensors' padding to 8 bytes, kept
-    return encoded[:8] + canonical, memoryview(encoded)[8 + header_len :]
-
-
-def _fsync_directory(directory: str) -> None:
-    try:
-        handle = os.open(directory, os.O_RDONLY)
-    except OSError:  # e.g. platforms without directory handles
-        return
-    try:
-        os.fsync(handle)
-    except OSError:
-        pass
-    finally:
-        os.close(handle)
-
-
-def remove_stale_temporaries(path: PathLike) -> list[str]:
-    """Remove the temporary files that killed saves to ``path`` left behind; return their paths.
-
-    A temporary file ``.<name>.lazyq-tmp-<pid>-<random>`` is stale when process ``pid`` no
-    longer exists on this machine or the file is older than a day; a live save's file is kept.
-    """
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    prefix = f".{os.path.basename(path)}{_TMP_MARK}"
-    removed = []
-    try:
-        names = os.listdir(directory)
-    except OSError:
-        return removed
-    now = time.time()
-    for entry in names:
-        if not entry.startswith(prefix):
-            continue
-        pid_text, _, random_part = entry[len(prefix) :].partition("-")
-        if not pid_text.isdigit() or not random_part:
-            continue
-        candidate = os.path.join(directory, entry)
-        try:
-            info = os.lstat(candidate)
-        except OSError:
-            continue
-        if not stat.S_ISREG(info.st_mode):
-            continue
-        if _process_alive(int(pid_text)) and now - info.st_mtime < _STALE_SECONDS:
-            continue
-        try:
-            os.unlink(candidate)
-            removed.append(candidate)
-        except OSError:
-            pass
-    return removed
-
-
-def _process_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, OSError):
-        return True  # someone else's live process (or unknowable): keep its file
-    return True
 
 
 # ---------------------------------------------------------------------------------- reading
@@ -399,15 +278,15 @@ def _read_checked(source, path: str, size: int, fail: Fail, allow_unverified: bo
                     "counts": "counts" in shapes}
         tensors = {}
         for name, shape in layout:
-            st_dtype, torch_dtype, _ = _KNOWN[name]
+            st_dtype, torch_dtype, _ = KNOWN[name]
             try:
                 tensor = handle.get_tensor(name)
             except (safetensors.SafetensorError, OSError, RuntimeError, ValueError) as exc:  # the file shrank
                 raise fail(f"truncated file (safetensors could not read tensor {name}: {exc})") from None
             if tensor.dtype != torch_dtype or tuple(tensor.shape) != shape:
                 raise fail("corrupt file (it changed while it was read)")
-            expected = header_metadata.get(_CHECKSUM_PREFIX + name)
-            if expected is not None and tensor_checksum(name, st_dtype, shape, _tensor_bytes(tensor)) != expected:
+            expected = header_metadata.get(CHECKSUM_PREFIX + name)
+            if expected is not None and tensor_checksum(name, st_dtype, shape, tensor_bytes(tensor)) != expected:
                 raise fail(f"checksum mismatch for tensor {name} (the file is corrupt)")
             tensors[name] = tensor
     return tensors, header_metadata["metadata"]
@@ -464,7 +343,7 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
             f"LazyMemory.load(path, allow_unverified=True).save(path)"
         )
 
-    unknown = sorted(set(header) - set(_KNOWN))
+    unknown = sorted(set(header) - set(KNOWN))
     if unknown:
         raise fail(f"unexpected tensors {unknown}")
     missing = sorted(set(REQUIRED) - set(header))
@@ -473,7 +352,7 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
     ranges = []
     shapes = {}
     for name, info in header.items():
-        st_dtype, _, ndim = _KNOWN[name]
+        st_dtype, _, ndim = KNOWN[name]
         if not isinstance(info, dict) or set(info) != {"dtype", "shape", "data_offsets"}:
             raise fail(f"corrupt header entry for tensor {name!r}")
         if info["dtype"] != st_dtype:
@@ -496,7 +375,7 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
             raise fail(f"corrupt data offsets for {name}: {offsets!r} do not match shape {shape}")
         if offsets[1] > data_len:
             raise fail(f"truncated file (tensor {name} ends at byte {offsets[1]} of a {data_len}-byte data section)")
-        ranges.append((offsets[0], offsets[1], _FILE_ORDER.index(name), name))
+        ranges.append((offsets[0], offsets[1], FILE_ORDER.index(name), name))
         shapes[name] = tuple(shape)
     position = 0
     for start, end, _, name in sorted(ranges):
@@ -506,8 +385,8 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
     if position != data_len:
         raise fail(f"corrupt file ({data_len - position} unexpected bytes after the tensor data)")
     order = [name for *_, name in sorted(ranges)]
-    if verified and order != [name for name in _FILE_ORDER if name in shapes]:
-        raise fail(f"corrupt data offsets (tensors stored in the order {order}, expected {list(_FILE_ORDER)})")
+    if verified and order != [name for name in FILE_ORDER if name in shapes]:
+        raise fail(f"corrupt data offsets (tensors stored in the order {order}, expected {list(FILE_ORDER)})")
 
     n, d = shapes["situations"]
     expected_shapes = {"situations": (n, d), "actions": (n, 2), "next_situations": (n, d), "utilities": (n,),
@@ -519,8 +398,8 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
         raise fail(f"inconsistent shapes: situations is {(n, d)}, expected D >= 1")
 
     if verified:
-        expected_keys = {"format", "format_version", "metadata", _CHECKSUM_PREFIX + "metadata",
-                         *(_CHECKSUM_PREFIX + name for name in shapes)}
+        expected_keys = {"format", "format_version", "metadata", CHECKSUM_PREFIX + "metadata",
+                         *(CHECKSUM_PREFIX + name for name in shapes)}
         absent = sorted(expected_keys - set(header_metadata))
         if absent:
             raise fail(f"corrupt header (no checksum entries {absent})")
@@ -528,10 +407,10 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
         if extra:
             raise fail(f"corrupt header (unexpected metadata entries {extra})")
         for key in expected_keys:
-            if key.startswith(_CHECKSUM_PREFIX) and not _is_sha256_hex(header_metadata[key]):
+            if key.startswith(CHECKSUM_PREFIX) and not _is_sha256_hex(header_metadata[key]):
                 raise fail(f"corrupt header ({key} is not a sha256 hex digest)")
         if metadata_checksum(FORMAT_NAME, version, header_metadata["metadata"]) != header_metadata[
-            _CHECKSUM_PREFIX + "metadata"
+            CHECKSUM_PREFIX + "metadata"
         ]:
             raise fail("checksum mismatch for the metadata (the file is corrupt)")
     else:

@@ -12,7 +12,7 @@ import pytest
 import safetensors.torch
 import torch
 
-from lazyq_torch import memory_file
+from lazyq_torch import memory_write
 from lazyq_torch.memory import FORMAT_NAME, FORMAT_VERSION, LazyMemory, MemoryFileError, explore
 
 
@@ -237,7 +237,7 @@ class TestAtomicSave:
         def broken_fsync(handle):
             raise OSError("disk full (simulated)")
 
-        monkeypatch.setattr(memory_file.os, "fsync", broken_fsync)
+        monkeypatch.setattr(memory_write.os, "fsync", broken_fsync)
 
     def test_interrupted_write_keeps_old_file(self, tmp_path, monkeypatch):
         path = tmp_path / "m.safetensors"
@@ -274,7 +274,7 @@ class TestAtomicSave:
             sink.write = write
             return sink
 
-        monkeypatch.setattr(memory_file.os, "fdopen", broken_fdopen)
+        monkeypatch.setattr(memory_write.os, "fdopen", broken_fdopen)
         with pytest.raises(OSError, match="simulated"):
             make_memory(n=5).save(tmp_path / "new.safetensors")
         monkeypatch.undo()
@@ -288,7 +288,7 @@ class TestAtomicSave:
         def broken_replace(src, dst):
             raise OSError("rename failed (simulated)")
 
-        monkeypatch.setattr(memory_file.os, "replace", broken_replace)
+        monkeypatch.setattr(memory_write.os, "replace", broken_replace)
         with pytest.raises(OSError, match="simulated"):
             make_memory(n=9, seed=3).save(path)
         monkeypatch.undo()

@@ -480,7 +480,8 @@ def test_a_well_formed_empty_file_written_by_safetensors_loads(tmp_path):
               "sha256_metadata": hashlib.sha256(f"{FORMAT_NAME}\0{FORMAT_VERSION}\0{text}".encode()).hexdigest()}
     for name, tensor in tensors.items():
         dtype = "I8" if name == "utilities" else "F32"
-        header[f"sha256_{name}"] = hashlib.sha256(f"{name}\0{dtype}\0{json.dumps(list(tensor.shape))}\0".encode()).hexdigest()
+        described = f"{name}\0{dtype}\0{json.dumps(list(tensor.shape))}\0"
+        header[f"sha256_{name}"] = hashlib.sha256(described.encode()).hexdigest()
     path = tmp_path / "empty.safetensors"
     safetensors.torch.save_file(tensors, str(path), metadata=header)
     loaded = LazyMemory.load(path)
@@ -524,7 +525,8 @@ def test_the_deepest_metadata_the_constructor_accepts_saves_and_loads(tmp_path):
     memory = make_memory(n=3)._replace(metadata=nested(MAX_METADATA_DEPTH))
     memory.save(path)
     assert LazyMemory.load(path).metadata == memory.metadata
-    for too_deep in (nested(MAX_METADATA_DEPTH + 1), nested(990), {"x": nested(MAX_METADATA_DEPTH - 2, torch.zeros(1, 1))}):
+    tensor_leaf = {"x": nested(MAX_METADATA_DEPTH - 2, torch.zeros(1, 1))}  # 1 + 98 + 2 levels
+    for too_deep in (nested(MAX_METADATA_DEPTH + 1), nested(990), tensor_leaf):
         with pytest.raises(ValueError, match=f"^metadata must nest dicts and lists at most {MAX_METADATA_DEPTH}"
                                               "|^metadata must be JSON-serialisable"):
             make_memory(n=3)._replace(metadata=too_deep)
@@ -570,7 +572,8 @@ def test_a_header_length_of_a_gigabyte_is_refused_without_reading_it(tmp_path):
         sink.write(struct.pack("<Q", (1 << 30) - 8) + b"{")
         sink.truncate(1 << 30)
     result = _load_in_subprocess(str(path))
-    assert "refused:" in result.stdout and "corrupt header (header length" in result.stdout, result.stdout + result.stderr
+    assert "refused:" in result.stdout, result.stdout + result.stderr
+    assert "corrupt header (header length" in result.stdout
     assert _peak_rss_mb(result.stdout) < 700
 
 
