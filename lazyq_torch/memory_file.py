@@ -267,7 +267,7 @@ def _read_checked(source, path: str, size: int, fail: Fail, allow_unverified: bo
     if not isinstance(header, dict):
         raise fail("corrupt header (not a JSON object)")
     layout, header_metadata = _check_header(header, size - 8 - header_len, fail, allow_unverified)
-    with _safetensors_open(source.fileno(), path, fail) as handle:
+    with _SafeOpen(source.fileno(), path, fail) as handle:
         # safetensors read the header again and validated it on its own: the two readings must agree
         if handle.metadata() != header_metadata or sorted(handle.keys()) != sorted(name for name, _ in layout):
             raise fail("corrupt file (it changed while it was read)")
@@ -292,7 +292,7 @@ def _read_checked(source, path: str, size: int, fail: Fail, allow_unverified: bo
     return tensors, header_metadata["metadata"]
 
 
-class _safetensors_open:
+class _SafeOpen:
     """``safetensors.safe_open`` of the very file already opened as ``fd`` (through
     ``/proc/self/fd`` where the platform has it), reading with ``pread`` where the installed
     safetensors can (no memory map: a file that shrinks while it is read is an error, not a

@@ -1,4 +1,4 @@
-"""LazyMemory: validation, derived memories, safetensors persistence, exploration (DESIGN.md section 3)."""
+"""LazyMemory: validation, derived memories, safetensors persistence, exploration (docs/design.md §3)."""
 
 from __future__ import annotations
 
