@@ -1,6 +1,6 @@
-"""experiment=fidelity (issue 17): the verdict and interval logic, the readings and their parts,
-the sensor encodings and rotation range it sweeps, the gathered table, and a tiny multirun
-through the real app."""
+"""experiment=fidelity: the verdict and interval logic (lazyq_torch.stats), the readings and their
+parts, the sensor encodings and rotation range it sweeps, the gathered table, the entry module's
+public names, and a tiny multirun through the real app."""
 
 from __future__ import annotations
 
@@ -18,13 +18,12 @@ from hydra import compose, initialize_config_dir
 from lazyq_torch.app import CONFIG_DIR
 from lazyq_torch.config import ConfigError, validate
 from lazyq_torch.experiments import fidelity
-from lazyq_torch.experiments.fidelity import (
-    bootstrap_std_difference, gather, planned_parts, reading_choices, slope_interval, t_interval, verdict,
-)
+from lazyq_torch.experiments.fidelity import gather, planned_parts, reading_choices
 from lazyq_torch.lazy.transforms import encode_situations
 from lazyq_torch.memory import explore
 from lazyq_torch.policies import LazyQPolicy, RandomPolicy
 from lazyq_torch.sim import CMOMMT
+from lazyq_torch.stats import bootstrap_std_difference, slope_interval, t_interval, verdict
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -94,6 +93,33 @@ def test_bootstrap_std_difference_is_zero_for_a_shift_and_positive_for_a_stretch
     value, low, high, _ = bootstrap_std_difference(first, [3 * v for v in first], 500, seed=0)
     assert value > 0 and low > 0  # tripled spread: the larger one really is more variable
     assert verdict(low, high, "less") == "no"
+
+
+def test_the_statistics_import_without_torch():
+    # lazyq-collect summarizes tidy rows with lazyq_torch.stats on a machine without torch: the
+    # bootstrap (which needs torch) imports it when called, not when the module is imported.
+    code = "import sys, lazyq_torch.stats; print('torch' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                            cwd=Path(__file__).resolve().parent.parent)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False"
+
+
+def test_the_entry_module_exports_the_names_of_its_parts():
+    # The notebook, the config (runner, callback) and these tests use lazyq_torch.experiments.fidelity;
+    # each public name is the object of the module that defines it.
+    from lazyq_torch import stats
+    from lazyq_torch.experiments import fidelity_claims, fidelity_parts, fidelity_report
+
+    homes = {name: module for module in (stats, fidelity_claims, fidelity_parts, fidelity_report)
+             for name in dir(module) if not name.startswith("_")}
+    for name in fidelity.__all__:
+        assert hasattr(fidelity, name), name
+        if name in homes:
+            assert getattr(fidelity, name) is getattr(homes[name], name), name
+    for name in ("run", "GatherTable", "main", "load_jobs", "table", "map_figure", "claim_figure", "CLAIMS",
+                 "VERDICTS", "encode_memory", "EncodedPolicy"):
+        assert name in fidelity.__all__, name
 
 
 # ------------------------------------------------------------------------------ encodings and rotation range

@@ -1,5 +1,5 @@
 # @package _global_
-# A reproduction map of the paper's open choices (issue 17; docs/fidelity.md,
+# A reproduction map of the paper's open choices (docs/fidelity.md,
 # lazyq_torch/experiments/fidelity.py). One job = one *reading*: a value for every choice the
 # paper leaves open (experiment.choices, each quoted below with the paper's text), overridden by
 # the reading's entry of experiment.readings. Every job measures every claim of the README's
@@ -23,7 +23,7 @@ defaults:
   - /memory@experiment.memories.team: team
   - override /policy: lazy_q
   - override /memory: single_robot
-  - override /matcher: auto   # exact; the compiled kernel on CPU (the 200,000-entry self-join in ~1 min)
+  - override /matcher: auto   # exact; the compiled kernel on CPU (the Fig. 4 200,000-entry self-join)
 
 # Every reading is tested on the same worlds and explores from the same seeds (common random
 # numbers): a difference between two readings is the choice's, not the draw's.
