@@ -31,6 +31,7 @@ needs_kernels = pytest.mark.skipif(baseline_kernels.library() is None,
 
 POLICIES = {
     "center_of_gravity": CenterOfGravityPolicy,
+    "center_of_gravity_full_speed": lambda: CenterOfGravityPolicy(approach="full_speed"),
     "acmommt": ACMOMMTPolicy,
     "acmommt_variant": lambda: ACMOMMTPolicy(target_repel_until=0.3, target_full_from=0.7, robot_full_until=0.5,
                                              robot_zero_at=1.3, robot_weight=0.7, shared_target_weight=0.25,
@@ -212,6 +213,23 @@ def test_changed_parameters_reach_the_kernel():
     changed = ACMOMMTPolicy(shared_target_weight=0.9, robot_weight=0.2)
     assert_same_bits(policy.act(situations, sim), changed.act_torch(situations, sim))
     assert not torch.equal(before, changed.act_torch(situations, sim))
+
+
+def test_center_of_gravity_at_full_speed_moves_at_full_speed_while_it_senses(device):
+    sim, situations = random_world(6, 8, 5, 5.0, seed=9, device=device)
+    target_pos = sim.target_pos.clone()
+    target_pos[0] = sim.robot_pos[0, 0] + torch.tensor([0.03, 0.02], device=device)  # 0.036 from robot 0
+    situations = sim.set_state(robot_pos=sim.robot_pos, robot_heading=sim.robot_heading, target_pos=target_pos)
+    sensing = sim.target_offsets()[2].any(-1)
+    assert sensing.any() and not sensing.all()
+    full = CenterOfGravityPolicy(approach="full_speed").act(situations, sim)
+    settle = CenterOfGravityPolicy().act(situations, sim)
+    assert torch.equal(full[..., 1][sensing], torch.ones_like(full[..., 1][sensing]))
+    assert float(settle[0, 0, 1]) == pytest.approx(0.36, abs=1e-3)  # the default settles on a near centroid
+    assert torch.equal(full[..., 0], settle[..., 0])       # the same turn towards the centroid
+    assert torch.equal(full[~sensing], settle[~sensing])   # the same wander
+    with pytest.raises(ValueError, match=r"^approach must be one of \('centroid', 'full_speed'\), got 'fast'"):
+        CenterOfGravityPolicy(approach="fast")
 
 
 @needs_kernels

@@ -17,6 +17,7 @@ from hydra import compose, initialize_config_dir
 
 from lazyq_torch.app import CONFIG_DIR
 from lazyq_torch.config import ConfigError, validate
+from lazyq_torch.experiments.common import Context
 from lazyq_torch.experiments import fidelity
 from lazyq_torch.experiments.fidelity import gather, planned_parts, reading_choices
 from lazyq_torch.lazy.transforms import encode_situations
@@ -201,6 +202,10 @@ def test_an_unknown_reading_or_a_reading_of_an_unknown_choice_is_refused():
         ("team_arena_2", ["fig11"]),            # the team memory only
         ("k_1", ["fig9", "fig11"]),             # the rule, not the coherence analysis
         ("w_4", ["fig9", "fig3", "fig11"]),     # w enters the coherence's key space too
+        ("speed_25", ["fig9", "fig11"]),        # the worlds (the Fig. 3 explorations' targets are static)
+        ("cog_full_speed", ["fig9"]),           # a baseline of Fig. 9
+        ("cog_wander_redraw", ["fig9"]),
+        ("acmommt_shared_double", ["fig9"]),
     ],
 )
 def test_each_reading_runs_the_parts_that_use_its_choices(reading, runs):
@@ -208,6 +213,83 @@ def test_each_reading_runs_the_parts_that_use_its_choices(reading, runs):
     parts, skipped = planned_parts(exp, *reading_choices(exp))
     assert parts == runs
     assert set(parts) | set(skipped) == {"fig9", "fig3", "fig4", "fig11"}
+
+
+def test_the_target_speed_enters_fig3_when_its_explorations_move_their_targets():
+    exp = composed("+experiment.readings.mine.target_speed_ratio=0.25",
+                   "+experiment.readings.mine.explore_static_targets=false", "experiment.reading=mine").experiment
+    assert planned_parts(exp, *reading_choices(exp))[0] == ["fig9", "fig3", "fig11"]
+    exp = composed("experiment.choices.explore_static_targets=false", "experiment.reading=speed_25").experiment
+    assert planned_parts(exp, *reading_choices(exp))[0] == ["fig9", "fig3", "fig11"]
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("experiment.choices.target_speed_ratio=1.5", "experiment.choices.target_speed_ratio"),
+        ("experiment.readings.speed_25.target_speed_ratio=-0.25", "experiment.readings.speed_25.target_speed_ratio"),
+        ("experiment.readings.cog_full_speed.cog_approach=fast", "experiment.readings.cog_full_speed.cog_approach"),
+        ("experiment.choices.cog_wander_p_change=2", "experiment.choices.cog_wander_p_change"),
+        ("experiment.choices.acmommt_robot_weight=-1", "experiment.choices.acmommt_robot_weight"),
+        ("experiment.readings.acmommt_shared_double.acmommt_shared_target_weight=1.5",
+         "experiment.readings.acmommt_shared_double.acmommt_shared_target_weight"),
+    ],
+)
+def test_bad_world_and_baseline_choices_name_the_key_and_range(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + "=.* is not allowed: must be "):
+        reading_choices(composed(override).experiment)
+
+
+def context(*overrides: str) -> Context:
+    return Context(cfg=composed(*overrides), out_dir=Path("."), device=torch.device("cpu"))
+
+
+def test_the_default_reading_is_the_configured_world_and_baselines():
+    ctx = context()
+    base, _ = reading_choices(ctx.exp)
+    fidelity.check_configured(ctx, base)
+    assert fidelity.target_speed(ctx, base) == 0.075 == float(ctx.cfg.sim.target_max_speed)  # exactly, not 0.75 * 0.1
+    assert fidelity.baseline_node(ctx, "acmommt", base) == ctx.exp.policies.acmommt
+    assert fidelity.baseline_node(ctx, "center_of_gravity", base) == {**ctx.exp.policies.center_of_gravity,
+                                                                      "approach": "centroid"}
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("sim.target_max_speed=0.05", "sim.target_max_speed"),
+        ("experiment.policies.acmommt.robot_weight=2", "experiment.policies.acmommt.robot_weight"),
+        ("+experiment.policies.center_of_gravity.approach=full_speed",
+         "experiment.policies.center_of_gravity.approach"),
+    ],
+)
+def test_a_world_or_baseline_set_around_the_choices_is_refused(override, key):
+    ctx = context(override)
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + "=.* with experiment=fidelity"):
+        fidelity.check_configured(ctx, reading_choices(ctx.exp)[0])
+
+
+def test_the_readings_reach_the_world_and_the_baselines():
+    from hydra.utils import instantiate
+
+    ctx = context()
+
+    def cog(choices):
+        return instantiate(fidelity.baseline_node(ctx, "center_of_gravity", choices))
+
+    def acmommt(choices):
+        return instantiate(fidelity.baseline_node(ctx, "acmommt", choices))
+
+    for reading, check in (
+        ("speed_100", lambda choices: fidelity.target_speed(ctx, choices) == 0.1),
+        ("speed_25", lambda choices: fidelity.single_robot_node(ctx, choices).sim.target_max_speed == 0.025),
+        ("cog_full_speed", lambda choices: cog(choices).approach == "full_speed"),
+        ("cog_wander_redraw", lambda choices: cog(choices).wander.p_change == 1.0),
+        ("acmommt_robot_half", lambda choices: acmommt(choices).robot_weight == 0.5),
+        ("acmommt_shared_double", lambda choices: acmommt(choices).shared_target_weight == 0.2),
+    ):
+        exp = composed(f"experiment.reading={reading}").experiment
+        assert check(reading_choices(exp)[1]), reading
 
 
 def test_skip_unaffected_false_runs_every_part_but_fig4():
@@ -272,7 +354,7 @@ TINY = [
 def test_a_tiny_multirun_of_two_readings_through_the_app(tmp_path):
     sweep = tmp_path / "sweep"
     result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", "experiment=fidelity",
-                             f"hydra.sweep.dir={sweep}", "experiment.reading=base,k_1", *TINY],
+                             f"hydra.sweep.dir={sweep}", "experiment.reading=base,k_1,cog_full_speed", *TINY],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "(claim, reading) values in" in result.stdout
@@ -289,6 +371,13 @@ def test_a_tiny_multirun_of_two_readings_through_the_app(tmp_path):
     baselines = [[r for r in csv.DictReader(open(sweep / job / "fig9_runs.csv")) if r["policy"] != "lazy_q_80"
                   and not r["policy"].startswith("lazy")] for job in ("base", "k_1")]
     assert baselines[0] == baselines[1] and len(baselines[0]) == 9
+    # a baseline's reading changes that baseline only, and measures the awareness claim again
+    runs = {job: {(r["policy"], r["run"]): r["performance"]
+                  for r in csv.DictReader(open(sweep / job / "fig9_runs.csv"))} for job in ("base", "cog_full_speed")}
+    changed = {key[0] for key in runs["base"] if runs["base"][key] != runs["cog_full_speed"][key]}
+    assert changed == {"center_of_gravity"}
+    full_speed = {r["claim"] for r in rows if r["reading"] == "cog_full_speed"}
+    assert full_speed == {c.name for c in fidelity.CLAIMS if c.part == "fig9"}
     for name in ("summary.md", "fidelity_map.png", "claim_cooperative_vs_collective.png"):
         assert (sweep / name).stat().st_size > 0
     assert (sweep / "base" / "done.json").exists() and (sweep / "k_1" / "done.json").exists()

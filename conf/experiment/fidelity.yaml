@@ -70,6 +70,25 @@ experiment:
     # Fig. 11 team memory: "The lazy memory is obtained through an initial exploration (length
     # 120 iterations) involving 10 targets and 5 robots." (6.2): no arena.
     team_arena_radius: 3.0
+    # The world's speeds: "targets moving randomly (5% probability of change of direction, maximum
+    # speed less than the maximum robot speed)" (3): no values. The robots keep sim.robot_max_speed
+    # (0.1); the targets' maximum speed is this fraction of it, in every world and exploration
+    # (the static targets of the Fig. 9 / Fig. 3 explorations do not move at any speed).
+    target_speed_ratio: 0.75
+    # The center-of-gravity baseline: "a behavior that places it at the geographical center of the
+    # sensed targets" (Fig. 6). How it gets there is not said: `centroid` moves at most the distance
+    # to the centroid (it settles there), `full_speed` at the robot's full speed towards it (it
+    # overshoots and comes back).
+    cog_approach: centroid
+    # ... and what it does when it senses nothing is not said: a random walk that re-draws its
+    # action with this probability per step (0.05: the arcs of the random baseline; 1: a new
+    # random action every step, the random policy's default and the Fig. 11 robots' exploration).
+    cog_wander_p_change: 0.05
+    # A-CMOMMT (Parker's force vectors, as far as a robot that only senses can run them): the
+    # weight of the robots' repulsion against the targets' forces, and the weight of a target that
+    # a sensed robot is nearer to. Neither is the paper's.
+    acmommt_robot_weight: 1.0
+    acmommt_shared_target_weight: 0.1
 
   # ---- the readings: each changes some choices (one at a time from `base`) ----
   readings:
@@ -90,6 +109,15 @@ experiment:
     encoding_distance: {sensor_encoding: distance}   # = proximity under L1 (tested), not in the default sweep
     team_arena_2: {team_arena_radius: 2.0}
     team_arena_5: {team_arena_radius: 5.0}
+    speed_25: {target_speed_ratio: 0.25}       # targets at 0.025 (robots at 0.1)
+    speed_50: {target_speed_ratio: 0.5}
+    speed_100: {target_speed_ratio: 1.0}       # as fast as the robots
+    cog_full_speed: {cog_approach: full_speed}
+    cog_wander_redraw: {cog_wander_p_change: 1.0}
+    acmommt_robot_half: {acmommt_robot_weight: 0.5}
+    acmommt_robot_double: {acmommt_robot_weight: 2.0}
+    acmommt_shared_half: {acmommt_shared_target_weight: 0.05}
+    acmommt_shared_double: {acmommt_shared_target_weight: 0.2}
 
   # ---- how each claim is measured ----
   fig9:                  # the paper's Fig. 9 setting
@@ -124,7 +152,7 @@ experiment:
 hydra:
   sweeper:
     params:
-      experiment.reading: base,arena_2,arena_3,arena_5,moving_targets,targets_10,rotation_quarter,K_5,K_20,k_1,k_10,w_quarter,w_4,encoding_distance_zero,team_arena_2,team_arena_5
+      experiment.reading: base,arena_2,arena_3,arena_5,moving_targets,targets_10,rotation_quarter,K_5,K_20,k_1,k_10,w_quarter,w_4,encoding_distance_zero,team_arena_2,team_arena_5,speed_25,speed_50,speed_100,cog_full_speed,cog_wander_redraw,acmommt_robot_half,acmommt_robot_double,acmommt_shared_half,acmommt_shared_double
   callbacks:
     fidelity_table:
       _target_: lazyq_torch.experiments.fidelity.GatherTable

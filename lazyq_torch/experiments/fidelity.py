@@ -25,6 +25,7 @@ jobs of a sweep into ``results.csv``, ``summary.md``, ``fidelity_map.png`` and o
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -35,11 +36,11 @@ from omegaconf import DictConfig, OmegaConf
 from lazyq_torch.config import fail
 from lazyq_torch.experiments.common import Context, format_table, write_csv
 from lazyq_torch.experiments.fidelity_claims import (
-    CLAIMS, CLAIMS_BY_NAME, PART_CHOICES, PARTS, READING_INDEPENDENT, Claim, measurement,
+    CLAIMS, CLAIMS_BY_NAME, PART_CHOICES, PARTS, READING_INDEPENDENT, Claim, measurement, part_choices,
 )
 from lazyq_torch.experiments.fidelity_parts import (
-    PART_RUNNERS, EncodedPolicy, encode_memory, encoded_lazy_policy, explore_batch, lazy_node, part_fig3,
-    part_fig4, part_fig9, part_fig11, single_robot_node,
+    PART_RUNNERS, EncodedPolicy, baseline_node, encode_memory, encoded_lazy_policy, explore_batch, lazy_node,
+    part_fig3, part_fig4, part_fig9, part_fig11, single_robot_node, target_speed,
 )
 from lazyq_torch.experiments.fidelity_report import (
     cell, claim_figure, gather, load_jobs, map_figure, summary_markdown, table,
@@ -50,12 +51,28 @@ from lazyq_torch.stats import (
 
 __all__ = [
     "CLAIMS", "CLAIMS_BY_NAME", "DIRECTIONS", "PARTS", "PART_CHOICES", "PART_RUNNERS", "READING_INDEPENDENT",
-    "VERDICTS", "Claim", "EncodedPolicy", "GatherTable", "bootstrap_std_difference", "cell", "claim_figure",
+    "VERDICTS", "Claim", "EncodedPolicy", "GatherTable", "baseline_node", "bootstrap_std_difference", "cell",
+    "check_configured", "claim_figure", "part_choices", "target_speed",
     "encode_memory", "encoded_lazy_policy", "explore_batch", "gather", "lazy_node", "load_jobs", "main",
     "map_figure", "measurement", "part_fig3", "part_fig4", "part_fig9", "part_fig11", "planned_parts",
     "reading_choices", "run", "single_robot_node", "slope_interval", "summary_markdown", "t_interval", "table",
     "verdict",
 ]
+
+
+#: The allowed values of the choices of the world and of the baselines: (test, the allowed range).
+CHOICE_RULES = {
+    "target_speed_ratio": (lambda v: _number(v) and 0.0 <= v <= 1.0, "a number in [0, 1] (targets no faster "
+                           "than the robots: paper section 3)"),
+    "cog_approach": (lambda v: v in ("centroid", "full_speed"), "one of centroid, full_speed"),
+    "cog_wander_p_change": (lambda v: _number(v) and 0.0 <= v <= 1.0, "a probability in [0, 1]"),
+    "acmommt_robot_weight": (lambda v: _number(v) and 0.0 <= v < math.inf, "a number >= 0"),
+    "acmommt_shared_target_weight": (lambda v: _number(v) and 0.0 <= v <= 1.0, "a number in [0, 1]"),
+}
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def reading_choices(exp: DictConfig) -> tuple[dict, dict]:
@@ -70,9 +87,39 @@ def reading_choices(exp: DictConfig) -> tuple[dict, dict]:
         if unknown:
             fail(f"experiment.readings.{reading}", sorted(unknown)[0], "a key of experiment.choices: " +
                  ", ".join(base))
+    for key, (test, allowed) in CHOICE_RULES.items():
+        if key in base and not test(base[key]):
+            fail(f"experiment.choices.{key}", base[key], allowed)
+        for reading, changes in readings.items():
+            if changes and key in changes and not test(changes[key]):
+                fail(f"experiment.readings.{reading}.{key}", changes[key], allowed)
     changes = readings[name]
     choices = {**base, **(OmegaConf.to_container(changes, resolve=True) if changes is not None else {})}
     return base, choices
+
+
+def check_configured(ctx: Context, base: dict) -> None:
+    """Refuse a config whose world or baselines disagree with ``experiment.choices``.
+
+    experiment=fidelity sets the target speed and the baselines' options from the choices (the
+    base reading = the configured world and policies, so that every reading is a change of one
+    choice from them); a different ``sim.target_max_speed`` or baseline option set directly
+    would be replaced silently: it is refused with the choice to set instead.
+    """
+    speed = target_speed(ctx, base)
+    configured = float(OmegaConf.select(ctx.cfg, "sim.target_max_speed", default=speed))
+    if configured != speed:
+        fail("sim.target_max_speed", configured, f"experiment.choices.target_speed_ratio x sim.robot_max_speed = "
+             f"{speed} with experiment=fidelity (set experiment.choices.target_speed_ratio instead)")
+    for name, key, choice, default in (("center_of_gravity", "approach", "cog_approach", "centroid"),
+                                       ("center_of_gravity", "wander_p_change", "cog_wander_p_change", 0.05),
+                                       ("acmommt", "robot_weight", "acmommt_robot_weight", 1.0),
+                                       ("acmommt", "shared_target_weight", "acmommt_shared_target_weight", 0.1)):
+        node = ctx.exp.policies[name]
+        value = node[key] if key in node else default
+        if value != base[choice]:
+            fail(f"experiment.policies.{name}.{key}", value, f"experiment.choices.{choice} = {base[choice]!r} with "
+                 f"experiment=fidelity (set experiment.choices.{choice} instead)")
 
 
 def planned_parts(exp: DictConfig, base: dict, choices: dict) -> tuple[list[str], dict[str, str]]:
@@ -95,7 +142,7 @@ def planned_parts(exp: DictConfig, base: dict, choices: dict) -> tuple[list[str]
     for part in parts:
         if part == "fig4" and fig4_readings != "all" and reading not in fig4_readings:
             skipped[part] = "not in experiment.fig4.readings"
-        elif reading != "base" and bool(exp.skip_unaffected) and not changed & PART_CHOICES[part]:
+        elif reading != "base" and bool(exp.skip_unaffected) and not changed & part_choices(part, choices):
             skipped[part] = "not affected by this reading's choices"
         else:
             run.append(part)
@@ -109,6 +156,7 @@ def run(ctx: Context) -> dict:
         fail("memory.path", ctx.cfg.memory.path, "null with experiment=fidelity, which explores the memories of "
              "every reading itself")
     base, choices = reading_choices(exp)
+    check_configured(ctx, base)
     parts, skipped = planned_parts(exp, base, choices)
     reading = str(exp.reading)
     changed = {key: value for key, value in choices.items() if value != base[key]}

@@ -17,14 +17,33 @@ PARTS = ("fig9", "fig3", "fig4", "fig11")
 
 #: The choices each part uses: a reading that changes none of them leaves the part's claims as
 #: they are in ``base`` (``experiment.skip_unaffected``).
+#: The choices of the world's speeds and of the Fig. 9 baselines.
+WORLD_CHOICES = {"target_speed_ratio"}
+BASELINE_CHOICES = {"cog_approach", "cog_wander_p_change", "acmommt_robot_weight", "acmommt_shared_target_weight"}
+#: The choices the ``awareness`` claim (A-CMOMMT - center-of-gravity) uses: no memory or rule enters it.
+AWARENESS_CHOICES = WORLD_CHOICES | BASELINE_CHOICES | {"max_rotation"}
+
 PART_CHOICES = {
     "fig9": {"explore_arena_radius", "explore_static_targets", "n_targets_min", "n_targets_max", "max_rotation",
-             "n_candidates", "set_size", "action_weight", "sensor_encoding"},
+             "n_candidates", "set_size", "action_weight", "sensor_encoding"} | WORLD_CHOICES | BASELINE_CHOICES,
     "fig3": {"explore_arena_radius", "explore_static_targets", "n_targets_min", "n_targets_max", "max_rotation",
              "action_weight", "sensor_encoding"},
-    "fig11": {"team_arena_radius", "max_rotation", "n_candidates", "set_size", "action_weight", "sensor_encoding"},
+    "fig11": {"team_arena_radius", "max_rotation", "n_candidates", "set_size", "action_weight", "sensor_encoding"}
+    | WORLD_CHOICES,
 }
 PART_CHOICES["fig4"] = PART_CHOICES["fig3"]
+#: The choices a part uses only under some readings: the target speed enters the single-robot
+#: explorations of Fig. 3 / Fig. 4 only when their targets move (``explore_static_targets`` false).
+MOVING_TARGET_CHOICES = {"fig3": WORLD_CHOICES, "fig4": WORLD_CHOICES}
+
+
+def part_choices(part: str, choices: dict) -> set[str]:
+    """The choices that ``part`` uses under ``choices`` (:data:`PART_CHOICES`, and the target speed
+    where the part's explorations move their targets)."""
+    uses = set(PART_CHOICES[part])
+    if part in MOVING_TARGET_CHOICES and not choices.get("explore_static_targets", True):
+        uses |= MOVING_TARGET_CHOICES[part]
+    return uses
 
 
 @dataclass(frozen=True)
@@ -68,8 +87,8 @@ CLAIMS: tuple[Claim, ...] = (
           "std of lazy Q over runs: largest - smallest memory (paired bootstrap)",
           "a larger size of the lazy memory implies a smaller standard deviation"),
     Claim("awareness", "Fig. 8", "fig9", "greater",
-          "A-CMOMMT - center-of-gravity on the Fig. 9 setting, paired (a spot check of Fig. 8; no open choice "
-          "enters it)",
+          "A-CMOMMT - center-of-gravity on the Fig. 9 setting, paired (a spot check of Fig. 8; no choice of the "
+          "memory or of the rule enters it)",
           "taking into account the other robots improves the overall performance of the team"),
     Claim("null_region", "Fig. 3", "fig3", "greater",
           "null sets at k = 10: memory - incoherent (over memories)",
@@ -101,7 +120,8 @@ CLAIMS: tuple[Claim, ...] = (
           "a non-cooperative group"),
 )
 CLAIMS_BY_NAME = {claim.name: claim for claim in CLAIMS}
-#: Claims that no open choice enters (measured in the ``base`` job only).
+#: Claims that no choice of the memory or of the rule enters: measured in the ``base`` job and in
+#: the readings that change one of the choices they use (:data:`AWARENESS_CHOICES`).
 READING_INDEPENDENT = frozenset({"awareness"})
 
 

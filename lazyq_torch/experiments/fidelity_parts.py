@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from lazyq_torch.coherence import PAPER_FRACTIONS, coherence
 from lazyq_torch.config import fail
 from lazyq_torch.experiments.common import Context, build_sim, write_csv
-from lazyq_torch.experiments.fidelity_claims import measurement
+from lazyq_torch.experiments.fidelity_claims import AWARENESS_CHOICES, measurement
 from lazyq_torch.experiments.lazy import lazy_policy, record_memory
 from lazyq_torch.experiments.policies import make_policy
 from lazyq_torch.experiments.runner import rollout
@@ -50,13 +50,46 @@ def _node(node: DictConfig, **changes: Any) -> DictConfig:
     return copy
 
 
+def target_speed(ctx: Context, choices: dict) -> float:
+    """``sim.target_max_speed`` under this reading: ``target_speed_ratio`` x ``sim.robot_max_speed``.
+
+    Rounded to 12 decimals, so that the default ratio 0.75 of robots at 0.1 is the simulator's
+    own 0.075 exactly (``0.75 * 0.1`` is 0.07500000000000001 in floating point).
+    """
+    return round(float(choices["target_speed_ratio"]) * robot_speed(ctx), 12)
+
+
+def robot_speed(ctx: Context) -> float:
+    """``sim.robot_max_speed`` as one number (the speed readings need one speed for every robot)."""
+    value = OmegaConf.to_container(ctx.cfg.sim, resolve=True).get("robot_max_speed", 0.1)
+    if isinstance(value, (list, tuple)):
+        fail("sim.robot_max_speed", value, "one number with experiment=fidelity (target_speed_ratio is relative "
+             "to it)")
+    return float(value)
+
+
 def single_robot_node(ctx: Context, choices: dict) -> DictConfig:
     """The Fig. 9 / Fig. 3 memory node (``memory``) under this reading."""
     return _node(ctx.cfg.memory, **{
         "sim.arena_radius": float(choices["explore_arena_radius"]),
         "sim.static_targets": bool(choices["explore_static_targets"]),
+        "sim.target_max_speed": target_speed(ctx, choices),
         "n_targets_min": int(choices["n_targets_min"]), "n_targets_max": int(choices["n_targets_max"]),
         "policy.max_rotation": float(choices["max_rotation"])})
+
+
+def baseline_node(ctx: Context, name: str, choices: dict) -> DictConfig:
+    """The node of the Fig. 9 baseline ``name`` (a key of ``experiment.policies``) under this reading."""
+    node = ctx.exp.policies[name]
+    if name == "random":  # the random baseline is the exploration's policy: same rotation range
+        return _node(node, max_rotation=float(choices["max_rotation"]))
+    if name == "center_of_gravity":
+        return _node(node, approach=str(choices["cog_approach"]),
+                     wander_p_change=float(choices["cog_wander_p_change"]))
+    if name == "acmommt":
+        return _node(node, robot_weight=float(choices["acmommt_robot_weight"]),
+                     shared_target_weight=float(choices["acmommt_shared_target_weight"]))
+    return node
 
 
 def lazy_node(ctx: Context, choices: dict, **changes: Any) -> DictConfig:
@@ -136,18 +169,19 @@ def explore_batch(ctx: Context, node: DictConfig, seeds: Sequence[int],
 
 
 def part_fig9(ctx: Context, reading: str, choices: dict) -> list[dict]:
+    """The Fig. 9 claims; ``awareness`` too under ``base`` and under a reading that changes one of
+    the choices it uses (:data:`~lazyq_torch.experiments.fidelity_claims.AWARENESS_CHOICES`)."""
     exp, seed = ctx.exp, int(ctx.cfg.seed)
     spec = exp.fig9
     sizes = sorted(int(s) for s in spec.memory_sizes)
     n_runs, n_steps = int(spec.n_runs), int(spec.n_steps)
-    world = {"n_robots": int(spec.n_robots), "n_targets": int(spec.n_targets), "arena_radius": float(spec.arena_radius)}
+    world = {"n_robots": int(spec.n_robots), "n_targets": int(spec.n_targets), "arena_radius": float(spec.arena_radius),
+             "target_max_speed": target_speed(ctx, choices)}
     encoding = str(choices["sensor_encoding"])
     performance: dict[str, list[float]] = {}
     worlds = build_sim(ctx, n_envs=n_runs, **world)
     for name in ("random", "center_of_gravity", "acmommt"):
-        node = exp.policies[name]
-        if name == "random":  # the random baseline is the exploration's policy: same rotation range
-            node = _node(node, max_rotation=float(choices["max_rotation"]))
+        node = baseline_node(ctx, name, choices)
         performance[name] = rollout(worlds, make_policy(ctx, node), n_steps, seed=seed).performance.tolist()
     memories = explore_batch(ctx, single_robot_node(ctx, choices), [seed + 1000 + r for r in range(n_runs)],
                              n_entries=max(sizes))
@@ -181,7 +215,8 @@ def part_fig9(ctx: Context, reading: str, choices: dict) -> list[dict]:
         rows.append(measurement("memory_size_spread", reading,
                                 *bootstrap_std_difference(small, large, int(exp.n_bootstrap), seed),
                                 std_small=mean_std_ci(small)["std"], std_large=mean_std_ci(large)["std"]))
-    if reading == "base":
+    base = OmegaConf.to_container(exp.choices, resolve=True)
+    if reading == "base" or any(choices[key] != base[key] for key in AWARENESS_CHOICES):
         rows.append(paired("awareness", performance["acmommt"], performance["center_of_gravity"]))
     return rows
 
@@ -271,7 +306,9 @@ def part_fig11(ctx: Context, reading: str, choices: dict) -> list[dict]:
     robots, radii = [int(r) for r in spec.robots], [float(a) for a in spec.radii]
     n_runs, n_steps = int(spec.n_runs), int(spec.n_steps)
     encoding = str(choices["sensor_encoding"])
+    speed = target_speed(ctx, choices)
     team = _node(exp.memories.team, **{"sim.arena_radius": float(choices["team_arena_radius"]),
+                                       "sim.target_max_speed": speed,
                                        "policy.max_rotation": float(choices["max_rotation"])})
     single = OmegaConf.merge(team, spec.memories.collective)
     memories = {"cooperative": explore_batch(ctx, team, [seed + 4000 + r for r in range(n_runs)]),
@@ -288,7 +325,7 @@ def part_fig11(ctx: Context, reading: str, choices: dict) -> list[dict]:
     for i, n_robots in enumerate(robots):
         for run in range(n_runs):
             sim = build_sim(ctx, n_envs=len(radii), n_robots=n_robots, n_targets=int(spec.n_targets),
-                            arena_radius=radius, env_offset=(i * n_runs + run) * len(radii))
+                            arena_radius=radius, target_max_speed=speed, env_offset=(i * n_runs + run) * len(radii))
             for learner, node in nodes.items():
                 policy = encoded_lazy_policy(ctx, node, memories[learner][run], encoding)
                 values = rollout(sim, policy, n_steps, seed=seed).performance.tolist()

@@ -33,7 +33,7 @@ _PARALLEL_WORK = 200_000
 
 def _declare(lib: ctypes.CDLL) -> None:
     common = [_I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _U32, _I64, _F32, _PTR, _PTR, _F32, _F32, _PTR]
-    lib.lq_center_of_gravity.argtypes = common
+    lib.lq_center_of_gravity.argtypes = [*common, _I64]
     lib.lq_center_of_gravity.restype = _I64
     lib.lq_acmommt.argtypes = common
     lib.lq_acmommt.restype = _I64
@@ -79,9 +79,10 @@ def _wander_step(situations: torch.Tensor, sim: CMOMMT,
 
 
 def _call(function, situations: torch.Tensor, sim: CMOMMT, per_robot: torch.Tensor,
-          wander: RandomPolicy) -> torch.Tensor:
+          wander: RandomPolicy, extra: tuple = ()) -> torch.Tensor:
     """Run ``function`` over the environments of ``sim``; ``per_robot`` is its (R,) or params
-    argument. The wander policy's step is taken in the kernel too (:func:`_wander_step`)."""
+    argument, ``extra`` its arguments after the common ones. The wander policy's step is taken
+    in the kernel too (:func:`_wander_step`)."""
     E, R, M = sim.n_envs, sim.n_robots, sim.n_targets
     robot_pos, robot_heading = sim.robot_pos.contiguous(), sim.robot_heading.contiguous()
     target_pos, sensor_range = sim.target_pos.contiguous(), sim.sensor_range.contiguous()
@@ -89,7 +90,7 @@ def _call(function, situations: torch.Tensor, sim: CMOMMT, per_robot: torch.Tens
     wander_actions, actions = torch.empty(E, R, 2), torch.empty(E, R, 2)
     args = (R, M, robot_pos.data_ptr(), robot_heading.data_ptr(), target_pos.data_ptr(), sensor_range.data_ptr(),
             per_robot.data_ptr(), prefix, sim.env_offset, p_change, None if held is None else held.data_ptr(),
-            wander_actions.data_ptr(), math.pi, TWO_PI, actions.data_ptr())
+            wander_actions.data_ptr(), math.pi, TWO_PI, actions.data_ptr(), *extra)
 
     def task(start: int, stop: int) -> None:
         native.check(function(start, stop, *args), function.__name__)
@@ -101,7 +102,8 @@ def _call(function, situations: torch.Tensor, sim: CMOMMT, per_robot: torch.Tens
     return actions
 
 
-def center_of_gravity(lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, wander: RandomPolicy) -> torch.Tensor:
+def center_of_gravity(lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, wander: RandomPolicy,
+                      full_speed: bool = False) -> torch.Tensor:
     """:meth:`CenterOfGravityPolicy.act <lazyq_torch.policies.CenterOfGravityPolicy.act>` in the kernel.
 
     Args:
@@ -110,11 +112,14 @@ def center_of_gravity(lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, w
         sim: the simulator (CPU).
         wander: the policy's wandering :class:`RandomPolicy` (robots that sense no target); it
             takes its step here, as its ``act(situations, sim)`` would.
+        full_speed: move at full speed towards the centroid (``approach="full_speed"``) instead
+            of at most the distance to it.
 
     Returns:
         actions (E, R, 2) float32.
     """
-    return _call(lib.lq_center_of_gravity, situations, sim, sim.robot_max_speed.contiguous(), wander)
+    return _call(lib.lq_center_of_gravity, situations, sim, sim.robot_max_speed.contiguous(), wander,
+                 (int(bool(full_speed)),))
 
 
 def acmommt(lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, wander: RandomPolicy,

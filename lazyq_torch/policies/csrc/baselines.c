@@ -135,14 +135,16 @@ static inline int64_t padded(int64_t n) { return (n + LANES - 1) / LANES * LANES
 
 /* CenterOfGravityPolicy.act for environments [e0, e1) (environment e is env0 + e of the
    simulator's random streams): robot r turns to the centroid of the targets it senses and moves
-   at most the distance to it (forward = distance / max speed); one that senses none takes its
+   at most the distance to it (forward = distance / max speed), or at full speed (forward = 1)
+   when full_speed is nonzero; one that senses none takes its
    wander action. The wander actions of every robot (E, R, 2) are written to wander (held (E, R, 2)
    the previous ones, NULL on a restart: wander_action), the actions (E, R, 2) to actions.
    Returns 0, or -1 without memory. */
 int64_t lq_center_of_gravity(int64_t e0, int64_t e1, int64_t R, int64_t M, const float* robot_pos,
                              const float* robot_heading, const float* target_pos, const float* sensor_range,
                              const float* max_speed, uint32_t wander_prefix, int64_t env0, float p_change,
-                             const float* held, float* wander, float pi, float two_pi, float* actions) {
+                             const float* held, float* wander, float pi, float two_pi, float* actions,
+                             int64_t full_speed) {
     int64_t m_max = padded(M);
     float* work = (float*)malloc(sizeof(float) * 4 * m_max);
     int64_t* index = (int64_t*)malloc(sizeof(int64_t) * m_max);
@@ -166,7 +168,8 @@ int64_t lq_center_of_gravity(int64_t e0, int64_t e1, int64_t R, int64_t M, const
             float cx = torch_sum(index, sx, n_sensed, M) / (float)n_sensed;
             float cy = torch_sum(index, sy, n_sensed, M) / (float)n_sensed;
             float speed = max_speed[r] < 1e-12f ? 1e-12f : max_speed[r];
-            heading_action(cx, cy, robot_heading[i], norm2(cx, cy) / speed, pi, two_pi, actions + 2 * i);
+            float forward = full_speed ? 1.0f : norm2(cx, cy) / speed;
+            heading_action(cx, cy, robot_heading[i], forward, pi, two_pi, actions + 2 * i);
         }
     }
     free(work);
