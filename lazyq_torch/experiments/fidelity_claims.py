@@ -21,7 +21,7 @@ PARTS = ("fig9", "fig3", "fig4", "fig11")
 WORLD_CHOICES = {"target_speed_ratio"}
 BASELINE_CHOICES = {"cog_approach", "cog_wander_p_change", "acmommt_robot_weight", "acmommt_shared_target_weight"}
 #: The choices the ``awareness`` claim (A-CMOMMT - center-of-gravity) uses: no memory or rule enters it.
-AWARENESS_CHOICES = WORLD_CHOICES | BASELINE_CHOICES | {"max_rotation"}
+AWARENESS_CHOICES = WORLD_CHOICES | BASELINE_CHOICES
 
 PART_CHOICES = {
     "fig9": {"explore_arena_radius", "explore_static_targets", "n_targets_min", "n_targets_max", "max_rotation",
