@@ -335,6 +335,17 @@ def test_gather_decides_each_cell_from_its_interval_and_marks_unaffected_reading
     assert not (tmp_path / "out" / "claim_p_null.png").exists()  # no figure for a claim nobody measured
 
 
+def test_jobs_are_ordered_by_the_longest_readings_list_their_configs_saved(tmp_path):
+    # jobs of an earlier study (a shorter experiment.readings) gathered with those of a newer one
+    for reading, readings in (("a_old", ["base", "a_old"]), ("base", ["base", "a_old"]),
+                              ("z_new", ["base", "z_new", "a_old"])):
+        fake_job(tmp_path, reading, {}, [], {})
+        (tmp_path / reading / ".hydra").mkdir()
+        (tmp_path / reading / ".hydra" / "config.yaml").write_text(
+            "experiment:\n  readings:\n" + "".join(f"    {name}: {{}}\n" for name in readings))
+    assert [job["reading"] for job in fidelity.load_jobs(tmp_path)] == ["base", "z_new", "a_old"]
+
+
 def test_gather_of_a_directory_without_jobs_says_so(tmp_path):
     with pytest.raises(FileNotFoundError, match="no fidelity job"):
         gather(tmp_path)

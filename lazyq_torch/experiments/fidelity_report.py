@@ -47,13 +47,15 @@ def load_jobs(sweep_dir: Path) -> list[dict]:
         if labels[job["reading"]] > 1:
             overrides = ",".join(f"{k}={v}" for k, v in sorted(job["choices"].items()))
             job["label"] = f"{job['reading']}[{Path(job['dir']).name or overrides}]"
-    order = {"base": -1}
-    for job in jobs:  # the order of experiment.readings in the jobs' config, where Hydra saved it
+    # The order of experiment.readings in the jobs' configs, where Hydra saved them: the longest
+    # list (jobs of an earlier study, gathered with newer ones, saved a shorter one).
+    readings: list[str] = []
+    for job in jobs:
         saved = Path(job["dir"]) / ".hydra" / "config.yaml"
         if saved.exists():
-            readings = OmegaConf.select(OmegaConf.load(saved), "experiment.readings") or {}
-            order.update({str(name): i for i, name in enumerate(readings) if str(name) not in order})
-            break
+            names = [str(name) for name in OmegaConf.select(OmegaConf.load(saved), "experiment.readings") or {}]
+            readings = names if len(names) > len(readings) else readings
+    order = {"base": -1, **{name: i for i, name in enumerate(readings) if name != "base"}}
     return sorted(jobs, key=lambda job: (order.get(job["reading"], len(order)), job["label"]))
 
 
