@@ -1,0 +1,2 @@
+- experiment.reading=acmommt_robot_half
+- experiment=fidelity

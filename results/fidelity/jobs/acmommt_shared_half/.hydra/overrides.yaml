@@ -1,0 +1,2 @@
+- experiment.reading=acmommt_shared_half
+- experiment=fidelity

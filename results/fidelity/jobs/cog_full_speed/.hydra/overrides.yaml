@@ -1,0 +1,2 @@
+- experiment.reading=cog_full_speed
+- experiment=fidelity

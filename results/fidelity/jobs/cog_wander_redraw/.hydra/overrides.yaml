@@ -1,0 +1,2 @@
+- experiment.reading=cog_wander_redraw
+- experiment=fidelity

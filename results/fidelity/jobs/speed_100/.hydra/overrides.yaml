@@ -1,0 +1,2 @@
+- experiment.reading=speed_100
+- experiment=fidelity

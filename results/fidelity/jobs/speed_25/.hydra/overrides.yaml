@@ -1,0 +1,2 @@
+- experiment.reading=speed_25
+- experiment=fidelity

@@ -1,0 +1,2 @@
+- experiment.reading=speed_50
+- experiment=fidelity
