@@ -1,6 +1,6 @@
-"""experiment=fidelity (issue 17): the verdict and interval logic, the readings and their parts,
-the sensor encodings and rotation range it sweeps, the gathered table, and a tiny multirun
-through the real app."""
+"""experiment=fidelity: the verdict and interval logic (lazyq_torch.stats), the readings and their
+parts, the sensor encodings and rotation range it sweeps, the gathered table, the entry module's
+public names, and a tiny multirun through the real app."""
 
 from __future__ import annotations
 
@@ -17,14 +17,14 @@ from hydra import compose, initialize_config_dir
 
 from lazyq_torch.app import CONFIG_DIR
 from lazyq_torch.config import ConfigError, validate
+from lazyq_torch.experiments.common import Context
 from lazyq_torch.experiments import fidelity
-from lazyq_torch.experiments.fidelity import (
-    bootstrap_std_difference, gather, planned_parts, reading_choices, slope_interval, t_interval, verdict,
-)
+from lazyq_torch.experiments.fidelity import gather, planned_parts, reading_choices
 from lazyq_torch.lazy.transforms import encode_situations
 from lazyq_torch.memory import explore
 from lazyq_torch.policies import LazyQPolicy, RandomPolicy
 from lazyq_torch.sim import CMOMMT
+from lazyq_torch.stats import bootstrap_std_difference, slope_interval, t_interval, verdict
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -94,6 +94,33 @@ def test_bootstrap_std_difference_is_zero_for_a_shift_and_positive_for_a_stretch
     value, low, high, _ = bootstrap_std_difference(first, [3 * v for v in first], 500, seed=0)
     assert value > 0 and low > 0  # tripled spread: the larger one really is more variable
     assert verdict(low, high, "less") == "no"
+
+
+def test_the_statistics_import_without_torch():
+    # lazyq-collect summarizes tidy rows with lazyq_torch.stats on a machine without torch: the
+    # bootstrap (which needs torch) imports it when called, not when the module is imported.
+    code = "import sys, lazyq_torch.stats; print('torch' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                            cwd=Path(__file__).resolve().parent.parent)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False"
+
+
+def test_the_entry_module_exports_the_names_of_its_parts():
+    # The notebook, the config (runner, callback) and these tests use lazyq_torch.experiments.fidelity;
+    # each public name is the object of the module that defines it.
+    from lazyq_torch import stats
+    from lazyq_torch.experiments import fidelity_claims, fidelity_parts, fidelity_report
+
+    homes = {name: module for module in (stats, fidelity_claims, fidelity_parts, fidelity_report)
+             for name in dir(module) if not name.startswith("_")}
+    for name in fidelity.__all__:
+        assert hasattr(fidelity, name), name
+        if name in homes:
+            assert getattr(fidelity, name) is getattr(homes[name], name), name
+    for name in ("run", "GatherTable", "main", "load_jobs", "table", "map_figure", "claim_figure", "CLAIMS",
+                 "VERDICTS", "encode_memory", "EncodedPolicy"):
+        assert name in fidelity.__all__, name
 
 
 # ------------------------------------------------------------------------------ encodings and rotation range
@@ -175,6 +202,10 @@ def test_an_unknown_reading_or_a_reading_of_an_unknown_choice_is_refused():
         ("team_arena_2", ["fig11"]),            # the team memory only
         ("k_1", ["fig9", "fig11"]),             # the rule, not the coherence analysis
         ("w_4", ["fig9", "fig3", "fig11"]),     # w enters the coherence's key space too
+        ("speed_25", ["fig9", "fig11"]),        # the worlds (the Fig. 3 explorations' targets are static)
+        ("cog_full_speed", ["fig9"]),           # a baseline of Fig. 9
+        ("cog_wander_redraw", ["fig9"]),
+        ("acmommt_shared_double", ["fig9"]),
     ],
 )
 def test_each_reading_runs_the_parts_that_use_its_choices(reading, runs):
@@ -182,6 +213,83 @@ def test_each_reading_runs_the_parts_that_use_its_choices(reading, runs):
     parts, skipped = planned_parts(exp, *reading_choices(exp))
     assert parts == runs
     assert set(parts) | set(skipped) == {"fig9", "fig3", "fig4", "fig11"}
+
+
+def test_the_target_speed_enters_fig3_when_its_explorations_move_their_targets():
+    exp = composed("+experiment.readings.mine.target_speed_ratio=0.25",
+                   "+experiment.readings.mine.explore_static_targets=false", "experiment.reading=mine").experiment
+    assert planned_parts(exp, *reading_choices(exp))[0] == ["fig9", "fig3", "fig11"]
+    exp = composed("experiment.choices.explore_static_targets=false", "experiment.reading=speed_25").experiment
+    assert planned_parts(exp, *reading_choices(exp))[0] == ["fig9", "fig3", "fig11"]
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("experiment.choices.target_speed_ratio=1.5", "experiment.choices.target_speed_ratio"),
+        ("experiment.readings.speed_25.target_speed_ratio=-0.25", "experiment.readings.speed_25.target_speed_ratio"),
+        ("experiment.readings.cog_full_speed.cog_approach=fast", "experiment.readings.cog_full_speed.cog_approach"),
+        ("experiment.choices.cog_wander_p_change=2", "experiment.choices.cog_wander_p_change"),
+        ("experiment.choices.acmommt_robot_weight=-1", "experiment.choices.acmommt_robot_weight"),
+        ("experiment.readings.acmommt_shared_double.acmommt_shared_target_weight=1.5",
+         "experiment.readings.acmommt_shared_double.acmommt_shared_target_weight"),
+    ],
+)
+def test_bad_world_and_baseline_choices_name_the_key_and_range(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + "=.* is not allowed: must be "):
+        reading_choices(composed(override).experiment)
+
+
+def context(*overrides: str) -> Context:
+    return Context(cfg=composed(*overrides), out_dir=Path("."), device=torch.device("cpu"))
+
+
+def test_the_default_reading_is_the_configured_world_and_baselines():
+    ctx = context()
+    base, _ = reading_choices(ctx.exp)
+    fidelity.check_configured(ctx, base)
+    assert fidelity.target_speed(ctx, base) == 0.075 == float(ctx.cfg.sim.target_max_speed)  # exactly, not 0.75 * 0.1
+    assert fidelity.baseline_node(ctx, "acmommt", base) == ctx.exp.policies.acmommt
+    assert fidelity.baseline_node(ctx, "center_of_gravity", base) == {**ctx.exp.policies.center_of_gravity,
+                                                                      "approach": "centroid"}
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("sim.target_max_speed=0.05", "sim.target_max_speed"),
+        ("experiment.policies.acmommt.robot_weight=2", "experiment.policies.acmommt.robot_weight"),
+        ("+experiment.policies.center_of_gravity.approach=full_speed",
+         "experiment.policies.center_of_gravity.approach"),
+    ],
+)
+def test_a_world_or_baseline_set_around_the_choices_is_refused(override, key):
+    ctx = context(override)
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + "=.* with experiment=fidelity"):
+        fidelity.check_configured(ctx, reading_choices(ctx.exp)[0])
+
+
+def test_the_readings_reach_the_world_and_the_baselines():
+    from hydra.utils import instantiate
+
+    ctx = context()
+
+    def cog(choices):
+        return instantiate(fidelity.baseline_node(ctx, "center_of_gravity", choices))
+
+    def acmommt(choices):
+        return instantiate(fidelity.baseline_node(ctx, "acmommt", choices))
+
+    for reading, check in (
+        ("speed_100", lambda choices: fidelity.target_speed(ctx, choices) == 0.1),
+        ("speed_25", lambda choices: fidelity.single_robot_node(ctx, choices).sim.target_max_speed == 0.025),
+        ("cog_full_speed", lambda choices: cog(choices).approach == "full_speed"),
+        ("cog_wander_redraw", lambda choices: cog(choices).wander.p_change == 1.0),
+        ("acmommt_robot_half", lambda choices: acmommt(choices).robot_weight == 0.5),
+        ("acmommt_shared_double", lambda choices: acmommt(choices).shared_target_weight == 0.2),
+    ):
+        exp = composed(f"experiment.reading={reading}").experiment
+        assert check(reading_choices(exp)[1]), reading
 
 
 def test_skip_unaffected_false_runs_every_part_but_fig4():
@@ -227,6 +335,17 @@ def test_gather_decides_each_cell_from_its_interval_and_marks_unaffected_reading
     assert not (tmp_path / "out" / "claim_p_null.png").exists()  # no figure for a claim nobody measured
 
 
+def test_jobs_are_ordered_by_the_longest_readings_list_their_configs_saved(tmp_path):
+    # jobs of an earlier study (a shorter experiment.readings) gathered with those of a newer one
+    for reading, readings in (("a_old", ["base", "a_old"]), ("base", ["base", "a_old"]),
+                              ("z_new", ["base", "z_new", "a_old"])):
+        fake_job(tmp_path, reading, {}, [], {})
+        (tmp_path / reading / ".hydra").mkdir()
+        (tmp_path / reading / ".hydra" / "config.yaml").write_text(
+            "experiment:\n  readings:\n" + "".join(f"    {name}: {{}}\n" for name in readings))
+    assert [job["reading"] for job in fidelity.load_jobs(tmp_path)] == ["base", "z_new", "a_old"]
+
+
 def test_gather_of_a_directory_without_jobs_says_so(tmp_path):
     with pytest.raises(FileNotFoundError, match="no fidelity job"):
         gather(tmp_path)
@@ -246,7 +365,7 @@ TINY = [
 def test_a_tiny_multirun_of_two_readings_through_the_app(tmp_path):
     sweep = tmp_path / "sweep"
     result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", "experiment=fidelity",
-                             f"hydra.sweep.dir={sweep}", "experiment.reading=base,k_1", *TINY],
+                             f"hydra.sweep.dir={sweep}", "experiment.reading=base,k_1,cog_full_speed", *TINY],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "(claim, reading) values in" in result.stdout
@@ -263,6 +382,13 @@ def test_a_tiny_multirun_of_two_readings_through_the_app(tmp_path):
     baselines = [[r for r in csv.DictReader(open(sweep / job / "fig9_runs.csv")) if r["policy"] != "lazy_q_80"
                   and not r["policy"].startswith("lazy")] for job in ("base", "k_1")]
     assert baselines[0] == baselines[1] and len(baselines[0]) == 9
+    # a baseline's reading changes that baseline only, and measures the awareness claim again
+    runs = {job: {(r["policy"], r["run"]): r["performance"]
+                  for r in csv.DictReader(open(sweep / job / "fig9_runs.csv"))} for job in ("base", "cog_full_speed")}
+    changed = {key[0] for key in runs["base"] if runs["base"][key] != runs["cog_full_speed"][key]}
+    assert changed == {"center_of_gravity"}
+    full_speed = {r["claim"] for r in rows if r["reading"] == "cog_full_speed"}
+    assert full_speed == {c.name for c in fidelity.CLAIMS if c.part == "fig9"}
     for name in ("summary.md", "fidelity_map.png", "claim_cooperative_vs_collective.png"):
         assert (sweep / name).stat().st_size > 0
     assert (sweep / "base" / "done.json").exists() and (sweep / "k_1" / "done.json").exists()
