@@ -1,5 +1,5 @@
 """The loader of the compiled CPU kernels: C files built at first use with the system compiler
-(DESIGN §8).
+(docs/design.md §8).
 
 It imports nothing from the rest of the package. Each package that has kernels keeps their C
 files in its own ``csrc`` folder and declares its :class:`Library`:
@@ -40,9 +40,11 @@ import atexit
 import concurrent.futures
 import contextlib
 import ctypes
+import errno
 import hashlib
 import os
 import platform
+import secrets
 import shlex
 import shutil
 import stat
@@ -50,6 +52,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -209,13 +212,28 @@ def _uid() -> int:
     return os.getuid() if hasattr(os, "getuid") else -1
 
 
-def _untrusted(path: Path, *, directory: bool) -> Optional[str]:
-    """Why ``path`` may not be trusted with a library, or None: it must be a directory (or, for
-    a file, a regular file, not a link) owned by this user and writable by nobody else."""
-    try:
-        info = os.stat(path) if directory else os.lstat(path)
-    except OSError as error:
-        return f"cannot stat it ({error.strerror})"
+_O_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_O_DIRECTORY = getattr(os, "O_DIRECTORY", 0)
+_O_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
+_O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
+_BY_FD = bool(_O_NOFOLLOW and _O_DIRECTORY) and {os.open, os.mkdir, os.rename, os.stat} <= os.supports_dir_fd
+"""Every check on an open descriptor (POSIX): what is checked is what is used."""
+_FD_PATHS = _BY_FD and sys.platform.startswith("linux") and os.path.isdir("/proc/self/fd")
+"""A library is loaded through ``/proc/self/fd/<directory's descriptor>/<file>`` (Linux)."""
+
+_BUILD_MARK = ".lazyq-build-"
+_MKDTEMP_CHARACTERS = set("abcdefghijklmnopqrstuvwxyz0123456789_")
+_STALE_BUILD_SECONDS = 30 * 60
+"""A build directory this old is stale whatever its pid says: a compile is killed after 300 s."""
+
+
+class _Untrusted(Exception):
+    """Why a cache directory or a library in it may not be used."""
+
+
+def _why_untrusted(info: os.stat_result, *, directory: bool) -> Optional[str]:
+    """Why a directory or file (its ``fstat``) may not be trusted with a library, or None: it must
+    be a directory (or a regular file) owned by this user and writable by nobody else."""
     if directory and not stat.S_ISDIR(info.st_mode):
         return "not a directory"
     if not directory and not stat.S_ISREG(info.st_mode):
@@ -227,19 +245,245 @@ def _untrusted(path: Path, *, directory: bool) -> Optional[str]:
     return None
 
 
+def _insecure_ancestor(path: Path) -> Optional[str]:
+    """Where no descriptor pins what is loaded: why another user could swap ``path`` or one of its
+    ancestors (one of theirs, or one writable by group or others and not sticky), or None."""
+    for ancestor in Path(os.path.realpath(path)).parents:
+        info = os.stat(ancestor)
+        if _uid() >= 0 and info.st_uid not in (0, _uid()):
+            return f"its ancestor {ancestor} is owned by uid {info.st_uid}"
+        if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not info.st_mode & stat.S_ISVTX:
+            return f"its ancestor {ancestor} is writable by group or others and not sticky"
+    return None
+
+
+class _CacheDir:
+    """A cache directory checked on an open descriptor (``O_DIRECTORY | O_NOFOLLOW``, then
+    ``fstat``): everything in it is reached relative to that descriptor, so a directory swapped
+    after the check is never used. Where descriptors cannot be used (``_BY_FD`` false) it is
+    checked by path, and ``fd`` is -1."""
+
+    def __init__(self, path: Path, fd: int) -> None:
+        self.path, self.fd = path, fd
+
+    @classmethod
+    def open(cls, directory: Path, *, create: bool, follow: bool) -> "_CacheDir":
+        """Raises FileNotFoundError when it is missing (and not ``create``), :class:`_Untrusted`
+        when it may not be used, OSError when it cannot be made. ``follow``: the directory may be
+        named through a symbolic link (the user's own ``$LAZYQ_KERNEL_CACHE``); the default
+        places never are (another user's link in the temporary directory must not redirect)."""
+        path = Path(os.path.realpath(directory) if follow else os.path.abspath(directory))
+        if create and not os.path.lexists(path):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(FileExistsError):
+                os.mkdir(path, 0o700)
+        if not _BY_FD:
+            if os.path.islink(path):
+                raise _Untrusted("a symbolic link")
+            problem = _why_untrusted(os.stat(path), directory=True) or _insecure_ancestor(path)
+            if problem:
+                raise _Untrusted(problem)
+            return cls(path, -1)
+        try:
+            fd = os.open(path, os.O_RDONLY | _O_DIRECTORY | _O_NOFOLLOW | _O_CLOEXEC | _O_NONBLOCK)
+        except FileNotFoundError:
+            raise
+        except OSError as error:
+            if not os.path.lexists(path):  # an ancestor is not a directory: nothing there
+                raise FileNotFoundError(errno.ENOENT, "missing", str(path)) from None
+            raise _Untrusted("a symbolic link" if os.path.islink(path) else
+                             "not a directory" if error.errno == errno.ENOTDIR else
+                             f"cannot open it ({error.strerror})") from None
+        try:
+            problem = _why_untrusted(os.fstat(fd), directory=True)
+            if problem is None and not _FD_PATHS:  # loaded by path: nobody else may swap an ancestor
+                problem = _insecure_ancestor(path)
+            if problem is None and _FD_PATHS and not _same_file(f"/proc/self/fd/{fd}", os.fstat(fd)):
+                problem = "/proc/self/fd does not show it"
+        except BaseException:
+            os.close(fd)
+            raise
+        if problem:
+            os.close(fd)
+            raise _Untrusted(problem)
+        return cls(path, fd)
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+    def __enter__(self) -> "_CacheDir":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _at(self, name: str) -> dict:
+        return {"dir_fd": self.fd} if self.fd >= 0 else {}
+
+    def _name(self, name: str) -> str:
+        return name if self.fd >= 0 else str(self.path / name)
+
+    def _remove_tree(self, name: str) -> None:
+        """Remove the directory ``name`` of this one and all it holds, following no link."""
+        if self.fd >= 0 and sys.version_info >= (3, 11):  # shutil.rmtree's dir_fd
+            shutil.rmtree(name, ignore_errors=True, dir_fd=self.fd)
+        else:
+            shutil.rmtree(self.path / name, ignore_errors=True)
+
+    def has(self, name: str) -> bool:
+        """Whether an entry of that name exists (of any kind, a link included)."""
+        try:
+            os.stat(self._name(name), follow_symlinks=False, **self._at(name))
+        except FileNotFoundError:
+            return False
+        return True
+
+    def load(self, filename: str) -> Optional[ctypes.CDLL]:
+        """The library ``filename`` of this directory, or None when there is none. It is opened
+        without following a link and checked on its descriptor (a regular file of this user's
+        that nobody else may write), then loaded through the directory's descriptor, which no
+        other user can swap (nor the file in it: the directory is this user's and theirs to
+        write alone). Raises :class:`_Untrusted` when a file of that name may not be loaded."""
+        if self.fd < 0:
+            try:
+                problem = _why_untrusted(os.lstat(self.path / filename), directory=False)
+            except FileNotFoundError:
+                return None
+            if problem:
+                raise _Untrusted(problem)
+            return ctypes.CDLL(str(self.path / filename))
+        try:
+            fd = os.open(filename, os.O_RDONLY | _O_NOFOLLOW | _O_CLOEXEC | _O_NONBLOCK, dir_fd=self.fd)
+        except FileNotFoundError:
+            return None
+        except OSError as error:
+            link = stat.S_ISLNK(os.stat(filename, dir_fd=self.fd, follow_symlinks=False).st_mode)
+            raise _Untrusted("a symbolic link" if link else f"cannot open it ({error.strerror})") from None
+        try:
+            info = os.fstat(fd)
+            problem = _why_untrusted(info, directory=False)
+            if problem:
+                raise _Untrusted(problem)
+            through = f"/proc/self/fd/{self.fd}/{filename}" if _FD_PATHS else str(self.path / filename)
+            if not _same_file(through, info):
+                raise _Untrusted("it changed while it was checked")
+            lib = ctypes.CDLL(through)
+        finally:
+            os.close(fd)
+        lib._name = str(self.path / filename)  # the name it is known by (its repr), not the descriptor
+        return lib
+
+    def remove_stale_builds(self) -> list[str]:
+        """Remove the build directories that killed builds left here; return their names.
+
+        A build runs in ``.lazyq-build-<pid>-<host>-<random>``, removed when it ends; one is
+        stale when it is older than :data:`_STALE_BUILD_SECONDS` or its process (on this host)
+        is gone. So are the ``tmpXXXXXXXX`` directories of older versions older than that.
+        """
+        removed = []
+        now = time.time()
+        for name in os.listdir(self.fd if self.fd >= 0 else self.path):
+            legacy = len(name) == 11 and name.startswith("tmp") and set(name[3:]) <= _MKDTEMP_CHARACTERS
+            if not (name.startswith(_BUILD_MARK) or legacy):
+                continue
+            try:
+                info = os.stat(self._name(name), follow_symlinks=False, **self._at(name))
+            except FileNotFoundError:
+                continue
+            if not stat.S_ISDIR(info.st_mode):
+                continue
+            old = now - info.st_mtime > _STALE_BUILD_SECONDS
+            pid, host = (name[len(_BUILD_MARK):].split("-") + ["", ""])[:2] if not legacy else ("", "")
+            dead = pid.isdigit() and host == _host_tag() and not _process_alive(int(pid))
+            if old or dead:
+                self._remove_tree(name)
+                removed.append(name)
+        return removed
+
+    def build(self, filename: str, command: Sequence[str]) -> ctypes.CDLL:
+        """Compile ``filename`` here with ``command`` + ``-o <output>`` and load it.
+
+        The compiler writes into a fresh build directory (mode 0700) made relative to this
+        directory's descriptor; the output is then checked on its descriptor there (a regular
+        file of this user's), made mode 0755 and renamed into place (atomic: concurrent builders
+        never see half a file). The build directory is removed however the build ends; one a
+        killed build left is removed by the next build (:meth:`remove_stale_builds`).
+        """
+        self.remove_stale_builds()
+        scratch = f"{_BUILD_MARK}{os.getpid()}-{_host_tag()}-{secrets.token_hex(4)}"
+        os.mkdir(self._name(scratch), 0o700, **self._at(scratch))
+        try:
+            output = self.path / scratch / filename
+            result = subprocess.run([*command, "-o", str(output)], capture_output=True, text=True, timeout=300)
+            if result.returncode != 0:
+                raise RuntimeError(f"{command[0]} failed:\n{result.stderr[-2000:]}")
+            if self.fd >= 0:
+                scratch_fd = os.open(scratch, os.O_RDONLY | _O_DIRECTORY | _O_NOFOLLOW | _O_CLOEXEC, dir_fd=self.fd)
+                try:
+                    fd = os.open(filename, os.O_RDONLY | _O_NOFOLLOW | _O_CLOEXEC | _O_NONBLOCK, dir_fd=scratch_fd)
+                    try:
+                        if not stat.S_ISREG(os.fstat(fd).st_mode):
+                            raise RuntimeError(f"{command[0]} did not write a regular file")
+                        os.fchmod(fd, 0o755)  # whatever the umask: writable by this user only
+                    finally:
+                        os.close(fd)
+                    os.rename(filename, filename, src_dir_fd=scratch_fd, dst_dir_fd=self.fd)
+                finally:
+                    os.close(scratch_fd)
+            else:
+                os.chmod(output, 0o755)
+                os.replace(output, self.path / filename)
+        finally:
+            self._remove_tree(scratch)
+        lib = self.load(filename)
+        if lib is None:
+            raise RuntimeError(f"{self.path / filename} vanished after its build")
+        return lib
+
+
+def _same_file(path: str, info: os.stat_result) -> bool:
+    try:
+        seen = os.stat(path)
+    except OSError:
+        return False
+    return (seen.st_dev, seen.st_ino) == (info.st_dev, info.st_ino)
+
+
+def _host_tag() -> str:
+    return hashlib.sha256(platform.node().encode()).hexdigest()[:8]
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def _cache_candidates() -> list[tuple[Path, bool]]:
+    """(directory, whether it may be named through a symbolic link), in :func:`cache_dirs` order."""
+    dirs = []
+    if os.environ.get("LAZYQ_KERNEL_CACHE"):
+        dirs.append((Path(os.environ["LAZYQ_KERNEL_CACHE"]).expanduser(), True))
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".cache"  # the XDG spec: relative is invalid
+    dirs.append((base / "lazyq_torch", False))
+    dirs.append((Path(tempfile.gettempdir()) / f"lazyq_torch_kernels_{max(_uid(), 0)}", False))
+    return dirs
+
+
 def cache_dirs() -> list[Path]:
     """Where libraries are looked for and built, in order: ``$LAZYQ_KERNEL_CACHE``, then
     ``$XDG_CACHE_HOME/lazyq_torch`` (``~/.cache/lazyq_torch`` without it), then
     ``<tmp>/lazyq_torch_kernels_<uid>``. A directory is used only when it is this user's and
-    writable by nobody else (:func:`compile_library`)."""
-    dirs = []
-    if os.environ.get("LAZYQ_KERNEL_CACHE"):
-        dirs.append(Path(os.environ["LAZYQ_KERNEL_CACHE"]).expanduser())
-    xdg = os.environ.get("XDG_CACHE_HOME", "")
-    base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".cache"  # the XDG spec: relative is invalid
-    dirs.append(base / "lazyq_torch")
-    dirs.append(Path(tempfile.gettempdir()) / f"lazyq_torch_kernels_{max(_uid(), 0)}")
-    return dirs
+    writable by nobody else, and only ``$LAZYQ_KERNEL_CACHE`` may be named through a symbolic
+    link (:func:`compile_library`)."""
+    return [directory for directory, _ in _cache_candidates()]
 
 
 _private_dir: Optional[Path] = None
@@ -262,21 +506,6 @@ def _process_private_dir() -> Path:
     return _private_dir
 
 
-def _usable_dir(directory: Path, create: bool) -> tuple[Optional[Path], Optional[str]]:
-    """(the directory resolved, None) when a library may be loaded from and built in it, else
-    (None, why not). With ``create`` a missing one is made (mode 0700)."""
-    if create and not os.path.lexists(directory):
-        try:
-            directory.mkdir(mode=0o700, parents=True, exist_ok=True)
-        except OSError as error:
-            return None, f"cannot create it ({error.strerror})"
-    elif not os.path.lexists(directory):
-        return None, "missing"
-    resolved = Path(os.path.realpath(directory))  # checked and used as one path: no link swapped between
-    problem = _untrusted(resolved, directory=True)
-    return (None, problem) if problem else (resolved, None)
-
-
 def compile_library(sources: Sequence[PathLike], name: str, include_dirs: Sequence[PathLike] = ()) -> ctypes.CDLL:
     """Load ``<cache>/<name>_<digest>.so``, compiling the C files ``sources`` into it first when
     no cache directory has it.
@@ -284,12 +513,16 @@ def compile_library(sources: Sequence[PathLike], name: str, include_dirs: Sequen
     The digest covers the sources and the headers of ``include_dirs``, the flags
     (:func:`build_flags`), the CPU and the platform, not the compiler, so a library already
     built is used where no compiler exists. A library is loaded only from a directory and a
-    file that belong to this user and that nobody else may write; any other (say a library
-    planted in a world-writable directory) is never loaded: a warning names it, and the library
-    is built in the next trusted directory (:func:`cache_dirs`), or in a private temporary one.
-    The build is atomic (a private temporary file renamed into place), so concurrent builders
-    never see half a file. The files are compiled where they are, so the compiler's errors
-    (kept in the exception) name the real file and line.
+    file that belong to this user and that nobody else may write, checked on open descriptors
+    and loaded through them (on Linux ``/proc/self/fd``; elsewhere only from a directory whose
+    every ancestor is root's or this user's and, unless sticky, writable by nobody else), so a
+    directory swapped between the check and the load is never used; the default directories
+    are never reached through a symbolic link. Any other library (say one planted in a
+    world-writable directory) is never loaded: a warning names it, and the library is built
+    in the next trusted directory (:func:`cache_dirs`), or in a private temporary one. The
+    build is atomic (:meth:`_CacheDir.build`), and what a killed build leaves is removed by the
+    next. The files are compiled where they are, so the compiler's errors (kept in the
+    exception) name the real file and line.
 
     Raises:
         NoCompilerError: the library is in no trusted cache directory and no compiler exists.
@@ -300,40 +533,40 @@ def compile_library(sources: Sequence[PathLike], name: str, include_dirs: Sequen
     flags = build_flags()
     filename = f"{name}_{_digest(sources, include_dirs, flags)}.so"
     problems = []
-    for directory in cache_dirs():  # first: is it built already?
-        resolved, problem = _usable_dir(directory, create=False)
-        if resolved is None:
-            if problem != "missing":
-                problems.append(f"{directory}: {problem}")
-                _warn_once(str(directory), f"not using the kernel cache {directory}: {problem}")
+    for directory, follow in _cache_candidates():  # first: is it built already?
+        try:
+            with _CacheDir.open(directory, create=False, follow=follow) as cache:
+                try:
+                    lib = cache.load(filename)
+                except _Untrusted as problem:
+                    problems.append(f"{cache.path / filename}: {problem}")
+                    _warn_once(str(cache.path / filename),
+                               f"not loading {cache.path / filename}: {problem}; building it elsewhere")
+                    continue
+                if lib is not None:
+                    return lib
+        except FileNotFoundError:
             continue
-        target = resolved / filename
-        if os.path.lexists(target):
-            problem = _untrusted(target, directory=False)
-            if problem is None:
-                return ctypes.CDLL(str(target))
-            problems.append(f"{target}: {problem}")
-            _warn_once(str(target), f"not loading {target}: {problem}; building it elsewhere")
+        except (_Untrusted, OSError) as problem:
+            problems.append(f"{directory}: {problem}")
+            _warn_once(str(directory), f"not using the kernel cache {directory}: {problem}")
     compiler = _compiler()
     if compiler is None:
         raise NoCompilerError(NO_COMPILER)
-    includes = [f"-I{directory}" for directory in include_dirs]
-    for directory in [*cache_dirs(), None]:  # then: build it in the first trusted directory
-        resolved, problem = (_process_private_dir(), None) if directory is None else _usable_dir(directory, True)
-        if resolved is None or os.path.lexists(resolved / filename):
-            continue  # not trusted, or holds an untrusted file of that name (reported above)
+    command = [compiler, *flags, *(f"-I{directory}" for directory in include_dirs), *map(str, sources), "-lm"]
+    candidates = [*_cache_candidates(), (None, False)]
+    for directory, follow in candidates:  # then: build it in the first trusted directory
         try:
-            with tempfile.TemporaryDirectory(dir=resolved) as scratch:  # mode 0700
-                built = Path(scratch) / filename
-                result = subprocess.run([compiler, *flags, *includes, *map(str, sources), "-o", str(built), "-lm"],
-                                        capture_output=True, text=True, timeout=300)
-                if result.returncode != 0:
-                    raise RuntimeError(f"{compiler} failed:\n{result.stderr[-2000:]}")
-                os.chmod(built, 0o755)  # whatever the umask: writable by this user only
-                os.replace(built, resolved / filename)  # atomic: concurrent builders never see half a file
-            return ctypes.CDLL(str(resolved / filename))
-        except (OSError, subprocess.SubprocessError) as error:
-            problems.append(f"{resolved}: {error}")
+            private = directory is None
+            with _CacheDir.open(_process_private_dir() if private else directory, create=True,
+                                follow=follow) as cache:
+                if cache.has(filename):  # built meanwhile by another process, or not to be trusted
+                    lib = cache.load(filename)
+                    if lib is not None:
+                        return lib
+                return cache.build(filename, command)
+        except (_Untrusted, OSError, subprocess.SubprocessError) as error:
+            problems.append(f"{directory}: {error}")
     raise RuntimeError("no kernel cache directory could hold the library: " + "; ".join(problems))
 
 
@@ -369,7 +602,7 @@ def n_threads() -> int:
 def torch_threads(n_threads: int | None) -> Iterator[None]:
     """Run the block with ``n_threads`` torch intra-op threads, restoring the setting after.
 
-    None leaves the global setting alone (DESIGN §8: tiny searches stall with 2 threads when
+    None leaves the global setting alone (docs/design.md §8: tiny searches stall with 2 threads when
     another process holds a core).
     """
     if n_threads is None:

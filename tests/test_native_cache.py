@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import ctypes
 import os
+import signal
 import stat
 import subprocess
+import sys
 import tempfile
+import time
 import warnings
 from pathlib import Path
 
@@ -183,3 +186,198 @@ def test_the_build_flags_follow_lazyq_march_and_lazyq_cflags(monkeypatch):
     flags = native.build_flags()
     assert "-march=x86-64-v3" in flags and "-march=native" not in flags and flags[-2:] == ["-mtune=generic", "-DEXTRA=1"]
     assert "-ffp-contract=off" in flags and "-fno-fast-math" in flags
+
+
+# ------------------------------------------------------------------ races, links, killed builds
+SWAPPER = r"""
+#define _GNU_SOURCE
+#include <stdio.h>
+#include <stdlib.h>
+#include <fcntl.h>
+#include <unistd.h>
+#ifdef __linux__
+#include <sys/syscall.h>
+#endif
+/* Swaps two directories for ever, as another user allowed to write their parent could. */
+int main(int argc, char **argv) {
+    for (;;) {
+#if defined(__linux__) && defined(SYS_renameat2)
+        if (syscall(SYS_renameat2, AT_FDCWD, argv[1], AT_FDCWD, argv[2], 2 /* RENAME_EXCHANGE */) == 0) continue;
+#endif
+        rename(argv[1], argv[3]); rename(argv[2], argv[1]); rename(argv[3], argv[2]);
+    }
+}
+"""
+
+PLANTED = r"""
+#include <stdio.h>
+#include <stdint.h>
+__attribute__((constructor)) static void planted(void) {
+    FILE *marker = fopen(MARKER, "a");
+    if (marker) { fputs("the planted library ran\n", marker); fclose(marker); }
+}
+int64_t lq_probe(void) { return 666; }
+"""
+
+RACE_TRIES = int(os.environ.get("LAZYQ_RACE_TRIES", "2000"))
+
+
+def compile_c(text: str, target: Path, *flags: str, shared: bool = True) -> Path:
+    source = target.with_suffix(".c")
+    source.write_text(text)
+    subprocess.run([native._compiler(), *(["-shared", "-fPIC"] if shared else []), *flags, str(source),
+                    "-o", str(target)], check=True)
+    source.unlink()
+    return target
+
+
+def swap_race(tmp_path: Path, source: Path, monkeypatch, tries: int) -> dict[str, int]:
+    """Loads of the probe while another process swaps its cache directory with a planted one.
+
+    ``shared`` is writable by everybody (not sticky), as a shared project folder can be; in it
+    ``cache`` is ours (mode 0700) and ``planted`` is not ours to trust (another user's where the
+    test runs as root, else world-writable). Each try loads a library of its own name (both
+    directories hold one of each name: hard links of one good and one planted file), so that no
+    load is answered by one already loaded under the same path."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o777)
+    cache, planted = shared / "cache", shared / "planted"
+    cache.mkdir(mode=0o700)
+    planted.mkdir(mode=0o755)
+    marker = tmp_path / "planted_ran"
+    good = compile_c(source.read_text(), tmp_path / "good.so")
+    evil = compile_c(PLANTED, tmp_path / "evil.so", f'-DMARKER="{marker}"')
+    for i in range(tries):
+        os.link(good, cache / f"probe_{i:016x}.so")
+        os.link(evil, planted / f"probe_{i:016x}.so")
+    if ROOT:
+        for path in [planted, *planted.iterdir()]:
+            os.chown(path, NOBODY, NOBODY)
+    else:
+        os.chmod(planted, 0o777)
+    swapper = compile_c(SWAPPER, tmp_path / "swapper", shared=False)
+    monkeypatch.setenv("LAZYQ_KERNEL_CACHE", str(cache))
+    monkeypatch.setattr(native, "_compiler", lambda: None)  # a try that finds no trusted library fails fast
+    counts = {"good": 0, "planted": 0, "refused": 0}
+    process = subprocess.Popen([str(swapper), str(cache), str(planted), str(shared / "aside")])
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for i in range(tries):
+                monkeypatch.setattr(native, "_digest", lambda *args, i=i: f"{i:016x}")
+                try:
+                    value = load(source).lq_probe()
+                except native.NoCompilerError:
+                    counts["refused"] += 1
+                    continue
+                counts["good" if value == 1 else "planted"] += 1
+    finally:
+        process.kill()
+        process.wait()
+    counts["constructor_ran"] = marker.exists()
+    return counts
+
+
+def test_a_cache_directory_swapped_while_it_loads_never_loads_the_planted_library(probe, tmp_path, monkeypatch):
+    source, _ = probe
+    counts = swap_race(tmp_path, source, monkeypatch, RACE_TRIES)
+    assert counts["planted"] == 0 and not counts["constructor_ran"], counts
+    assert counts["good"] > 0 and counts["refused"] > 0, counts  # the swaps happened during the loads
+
+
+@pytest.mark.slow
+def test_a_cache_directory_swapped_while_it_loads_never_loads_the_planted_library_long(probe, tmp_path,
+                                                                                        monkeypatch):
+    source, _ = probe
+    counts = swap_race(tmp_path, source, monkeypatch, 20_000)
+    assert counts["planted"] == 0 and not counts["constructor_ran"], counts
+    assert counts["good"] > 0 and counts["refused"] > 0, counts
+
+
+def test_the_temporary_fallback_is_never_reached_through_a_link(probe, tmp_path, monkeypatch):
+    """Another user's link ``<tmp>/lazyq_torch_kernels_<uid>`` to a directory of ours must not
+    redirect the builds into it."""
+    source, _ = probe
+    (tmp_path / "not_a_dir").write_text("")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "not_a_dir"))  # ~/.cache cannot be made
+    victim = tmp_path / "victims_own_directory"
+    victim.mkdir(mode=0o700)
+    fallback = tmp_path / "tmp" / f"lazyq_torch_kernels_{os.getuid()}"
+    fallback.symlink_to(victim)
+    with pytest.warns(RuntimeWarning, match="not using the kernel cache .*: a symbolic link"):
+        lib = load(source)
+    assert lib.lq_probe() == 1
+    assert list(victim.iterdir()) == []
+    home = Path(lib._name).parent
+    assert home != victim and home.parent == (tmp_path / "tmp").resolve() and not home.is_symlink()
+    assert stat.S_IMODE(home.stat().st_mode) == 0o700 and home.stat().st_uid == os.getuid()
+
+
+def test_the_user_s_own_cache_may_be_named_through_a_link(probe, tmp_path, monkeypatch):
+    source, filename = probe
+    real = tmp_path / "real_cache"
+    real.mkdir(mode=0o700)
+    (tmp_path / "link").symlink_to(real)
+    monkeypatch.setenv("LAZYQ_KERNEL_CACHE", str(tmp_path / "link"))
+    assert load(source).lq_probe() == 1
+    assert (real / filename).is_file()
+
+
+def test_what_a_build_killed_during_its_compile_leaves_is_removed_by_the_next(probe, tmp_path, monkeypatch):
+    source, filename = probe
+    cache = tmp_path / "cache"
+    slow_cc = tmp_path / "slow_cc"
+    slow_cc.write_text("#!/bin/sh\nexec sleep 60\n")
+    slow_cc.chmod(0o755)
+    env = {**os.environ, "LAZYQ_KERNEL_CACHE": str(cache), "CC": str(slow_cc), "XDG_CACHE_HOME": str(tmp_path / "x"),
+           "PYTHONPATH": os.pathsep.join([str(Path(native.__file__).parent.parent), os.environ.get("PYTHONPATH", "")])}
+    build = "import sys; from lazyq_torch import native; native.compile_library([sys.argv[1]], 'probe')"
+    builder = subprocess.Popen([sys.executable, "-c", build, str(source)],
+                               env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not [p for p in cache.glob("*") if p.is_dir()] and time.monotonic() < deadline:
+            assert builder.poll() is None, "the build ended before it could be killed"
+            time.sleep(0.05)
+    finally:
+        os.killpg(builder.pid, signal.SIGKILL)
+        builder.wait()
+    left = [p.name for p in cache.iterdir()]
+    assert left, "the killed build left nothing to remove"
+    legacy = cache / "tmpab_cd123"  # what older versions left
+    legacy.mkdir()
+    os.utime(legacy, (time.time() - 3600, time.time() - 3600))
+    monkeypatch.setenv("LAZYQ_KERNEL_CACHE", str(cache))
+    assert load(source).lq_probe() == 1
+    assert [p.name for p in cache.iterdir()] == [filename]
+
+
+def test_a_live_build_s_directory_is_kept_and_an_old_one_removed(tmp_path):
+    cache = tmp_path / "cache"
+    cache.mkdir(mode=0o700)
+    mark, host = native._BUILD_MARK, native._host_tag()
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    hour_ago = time.time() - 3600
+    names = {"live": f"{mark}{os.getpid()}-{host}-0000", "dead": f"{mark}{dead.pid}-{host}-0000",
+             "old": f"{mark}{os.getpid()}-{host}-1111", "other host": f"{mark}{dead.pid}-0123abcd-0000",
+             "old other host": f"{mark}{dead.pid}-0123abcd-1111", "legacy": "tmpab_cd123", "old legacy": "tmpab_cd456",
+             "not ours": "tmp_results"}
+    for key, name in names.items():
+        (cache / name).mkdir()
+        (cache / name / "half_built.so").write_text("")
+        if key.startswith("old"):
+            os.utime(cache / name, (hour_ago, hour_ago))
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "kept").write_text("")
+    link = cache / f"{mark}{dead.pid}-{host}-link"  # not a directory of a build: never followed
+    link.symlink_to(outside)
+    os.utime(link, (hour_ago, hour_ago), follow_symlinks=False)
+    with native._CacheDir.open(cache, create=False, follow=False) as opened:
+        removed = opened.remove_stale_builds()
+    assert sorted(removed) == sorted(names[key] for key in ("dead", "old", "old other host", "old legacy"))
+    assert sorted(p.name for p in cache.iterdir()) == sorted([*(names[k] for k in ("live", "other host", "legacy",
+                                                                                  "not ours")), link.name])
+    assert (outside / "kept").exists()
