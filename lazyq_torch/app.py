@@ -1,4 +1,4 @@
-"""The Hydra app: ``lazyq`` and ``python -m lazyq_torch`` (DESIGN.md section 7).
+"""The Hydra app: ``lazyq`` and ``python -m lazyq_torch`` (docs/design.md §7).
 
 One job = one experiment: validate the config, build the components, run, write every output
 (CSV, PNG, TensorBoard events) under the job directory, and record completion.
@@ -14,6 +14,7 @@ import logging
 import os
 import sys
 import shutil
+import stat
 import time
 import traceback
 from pathlib import Path
@@ -25,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lazyq_torch.config import ConfigError, validate
 from lazyq_torch.experiments.common import Context, config_yaml
+from lazyq_torch.files import open_atomic
 from lazyq_torch.memory import MemoryFileError
 
 OmegaConf.register_new_resolver("range", lambda start, stop, step=1: list(range(start, stop, step)), replace=True)
@@ -183,6 +185,47 @@ def _outputs(out_dir: Path, before: Optional[dict] = None) -> dict[str, dict]:
     return files
 
 
+class UnsafeJobDirectory(RuntimeError):
+    """A job directory the app must not write into: outside its sweep directory, a link, or
+    holding another user's link where the job lock goes (see :func:`check_job_directory`)."""
+
+
+def check_job_directory(out_dir: Path, sweep_dir: Path) -> None:
+    """Raise :class:`UnsafeJobDirectory` unless ``out_dir`` lies inside ``sweep_dir``, as written
+    (``..`` resolved) and on disk (links resolved), and is not itself a link.
+
+    A job's directory is ``<sweep dir>/<its overrides>``, so an override value with ``..``
+    (``+zz=../../../../victim``) would put it, and the deletion of its old outputs, elsewhere.
+    """
+    job, sweep = os.path.abspath(out_dir), os.path.abspath(sweep_dir)
+    real_job, real_sweep = os.path.realpath(job), os.path.realpath(sweep)
+    for inner, outer in ((job, sweep), (real_job, real_sweep)):
+        if inner == outer or os.path.commonpath([inner, outer]) != outer:
+            raise UnsafeJobDirectory(f"job directory {out_dir} is not inside its sweep directory {sweep_dir} "
+                                     f"(an override value with '..', or a link?): not running it")
+    if os.path.islink(job):
+        raise UnsafeJobDirectory(f"job directory {out_dir} is a symbolic link: not running it")
+
+
+def _sweep_dir() -> Optional[Path]:
+    """The current multirun's sweep directory (``hydra.sweep.dir``), or None outside one."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(str(HydraConfig.get().sweep.dir))
+    except (ImportError, ValueError):
+        return None
+
+
+def _remove_old_tree(path: Path) -> None:
+    """Remove the directory ``path`` of old outputs and all it holds, following no link out of it
+    (a link of that name is removed, not its target)."""
+    if os.path.islink(path) or (os.path.lexists(path) and not os.path.isdir(path)):
+        path.unlink()
+    else:
+        shutil.rmtree(path, ignore_errors=True)  # never follows a link inside (rmtree.avoids_symlink_attacks)
+
+
 @contextlib.contextmanager
 def job_lock(out_dir: Path):
     """Hold an exclusive OS lock (``fcntl.flock``) on ``<out_dir>/.lazyq.lock`` for one runner.
@@ -190,6 +233,9 @@ def job_lock(out_dir: Path):
     A second runner of the same job directory prints one line saying which process holds it and
     waits; the kernel releases the lock when its holder exits or dies, so a killed runner never
     leaves the job locked. The holder's pid is written into the file (for that line only).
+    The lock is opened without following a link (``O_NOFOLLOW``) and must be a regular file with
+    one name (no hard link to another file), else :class:`UnsafeJobDirectory`: nothing outside
+    the job directory is ever written.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
@@ -198,7 +244,17 @@ def job_lock(out_dir: Path):
         print(f"lazyq: no fcntl on this platform: {out_dir} is run without a job lock", file=sys.stderr, flush=True)
         yield
         return
-    handle = os.open(out_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        handle = os.open(out_dir / LOCK_NAME, flags | getattr(os, "O_NONBLOCK", 0), 0o644)
+    except OSError as error:
+        why = "is a symbolic link" if os.path.islink(out_dir / LOCK_NAME) else f"cannot be opened ({error.strerror})"
+        raise UnsafeJobDirectory(f"{out_dir / LOCK_NAME} {why}: not running the job") from None
+    info = os.fstat(handle)
+    if not stat.S_ISREG(info.st_mode) or info.st_nlink != 1:
+        os.close(handle)
+        raise UnsafeJobDirectory(f"{out_dir / LOCK_NAME} is not a regular file of one name (a hard link to "
+                                 f"another file?): not running the job")
     try:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -231,12 +287,8 @@ def completed(out_dir: Path, cfg: DictConfig) -> bool:
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as handle:
+    with open_atomic(path, fsync=True) as handle:  # following no link (lazyq_torch.files)
         json.dump(payload, handle, indent=2, default=str)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
@@ -261,8 +313,8 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
         print(f"lazyq: {out_dir} is complete (checksums match); skipping", flush=True)
         return json.loads((out_dir / "done.json").read_text())
     for stale in ("done.json", "failed.json"):
-        (out_dir / stale).unlink(missing_ok=True)
-    shutil.rmtree(out_dir / "tensorboard", ignore_errors=True)  # a redone job must not append to old events
+        (out_dir / stale).unlink(missing_ok=True)  # a link is removed, never its target
+    _remove_old_tree(out_dir / "tensorboard")  # a redone job must not append to old events
     before = _file_states(out_dir)  # files of an earlier, unfinished run are not this run's outputs
 
     if cfg.get("n_threads"):
@@ -301,8 +353,20 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def _hydra_main(cfg: DictConfig) -> Optional[float]:
     out_dir, overrides, multirun = _hydra_runtime()
+    if multirun:  # before anything is deleted or written
+        try:
+            check_job_directory(out_dir, _sweep_dir() or out_dir.parent)
+        except UnsafeJobDirectory as err:
+            print(f"lazyq: {err}", file=sys.stderr)
+            sys.exit(2)
     # One runner per multirun job: the lock covers the run and its done.json or failed.json.
-    with job_lock(out_dir) if multirun else contextlib.nullcontext():
+    with contextlib.ExitStack() as lock:
+        try:
+            if multirun:
+                lock.enter_context(job_lock(out_dir))
+        except UnsafeJobDirectory as err:  # another user's link in the job directory: the siblings run on
+            print(f"lazyq: {err}", file=sys.stderr)
+            return None
         try:
             run_job(cfg)
         except (ConfigError, MemoryFileError) as err:

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence, Union
 
+from lazyq_torch.files import open_atomic
 from lazyq_torch.stats import mean_std_ci
 
 #: Columns tried, in order, as the main metric when ``--metric`` is not given.
@@ -249,7 +250,7 @@ def summary(collection: Collection) -> list[dict[str, Any]]:
 def write_rows(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as handle:
+    with open_atomic(path, newline="") as handle:  # following no link (lazyq_torch.files)
         writer = csv.DictWriter(handle, fieldnames=list(columns), extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
@@ -307,7 +308,8 @@ def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Pat
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    with open_atomic(path, "wb") as handle:  # following no link (lazyq_torch.files)
+        fig.savefig(handle, format=path.suffix.lstrip(".") or "png", dpi=110)
     plt.close(fig)
     return path
 

@@ -1,6 +1,6 @@
 """The package's layering: which packages may import which, no import circle, no C in Python.
 
-* the ground floor (``lazyq_torch.native``, ``checks``, ``hashing``) imports nothing else of the
+* the ground floor (``lazyq_torch.native``, ``checks``, ``hashing``, ``files``) imports nothing else of the
   package;
 * ``lazyq_torch.matchers`` and ``lazyq_torch.aggregators`` import nothing from the simulator, the
   policies or the lazy-Q decision (any learner can reuse them);
@@ -26,7 +26,7 @@ import lazyq_torch
 PACKAGE = Path(lazyq_torch.__file__).resolve().parent
 ROOT = PACKAGE.parent
 
-GROUND_FLOOR = ["lazyq_torch.native", "lazyq_torch.checks", "lazyq_torch.hashing"]
+GROUND_FLOOR = ["lazyq_torch.native", "lazyq_torch.checks", "lazyq_torch.hashing", "lazyq_torch.files"]
 
 
 def modules_of(name: str) -> list[str]:

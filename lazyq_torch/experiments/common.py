@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,6 +11,7 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from lazyq_torch.files import open_atomic
 from lazyq_torch.policies.base import Policy
 from lazyq_torch.stats import mean_std_ci
 from lazyq_torch.sim.cmommt import CMOMMT
@@ -25,17 +25,16 @@ def summarize(rows: Iterable[Mapping[str, Any]], by: Sequence[str], value: str) 
 
 
 def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path:
-    """Write tidy rows (one dict per row, same keys) to ``path`` atomically."""
+    """Write tidy rows (one dict per row, same keys) to ``path`` atomically, following no link
+    (:func:`lazyq_torch.files.open_atomic`)."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     columns: list[str] = []
     for row in rows:
         columns.extend(k for k in row if k not in columns)
-    with open(tmp, "w", newline="") as handle:
+    with open_atomic(path, newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
-    os.replace(tmp, path)
     return path
 
 
@@ -171,9 +170,12 @@ def trajectory_figure(robot_pos: torch.Tensor, target_pos: torch.Tensor, arena_r
 
 
 def save_figure(fig, path: Path, ctx: Optional[Context] = None, tag: Optional[str] = None) -> Path:
-    """Save a figure as PNG (and as an image in TensorBoard under ``tag``), then close it."""
+    """Save a figure as PNG (the format of ``path``'s suffix; atomically, following no link:
+    :func:`lazyq_torch.files.open_atomic`) and as an image in TensorBoard under ``tag``, then
+    close it."""
     plt = _pyplot()
-    fig.savefig(path, dpi=110)
+    with open_atomic(path, "wb") as handle:
+        fig.savefig(handle, format=Path(path).suffix.lstrip(".") or "png", dpi=110)
     if ctx is not None and ctx.writer is not None and tag:
         ctx.writer.add_figure(tag, fig, close=False)
     plt.close(fig)

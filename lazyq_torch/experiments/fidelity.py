@@ -47,6 +47,7 @@ from lazyq_torch.experiments.common import Context, build_sim, format_table, rea
 from lazyq_torch.experiments.lazy import lazy_policy, record_memory
 from lazyq_torch.experiments.policies import make_policy
 from lazyq_torch.experiments.runner import rollout
+from lazyq_torch.files import write_text
 from lazyq_torch.lazy.transforms import encode_situations
 from lazyq_torch.memory import LazyMemory, explore
 from lazyq_torch.policies.base import Policy
@@ -562,7 +563,7 @@ def run(ctx: Context) -> dict:
         seconds[part] = time.perf_counter() - start
         ctx.log(f"fidelity: {part} done in {seconds[part]:.1f} s")
     write_csv(ctx.out_dir / "claims.csv", rows)
-    (ctx.out_dir / "reading.json").write_text(json.dumps({
+    write_text(ctx.out_dir / "reading.json", json.dumps({
         "reading": reading, "changed": changed, "choices": choices, "parts": parts, "skipped": skipped,
         "seconds": seconds}, indent=2, sort_keys=True) + "\n")
     for row in rows:
@@ -750,7 +751,7 @@ def gather(sweep_dir: Path, out_dir: Optional[Path] = None) -> list[dict]:
         raise FileNotFoundError(f"no fidelity job (claims.csv and reading.json) under {sweep_dir}")
     rows = table(jobs)
     write_csv(out_dir / "results.csv", rows)
-    (out_dir / "summary.md").write_text(summary_markdown(jobs, rows))
+    write_text(out_dir / "summary.md", summary_markdown(jobs, rows))
     save_figure(map_figure(jobs, rows), out_dir / "fidelity_map.png")
     for claim in CLAIMS:
         measured = [row for row in rows if row["claim"] == claim.name]
