@@ -274,10 +274,12 @@ class _CacheDir:
         places never are (another user's link in the temporary directory must not redirect)."""
         path = Path(os.path.realpath(directory) if follow else os.path.abspath(directory))
         if create and not os.path.lexists(path):
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with contextlib.suppress(FileExistsError):
-                os.mkdir(path, 0o700)
+            for missing in [*reversed([p for p in path.parents if not os.path.lexists(p)]), path]:
+                with contextlib.suppress(FileExistsError):
+                    os.mkdir(missing, 0o700)  # as the XDG spec asks of $XDG_CACHE_HOME, whatever the umask
         if not _BY_FD:
+            if not os.path.lexists(path):
+                raise FileNotFoundError(errno.ENOENT, "missing", str(path))
             if os.path.islink(path):
                 raise _Untrusted("a symbolic link")
             problem = _why_untrusted(os.stat(path), directory=True) or _insecure_ancestor(path)
@@ -456,11 +458,13 @@ def _host_tag() -> str:
 
 
 def _process_alive(pid: int) -> bool:
+    if os.name != "posix":  # os.kill(pid, 0) would send CTRL_C_EVENT on Windows: only the age counts
+        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except (PermissionError, OSError):
+    except (OverflowError, OSError):  # another user's live process (PermissionError), or unknowable
         return True
     return True
 

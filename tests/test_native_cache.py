@@ -58,6 +58,21 @@ def plant(directory: Path, filename: str, *, mode: int = 0o666, owner: int | Non
     return target
 
 
+LOADINGS = {"through /proc/self/fd": {}, "by path, ancestors checked": {"_FD_PATHS": False},
+            "by path, no descriptors": {"_FD_PATHS": False, "_BY_FD": False}}
+
+
+@pytest.fixture(params=list(LOADINGS))
+def loading(request, monkeypatch):
+    """Each way the cache can be checked and loaded: Linux's, other POSIX systems', and by path
+    alone (no ``O_NOFOLLOW`` or ``dir_fd``)."""
+    if request.param == "through /proc/self/fd" and not native._FD_PATHS:
+        pytest.skip("no /proc/self/fd here")
+    for name, value in LOADINGS[request.param].items():
+        monkeypatch.setattr(native, name, value)
+    return request.param
+
+
 def load(source: Path) -> ctypes.CDLL:
     lib = native.compile_library([source], "probe")
     lib.lq_probe.restype = ctypes.c_int64
@@ -78,7 +93,7 @@ def test_the_cache_is_under_xdg_cache_home_else_home(tmp_path, monkeypatch):
     assert native.cache_dirs()[0] == tmp_path / "mine"
 
 
-def test_a_library_is_built_private_and_loaded_again(probe, tmp_path):
+def test_a_library_is_built_private_and_loaded_again(probe, tmp_path, loading):
     source, filename = probe
     previous = os.umask(0o002)  # a umask that would leave a group-writable file
     try:
@@ -97,7 +112,7 @@ def test_a_library_is_built_private_and_loaded_again(probe, tmp_path):
 
 @pytest.mark.parametrize("case", ["world-writable directory", "group-writable file", "file owned by another user",
                                   "symbolic link"])
-def test_a_planted_library_is_never_loaded(probe, tmp_path, monkeypatch, case):
+def test_a_planted_library_is_never_loaded(probe, tmp_path, monkeypatch, case, loading):
     source, filename = probe
     shared = tmp_path / "shared"
     monkeypatch.setenv("LAZYQ_KERNEL_CACHE", str(shared))
@@ -127,7 +142,7 @@ def test_a_planted_library_is_never_loaded(probe, tmp_path, monkeypatch, case):
     assert str(planted) not in loaded_files()
 
 
-def test_a_hijacked_temporary_fallback_gives_a_private_directory(probe, tmp_path, monkeypatch):
+def test_a_hijacked_temporary_fallback_gives_a_private_directory(probe, tmp_path, monkeypatch, loading):
     source, filename = probe
     (tmp_path / "not_a_dir").write_text("")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "not_a_dir"))  # ~/.cache cannot be made
@@ -295,7 +310,7 @@ def test_a_cache_directory_swapped_while_it_loads_never_loads_the_planted_librar
     assert counts["good"] > 0 and counts["refused"] > 0, counts
 
 
-def test_the_temporary_fallback_is_never_reached_through_a_link(probe, tmp_path, monkeypatch):
+def test_the_temporary_fallback_is_never_reached_through_a_link(probe, tmp_path, monkeypatch, loading):
     """Another user's link ``<tmp>/lazyq_torch_kernels_<uid>`` to a directory of ours must not
     redirect the builds into it."""
     source, _ = probe
@@ -381,3 +396,19 @@ def test_a_live_build_s_directory_is_kept_and_an_old_one_removed(tmp_path):
     assert sorted(p.name for p in cache.iterdir()) == sorted([*(names[k] for k in ("live", "other host", "legacy",
                                                                                   "not ours")), link.name])
     assert (outside / "kept").exists()
+
+
+def test_without_proc_a_cache_whose_ancestor_others_may_write_is_refused(probe, tmp_path, monkeypatch):
+    """Where no descriptor pins the library (no /proc/self/fd), another user able to write an
+    ancestor (not sticky) could swap the cache between the check and the load: refused."""
+    source, _ = probe
+    monkeypatch.setattr(native, "_FD_PATHS", False)
+    shared = tmp_path / "shared"
+    (shared / "cache").mkdir(parents=True, mode=0o700)
+    os.chmod(shared, 0o777)
+    monkeypatch.setenv("LAZYQ_KERNEL_CACHE", str(shared / "cache"))
+    with pytest.warns(RuntimeWarning, match=f"its ancestor {shared} is writable by group or others and not sticky"):
+        lib = load(source)
+    assert lib.lq_probe() == 1 and Path(lib._name).is_relative_to((tmp_path / "xdg").resolve())
+    os.chmod(shared, 0o1777)  # sticky, as /tmp: nobody else may rename what is ours in it
+    native._CacheDir.open(shared / "cache", create=False, follow=True).close()
