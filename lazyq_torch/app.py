@@ -191,8 +191,9 @@ class UnsafeJobDirectory(RuntimeError):
 
 
 def check_job_directory(out_dir: Path, sweep_dir: Path) -> None:
-    """Raise :class:`UnsafeJobDirectory` unless ``out_dir`` lies inside ``sweep_dir``, as written
-    (``..`` resolved) and on disk (links resolved), and is not itself a link.
+    """Raise :class:`UnsafeJobDirectory` unless ``out_dir`` lies inside ``sweep_dir`` (or is it: a
+    multirun without overrides), as written (``..`` resolved) and on disk (links resolved), and
+    is not itself a link.
 
     A job's directory is ``<sweep dir>/<its overrides>``, so an override value with ``..``
     (``+zz=../../../../victim``) would put it, and the deletion of its old outputs, elsewhere.
@@ -200,7 +201,7 @@ def check_job_directory(out_dir: Path, sweep_dir: Path) -> None:
     job, sweep = os.path.abspath(out_dir), os.path.abspath(sweep_dir)
     real_job, real_sweep = os.path.realpath(job), os.path.realpath(sweep)
     for inner, outer in ((job, sweep), (real_job, real_sweep)):
-        if inner == outer or os.path.commonpath([inner, outer]) != outer:
+        if os.path.commonpath([inner, outer]) != outer:
             raise UnsafeJobDirectory(f"job directory {out_dir} is not inside its sweep directory {sweep_dir} "
                                      f"(an override value with '..', or a link?): not running it")
     if os.path.islink(job):

@@ -95,8 +95,9 @@ def test_check_job_directory(tmp_path):
     (sweep / "a=1").mkdir(parents=True)
     check_job_directory(sweep / "a=1", sweep)
     check_job_directory(sweep / "memory.path=" / "data" / "m.bin", sweep)  # a value with slashes: inside
-    for job in [Path(os.path.abspath(sweep / "+zz=../../../../victim")), sweep, sweep / "+zz=.." / "..",
-                tmp_path / "elsewhere"]:
+    check_job_directory(sweep, sweep)  # a multirun without overrides (`lazyq -m hydra/launcher=local`)
+    for job in [Path(os.path.abspath(sweep / "+zz=../../../../victim")), sweep / "+zz=.." / ".." / "..",
+                sweep.parent / "compare2", tmp_path / "elsewhere"]:
         with pytest.raises(UnsafeJobDirectory, match="is not inside its sweep directory"):
             check_job_directory(job, sweep)
     (tmp_path / "elsewhere").mkdir()
