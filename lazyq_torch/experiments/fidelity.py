@@ -35,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lazyq_torch.config import fail
 from lazyq_torch.experiments.common import Context, format_table, write_csv
+from lazyq_torch.files import write_text
 from lazyq_torch.experiments.fidelity_claims import (
     CLAIMS, CLAIMS_BY_NAME, PART_CHOICES, PARTS, READING_INDEPENDENT, Claim, measurement, part_choices,
 )
@@ -169,7 +170,7 @@ def run(ctx: Context) -> dict:
         seconds[part] = time.perf_counter() - start
         ctx.log(f"fidelity: {part} done in {seconds[part]:.1f} s")
     write_csv(ctx.out_dir / "claims.csv", rows)
-    (ctx.out_dir / "reading.json").write_text(json.dumps({
+    write_text(ctx.out_dir / "reading.json", json.dumps({
         "reading": reading, "changed": changed, "choices": choices, "parts": parts, "skipped": skipped,
         "seconds": seconds}, indent=2, sort_keys=True) + "\n")
     for row in rows:

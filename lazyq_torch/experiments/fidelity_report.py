@@ -19,6 +19,7 @@ from omegaconf import OmegaConf
 from lazyq_torch.experiments.common import _pyplot, read_csv, save_figure, write_csv
 from lazyq_torch.experiments.fidelity_claims import CLAIMS, CLAIMS_BY_NAME, READING_INDEPENDENT, Claim
 from lazyq_torch.stats import VERDICTS, verdict
+from lazyq_torch.files import write_text
 
 
 def _number(value: str) -> float:
@@ -189,7 +190,7 @@ def gather(sweep_dir: Path, out_dir: Optional[Path] = None) -> list[dict]:
         raise FileNotFoundError(f"no fidelity job (claims.csv and reading.json) under {sweep_dir}")
     rows = table(jobs)
     write_csv(out_dir / "results.csv", rows)
-    (out_dir / "summary.md").write_text(summary_markdown(jobs, rows))
+    write_text(out_dir / "summary.md", summary_markdown(jobs, rows))
     save_figure(map_figure(jobs, rows), out_dir / "fidelity_map.png")
     for claim in CLAIMS:
         measured = [row for row in rows if row["claim"] == claim.name]
