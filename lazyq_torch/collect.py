@@ -4,12 +4,17 @@ A multirun (``lazyq -m ...``) writes one directory per job under its sweep direc
 holds ``.hydra/overrides.yaml``, the experiment's tidy ``results.csv`` and, once the job has
 finished, ``done.json``. This module concatenates every finished job's ``results.csv`` rows,
 adds one column per override of the job (``aggregator=min`` becomes a column ``aggregator``
-with the value ``min``) and the job number, writes one CSV, and summarises the main metric per
-job and *condition*: by default every results column that identifies one (``policy``,
+with the value ``min``) and the job's directory, writes one CSV, and summarises the main metric
+per job and *condition*: by default every results column that identifies one (``policy``,
 ``memory_size``, ``n_robots``, ...: not the metric, not a replicate such as ``run``), so runs of
 different conditions are never pooled; the table gives n, mean, std and the 95% t-interval, the
 plot one bar or line per condition. Jobs without ``done.json`` (still running, failed, killed)
 are skipped and reported.
+
+A job is its directory (relative to the sweep directory), never Hydra's job number: the number
+restarts at 0 in every multirun, so two multiruns into one sweep directory (the default
+``multirun/<experiment>``), a sweep resumed with some of its jobs, or one re-run of a failed job
+would give two jobs one number.
 
 Usage::
 
@@ -39,7 +44,7 @@ METRIC_CANDIDATES = ("performance", "difference", "fraction", "value")
 #: Columns that number replicates of one condition (pooled over, never grouped by).
 REPLICATE_COLUMNS = ("run", "seed", "episode", "env", "step", "trial", "repeat")
 #: Columns added by the collector itself.
-JOB_COLUMNS = ("job", "job_dir")
+JOB_COLUMNS = ("job_dir",)
 
 
 @dataclass
@@ -47,12 +52,13 @@ class Job:
     """One job directory of a multirun.
 
     Attributes:
-        number: Hydra's job number (``hydra.job.num``), else the directory name, else its rank.
+        key: the job's directory relative to the sweep directory (``aggregator=min``): what
+            identifies the job in the rows (column ``job_dir``) and the summary.
         path: the job directory.
         overrides: the job's overrides as ``{key: value}`` strings, in command-line order.
     """
 
-    number: int
+    key: str
     path: Path
     overrides: dict[str, str]
 
@@ -64,13 +70,15 @@ class Collection:
     Attributes:
         rows: one dict per results row, with the job and override columns first.
         columns: every column, in output order.
-        jobs: the collected jobs, by number.
+        jobs: the collected jobs, by directory.
         skipped: ``(job, reason)`` for every job left out.
         swept: the override keys whose values differ between the collected jobs.
         override_columns: override key -> its column name (``override.<key>`` when the key
             clashes with a results column, e.g. ``policy``).
         metric: the main metric column (None when no numeric column exists).
         by: the columns that split each job's rows into conditions (bars or lines), maybe none.
+        labels: job key -> its label in the table and plot: the job's values of the swept
+            overrides (``aggregator=min``), its directory where two jobs would share one.
     """
 
     rows: list[dict[str, Any]]
@@ -81,7 +89,7 @@ class Collection:
     override_columns: dict[str, str]
     metric: Optional[str]
     by: list[str]
-    labels: dict[int, str] = field(default_factory=dict)
+    labels: dict[str, str] = field(default_factory=dict)
 
     def condition(self, row: dict[str, Any]) -> str:
         """A row's condition as a label (``policy=lazy_q, memory_size=300``), "" without ``by``."""
@@ -99,37 +107,47 @@ def parse_override(text: str) -> tuple[str, str]:
     return key.lstrip("~+"), value
 
 
-def _job_number(path: Path) -> Optional[int]:
-    import yaml
-
-    hydra_yaml = path / ".hydra" / "hydra.yaml"
-    if hydra_yaml.exists():
-        try:
-            # The file holds unresolved interpolations (${now:...}); read it as plain YAML.
-            with open(hydra_yaml) as handle:
-                number = yaml.safe_load(handle)["hydra"]["job"]["num"]
-            if isinstance(number, int):
-                return number
-        except (KeyError, TypeError, yaml.YAMLError):
-            pass
-    return int(path.name) if path.name.isdigit() else None
-
-
 def find_jobs(sweep_dir: Path) -> list[Job]:
-    """Every job directory under ``sweep_dir`` (any ``hydra.sweep.subdir`` layout), by job number."""
+    """Every job directory under ``sweep_dir`` (any ``hydra.sweep.subdir`` layout, several
+    multiruns into one directory), in the order of their paths."""
     import yaml
 
     sweep_dir = Path(sweep_dir)
-    found = []
+    jobs = []
     for overrides_file in sorted(sweep_dir.rglob(".hydra/overrides.yaml")):
         path = overrides_file.parent.parent
         with open(overrides_file) as handle:
             overrides = yaml.safe_load(handle) or []
-        found.append((_job_number(path), path, dict(parse_override(o) for o in overrides)))
-    found.sort(key=lambda item: (item[0] is None, item[0] if item[0] is not None else 0, str(item[1])))
-    used = {number for number, _, _ in found if number is not None}
-    spare = (n for n in range(len(found) + len(used)) if n not in used)
-    return [Job(number if number is not None else next(spare), path, overrides) for number, path, overrides in found]
+        key = path.relative_to(sweep_dir).as_posix()
+        jobs.append(Job(key, path, dict(parse_override(o) for o in overrides)))
+    return jobs
+
+
+def _as_finished(path: Path, name: str) -> bool:
+    """True when the job's file ``name`` has the size and sha256 its ``done.json`` records (or
+    the ``done.json`` records no files: one written before it listed them)."""
+    import hashlib
+
+    try:
+        recorded = json.loads((path / "done.json").read_text()).get("files")
+    except (OSError, ValueError):
+        return False
+    if not recorded:
+        return True
+    info = recorded.get(name)
+    if not isinstance(info, dict):
+        return False
+    data = (path / name).read_bytes()
+    return len(data) == info.get("bytes") and hashlib.sha256(data).hexdigest() == info.get("sha256")
+
+
+def _failure(path: Path) -> str:
+    """Why a job has no ``done.json``: the error of its ``failed.json``, else unfinished."""
+    try:
+        error = json.loads((path / "failed.json").read_text()).get("error")
+    except (OSError, ValueError):
+        return "no done.json (unfinished, killed or failed)"
+    return f"failed: {str(error).splitlines()[0] if error else 'unknown error'}"
 
 
 def _is_number(text: Any) -> bool:
@@ -183,12 +201,14 @@ def collect(sweep_dir: Path, metric: Optional[str] = None, by: Union[None, str, 
     collected, skipped, results = [], [], {}
     for job in jobs:
         if not (job.path / "done.json").exists():
-            skipped.append((job, "no done.json (unfinished or failed)"))
+            skipped.append((job, _failure(job.path)))
         elif not (job.path / "results.csv").exists():
             skipped.append((job, "no results.csv"))
+        elif not _as_finished(job.path, "results.csv"):
+            skipped.append((job, "results.csv differs from the one its done.json records"))
         else:
             with open(job.path / "results.csv", newline="") as handle:
-                results[job.number] = list(csv.DictReader(handle))
+                results[job.key] = list(csv.DictReader(handle))
             collected.append(job)
 
     result_columns: list[str] = []
@@ -204,9 +224,9 @@ def collect(sweep_dir: Path, metric: Optional[str] = None, by: Union[None, str, 
 
     rows = []
     for job in collected:
-        base = {"job": job.number, "job_dir": str(job.path.relative_to(sweep_dir))}
+        base = {"job_dir": job.key}
         base.update({override_columns[k]: job.overrides.get(k, "") for k in keys})
-        rows.extend({**base, **row} for row in results[job.number])
+        rows.extend({**base, **row} for row in results[job.key])
     columns = list(JOB_COLUMNS) + list(override_columns.values()) + result_columns
 
     if metric is None:
@@ -223,8 +243,10 @@ def collect(sweep_dir: Path, metric: Optional[str] = None, by: Union[None, str, 
         unknown = [c for c in by if c not in columns]
         if unknown:
             raise ValueError(f"--by {', '.join(map(repr, unknown))}: not a column (columns: {columns})")
-    labels = {job.number: (" ".join(f"{k}={job.overrides.get(k, '')}" for k in swept) or f"job {job.number}")
+    labels = {job.key: " ".join(f"{k}={job.overrides[k]}" for k in swept if k in job.overrides) or job.key
               for job in collected}
+    shared = {label for label in labels.values() if list(labels.values()).count(label) > 1}
+    labels = {key: (f"{label} ({key})" if label in shared and label != key else label) for key, label in labels.items()}
     return Collection(rows, columns, collected, skipped, swept, override_columns, metric, list(by), labels)
 
 
@@ -236,12 +258,12 @@ def summary(collection: Collection) -> list[dict[str, Any]]:
     groups: dict[tuple, list[float]] = {}
     for row in collection.rows:
         if _is_number(row.get(collection.metric)):
-            key = (row["job"], *(row.get(column, "") for column in collection.by))
+            key = (row["job_dir"], *(row.get(column, "") for column in collection.by))
             groups.setdefault(key, []).append(float(row[collection.metric]))
     out = []
     for (job, *condition), values in groups.items():
         stats = mean_std_ci(values)
-        out.append({"job": job, "label": collection.labels[job], **dict(zip(collection.by, condition)), **stats,
+        out.append({"job_dir": job, "label": collection.labels[job], **dict(zip(collection.by, condition)), **stats,
                     "low": stats["mean"] - stats["ci95"], "high": stats["mean"] + stats["ci95"]})
     return out
 
@@ -264,13 +286,13 @@ def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Pat
     import matplotlib.pyplot as plt
 
     table = summary(collection)
-    jobs = [job.number for job in collection.jobs]
+    jobs = [job.key for job in collection.jobs]
     series_values: list[str] = []
     for entry in table:
         value = collection.condition(entry)
         if value not in series_values:
             series_values.append(value)
-    index = {(e["job"], collection.condition(e)): e for e in table}
+    index = {(e["job_dir"], collection.condition(e)): e for e in table}
     # A line only for a numeric sweep of 3+ values (sim.arena_radius=1,3,5); seeds are categories.
     numeric_x = (len(collection.swept) == 1 and collection.swept[0] != "seed" and len(jobs) >= 3
                  and all(_is_number(job.overrides.get(collection.swept[0])) for job in collection.jobs))
@@ -281,7 +303,7 @@ def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Pat
         order = sorted(collection.jobs, key=lambda job: float(job.overrides[key]))
         xs = [float(job.overrides[key]) for job in order]
         for value in series_values:
-            points = [(x, index.get((job.number, value))) for x, job in zip(xs, order)]
+            points = [(x, index.get((job.key, value))) for x, job in zip(xs, order)]
             points = [(x, e) for x, e in points if e is not None]
             ax.errorbar([x for x, _ in points], [e["mean"] for _, e in points], yerr=[e["std"] for _, e in points],
                         marker="o", capsize=3, label=value or None)
@@ -329,7 +351,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(
         prog="lazyq-collect",
         description="Concatenate the results.csv of every finished job of a multirun (one column per "
-                    "override, plus the job number) into one CSV, and plot the main metric per job.")
+                    "override, plus the job's directory) into one CSV, and plot the main metric per job.")
     parser.add_argument("sweep_dir", type=Path, help="the multirun's hydra.sweep.dir")
     parser.add_argument("--out", type=Path, default=None, help="CSV to write (default SWEEP_DIR/collected.csv)")
     parser.add_argument("--plot", type=Path, default=None, help="PNG to write (default SWEEP_DIR/collected.png)")
@@ -349,7 +371,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"lazyq-collect: {err}", file=sys.stderr)
         return 2
     for job, reason in collection.skipped:
-        print(f"lazyq-collect: skipped job {job.number} ({job.path}): {reason}", file=sys.stderr)
+        print(f"lazyq-collect: skipped job {job.path}: {reason}", file=sys.stderr)
     if not collection.jobs:
         print(f"lazyq-collect: no finished job in {args.sweep_dir}", file=sys.stderr)
         return 1

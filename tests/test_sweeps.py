@@ -1,4 +1,4 @@
-"""Sweeps past one machine (issue 4, item 4): launcher configs, a real 2-job multirun, lazyq-collect,
+"""Sweeps past one machine: launcher configs, a real 2-job multirun, lazyq-collect,
 and TensorBoard's HPARAMS view of a sweep.
 
 One real multirun (2 jobs in parallel through the joblib launcher, ~5 s of Hydra/torch start-up
@@ -174,7 +174,7 @@ def test_collect_concatenates_jobs_with_override_columns(sweep, tmp_path):
             per_job[str(job.relative_to(sweep))] = list(csv.DictReader(handle))
     assert len(rows) == sum(len(r) for r in per_job.values())
     assert {r["aggregator"] for r in rows} == {"min", "max"}
-    assert {r["job"] for r in rows} == {"0", "1"}
+    assert {r["job_dir"] for r in rows} == set(per_job)
     assert {r["experiment"] for r in rows} == {"fig9"}
     assert {r["experiment.memory_sizes"] for r in rows} == {"[30,60]"}
     # The results' own columns come through untouched.
@@ -215,8 +215,8 @@ def test_collect_never_pools_conditions_the_jobs_kept_apart(sweep):
 def test_collect_takes_several_by_columns_and_prints_the_interval(sweep, tmp_path, capsys, by):
     assert collect.main([str(sweep), "--out", str(tmp_path / "c.csv"), "--no-plot", *by]) == 0
     out = capsys.readouterr().out
-    header = next(line for line in out.splitlines() if line.startswith("job "))
-    assert header.split() == ["job", "label", "policy", "memory_size", "n", "mean", "std", "ci95", "low", "high"]
+    header = next(line for line in out.splitlines() if line.startswith("job_dir "))
+    assert header.split() == ["job_dir", "label", "policy", "memory_size", "n", "mean", "std", "ci95", "low", "high"]
     assert "conditions by: policy, memory_size" in out
     assert collect.main([str(sweep), "--no-plot", "--by", "policy,nonexistent"]) == 2
     assert "'nonexistent': not a column" in capsys.readouterr().err
@@ -307,3 +307,29 @@ def test_the_app_is_named_lazyq():
     assert cfg.hydra.job.name == "lazyq" and cfg.hydra.help.app_name == "lazyq"
     result = subprocess.run([sys.executable, "-m", "lazyq_torch", "--help"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0 and result.stdout.startswith("lazyq: ") and "powered by Hydra" not in result.stdout
+
+
+# ------------------------------------------------------------------------------ extras
+def extras() -> dict[str, list[str]]:
+    import re
+
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        tomllib = pytest.importorskip("tomli")
+    with open(Path(__file__).resolve().parent.parent / "pyproject.toml", "rb") as handle:
+        optional = tomllib.load(handle)["project"]["optional-dependencies"]
+    return {name: {re.split(r"[<>=!~ \[;]", r, maxsplit=1)[0].lower() for r in reqs} for name, reqs in optional.items()}
+
+
+def test_slurm_and_ray_are_separate_extras():
+    """A SLURM user installs submitit without Ray (about 50 packages, and it downgrades cloudpickle)."""
+    found = extras()
+    assert found["slurm"] == {"hydra-submitit-launcher"}
+    assert found["ray"] == {"hydra-ray-launcher"}
+    assert found["cluster"] == found["slurm"] | found["ray"]
+
+
+def test_the_notebooks_extra_has_what_executing_them_needs():
+    found = extras()["notebooks"]
+    assert {"nbconvert", "nbclient", "nbformat", "ipykernel"} <= found
