@@ -1,4 +1,4 @@
-# lazyq: compose simulator, matcher, aggregator, policy and experiment (DESIGN.md section 7).
+# lazyq: compose simulator, matcher, aggregator, policy and experiment (docs/design.md §7).
 # `lazyq` runs the default experiment (random vs center-of-gravity vs A-CMOMMT on one setting);
 # `lazyq experiment=fig9` reproduces a figure; `lazyq -m ...` sweeps.
 defaults:
@@ -9,6 +9,7 @@ defaults:
   - policy: random
   - memory: single_robot   # used by lazy policies (built by exploration, or memory.path=FILE)
   - experiment: compare
+  - override hydra/job_logging: lazyq   # the console as before; <job dir>/lazyq.log keeps it all
 
 seed: 0            # base seed of every random draw (counter-based, batch-independent)
 device: cpu        # every tensor is made here: cpu, cuda, cuda:1, ...
@@ -19,6 +20,9 @@ derive_seed: true  # multirun: each job's seed = hash(seed, the job's overrides)
                    # false gives every job the same worlds (paired comparisons across an ablation)
 
 hydra:
+  callbacks:
+    failed_jobs:   # a multirun with a failed job exits 1 after all its jobs ran, one line per failure
+      _target_: lazyq_torch.app.FailedJobs
   job:
     name: lazyq      # the job's log file (lazyq.log) and SLURM job names
     chdir: false

@@ -1,7 +1,10 @@
-"""The Hydra app: ``lazyq`` and ``python -m lazyq_torch`` (DESIGN.md section 7).
+"""The Hydra app: ``lazyq`` and ``python -m lazyq_torch`` (docs/design.md §7).
 
 One job = one experiment: validate the config, build the components, run, write every output
-(CSV, PNG, TensorBoard events) under the job directory, and record completion.
+(CSV, PNG, TensorBoard events) under the job directory, and record completion. The job's output
+(tables, warnings, errors) goes through :mod:`logging`, so Hydra's job logging writes it to the
+console and to ``<job dir>/lazyq.log``. This module imports neither torch nor the engine at import
+time: ``lazyq --help``, ``--version`` and shell completion answer without them.
 """
 
 from __future__ import annotations
@@ -20,12 +23,12 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import hydra
-import torch
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from lazyq_torch.config import ConfigError, validate
-from lazyq_torch.experiments.common import Context, config_yaml
-from lazyq_torch.memory import MemoryFileError
+from lazyq_torch.logs import FILE_ONLY
+
+log = logging.getLogger(__name__)
 
 OmegaConf.register_new_resolver("range", lambda start, stop, step=1: list(range(start, stop, step)), replace=True)
 
@@ -137,6 +140,8 @@ def derived_seed(base_seed: int, overrides: list[str]) -> int:
 
 
 def config_hash(cfg: DictConfig) -> str:
+    from lazyq_torch.experiments.common import config_yaml
+
     return hashlib.sha256(config_yaml(cfg).encode()).hexdigest()
 
 
@@ -248,6 +253,11 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     ``done.json`` lists the files this run wrote. The app runs each multirun job under
     :func:`job_lock`, so two sweeps into one directory run every job once.
     """
+    import torch
+
+    from lazyq_torch.config import validate
+    from lazyq_torch.experiments.common import Context, config_yaml
+
     hydra_dir, overrides, multirun = _hydra_runtime()
     validate(cfg)
     # FAISS announces each instruction set it tries at INFO level; keep job logs readable.
@@ -258,7 +268,7 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
     if multirun and cfg.get("derive_seed", True):
         cfg.seed = derived_seed(base_seed, overrides)
     if multirun and completed(out_dir, cfg):
-        print(f"lazyq: {out_dir} is complete (checksums match); skipping", flush=True)
+        log.info(f"lazyq: {out_dir} is complete (checksums match); skipping")
         return json.loads((out_dir / "done.json").read_text())
     for stale in ("done.json", "failed.json"):
         (out_dir / stale).unlink(missing_ok=True)
@@ -300,33 +310,145 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def _hydra_main(cfg: DictConfig) -> Optional[float]:
+    from lazyq_torch.config import ConfigError
+    from lazyq_torch.logs import warnings_to_log
+    from lazyq_torch.memory import MemoryFileError
+
     out_dir, overrides, multirun = _hydra_runtime()
     # One runner per multirun job: the lock covers the run and its done.json or failed.json.
-    with job_lock(out_dir) if multirun else contextlib.nullcontext():
+    with job_lock(out_dir) if multirun else contextlib.nullcontext(), warnings_to_log():
         try:
             run_job(cfg)
         except (ConfigError, MemoryFileError) as err:
             # A memory file named by memory.path that turns out bad while loading is a bad value too.
-            print(f"lazyq: config error: {err}", file=sys.stderr)
+            log.error(f"lazyq: config error: {err}")
             if not multirun:
                 sys.exit(2)
             _write_json(out_dir / "failed.json", {"error": f"config error: {err}", "overrides": overrides})
         except Exception as err:  # a failed sweep job records why and lets its siblings run
             if not multirun:
+                # Hydra prints the traceback on the console; the job's log file keeps it too.
+                log.error(f"lazyq: job {out_dir} failed", exc_info=True, extra={FILE_ONLY: True})
                 raise
-            print(f"lazyq: job {out_dir} failed: {type(err).__name__}: {err}", file=sys.stderr)
+            log.error(f"lazyq: job {out_dir} failed: {type(err).__name__}: {err}")
+            log.error(traceback.format_exc().rstrip(), extra={FILE_ONLY: True})
             _write_json(out_dir / "failed.json", {"error": f"{type(err).__name__}: {err}", "overrides": overrides,
                                                   "traceback": traceback.format_exc()})
     return None
 
 
+_FAILED_JOBS: list[tuple[Path, str]] = []
+"""(job directory, error) of every job that failed in this process's multirun (see :class:`FailedJobs`)."""
+
+
+def _failure_states(sweep_dir: Path) -> dict[Path, tuple[int, int, int]]:
+    """(inode, size, mtime in ns) of every ``failed.json`` under a sweep directory."""
+    states = {}
+    for path in Path(sweep_dir).rglob("failed.json"):
+        with contextlib.suppress(OSError):
+            info = path.stat()
+            states[path] = (info.st_ino, info.st_size, info.st_mtime_ns)
+    return states
+
+
+class FailedJobs(Callback):
+    """Hydra callback (``hydra.callbacks.failed_jobs``) that makes a multirun with a failed job fail.
+
+    A failed job of a multirun writes ``failed.json`` and returns, so that its siblings run (with
+    every launcher: in this process, joblib workers, SLURM, Ray). When the multirun ends, in the
+    process that launched it, every ``failed.json`` under the sweep directory that this multirun
+    wrote (new, or rewritten, since it started) is a failed job: one line each on stderr (its
+    directory and error), and :func:`main` exits with status 1.
+    """
+
+    def __init__(self) -> None:
+        self._before: dict[Path, tuple[int, int, int]] = {}
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        _FAILED_JOBS.clear()
+        self._before = _failure_states(Path(config.hydra.sweep.dir))
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        for path, state in sorted(_failure_states(sweep_dir).items()):
+            if self._before.get(path) == state:
+                continue  # a failure of an earlier multirun, of a job this one did not run
+            try:
+                error = str(json.loads(path.read_text()).get("error", "unknown error"))
+            except (OSError, ValueError) as err:
+                error = f"unreadable failed.json ({err})"
+            _FAILED_JOBS.append((path.parent, error.splitlines()[0] if error else "unknown error"))
+        if _FAILED_JOBS:
+            noun = "job" if len(_FAILED_JOBS) == 1 else "jobs"
+            print(f"lazyq: {len(_FAILED_JOBS)} {noun} of this multirun failed (failed.json in each holds the "
+                  f"error, lazyq.log the traceback):", file=sys.stderr)
+            for job_dir, error in _FAILED_JOBS:
+                print(f"lazyq: failed: {job_dir}: {error}", file=sys.stderr)
+            sys.stderr.flush()
+
+
+def version() -> str:
+    """``lazyq_torch X.Y.Z (torch A.B, Hydra C.D, Python E.F.G)``, read without importing torch."""
+    import platform
+    from importlib import metadata
+
+    from lazyq_torch import __version__
+
+    def installed(name: str) -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    return (f"lazyq_torch {__version__} (torch {installed('torch')}, Hydra {hydra.__version__}, "
+            f"Python {platform.python_version()})")
+
+
+@contextlib.contextmanager
+def _group_listing_memo():
+    """Within the block, Hydra's config loader reuses one config repository per (config name,
+    overrides) instead of deep-copying its repository for each config group it lists: ``--help``
+    lists every group (about 80), which otherwise takes most of its time. The listing is the same.
+    Without the (private) method, in another Hydra version, nothing changes."""
+    try:
+        from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+        original = ConfigLoaderImpl._parse_overrides_and_create_caching_repo
+    except (ImportError, AttributeError):
+        yield
+        return
+    memo: dict[tuple, Any] = {}
+
+    def memoized(self, config_name, overrides):  # noqa: ANN001 (Hydra's signature)
+        key = (id(self), config_name, tuple(overrides))
+        if key not in memo:
+            memo[key] = original(self, config_name, overrides)
+        return memo[key]
+
+    ConfigLoaderImpl._parse_overrides_and_create_caching_repo = memoized
+    try:
+        yield
+    finally:
+        ConfigLoaderImpl._parse_overrides_and_create_caching_repo = original
+
+
 def main() -> None:
-    """Console entry point (``lazyq``). ``--quiet`` (or ``-q``) turns progress bars off."""
+    """Console entry point (``lazyq``). ``--quiet`` (or ``-q``) turns progress bars off;
+    ``--version`` prints lazyq_torch's version. A multirun in which a job failed exits with
+    status 1 after every job ran (:class:`FailedJobs`)."""
+    if "--version" in sys.argv[1:]:
+        print(version())
+        return
     for flag in ("--quiet", "-q"):
         if flag in sys.argv[1:]:
             sys.argv.remove(flag)
             sys.argv.append("progress=false")
-    _hydra_main()
+    _FAILED_JOBS.clear()
+    helping = any(flag in sys.argv[1:] for flag in ("--help", "-h", "--hydra-help"))
+    with _group_listing_memo() if helping else contextlib.nullcontext():
+        _hydra_main()
+    if _FAILED_JOBS:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

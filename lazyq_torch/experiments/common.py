@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import csv
+import logging
 import os
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional, Sequence
@@ -15,6 +15,9 @@ from omegaconf import DictConfig, OmegaConf
 from lazyq_torch.policies.base import Policy
 from lazyq_torch.stats import mean_std_ci
 from lazyq_torch.sim.cmommt import CMOMMT
+
+_LOG = logging.getLogger("lazyq_torch.experiments")
+
 
 def summarize(rows: Iterable[Mapping[str, Any]], by: Sequence[str], value: str) -> list[dict[str, Any]]:
     """Group tidy rows by the ``by`` columns and summarise ``value`` (n, mean, std, ci95)."""
@@ -91,7 +94,13 @@ class Context:
         return {**self.__dict__, "writer": None}
 
     def log(self, message: str) -> None:
-        print(message, file=sys.stdout, flush=True)
+        """Report ``message`` (a table, a progress line) through :mod:`logging`: in a job, the
+        console and ``<job dir>/lazyq.log``; printed where logging has no handler for it
+        (a runner called from a script or notebook)."""
+        if _LOG.isEnabledFor(logging.INFO) and _LOG.hasHandlers():
+            _LOG.info(message)
+        else:
+            print(message, flush=True)
 
 
 def build_sim(ctx: Context, **overrides: Any) -> CMOMMT:
