@@ -116,11 +116,14 @@ def test_default_app_end_to_end(tmp_path):
     assert all(0.0 <= float(r["performance"]) <= 1.0 for r in rows)
     assert (tmp_path / "compare.png").stat().st_size > 0
     done = json.loads((tmp_path / "done.json").read_text())
-    assert set(done["metrics"]) == {"performance/random", "performance/center_of_gravity", "performance/acmommt"}
+    # by role: the top-level policy is "policy" in every job of a sweep, each baseline "baseline/<name>"
+    assert set(done["metrics"]) == {"performance/policy", "performance/baseline/center_of_gravity",
+                                    "performance/baseline/acmommt"}
     tags = tensorboard_tags(tmp_path / "tensorboard")
-    assert {"random/observed_fraction", "acmommt/count", "center_of_gravity/reward"} <= tags["scalars"]
-    assert "hparam/performance/acmommt" in tags["scalars"]
-    assert "trajectories/random" in tags["images"]
+    assert {"policy/observed_fraction", "baseline/acmommt/count",
+            "baseline/center_of_gravity/reward"} <= tags["scalars"]
+    assert "hparam/performance/baseline/acmommt" in tags["scalars"]
+    assert "trajectories/policy" in tags["images"]
     assert any(t.startswith("config") for t in tags["tensors"])
 
 

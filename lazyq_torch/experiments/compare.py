@@ -22,11 +22,18 @@ from lazyq_torch.experiments.runner import rollout
 
 
 def run(ctx: Context) -> dict:
+    """Each policy of :func:`~lazyq_torch.experiments.policies.selected_policies` on the same
+    worlds: ``results.csv`` (policy, run, performance), ``summary.csv``, ``compare.png``, one
+    ``trajectories_<policy>.png`` each. The job's metrics and TensorBoard tags name a policy by its
+    role (``performance/policy``, ``performance/baseline/acmommt``), so the jobs of a sweep over
+    ``policy`` share them."""
     exp = ctx.exp
     sim = build_sim(ctx, n_envs=int(exp.n_runs))
     rows, curves = [], {}
-    for name, node in selected_policies(ctx).items():
-        policy = make_policy(ctx, node)
+    chosen = selected_policies(ctx)
+    for selected in chosen:
+        name, tag = selected.label, selected.tag
+        policy = make_policy(ctx, selected.node)
         result = rollout(sim, policy, int(exp.n_steps), seed=int(ctx.cfg.seed), record_trajectories=True,
                          progress=ctx.progress, desc=name)
         curves[name] = result.observed_fraction.mean(1).cpu()
@@ -36,19 +43,20 @@ def run(ctx: Context) -> dict:
             mean_count = result.count.float().mean(1).tolist()
             mean_reward = result.reward.float().mean(1).tolist()
             for t, value in enumerate(curves[name].tolist()):
-                ctx.writer.add_scalar(f"{name}/observed_fraction", value, t + 1)
-                ctx.writer.add_scalar(f"{name}/count", mean_count[t], t + 1)
-                ctx.writer.add_scalar(f"{name}/reward", mean_reward[t], t + 1)
-            ctx.writer.add_scalar(f"charts/{name}/steps_per_second", result.n_steps / result.seconds, 0)
+                ctx.writer.add_scalar(f"{tag}/observed_fraction", value, t + 1)
+                ctx.writer.add_scalar(f"{tag}/count", mean_count[t], t + 1)
+                ctx.writer.add_scalar(f"{tag}/reward", mean_reward[t], t + 1)
+            ctx.writer.add_scalar(f"charts/{tag}/steps_per_second", result.n_steps / result.seconds, 0)
         fig = trajectory_figure(result.robot_pos[:, 0], result.target_pos[:, 0], float(sim.arena_radius[0]),
                                 sim.sensor_range.tolist(), f"{name}: environment 0")
-        save_figure(fig, ctx.out_dir / f"trajectories_{name}.png", ctx, f"trajectories/{name}")
+        save_figure(fig, ctx.out_dir / f"trajectories_{selected.file_name}.png", ctx, f"trajectories/{tag}")
 
     summary = summarize(rows, by=["policy"], value="performance")
     write_csv(ctx.out_dir / "results.csv", rows)
     write_csv(ctx.out_dir / "summary.csv", summary)
+    tags = {selected.label: selected.tag for selected in chosen}
     for row in summary:
-        ctx.metrics[f"performance/{row['policy']}"] = row["mean"]
+        ctx.metrics[f"performance/{tags[row['policy']]}"] = row["mean"]
 
     plt = _pyplot()
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))

@@ -22,11 +22,11 @@ def run(ctx: Context) -> dict:
     write_csv(ctx.out_dir / "trajectories.csv", rows)
     performance = float(result.performance[0])
     write_csv(ctx.out_dir / "results.csv", [{"policy": name, "run": 0, "performance": performance}])
-    ctx.metrics[f"performance/{name}"] = performance
+    ctx.metrics["performance/policy"] = performance  # by role: the same metric in every job of a sweep
     title = (f"{exp.figure}: {sim.n_robots} {name} robots, {sim.n_targets} targets, radius "
              f"{float(sim.arena_radius[0]):g}, {exp.n_steps} steps (performance {performance:.3f})")
     fig = trajectory_figure(result.robot_pos[:, 0], result.target_pos[:, 0], float(sim.arena_radius[0]),
                             sim.sensor_range.tolist(), title)
-    save_figure(fig, ctx.out_dir / f"{exp.figure}.png", ctx, f"trajectories/{name}")
+    save_figure(fig, ctx.out_dir / f"{exp.figure}.png", ctx, "trajectories/policy")
     ctx.log(f"{exp.figure}: performance of {name} = {performance:.4f}; wrote {exp.figure}.png, trajectories.csv")
     return {"performance": performance}

@@ -45,11 +45,14 @@ def run(ctx: Context) -> dict:
     summary = summarize(rows, by=["policy", "memory_size"], value="performance")
     write_csv(ctx.out_dir / "results.csv", rows)
     write_csv(ctx.out_dir / "summary.csv", summary)
+    # Metrics and tags by role (the swept lazy policy is "policy"), the same in every job of a sweep.
     for row in summary:
-        key = row["policy"] if row["memory_size"] == 0 else f"{row['policy']}_{row['memory_size']}"
-        ctx.metrics[f"performance/{key}"] = row["mean"]
-        if ctx.writer is not None and row["policy"] == lazy_name:
-            ctx.writer.add_scalar(f"fig9/{lazy_name}", row["mean"], row["memory_size"])
+        if row["memory_size"] == 0:
+            ctx.metrics[f"performance/baseline/{row['policy']}"] = row["mean"]
+            continue
+        ctx.metrics[f"performance/policy/memory_{row['memory_size']}"] = row["mean"]
+        if ctx.writer is not None:
+            ctx.writer.add_scalar("fig9/policy", row["mean"], row["memory_size"])
 
     fig = figure(summary, lazy_name, int(exp.n_runs_lazy))
     save_figure(fig, ctx.out_dir / "fig9.png", ctx, "summary/fig9")
