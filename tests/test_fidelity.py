@@ -279,6 +279,7 @@ def test_the_notebook_runs_its_small_setting(tmp_path, monkeypatch):
     results = tmp_path / "fidelity"
     results.mkdir()
     monkeypatch.setenv("LAZYQ_RESULTS", str(results))
+    monkeypatch.setenv("LAZYQ_SMALL_RUN", str(tmp_path / "fidelity_small"))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(notebooks)}}).execute()

@@ -1,9 +1,10 @@
-"""Every figure notebook runs top to bottom on its small setting (issue 4, item 1).
+"""Every figure notebook runs top to bottom on its small setting.
 
 ``LAZYQ_RESULTS`` points each notebook at an empty directory, so it runs the small setting of
 its experiment through ``python -m lazyq_torch`` (a few seconds to ~15 s on 2 cores, plus the
-kernel's start-up) and writes it to ``<LAZYQ_RESULTS>_small``. Notebooks are committed without
-outputs; this test checks that too.
+kernel's start-up) and writes it to ``$LAZYQ_SMALL_RUN`` (without it, a new temporary directory:
+a notebook never writes beside its results). Notebooks are committed without outputs; this test
+checks that too.
 """
 
 from __future__ import annotations
@@ -81,6 +82,7 @@ def test_notebook_runs_its_small_setting(figure, tmp_path, monkeypatch):
     results = tmp_path / figure
     results.mkdir()
     monkeypatch.setenv("LAZYQ_RESULTS", str(results))
+    monkeypatch.setenv("LAZYQ_SMALL_RUN", str(tmp_path / f"{figure}_small"))
     monkeypatch.setenv("LAZYQ_RESULTS_FIG6_8", str(tmp_path / "no_fig6_8"))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     nb = with_tiny_setting(nbformat.read(NOTEBOOKS / f"{figure}.ipynb", as_version=4), figure)
@@ -106,3 +108,33 @@ def test_notebook_runs_its_small_setting(figure, tmp_path, monkeypatch):
         assert "a reduced setting" in text or "default (paper-scale)" in text
     images = [o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
     assert images, "the notebook shows no figure"
+
+
+@pytest.mark.parametrize("figure", FIGURES + ["fidelity"])
+def test_notebook_writes_its_small_run_in_a_folder_of_its_own(figure):
+    """The small run's directory is $LAZYQ_SMALL_RUN or a new temporary one, never derived from RESULTS
+    (which defaults to ../results/<figure>, beside the notebook's folder)."""
+    nb = nbformat.read(NOTEBOOKS / f"{figure}.ipynb", as_version=4)
+    source = "\n".join(cell.source for cell in nb.cells if cell.cell_type == "code")
+    assert 'SMALL_RUN = os.environ.get("LAZYQ_SMALL_RUN")' in source
+    assert 'tempfile.mkdtemp(prefix=f"lazyq-{EXPERIMENT}-small-")' in source
+    assert "results.with_name" not in source and "_small\")" not in source
+
+
+def test_a_notebook_without_lazyq_small_run_writes_only_to_a_temporary_directory(tmp_path, monkeypatch):
+    """fig2.ipynb with LAZYQ_RESULTS in a folder of its own and no LAZYQ_SMALL_RUN: the small run
+    lands in the temporary directory ($TMPDIR), nothing beside the results folder."""
+    results_root = tmp_path / "results"
+    (results_root / "fig2").mkdir(parents=True)
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setenv("LAZYQ_RESULTS", str(results_root / "fig2"))
+    monkeypatch.delenv("LAZYQ_SMALL_RUN", raising=False)
+    monkeypatch.setenv("TMPDIR", str(temp))
+    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+    nb = with_tiny_setting(nbformat.read(NOTEBOOKS / "fig2.ipynb", as_version=4), "fig2")
+    nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
+                            resources={"metadata": {"path": str(NOTEBOOKS)}}).execute()
+    assert [p.name for p in results_root.iterdir()] == ["fig2"] and not any((results_root / "fig2").iterdir())
+    runs = list(temp.glob("lazyq-fig2-small-*"))
+    assert len(runs) == 1 and json.loads((runs[0] / "done.json").read_text())["experiment"] == "fig2"
