@@ -1,4 +1,4 @@
-# SLURM clusters through submitit (pip install -e '.[cluster]'): one sbatch array job per
+# SLURM clusters through submitit (pip install '.[slurm]'): one sbatch array job per
 # multirun, one task per Hydra job. `lazyq -m hydra/launcher=slurm hydra.launcher.partition=cpu ...`
 # Every field of the plugin's `submitit_slurm` schema can be overridden the same way
 # (qos, account, constraint, gres, gpus_per_node, additional_parameters, setup, ...).
