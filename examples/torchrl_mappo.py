@@ -26,7 +26,7 @@ training batches) against the baselines' levels, and the final evaluation.
 Needs the optional extra: ``pip install 'lazyq_torch[envs]'`` (TorchRL). Run::
 
     python examples/torchrl_mappo.py                 # a few minutes on CPU
-    python examples/torchrl_mappo.py --quick         # about 30 s: the pipeline, not a result
+    python examples/torchrl_mappo.py --quick         # a few iterations: the pipeline, not a result
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ class Config:
 
 
 QUICK = dict(n_envs=40, n_iters=10, epochs=5, minibatch_size=500, eval_envs=20, eval_steps=100, eval_every=2)
-"""``--quick``: a pipeline check of about 30 s on 2 cores."""
+"""``--quick``: a pipeline check, a few iterations (its time: README.md, "Using the modules in your own learner")."""
 
 
 def world(config: Config) -> dict:
@@ -303,7 +303,7 @@ def plot(curve: Curve, results: dict[str, torch.Tensor], config: Config, path: P
 
 def main(argv: Optional[list[str]] = None) -> dict[str, torch.Tensor]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="a ~30 s pipeline check (few iterations)")
+    parser.add_argument("--quick", action="store_true", help="a pipeline check (a few iterations), not a result")
     parser.add_argument("--iters", type=int, help=f"collector batches (default {Config.n_iters})")
     parser.add_argument("--envs", type=int, help=f"environments per batch (default {Config.n_envs})")
     parser.add_argument("--reward", choices=("team", "observed_fraction"), default=Config.reward)
