@@ -117,6 +117,23 @@ def test_lazyq_and_python_m_run_a_tiny_job_with_the_compiled_kernels(installed):
     assert "lazyq_cmommt" in built, built
 
 
+def test_a_multirun_logs_each_job_and_lazyq_collect_gathers_it_from_another_directory(installed):
+    """The installed wheel's job logging (conf/hydra/job_logging) and ``lazyq-collect`` script."""
+    _, bin_dir, elsewhere, env = installed
+    result = _run([bin_dir / "lazyq", "-m", "seed=0,1", "experiment.n_runs=2", "experiment.n_steps=10",
+                   "tensorboard=false"], cwd=elsewhere, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    sweep = elsewhere / "multirun" / "compare"
+    jobs = sorted(p.parent for p in sweep.rglob("done.json"))
+    assert len(jobs) == 2
+    assert all("outputs in" in (job / "lazyq.log").read_text() for job in jobs)
+    collected = _run([bin_dir / "lazyq-collect", "multirun/compare", "--no-plot"], cwd=elsewhere, env=env)
+    assert collected.returncode == 0, collected.stderr[-3000:]
+    with open(sweep / "collected.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 2 * 3 * 2 and {row["seed"] for row in rows} == {"0", "1"}
+
+
 def test_a_users_config_directory_adds_options(installed, tmp_path):
     _, bin_dir, elsewhere, env = installed
     mine = tmp_path / "my_conf" / "experiment"
