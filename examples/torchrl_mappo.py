@@ -303,7 +303,7 @@ def plot(curve: Curve, results: dict[str, torch.Tensor], config: Config, path: P
 
 def main(argv: Optional[list[str]] = None) -> dict[str, torch.Tensor]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="a ~30 s pipeline check (few iterations)")
+    parser.add_argument("--quick", action="store_true", help="a pipeline check (a few iterations), not a result")
     parser.add_argument("--iters", type=int, help=f"collector batches (default {Config.n_iters})")
     parser.add_argument("--envs", type=int, help=f"environments per batch (default {Config.n_envs})")
     parser.add_argument("--reward", choices=("team", "observed_fraction"), default=Config.reward)
