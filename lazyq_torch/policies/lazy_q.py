@@ -225,7 +225,8 @@ class LazyQPolicy(Policy):
     def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
         """Args: situations (..., D). Returns: actions (..., 2), normalised: what ``decide``
         chooses (check, transform, the backend's ``act``)."""
-        situations = torch.as_tensor(situations)
+        if not isinstance(situations, torch.Tensor):
+            situations = torch.as_tensor(situations)
         queries = self._transform(self._queries(situations))
         return self.backend.act(queries).view(*situations.shape[:-1], 2)
 
@@ -239,6 +240,8 @@ class LazyQPolicy(Policy):
         Returns:
             actions (B, 2) and the bounds (B, K) of the candidates (``-inf`` for padding).
         """
+        if isinstance(queries, torch.Tensor):
+            check_device(queries, "queries")
         queries = torch.as_tensor(queries)
         if queries.ndim != 2:
             raise ValueError(f"queries must have shape (B, D), got {tuple(queries.shape)}")
