@@ -1,4 +1,4 @@
-"""The one runner loop for every policy and experiment (STYLE.md rule 8)."""
+"""The one runner loop for every policy and experiment (docs/design.md §6)."""
 
 from __future__ import annotations
 
