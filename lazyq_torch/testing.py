@@ -164,6 +164,18 @@ def _raises_value_error(scenario: str, action: Callable[[], Any], expected_words
     raise AssertionError(f"[{scenario}] expected ValueError, nothing was raised")
 
 
+def _exponent(matcher: Any) -> float:
+    """The Minkowski exponent of ``matcher``'s distances: from ``capabilities.metric`` (``"l1"``,
+    ``"l2"``, ``"l<p>"``), else its ``p`` attribute, else 1."""
+    metric = getattr(getattr(matcher, "capabilities", None), "metric", None)
+    if isinstance(metric, str) and metric.startswith("l"):
+        try:
+            return float(metric[1:])
+        except ValueError:
+            pass
+    return float(getattr(matcher, "p", 1.0))
+
+
 def check_matcher(make: Callable[[], Any], device: str | torch.device = "cpu", *, exact: bool = True) -> None:
     """Check a matcher class against the contract of :mod:`lazyq_torch.matchers`.
 
@@ -176,7 +188,17 @@ def check_matcher(make: Callable[[], Any], device: str | torch.device = "cpu", *
     ``"random"``: varied subsets and orders, every tied key chosen, reproducible with a seeded
     ``generator`` and across two ``make()``); incremental ``add``; numpy inputs; B = 0;
     ``reset``; ``ValueError`` on a dimension mismatch, non-2-D input, NaN / inf keys or queries
-    and k < 1.
+    and k < 1. Then, where the matcher has them: ``len(matcher) == ntotal``; ``replace`` (keys
+    overwritten in place, ids kept, searched right after an earlier search so that no cached
+    form of the old keys survives, the caller's tensors never written) and ``remove`` (keys
+    deleted and compacted as ``numpy.delete``, down to an empty matcher that keeps D), both
+    against brute force, with ``ValueError`` on bad ids or keys and nothing changed then, when
+    ``capabilities.mutable``; otherwise ``NotImplementedError`` naming the class; and
+    ``state_dict`` / ``load_state_dict`` (tensors and JSON-able values only, through
+    ``torch.save`` / ``torch.load(weights_only=True)``; a loaded twin searches bit for bit as
+    the original, random ties included; a foreign, corrupt or another class's state is a
+    ``ValueError`` that leaves the matcher unchanged), unless ``state_dict`` raises
+    ``NotImplementedError``.
 
     Args:
         make: zero-argument factory of the matcher under test.
@@ -193,7 +215,7 @@ def check_matcher(make: Callable[[], Any], device: str | torch.device = "cpu", *
     def rand(*shape: int) -> Tensor:
         return torch.rand(shape, generator=generator).to(device)
 
-    p = float(getattr(make(), "p", 1.0))
+    p = _exponent(make())
 
     # Empty matcher.
     matcher = make()
@@ -274,12 +296,180 @@ def check_matcher(make: Callable[[], Any], device: str | torch.device = "cpu", *
     )
 
     _check_errors(make, device, rand)
+    _check_capacity(make, device, rand, exact, p)
+    _check_state(make, device, generator, p, exact)
+
+
+def _same_search(scenario: str, first: tuple[Tensor, Tensor], second: tuple[Tensor, Tensor]) -> None:
+    _require(torch.equal(first[0].cpu(), second[0].cpu()) and torch.equal(first[1].cpu(), second[1].cpu()),
+             f"[{scenario}] the two searches differ:\n{first}\n{second}")
+
+
+def _check_capacity(make: Callable[[], Any], device: torch.device, rand: Callable[..., Tensor], exact: bool,
+                    p: float) -> None:
+    """``len``, ``replace`` and ``remove`` (or their refusal)."""
+    matcher = make()
+    keys = rand(40, 6)
+    added = keys.clone()
+    matcher.add(keys[:25])
+    matcher.add(keys[25:])
+    if hasattr(matcher, "__len__"):
+        _require(len(matcher) == 40, f"[len] len(matcher) must be ntotal = 40, got {len(matcher)}")
+    capabilities = getattr(matcher, "capabilities", None)
+    mutable = bool(getattr(capabilities, "mutable", False))
+    if not mutable:
+        for name, call in (("remove", lambda: matcher.remove([0])), ("replace", lambda: matcher.replace([0], keys[:1]))):
+            if not hasattr(matcher, name):
+                continue
+            try:
+                call()
+            except NotImplementedError as error:
+                _require(type(matcher).__name__ in str(error),
+                         f"[{name}] the refusal must name the matcher ({type(matcher).__name__}): {error}")
+                continue
+            raise AssertionError(f"[{name}] a matcher without capabilities.mutable must raise NotImplementedError")
+        return
+    queries = rand(7, 6)
+    expected = keys.clone()
+    for k in (3, 40):  # searched first, so that a cached form of the keys (packed, FAISS's) exists
+        check_search_result("before replace", expected, queries, k, *_search(matcher, queries, k), exact=exact, p=p)
+    ids = [39, 3, 17, 0]
+    new = rand(4, 6)
+    new[1] = new[0]  # two equal new keys: bit-equal distances
+    matcher.replace(ids, new)
+    expected[ids] = new
+    _require(torch.equal(keys, added), "[replace] replace must never write into the tensors given to add")
+    _require(matcher.ntotal == 40, f"[replace] replace must keep ntotal (40), got {matcher.ntotal}")
+    for k in (1, 3, 40, 45):
+        check_search_result("replace", expected, queries, k, *_search(matcher, queries, k), exact=exact, p=p)
+    if exact:  # a query equal to a replaced key finds it at distance 0 under its id
+        distances, indices = _search(matcher, new[2:3], 1)
+        _require(indices.cpu().tolist() == [[17]] and float(distances[0, 0]) == 0.0,
+                 f"[replace] the key replaced at id 17 must be its own nearest key, got {indices.tolist()}")
+    before = _search(matcher, queries, 5, generator=torch.Generator().manual_seed(3))
+    bad = rand(2, 6)
+    bad[1, 0] = float("nan")
+    for scenario, call, words in (
+        ("replace an id out of range", lambda: matcher.replace([40], rand(1, 6)), ["ids"]),
+        ("replace a negative id", lambda: matcher.replace([-1], rand(1, 6)), ["ids"]),
+        ("replace a repeated id", lambda: matcher.replace([2, 2], rand(2, 6)), ["distinct"]),
+        ("replace with float ids", lambda: matcher.replace(torch.tensor([1.0]), rand(1, 6)), ["ids"]),
+        ("replace with a row per id missing", lambda: matcher.replace([1, 2], rand(1, 6)), ["keys"]),
+        ("replace with another D", lambda: matcher.replace([1], rand(1, 5)), ["6"]),
+        ("replace with NaN keys", lambda: matcher.replace([1, 2], bad), []),
+        ("remove an id out of range", lambda: matcher.remove([40]), ["ids"]),
+        ("remove a repeated id", lambda: matcher.remove([5, 5]), ["distinct"]),
+    ):
+        _raises_value_error(scenario, call, words)
+    _require(matcher.ntotal == 40, f"[refused] a refused replace or remove must keep ntotal (40), got {matcher.ntotal}")
+    _same_search("refused replace or remove", before,
+                 _search(matcher, queries, 5, generator=torch.Generator().manual_seed(3)))
+    matcher.remove([])
+    removed = [0, 5, 39, 6]
+    matcher.remove(torch.tensor(removed, device=device))
+    keep = torch.ones(40, dtype=torch.bool)
+    keep[removed] = False
+    expected = expected[keep.to(expected.device)]
+    _require(matcher.ntotal == 36 and matcher.dim == 6,
+             f"[remove] expected ntotal 36, dim 6 after removing 4 of 40, got {matcher.ntotal}, {matcher.dim}")
+    for k in (1, 4, 36, 40):
+        check_search_result("remove", expected, queries, k, *_search(matcher, queries, k), exact=exact, p=p)
+    if exact:  # ids compact: the key at id 17 before (16 after ids 0, 5 and 6 went) is now id 14
+        distances, indices = _search(matcher, new[2:3], 1)
+        _require(indices.cpu().tolist() == [[14]], f"[remove] ids must compact as numpy.delete: the old id 17 "
+                                                   f"must be id 14, got {indices.tolist()}")
+    more = rand(3, 6)
+    matcher.add(more)
+    expected = torch.cat([expected, more])
+    check_search_result("add after remove", expected, queries, 6, *_search(matcher, queries, 6), exact=exact, p=p)
+    matcher.remove(range(matcher.ntotal))
+    _require(matcher.ntotal == 0 and matcher.dim == 6,
+             f"[remove all] expected ntotal 0 and dim 6 kept, got {matcher.ntotal}, {matcher.dim}")
+    check_search_result("remove all", expected[:0], queries, 2, *_search(matcher, queries, 2), exact=exact, p=p)
+    matcher.add(more)
+    check_search_result("add after remove all", more, queries, 2, *_search(matcher, queries, 2), exact=exact, p=p)
+
+
+def _walk_state(value: Any, where: str) -> None:
+    """AssertionError unless ``value`` holds only tensors and JSON-able values."""
+    if isinstance(value, Tensor) or value is None or isinstance(value, (bool, int, float, str)):
+        return
+    if isinstance(value, dict):
+        for name, item in value.items():
+            _require(isinstance(name, str), f"[state] {where} has a key {name!r} that is not a string")
+            _walk_state(item, f"{where}.{name}")
+        return
+    if isinstance(value, (list, tuple)):
+        for position, item in enumerate(value):
+            _walk_state(item, f"{where}[{position}]")
+        return
+    raise AssertionError(f"[state] {where} is a {type(value).__name__}: a state holds tensors and JSON-able values only")
+
+
+def _check_state(make: Callable[[], Any], device: torch.device, generator: torch.Generator, p: float,
+                 exact: bool) -> None:
+    """``state_dict`` / ``load_state_dict`` round trips and refusals."""
+    import io
+
+    matcher = make()
+    if not hasattr(matcher, "state_dict"):
+        return
+    distinct = torch.rand((5, 6), generator=generator)
+    keys = distinct[torch.randint(0, 5, (50,), generator=generator)].to(device)  # many exact ties
+    queries = distinct[torch.randint(0, 5, (30,), generator=generator)].to(device)
+    matcher.add(keys[:30])
+    matcher.add(keys[30:])
+    _search(matcher, queries, 4)  # the generator has moved: its state must travel too
+    try:
+        state = matcher.state_dict()
+    except NotImplementedError:
+        return
+    _walk_state(state, "state")
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    buffer.seek(0)
+    loaded = torch.load(buffer, weights_only=True)
+    twin = make()
+    twin.add(keys[:3])  # whatever it held is replaced
+    twin.load_state_dict(loaded)
+    _require(twin.ntotal == 50 and twin.dim == 6,
+             f"[state] a loaded twin must have ntotal 50, dim 6, got {twin.ntotal}, {twin.dim}")
+    for k in (1, 4, 50):
+        _same_search(f"state k={k}", _search(matcher, queries, k), _search(twin, queries, k))
+    check_search_result("state", keys, queries, 7, *_search(twin, queries, 7), exact=exact, p=p)
+
+    target = make()
+    target.add(keys[:10])
+    reference = _search(target, queries, 3, generator=torch.Generator().manual_seed(1))
+    nan_keys = {**state, "keys": state["keys"].clone()}
+    nan_keys["keys"][2, 1] = float("nan")
+    for scenario, bad, words in (
+        ("a foreign state", {"weight": torch.zeros(3)}, ["format"]),
+        ("not a dict", [state["keys"]], []),
+        ("another version", {**state, "version": 99}, ["version"]),
+        ("another class", {**state, "class": "SomeOtherMatcher"}, ["someothermatcher"]),
+        ("keys of another shape", {**state, "keys": state["keys"][:-1]}, ["keys"]),
+        ("keys of another dtype", {**state, "keys": state["keys"].double()}, ["keys"]),
+        ("NaN keys", nan_keys, ["nan"]),
+        ("a corrupt generator", {**state, "generator": torch.zeros(3, dtype=torch.uint8)}, ["generator"]),
+        ("an unexpected entry", {**state, "pickle": "x"}, ["unexpected"]),
+        ("another configuration", {**state, "config": {**state["config"], "tie_break": "other"}}, ["tie_break"]),
+    ):
+        _raises_value_error(f"state: {scenario}", lambda bad=bad: target.load_state_dict(bad), words)
+    _require(target.ntotal == 10, f"[state] a refused state must leave the matcher unchanged, ntotal {target.ntotal}")
+    _same_search("state refused", reference, _search(target, queries, 3, generator=torch.Generator().manual_seed(1)))
+
+    empty = make().state_dict()
+    _walk_state(empty, "empty state")
+    target.load_state_dict(empty)
+    _require(target.ntotal == 0 and target.dim is None,
+             f"[state] an empty state must load as an empty matcher, got ntotal {target.ntotal}, dim {target.dim}")
 
 
 def _check_tie_break(
     make: Callable[[], Any], device: torch.device, generator: torch.Generator, p: float, exact: bool
 ) -> None:
-    """Tie-breaking at the k-th place and inside rows (DESIGN §4)."""
+    """Tie-breaking at the k-th place and inside rows (docs/design.md §4)."""
     situation = torch.rand((1, 6), generator=generator)
     far = torch.rand((5, 6), generator=generator) + 3.0
     # Indices 0..4 are far, 5..44 are 40 copies of the query.

@@ -8,8 +8,8 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
-from lazyq_torch.matchers.cdist import CdistMatcher, KernelMatcher
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_device_argument
+from lazyq_torch.matchers.cdist import METRICS, CdistMatcher, KernelMatcher, check_metric
 from lazyq_torch.matchers.faiss_backends import FaissFlatMatcher
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
@@ -21,6 +21,11 @@ class AutoMatcher(Matcher):
     compiled L1 kernel (:class:`~lazyq_torch.matchers.cdist.KernelMatcher`) where it builds on
     this machine, else :class:`FaissFlatMatcher`; keys on an accelerator -> :class:`CdistMatcher`
     there (FAISS would copy everything to CPU and back). ``kernel=False`` skips the kernel.
+    With ``metric="l2"``: FAISS flat L2 on CPU (its per-pair sums, 3-4x faster than
+    ``torch.cdist(p=2)`` there), ``torch.cdist(p=2)`` on an accelerator; the L1 kernel is not used.
+
+    ``remove``, ``replace`` and the state are the chosen backend's (a loaded state chooses its
+    backend again, on this machine).
 
     Measured on the development machine (``benchmarks/bench_knn.py``; d = 32, k = 10, one
     thread): the kernel is never slower than FAISS flat and several times faster from N = 10k,
@@ -28,7 +33,9 @@ class AutoMatcher(Matcher):
     included, so there is no size threshold.
 
     Args:
-        device: where keys live; None follows the first added keys.
+        metric: ``"l1"`` (default) or ``"l2"``.
+        device: where keys live; None follows the first added keys. A device this torch cannot
+            use (``"cuda"`` without CUDA) is refused here.
         n_threads: threads during ``add``/``search`` of the chosen backend; None leaves the
             global setting.
         max_block_bytes: distance block budget of the cdist backend and the tie candidates.
@@ -40,6 +47,7 @@ class AutoMatcher(Matcher):
     def __init__(
         self,
         *,
+        metric: str = "l1",
         device: str | torch.device | None = None,
         n_threads: int | None = None,
         max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
@@ -48,8 +56,9 @@ class AutoMatcher(Matcher):
         kernel: bool = True,
     ) -> None:
         super().__init__(tie_break=tie_break, seed=seed)
+        self.metric = check_metric(metric)
         self.kernel = bool(kernel)
-        self.device = torch.device(device) if device is not None else None
+        self.device = check_device_argument(device)
         self.n_threads = n_threads
         self.max_block_bytes = int(max_block_bytes)
         self._backend: Matcher | None = None
@@ -62,25 +71,42 @@ class AutoMatcher(Matcher):
 
     @property
     def capabilities(self) -> MatcherCapabilities:
-        """Exact L1, delegable (any exact L1 engine gives its neighbours); the engine is the
-        chosen backend's (before the first add: the one it would choose on CPU)."""
+        """Exact, of its metric; delegable for L1 (any exact L1 engine gives its neighbours); the
+        engine is the chosen backend's (before the first add: the one it would choose on CPU)."""
         if self._backend is not None:
-            return dataclasses.replace(self._backend.capabilities, delegate=True)
+            return dataclasses.replace(self._backend.capabilities, delegate=self.metric == "l1")
         device = self.device.type if self.device is not None else None
         on_cpu = device in (None, "cpu")
-        engine = ("kernel" if self.kernel and kernels.available() else "faiss") if on_cpu else "torch"
-        return MatcherCapabilities(exact=True, metric="l1", engine=engine, device=device, delegate=True)
+        engine = ("kernel" if self._kernel_on_cpu() else "faiss") if on_cpu else "torch"
+        return MatcherCapabilities(exact=True, metric=self.metric, engine=engine, device=device,
+                                   delegate=self.metric == "l1", mutable=True)
+
+    def _kernel_on_cpu(self) -> bool:
+        return self.metric == "l1" and self.kernel and kernels.available()
+
+    def state_config(self) -> dict:
+        return {**super().state_config(), "metric": self.metric}
+
+    def stored_keys(self) -> Tensor:
+        return self._backend.stored_keys()
+
+    def remove_keys(self, ids: Tensor) -> None:
+        self._backend.remove(ids)
+
+    def replace_keys(self, ids: Tensor, keys: Tensor) -> None:
+        self._backend.replace(ids, keys)
 
     def _add(self, keys: Tensor) -> None:
         if self._backend is None:
             device = self.device if self.device is not None else keys.device
-            if device.type == "cpu" and self.kernel and kernels.available():
+            if device.type == "cpu" and self._kernel_on_cpu():
                 self._backend = KernelMatcher(n_threads=self.n_threads, max_block_bytes=self.max_block_bytes,
                                               tie_break=self.tie_break)
             elif device.type == "cpu":
-                self._backend = FaissFlatMatcher(n_threads=self.n_threads, tie_break=self.tie_break)
+                self._backend = FaissFlatMatcher(metric=self.metric, n_threads=self.n_threads, tie_break=self.tie_break)
             else:
                 self._backend = CdistMatcher(
+                    METRICS[self.metric],
                     device=device,
                     n_threads=self.n_threads,
                     max_block_bytes=self.max_block_bytes,
@@ -101,4 +127,4 @@ class AutoMatcher(Matcher):
         self._backend = None
 
     def _describe(self) -> str:
-        return f"backend={type(self._backend).__name__ if self._backend is not None else None}, "
+        return f"metric={self.metric!r}, backend={type(self._backend).__name__ if self._backend is not None else None}, "

@@ -1,16 +1,20 @@
-"""The :class:`Matcher` interface: exact or approximate L1 k-nearest-neighbour search (DESIGN §7).
+"""The :class:`Matcher` interface: exact or approximate k-nearest-neighbour search (docs/design.md §7).
 
-A backend implements three small methods (``_add``, ``_search_raw``, ``_reset``); the base class
-validates inputs, keeps ``ntotal`` and ``dim``, handles empty databases and padding, moves results
-to the queries' device and breaks ties (:mod:`lazyq_torch.matchers.ties`), so every backend has
-the same contract.
+A backend implements a few small hooks (:meth:`Matcher.add_keys`, :meth:`Matcher.raw_search`,
+:meth:`Matcher.clear_keys`; optionally :meth:`Matcher.remove_keys`, :meth:`Matcher.replace_keys`,
+:meth:`Matcher.stored_keys`); the base class validates inputs, keeps ``ntotal`` and ``dim``,
+handles empty databases and padding, moves results to the queries' device, breaks ties
+(:mod:`lazyq_torch.matchers.ties`) and saves and loads states, so every backend has the same
+contract. The class docstring of :class:`Matcher` states what each hook may assume.
 """
 
 from __future__ import annotations
 
 import abc
 import dataclasses
+import json
 import numbers
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -70,6 +74,90 @@ def check_k(k: int) -> int:
     return int(k)
 
 
+def check_device_argument(device: Any, name: str = "device") -> torch.device | None:
+    """``device`` as a ``torch.device`` (None stays None), or a one-line ``ValueError`` naming
+    ``name`` when it is not a device or not one this torch can use here (CUDA without CUDA, a
+    CUDA index past the devices there are, MPS where it is not available)."""
+    if device is None:
+        return None
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"{name} must be a torch device such as 'cpu', 'cuda' or 'cuda:0', got {device!r}") from None
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "this torch has no CUDA" if torch.version.cuda is None else "no CUDA device is available"
+            raise ValueError(f"{name} must be 'cpu' on this machine, got {str(device)!r} ({build})")
+        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
+            raise ValueError(f"{name} must be 'cpu' or 'cuda:0'..'cuda:{torch.cuda.device_count() - 1}' on this "
+                             f"machine, got {str(device)!r}")
+    elif parsed.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise ValueError(f"{name} must be 'cpu' on this machine, got {str(device)!r} (MPS is not available)")
+    return parsed
+
+
+def check_ids(ids: ArrayLike, ntotal: int) -> Tensor:
+    """``ids`` as a (n,) int64 CPU tensor of distinct ids in [0, ntotal), in the given order, or
+    ``ValueError``. Takes an int, a sequence, a numpy array or a tensor (any device) of integers."""
+    if isinstance(ids, bool):
+        raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got {ids!r}")
+    if isinstance(ids, numbers.Integral):
+        ids = [int(ids)]
+    if isinstance(ids, Tensor):
+        tensor = ids.detach().cpu()
+    else:
+        try:
+            tensor = torch.as_tensor(np.asarray(ids))
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"ids must be a 1-D array of integers, got {type(ids).__name__}") from None
+    if tensor.ndim == 0:
+        tensor = tensor.reshape(1)
+    if tensor.ndim != 1:
+        raise ValueError(f"ids must be a 1-D array of integers, got shape {tuple(tensor.shape)}")
+    if tensor.numel() == 0:
+        return torch.empty(0, dtype=torch.int64)
+    if tensor.dtype == torch.bool or tensor.is_floating_point() or tensor.is_complex():
+        raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got dtype {tensor.dtype}")
+    tensor = tensor.to(torch.int64)
+    low, high = int(tensor.min()), int(tensor.max())
+    if low < 0 or high >= ntotal:
+        raise ValueError(f"ids must be in [0, ntotal={ntotal}), got {low if low < 0 else high}")
+    if torch.unique(tensor).numel() != tensor.numel():
+        raise ValueError(f"ids must be distinct, got {tensor.numel()} ids of which "
+                         f"{torch.unique(tensor).numel()} are distinct")
+    return tensor.contiguous()
+
+
+STATE_FORMAT = "lazyq_torch.matcher"
+"""The ``"format"`` entry of every :meth:`Matcher.state_dict`."""
+
+STATE_VERSION = 1
+"""The ``"version"`` entry of the states this module writes and reads."""
+
+_STATE_ENTRIES = ("format", "version", "class", "config", "ntotal", "dim", "keys", "generator", "extra")
+
+
+def _state_error(message: str) -> ValueError:
+    return ValueError(f"state {message}")
+
+
+def check_centroids(matcher: Matcher, extra: dict[str, Tensor], keys: Tensor) -> None:
+    """``ValueError`` unless ``extra`` is empty or holds ``centroids`` (m, D) float32 finite with
+    1 <= m <= the matcher's nlist and D the keys' (the IVF matchers' saved training)."""
+    unexpected = sorted(set(extra) - {"centroids"})
+    if unexpected:
+        raise ValueError(f"state extra has unexpected entries {unexpected} for a {type(matcher).__name__}")
+    centroids = extra.get("centroids")
+    if centroids is None:
+        return
+    if (centroids.dtype != torch.float32 or centroids.ndim != 2 or not 1 <= centroids.shape[0] <= matcher.nlist
+            or centroids.shape[1] != keys.shape[1]):
+        raise ValueError(f"state extra centroids must be float32 of shape (m, {keys.shape[1]}) with 1 <= m <= "
+                         f"nlist={matcher.nlist}, got {centroids.dtype} {tuple(centroids.shape)}")
+    if not bool(torch.isfinite(centroids).all()):
+        raise ValueError("state extra centroids contain NaN or infinite values")
+
+
 def joined(chunks: list[Tensor]) -> Tensor | None:
     """The tensors of ``chunks`` (added one batch at a time, e.g. one exploration step each) as
     one, concatenated in place on first use; None when there are none."""
@@ -101,7 +189,9 @@ class MatcherCapabilities:
     Attributes:
         exact: the true k nearest keys (up to float rounding of the distance sums), ties broken
             by the matcher's rule; False for approximate indexes (IVF).
-        metric: ``"l1"`` for every library backend; ``"l<p>"`` for :class:`CdistMatcher` with p != 1.
+        metric: ``"l1"`` (the default of every library backend) or ``"l2"`` (``metric="l2"`` of
+            the cdist, FAISS flat and auto matchers); ``"l<p>"`` for :class:`CdistMatcher` with
+            another p.
         engine: what computes the distances: ``"kernel"`` (the compiled exact L1 of
             :mod:`lazyq_torch.matchers.kernels`), ``"torch"``, ``"faiss"``, or ``"custom"``.
         device: where the searches run (``"cpu"``, ``"cuda"``, ...); None: the keys' device.
@@ -110,6 +200,9 @@ class MatcherCapabilities:
             distance sums): True for the exact torch and kernel matchers and ``auto``; False for
             FAISS, whose point in an ablation is that FAISS does the searches, and by default for
             a user's own matcher.
+        mutable: :meth:`Matcher.remove` and :meth:`Matcher.replace` work (the exact matchers);
+            False where they raise ``NotImplementedError`` (the IVF matchers, whose lists are
+            trained on the keys as added).
     """
 
     exact: bool = False
@@ -117,15 +210,56 @@ class MatcherCapabilities:
     engine: str = "custom"
     device: str | None = None
     delegate: bool = False
+    mutable: bool = False
 
 
 class Matcher(abc.ABC):
-    """L1 k-nearest-neighbour search over a growing database of keys.
+    """k-nearest-neighbour search over a database of keys (L1 by default, L2 where a matcher takes
+    ``metric="l2"``).
 
-    Distances are true L1 distances (never squared), so every backend agrees with a brute-force
+    Distances are true distances (never squared), so every backend agrees with a brute-force
     reference up to ties. ``search`` pads with ``+inf`` / ``-1`` when fewer than k results exist.
-    Ties are broken per query, uniformly at random (``tie_break="random"``, DESIGN §4) from the
-    matcher's own generator seeded with ``seed``, or to the lower index (``tie_break="index"``).
+    Ties are broken per query, uniformly at random (``tie_break="random"``, docs/design.md §4)
+    from the matcher's own generator seeded with ``seed``, or to the lower index
+    (``tie_break="index"``).
+
+    **Ids.** A key's id is its row in the stored keys: ``add`` appends (ids ``ntotal`` and up),
+    :meth:`replace` overwrites keys in place (every id stays), :meth:`remove` deletes keys and
+    compacts, as ``numpy.delete`` (the keys after a removed one move down, in their order: ids
+    stay dense, ``0 .. ntotal - 1``). A capacity-bounded memory (MFEC, NEC) keeps its slots by
+    ``replace``; ``len(matcher)`` is ``ntotal``.
+
+    **State.** :meth:`state_dict` is a dict of tensors and JSON-able values (no Python objects),
+    so ``torch.save(matcher.state_dict(), path)`` then ``torch.load(path, weights_only=True)``
+    never unpickles code; :meth:`load_state_dict` refuses a state of another format, version,
+    class or configuration, or with inconsistent or non-finite tensors, naming the reason, and
+    leaves the matcher unchanged then.
+
+    **Writing a backend.** A subclass implements three hooks and may implement four more; the
+    base class calls them only with validated inputs:
+
+    * :meth:`add_keys` ``(keys)``: store keys (N, D) float32, N >= 1, finite, D already checked
+      (the first add fixes D), on the device the caller gave them (CPU for numpy). The base then
+      adds N to ``ntotal``.
+    * :meth:`raw_search` ``(queries, k)``: (B, D) float32 finite queries, B >= 1, 1 <= k <=
+      ``ntotal`` (also wider re-searches of tied rows, up to ``ntotal``); returns (distances
+      (B, k) float32 ascending, indices (B, k) int64), ties in any order, padded with ``+inf``
+      / ``-1``, on any device. Bit-equal keys must give bit-equal distances to a query, and each
+      row must depend on its query row alone (not on the batch), as the tie rule needs.
+    * :meth:`clear_keys` ``()``: drop every key (the base resets ``ntotal`` and ``dim``).
+    * optional :meth:`remove_keys` ``(ids)``: ids (n,) int64 CPU, n >= 1, distinct, ascending,
+      in [0, ntotal): delete those keys and compact (the base subtracts n from ``ntotal``).
+    * optional :meth:`replace_keys` ``(ids, keys)``: ids (n,) int64 CPU, n >= 1, distinct, in
+      the caller's order; keys (n, D) float32 finite: key ``ids[i]`` becomes ``keys[i]``.
+    * optional :meth:`stored_keys` ``()``: the keys (ntotal, D) float32 in id order (what
+      :meth:`state_dict` saves), and :meth:`load_keys` / :meth:`extra_state` where a backend
+      keeps more than its keys (the IVF matchers' centroids).
+
+    The capabilities (:attr:`capabilities`, a :class:`MatcherCapabilities`) say what the
+    searches are; the default is the most cautious (approximate, never delegated, immutable).
+    :meth:`state_config` lists the settings that change results (saved and checked on load).
+    The hooks' former names ``_add``, ``_search_raw`` and ``_reset`` keep working: a subclass
+    defining either name of a pair gets the other as an alias.
 
     Args:
         tie_break: ``"random"`` (default) or ``"index"``.
@@ -139,6 +273,21 @@ class Matcher(abc.ABC):
 
     max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES
 
+    IMMUTABLE_REASON = "it does not implement remove_keys / replace_keys"
+    """Why :meth:`remove` and :meth:`replace` are refused when the backend does not implement them."""
+
+    _HOOK_ALIASES = (("_add", "add_keys"), ("_search_raw", "raw_search"), ("_reset", "clear_keys"))
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Whichever name of a hook pair (``_add`` / ``add_keys``, ...) a class defines, the other
+        becomes its alias in that class, so callers of either name reach the most derived one."""
+        super().__init_subclass__(**kwargs)
+        for old, new in cls._HOOK_ALIASES:
+            if old in cls.__dict__ and new not in cls.__dict__:
+                setattr(cls, new, cls.__dict__[old])
+            elif new in cls.__dict__ and old not in cls.__dict__:
+                setattr(cls, old, cls.__dict__[new])
+
     def __init__(self, *, tie_break: str = "random", seed: int = 0) -> None:
         self.tie_break = check_tie_break(tie_break)
         self.seed = int(seed)
@@ -146,6 +295,10 @@ class Matcher(abc.ABC):
         self._generator = torch.Generator().manual_seed(self.seed)
         self._dim: int | None = None
         self._ntotal = 0
+
+    def __len__(self) -> int:
+        """``ntotal``: the number of keys stored."""
+        return self._ntotal
 
     @property
     def ntotal(self) -> int:
@@ -182,8 +335,51 @@ class Matcher(abc.ABC):
         if self._dim is None:
             self._dim = int(keys.shape[1])
         if keys.shape[0]:
-            self._add(keys)
+            self.add_keys(keys)
             self._ntotal += int(keys.shape[0])
+
+    def remove(self, ids: ArrayLike) -> None:
+        """Delete the keys of ``ids`` and compact: the keys after a removed one move down, in
+        their order (``numpy.delete``'s ids); ``ntotal`` drops by ``len(ids)``, ``dim`` stays.
+
+        Args:
+            ids: distinct integer ids in [0, ntotal) (an int, a sequence, an array or a tensor).
+
+        Raises:
+            NotImplementedError: this matcher cannot remove keys (the IVF matchers).
+            ValueError: an id out of range, repeated or not an integer.
+        """
+        self._require_mutable("remove")
+        ids = check_ids(ids, self._ntotal)
+        if ids.numel():
+            self.remove_keys(ids.sort().values)
+            self._ntotal -= int(ids.numel())
+
+    def replace(self, ids: ArrayLike, keys: ArrayLike) -> None:
+        """Overwrite the keys of ``ids`` with ``keys`` in place: every id stays (a capacity-bounded
+        memory writes its oldest slots this way instead of rebuilding the index).
+
+        Args:
+            ids: (n,) distinct integer ids in [0, ntotal).
+            keys: (n, D) the new keys, converted to float32; row i replaces key ``ids[i]``.
+
+        Raises:
+            NotImplementedError: this matcher cannot replace keys (the IVF matchers).
+            ValueError: an id out of range, repeated or not an integer; keys not (n, D) or not finite.
+        """
+        self._require_mutable("replace")
+        ids = check_ids(ids, self._ntotal)
+        keys = as_matrix(keys, "keys", "n", self._dim) if self._dim is not None or ids.numel() else None
+        if keys is not None and keys.shape[0] != ids.numel():
+            raise ValueError(f"keys must have one row per id, shape ({ids.numel()}, {self._dim}), "
+                             f"got shape {tuple(keys.shape)}")
+        if ids.numel():
+            self.replace_keys(ids, keys)
+
+    def _require_mutable(self, operation: str) -> None:
+        cls = type(self)
+        if cls.remove_keys is Matcher.remove_keys or cls.replace_keys is Matcher.replace_keys:
+            raise NotImplementedError(f"{cls.__name__} cannot {operation} keys: {self.IMMUTABLE_REASON}")
 
     def search(self, queries: ArrayLike, k: int, generator: torch.Generator | None = None, *,
                seeds: TieSeeds | None = None, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -232,7 +428,7 @@ class Matcher(abc.ABC):
             return self._search_dense(queries, k, self._generator if generator is None else generator, seeds, rows)
         with torch.no_grad():
             distances, indices = search_with_ties(
-                self._search_raw,
+                self.raw_search,
                 queries,
                 k,
                 self._ntotal,
@@ -246,9 +442,124 @@ class Matcher(abc.ABC):
 
     def reset(self) -> None:
         """Remove every key (``ntotal`` becomes 0 and ``dim`` None). The generator keeps its state."""
-        self._reset()
+        self.clear_keys()
         self._dim = None
         self._ntotal = 0
+
+    # ----------------------------------------------------------------- state
+
+    def state_config(self) -> dict[str, Any]:
+        """The settings that change this matcher's results, as constructor arguments (JSON-able):
+        saved by :meth:`state_dict` and required equal by :meth:`load_state_dict`. A backend
+        with more such settings extends it."""
+        return {"tie_break": self.tie_break, "seed": self.seed}
+
+    def state_dict(self) -> dict[str, Any]:
+        """The matcher's state: its keys, its generator and its configuration.
+
+        Returns:
+            a dict of tensors (CPU) and JSON-able values: ``format`` (:data:`STATE_FORMAT`),
+            ``version``, ``class`` (the class name), ``config`` (:meth:`state_config`),
+            ``ntotal``, ``dim``, ``keys`` ((ntotal, D) float32, (0, 0) before the first add),
+            ``generator`` (the tie generator's state, uint8) and ``extra`` (a backend's tensors,
+            :meth:`extra_state`). Safe to save with ``torch.save`` and to read back with
+            ``torch.load(path, weights_only=True)``.
+
+        Raises:
+            NotImplementedError: the backend does not implement :meth:`stored_keys`.
+        """
+        keys = self.stored_keys() if self._ntotal else None
+        if keys is None:
+            keys = torch.zeros((0, self._dim or 0), dtype=torch.float32)
+        keys = keys.detach().to("cpu", torch.float32).contiguous().clone()
+        return {"format": STATE_FORMAT, "version": STATE_VERSION, "class": type(self).__name__,
+                "config": json.loads(json.dumps(self.state_config())), "ntotal": self._ntotal, "dim": self._dim,
+                "keys": keys, "generator": self._generator.get_state(),
+                "extra": {name: tensor.detach().cpu().clone() for name, tensor in self.extra_state().items()}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Replace this matcher's keys and generator state by those of ``state`` (a
+        :meth:`state_dict` of a matcher of the same class and :meth:`state_config`): its searches
+        then give what the saved matcher's would have given.
+
+        Raises:
+            ValueError: ``state`` is not a matcher state, of another version, class or
+                configuration, or its entries are missing, unexpected, inconsistent or not finite
+                (the message says which); the matcher is then unchanged.
+        """
+        if not isinstance(state, Mapping):
+            raise _state_error(f"must be a dict from Matcher.state_dict(), got {type(state).__name__}")
+        if state.get("format") != STATE_FORMAT:
+            raise _state_error(f"is not a matcher state: format {state.get('format')!r}, expected {STATE_FORMAT!r}")
+        if state.get("version") != STATE_VERSION:
+            raise _state_error(f"has version {state.get('version')!r}; this lazyq_torch reads version {STATE_VERSION}")
+        missing = [name for name in _STATE_ENTRIES if name not in state]
+        unexpected = sorted(str(name) for name in state if name not in _STATE_ENTRIES)
+        if missing or unexpected:
+            raise _state_error(f"has missing entries {missing} / unexpected entries {unexpected}")
+        if state["class"] != type(self).__name__:
+            raise _state_error(f"is a {state['class']!r} state, not a {type(self).__name__!r} one")
+        config, ours = state["config"], json.loads(json.dumps(self.state_config()))
+        if not isinstance(config, Mapping) or set(config) != set(ours):
+            raise _state_error(f"config must have the entries {sorted(ours)}, got "
+                               f"{sorted(config) if isinstance(config, Mapping) else type(config).__name__}")
+        for name in sorted(ours):
+            if config[name] != ours[name]:
+                raise _state_error(f"config {name}={config[name]!r} differs from this matcher's {name}={ours[name]!r}: "
+                                   f"build the matcher with {name}={config[name]!r} (or use load_matcher(state))")
+        ntotal, dim, keys = state["ntotal"], state["dim"], state["keys"]
+        if isinstance(ntotal, bool) or not isinstance(ntotal, int) or ntotal < 0:
+            raise _state_error(f"ntotal must be an integer >= 0, got {ntotal!r}")
+        if dim is not None and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
+            raise _state_error(f"dim must be None or an integer >= 1, got {dim!r}")
+        expected = (ntotal, dim if dim is not None else 0)
+        if not isinstance(keys, Tensor) or keys.dtype != torch.float32 or tuple(keys.shape) != expected \
+                or (dim is None and ntotal):
+            raise _state_error(f"keys must be a float32 tensor of shape (ntotal, dim) = {expected}, got "
+                               + (f"{keys.dtype} {tuple(keys.shape)}" if isinstance(keys, Tensor)
+                                  else type(keys).__name__))
+        keys = keys.detach().to("cpu").contiguous()
+        if not all_finite(keys):
+            raise _state_error("keys contain NaN or infinite values")
+        generator_state = state["generator"]
+        probe = torch.Generator()
+        try:
+            probe.set_state(generator_state)
+        except (RuntimeError, TypeError, ValueError) as error:
+            raise _state_error(f"generator is not a torch CPU generator state ({error})") from None
+        extra = state["extra"]
+        if not isinstance(extra, Mapping) or not all(isinstance(t, Tensor) for t in extra.values()):
+            raise _state_error("extra must be a dict of tensors")
+        self.check_extra_state(dict(extra), keys)
+        self.reset()
+        if dim is not None:
+            self._dim = int(dim)
+        self.load_keys(keys.clone(), {name: tensor.detach().cpu().contiguous() for name, tensor in extra.items()})
+        self._ntotal = int(ntotal)
+        self._generator.set_state(generator_state)
+
+    def stored_keys(self) -> Tensor:
+        """Hook: the stored keys (ntotal, D) float32 in id order (any device), for :meth:`state_dict`;
+        called only when ntotal >= 1. The default refuses."""
+        raise NotImplementedError(f"{type(self).__name__} cannot save its state: it does not implement stored_keys()")
+
+    def extra_state(self) -> dict[str, Tensor]:
+        """Hook: tensors besides the keys that :meth:`state_dict` saves (``extra``); default none."""
+        return {}
+
+    def check_extra_state(self, extra: dict[str, Tensor], keys: Tensor) -> None:
+        """Hook: ``ValueError`` (message starting with ``state``) unless ``extra`` is what
+        :meth:`load_keys` can load with ``keys``; called before anything changes. Default: no
+        entries."""
+        if extra:
+            raise _state_error(f"extra must be empty for a {type(self).__name__}, got entries {sorted(extra)}")
+
+    def load_keys(self, keys: Tensor, extra: dict[str, Tensor]) -> None:
+        """Hook: store the checked keys (N, D) float32 CPU (N may be 0) and ``extra`` of a state
+        into the cleared matcher (``dim`` already set; the base sets ``ntotal`` after). The
+        default adds them (:meth:`add_keys`)."""
+        if keys.shape[0]:
+            self.add_keys(keys)
 
     def __repr__(self) -> str:
         fields = f"{self._describe()}ntotal={self._ntotal}, dim={self._dim}, tie_break={self.tie_break!r}"
@@ -259,12 +570,13 @@ class Matcher(abc.ABC):
         return ""
 
     @abc.abstractmethod
-    def _add(self, keys: Tensor) -> None:
-        """Store keys (N, D) float32, N >= 1, D already checked."""
+    def add_keys(self, keys: Tensor) -> None:
+        """Hook: store keys (N, D) float32, N >= 1, finite, D already checked (alias ``_add``)."""
 
     @abc.abstractmethod
-    def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
-        """Exact top-k (within the backend's candidates) of ``queries`` (B, D) float32, 1 <= k <= ntotal.
+    def raw_search(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        """Hook: exact top-k (within the backend's candidates) of ``queries`` (B, D) float32,
+        1 <= k <= ntotal (alias ``_search_raw``).
 
         Returns (distances (B, k) float32 ascending, indices (B, k) int64), ties in any order,
         padded with ``+inf`` / ``-1``, on any device. Distances must be computed so that
@@ -272,8 +584,18 @@ class Matcher(abc.ABC):
         """
 
     @abc.abstractmethod
-    def _reset(self) -> None:
-        """Drop every stored key."""
+    def clear_keys(self) -> None:
+        """Hook: drop every stored key (alias ``_reset``)."""
+
+    def remove_keys(self, ids: Tensor) -> None:
+        """Hook: delete the keys of ``ids`` ((n,) int64 CPU, distinct, ascending, in [0, ntotal))
+        and compact; not implemented by default (:meth:`remove` then refuses)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot remove keys: {self.IMMUTABLE_REASON}")
+
+    def replace_keys(self, ids: Tensor, keys: Tensor) -> None:
+        """Hook: key ``ids[i]`` becomes ``keys[i]`` (ids (n,) int64 CPU distinct, keys (n, D)
+        float32 finite); not implemented by default (:meth:`replace` then refuses)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot replace keys: {self.IMMUTABLE_REASON}")
 
     def _search_small(self, queries: Any, k: int, generator: torch.Generator | None, seeds: TieSeeds | None,
                       rows: Tensor | None) -> tuple[Tensor, Tensor] | None:

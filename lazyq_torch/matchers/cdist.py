@@ -8,10 +8,22 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from lazyq_torch import native
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_device_argument, joined
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES, TieSeeds, draw_tie_seeds
 from lazyq_torch.native import torch_threads  # also importable from here (its former home)
+
+
+METRICS = {"l1": 1.0, "l2": 2.0}
+"""The named metrics of the exact matchers and their Minkowski exponents."""
+
+
+def check_metric(metric: object, allowed: tuple[str, ...] = tuple(METRICS)) -> str:
+    """``metric`` if it is one of ``allowed``, else a ``ValueError`` naming them."""
+    if not isinstance(metric, str) or metric not in allowed:
+        raise ValueError(f"metric must be one of {list(allowed)}, got {metric!r}")
+    return metric
 
 
 SMALL_SEARCH_WORK = 1 << 22
@@ -81,11 +93,20 @@ class CdistMatcher(Matcher):
     (distance, index). Where the kernel cannot be built (no C compiler, ``LAZYQ_KERNELS=0``) the
     matcher silently keeps ``torch.cdist``.
 
+    :meth:`~lazyq_torch.matchers.Matcher.replace` writes the new keys into the stored keys
+    (and into the kernel's packed keys, when made) in place, O(n D) for n keys;
+    :meth:`~lazyq_torch.matchers.Matcher.remove` compacts the keys (O(N D)) and packs them again
+    at the next search.
+
     Args:
         p: Minkowski exponent. The matcher contract (and every other backend) is L1, ``p=1``;
-            other values give true ``p``-norm distances (never powered), for ablations only.
+            other values give true ``p``-norm distances (never powered).
+        metric: ``"l1"`` (p = 1) or ``"l2"`` (p = 2, torch.cdist's exact per-pair sums, never
+            the matmul form); None (default) takes ``p``. A ``metric`` and a different ``p``
+            are refused.
         device: where keys are stored and distances computed; None keeps them on the device of
-            the first added keys (CPU for numpy).
+            the first added keys (CPU for numpy). A device this torch cannot use (``"cuda"``
+            without CUDA) is refused here.
         max_block_bytes: memory budget of one distance block (default 256 MiB).
         n_threads: torch intra-op threads during ``add``/``search`` on CPU; None leaves the
             global setting.
@@ -105,6 +126,7 @@ class CdistMatcher(Matcher):
         self,
         p: float = 1.0,
         *,
+        metric: str | None = None,
         device: str | torch.device | None = None,
         max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
         n_threads: int | None = None,
@@ -115,6 +137,11 @@ class CdistMatcher(Matcher):
         super().__init__(tie_break=tie_break, seed=seed)
         if not p >= 0:
             raise ValueError(f"p must be >= 0, got {p!r}")
+        if metric is not None:
+            if p not in (1.0, METRICS[check_metric(metric)]):
+                raise ValueError(f"metric={metric!r} means p={METRICS[metric]:g}, got p={p!r} too: give one of them")
+            p = METRICS[metric]
+        device = check_device_argument(device)
         if max_block_bytes < 1:
             raise ValueError(f"max_block_bytes must be >= 1, got {max_block_bytes!r}")
         if n_threads is not None and n_threads < 1:
@@ -129,6 +156,7 @@ class CdistMatcher(Matcher):
         self._columns: Tensor | None = None  # kernels.sparse_columns of _packed
         self._small: tuple | None = None  # _search_small's (packed, columns), or (None, None)
         self._seed_buffer = torch.empty(2, dtype=torch.int64)
+        self._owned: Tensor | None = None  # the joined keys once copied by replace (never the caller's)
 
     @property
     def keys(self) -> Tensor | None:
@@ -148,7 +176,15 @@ class CdistMatcher(Matcher):
         device = None if self.device is None else self.device.type
         metric = "l1" if self.p == 1.0 else f"l{self.p:g}"
         return MatcherCapabilities(exact=True, metric=metric, engine="kernel" if self.uses_kernel else "torch",
-                                   device=device, delegate=self.p == 1.0)
+                                   device=device, delegate=self.p == 1.0, mutable=True)
+
+    @property
+    def metric(self) -> str:
+        """``"l1"``, ``"l2"`` or ``"l<p>"``: the distance of the searches."""
+        return "l1" if self.p == 1.0 else f"l{self.p:g}"
+
+    def state_config(self) -> dict:
+        return {**super().state_config(), "p": self.p}
 
     def _add(self, keys: Tensor) -> None:
         if self.device is None:
@@ -158,7 +194,39 @@ class CdistMatcher(Matcher):
 
     def _reset(self) -> None:
         self._chunks = []
-        self._packed = self._small = None
+        self._packed = self._small = self._owned = None
+
+    def stored_keys(self) -> Tensor:
+        return self.keys
+
+    def remove_keys(self, ids: Tensor) -> None:
+        keys = self.keys
+        keep = torch.ones(keys.shape[0], dtype=torch.bool)
+        keep[ids] = False
+        self._chunks = [keys[keep.to(keys.device)].contiguous()]
+        self._owned = self._chunks[0]
+        self._packed = self._columns = self._small = None  # packed again at the next search that needs them
+
+    def replace_keys(self, ids: Tensor, keys: Tensor) -> None:
+        stored = self.keys
+        if stored is not self._owned:  # the first add may have kept the caller's own tensor: never write into it
+            stored = self._owned = stored.clone()
+            self._chunks = [stored]
+        stored[ids.to(stored.device)] = keys.to(stored.device)
+        packed = self._packed
+        if packed is None:
+            return
+        blocks, lanes = ids // kernels.LANES, ids % kernels.LANES
+        packed[blocks, :, lanes] = keys.to("cpu")
+        if self._columns is not None:  # the block columns of the blocks written, recomputed
+            lib, pointer, columns = kernels.library(), native.pointer(packed), native.pointer(self._columns)
+            for block in torch.unique(blocks).tolist():
+                lib.lq_sparse_columns(pointer, packed.shape[1], block, block + 1, columns)
+        # A new tensor object over the same storage: the wide searches' memo of sorted rows
+        # (kernels._dense_topk) is keyed by the packed tensor's identity and must not take these
+        # keys for the old ones.
+        self._packed = packed.view(packed.shape)
+        self._small = None
 
     def _describe(self) -> str:
         return f"p={self.p}, device={str(self.device) if self.device is not None else None!r}, "
@@ -276,6 +344,7 @@ class KernelMatcher(CdistMatcher):
     :func:`cdist_sums_as_kernels`; the build failure is reported once as a ``RuntimeWarning``).
 
     Args:
+        metric: ``"l1"`` only (the kernel's arithmetic); L2 is :class:`CdistMatcher` or ``auto``.
         n_threads: threads of large calls (None: ``torch.get_num_threads()``).
         max_block_bytes: budget of a dense block for very wide searches.
         tie_break: ``"random"`` (default) or ``"index"``.
@@ -288,10 +357,18 @@ class KernelMatcher(CdistMatcher):
         [[0, 1]]
     """
 
-    def __init__(self, *, n_threads: int | None = None, max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
-                 tie_break: str = "random", seed: int = 0) -> None:
+    def __init__(self, *, metric: str = "l1", n_threads: int | None = None,
+                 max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES, tie_break: str = "random", seed: int = 0) -> None:
+        if metric != "l1":
+            raise ValueError(f"metric must be 'l1' for the compiled L1 kernel, got {metric!r}: "
+                             "use CdistMatcher(metric='l2') or AutoMatcher(metric='l2') for L2")
         super().__init__(1.0, device="cpu", max_block_bytes=max_block_bytes, n_threads=n_threads,
                          tie_break=tie_break, seed=seed, kernel=True)
+
+    def state_config(self) -> dict:
+        config = super().state_config()
+        del config["p"]
+        return {**config, "metric": "l1"}
 
     def _describe(self) -> str:
         return f"uses_kernel={self.uses_kernel}, "

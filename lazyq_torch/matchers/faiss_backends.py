@@ -1,4 +1,5 @@
-"""FAISS backends: exact ``IndexFlat`` and approximate ``IndexIVFFlat``, both with ``METRIC_L1``.
+"""FAISS backends: exact ``IndexFlat`` (``METRIC_L1``, or ``METRIC_L2`` square-rooted) and
+approximate ``IndexIVFFlat`` with ``METRIC_L1``.
 
 FAISS runs on CPU: keys and queries are copied to contiguous float32 numpy arrays, results come
 back to the queries' device. FAISS's ``METRIC_L1`` distances are true L1 sums (not squared);
@@ -16,7 +17,8 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, row_numbers
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_centroids, row_numbers
+from lazyq_torch.matchers.cdist import check_metric
 
 
 def import_faiss() -> Any:
@@ -32,7 +34,7 @@ def import_faiss() -> Any:
 def faiss_threads(n_threads: int | None) -> Iterator[None]:
     """Run the block with ``n_threads`` OpenMP threads in FAISS, restoring the setting after.
 
-    None leaves the global setting alone; nothing is changed at import time (DESIGN §8).
+    None leaves the global setting alone; nothing is changed at import time (docs/design.md §8).
     """
     if n_threads is None:
         yield
@@ -78,22 +80,56 @@ class _FaissMatcher(Matcher):
 class FaissFlatMatcher(_FaissMatcher):
     """Exact k-NN by ``faiss.IndexFlat(D, faiss.METRIC_L1)``, the fastest exact backend on CPU.
 
+    With ``metric="l2"`` the index is ``IndexFlat(D, METRIC_L2)`` and every distance is FAISS's
+    per-pair squared L2 sum (``faiss.pairwise_extra_distances``, never the BLAS form, whose
+    rounding depends on the other keys), square-rooted: true L2 distances, bit-equal for
+    bit-equal keys.
+
+    :meth:`~lazyq_torch.matchers.Matcher.replace` writes the new keys into the index's own
+    storage (O(n D)); :meth:`~lazyq_torch.matchers.Matcher.remove` is FAISS's ``remove_ids``,
+    which compacts the storage as the matcher contract says (O(N D)).
+
     Args:
+        metric: ``"l1"`` (default) or ``"l2"``.
         n_threads: OpenMP threads during ``add``/``search``; None leaves FAISS's global setting
-            (use 1 for tiny per-step searches, DESIGN §8).
+            (use 1 for tiny per-step searches, docs/design.md §8).
         tie_break: ``"random"`` (default) or ``"index"``.
         seed: seed of the tie-breaking generator.
     """
 
-    def __init__(self, *, n_threads: int | None = None, tie_break: str = "random", seed: int = 0) -> None:
+    def __init__(self, *, metric: str = "l1", n_threads: int | None = None, tie_break: str = "random",
+                 seed: int = 0) -> None:
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
+        self.metric = check_metric(metric)
         self._keys: np.ndarray | None = None  # a numpy view of the index's key storage
         self._stored_pointer: Any = None  # its SWIG pointer
 
     @property
     def capabilities(self) -> MatcherCapabilities:
-        """Exact L1 on CPU, never delegated: with this matcher FAISS does the searches."""
-        return MatcherCapabilities(exact=True, metric="l1", engine="faiss", device="cpu", delegate=False)
+        """Exact L1 (or L2) on CPU, never delegated: with this matcher FAISS does the searches."""
+        return MatcherCapabilities(exact=True, metric=self.metric, engine="faiss", device="cpu", delegate=False,
+                                   mutable=True)
+
+    def state_config(self) -> dict:
+        return {**super().state_config(), "metric": self.metric}
+
+    def _describe(self) -> str:
+        return f"metric={self.metric!r}, " if self.metric != "l1" else ""
+
+    def stored_keys(self) -> Tensor:
+        return torch.from_numpy(self._stored_keys().copy())
+
+    def remove_keys(self, ids: Tensor) -> None:
+        with faiss_threads(self.n_threads):
+            removed = self._index.remove_ids(np.ascontiguousarray(ids.numpy()))
+        self._keys = self._stored_pointer = None  # the storage was compacted (and may have moved)
+        if removed != ids.numel():  # pragma: no cover - FAISS removes every id in [0, ntotal)
+            raise RuntimeError(f"FAISS removed {removed} of {ids.numel()} keys")
+
+    def replace_keys(self, ids: Tensor, keys: Tensor) -> None:
+        # IndexFlat keeps nothing derived from its keys (no norms for METRIC_L1 / METRIC_L2 in
+        # the base IndexFlat): writing its storage is the whole update.
+        self._stored_keys()[ids.numpy()] = _to_numpy(keys)
 
     WIDE_SEARCH = 64
     """From this width on, a search takes FAISS's pairwise L1 distances (``faiss.pairwise_distances``,
@@ -103,7 +139,8 @@ class FaissFlatMatcher(_FaissMatcher):
 
     def _add(self, keys: Tensor) -> None:
         if self._index is None:
-            self._index = self._faiss.IndexFlat(int(keys.shape[1]), self._faiss.METRIC_L1)
+            metric = self._faiss.METRIC_L1 if self.metric == "l1" else self._faiss.METRIC_L2
+            self._index = self._faiss.IndexFlat(int(keys.shape[1]), metric)
         with faiss_threads(self.n_threads):
             self._index.add(_to_numpy(keys))
         self._keys = self._stored_pointer = None  # the index's storage may have moved
@@ -121,7 +158,7 @@ class FaissFlatMatcher(_FaissMatcher):
         others after it, so that a query refused for a non-finite distance draws nothing).
         Exactly the general path's dense search of one block, without its Python steps; None
         where it does not apply (the general path then checks, raises or searches)."""
-        if not (type(queries) is Tensor and type(k) is int and 1 <= k <= self._ntotal
+        if not (self.metric == "l1" and type(queries) is Tensor and type(k) is int and 1 <= k <= self._ntotal
                 and queries.dtype == torch.float32 and queries.ndim == 2 and queries.is_cpu
                 and queries.shape[1] == self._dim and queries.is_contiguous() and not queries.requires_grad
                 and not queries.is_neg()):
@@ -194,15 +231,28 @@ class FaissFlatMatcher(_FaissMatcher):
         """FAISS's pairwise L1 distances (``faiss.pairwise_distances``: the same float sums as its
         search, bit for bit); :meth:`search` then selects with the compiled tie rule, one pass
         per row, instead of FAISS's heap and a wide re-search of the tied rows."""
+        if self.metric == "l2":
+            return self._l2_distances(queries)
         with faiss_threads(self.n_threads):
             distances = self._faiss.pairwise_distances(_to_numpy(queries), self._stored_keys(),
                                                        metric=self._faiss.METRIC_L1)
         return torch.from_numpy(distances)
 
+    def _l2_distances(self, queries: Tensor) -> Tensor:
+        """True L2 distances (B, N): FAISS's per-pair squared sums (``pairwise_extra_distances``,
+        whose sum for a pair does not depend on the other keys), square-rooted in place."""
+        faiss, stored = self._faiss, self._stored_keys()
+        array = _to_numpy(queries)
+        distances = np.empty((array.shape[0], stored.shape[0]), dtype=np.float32)
+        with faiss_threads(self.n_threads):
+            faiss.pairwise_extra_distances(stored.shape[1], array.shape[0], faiss.swig_ptr(array), stored.shape[0],
+                                           faiss.swig_ptr(stored), faiss.METRIC_L2, 0, faiss.swig_ptr(distances))
+        return torch.from_numpy(np.sqrt(distances, out=distances))
+
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
         """FAISS's search; from :attr:`WIDE_SEARCH` on, its pairwise distances and ``torch.topk``
         (the raw search of the torch tie path, taken when the compiled kernels are off)."""
-        if k < self.WIDE_SEARCH:
+        if k < self.WIDE_SEARCH and self.metric == "l1":  # L2: always the per-pair sums (see the class)
             return super()._search_raw(queries, k)
         block = max(1, (64 * 2**20) // (4 * self._index.ntotal))  # (rows, N) distances: <= 64 MiB
         out_d, out_i = [], []
@@ -276,6 +326,53 @@ class FaissIVFMatcher(_FaissMatcher):
     def capabilities(self) -> MatcherCapabilities:
         """Approximate L1 on CPU (FAISS does the searches)."""
         return MatcherCapabilities(exact=False, metric="l1", engine="faiss", device="cpu", delegate=False)
+
+    IMMUTABLE_REASON = ("its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
+                        "or use an exact matcher: cdist, kernel, faiss_flat or auto)")
+
+    def state_config(self) -> dict:
+        return {**super().state_config(), "nlist": self.nlist, "nprobe": self.nprobe,
+                "min_points_per_list": self.min_points_per_list}
+
+    def stored_keys(self) -> Tensor:
+        """The keys in id order: the pending keys before training, else read from the inverted lists."""
+        if self._index is None:
+            return torch.from_numpy(np.concatenate(self._pending))
+        faiss, index = self._faiss, self._index
+        keys = np.empty((index.ntotal, index.d), dtype=np.float32)
+        lists = index.invlists
+        for number in range(index.nlist):
+            size = lists.list_size(number)
+            if size:
+                ids = faiss.rev_swig_ptr(lists.get_ids(number), size)
+                codes = faiss.rev_swig_ptr(lists.get_codes(number), size * index.code_size)
+                keys[ids] = codes.view(np.float32).reshape(size, index.d)
+        return torch.from_numpy(keys)
+
+    def extra_state(self) -> dict[str, Tensor]:
+        """The centroids (effective nlist, D) once trained: a reloaded index has the same lists."""
+        if self._index is None:
+            return {}
+        centroids = self._faiss.rev_swig_ptr(self._quantizer.get_xb(), self._quantizer.ntotal * self._quantizer.d)
+        return {"centroids": torch.from_numpy(centroids.reshape(self._quantizer.ntotal, self._quantizer.d).copy())}
+
+    def check_extra_state(self, extra: dict[str, Tensor], keys: Tensor) -> None:
+        check_centroids(self, extra, keys)
+
+    def load_keys(self, keys: Tensor, extra: dict[str, Tensor]) -> None:
+        array = np.ascontiguousarray(keys.numpy())
+        if "centroids" not in extra:
+            self._pending = [array] if len(array) else []
+            return
+        faiss = self._faiss
+        centroids = np.ascontiguousarray(extra["centroids"].numpy())
+        self._quantizer = faiss.IndexFlat(centroids.shape[1], faiss.METRIC_L1)
+        self._quantizer.add(centroids)
+        index = faiss.IndexIVFFlat(self._quantizer, centroids.shape[1], centroids.shape[0], faiss.METRIC_L1)
+        with faiss_threads(self.n_threads):
+            index.add(array)  # each key to its nearest centroid, as when it was first added
+        index.nprobe = min(self.nprobe, centroids.shape[0])
+        self._index = index
 
     def _add(self, keys: Tensor) -> None:
         array = _to_numpy(keys)

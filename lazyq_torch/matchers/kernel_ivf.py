@@ -38,7 +38,7 @@ from torch import Tensor
 
 from lazyq_torch import native
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_centroids, joined
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
 _I64 = ctypes.c_int64
@@ -202,6 +202,32 @@ class KernelIVFMatcher(Matcher):
         """Approximate L1 on CPU (its lists are what is searched: never delegated)."""
         return MatcherCapabilities(exact=False, metric="l1", engine="kernel", device="cpu", delegate=False)
 
+    IMMUTABLE_REASON = ("its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
+                        "or use an exact matcher: cdist, kernel, faiss_flat or auto)")
+
+    def state_config(self) -> dict:
+        return {**super().state_config(), "nlist": self.nlist, "nprobe": self.nprobe,
+                "min_points_per_list": self.min_points_per_list, "train_points_per_list": self.train_points_per_list,
+                "kmeans_iters": self.kmeans_iters}
+
+    def stored_keys(self) -> Tensor:
+        return self.keys
+
+    def extra_state(self) -> dict[str, Tensor]:
+        """The centroids once trained (each key's list is its nearest centroid: recomputed on load)."""
+        return {} if self._centroids is None else {"centroids": self._centroids}
+
+    def check_extra_state(self, extra: dict[str, Tensor], keys: Tensor) -> None:
+        check_centroids(self, extra, keys)
+
+    def load_keys(self, keys: Tensor, extra: dict[str, Tensor]) -> None:
+        if keys.shape[0]:
+            self._chunks = [keys.contiguous()]
+        centroids = extra.get("centroids")
+        if centroids is not None:
+            self._centroids = centroids.contiguous()
+            self._packed_centroids = kernels.pack(self._centroids)
+
     @property
     def effective_nlist(self) -> int | None:
         """The number of lists the index was trained with; None before training."""
@@ -345,7 +371,7 @@ class KernelIVFMatcher(Matcher):
         layout = self._packed_layout()
         n_queries, dim = queries.shape
         # No tensor op but these two here: small ones stall with 2 torch threads on a busy machine
-        # (DESIGN §8). The compiled call picks each query's lists and scans them.
+        # (docs/design.md §8). The compiled call picks each query's lists and scans them.
         distances = torch.empty((n_queries, k), dtype=torch.float32)
         indices = torch.empty((n_queries, k), dtype=torch.int64)
         if n_queries == 0:
