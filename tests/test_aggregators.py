@@ -1,4 +1,4 @@
-"""Aggregators against naive references, masks, fully-invalid rows (DESIGN §4, step 3)."""
+"""Aggregators against naive references, masks, fully-invalid rows (docs/design.md §4, step 3)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from torch import nn
 
 import lazyq_torch.aggregators
-from lazyq_torch.aggregators import REDUCTIONS, Aggregator
-from lazyq_torch.testing import check_aggregator, reference_reduction
+from lazyq_torch.aggregators import REDUCTIONS, WEIGHTED_REDUCTIONS, Aggregator, inverse_distance_mean
+from lazyq_torch.testing import check_aggregator, reference_inverse_distance, reference_reduction
 
 BATCH_SHAPES = [(), (7,), (3, 5)]
 
@@ -191,3 +191,130 @@ def test_min_le_mean_le_max(problem):
 def test_docstring_examples():
     failures, attempted = doctest.testmod(lazyq_torch.aggregators)
     assert attempted > 0 and failures == 0
+
+
+# --- distance-weighted aggregation (NEC's inverse-distance kernel) ---------------------------------
+
+
+def test_needs_distances_says_which_aggregators_need_them():
+    assert WEIGHTED_REDUCTIONS == ("inverse_distance",)
+    assert [Aggregator(name).needs_distances for name in REDUCTIONS] == [False, False, False]
+    assert Aggregator("inverse_distance").needs_distances
+    assert Aggregator(lambda values, valid, distances: values.sum(-1), needs_distances=True).needs_distances
+    assert not Aggregator(lambda values, valid: values.sum(-1)).needs_distances
+
+
+@pytest.mark.parametrize("batch", BATCH_SHAPES, ids=str)
+@pytest.mark.parametrize("delta", [1e-3, 0.5])
+def test_inverse_distance_against_reference(device, batch, delta):
+    values, valid = _utilities(batch, 6, device)
+    distances = torch.rand(values.shape, generator=torch.Generator().manual_seed(3)).to(device) * 2
+    distances = torch.where(valid, distances, torch.full_like(distances, float("inf")))  # a search's padding
+    output = Aggregator("inverse_distance", delta=delta)(values, valid, distances)
+    expected = reference_inverse_distance(values, valid, distances, delta)
+    assert output.device.type == torch.device(device).type
+    torch.testing.assert_close(output.cpu().double(), expected, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("delta", [1e-3, 2.0])
+@pytest.mark.parametrize("batch", BATCH_SHAPES, ids=str)
+def test_check_aggregator_passes_for_inverse_distance(delta, batch):
+    check_aggregator(Aggregator("inverse_distance", delta=delta), batch_shapes=[batch])
+
+
+def test_inverse_distance_weights_by_nearness():
+    values = torch.tensor([[10.0, 0.0]])
+    near_first = Aggregator("inverse_distance", delta=1e-3)(values, None, torch.tensor([[0.0, 1.0]]))
+    assert near_first.item() == pytest.approx(10.0 * 1000 / (1000 + 1 / 1.001))
+    # Equal distances: the plain mean.
+    assert Aggregator("inverse_distance")(values, None, torch.tensor([[0.3, 0.3]])).item() == pytest.approx(5.0)
+
+
+def test_inverse_distance_on_a_matchers_search():
+    from lazyq_torch.matchers import CdistMatcher
+
+    matcher = CdistMatcher(tie_break="index")
+    matcher.add(torch.tensor([[0.0], [1.0], [3.0]]))
+    returns = torch.tensor([1.0, 2.0, 4.0])
+    distances, indices = matcher.search(torch.tensor([[0.0]]), k=5)  # two padded entries
+    valid = indices >= 0
+    bound = Aggregator("inverse_distance", delta=1.0)(returns[indices.clamp(min=0)], valid, distances)
+    weights = torch.tensor([1.0, 0.5, 0.25])
+    assert bound.item() == pytest.approx(float((weights * returns).sum() / weights.sum()))
+
+
+@pytest.mark.parametrize("distances, message", [
+    (None, "distances are needed by the 'inverse_distance' aggregator"),
+    (torch.ones(2, 2), r"distances must have the shape of values, \(\*, k\) = \(2, 3\), got shape \(2, 2\)"),
+    (-torch.ones(2, 3), "distances must be finite and >= 0 wherever valid is True"),
+    (torch.full((2, 3), float("nan")), "distances must be finite and >= 0"),
+])
+def test_inverse_distance_refuses_missing_or_bad_distances(distances, message):
+    with pytest.raises(ValueError, match=message):
+        Aggregator("inverse_distance")(torch.zeros(2, 3), None, distances)
+
+
+def test_unweighted_aggregators_accept_and_ignore_distances():
+    values, valid = _utilities((4,), 3, "cpu")
+    for name in REDUCTIONS:
+        aggregator = Aggregator(name)
+        assert torch.equal(aggregator(values, valid, torch.rand(4, 3)), aggregator(values, valid))
+    with pytest.raises(ValueError, match="distances must have the shape of values"):
+        Aggregator("min")(values, valid, torch.rand(4, 2))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(delta=0.0), "delta must be a finite number > 0, got 0.0"),
+    (dict(delta=float("inf")), "delta must be a finite number > 0"),
+    (dict(delta=True), "delta must be a finite number > 0"),
+    (dict(needs_distances=False), "needs_distances must be None or True for the 'inverse_distance' reduction"),
+])
+def test_inverse_distance_arguments_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        Aggregator("inverse_distance", **kwargs)
+
+
+def test_a_callable_that_needs_distances_gets_them():
+    nearest = Aggregator(lambda values, valid, distances: values.gather(-1, distances.masked_fill(
+        ~valid, float("inf")).argmin(-1, keepdim=True)).squeeze(-1), needs_distances=True)
+    values = torch.tensor([[1.0, 2.0, 3.0]])
+    assert nearest(values, None, torch.tensor([[0.5, 0.1, 0.9]])).item() == 2.0
+
+
+class _IgnoresDistances(nn.Module):
+    name, needs_distances, delta = "inverse_distance", True, 1e-3
+
+    def forward(self, values, valid=None, distances=None):
+        if distances is None:
+            raise ValueError("distances are needed")
+        return Aggregator("mean")(values, valid, distances)  # checks their shape, then ignores them
+
+
+class _DoesNotAskForDistances(nn.Module):
+    name, needs_distances, delta = "inverse_distance", True, 1e-3
+
+    def forward(self, values, valid=None, distances=None):
+        if distances is None:
+            return Aggregator("mean")(values, valid)
+        return Aggregator("inverse_distance")(values, valid, distances)
+
+
+@pytest.mark.parametrize("broken, message", [
+    (_IgnoresDistances(), "inverse_distance differs from the naive reference"),
+    (_DoesNotAskForDistances(), "no distances] expected ValueError"),
+])
+def test_check_aggregator_catches_weighting_violations(broken, message):
+    with pytest.raises(AssertionError, match=message):
+        check_aggregator(broken)
+
+
+def test_inverse_distance_mean_sums_in_order():
+    # Same bits as the loop it documents (acc = acc + w_j v_j), for any values.
+    values = torch.tensor([[1e8, 1.0, -1e8, 3.0]])
+    distances = torch.tensor([[0.0, 1.0, 2.0, 3.0]])
+    valid = torch.ones_like(values, dtype=torch.bool)
+    w = 1.0 / (distances + 1e-3)
+    total = weight = torch.zeros(1)
+    for j in range(4):
+        total, weight = total + w[:, j] * values[:, j], weight + w[:, j]
+    assert torch.equal(inverse_distance_mean(values, valid, distances), total / weight)
