@@ -6,13 +6,15 @@ imports only :mod:`lazyq_torch.matchers` and :mod:`lazyq_torch.aggregators` from
 
 MFEC keeps, for every discrete action ``a``, an episodic memory of (state embedding, return)
 pairs. The value of ``(s, a)`` is the stored return when ``s`` itself is in ``a``'s memory,
-otherwise the aggregate (``"mean"`` in MFEC; ``"min"``/``"max"`` for ablation) of the returns
-of the k nearest stored embeddings (L1 here, found by a matcher; k = 11 as in the paper).
+otherwise the aggregate (``"mean"`` in MFEC; ``"min"``/``"max"`` for ablation, or NEC's
+distance-weighted ``"inverse_distance"``) of the returns of the k nearest stored embeddings (L1
+here, found by a matcher; k = 11 as in the paper).
 Actions are epsilon-greedy, epsilon decaying from 1 to 0.01 over the first 10 episodes (a
 warm-up that the paper, on long Atari episodes, did not need; see :func:`train`).
 At the end of an episode every visited ``(s_t, a_t)`` is written with its discounted return
 ``R_t = sum_i gamma^i r_{t+i}``: an exact match keeps the larger return (MFEC's max update),
-anything else is appended, and the oldest entries are dropped beyond ``capacity``. (States near
+anything else is appended, and beyond ``capacity`` the new entries overwrite the oldest ones in
+place (``matcher.replace``: a capacity-bounded memory, the index is never rebuilt). (States near
 the end of an episode truncated at 500 steps get low returns although they did not fail; MFEC
 does not bootstrap, and neither does this example.)
 
@@ -45,11 +47,15 @@ termination bounds, velocities at a typical magnitude), so that L1 weighs them c
 
 
 class ActionMemory:
-    """One action's episodic memory: keys (N, D) float32 and returns (N,) float32, oldest first.
+    """One action's episodic memory: keys (N, D) float32 and returns (N,) float32, N <= capacity.
+
+    Row i of ``keys`` is the matcher's id i. Until the memory is full, new entries are appended;
+    then each new entry overwrites the oldest one's row (a ring: ``next_slot`` is the oldest row),
+    by ``matcher.replace``, so the index is updated in place instead of rebuilt.
 
     Args:
         dim: D, the embedding dimension.
-        capacity: the most entries kept; the oldest are dropped beyond it.
+        capacity: the most entries kept; beyond it the oldest are overwritten.
         matcher: name for :func:`lazyq_torch.matchers.make_matcher`.
         matcher_kwargs: its constructor arguments.
     """
@@ -60,6 +66,7 @@ class ActionMemory:
         self.capacity = int(capacity)
         self.keys = torch.empty(0, dim)
         self.returns = torch.empty(0)
+        self.next_slot = 0  # once full: the row of the oldest entry, overwritten next
         self.matcher = make_matcher(matcher, **matcher_kwargs)
 
     def __len__(self) -> int:
@@ -77,14 +84,16 @@ class ActionMemory:
         if distances[0, 0] == 0.0:  # the state itself is stored: its return, as in MFEC
             return float(self.returns[indices[0, 0]])
         valid = indices >= 0
-        return float(aggregator(self.returns[indices.clamp(min=0)], valid)[0])
+        # The distances matter to a weighting aggregator ("inverse_distance"); the others ignore them.
+        return float(aggregator(self.returns[indices.clamp(min=0)], valid, distances)[0])
 
     def write(self, keys: Tensor, returns: Tensor) -> None:
         """Write one episode's embeddings (T, D) and discounted returns (T,).
 
         A key already stored keeps the larger return; new keys (deduplicated, keeping their
-        largest return) are appended, and the index is extended with them, or rebuilt
-        (``reset`` + ``add``) when old entries had to be dropped.
+        largest return) are appended while there is room (the index is extended with them) and
+        then overwrite the oldest entries in place (``matcher.replace``; ids are rows, so the
+        replaced rows keep their ids).
         """
         if len(self):
             distances, indices = self.matcher.search(keys, 1)
@@ -96,15 +105,19 @@ class ActionMemory:
             return
         keys, inverse = torch.unique(keys, dim=0, return_inverse=True)
         returns = torch.full((keys.shape[0],), -math.inf).scatter_reduce_(0, inverse, returns, reduce="amax")
-        self.keys = torch.cat((self.keys, keys))
-        self.returns = torch.cat((self.returns, returns))
-        if len(self) > self.capacity:
-            self.keys = self.keys[-self.capacity :].clone()
-            self.returns = self.returns[-self.capacity :].clone()
-            self.matcher.reset()
-            self.matcher.add(self.keys)
-        else:
-            self.matcher.add(keys)
+        keys, returns = keys[-self.capacity :], returns[-self.capacity :]  # more than fit: the last ones
+        room = self.capacity - len(self)
+        if room > 0:
+            self.keys = torch.cat((self.keys, keys[:room]))
+            self.returns = torch.cat((self.returns, returns[:room]))
+            self.matcher.add(keys[:room])
+            keys, returns = keys[room:], returns[room:]
+        if keys.shape[0]:
+            slots = (self.next_slot + torch.arange(keys.shape[0])) % self.capacity
+            self.keys[slots] = keys
+            self.returns[slots] = returns
+            self.matcher.replace(slots, keys)
+            self.next_slot = int(slots[-1] + 1) % self.capacity
 
 
 def discounted_returns(rewards: Sequence[float], gamma: float) -> Tensor:
@@ -137,8 +150,10 @@ def train(
         n_episodes: episodes to run.
         seed: seeds the environment, the action sampler, epsilon, the projection and the matchers.
         k: neighbours whose returns are aggregated.
-        matcher: matcher name (``"cdist"``, ``"faiss_flat"``, ``"faiss_ivf"``, ``"auto"``).
-        aggregator: ``"mean"`` (MFEC), ``"min"`` or ``"max"``.
+        matcher: matcher name (``"cdist"``, ``"kernel"``, ``"faiss_flat"``, ``"auto"``: the ones
+            that can replace keys).
+        aggregator: ``"mean"`` (MFEC), ``"min"``, ``"max"`` or ``"inverse_distance"`` (NEC's
+            ``1 / (d + delta)`` weights).
         epsilon: probability of a uniformly random action once exploration is over.
         epsilon_start: that probability in the first episode; it decays linearly to
             ``epsilon`` over ``exploration_episodes`` episodes. Without this warm-up a greedy
@@ -147,11 +162,11 @@ def train(
             (seen on 1 seed of 8 with a fixed epsilon of 0.01 or 0.05).
         exploration_episodes: episodes of the linear decay (0: ``epsilon`` from the start).
         gamma: discount of the stored returns.
-        capacity: entries kept per action (oldest dropped).
+        capacity: entries kept per action (then the oldest are overwritten in place).
         projection_dim: None for the scaled state as embedding, or the output dimension of a
             fixed Gaussian random projection of it.
         matcher_kwargs: matcher constructor arguments; default one thread (tiny per-step
-            searches stall with two, DESIGN.md section 8) and the seed.
+            searches stall with two, docs/design.md §8) and the seed.
 
     Returns:
         list of ``n_episodes`` episode returns (steps balanced, at most 500).
@@ -227,7 +242,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--k", type=int, default=11)
     parser.add_argument("--matcher", default="cdist")
-    parser.add_argument("--aggregator", default="mean", choices=("min", "mean", "max"))
+    parser.add_argument("--aggregator", default="mean", choices=("min", "mean", "max", "inverse_distance"))
     args = parser.parse_args(argv)
     learned = train(args.episodes, args.seed, k=args.k, matcher=args.matcher, aggregator=args.aggregator)
     baseline = random_returns(args.episodes, args.seed)

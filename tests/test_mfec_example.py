@@ -63,8 +63,9 @@ def test_mfec_beats_random_policy(mfec):
         dict(aggregator="min", k=3),
         dict(projection_dim=8, capacity=50),
         dict(epsilon=1.0, epsilon_start=1.0),
+        dict(aggregator="inverse_distance", matcher="kernel", capacity=40),
     ],
-    ids=["faiss_flat", "min", "projection_and_small_capacity", "all_random"],
+    ids=["faiss_flat", "min", "projection_and_small_capacity", "all_random", "inverse_distance_kernel"],
 )
 def test_train_options_run(mfec, options):
     returns = mfec.train(3, seed=1, **options)
@@ -85,16 +86,31 @@ def test_action_memory_max_update_dedup_and_capacity(mfec):
     # Exact matches keep the max return and add nothing; the index is extended, not rebuilt.
     memory.write(torch.tensor([[0.0, 0.0], [1.0, 0.0]]), torch.tensor([3.0, 7.0]))
     assert len(memory) == 2 and memory.returns.tolist() == [5.0, 7.0]
-    # Beyond the capacity the oldest entries go and the index is rebuilt on what is left.
+    # Beyond the capacity new entries overwrite the oldest in place (matcher.replace), never a rebuild.
+    def no_rebuild():
+        raise AssertionError("a full memory must replace its oldest entries, not rebuild the index")
+
+    memory.matcher.reset = no_rebuild
     memory.write(torch.tensor([[2.0, 0.0], [3.0, 0.0]]), torch.tensor([4.0, 6.0]))
     assert len(memory) == 3 and memory.matcher.ntotal == 3
-    assert memory.keys[:, 0].tolist() == [1.0, 2.0, 3.0] and memory.returns.tolist() == [7.0, 4.0, 6.0]
+    assert memory.keys[:, 0].tolist() == [3.0, 1.0, 2.0] and memory.returns.tolist() == [6.0, 7.0, 4.0]
     distances, indices = memory.matcher.search(torch.tensor([[0.0, 0.0]]), 3)
-    assert indices.tolist() == [[0, 1, 2]] and distances.tolist() == [[1.0, 2.0, 3.0]]
+    assert indices.tolist() == [[1, 2, 0]] and distances.tolist() == [[1.0, 2.0, 3.0]]
     # No exact match: the aggregate of the k nearest returns.
     query = torch.tensor([[1.5, 0.0]])
     assert memory.estimate(query, 2, mfec.Aggregator("mean")) == pytest.approx(5.5)
     assert memory.estimate(query, 2, mfec.Aggregator("min")) == 4.0
+    # NEC's weights 1 / (d + delta): the nearer entry counts more (both are at 0.5 here: the mean).
+    assert memory.estimate(query, 2, mfec.Aggregator("inverse_distance")) == pytest.approx(5.5)
+    assert memory.estimate(torch.tensor([[1.25, 0.0]]), 2, mfec.Aggregator("inverse_distance", delta=0.25)) \
+        == pytest.approx((7.0 / 0.5 + 4.0 / 1.0) / (1 / 0.5 + 1 / 1.0))
+    # The ring goes on: the next entry takes the row of the oldest one left, [1, 0].
+    memory.write(torch.tensor([[4.0, 0.0]]), torch.tensor([1.0]))
+    assert memory.keys[:, 0].tolist() == [3.0, 4.0, 2.0] and memory.returns.tolist() == [6.0, 1.0, 4.0]
+    assert memory.matcher.search(torch.tensor([[4.0, 0.0]]), 1)[1].tolist() == [[1]]
+    # More new entries than fit: the last ones are kept.
+    memory.write(torch.arange(10.0, 15.0)[:, None] * torch.tensor([[1.0, 0.0]]), torch.arange(5.0))
+    assert sorted(memory.keys[:, 0].tolist()) == [12.0, 13.0, 14.0] and memory.matcher.ntotal == 3
 
 
 def test_discounted_returns(mfec):
