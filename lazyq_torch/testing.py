@@ -311,8 +311,7 @@ def _check_capacity(make: Callable[[], Any], device: torch.device, rand: Callabl
     matcher = make()
     keys = rand(40, 6)
     added = keys.clone()
-    matcher.add(keys[:25])
-    matcher.add(keys[25:])
+    matcher.add(keys)  # one call: a matcher may keep this very tensor, which replace must not write
     if hasattr(matcher, "__len__"):
         _require(len(matcher) == 40, f"[len] len(matcher) must be ntotal = 40, got {len(matcher)}")
     capabilities = getattr(matcher, "capabilities", None)
@@ -583,10 +582,15 @@ def check_aggregator(
     without a valid entry give ``-inf``; order along k does not matter (a similar set is a set);
     k = 1 returns the single value; int8 utilities are accepted; a mask of another shape raises
     ``ValueError``. Aggregators named ``"min"``, ``"mean"`` or ``"max"`` (attribute ``name``)
-    are also compared with :func:`reference_reduction`.
+    are also compared with :func:`reference_reduction`. An aggregator with ``needs_distances``
+    gets the entries' distances (``aggregator(values, valid, distances)``, permuted and masked
+    with the values) and must refuse a call without them (``ValueError``) and distances of
+    another shape; ``"inverse_distance"`` is also compared with :func:`reference_inverse_distance`
+    and must give the plain mean when every distance is equal.
 
     Args:
-        aggregator: the module under test, called as ``aggregator(values, valid)``.
+        aggregator: the module under test, called as ``aggregator(values, valid)`` (and
+            ``distances=`` when it needs them).
         batch_shapes: leading shapes to test.
 
     Raises:
@@ -594,6 +598,7 @@ def check_aggregator(
     """
     generator = torch.Generator().manual_seed(5)
     name = getattr(aggregator, "name", None)
+    weighted = bool(getattr(aggregator, "needs_distances", False))
     k = 4
     for batch in batch_shapes:
         where = f"[batch {batch}]"
@@ -603,7 +608,12 @@ def check_aggregator(
         valid[..., 0] |= torch.rand(batch, generator=generator) < 0.5  # mostly some valid entry
         if len(batch):
             valid.reshape(-1, k)[0] = False  # at least one fully-invalid row
-        output = aggregator(values, valid)
+        distances = (torch.rand(values.shape, generator=generator) * 3).round(decimals=1)  # some ties, some zeros
+
+        def aggregate(values: Tensor, valid: Tensor | None, distances: Tensor = distances) -> Tensor:
+            return aggregator(values, valid, distances=distances) if weighted else aggregator(values, valid)
+
+        output = aggregate(values, valid)
         _require(
             isinstance(output, Tensor), f"{where} the aggregator must return a tensor, got {type(output).__name__}"
         )
@@ -621,23 +631,37 @@ def check_aggregator(
                 bool(torch.isclose(output.cpu().to(torch.float64), expected, rtol=1e-6, atol=1e-6).all()),
                 f"{where} {name} differs from the naive reference:\ngot {output}\nexpected {expected}",
             )
+        if weighted:
+            _raises_value_error(f"batch {batch}, no distances", lambda: aggregator(values, valid), ["distances"])
+            _raises_value_error(f"batch {batch}, distances of another shape",
+                                lambda: aggregator(values, valid, distances=distances[..., :-1]), ["distances"])
+            if name == "inverse_distance":
+                expected = reference_inverse_distance(values, valid, distances, float(aggregator.delta))
+                _require(bool(torch.isclose(output.cpu().to(torch.float64), expected, rtol=1e-5, atol=1e-6).all()),
+                         f"{where} inverse_distance differs from the naive reference:\ngot {output}\n"
+                         f"expected {expected}")
+                flat = aggregator(values, valid, distances=torch.full_like(distances, 0.7))
+                mean = reference_reduction("mean", values, valid)
+                _require(bool(torch.isclose(flat.cpu().to(torch.float64), mean, rtol=1e-5, atol=1e-6).all()),
+                         f"{where} equal distances must give the plain mean:\ngot {flat}\nexpected {mean}")
         perturbed = values.masked_fill(~valid, 100.0)
+        far = distances.masked_fill(~valid, 1e6)
         _require(
-            torch.equal(aggregator(perturbed, valid), output),
+            torch.equal(aggregate(perturbed, valid), output) and torch.equal(aggregate(values, valid, far), output),
             f"{where} invalid entries must be ignored (changing them changed the result)",
         )
         permutation = torch.randperm(k, generator=generator)
-        permuted = aggregator(values[..., permutation], valid[..., permutation])
+        permuted = aggregate(values[..., permutation], valid[..., permutation], distances[..., permutation])
         _require(
             bool(torch.isclose(permuted, output, rtol=1e-6, atol=1e-6, equal_nan=True).all()),
             f"{where} the result must not depend on the order of the k entries",
         )
-        all_valid = aggregator(values, torch.ones_like(valid))
+        all_valid = aggregate(values, torch.ones_like(valid))
         _require(
-            torch.equal(aggregator(values, None), all_valid),
+            torch.equal(aggregate(values, None), all_valid),
             f"{where} valid=None must mean every entry is valid",
         )
-        single = aggregator(values[..., :1], torch.ones_like(valid[..., :1]))
+        single = aggregate(values[..., :1], torch.ones_like(valid[..., :1]), distances[..., :1])
         _require(
             bool(torch.isclose(single, values[..., 0], rtol=1e-6, atol=1e-6).all()),
             f"{where} k = 1 must return the single value (plain nearest-neighbour lazy Q-learning)",
@@ -645,15 +669,30 @@ def check_aggregator(
         utilities = values.round().to(torch.int8)
         _require(
             bool(
-                torch.isclose(aggregator(utilities, valid), aggregator(utilities.float(), valid), equal_nan=True).all()
+                torch.isclose(aggregate(utilities, valid), aggregate(utilities.float(), valid), equal_nan=True).all()
             ),
             f"{where} int8 utilities must give the same result as their float values",
         )
         _raises_value_error(
             f"batch {batch}, mask of another shape",
-            lambda values=values: aggregator(values, torch.ones((*values.shape[:-1], k + 1), dtype=torch.bool)),
+            lambda values=values: aggregate(values, torch.ones((*values.shape[:-1], k + 1), dtype=torch.bool)),
             [str(tuple(values.shape))],
         )
+
+
+def reference_inverse_distance(values: Tensor, valid: Tensor, distances: Tensor, delta: float) -> Tensor:
+    """Naive NEC kernel-weighted mean ``sum w v / sum w``, ``w = 1 / (d + delta)``, over the valid
+    entries of the last axis, one Python loop per row, ``-inf`` for rows without a valid entry.
+    values, valid, distances: (*, k) -> (*) float64 on CPU."""
+    k = values.shape[-1]
+    rows = []
+    for row, mask, dist in zip(values.detach().cpu().double().reshape(-1, k).tolist(),
+                               valid.cpu().reshape(-1, k).tolist(),
+                               distances.detach().cpu().double().reshape(-1, k).tolist(), strict=True):
+        weights = [1.0 / (d + delta) for d, keep in zip(dist, mask, strict=True) if keep]
+        kept = [v for v, keep in zip(row, mask, strict=True) if keep]
+        rows.append(sum(w * v for w, v in zip(weights, kept, strict=True)) / sum(weights) if kept else float("-inf"))
+    return torch.tensor(rows, dtype=torch.float64).reshape(values.shape[:-1])
 
 
 def _policy_factory(policy: Any) -> Callable[[], Any]:
