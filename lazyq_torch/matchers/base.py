@@ -99,33 +99,27 @@ def check_device_argument(device: Any, name: str = "device") -> torch.device | N
 def check_ids(ids: ArrayLike, ntotal: int) -> Tensor:
     """``ids`` as a (n,) int64 CPU tensor of distinct ids in [0, ntotal), in the given order, or
     ``ValueError``. Takes an int, a sequence, a numpy array or a tensor (any device) of integers."""
-    if isinstance(ids, bool):
+    if isinstance(ids, bool) or isinstance(ids, np.bool_):
         raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got {ids!r}")
-    if isinstance(ids, numbers.Integral):
-        ids = [int(ids)]
-    if isinstance(ids, Tensor):
-        tensor = ids.detach().cpu()
-    else:
-        try:
-            tensor = torch.as_tensor(np.asarray(ids))
-        except (TypeError, ValueError, RuntimeError):
-            raise ValueError(f"ids must be a 1-D array of integers, got {type(ids).__name__}") from None
-    if tensor.ndim == 0:
-        tensor = tensor.reshape(1)
-    if tensor.ndim != 1:
-        raise ValueError(f"ids must be a 1-D array of integers, got shape {tuple(tensor.shape)}")
-    if tensor.numel() == 0:
+    try:  # numpy for the checks: a few microseconds where torch's small ops take tens
+        array = ids.detach().cpu().numpy() if isinstance(ids, Tensor) else np.asarray(ids)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"ids must be a 1-D array of integers, got {type(ids).__name__}") from None
+    if array.ndim == 0:
+        array = array.reshape(1)
+    if array.ndim != 1:
+        raise ValueError(f"ids must be a 1-D array of integers, got shape {array.shape}")
+    if array.size == 0:
         return torch.empty(0, dtype=torch.int64)
-    if tensor.dtype == torch.bool or tensor.is_floating_point() or tensor.is_complex():
-        raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got dtype {tensor.dtype}")
-    tensor = tensor.to(torch.int64)
-    low, high = int(tensor.min()), int(tensor.max())
+    if array.dtype.kind not in "iu":
+        raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got dtype {array.dtype}")
+    low, high = int(array.min()), int(array.max())
     if low < 0 or high >= ntotal:
         raise ValueError(f"ids must be in [0, ntotal={ntotal}), got {low if low < 0 else high}")
-    if torch.unique(tensor).numel() != tensor.numel():
-        raise ValueError(f"ids must be distinct, got {tensor.numel()} ids of which "
-                         f"{torch.unique(tensor).numel()} are distinct")
-    return tensor.contiguous()
+    ordered = np.sort(array)
+    if array.size > 1 and not (ordered[1:] != ordered[:-1]).all():
+        raise ValueError(f"ids must be distinct, got {array.size} ids of which {np.unique(array).size} are distinct")
+    return torch.from_numpy(np.ascontiguousarray(array, dtype=np.int64))
 
 
 STATE_FORMAT = "lazyq_torch.matcher"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -216,11 +217,11 @@ class CdistMatcher(Matcher):
         packed = self._packed
         if packed is None:
             return
-        blocks, lanes = ids // kernels.LANES, ids % kernels.LANES
-        packed[blocks, :, lanes] = keys.to("cpu")
+        blocks, lanes = np.divmod(ids.numpy(), kernels.LANES)
+        packed[torch.from_numpy(blocks), :, torch.from_numpy(lanes)] = keys.to("cpu")
         if self._columns is not None:  # the block columns of the blocks written, recomputed
             lib, pointer, columns = kernels.library(), native.pointer(packed), native.pointer(self._columns)
-            for block in torch.unique(blocks).tolist():
+            for block in np.unique(blocks).tolist():
                 lib.lq_sparse_columns(pointer, packed.shape[1], block, block + 1, columns)
         # A new tensor object over the same storage: the wide searches' memo of sorted rows
         # (kernels._dense_topk) is keyed by the packed tensor's identity and must not take these
