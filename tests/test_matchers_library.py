@@ -486,3 +486,16 @@ def test_every_library_matcher_states_whether_it_is_mutable():
     for name, cls in MATCHERS.items():
         matcher = make_matcher(name)
         assert matcher.capabilities.mutable == (name not in ("faiss_ivf", "kernel_ivf")), name
+
+
+class _ReplaceOnly(_BruteForce):
+    remove_keys = Matcher.remove_keys  # implements replace_keys but not remove_keys
+
+
+def test_remove_and_replace_are_refused_one_by_one():
+    matcher = _ReplaceOnly(tie_break="index")
+    matcher.add(torch.eye(4))
+    matcher.replace([1], torch.full((1, 4), 7.0))
+    assert matcher.search(torch.full((1, 4), 7.0), 1)[1].tolist() == [[1]]
+    with pytest.raises(NotImplementedError, match="_ReplaceOnly cannot remove keys: it does not implement"):
+        matcher.remove([0])

@@ -371,9 +371,11 @@ class Matcher(abc.ABC):
             self.replace_keys(ids, keys)
 
     def _require_mutable(self, operation: str) -> None:
-        cls = type(self)
-        if cls.remove_keys is Matcher.remove_keys or cls.replace_keys is Matcher.replace_keys:
-            raise NotImplementedError(f"{cls.__name__} cannot {operation} keys: {self.IMMUTABLE_REASON}")
+        """``NotImplementedError`` naming the class, before any id is looked at, unless the backend
+        implements the hook of ``operation`` (``"remove"`` or ``"replace"``)."""
+        hook = f"{operation}_keys"
+        if getattr(type(self), hook) is getattr(Matcher, hook):
+            raise NotImplementedError(f"{type(self).__name__} cannot {operation} keys: {self.IMMUTABLE_REASON}")
 
     def search(self, queries: ArrayLike, k: int, generator: torch.Generator | None = None, *,
                seeds: TieSeeds | None = None, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
