@@ -27,6 +27,49 @@ import torch
 from _common import fmt_ms, interleaved, machine, markdown_table, print_machine
 
 
+def measure(name: str, keys: torch.Tensor, query: torch.Tensor, args: argparse.Namespace) -> dict[str, float]:
+    """Median seconds of a write + search by replace and by rebuild, for one matcher and one N."""
+    from lazyq_torch.matchers import make_matcher
+
+    n_keys = keys.shape[0]
+    replaced, rebuilt = make_matcher(name, n_threads=1), make_matcher(name, n_threads=1)
+    replaced.add(keys)
+    rebuilt.add(keys)
+    memory = {"replace": keys.clone(), "rebuild": keys.clone()}  # the learner's own copies
+    writes = {"replace": 0, "rebuild": 0}
+    streams = {"replace": torch.Generator().manual_seed(1), "rebuild": torch.Generator().manual_seed(1)}
+
+    def write(which: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """The next n oldest slots and n new keys (fresh ones: no duplicates, so no ties)."""
+        count = writes[which]
+        writes[which] += 1
+        slots = (count * args.n_new + torch.arange(args.n_new)) % n_keys
+        chunk = torch.rand(args.n_new, args.dim, generator=streams[which])
+        memory[which][slots] = chunk
+        return slots, chunk
+
+    def by_replace() -> None:
+        slots, chunk = write("replace")
+        replaced.replace(slots, chunk)
+        replaced.search(query, args.k)
+
+    def by_rebuild() -> None:
+        write("rebuild")
+        rebuilt.reset()
+        rebuilt.add(memory["rebuild"])
+        rebuilt.search(query, args.k)
+
+    by_replace()
+    by_rebuild()
+    probe = torch.cat([query, memory["replace"][:5]])
+    for k in (1, args.k):
+        for a, b in zip(replaced.search(probe, k, generator=torch.Generator()),
+                        rebuilt.search(probe, k, generator=torch.Generator()), strict=True):
+            if not torch.equal(a, b):
+                raise SystemExit(f"{name}, N={n_keys}: the replaced memory searches unlike the rebuilt one")
+    return interleaved({"replace": by_replace, "rebuild": by_rebuild}, args.repeat)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
@@ -39,8 +82,6 @@ def main() -> None:
 
     import faiss
 
-    from lazyq_torch.matchers import make_matcher
-
     torch.set_num_threads(1)
     faiss.omp_set_num_threads(1)
     print_machine(machine())
@@ -50,43 +91,7 @@ def main() -> None:
         keys = torch.rand(n_keys, args.dim, generator=generator)
         query = torch.rand(1, args.dim, generator=generator)
         for name in args.matchers:
-            replaced, rebuilt = make_matcher(name, n_threads=1), make_matcher(name, n_threads=1)
-            replaced.add(keys)
-            rebuilt.add(keys)
-            memory = {"replace": keys.clone(), "rebuild": keys.clone()}  # the learner's own copies
-            writes = {"replace": 0, "rebuild": 0}
-            streams = {"replace": torch.Generator().manual_seed(1), "rebuild": torch.Generator().manual_seed(1)}
-
-            def write(which: str) -> tuple[torch.Tensor, torch.Tensor]:
-                """The next n oldest slots and n new keys (fresh ones: no duplicates, so no ties)."""
-                count = writes[which]
-                writes[which] += 1
-                slots = (count * args.n_new + torch.arange(args.n_new)) % n_keys
-                chunk = torch.rand(args.n_new, args.dim, generator=streams[which])
-                memory[which][slots] = chunk
-                return slots, chunk
-
-            def by_replace() -> None:
-                slots, chunk = write("replace")
-                replaced.replace(slots, chunk)
-                replaced.search(query, args.k)
-
-            def by_rebuild() -> None:
-                write("rebuild")
-                rebuilt.reset()
-                rebuilt.add(memory["rebuild"])
-                rebuilt.search(query, args.k)
-
-            by_replace()
-            by_rebuild()
-            probe = torch.cat([query, memory["replace"][:5]])
-            for k in (1, args.k):
-                same = [torch.equal(a, b) for a, b in zip(replaced.search(probe, k, generator=torch.Generator()),
-                                                          rebuilt.search(probe, k, generator=torch.Generator()),
-                                                          strict=True)]
-                if not all(same):
-                    raise SystemExit(f"{name}, N={n_keys}: the replaced memory searches unlike the rebuilt one")
-            times = interleaved({"replace": by_replace, "rebuild": by_rebuild}, args.repeat)
+            times = measure(name, keys, query, args)
             rows.append({"matcher": name, "N": n_keys, "n new": args.n_new,
                          "replace + search (ms)": fmt_ms(times["replace"]),
                          "rebuild + search (ms)": fmt_ms(times["rebuild"]),

@@ -317,7 +317,8 @@ def _check_capacity(make: Callable[[], Any], device: torch.device, rand: Callabl
     capabilities = getattr(matcher, "capabilities", None)
     mutable = bool(getattr(capabilities, "mutable", False))
     if not mutable:
-        for name, call in (("remove", lambda: matcher.remove([0])), ("replace", lambda: matcher.replace([0], keys[:1]))):
+        for name, call in (("remove", lambda: matcher.remove([0])),
+                           ("replace", lambda: matcher.replace([0], keys[:1]))):
             if not hasattr(matcher, name):
                 continue
             try:
@@ -402,7 +403,8 @@ def _walk_state(value: Any, where: str) -> None:
         for position, item in enumerate(value):
             _walk_state(item, f"{where}[{position}]")
         return
-    raise AssertionError(f"[state] {where} is a {type(value).__name__}: a state holds tensors and JSON-able values only")
+    raise AssertionError(f"[state] {where} is a {type(value).__name__}: a state holds tensors and JSON-able values "
+                         "only")
 
 
 def _check_state(make: Callable[[], Any], device: torch.device, generator: torch.Generator, p: float,
@@ -632,9 +634,11 @@ def check_aggregator(
                 f"{where} {name} differs from the naive reference:\ngot {output}\nexpected {expected}",
             )
         if weighted:
-            _raises_value_error(f"batch {batch}, no distances", lambda: aggregator(values, valid), ["distances"])
+            _raises_value_error(f"batch {batch}, no distances",
+                                lambda values=values, valid=valid: aggregator(values, valid), ["distances"])
             _raises_value_error(f"batch {batch}, distances of another shape",
-                                lambda: aggregator(values, valid, distances=distances[..., :-1]), ["distances"])
+                                lambda values=values, valid=valid, distances=distances: aggregator(
+                                    values, valid, distances=distances[..., :-1]), ["distances"])
             if name == "inverse_distance":
                 expected = reference_inverse_distance(values, valid, distances, float(aggregator.delta))
                 _require(bool(torch.isclose(output.cpu().to(torch.float64), expected, rtol=1e-5, atol=1e-6).all()),

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-import lazyq_torch.matchers.kernels as kernels
 from lazyq_torch.matchers import (
     MATCHERS,
     AutoMatcher,
@@ -20,6 +19,7 @@ from lazyq_torch.matchers import (
     KernelMatcher,
     Matcher,
     MatcherCapabilities,
+    kernels,
     load_matcher,
     make_matcher,
 )
@@ -483,7 +483,7 @@ def test_check_matcher_catches_broken_capacity_and_state(broken, message):
 
 
 def test_every_library_matcher_states_whether_it_is_mutable():
-    for name, cls in MATCHERS.items():
+    for name in MATCHERS:
         matcher = make_matcher(name)
         assert matcher.capabilities.mutable == (name not in ("faiss_ivf", "kernel_ivf")), name
 

@@ -127,4 +127,5 @@ class AutoMatcher(Matcher):
         self._backend = None
 
     def _describe(self) -> str:
-        return f"metric={self.metric!r}, backend={type(self._backend).__name__ if self._backend is not None else None}, "
+        backend = type(self._backend).__name__ if self._backend is not None else None
+        return f"metric={self.metric!r}, backend={backend}, "

@@ -99,7 +99,7 @@ def check_device_argument(device: Any, name: str = "device") -> torch.device | N
 def check_ids(ids: ArrayLike, ntotal: int) -> Tensor:
     """``ids`` as a (n,) int64 CPU tensor of distinct ids in [0, ntotal), in the given order, or
     ``ValueError``. Takes an int, a sequence, a numpy array or a tensor (any device) of integers."""
-    if isinstance(ids, bool) or isinstance(ids, np.bool_):
+    if isinstance(ids, (bool, np.bool_)):
         raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got {ids!r}")
     try:  # numpy for the checks: a few microseconds where torch's small ops take tens
         array = ids.detach().cpu().numpy() if isinstance(ids, Tensor) else np.asarray(ids)
@@ -379,7 +379,7 @@ class Matcher(abc.ABC):
 
     def search(self, queries: ArrayLike, k: int, generator: torch.Generator | None = None, *,
                seeds: TieSeeds | None = None, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """The k nearest keys of each query by L1 distance.
+        """The k nearest keys of each query by the matcher's distance (L1 unless ``metric="l2"``).
 
         Args:
             queries: (B, D) tensor or array, converted to float32.
@@ -393,7 +393,8 @@ class Matcher(abc.ABC):
 
         Returns:
             distances: (B, k) float32, ascending per row, ``+inf`` for padding.
-            indices: (B, k) int64 indices into the keys in order of addition, ``-1`` for padding.
+            indices: (B, k) int64 ids (rows of the stored keys: the order of addition, changed
+                only by :meth:`remove`), ``-1`` for padding.
             Both on the device of ``queries`` (CPU for numpy).
 
         Raises:

@@ -15,7 +15,6 @@ from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_device
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES, TieSeeds, draw_tie_seeds
 from lazyq_torch.native import torch_threads  # also importable from here (its former home)
 
-
 METRICS = {"l1": 1.0, "l2": 2.0}
 """The named metrics of the exact matchers and their Minkowski exponents."""
 
