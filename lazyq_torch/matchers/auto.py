@@ -94,7 +94,7 @@ class AutoMatcher(Matcher):
         self._backend.remove(ids)
 
     def replace_keys(self, ids: Tensor, keys: Tensor) -> None:
-        self._backend.replace(ids, keys)
+        self._backend.replace_keys(ids, keys)  # checked here already; the backend's ntotal does not change
 
     def _add(self, keys: Tensor) -> None:
         if self._backend is None:
