@@ -215,7 +215,7 @@ def test_each_option_belongs_to_one_part_and_unknown_ones_are_refused():
 
 @pytest.mark.parametrize("kwargs, message", [
     ({"utility": "reward"}, "utility"), ({"candidates": "all"}, "candidates"), ({"order": "max"}, "^order must be one of"), ({"set_size": 0}, "^set_size must be an integer >= 1"),
-    ({"situation_dim": 0}, "^situation_dim must be null or an integer >= 1"), ({"aggregator": "median"}, "median"),
+    ({"situation_dim": 0}, "^situation_dim must be null or an integer >= 1"), ({"aggregator": "median"}, "median"), ({"aggregator": "inverse_distance"}, "^aggregator 'inverse_distance' weighs by distance"),
     ({"discount": 1.0, "n_sweeps": 3}, "discount"), ({"discount": 0.5}, "n_sweeps"),
     ({"baseline": "state"}, "baseline"), ({"set_size_rule": "auto"}, "set_size_rule"),
     ({"ring_smoothing": -1.0}, "ring_smoothing"),
