@@ -147,15 +147,20 @@ def test_select_ties_few_reports_what_is_not_finite(tie_break, width):
 
 
 def _general(matcher):
-    """The matcher with its one-call small search declined (the general path), same state."""
+    """The matcher with its compiled tie selection declined (the general path: the raw search
+    and the torch tie rule), same state."""
     import copy
 
     general = copy.copy(matcher)
-    general._search_small = lambda *args, **kwargs: None
-    if hasattr(matcher, "_backend") and matcher._backend is not None:
-        general._backend = copy.copy(matcher._backend)
-        general._backend._search_small = lambda *args, **kwargs: None
+    general._kernel_keys = lambda: None
+    general._dense = lambda: False
     return general
+
+
+def _compiled(matcher) -> bool:
+    """Whether ``search`` takes a compiled tie selection: one compiled call over the packed keys
+    (the kernel's scan), or the backend's distances and the compiled selection."""
+    return matcher._kernel_keys() is not None or matcher._dense()
 
 
 SMALL_MATCHERS = {
@@ -165,7 +170,7 @@ SMALL_MATCHERS = {
     "faiss_flat_1_thread": lambda **kw: make_matcher("faiss_flat", n_threads=1, **kw),
     "cdist": lambda **kw: make_matcher("cdist", **kw),
 }
-"""Every exact CPU matcher with a one-call small search."""
+"""Every exact CPU matcher whose searches select ties in the compiled kernel."""
 
 
 def _keys(data: str, g: torch.Generator) -> torch.Tensor:
@@ -180,9 +185,9 @@ def _keys(data: str, g: torch.Generator) -> torch.Tensor:
 @pytest.mark.parametrize("tie_break", ["random", "index"])
 @pytest.mark.parametrize("data", ["continuous", "tied"])
 def test_small_searches_equal_the_general_path(name, tie_break, data):
-    """The one-call small search (kernel and cdist: every tie in C, the kernel's sums being
-    torch's; FAISS flat: its pairwise distances and the C tie selection) gives the general
-    path's results and leaves the generator in the same state, call after call."""
+    """The compiled tie selection (kernel, auto: one compiled call of the scan and every tie;
+    FAISS flat, cdist: their own distances and the C tie selection) gives the general path's
+    results and leaves the generator in the same state, call after call."""
     g = torch.Generator().manual_seed(3)
     keys = _keys(data, g)
     make = SMALL_MATCHERS[name]
@@ -198,19 +203,19 @@ def test_small_searches_equal_the_general_path(name, tie_break, data):
         if data == "tied" and step % 2:
             queries[0] = 0.0  # the "nothing sensed" query: hundreds of entries tied
         k = [1, 4, 10, 15, 40][step % 5]  # 40: past the sorted lists
-        taken += small._search_small(queries, k, torch.Generator().manual_seed(0), None, None) is not None
+        taken += _compiled(small)
         a = small.search(queries, k)
         b = general.search(queries, k)
         assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]), (name, step)
         assert torch.equal(small.generator.get_state(), general.generator.get_state())
-    assert taken > 0  # the small path did run
+    assert taken > 0  # the compiled path did run
 
 
 @pytest.mark.parametrize("name", sorted(SMALL_MATCHERS))
 @pytest.mark.parametrize("data", ["continuous", "tied"])
 def test_small_searches_of_some_rows_equal_the_whole_call(name, data):
-    """With a call's seeds and row numbers (how the generic lazy-Q path searches a few similar
-    sets), the small search gives those rows of the whole call and draws nothing."""
+    """With a call's seeds and row numbers (how a consumer searches a few rows of a call), the
+    compiled path gives those rows of the whole call and draws nothing."""
     g = torch.Generator().manual_seed(4)
     keys = _keys(data, g)
     matcher = SMALL_MATCHERS[name](seed=1)
@@ -220,22 +225,17 @@ def test_small_searches_of_some_rows_equal_the_whole_call(name, data):
     whole = _general(matcher).search(queries, 6, generator=torch.Generator().manual_seed(9))
     seeds = draw_tie_seeds(torch.Generator().manual_seed(9))
     rows = torch.tensor([11, 0, 7])
-    assert matcher._search_small(queries[rows], 6, None, seeds, rows) is not None
+    assert _compiled(matcher)
     part = matcher.search(queries[rows], 6, seeds=seeds, rows=rows)
     assert torch.equal(part[0], whole[0][rows]) and torch.equal(part[1], whole[1][rows])
     assert torch.equal(matcher.generator.get_state(), state)
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=(
-        "the cdist small call (the kernel's heap) pads a row whose every distance overflows with "
-        "-1, its general path (torch.cdist + the tie rule) returns indices at +inf")))
-    if name == "cdist" else name for name in sorted(SMALL_MATCHERS)])
+@pytest.mark.parametrize("name", sorted(SMALL_MATCHERS))
 @pytest.mark.parametrize("tie_break", ["random", "index"])
 def test_small_searches_of_overflowing_distances_equal_the_general_path(name, tie_break):
-    """Finite keys and queries whose L1 distances overflow to +inf: at the first key (FAISS
-    flat's small search declines, drawing nothing: the general path searches) or at others only
-    (selected like any tie at +inf, here at the k-th distance)."""
+    """Finite keys and queries whose L1 distances overflow to +inf: at the first key or at
+    others only (selected like any tie at +inf, here at the k-th distance)."""
     g = torch.Generator().manual_seed(8)
     keys = torch.rand(300, 8, generator=g)
     keys[1::3, :4] = 3e38  # keys 1, 4, 7, ...
@@ -283,27 +283,20 @@ def test_small_searches_refuse_bad_queries_like_the_general_path(name):
 
 
 @pytest.mark.parametrize("name", sorted(SMALL_MATCHERS))
-def test_small_searches_decline_what_the_general_path_must_see(name):
-    """Queries off the CPU, of another dtype or layout, and a k or rows the general path checks
-    go the general way (which raises, converts or searches)."""
-    matcher = SMALL_MATCHERS[name]()
-    matcher.add(torch.rand(50, 4))
-    queries = torch.rand(3, 4)
-    assert matcher._search_small(queries, 3, None, None, None) is not None
-    declined = [
-        (torch.zeros(3, 4, device="meta"), 3, None),
-        (queries.double(), 3, None),
-        (queries.t().contiguous().t(), 3, None),
-        (queries.numpy(), 3, None),
-        (queries, 0, None),
-        (queries, True, None),
-        (queries, 3.0, None),
-        (queries, 3, torch.arange(2)),
-        (queries, 3, torch.arange(3, device="meta")),
-    ]
-    for bad, k, rows in declined:
-        assert matcher._search_small(bad, k, None, (1, 2) if rows is not None else None, rows) is None
-    float_rows = matcher.search(queries, 3, seeds=(1, 2), rows=torch.arange(3).float())  # the general way
+def test_queries_are_validated_before_any_path(name):
+    """Queries of another dtype or layout, numpy queries and float row numbers are converted by
+    the validation every search starts with: the same results as the plain call, whatever path
+    then searches."""
+    g = torch.Generator().manual_seed(2)
+    keys, queries = torch.rand(50, 4, generator=g), torch.rand(3, 4, generator=g)
+    expected = None
+    for variant in (queries, queries.double(), queries.t().contiguous().t(), queries.numpy()):
+        matcher = SMALL_MATCHERS[name](seed=7)
+        matcher.add(keys)
+        found = matcher.search(variant, 3)
+        expected = found if expected is None else expected
+        assert torch.equal(found[0], expected[0]) and torch.equal(found[1], expected[1])
+    float_rows = matcher.search(queries, 3, seeds=(1, 2), rows=torch.arange(3).float())
     assert torch.equal(float_rows[1], matcher.search(queries, 3, seeds=(1, 2), rows=torch.arange(3))[1])
 
 
@@ -336,12 +329,11 @@ def test_cdist_dense_path_equals_its_torch_search(tie_break, data):
 
 def test_cdist_keeps_its_torch_search_for_p_other_than_1_and_tiny_blocks():
     """p != 1 searches by torch.cdist + topk (no kernel at all); blocks smaller than one query
-    row against every key keep the torch blocks too (the small call's kernel has no blocks)."""
+    row against every key keep the torch blocks too."""
     keys = torch.randint(0, 3, (60, 4)).float()
     for matcher in (CdistMatcher(p=2.0), CdistMatcher(p=0.5), CdistMatcher(max_block_bytes=200)):
         matcher.add(keys)
-        assert not matcher._dense()
-        assert (matcher._search_small(keys[:3], 4, None, None, None) is None) == (matcher.p != 1.0)
+        assert not matcher._dense() and matcher._kernel_keys() is None
         generator = torch.Generator().manual_seed(1)
         reference = search_with_ties(matcher._search_raw, keys[:5], 4, 60, tie_break="random",
                                      generator=torch.Generator().manual_seed(1))
@@ -354,14 +346,15 @@ def test_cdist_on_cuda_keeps_its_torch_search():
     keys = torch.randint(0, 3, (300, 8)).float()
     matcher = CdistMatcher(device="cuda")
     matcher.add(keys)
-    assert not matcher._dense() and matcher._search_small(keys[:2], 3, None, None, None) is None
+    assert not matcher._dense() and matcher._kernel_keys() is None
     distances, indices = matcher.search(keys[:2].cuda(), 3)
     assert distances.device.type == "cuda" and bool((distances == 0).all())
 
 
-def test_cdist_small_search_needs_torch_sums(monkeypatch):
-    """The cdist matcher's small call runs in the kernel only where the kernel's sums are
-    torch.cdist's; a torch summing otherwise is detected, and the call goes the general way."""
+def test_cdist_sums_as_kernels_detects_another_order(monkeypatch):
+    """torch.cdist sums each pair as the kernels do (the compiled lazy-Q engine then decides as
+    the cdist matcher's searches); a torch summing otherwise is detected. The cdist matcher
+    itself never scans with the kernel: torch computes its distances."""
     dims = (1, 3, 5, 16, 32, 34)
     monkeypatch.setattr(cdist_module, "_SUMS_AS_KERNELS", {})
     assert all(cdist_module.cdist_sums_as_kernels(dim) for dim in dims)  # this torch: one loop per pair
@@ -375,4 +368,4 @@ def test_cdist_small_search_needs_torch_sums(monkeypatch):
     assert not any(cdist_module.cdist_sums_as_kernels(dim) for dim in (5, 16, 32, 34))  # (D <= 4: the same order)
     matcher = CdistMatcher()
     matcher.add(torch.rand(50, 16))
-    assert matcher._search_small(torch.rand(2, 16), 3, None, None, None) is None
+    assert matcher._kernel_keys() is None and matcher._dense()

@@ -117,11 +117,17 @@ class AutoMatcher(Matcher):
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
         return self._backend._search_raw(queries, k)
 
-    def _search_small(self, queries, k, generator, seeds, rows):
-        """The backend's one-call small search, with this matcher's generator (same tie rule)."""
-        if self._backend is None:
-            return None
-        return self._backend._search_small(queries, k, self._generator if generator is None else generator, seeds, rows)
+    def _kernel_keys(self):
+        return None if self._backend is None else self._backend._kernel_keys()
+
+    def _dense(self) -> bool:
+        return self._backend is not None and self._backend._dense()
+
+    def _dense_rows(self) -> int:
+        return self._backend._dense_rows()
+
+    def _distances(self, queries: Tensor) -> Tensor:
+        return self._backend._distances(queries)
 
     def _reset(self) -> None:
         self._backend = None

@@ -166,6 +166,11 @@ _ROW_NUMBERS = torch.arange(256)
 """Row numbers 0, 1, ... of a call, shared (read only) by the small searches' tie selections."""
 
 
+SMALL_SEARCH_WORK = 1 << 22
+"""Below this many query-key-component terms (B N D) a search of the compiled L1 scan is one
+compiled call (:meth:`Matcher._kernel_keys`)."""
+
+
 def row_numbers(n_rows: int) -> Tensor:
     """(>= n_rows,) int64 CPU contiguous: 0, 1, ..., the rows' numbers of a call of ``n_rows``
     queries (a shared tensor, grown when needed; read it, never write it)."""
@@ -402,9 +407,6 @@ class Matcher(abc.ABC):
                 queries are not 2-D or on a device this torch cannot use (CUDA without CUDA),
                 D differs from the keys', or a value is not finite.
         """
-        small = self._search_small(queries, k, generator, seeds, rows)
-        if small is not None:
-            return small
         k = check_k(k)
         queries = as_matrix(queries, "queries", "B", self._dim)
         n_queries = queries.shape[0]
@@ -421,8 +423,17 @@ class Matcher(abc.ABC):
                 torch.full((n_queries, k), float("inf"), device=queries.device),
                 torch.full((n_queries, k), -1, dtype=torch.int64, device=queries.device),
             )
-        if queries.device.type == "cpu" and self._dense() and kernels.available():
-            return self._search_dense(queries, k, self._generator if generator is None else generator, seeds, rows)
+        generator = self._generator if generator is None else generator
+        if seeds is None and self.tie_break == "random":
+            seeds = draw_tie_seeds(generator)  # the call's one draw, whichever path searches
+        if queries.device.type == "cpu" and kernels.available():  # the compiled tie selection
+            packed = self._kernel_keys() if k <= kernels.SMALL_SEARCH_WIDTH else None
+            if packed is not None and n_queries * self._ntotal * self._dim < SMALL_SEARCH_WORK:
+                return kernels.search_ties(queries.contiguous(), packed[0], self._ntotal, k, packed[1],
+                                           self.tie_break, seeds, rows)
+            found = self._search_dense(queries, k, seeds, rows) if self._dense() else None
+            if found is not None:
+                return found
         with torch.no_grad():
             distances, indices = search_with_ties(
                 self.raw_search,
@@ -430,7 +441,7 @@ class Matcher(abc.ABC):
                 k,
                 self._ntotal,
                 tie_break=self.tie_break,
-                generator=self._generator if generator is None else generator,
+                generator=generator,
                 max_bytes=self.max_block_bytes,
                 seeds=seeds,
                 row_ids=rows,
@@ -594,10 +605,12 @@ class Matcher(abc.ABC):
         float32 finite); not implemented by default (:meth:`replace` then refuses)."""
         raise NotImplementedError(f"{type(self).__name__} cannot replace keys: {self.IMMUTABLE_REASON}")
 
-    def _search_small(self, queries: Any, k: int, generator: torch.Generator | None, seeds: TieSeeds | None,
-                      rows: Tensor | None) -> tuple[Tensor, Tensor] | None:
-        """A backend's whole :meth:`search` of a small call in one step, or None (the general
-        path). It must give the general path's results and errors; the default declines."""
+    def _kernel_keys(self) -> tuple[Tensor, Tensor | None] | None:
+        """The packed keys and block columns (:func:`~lazyq_torch.matchers.kernels.pack`,
+        :func:`~lazyq_torch.matchers.kernels.sparse_columns`) when this backend's raw search is
+        the compiled L1 scan of them: :meth:`search` then makes a small call in one compiled
+        call (:func:`~lazyq_torch.matchers.kernels.search_ties`, the same results). None (the
+        default) for every other engine."""
         return None
 
     DENSE_BLOCK = 2**20
@@ -620,23 +633,21 @@ class Matcher(abc.ABC):
         width k + 1 and re-searches of the rows tied at the k-th distance (the same results)."""
         raise NotImplementedError
 
-    def _search_dense(self, queries: Tensor, k: int, generator: torch.Generator, seeds: TieSeeds | None,
-                      rows: Tensor | None) -> tuple[Tensor, Tensor]:
-        """:meth:`search` by :meth:`_distances` blocks and the compiled tie selection."""
-        if self.tie_break == "random" and seeds is None:
-            seeds = draw_tie_seeds(generator)  # the call's one draw, as search_with_ties's
+    def _search_dense(self, queries: Tensor, k: int, seeds: TieSeeds | None,
+                      rows: Tensor | None) -> tuple[Tensor, Tensor] | None:
+        """:meth:`search` by :meth:`_distances` blocks and the compiled tie selection; None when
+        a distance overflowed to +inf (the general path then searches, with the same seeds)."""
         n_queries = queries.shape[0]
-        if rows is None:
-            rows = torch.arange(n_queries)
+        rows = torch.arange(n_queries) if rows is None else rows.cpu()
         block = self._dense_rows()
-        if n_queries <= block:  # one block (every per-step search)
-            return kernels.select_ties(self._distances(queries), k, self.tie_break, seeds, rows.cpu())
         out_d, out_i = [], []
         with torch.no_grad():
             for start in range(0, n_queries, block):
                 stop = min(n_queries, start + block)
                 distances = self._distances(queries[start:stop])
-                d, i = kernels.select_ties(distances, k, self.tie_break, seeds, rows[start:stop].cpu())
+                if not all_finite(distances):
+                    return None
+                d, i = kernels.select_ties(distances, k, self.tie_break, seeds, rows[start:stop])
                 out_d.append(d)
                 out_i.append(i)
         if len(out_d) == 1:

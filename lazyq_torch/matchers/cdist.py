@@ -3,7 +3,6 @@ the compiled CPU kernel of :mod:`lazyq_torch.matchers.kernels` (``kernel=True``)
 
 from __future__ import annotations
 
-from typing import Any
 
 import numpy as np
 import torch
@@ -12,7 +11,7 @@ from torch import Tensor
 from lazyq_torch import native
 from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_device_argument, joined
-from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES, TieSeeds, draw_tie_seeds
+from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 from lazyq_torch.native import torch_threads  # also importable from here (its former home)
 
 METRICS = {"l1": 1.0, "l2": 2.0}
@@ -25,10 +24,6 @@ def check_metric(metric: object, allowed: tuple[str, ...] = tuple(METRICS)) -> s
         raise ValueError(f"metric must be one of {list(allowed)}, got {metric!r}")
     return metric
 
-
-SMALL_SEARCH_WORK = 1 << 22
-"""Query-key-component triples below which a kernel search is one compiled call (the kernel's
-own one-thread limit)."""
 
 _SUMS_AS_KERNELS: dict[int, bool] = {}
 
@@ -81,9 +76,10 @@ class CdistMatcher(Matcher):
     On CPU for ``p = 1`` where the compiled kernels build, the distances are still
     ``torch.cdist``'s, but each row's k are selected by the compiled tie rule in one pass
     (:func:`~lazyq_torch.matchers.kernels.select_ties`, the same results as the top-k and
-    re-searches of tied rows), in blocks within ``max_block_bytes``; and a small call (a few
-    queries, k <= 15) is one compiled call of the kernel, whose sums are torch's bit for bit
-    (:func:`cdist_sums_as_kernels`). Other ``p`` and accelerators keep ``torch.cdist`` + ``topk``.
+    re-searches of tied rows), in blocks within ``max_block_bytes``. Other ``p`` and
+    accelerators keep ``torch.cdist`` + ``topk``. (Its sums are the kernels' bit for bit,
+    :func:`cdist_sums_as_kernels`: the compiled lazy-Q engine, which the lazy policy uses for
+    delegating matchers, then decides as this matcher's searches do.)
 
     With ``kernel=True``, on CPU and for ``p = 1``, searches run in the compiled kernel of
     :mod:`lazyq_torch.matchers.kernels` instead: distances and running top-k selection fused
@@ -154,8 +150,6 @@ class CdistMatcher(Matcher):
         self._chunks: list[Tensor] = []
         self._packed: Tensor | None = None
         self._columns: Tensor | None = None  # kernels.sparse_columns of _packed
-        self._small: tuple | None = None  # _search_small's (packed, columns), or (None, None)
-        self._seed_buffer = torch.empty(2, dtype=torch.int64)
         self._owned: Tensor | None = None  # the joined keys once copied by replace (never the caller's)
 
     @property
@@ -190,11 +184,11 @@ class CdistMatcher(Matcher):
         if self.device is None:
             self.device = keys.device
         self._chunks.append(keys.to(self.device).contiguous())
-        self._packed = self._small = None
+        self._packed = None
 
     def _reset(self) -> None:
         self._chunks = []
-        self._packed = self._small = self._owned = None
+        self._packed = self._owned = None
 
     def stored_keys(self) -> Tensor:
         return self.keys
@@ -205,7 +199,7 @@ class CdistMatcher(Matcher):
         keep[ids] = False
         self._chunks = [keys[keep.to(keys.device)].contiguous()]
         self._owned = self._chunks[0]
-        self._packed = self._columns = self._small = None  # packed again at the next search that needs them
+        self._packed = self._columns = None  # packed again at the next search that needs them
 
     def replace_keys(self, ids: Tensor, keys: Tensor) -> None:
         stored = self.keys
@@ -226,7 +220,6 @@ class CdistMatcher(Matcher):
         # (kernels._dense_topk) is keyed by the packed tensor's identity and must not take these
         # keys for the old ones.
         self._packed = packed.view(packed.shape)
-        self._small = None
 
     def _describe(self) -> str:
         return f"p={self.p}, device={str(self.device) if self.device is not None else None!r}, "
@@ -258,39 +251,9 @@ class CdistMatcher(Matcher):
         with torch_threads(self.n_threads):
             return torch.cdist(queries, self.keys, p=1.0, compute_mode="donot_use_mm_for_euclid_dist")
 
-    def _search_small(self, queries: Any, k: int, generator: torch.Generator | None, seeds: TieSeeds | None,
-                      rows: Tensor | None) -> tuple[Tensor, Tensor] | None:
-        """A per-step search (CPU float32 queries, few of them, k <= 15) as one compiled call
-        (:func:`~lazyq_torch.matchers.kernels.search_ties`: the same results as the general
-        path, its checks included); None where it does not apply. With ``kernel=False`` only
-        where the kernels' sums are torch's (:func:`cdist_sums_as_kernels`): the call then
-        computes the torch search's distances bit for bit."""
-        if not (type(queries) is Tensor and type(k) is int and 1 <= k <= kernels.SMALL_SEARCH_WIDTH
-                and queries.dtype == torch.float32 and queries.ndim == 2):
-            return None
-        small = self._small
-        if small is None:  # the packed keys, once per set of keys (None: the kernel is not used)
-            fused = self.uses_kernel or (self._on_cpu_l1() and self._dim is not None
-                                         and cdist_sums_as_kernels(self._dim))
-            small = self._small = (self._packed_keys() if fused and self._ntotal else (None, None))
-        packed, columns = small
-        n_queries = queries.shape[0]
-        if (packed is None or queries.device.type != "cpu" or queries.shape[1] != self._dim or not n_queries
-                or n_queries * self._ntotal * self._dim >= SMALL_SEARCH_WORK or not queries.is_contiguous()
-                or (rows is not None and (type(rows) is not Tensor or rows.shape != (n_queries,)
-                                          or rows.device.type != "cpu"))
-                or not kernels.available()):
-            return None
-        if seeds is None and self.tie_break == "random":
-            # the call's one draw, made by the kernel only once the queries are known finite (the
-            # general path refuses before its draw: so does this one)
-            generator = self._generator if generator is None else generator
-            buffer = self._seed_buffer
-            seeds = lambda: draw_tie_seeds(generator, buffer)  # noqa: E731
-        found = kernels.search_ties(queries, packed, self._ntotal, k, columns, self.tie_break, seeds, rows)
-        if found is None:
-            raise ValueError(f"queries of shape {tuple(queries.shape)} contain NaN or infinite values")
-        return found
+    def _kernel_keys(self) -> tuple[Tensor, Tensor | None] | None:
+        """The packed keys where the compiled kernel is this matcher's engine (``kernel=True``)."""
+        return self._packed_keys() if self.uses_kernel and self._ntotal else None
 
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
         keys = self.keys

@@ -16,8 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_centroids, row_numbers
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_centroids
 from lazyq_torch.matchers.cdist import check_metric
 
 
@@ -102,7 +101,6 @@ class FaissFlatMatcher(_FaissMatcher):
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
         self.metric = check_metric(metric)
         self._keys: np.ndarray | None = None  # a numpy view of the index's key storage
-        self._stored_pointer: Any = None  # its SWIG pointer
 
     @property
     def capabilities(self) -> MatcherCapabilities:
@@ -122,7 +120,7 @@ class FaissFlatMatcher(_FaissMatcher):
     def remove_keys(self, ids: Tensor) -> None:
         with faiss_threads(self.n_threads):
             removed = self._index.remove_ids(np.ascontiguousarray(ids.numpy()))
-        self._keys = self._stored_pointer = None  # the storage was compacted (and may have moved)
+        self._keys = None  # the storage was compacted (and may have moved)
         if removed != ids.numel():  # pragma: no cover - FAISS removes every id in [0, ntotal)
             raise RuntimeError(f"FAISS removed {removed} of {ids.numel()} keys")
 
@@ -143,82 +141,11 @@ class FaissFlatMatcher(_FaissMatcher):
             self._index = self._faiss.IndexFlat(int(keys.shape[1]), metric)
         with faiss_threads(self.n_threads):
             self._index.add(_to_numpy(keys))
-        self._keys = self._stored_pointer = None  # the index's storage may have moved
+        self._keys = None  # the index's storage may have moved
 
     def _reset(self) -> None:
         super()._reset()
-        self._keys = self._stored_pointer = None
-
-    def _search_small(self, queries, k, generator, seeds, rows):
-        """A search of one dense block (B N <= :attr:`DENSE_BLOCK` distances: every per-step
-        search, and the rows a consumer asks for with ``rows``) in
-        a few direct calls: FAISS's pairwise L1 distances (:meth:`_distances`'s) into a kept
-        buffer, then the compiled tie selection of a few rows (C ``lq_select_ties_few``: the
-        rows whose result does not depend on the tie keys before the call's seed draw, the
-        others after it, so that a query refused for a non-finite distance draws nothing).
-        Exactly the general path's dense search of one block, without its Python steps; None
-        where it does not apply (the general path then checks, raises or searches)."""
-        if not (self.metric == "l1" and type(queries) is Tensor and type(k) is int and 1 <= k <= self._ntotal
-                and queries.dtype == torch.float32 and queries.ndim == 2 and queries.is_cpu
-                and queries.shape[1] == self._dim and queries.is_contiguous() and not queries.requires_grad
-                and not queries.is_neg()):
-            return None
-        n_queries, n_keys = queries.shape[0], self._ntotal
-        size = n_queries * n_keys
-        if not 0 < size <= self.DENSE_BLOCK:
-            return None
-        if rows is None:
-            rows = row_numbers(n_queries)
-        elif not (type(rows) is Tensor and rows.shape == (n_queries,) and rows.dtype == torch.int64 and rows.is_cpu
-                  and rows.is_contiguous()):
-            return None
-        lib = kernels.library()
-        if lib is None:
-            return None
-        faiss = self._faiss
-        # The distance buffer and the seed buffer, kept between calls (taken out while in use:
-        # dict.pop is atomic, so a search in another thread allocates its own instead of sharing).
-        scratch = self.__dict__.pop("_scratch", None)
-        if scratch is None or scratch[0].shape[0] < size:
-            buffer = np.empty(max(size, 4096), np.float32)
-            seed_buffer = torch.empty(2, dtype=torch.int64)
-            scratch = (buffer, faiss.swig_ptr(buffer), torch.from_numpy(buffer).data_ptr(), seed_buffer,
-                       seed_buffer.data_ptr(), seed_buffer.numpy())
-        buffer, pointer, address, seed_buffer, seed_address, seed_values = scratch
-        keys = self._stored_pointer
-        if keys is None:
-            keys = self._stored_pointer = faiss.swig_ptr(self._stored_keys())
-        queries_pointer = faiss.cast_integer_to_float_ptr(queries.data_ptr())
-        if self.n_threads is None:
-            faiss.pairwise_extra_distances(self._dim, n_queries, queries_pointer, n_keys, keys, faiss.METRIC_L1, 0,
-                                           pointer)
-        else:
-            with faiss_threads(self.n_threads):
-                faiss.pairwise_extra_distances(self._dim, n_queries, queries_pointer, n_keys, keys, faiss.METRIC_L1,
-                                               0, pointer)
-        out_d = torch.from_numpy(np.empty((n_queries, k), np.float32))  # numpy's: cheaper than torch.empty
-        out_i = torch.from_numpy(np.empty((n_queries, k), np.int64))
-        out_d_address, out_i_address, rows_address = out_d.data_ptr(), out_i.data_ptr(), rows.data_ptr()
-        select = lib.lq_select_ties_few
-        if self.tie_break != "random":
-            status = select(address, n_queries, n_keys, k, 0, None, rows_address, out_d_address, out_i_address)
-        elif seeds is not None:
-            seed_values[0], seed_values[1] = seeds
-            status = select(address, n_queries, n_keys, k, 3, seed_address, rows_address, out_d_address,
-                            out_i_address)
-        else:
-            status = select(address, n_queries, n_keys, k, 1, None, rows_address, out_d_address, out_i_address)
-            if status >= 0:  # the call's one draw (draw_tie_seeds's), then the rows that need its keys
-                seed_buffer.random_(0, 2**32, generator=self._generator if generator is None else generator)
-                if status:
-                    status = select(address, n_queries, n_keys, k, 2, seed_address, rows_address, out_d_address,
-                                    out_i_address)
-        self._scratch = scratch
-        if status < 0:
-            if status == -2:  # a query with a NaN or an infinity (or distances that overflowed)
-                return None  # the general path's message (or its search)
-            raise MemoryError("lazyq_torch kernel lq_select_ties_few could not allocate its work buffers")
-        return out_d, out_i
+        self._keys = None
 
     def _stored_keys(self) -> np.ndarray:
         """(N, D) a numpy view of the index's own key storage."""
