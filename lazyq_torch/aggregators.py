@@ -1,4 +1,4 @@
-"""Aggregators: reduce the utilities of a similar set to one bound (DESIGN §4, step 3).
+"""Aggregators: reduce the utilities of a similar set to one bound (docs/design.md §4, step 3).
 
 ``Aggregator("min")`` is the paper's Pessimistic Algorithm (the lower bound of the utilities of
 the k most similar situation-action pairs); ``"mean"`` and ``"max"`` are for ablations. The
@@ -74,15 +74,15 @@ class Aggregator(nn.Module):
         where a row has no valid entry (see the module docstring).
 
     Raises:
-        ValueError: unknown reduction name; in ``forward``, values without a k axis, ``valid``
-            of another shape or not bool, or a callable returning the wrong shape.
+        ValueError: a reduction that is neither a known name nor a callable; in ``forward``, values
+            without a k axis, ``valid`` of another shape or not bool, or a callable returning the wrong shape.
     """
 
     def __init__(self, reduction: str | Reduction = "min") -> None:
         super().__init__()
         if isinstance(reduction, str):
             if reduction not in _REDUCTIONS:
-                raise ValueError(f"unknown reduction {reduction!r}; expected one of {REDUCTIONS} or a callable")
+                raise ValueError(f"reduction must be one of {REDUCTIONS} or a callable, got {reduction!r}")
             self.name = reduction
             self.reduction = _REDUCTIONS[reduction]
         elif callable(reduction):

@@ -1,4 +1,4 @@
-"""A-CMOMMT (Parker & Touzet 2000) as far as a robot that only senses can run it (DESIGN.md section 6).
+"""A-CMOMMT (Parker & Touzet 2000) as far as a robot that only senses can run it (docs/design.md §6).
 
 The move direction is a weighted sum of force vectors: attractive/repulsive unit vectors to
 sensed targets with the piecewise-linear magnitude of A-CMOMMT's local control, and repulsive
@@ -9,6 +9,7 @@ is all a robot can estimate). With nothing sensed the robot wanders.
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import torch
@@ -16,7 +17,7 @@ import torch
 from lazyq_torch.checks import check_device
 from lazyq_torch.policies import baseline_kernels
 from lazyq_torch.policies.base import Policy, heading_action
-from lazyq_torch.policies.random import RandomPolicy
+from lazyq_torch.policies.random import wandering
 from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
 
 
@@ -68,22 +69,26 @@ class ACMOMMTPolicy(Policy):
         shared_target_weight: float = 0.1,
         wander_p_change: float = 0.05,
     ) -> None:
-        if not (0.0 < target_repel_until < target_full_from <= 1.0):
-            raise ValueError(
-                "need 0 < target_repel_until < target_full_from <= 1, got "
-                f"{target_repel_until}, {target_full_from}"
-            )
-        if not (0.0 <= robot_full_until < robot_zero_at):
-            raise ValueError(f"need 0 <= robot_full_until < robot_zero_at, got {robot_full_until}, {robot_zero_at}")
-        if robot_weight < 0 or not (0.0 <= shared_target_weight <= 1.0):
-            raise ValueError("robot_weight must be >= 0 and shared_target_weight in [0, 1]")
+        for name, value in (("target_repel_until", target_repel_until), ("target_full_from", target_full_from)):
+            if not (0.0 < value <= 1.0):
+                raise ValueError(f"{name} must be in (0, 1] (a fraction of the sensor range), got {value}")
+        if not target_repel_until < target_full_from:
+            raise ValueError(f"target_repel_until={target_repel_until} must be < target_full_from={target_full_from}")
+        if not (0.0 <= robot_full_until):
+            raise ValueError(f"robot_full_until must be >= 0, got {robot_full_until}")
+        if not robot_full_until < robot_zero_at:
+            raise ValueError(f"robot_zero_at={robot_zero_at} must be > robot_full_until={robot_full_until}")
+        if not (robot_weight >= 0 and math.isfinite(robot_weight)):
+            raise ValueError(f"robot_weight must be a finite number >= 0, got {robot_weight}")
+        if not (0.0 <= shared_target_weight <= 1.0):
+            raise ValueError(f"shared_target_weight must be in [0, 1], got {shared_target_weight}")
         self.target_repel_until = float(target_repel_until)
         self.target_full_from = float(target_full_from)
         self.robot_full_until = float(robot_full_until)
         self.robot_zero_at = float(robot_zero_at)
         self.robot_weight = float(robot_weight)
         self.shared_target_weight = float(shared_target_weight)
-        self.wander = RandomPolicy(p_change=wander_p_change, stream=STREAM_POLICY_BASE + 2)
+        self.wander = wandering(wander_p_change, STREAM_POLICY_BASE + 2)
         self._kernel_params: tuple[tuple, Optional[torch.Tensor]] = ((), None)
 
     def __repr__(self) -> str:

@@ -9,7 +9,7 @@ import torch
 from lazyq_torch.checks import check_device
 from lazyq_torch.policies import baseline_kernels
 from lazyq_torch.policies.base import Policy, heading_action
-from lazyq_torch.policies.random import RandomPolicy
+from lazyq_torch.policies.random import RandomPolicy, wandering
 from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
 
 
@@ -28,7 +28,7 @@ class CenterOfGravityPolicy(Policy):
     requires_sim = True
 
     def __init__(self, wander_p_change: float = 0.05) -> None:
-        self.wander = RandomPolicy(p_change=wander_p_change, stream=STREAM_POLICY_BASE + 1)
+        self.wander = wandering(wander_p_change, STREAM_POLICY_BASE + 1)
 
     def __repr__(self) -> str:
         return f"CenterOfGravityPolicy(wander_p_change={self.wander.p_change})"

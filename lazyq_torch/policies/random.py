@@ -1,4 +1,4 @@
-"""The random exploration policy of DESIGN.md section 3 (paper sections 4 and 6.2)."""
+"""The random exploration policy of docs/design.md §3 (paper sections 4 and 6.2)."""
 
 from __future__ import annotations
 
@@ -107,3 +107,12 @@ class RandomPolicy(Policy):
             held = torch.where(change[..., None], fresh, self._held)
         self._hold(held, sim)
         return held
+
+
+def wandering(wander_p_change: float, stream: int) -> RandomPolicy:
+    """The wandering fallback of a hand-written policy: a :class:`RandomPolicy` on its own stream,
+    whose range error names ``wander_p_change`` (the argument of the policy that wanders)."""
+    try:
+        return RandomPolicy(p_change=wander_p_change, stream=stream)
+    except ValueError as err:
+        raise ValueError(f"wander_{err}") from None
