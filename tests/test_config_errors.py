@@ -1,4 +1,4 @@
-"""Every bad value, one line (issue 15): sizes that cannot fit, memory files and their use, seeds,
+"""Every bad value, one line: sizes that cannot fit, memory files and their use, seeds,
 devices, CUDA tensors without CUDA, K / k larger than the memory, a huge k."""
 
 from __future__ import annotations
@@ -141,7 +141,8 @@ def test_memory_path_with_fig11_names_where_its_memories_come_from(memory_file):
     refused("experiment=fig11", f"memory.path={memory_file}", match=r"experiment\.memories\.<name>\.path")
 
 
-@pytest.mark.parametrize("overrides", [["policy=lazy_q"], ["experiment=fig9"], ["experiment=fig3"],
+@pytest.mark.parametrize("overrides", [["policy=lazy_q"], ["experiment=fig9", "experiment.memory_sizes=[10,40]"],
+                                       ["experiment=fig3", "experiment.memory_size=40"],
                                        ["experiment=fig2", "policy=lazy_dyna"]])
 def test_memory_path_with_a_job_that_uses_the_memory_is_accepted(memory_file, overrides):
     validate(composed(*overrides, f"memory.path={memory_file}"))

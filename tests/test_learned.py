@@ -15,7 +15,7 @@ from hydra.utils import instantiate
 from lazyq_torch import native
 from lazyq_torch.aggregators import Aggregator
 from lazyq_torch.app import CONFIG_DIR
-from lazyq_torch.config import RULES, ConfigError, validate
+from lazyq_torch.config import ConfigError, validate
 from lazyq_torch.lazy import kernel as decision_kernel
 from lazyq_torch.lazy import learned
 from lazyq_torch.lazy.learned import EMBEDDINGS, OBJECTIVES, QUANTUM, SCALES, LearnedEmbedding, embed_memory
@@ -255,10 +255,14 @@ def test_every_learned_config_is_in_the_beyond_study():
         assert cfg.experiment.variants[name].situation_transform._target_.endswith("LearnedEmbedding")
 
 
-def test_config_rules_list_the_options_of_the_code():
-    assert set(RULES["embedding"].choices) == set(EMBEDDINGS)
-    assert set(RULES["objective"].choices) == set(OBJECTIVES)
-    assert set(RULES["scale"].choices) == set(SCALES)
+@pytest.mark.parametrize("key, options", [("embedding", EMBEDDINGS), ("objective", OBJECTIVES), ("scale", SCALES)])
+def test_the_config_accepts_every_option_of_the_code(key, options):
+    """The config keeps no list of its own: LearnedEmbedding checks its options, every one is accepted."""
+    for value in options:
+        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+            cfg = compose(config_name="config",
+                          overrides=["policy=lazy_learned", f"policy.situation_transform.{key}={value}"])
+        validate(cfg)
 
 
 @pytest.mark.parametrize("override, key", [
