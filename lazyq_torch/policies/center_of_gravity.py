@@ -9,7 +9,7 @@ import torch
 from lazyq_torch.checks import check_device
 from lazyq_torch.policies import baseline_kernels
 from lazyq_torch.policies.base import Policy, heading_action
-from lazyq_torch.policies.random import RandomPolicy, wandering
+from lazyq_torch.policies.random import wandering
 from lazyq_torch.sim.cmommt import CMOMMT, STREAM_POLICY_BASE
 
 
