@@ -97,6 +97,84 @@ def test_a_cuda_index_beyond_the_gpus_is_refused():
     refused(f"device=cuda:{torch.cuda.device_count()}", match="is not allowed: must be cpu or cuda:0")
 
 
+# ------------------------------------------------------------------------------ every option's range, by its owner
+EVERY_RANGE = [
+    (("seed=-1",), "seed"),
+    (("n_threads=0",), "n_threads"),
+    (("sim.n_envs=0",), "sim.n_envs"),
+    (("sim.n_robots=0",), "sim.n_robots"),
+    (("sim.n_targets=-1",), "sim.n_targets"),
+    (("sim.n_sectors=0",), "sim.n_sectors"),
+    (("sim.arena_radius=0",), "sim.arena_radius"),
+    (("sim.sensor_range=-1",), "sim.sensor_range"),
+    (("sim.robot_max_speed=-1",), "sim.robot_max_speed"),
+    (("sim.target_max_speed=-1",), "sim.target_max_speed"),
+    (("sim.p_turn=2",), "sim.p_turn"),
+    (("policy.p_change=-0.1",), "policy.p_change"),
+    (("policy=center_of_gravity", "policy.wander_p_change=2"), "policy.wander_p_change"),
+    (("sim.static_targets=3",), "sim.static_targets"),
+    (("sim.allow_fast_targets=3",), "sim.allow_fast_targets"),
+    (("tensorboard=3",), "tensorboard"),
+    (("derive_seed=3",), "derive_seed"),
+    (("progress=sometimes",), "progress"),
+    (("experiment.n_steps=0",), "experiment.n_steps"),
+    (("experiment.n_runs=0",), "experiment.n_runs"),
+    (("experiment=fig9", "experiment.n_runs_lazy=0"), "experiment.n_runs_lazy"),
+    (("policy=lazy_q", "policy.n_candidates=0"), "policy.n_candidates"),
+    (("policy=lazy_q", "policy.set_size=0"), "policy.set_size"),
+    (("policy=lazy_q", "policy.action_weight=-1"), "policy.action_weight"),
+    (("policy=lazy_q", "policy.situation_dim=0"), "policy.situation_dim"),
+    (("matcher=faiss_ivf", "matcher.nlist=0"), "matcher.nlist"),
+    (("matcher=kernel_ivf", "matcher.nprobe=0"), "matcher.nprobe"),
+    (("aggregator.reduction=median",), "aggregator.reduction"),
+    (("experiment=fig9", "experiment.memory_sizes=[0]"), "experiment.memory_sizes[0]"),
+    (("experiment=fig3", "experiment.set_sizes=[0]"), "experiment.set_sizes[0]"),
+    (("experiment=fig3", "experiment.memory_size=0"), "experiment.memory_size"),
+    (("experiment=fig6_8", "experiment.robots=[0]"), "experiment.robots[0]"),
+    (("experiment=fig6_8", "experiment.radii=[0]"), "experiment.radii[0]"),
+    (("memory.n_targets_min=-1",), "memory.n_targets_min"),
+    (("memory.n_targets_max=-1",), "memory.n_targets_max"),
+    (("memory.n_targets_min=30",), "memory.n_targets_min"),
+    (("memory.n_steps=0",), "memory.n_steps"),
+    (("memory.sim.arena_radius=0",), "memory.sim.arena_radius"),
+    (("memory.policy.p_change=2",), "memory.policy.p_change"),
+    (("policy=acmommt", "policy.target_repel_until=0"), "policy.target_repel_until"),
+    (("policy=acmommt", "policy.target_full_from=1.5"), "policy.target_full_from"),
+    (("policy=acmommt", "policy.target_repel_until=0.7"), "policy.target_repel_until"),
+    (("policy=acmommt", "policy.robot_full_until=-1"), "policy.robot_full_until"),
+    (("policy=acmommt", "policy.robot_zero_at=0.5"), "policy.robot_zero_at"),
+    (("policy=acmommt", "policy.robot_weight=-1"), "policy.robot_weight"),
+    (("policy=acmommt", "policy.shared_target_weight=2"), "policy.shared_target_weight"),
+    (("experiment.policies.acmommt.wander_p_change=-1",), "experiment.policies.acmommt.wander_p_change"),
+    (("policy=lazy_count", "policy.utility=reward"), "policy.utility"),
+    (("policy=lazy_dyna", "policy.discount=1.0"), "policy.discount"),
+    (("policy=lazy_dyna", "policy.n_sweeps=-1"), "policy.n_sweeps"),
+    (("policy=lazy_grid", "policy.candidates=all"), "policy.candidates"),
+    (("policy=lazy_tiebreak", "policy.secondary=max"), "policy.secondary"),
+    (("policy=lazy_advantage", "policy.baseline=state"), "policy.baseline"),
+    (("policy=lazy_advantage", "policy.baseline_size=0"), "policy.baseline_size"),
+    (("policy=lazy_coherence", "policy.set_size_rule=auto"), "policy.set_size_rule"),
+    (("policy=lazy_smooth", "policy.ring_smoothing=-1"), "policy.ring_smoothing"),
+    (("policy=lazy_learned", "policy.situation_transform.hidden_dim=0"), "policy.situation_transform.hidden_dim"),
+    (("policy=lazy_learned", "policy.situation_transform.batch_size=0"), "policy.situation_transform.batch_size"),
+    (("policy=lazy_learned", "policy.situation_transform.max_train_entries=1"),
+     "policy.situation_transform.max_train_entries"),
+    (("policy=lazy_learned", "policy.situation_transform.weight_decay=-1"), "policy.situation_transform.weight_decay"),
+    (("experiment=beyond", "experiment.fig9.n_runs_baselines=0"), "experiment.fig9.n_runs_baselines"),
+    (("experiment=beyond", "experiment.fig9.memory_size=0"), "experiment.fig9.memory_size"),
+    (("experiment=beyond", "experiment.variants.lazy_dyna.discount=2"), "experiment.variants.lazy_dyna.discount"),
+    (("experiment=fig11", "experiment.policies.collective.set_size=0"), "experiment.policies.collective.set_size"),
+    (("experiment=fig11", "experiment.memories.collective.n_steps=0"), "experiment.memories.collective.n_steps"),
+]
+"""One bad value of every option with a range, and the full key its refusal must start with."""
+
+
+@pytest.mark.parametrize("overrides, key", EVERY_RANGE, ids=[" ".join(o) for o, _ in EVERY_RANGE])
+def test_every_range_is_refused_by_its_owner_naming_the_full_key(overrides, key):
+    with pytest.raises(ConfigError, match="^" + re.escape(key + "=") + ".* is not allowed: "):
+        validate(composed(*overrides))
+
+
 # ------------------------------------------------------------------------------ memory.path
 def test_a_missing_memory_file_is_one_line_and_exit_2(tmp_path):
     missing = tmp_path / "nonexistent.safetensors"
