@@ -1,4 +1,4 @@
-"""Batched CMOMMT world (DESIGN.md section 2; paper section 3).
+"""Batched CMOMMT world (docs/design.md §2; paper section 3).
 
 E environments x R robots x M targets, every quantity one tensor with the leading
 environment dimension, no Python loop over environments, robots or targets.
@@ -165,7 +165,7 @@ class CMOMMT:
         if not allow_fast_targets and target_max_speed > float(self.robot_max_speed.min()):
             raise ValueError(
                 f"target_max_speed={target_max_speed} must be <= robot_max_speed="
-                f"{float(self.robot_max_speed.min())} (targets slower than robots, paper section 3);"
+                f"{float(self.robot_max_speed.min()):.6g} (targets slower than robots, paper section 3);"
                 " pass allow_fast_targets=True to lift this"
             )
         if not (0.0 <= p_turn <= 1.0):
