@@ -132,7 +132,7 @@ class Aggregator(nn.Module):
         names = REDUCTIONS + WEIGHTED_REDUCTIONS
         if isinstance(reduction, str):
             if reduction not in names:
-                raise ValueError(f"unknown reduction {reduction!r}; expected one of {names} or a callable")
+                raise ValueError(f"reduction must be one of {names} or a callable, got {reduction!r}")
             if needs_distances is not None and bool(needs_distances) != (reduction in WEIGHTED_REDUCTIONS):
                 raise ValueError(f"needs_distances must be None or {reduction in WEIGHTED_REDUCTIONS} for the "
                                  f"{reduction!r} reduction, got {needs_distances!r}")

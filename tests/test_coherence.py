@@ -199,7 +199,7 @@ def test_incoherent_agrees_with_analytic_within_sampling_error(explored_memory):
     assert min(n_class.values()) > 100  # an informative memory
     measured = coherence(memory, set_sizes=sizes, incoherent=True, seed=11)
     analytic = incoherent_analytic(fractions["positive"], fractions["null"], fractions["negative"], sizes)
-    n_pos, n_null, n_neg = n_class["positive"], n_class["null"], n_class["negative"]
+    n_pos, n_null = n_class["positive"], n_class["null"]
     for index, k in enumerate(sizes):
         # Expected fraction of all-positive sets and of sets without a negative.
         all_pos = n_pos / n * ((n_pos - 1) / (n - 1)) ** (k - 1)

@@ -256,7 +256,7 @@ def test_kernel_mean_order_equals_the_torch_comparator(aggregation):
     few utility levels (most bounds tie) and non-integer values (means summed in set order)."""
     from lazyq_torch.lazy.kernel import LazyKernel
     from lazyq_torch.lazy.rule import Sets, compare
-    from lazyq_torch.aggregators import Aggregator, masked_min
+    from lazyq_torch.aggregators import Aggregator
     from lazyq_torch.testing import sensor_situations
 
     generator = torch.Generator().manual_seed(7)
