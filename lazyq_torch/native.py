@@ -16,8 +16,9 @@ files in its own ``csrc`` folder and declares its :class:`Library`:
 What they share (the vector type and its operations, the top-w heaps and sorted lists, the
 32-bit mix) is ``lazyq_torch/csrc/lazyq_simd.h``, on every library's include path.
 
-A library is compiled once per machine with ``cc -O3 -march=native`` (``$LAZYQ_MARCH`` replaces
-``native``, ``$LAZYQ_CFLAGS`` adds flags: :func:`build_flags`) into a cache directory
+A library is compiled once per machine with ``cc -O3 -march=native`` (plus ``-mno-avx512f`` on
+AVX-512 CPUs; ``$LAZYQ_MARCH`` replaces ``native``, ``$LAZYQ_CFLAGS`` adds flags: :func:`build_flags`)
+into a cache directory
 (``$LAZYQ_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/lazyq_torch`` or ``~/.cache/lazyq_torch``, else
 a private temporary directory: :func:`cache_dirs`), loaded only from a directory and a file of
 this user's that nobody else may write, with :mod:`ctypes`, which releases the GIL during a
@@ -28,9 +29,9 @@ a compiler.
 Where no compiler works, or with ``LAZYQ_KERNELS=0`` in the environment, or after
 :func:`set_enabled(False) <set_enabled>`, every :meth:`Library.get` returns None and every
 caller uses its torch path. The arithmetic is IEEE float32 in a fixed order (see
-:mod:`lazyq_torch.matchers.kernels`) on every SIMD path the preprocessor picks (AVX-512, AVX2,
-GCC/clang vector extensions, which become NEON on ARM, or scalar: ``lq_simd_path()`` in every
-library says which), so the kernels' results are the same bit for bit whatever the build
+:mod:`lazyq_torch.matchers.kernels`) on every SIMD path the preprocessor picks (AVX2, GCC/clang
+vector extensions, which become SSE2 on plain x86-64 and NEON on ARM, or scalar: ``lq_simd_path()``
+in every library says which), so the kernels' results are the same bit for bit whatever the build
 (``tests/test_portability.py``).
 """
 
@@ -182,13 +183,19 @@ def build_flags() -> list[str]:
     """The compiler flags of every library: ``-O3 -march=$LAZYQ_MARCH`` (default ``native``) and
     ``$LAZYQ_CFLAGS`` appended.
 
-    ``LAZYQ_MARCH=x86-64-v3`` builds the AVX2 code a CPU without AVX-512 runs (to measure it on
-    any x86-64 machine), ``x86-64`` the SSE2 baseline; both are in the cache key, so each setting
-    has its own libraries. The arithmetic does not depend on them (``-fno-fast-math
-    -ffp-contract=off``): every setting gives the same results bit for bit.
+    ``native`` on a CPU with AVX-512 adds ``-mno-avx512f``: the kernels have no AVX-512 code
+    (an AVX-512 path they had was measured slower on such a CPU than their AVX2 one), so the
+    loader builds the AVX2 path there too, tuned for the CPU, and the compiler adds no AVX-512
+    code of its own. ``LAZYQ_MARCH`` forces any other build: ``x86-64-v4`` (AVX-512 allowed),
+    ``x86-64-v3`` (the AVX2 code of a CPU without AVX-512, to measure it on any x86-64 machine),
+    ``x86-64`` (the SSE2 baseline); every setting is in the cache key, so each has its own
+    libraries. The arithmetic does not depend on them (``-fno-fast-math -ffp-contract=off``):
+    every setting gives the same results bit for bit.
     """
     march = os.environ.get("LAZYQ_MARCH", "").strip() or "native"
-    return [*_FLAGS_BASE, f"-march={march}", *shlex.split(os.environ.get("LAZYQ_CFLAGS", ""))]
+    avx512 = march == "native" and "avx512f" in _cpu_signature().split()
+    return [*_FLAGS_BASE, f"-march={march}", *(["-mno-avx512f"] if avx512 else []),
+            *shlex.split(os.environ.get("LAZYQ_CFLAGS", ""))]
 
 
 _FLAGS_BASE = ["-O3", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]

@@ -1,12 +1,14 @@
 """The compiled kernels on every SIMD path (``lazyq_torch/csrc/lazyq_simd.h``): the same results
 bit for bit, and C sources that compile for other machines.
 
-* Each build setting (``LAZYQ_MARCH`` native, x86-64-v3, x86-64; x86-64 with
-  ``-DLQ_FORCE_SCALAR``) builds every library in its own cache directory, in a subprocess, and
-  runs a fixed workload: exact kNN searches with ties (sorted lists, heaps, dense selections,
-  sparse and dense keys) and on continuous keys (the AVX2 build's min filter), a kernel IVF search, a simulator rollout and lazy-Q ``act`` steps
+* Each build setting (``LAZYQ_MARCH`` native, x86-64-v4 on an AVX-512 CPU, x86-64-v3, x86-64;
+  x86-64 with ``-DLQ_FORCE_SCALAR``) builds every library in its own cache directory, in a
+  subprocess, and runs a fixed workload: exact kNN searches with ties (sorted lists, heaps, dense
+  selections, sparse and dense keys) and on continuous keys (the min filter, on every path), a
+  kernel IVF search, a simulator rollout and lazy-Q ``act`` steps
   (random ties, min aggregation: the pruned choice). The hashes of the outputs must agree, and
-  each library must report the SIMD path its setting selects.
+  each library must report the SIMD path its setting selects (AVX2 on an AVX-512 CPU too: the
+  kernels have no AVX-512 code, and the loader builds ``native`` with ``-mno-avx512f`` there).
 * Every ``.c`` of the package compiles for aarch64 (``python -m ziglang cc``, a cross compiler
   in a wheel), on the portable vector path there.
 """
@@ -61,7 +63,7 @@ for name, keys in (("dense", dense), ("sparse", sparse)):
     add(f"distances_{name}", kernels.l1_distances(queries, packed, keys.shape[0]))
     for d in (7, 16):
         add(f"topk_{name}_d{d}", *kernels.l1_topk(queries[:, :d].contiguous(), kernels.pack(keys[:, :d]), 701, 10))
-# continuous keys, signed and far from the origin: batched searches through the AVX2 build's min filter
+# continuous keys, signed and far from the origin: batched searches through the min filter
 u = torch.Generator().manual_seed(1)
 uniform, uniform_queries = torch.rand(1500, 32, generator=u) * 2 - 1, torch.rand(41, 32, generator=u) * 2 - 1
 add("topk_uniform_10", *kernels.l1_topk(uniform_queries, kernels.pack(uniform), 1500, 10))
@@ -117,8 +119,6 @@ X86_64_V3 = {"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "movbe", "xsave"}
 
 
 def _native_path(flags: set[str]) -> str:
-    if "avx512f" in flags:
-        return "avx512"
     if "avx2" in flags:
         return "avx2"
     return "vector"
@@ -129,6 +129,8 @@ def _settings() -> list[tuple[str, str, str, str]]:
     flags = _cpu_flags()
     settings = [("native", "native", "", _native_path(flags))]
     if platform.machine() in ("x86_64", "AMD64"):
+        if "avx512f" in flags:
+            settings.append(("x86-64-v4", "x86-64-v4", "", "avx2"))
         if X86_64_V3 <= flags:
             settings.append(("x86-64-v3", "x86-64-v3", "", "avx2"))
         settings.append(("x86-64", "x86-64", "", "vector"))
@@ -137,8 +139,8 @@ def _settings() -> list[tuple[str, str, str, str]]:
 
 
 def _sensing_path(path: str) -> str:
-    """cmommt.c vectorises its sensing with AVX-512 or AVX2 + FMA only (else its scalar loops)."""
-    return path if path in ("avx512", "avx2") else "scalar"
+    """cmommt.c vectorises its sensing with AVX2 + FMA only (else its scalar loops)."""
+    return path if path == "avx2" else "scalar"
 
 
 def _run(march: str, cflags: str, cache: Path) -> dict:
@@ -175,6 +177,21 @@ def test_every_simd_path_gives_the_same_results_bit_for_bit(tmp_path):
     for name, result in results.items():
         differing = sorted(key for key in reference if result["hashes"].get(key) != reference[key])
         assert not differing, f"{name} differs from {settings[0][0]} in {differing}"
+
+
+def test_native_builds_the_avx2_path_on_avx512_cpus_and_the_forced_march_as_given(monkeypatch):
+    from lazyq_torch import native
+
+    avx512 = "flags\t\t: fpu sse2 avx avx2 fma avx512f avx512bw avx512vl"
+    for cpu, march, extra in ((avx512, "", ["-mno-avx512f"]), (avx512, "native", ["-mno-avx512f"]),
+                              (avx512, "x86-64-v4", []), (avx512, "x86-64-v3", []),
+                              ("flags\t\t: fpu sse2 avx avx2 fma", "", [])):
+        monkeypatch.setattr(native, "_cpu_signature", lambda cpu=cpu: cpu)
+        monkeypatch.setenv("LAZYQ_MARCH", march)
+        monkeypatch.setenv("LAZYQ_CFLAGS", "-DX=1")
+        flags = native.build_flags()
+        expected = [f"-march={march or 'native'}", *extra, "-DX=1"]
+        assert flags[-len(expected):] == expected and flags.count("-mno-avx512f") == len(extra), (cpu, march, flags)
 
 
 # --- cross compilation ------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-/* Shared by the compiled kernels of lazyq_torch (DESIGN §8): the vector type and its
+/* Shared by the compiled kernels of lazyq_torch (docs/design.md §8): the vector type and its
    operations, the top-w heaps and sorted lists of the exact searches, and the 32-bit mix of the
    counter-based hash. Every function is static inline: each library compiles what it uses.
 
@@ -14,17 +14,14 @@
 #include <math.h>
 /* ------------------------------------------------------------------ the SIMD path
    Chosen at build time by the preprocessor, best first (lq_simd_path() names it):
-     avx512  one AVX-512 register of 16 lanes (__AVX512F__);
-     avx2    two AVX2 registers of 8 lanes (__AVX2__), lane masks by compare + movemask;
+     avx2    two AVX2 registers of 8 lanes (__AVX2__, also with AVX-512: no AVX-512 code here),
+             lane masks by compare + movemask;
      vector  GCC / clang vector extensions (16 lanes, parts of 4), which compilers map to SSE2
              on plain x86-64, NEON on ARM, ...;
      scalar  a plain struct of 16 floats and loops (any C11 compiler).
-   -DLQ_FORCE_AVX2, -DLQ_FORCE_VECTOR or -DLQ_FORCE_SCALAR (in LAZYQ_CFLAGS) picks a lower path,
-   to test that every path gives the same results bit for bit (tests/test_portability.py). */
-#if defined(__AVX512F__) && !defined(LQ_FORCE_VECTOR) && !defined(LQ_FORCE_SCALAR) && !defined(LQ_FORCE_AVX2)
-#define LQ_SIMD_AVX512 1
-#define LQ_SIMD_PATH "avx512"
-#elif defined(__AVX2__) && !defined(LQ_FORCE_VECTOR) && !defined(LQ_FORCE_SCALAR)
+   -DLQ_FORCE_VECTOR or -DLQ_FORCE_SCALAR (in LAZYQ_CFLAGS) picks a lower path, to test that
+   every path gives the same results bit for bit (tests/test_portability.py). */
+#if defined(__AVX2__) && !defined(LQ_FORCE_VECTOR) && !defined(LQ_FORCE_SCALAR)
 #define LQ_SIMD_AVX2 1
 #define LQ_SIMD_PATH "avx2"
 #elif defined(__GNUC__) && !defined(LQ_FORCE_SCALAR)
@@ -34,8 +31,10 @@
 #define LQ_SIMD_SCALAR 1
 #define LQ_SIMD_PATH "scalar"
 #endif
-#if defined(LQ_SIMD_AVX512) || defined(LQ_SIMD_AVX2)
+#if defined(LQ_SIMD_AVX2)
 #include <immintrin.h>
+#elif defined(LQ_SIMD_VECTOR) && defined(__SSE__)
+#include <xmmintrin.h>
 #endif
 #if defined(LQ_SIMD_VECTOR) && defined(__GNUC__) && !defined(__clang__)
 /* 64-byte vectors without AVX-512: GCC notes an ABI change for non-inline functions; every
@@ -54,19 +53,7 @@
    difference, its sign bit cleared), VLESS(valid, a, x) = the valid lanes with a < x, VLESS_EQ
    with a <= x (ordered: NaN lanes are never set); VMIN(a, b) = a < b ? a : b lane by lane (as
    minps: b when they are equal or one is NaN). */
-#if defined(LQ_SIMD_AVX512)
-typedef __m512 vec;
-#define VZERO() _mm512_setzero_ps()
-#define VLOAD(p) _mm512_loadu_ps(p)
-#define VSET1(x) _mm512_set1_ps(x)
-#define VABSDIFF(a, b) _mm512_abs_ps(_mm512_sub_ps((a), (b)))
-#define VADD(a, b) _mm512_add_ps((a), (b))
-typedef __mmask16 lanemask;
-#define VLESS(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LT_OQ)
-#define VLESS_EQ(valid, a, x) _mm512_mask_cmp_ps_mask((valid), (a), _mm512_set1_ps(x), _CMP_LE_OQ)
-#define VSTORE(p, a) _mm512_storeu_ps((p), (a))
-#define VMIN(a, b) _mm512_min_ps((a), (b))
-#elif defined(LQ_SIMD_AVX2)
+#if defined(LQ_SIMD_AVX2)
 typedef struct { __m256 lo, hi; } vec;
 typedef uint32_t lanemask;
 static inline __m256 abs256(__m256 a) { return _mm256_andnot_ps(_mm256_set1_ps(-0.0f), a); }
@@ -137,20 +124,15 @@ static inline vec VMIN(vec a, vec b) {
 #endif
 
 /* ------------------------------------------------------------------ parts
-   A block's 16 lanes as LANES / PART_LANES registers of the machine (one AVX-512 register, two
-   AVX2 ones, four 128-bit ones (SSE2, NEON), or single floats), so that the distance scans keep
-   one accumulator per query and part in registers (knn.h: block_l1): part = the register type,
-   PLOAD / PSTORE at any float address, PSUB_ABS(q, k) = |q - k|, PADD. */
-#if defined(LQ_SIMD_AVX512)
-typedef __m512 part;
-#define PART_LANES 16
-#define PZERO() _mm512_setzero_ps()
-#define PLOAD(p) _mm512_loadu_ps(p)
-#define PSET1(x) _mm512_set1_ps(x)
-#define PSUB_ABS(a, b) _mm512_abs_ps(_mm512_sub_ps((a), (b)))
-#define PADD(a, b) _mm512_add_ps((a), (b))
-#define PSTORE(p, a) _mm512_storeu_ps((p), (a))
-#elif defined(LQ_SIMD_AVX2)
+   A block's 16 lanes as NPARTS = LANES / PART_LANES registers of the machine (two AVX2 ones,
+   four 128-bit ones (SSE2, NEON), or single floats), so that the distance scans keep one
+   accumulator per query and part in registers (knn.h: block_l1): part = the register type,
+   PLOAD / PSTORE at any float address, PSUB_ABS(q, k) = |q - k|, PADD, PSUB, PMIN(a, b) =
+   a < b ? a : b (as minps), PSUM(acc, x) = acc + x (with FMA as fma(x, 1, acc): the same sum,
+   on the multiply pipes); pmask: the lanes of a compare, PLE(a, b): a <= b (ordered), POR,
+   PANY (some lane set), PBITS (bit l for lane l); PKEEP(v): v stays in a register (one load
+   used twice, not folded into each use). */
+#if defined(LQ_SIMD_AVX2)
 typedef __m256 part;
 #define PART_LANES 8
 #define PZERO() _mm256_setzero_ps()
@@ -166,9 +148,22 @@ typedef __m256 part;
 #endif
 #define PADD(a, b) _mm256_add_ps((a), (b))
 #define PSTORE(p, a) _mm256_storeu_ps((p), (a))
+#define PMIN(a, b) _mm256_min_ps((a), (b))
+#if defined(__FMA__)
+#define PSUM(acc, x) _mm256_fmadd_ps((x), _mm256_set1_ps(1.0f), (acc))
+#else
+#define PSUM(acc, x) _mm256_add_ps((acc), (x))
+#endif
+#define PSUB(a, b) _mm256_sub_ps((a), (b))
+typedef __m256 pmask;
+#define PLE(a, b) _mm256_cmp_ps((a), (b), _CMP_LE_OQ)
+#define POR(a, b) _mm256_or_ps((a), (b))
+#define PANY(m) (!_mm256_testz_ps((m), (m)))
+#define PBITS(m) ((lanemask)_mm256_movemask_ps(m))
 #elif defined(LQ_SIMD_VECTOR)
 typedef float part __attribute__((vector_size(16)));
 typedef uint32_t partu __attribute__((vector_size(16)));
+typedef int32_t pmask __attribute__((vector_size(16)));
 #define PART_LANES 4
 static inline part PZERO(void) { part r = {0}; return r; }
 static inline part PLOAD(const float* p) { part r; memcpy(&r, p, sizeof r); return r; }
@@ -176,8 +171,23 @@ static inline part PSET1(float x) { part r = {x, x, x, x}; return r; }
 static inline part PSUB_ABS(part a, part b) { return (part)((partu)(a - b) & 0x7FFFFFFFu); }
 static inline part PADD(part a, part b) { return a + b; }
 static inline void PSTORE(float* p, part a) { memcpy(p, &a, sizeof a); }
+static inline part PMIN(part a, part b) {
+#if defined(__SSE__)
+    return _mm_min_ps(a, b);  /* GCC makes the portable form below 4 instructions */
+#else
+    pmask m = a < b;
+    return (part)(((pmask)a & m) | ((pmask)b & ~m));
+#endif
+}
+#define PSUM(acc, x) ((acc) + (x))
+#define PSUB(a, b) ((a) - (b))
+#define PLE(a, b) ((a) <= (b))
+#define POR(a, b) ((a) | (b))
+static inline int PANY(pmask m) { return (m[0] | m[1] | m[2] | m[3]) != 0; }
+static inline lanemask PBITS(pmask m) { return (lanemask)((m[0] & 1) | (m[1] & 2) | (m[2] & 4) | (m[3] & 8)); }
 #else
 typedef float part;
+typedef int pmask;
 #define PART_LANES 1
 #define PZERO() 0.0f
 #define PLOAD(p) (*(p))
@@ -185,6 +195,21 @@ typedef float part;
 #define PSUB_ABS(a, b) fabsf((a) - (b))
 #define PADD(a, b) ((a) + (b))
 #define PSTORE(p, a) (*(p) = (a))
+#define PMIN(a, b) ((a) < (b) ? (a) : (b))
+#define PSUM(acc, x) ((acc) + (x))
+#define PSUB(a, b) ((a) - (b))
+#define PLE(a, b) ((a) <= (b))
+#define POR(a, b) ((a) | (b))
+#define PANY(m) (m)
+#define PBITS(m) ((lanemask)(m))
+#endif
+#define NPARTS (LANES / PART_LANES)
+#if defined(__x86_64__) || defined(__i386__)
+#define PKEEP(v) __asm__("" : "+x"(v))
+#elif defined(__aarch64__)
+#define PKEEP(v) __asm__("" : "+w"(v))
+#else
+#define PKEEP(v) ((void)0)
 #endif
 
 /* The lanes of a block starting at entry base that hold one of the n entries. */
@@ -259,25 +284,8 @@ static inline void sl_init(float* ld, int32_t* li) {
     for (int j = 0; j < SL; j++) { ld[j] = INFINITY; li[j] = -1; }
 }
 
-#if defined(LQ_SIMD_AVX512)
-static inline float sl_offer(float* ld, int32_t* li, int64_t w, float v, int32_t index) {
-    if (!(v < ld[w - 1])) return ld[w - 1];
-    const __m512i up = _mm512_set_epi32(14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0, 0);
-    __m512 best = _mm512_loadu_ps(ld);
-    __m512i best_index = _mm512_loadu_si512((const void*)li);
-    __m512 value = _mm512_set1_ps(v);
-    __mmask16 after = _mm512_cmp_ps_mask(best, value, _CMP_GT_OQ); /* a suffix of the lanes */
-    __mmask16 slot = after & (__mmask16)~(after << 1);
-    best = _mm512_mask_blend_ps(after, best, _mm512_permutexvar_ps(up, best));
-    best_index = _mm512_mask_blend_epi32(after, best_index, _mm512_permutexvar_epi32(up, best_index));
-    best = _mm512_mask_blend_ps(slot, best, value);
-    best_index = _mm512_mask_blend_epi32(slot, best_index, _mm512_set1_epi32(index));
-    _mm512_storeu_ps(ld, best);
-    _mm512_storeu_si512((void*)li, best_index);
-    return ld[w - 1];
-}
-#elif defined(LQ_SIMD_AVX2)
-/* The same insertion in two halves of 8 lanes: the entries after the slot move up one lane
+#if defined(LQ_SIMD_AVX2)
+/* The insertion in two halves of 8 lanes: the entries after the slot move up one lane
    (lane 7 of the low half into lane 0 of the high one), the slot gets (v, index). */
 static inline __m256i lanes_of_bits(unsigned bits) {  /* lane l all ones when bit l is set (l < 8) */
     const __m256i bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);

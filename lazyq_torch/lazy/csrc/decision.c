@@ -1,6 +1,6 @@
 /* The lazy-Q decision in one call (lazyq_torch.lazy.kernel): both searches of a decision, their
    tie-breaking and the aggregation, equal bit for bit to two searches of the kernel matchers
-   (DESIGN §4). lq_lazy_sets runs its stages over one workspace: distinct_situations,
+   (docs/design.md §4). lq_lazy_sets runs its stages over one workspace: distinct_situations,
    situation_distances, candidates_of, pair_table, then scan_pairs and aggregate (or
    pruned_choice), and gather_chosen. The distance scans and lq_unique_rows are knn.c's. */
 #include <stddef.h>
@@ -10,8 +10,8 @@
 /* The workspace's buffers come from malloc (aligned for any type) and a situation's rows are
    LANES floats apart: ALIGNED(p) says so where the vector loops read them (row_topw, key_topw,
    bound_refuted, the situation distances). Without it GCC 12 compiles the portable vector code
-   (no AVX-512) of key_topw with spills that make the similar-set scans 2-3x slower once the
-   stages no longer pass malloc's results directly; the values are the same either way. */
+   of key_topw with spills that make the similar-set scans 2-3x slower once the stages no
+   longer pass malloc's results directly; the values are the same either way. */
 #define ALIGNED(p) __builtin_assume_aligned((p), _Alignof(max_align_t))
 
 /* The random tie keys (seed_state, tie_row, tie_key, tentry): knn.h. */
@@ -255,23 +255,7 @@ static inline int compress8(int32_t* out, __m256i x, unsigned m) {
 static void split_at(const float* v, int64_t n, float kth, float* near_d, int64_t* near_i, int64_t* n_near,
                      uint32_t* tied, int64_t* n_tied) {
     int64_t nn = 0, nt = 0, j = 0;
-#if defined(LQ_SIMD_AVX512)
-    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
-    const __m512 vk = _mm512_set1_ps(kth);
-    for (; j < n; j += LANES) {
-        __mmask16 valid = n - j >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (n - j)) - 1u);
-        __m512 x = _mm512_maskz_loadu_ps(valid, v + j);
-        __mmask16 lt = _mm512_mask_cmp_ps_mask(valid, x, vk, _CMP_LT_OQ);
-        __mmask16 eq = _mm512_mask_cmp_ps_mask(valid, x, vk, _CMP_EQ_OQ);
-        while (lt) {
-            int l = __builtin_ctz((unsigned)lt);
-            lt &= lt - 1;
-            near_d[nn] = v[j + l]; near_i[nn++] = j + l;
-        }
-        _mm512_mask_compressstoreu_epi32(tied + nt, eq, _mm512_add_epi32(lane, _mm512_set1_epi32((int)j)));
-        nt += __builtin_popcount((unsigned)eq);
-    }
-#elif defined(LQ_SIMD_AVX2)
+#if defined(LQ_SIMD_AVX2)
     /* whole blocks of 8 (the compress-store writes 8 entries at nt <= j: within tied's n), then
        the scalar loop */
     const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
@@ -303,17 +287,7 @@ static void split_at(const float* v, int64_t n, float kth, float* near_d, int64_
 /* pass[0..) = the positions j < T with h[j] < cut (cut <= 2^32 - 1), in order; returns their count. */
 static int64_t below_cut(const uint32_t* h, int64_t T, uint32_t cut, int32_t* pass) {
     int64_t count = 0, j = 0;
-#if defined(LQ_SIMD_AVX512)
-    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
-    const __m512i vc = _mm512_set1_epi32((int)cut);
-    for (; j < T; j += LANES) {
-        __mmask16 valid = T - j >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (T - j)) - 1u);
-        __m512i x = _mm512_maskz_loadu_epi32(valid, h + j);
-        __mmask16 m = _mm512_mask_cmplt_epu32_mask(valid, x, vc);
-        _mm512_mask_compressstoreu_epi32(pass + count, m, _mm512_add_epi32(lane, _mm512_set1_epi32((int)j)));
-        count += __builtin_popcount((unsigned)m);
-    }
-#elif defined(LQ_SIMD_AVX2)
+#if defined(LQ_SIMD_AVX2)
     /* unsigned h < cut as a signed compare of both with the sign bit flipped; whole blocks of 8
        (8 entries written at count <= j: within pass's T), then the scalar loop */
     const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), flip = _mm256_set1_epi32(INT32_MIN);
@@ -751,35 +725,15 @@ static int refuted_within(lq_workspace* w, const float* ds, float x0, float x1, 
         }
         return 1;
     }
-#if defined(LQ_SIMD_AVX512)
-    const __m512 vx0 = _mm512_set1_ps(x0), vx1 = _mm512_set1_ps(x1), vdw = _mm512_set1_ps(dw);
+    /* gl, gy0, gy1 are padded to a multiple of LANES (indices 0): whole blocks */
+    vec vx0 = VSET1(x0), vx1 = VSET1(x1);
     for (int64_t q = 0; q < g; q += LANES) {
-        __mmask16 valid = g - q >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << (g - q)) - 1u);
-        __m512i idx = _mm512_maskz_loadu_epi32(valid, gl + q);
-        __m512 d = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), valid, idx, ds, 4);
-        d = _mm512_add_ps(_mm512_add_ps(d, _mm512_abs_ps(_mm512_sub_ps(vx0, _mm512_loadu_ps(gy0 + q)))),
-                          _mm512_abs_ps(_mm512_sub_ps(vx1, _mm512_loadu_ps(gy1 + q))));
-        within += __builtin_popcount((unsigned)_mm512_mask_cmp_ps_mask(valid, d, vdw, _CMP_LE_OQ));
+        float d[LANES];
+        for (int l = 0; l < LANES; l++) d[l] = ds[gl[q + l]];
+        vec v = VADD(VADD(VLOAD(d), VABSDIFF(vx0, VLOAD(gy0 + q))), VABSDIFF(vx1, VLOAD(gy1 + q)));
+        within += __builtin_popcount((unsigned)VLESS_EQ(valid_lanes(q, g), v, dw));
         if (within >= k) return 0;
     }
-#elif defined(LQ_SIMD_AVX2)
-    /* gl, gy0, gy1 are padded to a multiple of LANES (indices 0): whole loads and gathers */
-    const __m256 vx0 = _mm256_set1_ps(x0), vx1 = _mm256_set1_ps(x1), vdw = _mm256_set1_ps(dw);
-    const __m256 sign = _mm256_set1_ps(-0.0f);
-    for (int64_t q = 0; q < g; q += 8) {
-        unsigned valid = g - q >= 8 ? 0xFFu : (1u << (g - q)) - 1u;
-        __m256 d = _mm256_i32gather_ps(ds, _mm256_loadu_si256((const __m256i*)(gl + q)), 4);
-        d = _mm256_add_ps(_mm256_add_ps(d, _mm256_andnot_ps(sign, _mm256_sub_ps(vx0, _mm256_loadu_ps(gy0 + q)))),
-                          _mm256_andnot_ps(sign, _mm256_sub_ps(vx1, _mm256_loadu_ps(gy1 + q))));
-        within += __builtin_popcount((unsigned)_mm256_movemask_ps(_mm256_cmp_ps(d, vdw, _CMP_LE_OQ)) & valid);
-        if (within >= k) return 0;
-    }
-#else
-    for (int64_t q = 0; q < g; q++) {
-        int64_t i = gl[q];
-        if ((ds[i] + fabsf(x0 - gy0[q])) + fabsf(x1 - gy1[q]) <= dw && ++within >= k) return 0;
-    }
-#endif
     return 1;
 }
 
@@ -1063,7 +1017,7 @@ static void gather_chosen(const lq_workspace* w) {
 }
 
 /* ------------------------------------------------------------------ the decision
-   The two searches of a lazy-Q decision (DESIGN §4) for robots Q (B, D), rows row0 .. row0 + B - 1
+   The two searches of a lazy-Q decision (docs/design.md §4) for robots Q (B, D), rows row0 .. row0 + B - 1
    of the call: candidates (B, K), the K nearest entries by situation; similar (B, K, k), for each
    (robot, candidate c) the k nearest entries to the key [s, A[max(c, 0)]] in the key space
    [s_i, A_i] (A: the weighted actions, (N, 2)). Each search breaks ties by its rule and seeds as

@@ -7,8 +7,8 @@
 
 #define GROUP 8
 /* Sparse blocks summed side by side: their accumulators and value pointers must stay in
-   registers: 8 zmm of the 32 on AVX-512, but on AVX2 (two ymm a vector, 16 registers) 8 blocks
-   spill them to the stack and 4 are 1.3x faster (dense blocks, without the pointers, are not). */
+   registers: on AVX2 (two ymm a vector, 16 registers) 8 blocks spill them to the stack and 4
+   are 1.3x faster (dense blocks, without the pointers, are not). */
 #if defined(LQ_SIMD_AVX2)
 #define SPARSE_GROUP 4
 #else
@@ -18,10 +18,7 @@
 /* VEXPAND(m, p): the 16 lanes of a sparse key block's component, lane l = the next stored value
    where bit l of m is set (p[number of set bits below l]), +0.0 where it is not. Every path reads
    at most p[0..15], whatever m: V is padded with 16 floats for this over-read. */
-#if defined(LQ_SIMD_AVX512)
-/* A full load then an expand in registers: faster than the memory form. */
-#define VEXPAND(m, p) _mm512_maskz_expand_ps((__mmask16)(m), _mm512_loadu_ps(p))
-#elif defined(LQ_SIMD_AVX2)
+#if defined(LQ_SIMD_AVX2)
 /* Each half of 8 lanes with mask b (its bits of m): a permute of the 8 floats from its first
    value (the low half's at p, the high half's popcount(m & 0xFF) later, so p[0..15] at most),
    lane l taking expand_index[b]'s byte l: the number of set bits of b below l, or 0x80 where bit l

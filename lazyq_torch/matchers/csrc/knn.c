@@ -7,15 +7,10 @@
 /* Keys of one tile stay in L2 while every query group of a thread scans them. */
 #define TILE_BYTES (192 * 1024)
 
-int64_t lq_has_avx512(void) {
-#if defined(LQ_SIMD_AVX512)
-    return 1;
-#else
-    return 0;
-#endif
-}
+/* No AVX-512 path is compiled (lazyq_simd.h): kept for the callers of the library's interface. */
+int64_t lq_has_avx512(void) { return 0; }
 
-/* The SIMD path compiled: "avx512", "avx2", "vector" or "scalar" (lazyq_simd.h). */
+/* The SIMD path compiled: "avx2", "vector" or "scalar" (lazyq_simd.h). */
 LQ_DEFINE_SIMD_PATH
 
 /* ------------------------------------------------------------------ top-w state
@@ -134,21 +129,21 @@ static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b
     return cols;
 }
 
-/* ------------------------------------------------------------------ the min filter (AVX2 + FMA)
+/* ------------------------------------------------------------------ the min filter
    |k - q| = k + q - 2 min(k, q), so a key's distance is S(k) + S(q) - 2 sum_j min(k_j, q_j)
-   (S: the sum of the components): one min and one add per 8 terms instead of the exact scan's
-   sub (an fma), andnot and add. Zen 3 runs min and add on the same two pipes, the fma on the
-   other two, so the sum is taken by fma(min, 1, acc) (= acc + min, one rounding): 2 operations
-   on 4 pipes per 8 terms instead of 3. Those sums are not the exact distances (another order,
+   (S: the sum of the components): one min and one add per part of terms instead of the exact
+   scan's sub, abs and add. With FMA the sum is PSUM's fma(min, 1, acc) (= acc + min, one
+   rounding): Zen 3 runs min and add on the same two pipes, the fma on the other two, so 2
+   operations on 4 pipes per 8 terms instead of 3. Those sums are not the exact distances (another order,
    another rounding), so they only filter: per query, every key whose approximate distance
-   A = S(k) - 2 M (S(q) dropped: the same for every key of a query) could be among the w
+   A = S(k) - 2 M (S(q) dropped: the same for every key of a query; 2 M is exact) could be among the w
    nearest by exact distance is kept, then the kept keys' exact distances (the fixed-order sum,
    knn.h) are offered to the top-w lists in index order: the same results bit for bit.
 
    The margin. With u = 2^-24, g = D u / (1 - D u) (gamma_D), L1(x) = sum |x_j|, E the real
    distance of a key, R its exact (fixed-order float) distance and E' = E - S(q):
      |A - E'| <= g (3 L1(k) + 2 L1(q)) =: dA   (S(k): g_{D-1} L1(k); M: g_{D-1} (L1(k) + L1(q)),
-                                                |min(a, b)| <= |a| + |b|, twice; the fma's one
+                                                |min(a, b)| <= |a| + |b|, twice; the one
                                                 rounding of S(k) - 2 M, |S(k) - 2 M| <= 3 L1(k) +
                                                 2 L1(q) up to g: its u folds into g_D);
      |R - E| <= g E <= g (L1(k) + L1(q)) =: dR  (D roundings of nonnegative terms).
@@ -165,9 +160,7 @@ static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b
    each other: ties, discrete data) at block b is searched exactly from b on, after its kept keys
    before b (the same argument on the keys seen so far); when most rows of a chunk fell back
    after a tile, all do. */
-#if defined(LQ_SIMD_AVX2) && defined(__FMA__)
-#define LQ_L1_FILTER 1
-#define FILTER_G 5          /* queries per group: 10 accumulators, 2 key parts, a query, a temporary, 1.0 */
+#define FILTER_G (NPARTS <= 2 ? 5 : 2)  /* queries per group: 10 (AVX2) or 8 accumulators, the key parts, a query */
 #define FILTER_CAP 64       /* kept keys per row before it falls back to the exact scan */
 #define FILTER_MIN_QUERIES 16  /* below this the per-call key sums are not repaid */
 #define FILTER_LIMIT 0x1p100f
@@ -203,8 +196,7 @@ static int32_t filter_compact(l1_filter* f, int64_t r) {
 }
 
 /* Keep the lanes m of a block (A in v, keys base..) that are at most the row's threshold; each
-   below the w-th smallest A seen enters the sorted values (branch-free: lane i becomes
-   min(s_i, max(s_{i-1}, x)), s_{-1} = -inf), and the threshold follows it. */
+   below the w-th smallest A seen enters the sorted w smallest, and the threshold follows it. */
 static void filter_hits(l1_filter* f, int64_t r, const float* v, int64_t base, lanemask m) {
     float* a = f->kept_a + r * FILTER_CAP;
     int32_t* ix = f->kept_i + r * FILTER_CAP;
@@ -212,8 +204,6 @@ static void filter_hits(l1_filter* f, int64_t r, const float* v, int64_t base, l
     int32_t count = f->count[r];
     float thr = f->thr[r], margin = f->margin[r], tau = sm[f->w - 1];
     if (thr == -INFINITY) return;  /* a row searched exactly (its A are never -inf: not worth the doubt) */
-    const __m256i up = _mm256_setr_epi32(0, 0, 1, 2, 3, 4, 5, 6), top = _mm256_set1_epi32(7);
-    const __m256 minus_inf = _mm256_set1_ps(-INFINITY);
     do {
         int l = __builtin_ctz((unsigned)m);
         m &= m - 1;
@@ -229,11 +219,9 @@ static void filter_hits(l1_filter* f, int64_t r, const float* v, int64_t base, l
         a[count] = x; ix[count] = (int32_t)(base + l);
         count++;
         if (x < tau) {
-            __m256 s0 = _mm256_loadu_ps(sm), s1 = _mm256_loadu_ps(sm + 8), vx = _mm256_set1_ps(x);
-            __m256 u0 = _mm256_blend_ps(_mm256_permutevar8x32_ps(s0, up), minus_inf, 1);
-            __m256 u1 = _mm256_blend_ps(_mm256_permutevar8x32_ps(s1, up), _mm256_permutevar8x32_ps(s0, top), 1);
-            _mm256_storeu_ps(sm, _mm256_min_ps(s0, _mm256_max_ps(u0, vx)));
-            _mm256_storeu_ps(sm + 8, _mm256_min_ps(s1, _mm256_max_ps(u1, vx)));
+            int64_t j = f->w - 1;
+            for (; j > 0 && sm[j - 1] > x; j--) sm[j] = sm[j - 1];
+            sm[j] = x;
             tau = sm[f->w - 1];
             thr = tau + margin;
             f->thr[r] = thr;
@@ -248,39 +236,43 @@ static inline __attribute__((always_inline)) void filter_scan(
     int G, const float* qb, int64_t D, const float* P, int64_t n, const float* Sk, int64_t sb0, int64_t t0,
     int64_t t1, l1_filter* f, int64_t r0)
 {
-    const __m256 one = _mm256_set1_ps(1.0f), minus2 = _mm256_set1_ps(-2.0f);
-    float a[FILTER_G * LANES];
+    float a[5 * LANES];
     for (int64_t b = t0; b < t1; b++) {
         const float* kb = P + b * D * LANES;
-        __m256 m0[FILTER_G], m1[FILTER_G];
-        for (int g = 0; g < G; g++) { m0[g] = _mm256_setzero_ps(); m1[g] = _mm256_setzero_ps(); }
+        part m[5][NPARTS], k[NPARTS];
+        for (int g = 0; g < G; g++) for (int p = 0; p < NPARTS; p++) m[g][p] = PZERO();
         for (int64_t j = 0; j < D; j++) {
-            __m256 k0 = _mm256_loadu_ps(kb + j * LANES), k1 = _mm256_loadu_ps(kb + j * LANES + 8);
+            for (int p = 0; p < NPARTS; p++) k[p] = PLOAD(kb + j * LANES + p * PART_LANES);
 #pragma GCC unroll 8
             for (int g = 0; g < G; g++) {
-                __m256 qv = _mm256_loadu_ps(qb + (g * D + j) * PART_LANES);
-                __asm__("" : "+x"(qv));  /* one load of the query for both parts, not one folded into each min */
-                m0[g] = _mm256_fmadd_ps(_mm256_min_ps(k0, qv), one, m0[g]);
-                m1[g] = _mm256_fmadd_ps(_mm256_min_ps(k1, qv), one, m1[g]);
+                part qv = PLOAD(qb + (g * D + j) * PART_LANES);
+                PKEEP(qv);  /* one load of the query for every part, not one folded into each min */
+                for (int p = 0; p < NPARTS; p++) m[g][p] = PSUM(m[g][p], PMIN(k[p], qv));
             }
         }
-        const float* s = Sk + (b - sb0) * LANES;
-        __m256 s0 = _mm256_loadu_ps(s), s1 = _mm256_loadu_ps(s + 8);
         /* A, and whether any lane is at most its row's threshold: few blocks have one, so the
            lanes are only looked at then (and no call is made while the sums are in registers) */
-        __m256 a0[FILTER_G], a1[FILTER_G], c0[FILTER_G], c1[FILTER_G], any = _mm256_setzero_ps();
+        const float* s = Sk + (b - sb0) * LANES;
+        part A[5][NPARTS];
+        pmask c[5][NPARTS], any = PLE(PSET1(1.0f), PZERO());
         for (int g = 0; g < G; g++) {
-            __m256 t = _mm256_set1_ps(f->thr[r0 + g]);
-            a0[g] = _mm256_fmadd_ps(m0[g], minus2, s0); a1[g] = _mm256_fmadd_ps(m1[g], minus2, s1);
-            c0[g] = _mm256_cmp_ps(a0[g], t, _CMP_LE_OQ); c1[g] = _mm256_cmp_ps(a1[g], t, _CMP_LE_OQ);
-            any = _mm256_or_ps(any, _mm256_or_ps(c0[g], c1[g]));
+            part t = PSET1(f->thr[r0 + g]);
+            for (int p = 0; p < NPARTS; p++) {
+                A[g][p] = PSUB(PLOAD(s + p * PART_LANES), PADD(m[g][p], m[g][p]));
+                c[g][p] = PLE(A[g][p], t);
+                any = POR(any, c[g][p]);
+            }
         }
-        if (_mm256_testz_ps(any, any)) continue;
+        if (!PANY(any)) continue;
         int64_t base = b * LANES;
-        lanemask valid = valid_lanes(base, n), hits[FILTER_G];
+        lanemask valid = valid_lanes(base, n), hits[5];
         for (int g = 0; g < G; g++) {
-            hits[g] = vmask256(c0[g], c1[g]) & valid;
-            _mm256_storeu_ps(a + g * LANES, a0[g]); _mm256_storeu_ps(a + g * LANES + 8, a1[g]);
+            hits[g] = 0;
+            for (int p = 0; p < NPARTS; p++) {
+                hits[g] |= PBITS(c[g][p]) << (p * PART_LANES);
+                PSTORE(a + g * LANES + p * PART_LANES, A[g][p]);
+            }
+            hits[g] &= valid;
         }
         for (int g = 0; g < G; g++) if (hits[g]) filter_hits(f, r0 + g, a + g * LANES, base, hits[g]);
     }
@@ -337,31 +329,20 @@ static int64_t filter_topk(const float* Q, int64_t nq, int64_t D, const float* P
     float* Sk = (float*)malloc(sizeof(float) * LANES * nb);
     if (!Sk) return -1;
     /* S(k) and L1(k) of every key; the largest L1 */
-    __m256 top = _mm256_setzero_ps(), limit = _mm256_set1_ps(FILTER_LIMIT);
-    const __m256 sign = _mm256_set1_ps(-0.0f);
-    int ok = 1;
-    for (int64_t b = b0; b < b1 && ok; b++) {
+    float l1max = 0.0f, l1[LANES];
+    for (int64_t b = b0; b < b1; b++) {
         const float* kb = P + b * D * LANES;
-        __m256 s0 = _mm256_setzero_ps(), s1 = s0, l0 = s0, l1 = s0;
+        vec sk = VZERO(), lk = VZERO();
         for (int64_t j = 0; j < D; j++) {
-            __m256 k0 = _mm256_loadu_ps(kb + j * LANES), k1 = _mm256_loadu_ps(kb + j * LANES + 8);
-            s0 = _mm256_add_ps(s0, k0); s1 = _mm256_add_ps(s1, k1);
-            l0 = _mm256_add_ps(l0, _mm256_andnot_ps(sign, k0)); l1 = _mm256_add_ps(l1, _mm256_andnot_ps(sign, k1));
+            vec kv = VLOAD(kb + j * LANES);
+            sk = VADD(sk, kv); lk = VADD(lk, VABSDIFF(kv, VZERO()));
         }
         lanemask valid = valid_lanes(b * LANES, n);
-        lanemask fine = vmask256(_mm256_cmp_ps(l0, limit, _CMP_LE_OQ), _mm256_cmp_ps(l1, limit, _CMP_LE_OQ));
-        if ((fine & valid) != valid) { ok = 0; break; }
-        if (valid != 0xFFFF) {  /* lanes past n: zero, whatever the padding */
-            __m256 v0 = _mm256_castsi256_ps(lanes_of_bits(valid & 0xFFu)), v1 = _mm256_castsi256_ps(lanes_of_bits(valid >> 8));
-            l0 = _mm256_and_ps(l0, v0); l1 = _mm256_and_ps(l1, v1);
-        }
-        top = _mm256_max_ps(top, _mm256_max_ps(l0, l1));
-        _mm256_storeu_ps(Sk + (b - b0) * LANES, s0); _mm256_storeu_ps(Sk + (b - b0) * LANES + 8, s1);
+        if (VLESS_EQ(valid, lk, FILTER_LIMIT) != valid) { free(Sk); return 0; }
+        VSTORE(l1, lk);
+        for (int l = 0; l < LANES; l++) if (valid >> l & 1) l1max = l1[l] > l1max ? l1[l] : l1max;
+        VSTORE(Sk + (b - b0) * LANES, sk);
     }
-    if (!ok) { free(Sk); return 0; }
-    float tops[8], l1max = 0.0f;
-    _mm256_storeu_ps(tops, top);
-    for (int l = 0; l < 8; l++) l1max = tops[l] > l1max ? tops[l] : l1max;
 
     l1_filter f;
     int64_t rows = nq < FILTER_ROWS ? nq : FILTER_ROWS;
@@ -396,7 +377,7 @@ static int64_t filter_topk(const float* Q, int64_t nq, int64_t D, const float* P
                 int G = c1 - c0 - r < FILTER_G ? (int)(c1 - c0 - r) : FILTER_G;
                 float qb[FILTER_G * QB_MAX_D * PART_LANES];
                 const float* q = Q + (c0 + r) * D;
-                for (int64_t i = 0; i < G * D; i++) _mm256_storeu_ps(qb + i * PART_LANES, _mm256_set1_ps(q[i]));
+                broadcast_queries(q, D, G, qb);
                 switch (G) {
                     case 5: filter_scan(5, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
                     case 4: filter_scan(4, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
@@ -413,7 +394,6 @@ done:
     free(Sk); free(f.thr); free(f.margin); free(f.kept_a); free(f.kept_i); free(f.count); free(f.smallest); free(f.resume);
     return status;
 }
-#endif
 
 /* lq_l1_topk with the block columns given (cols[b] for every block b, e.g. lq_block_columns of
    the whole memory, computed once), or NULL for the dense scan: the same results either way. */
@@ -423,7 +403,6 @@ int64_t lq_l1_topk_cols(const float* Q, int64_t nq, int64_t D, const float* P, i
     float* worst = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
     if (!worst || topw_init(&t, nq, w, out_d, out_i)) { free(worst); return -1; }
     for (int64_t r = 0; r < nq; r++) worst[r] = INFINITY;
-#if defined(LQ_L1_FILTER)
     if (!cols && w <= SL && D >= 1 && D <= QB_MAX_D && nq >= FILTER_MIN_QUERIES && b1 > b0) {
         int64_t done = filter_topk(Q, nq, D, P, n, b0, b1, w, &t);
         if (done != 0) {
@@ -432,7 +411,6 @@ int64_t lq_l1_topk_cols(const float* Q, int64_t nq, int64_t D, const float* P, i
             return done < 0 ? -1 : 0;
         }
     }
-#endif
     int64_t tile = tile_blocks(D);
     for (int64_t t0 = b0; t0 < b1; t0 += tile) {
         int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;

@@ -64,36 +64,10 @@ static inline void tentry_insert(tentry* buf, int64_t lo, int64_t m, tentry e) {
     buf[j] = e;
 }
 
-/* acc[g] = distances of queries q + g D (g < G) to the 16 keys of block kb. */
-#if defined(LQ_SIMD_AVX512)
-static inline __attribute__((always_inline)) void block_l1(const float* q, int64_t D, const float* kb, int G,
-                                                           vec* acc) {
-    for (int g = 0; g < G; g++) acc[g] = VZERO();
-    for (int64_t j = 0; j < D; j++) {
-        vec kv = VLOAD(kb + j * LANES);
-#pragma GCC unroll 8
-        for (int g = 0; g < G; g++) acc[g] = VADD(acc[g], VABSDIFF(VSET1(q[g * D + j]), kv));
-    }
-}
-
-/* block_l1 over the components in dims only (a bit set, ascending): exact whenever every
-   component left out is +-0 in all G queries and in all 16 keys (its terms |0 - 0| = +0 would
-   leave acc unchanged). */
-static inline __attribute__((always_inline)) void block_l1_dims(const float* q, int64_t D, const float* kb, int G,
-                                                                uint64_t dims, vec* acc) {
-    for (int g = 0; g < G; g++) acc[g] = VZERO();
-    while (dims) {
-        int64_t j = __builtin_ctzll(dims);
-        dims &= dims - 1;
-        vec kv = VLOAD(kb + j * LANES);
-#pragma GCC unroll 8
-        for (int g = 0; g < G; g++) acc[g] = VADD(acc[g], VABSDIFF(VSET1(q[g * D + j]), kv));
-    }
-}
-#else
-/* Narrower registers (lazyq_simd.h: parts): the block is summed one part of PART_LANES lanes at
-   a time, so that the G accumulators of a part stay in registers (G whole vectors would not fit
-   in 16 AVX2 or SSE2 registers); every lane's sum is still in dimension order. The queries come
+/* acc[g] = distances of queries q + g D (g < G) to the 16 keys of block kb, one part of
+   PART_LANES lanes at a time (lazyq_simd.h: parts), so that the G accumulators of a part stay in
+   registers (G whole vectors would not fit in 16 AVX2 or SSE2 registers); every lane's sum is
+   still in dimension order. The queries come
    broadcast (qb: broadcast_queries), so each term is one load of qb, not a broadcast (which
    takes a vector pipe on AVX2 machines), and is |k - q|: the same bits as |q - k| (the rounded
    difference only changes sign; q == k gives +0 either way). */
@@ -155,16 +129,9 @@ static inline __attribute__((always_inline)) void block_l1_wide(const float* q, 
     }
     for (int g = 0; g < G; g++) acc[g] = VLOAD(sums + g * LANES);
 }
-#endif
 
 /* A scan's queries as block_l1 / block_l1_dims take them (QUERIES_PREPARE in the scan, then
-   BLOCK_L1 / BLOCK_L1_DIMS per block): the G queries themselves with AVX-512, else broadcast
-   into a buffer on the stack when D <= QB_MAX_D. */
-#if defined(LQ_SIMD_AVX512)
-#define QUERIES_PREPARE(q, D, G)
-#define BLOCK_L1(q, D, kb, G, acc) block_l1((q), (D), (kb), (G), (acc))
-#define BLOCK_L1_DIMS(q, D, kb, G, dims, acc) block_l1_dims((q), (D), (kb), (G), (dims), (acc))
-#else
+   BLOCK_L1 / BLOCK_L1_DIMS per block): broadcast into a buffer on the stack when D <= QB_MAX_D. */
 #define QUERIES_PREPARE(q, D, G) \
     float qb_[8 * QB_MAX_D * PART_LANES]; \
     int qb_ok_ = (D) <= QB_MAX_D; \
@@ -176,7 +143,6 @@ static inline __attribute__((always_inline)) void block_l1_wide(const float* q, 
         if (qb_ok_) block_l1_dims_qb(qb_, (D), (kb), (G), (dims), (acc)); \
         else block_l1_wide((q), (D), (kb), (G), (acc)); \
     } while (0)
-#endif
 
 /* Bit j set when component j of some of the G queries q (G, D) is nonzero (D <= 64). */
 static inline uint64_t query_columns(const float* q, int64_t D, int G) {

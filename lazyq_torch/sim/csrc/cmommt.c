@@ -47,87 +47,8 @@ static inline void ring_put(float* ring, float dx, float dy, float d, float head
     if (proximity > ring[sector]) ring[sector] = proximity;
 }
 
-#if defined(LQ_SIMD_AVX512)
-/* sector_of for 16 angles; lanes whose remainder would need fmodf are added to *slow. */
-static inline __m512i sector_lanes(__m512 angle, __m512 heading, int64_t S, float two_pi, float scale,
-                                   __mmask16* slow) {
-    const __m512 b = _mm512_set1_ps(two_pi), sign = _mm512_set1_ps(-0.0f);
-    __m512 a = _mm512_sub_ps(angle, heading);
-    __m512 aa = _mm512_abs_ps(a);
-    *slow |= _mm512_cmp_ps_mask(aa, _mm512_set1_ps(2.0f * two_pi), _CMP_GE_OQ);
-    __mmask16 wide = _mm512_cmp_ps_mask(aa, b, _CMP_GE_OQ);
-    __m512 m = _mm512_mask_sub_ps(a, wide, a, _mm512_or_ps(_mm512_and_ps(a, sign), b));  /* a - copysign(b, a) */
-    m = _mm512_mask_add_ps(m, _mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_LT_OQ), m, b);
-    __m512 f = _mm512_roundscale_ps(_mm512_mul_ps(m, _mm512_set1_ps(scale)), _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-    __m512i sector = _mm512_cvttps_epi32(f);
-    sector = _mm512_max_epi32(sector, _mm512_setzero_si512());
-    return _mm512_min_epi32(sector, _mm512_set1_epi32((int)(S - 1)));
-}
-
-/* The sectors of the lanes in of bearings (dx, dy) from a robot of heading h: exactly
-   bearing_sector's, from the approximate angle of 16 lanes at once, with atan2f for the lanes
-   within its error of an edge. */
-static inline void sectors_of_lanes(__m512 vx, __m512 vy, __mmask16 in, float heading, int64_t S, float two_pi,
-                                    float scale, int32_t* out) {
-    const __m512 sign = _mm512_set1_ps(-0.0f), margin = _mm512_set1_ps(1e-4f);
-    __m512 ax = _mm512_abs_ps(vx), ay = _mm512_abs_ps(vy);
-    __mmask16 tiny = _mm512_cmp_ps_mask(_mm512_add_ps(ax, ay), _mm512_set1_ps(1e-30f), _CMP_LT_OQ), slow = tiny & in;
-    /* min / max as atan2_near divides (the tiny lanes, whose max may be 0, take atan2f) */
-    __m512 z = _mm512_div_ps(_mm512_min_ps(ax, ay), _mm512_mask_blend_ps(tiny, _mm512_max_ps(ax, ay), _mm512_set1_ps(1.0f)));
-    __m512 s = _mm512_mul_ps(z, z);
-    __m512 p = _mm512_sub_ps(_mm512_mul_ps(_mm512_set1_ps(0.0208351f), s), _mm512_set1_ps(0.0851330f));
-    p = _mm512_add_ps(_mm512_mul_ps(p, s), _mm512_set1_ps(0.1801410f));
-    p = _mm512_sub_ps(_mm512_mul_ps(p, s), _mm512_set1_ps(0.3302995f));
-    p = _mm512_add_ps(_mm512_mul_ps(p, s), _mm512_set1_ps(0.9998660f));
-    p = _mm512_mul_ps(p, z);
-    p = _mm512_mask_sub_ps(p, _mm512_cmp_ps_mask(ay, ax, _CMP_GT_OQ), _mm512_set1_ps(1.57079633f), p);
-    p = _mm512_mask_sub_ps(p, _mm512_cmp_ps_mask(vx, _mm512_setzero_ps(), _CMP_LT_OQ), _mm512_set1_ps(3.14159265f), p);
-    p = _mm512_mask_xor_ps(p, _mm512_cmp_ps_mask(vy, _mm512_setzero_ps(), _CMP_LT_OQ), p, sign);
-    __m512 vh = _mm512_set1_ps(heading);
-    __m512i lo = sector_lanes(_mm512_sub_ps(p, margin), vh, S, two_pi, scale, &slow);
-    __m512i hi = sector_lanes(_mm512_add_ps(p, margin), vh, S, two_pi, scale, &slow);
-    slow |= _mm512_mask_cmpneq_epi32_mask(in, lo, hi);
-    _mm512_storeu_si512((void*)out, lo);
-    slow &= in;
-    if (slow) {
-        float dx[LANES], dy[LANES];
-        _mm512_storeu_ps(dx, vx); _mm512_storeu_ps(dy, vy);
-        while (slow) {
-            int l = __builtin_ctz((unsigned)slow);
-            slow &= slow - 1;
-            out[l] = (int32_t)sector_of(atan2f(dy[l], dx[l]), heading, S, two_pi, scale);
-        }
-    }
-}
-
-/* Each lane l of in: ring[sector[l]] = max(ring[sector[l]], 1 - d[l] / range); marks seen. */
-static inline void ring_lanes(float* ring, __m512 vx, __m512 vy, __m512 vd, __mmask16 in, float heading, float range,
-                              int64_t S, float two_pi, float scale, uint8_t* seen) {
-    int32_t sector[LANES];
-    float proximity[LANES];
-    sectors_of_lanes(vx, vy, in, heading, S, two_pi, scale, sector);
-    _mm512_storeu_ps(proximity, _mm512_sub_ps(_mm512_set1_ps(1.0f), _mm512_div_ps(vd, _mm512_set1_ps(range))));
-    while (in) {
-        int l = __builtin_ctz((unsigned)in);
-        in &= in - 1;
-        if (seen) seen[l] = 1;
-        if (proximity[l] > ring[sector[l]]) ring[sector[l]] = proximity[l];
-    }
-}
-
-/* Offsets (dx, dy) and distances of the n points (px, py) from (x, y); the lanes within range. */
-static inline __mmask16 sensed_lanes(const float* px, const float* py, int64_t n, float x, float y, float range,
-                                     __m512* vx, __m512* vy, __m512* vd) {
-    __mmask16 valid = n >= LANES ? (__mmask16)0xFFFF : (__mmask16)((1u << n) - 1u);
-    *vx = _mm512_sub_ps(_mm512_maskz_loadu_ps(valid, px), _mm512_set1_ps(x));
-    *vy = _mm512_sub_ps(_mm512_maskz_loadu_ps(valid, py), _mm512_set1_ps(y));
-    *vd = _mm512_sqrt_ps(_mm512_fmadd_ps(*vy, *vy, _mm512_mul_ps(*vx, *vx)));
-    return _mm512_mask_cmp_ps_mask(valid, *vd, _mm512_set1_ps(range), _CMP_LE_OQ);
-}
-#endif
-
 #if defined(LQ_SIMD_AVX2) && defined(__FMA__)
-/* The AVX-512 functions above on 8 lanes (lanemask bits 0..7), with AVX2 and FMA. */
+/* The sensing of 8 points at once (lane masks: bits 0..7), with AVX2 and FMA. */
 #define SENSE_LANES 8
 static inline __m256 abs8(__m256 a) { return _mm256_andnot_ps(_mm256_set1_ps(-0.0f), a); }
 static inline unsigned mask8(__m256 m) { return (unsigned)_mm256_movemask_ps(m); }
@@ -147,7 +68,8 @@ static inline __m256i sector_lanes(__m256 angle, __m256 heading, int64_t S, floa
 }
 
 /* The sectors of the lanes in of bearings (dx, dy) from a robot of heading h: exactly
-   bearing_sector's (see the AVX-512 version). */
+   bearing_sector's, from the approximate angle of 8 lanes at once, with atan2f for the lanes
+   within its error of an edge. */
 static inline void sectors_of_lanes(__m256 vx, __m256 vy, unsigned in, float heading, int64_t S, float two_pi,
                                     float scale, int32_t* out) {
     const __m256 sign = _mm256_set1_ps(-0.0f), margin = _mm256_set1_ps(1e-4f), zero = _mm256_setzero_ps();
@@ -210,24 +132,14 @@ static inline unsigned sensed_lanes(const float* px, const float* py, int64_t n,
 
 /* The sensing path compiled: the vector one of lazyq_simd.h where it has one here, else the
    scalar loops (the portable vector extensions have no fma / sqrt / atan2). */
-#if defined(LQ_SIMD_AVX512)
+#if defined(LQ_SIMD_AVX2) && defined(__FMA__)
 #define SENSE_VECTOR 1
-#define SENSE_VEC __m512
-#define SENSE_MASK __mmask16
-#define SENSE_PATH "avx512"
-#elif defined(LQ_SIMD_AVX2) && defined(__FMA__)
-#define SENSE_VECTOR 1
-#define SENSE_VEC __m256
-#define SENSE_MASK unsigned
 #define SENSE_PATH "avx2"
 #else
 #define SENSE_PATH "scalar"
 #endif
-#if !defined(SENSE_LANES)
-#define SENSE_LANES LANES
-#endif
 
-/* The SIMD path of the sensing: "avx512", "avx2" or "scalar" (see above). */
+/* The SIMD path of the sensing: "avx2" or "scalar" (see above). */
 const char* lq_simd_path(void) { return SENSE_PATH; }
 
 /* Environments [e0, e1): situations (E, R, 2S) and observed (E, M) must be zero on entry. With
@@ -254,14 +166,14 @@ int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const 
             float x = rp[2 * r], y = rp[2 * r + 1], heading = robot_heading[e * R + r], range = sensor_range[r];
             float* ring = situations + (e * R + r) * 2 * S;
 #if defined(SENSE_VECTOR)
-            SENSE_VEC vx, vy, vd;
+            __m256 vx, vy, vd;
             for (int64_t m0 = 0; m0 < M; m0 += SENSE_LANES) {
-                SENSE_MASK in = sensed_lanes(txs + m0, tys + m0, M - m0, x, y, range, &vx, &vy, &vd);
+                unsigned in = sensed_lanes(txs + m0, tys + m0, M - m0, x, y, range, &vx, &vy, &vd);
                 if (in) ring_lanes(ring, vx, vy, vd, in, heading, range, S, two_pi, scale, seen + m0);
             }
             for (int64_t o0 = 0; o0 < R; o0 += SENSE_LANES) {
-                SENSE_MASK in = sensed_lanes(rxs + o0, rys + o0, R - o0, x, y, range, &vx, &vy, &vd);
-                if (r >= o0 && r < o0 + SENSE_LANES) in &= (SENSE_MASK)~(1u << (r - o0));
+                unsigned in = sensed_lanes(rxs + o0, rys + o0, R - o0, x, y, range, &vx, &vy, &vd);
+                if (r >= o0 && r < o0 + SENSE_LANES) in &= ~(1u << (r - o0));
                 if (in) ring_lanes(ring + S, vx, vy, vd, in, heading, range, S, two_pi, scale, NULL);
             }
 #else
