@@ -17,6 +17,10 @@ matchers (the full contract: validation, random tie-breaking with re-searches)
   nprobe 16 as conf/matcher/faiss_ivf.yaml, trained outside the timing), m:kernel_ivf (the same
   nlist and nprobe)
 
+kernel G terms/s/core: the raw kernel's throughput, N B d terms (a term: one |q_j - k_j| of one
+query-key pair) over the process CPU time of its call (the fastest of ``--repeat`` calls), so
+per core and whatever else the machine runs; compare it with the CPU's peak (benchmarks/README.md).
+
 Approximate (m:faiss_ivf, m:kernel_ivf): recall@10, a returned key counting as a hit when its true distance is
 at most the true 10th distance (distance ties are hits).
 
@@ -60,6 +64,13 @@ def torch_blocked_topk(queries: torch.Tensor, keys: torch.Tensor, k: int) -> tup
         out_d.append(values)
         out_i.append(indices)
     return torch.cat(out_d), torch.cat(out_i)
+
+
+def cpu_seconds(fn) -> float:
+    """Process CPU seconds of one call of fn (every thread's)."""
+    start = time.process_time()
+    fn()
+    return time.process_time() - start
 
 
 def recall_at_k(returned: torch.Tensor, keys: torch.Tensor, queries: torch.Tensor, k: int) -> float:
@@ -118,6 +129,8 @@ def run_cell(kind: str, dim: int, n_keys: int, n_queries: int, pools: dict, args
     row = {"data": kind, "d": dim, "N": n_keys, "B": n_queries}
     row.update({name: fmt_ms(times.get(name)) for name in list(raw) + list(matchers)})
     row["faiss/kernel"] = f"{times['faiss'] / times['kernel']:.1f}x"
+    cpu = min(cpu_seconds(raw["kernel"]) for _ in range(max(1, args.repeat)))
+    row["kernel G terms/s/core"] = f"{n_keys * n_queries * dim / cpu / 1e9:.1f}"
     if matchers:
         row["ivf recall@10"] = f"{recall_at_k(matchers['m:faiss_ivf'].search(queries, K)[1], keys, queries, K):.3f}"
         row["kernel_ivf recall@10"] = (

@@ -127,9 +127,9 @@ static inline vec VMIN(vec a, vec b) {
    A block's 16 lanes as NPARTS = LANES / PART_LANES registers of the machine (two AVX2 ones,
    four 128-bit ones (SSE2, NEON), or single floats), so that the distance scans keep one
    accumulator per query and part in registers (knn.h: block_l1): part = the register type,
-   PLOAD / PSTORE at any float address, PSUB_ABS(q, k) = |q - k|, PADD, PSUB, PMIN(a, b) =
-   a < b ? a : b (as minps), PSUM(acc, x) = acc + x (with FMA as fma(x, 1, acc): the same sum,
-   on the multiply pipes); pmask: the lanes of a compare, PLE(a, b): a <= b (ordered), POR,
+   PLOAD / PSTORE at any float address, PSUB_ABS(q, k) = |q - k|, PADD, PMIN(a, b) = a < b ? a : b
+   (as minps), PMUL_ADD(a, b, c) = a b + c for an exact product a b (an fma with FMA, on the
+   multiply pipes; else a multiply and an add: the same bits); pmask: the lanes of a compare, PLE(a, b): a <= b (ordered), POR,
    PANY (some lane set), PBITS (bit l for lane l); PKEEP(v): v stays in a register (one load
    used twice, not folded into each use). */
 #if defined(LQ_SIMD_AVX2)
@@ -150,11 +150,10 @@ typedef __m256 part;
 #define PSTORE(p, a) _mm256_storeu_ps((p), (a))
 #define PMIN(a, b) _mm256_min_ps((a), (b))
 #if defined(__FMA__)
-#define PSUM(acc, x) _mm256_fmadd_ps((x), _mm256_set1_ps(1.0f), (acc))
+#define PMUL_ADD(a, b, c) _mm256_fmadd_ps((a), (b), (c))
 #else
-#define PSUM(acc, x) _mm256_add_ps((acc), (x))
+#define PMUL_ADD(a, b, c) _mm256_add_ps(_mm256_mul_ps((a), (b)), (c))
 #endif
-#define PSUB(a, b) _mm256_sub_ps((a), (b))
 typedef __m256 pmask;
 #define PLE(a, b) _mm256_cmp_ps((a), (b), _CMP_LE_OQ)
 #define POR(a, b) _mm256_or_ps((a), (b))
@@ -179,8 +178,7 @@ static inline part PMIN(part a, part b) {
     return (part)(((pmask)a & m) | ((pmask)b & ~m));
 #endif
 }
-#define PSUM(acc, x) ((acc) + (x))
-#define PSUB(a, b) ((a) - (b))
+#define PMUL_ADD(a, b, c) ((a) * (b) + (c))
 #define PLE(a, b) ((a) <= (b))
 #define POR(a, b) ((a) | (b))
 static inline int PANY(pmask m) { return (m[0] | m[1] | m[2] | m[3]) != 0; }
@@ -196,8 +194,7 @@ typedef int pmask;
 #define PADD(a, b) ((a) + (b))
 #define PSTORE(p, a) (*(p) = (a))
 #define PMIN(a, b) ((a) < (b) ? (a) : (b))
-#define PSUM(acc, x) ((acc) + (x))
-#define PSUB(a, b) ((a) - (b))
+#define PMUL_ADD(a, b, c) ((a) * (b) + (c))
 #define PLE(a, b) ((a) <= (b))
 #define POR(a, b) ((a) | (b))
 #define PANY(m) (m)

@@ -132,13 +132,14 @@ static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b
 /* ------------------------------------------------------------------ the min filter
    |k - q| = k + q - 2 min(k, q), so a key's distance is S(k) + S(q) - 2 sum_j min(k_j, q_j)
    (S: the sum of the components): one min and one add per part of terms instead of the exact
-   scan's sub, abs and add. With FMA the sum is PSUM's fma(min, 1, acc) (= acc + min, one
-   rounding): Zen 3 runs min and add on the same two pipes, the fma on the other two, so 2
-   operations on 4 pipes per 8 terms instead of 3. Those sums are not the exact distances (another order,
-   another rounding), so they only filter: per query, every key whose approximate distance
-   A = S(k) - 2 M (S(q) dropped: the same for every key of a query; 2 M is exact) could be among the w
-   nearest by exact distance is kept, then the kept keys' exact distances (the fixed-order sum,
-   knn.h) are offered to the top-w lists in index order: the same results bit for bit.
+   scan's sub, abs and add. The sum is PMUL_ADD(min, 1, acc) (= acc + min, one rounding), with
+   FMA an fma: Zen 3 runs min and add on the same two pipes, the fma on the other two, so 2
+   operations on 4 pipes per 8 terms instead of 3. Those sums are not the exact distances
+   (another order, another rounding), so they only filter: per query, every key whose
+   approximate distance A = S(k) - 2 M (S(q) dropped: the same for every key of a query; 2 M is
+   exact) could be among the w nearest by exact distance is kept, then the kept keys' exact
+   distances (the fixed-order sum, knn.h) are offered to the top-w lists in index order: the
+   same results bit for bit.
 
    The margin. With u = 2^-24, g = D u / (1 - D u) (gamma_D), L1(x) = sum |x_j|, E the real
    distance of a key, R its exact (fixed-order float) distance and E' = E - S(q):
@@ -170,7 +171,7 @@ typedef struct {
     int64_t w;
     float* thr;              /* per row: the admission threshold (-inf: the row is searched exactly) */
     float* margin;           /* per row */
-    float* smallest;         /* per row: the SL smallest A seen, ascending (+inf past them) */
+    float* smallest;         /* per row: the w smallest A seen, ascending (+inf past them), SL apart */
     float* kept_a; int32_t* kept_i; int32_t* count;  /* per row: up to FILTER_CAP kept keys (A, index), in index order */
     int64_t* resume;         /* per row: -1, or the block from which the row is searched exactly */
 } l1_filter;
@@ -239,7 +240,7 @@ static inline __attribute__((always_inline)) void filter_scan(
     float a[5 * LANES];
     for (int64_t b = t0; b < t1; b++) {
         const float* kb = P + b * D * LANES;
-        part m[5][NPARTS], k[NPARTS];
+        part m[5][NPARTS], k[NPARTS], one = PSET1(1.0f), minus2 = PSET1(-2.0f);
         for (int g = 0; g < G; g++) for (int p = 0; p < NPARTS; p++) m[g][p] = PZERO();
         for (int64_t j = 0; j < D; j++) {
             for (int p = 0; p < NPARTS; p++) k[p] = PLOAD(kb + j * LANES + p * PART_LANES);
@@ -247,7 +248,7 @@ static inline __attribute__((always_inline)) void filter_scan(
             for (int g = 0; g < G; g++) {
                 part qv = PLOAD(qb + (g * D + j) * PART_LANES);
                 PKEEP(qv);  /* one load of the query for every part, not one folded into each min */
-                for (int p = 0; p < NPARTS; p++) m[g][p] = PSUM(m[g][p], PMIN(k[p], qv));
+                for (int p = 0; p < NPARTS; p++) m[g][p] = PMUL_ADD(PMIN(k[p], qv), one, m[g][p]);
             }
         }
         /* A, and whether any lane is at most its row's threshold: few blocks have one, so the
@@ -258,7 +259,7 @@ static inline __attribute__((always_inline)) void filter_scan(
         for (int g = 0; g < G; g++) {
             part t = PSET1(f->thr[r0 + g]);
             for (int p = 0; p < NPARTS; p++) {
-                A[g][p] = PSUB(PLOAD(s + p * PART_LANES), PADD(m[g][p], m[g][p]));
+                A[g][p] = PMUL_ADD(m[g][p], minus2, PLOAD(s + p * PART_LANES));
                 c[g][p] = PLE(A[g][p], t);
                 any = POR(any, c[g][p]);
             }
