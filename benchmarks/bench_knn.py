@@ -17,9 +17,11 @@ matchers (the full contract: validation, random tie-breaking with re-searches)
   nprobe 16 as conf/matcher/faiss_ivf.yaml, trained outside the timing), m:kernel_ivf (the same
   nlist and nprobe)
 
-kernel G terms/s/core: the raw kernel's throughput, N B d terms (a term: one |q_j - k_j| of one
-query-key pair) over the process CPU time of its call (the fastest of ``--repeat`` calls), so
-per core and whatever else the machine runs; compare it with the CPU's peak (benchmarks/README.md).
+faiss/kernel CPU and kernel G terms/s/core: from the process CPU time of each call (the least of
+``--repeat`` calls of each, timed in turn), so per core and nearly independent of what else the
+machine runs (wall-clock ratios are not, on a loaded machine); the throughput is N B d terms (a
+term: one |q_j - k_j| of one query-key pair) per CPU second, to compare with the CPU's peak
+(benchmarks/README.md).
 
 Approximate (m:faiss_ivf, m:kernel_ivf): recall@10, a returned key counting as a hit when its true distance is
 at most the true 10th distance (distance ties are hits).
@@ -32,6 +34,8 @@ Usage::
     python benchmarks/bench_knn.py --quick        # ~10 min on 2 cores
     python benchmarks/bench_knn.py                # full grid, long
     python benchmarks/bench_knn.py --memory-only  # the B = 100k x N = 200k peak-RSS check
+    python benchmarks/bench_knn.py --builds native x86-64-v3 x86-64 --dims 32 --n-keys 100000 --batches 300 \
+        --threads 1 --repeat 11                   # the kernel of each build and FAISS, paired in one process
 """
 
 from __future__ import annotations
@@ -129,13 +133,98 @@ def run_cell(kind: str, dim: int, n_keys: int, n_queries: int, pools: dict, args
     row = {"data": kind, "d": dim, "N": n_keys, "B": n_queries}
     row.update({name: fmt_ms(times.get(name)) for name in list(raw) + list(matchers)})
     row["faiss/kernel"] = f"{times['faiss'] / times['kernel']:.1f}x"
-    cpu = min(cpu_seconds(raw["kernel"]) for _ in range(max(1, args.repeat)))
-    row["kernel G terms/s/core"] = f"{n_keys * n_queries * dim / cpu / 1e9:.1f}"
+    cpu: dict[str, list[float]] = {"kernel": [], "faiss": []}
+    for _ in range(max(1, args.repeat)):  # in turn, as the wall-clock rounds
+        for name, seconds in cpu.items():
+            seconds.append(cpu_seconds(raw[name]))
+    row["faiss/kernel CPU"] = f"{min(cpu['faiss']) / min(cpu['kernel']):.1f}x"
+    row["kernel G terms/s/core"] = f"{n_keys * n_queries * dim / min(cpu['kernel']) / 1e9:.1f}"
     if matchers:
         row["ivf recall@10"] = f"{recall_at_k(matchers['m:faiss_ivf'].search(queries, K)[1], keys, queries, K):.3f}"
         row["kernel_ivf recall@10"] = (
             f"{recall_at_k(matchers['m:kernel_ivf'].search(queries, K)[1], keys, queries, K):.3f}")
     return row
+
+
+def _time_builds(libraries: dict, keys: torch.Tensor, queries: torch.Tensor, repeat: int) -> dict[str, str]:
+    """One cell of :func:`build_comparison`."""
+    import random
+    import statistics
+
+    import faiss
+
+    from lazyq_torch.matchers import kernels
+
+    (n_keys, dim), n_queries = keys.shape, queries.shape[0]
+    packed, nblocks = kernels.pack(keys), -(-n_keys // kernels.LANES)
+    out_d, out_i = torch.empty(n_queries, K), torch.empty(n_queries, K, dtype=torch.int64)
+
+    def search(lib) -> tuple[torch.Tensor, torch.Tensor]:
+        lib.lq_l1_topk(queries.data_ptr(), n_queries, dim, packed.data_ptr(), n_keys, 0, nblocks, K,
+                       out_d.data_ptr(), out_i.data_ptr())
+        return out_d.clone(), out_i.clone()
+
+    results = [search(lib) for lib in libraries.values()]
+    assert all(torch.equal(r[0], results[0][0]) and torch.equal(r[1], results[0][1]) for r in results)
+    index = faiss.IndexFlat(dim, faiss.METRIC_L1)
+    index.add(keys.numpy())
+    calls = {name: (lambda lib=lib: search(lib)) for name, lib in libraries.items()}
+    calls["faiss"] = lambda: index.search(queries.numpy(), K)
+    seconds: dict[str, list[float]] = {name: [] for name in calls}
+    order, shuffle = list(calls), random.Random(0).shuffle
+    for _ in range(repeat):
+        shuffle(order)
+        for name in order:
+            seconds[name].append(cpu_seconds(calls[name]))
+    first, row = next(iter(libraries)), {}
+    for name, values in seconds.items():
+        ratio = statistics.median(a / b for a, b in zip(seconds[first], values))
+        row[name] = f"{min(values) * 1e3:.1f} ms ({ratio:.2f}x)"
+    for name in libraries:
+        row[f"faiss/{name.split()[0]}"] = f"{min(seconds['faiss']) / min(seconds[name]):.1f}x"
+        row[f"G terms/s/core {name.split()[0]}"] = f"{n_keys * n_queries * dim / min(seconds[name]) / 1e9:.1f}"
+    return row
+
+
+def build_comparison(args, pools: dict) -> list[dict]:
+    """The raw kernel (``lq_l1_topk``) of each ``--builds`` setting of ``LAZYQ_MARCH`` (each
+    library built as the loader builds it, ``native.build_flags``) and FAISS, in one process:
+    every candidate's call in turn (in a shuffled order each round), process CPU time, the least
+    and the median of the per-round ratios to the first build."""
+    import os
+
+    from lazyq_torch import native
+    from lazyq_torch.matchers import kernels
+
+    libraries = {}
+    saved = os.environ.get("LAZYQ_MARCH")
+    try:
+        for march in args.builds:
+            os.environ["LAZYQ_MARCH"] = march
+            lib = native.compile_library([kernels.CSRC / "knn.c"], "lazyq_knn", [native.CSRC, kernels.CSRC])
+            kernels.declare(lib)
+            libraries[f"{march} ({lib.lq_simd_path().decode()})"] = lib
+    finally:
+        if saved is None:
+            os.environ.pop("LAZYQ_MARCH", None)
+        else:
+            os.environ["LAZYQ_MARCH"] = saved
+    rows = []
+    for kind in args.data:
+        for dim in args.dims:
+            for n_keys in args.n_keys or [100_000]:
+                for n_queries in args.batches or [300]:
+                    keys = pools[kind]["keys"][:n_keys, :dim].contiguous()
+                    queries = pools[kind]["queries"][:n_queries, :dim].contiguous()
+                    row = {"data": kind, "d": dim, "N": n_keys, "B": n_queries}
+                    row.update(_time_builds(libraries, keys, queries, args.repeat))
+                    rows.append(row)
+                    print(markdown_table([row]).splitlines()[-1], flush=True)
+    print(f"\nprocess CPU ms per search, the least of {args.repeat} rounds (each: every candidate once, shuffled), and "
+          f"in parentheses the median per-round speed relative to {next(iter(libraries))}; 1 thread; the same results "
+          f"bit for bit")
+    print(markdown_table(rows))
+    return rows
 
 
 def memory_check(args) -> None:
@@ -173,6 +262,9 @@ def main() -> None:
     parser.add_argument("--n-keys", nargs="*", type=int, default=None, help="N values (default: the grid's)")
     parser.add_argument("--batches", nargs="*", type=int, default=None, help="B values (default: the grid's)")
     parser.add_argument("--raw-only", action="store_true", help="only the raw searches (kernel, faiss, torch, ...)")
+    parser.add_argument("--builds", nargs="*", default=None,
+                        help="instead of the grid: the raw kernel of each of these LAZYQ_MARCH builds and FAISS in one "
+                             "process, in process CPU time (e.g. native x86-64-v3 x86-64)")
     args = parser.parse_args()
 
     import faiss
@@ -196,6 +288,9 @@ def main() -> None:
     }
     zero = float((pools["real"]["keys"] == 0).all(dim=1).float().mean())
     print(f"real data: {zero:.0%} of the keys are all-zero situations", flush=True)
+    if args.builds:
+        save_json(args.json, {"machine": info, "builds": build_comparison(args, pools)})
+        return
     rows = []
     for kind in args.data:
         for dim in args.dims:
@@ -206,7 +301,8 @@ def main() -> None:
                     print(markdown_table([row]).splitlines()[-1], flush=True)
     print()
     print(f"k = {K}, milliseconds per search (median of {args.repeat} interleaved rounds), "
-          f"{args.threads} threads; faiss/kernel = speed-up of the kernel over FAISS flat; {build_line()}")
+          f"{args.threads} threads; faiss/kernel = speed-up of the kernel over FAISS flat (CPU: in process CPU "
+          f"time); {build_line()}")
     print(markdown_table(rows))
     if args.memory:
         print()

@@ -74,7 +74,7 @@ int64_t lq_block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* c
 
 /* ------------------------------------------------------------------ top-w searches
    With cols (block-column masks, see above), only the components nonzero in the block or in
-   one of the G queries are summed (block_l1_dims: the same sums bit for bit). */
+   one of the G queries are summed (block_l1_dims_qb: the same sums bit for bit). */
 static inline __attribute__((always_inline)) void topk_scan(
     int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1, const uint64_t* cols,
     const topw* t, int64_t s0, float* worst)

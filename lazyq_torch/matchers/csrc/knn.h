@@ -67,10 +67,10 @@ static inline void tentry_insert(tentry* buf, int64_t lo, int64_t m, tentry e) {
 /* acc[g] = distances of queries q + g D (g < G) to the 16 keys of block kb, one part of
    PART_LANES lanes at a time (lazyq_simd.h: parts), so that the G accumulators of a part stay in
    registers (G whole vectors would not fit in 16 AVX2 or SSE2 registers); every lane's sum is
-   still in dimension order. The queries come
-   broadcast (qb: broadcast_queries), so each term is one load of qb, not a broadcast (which
-   takes a vector pipe on AVX2 machines), and is |k - q|: the same bits as |q - k| (the rounded
-   difference only changes sign; q == k gives +0 either way). */
+   still in dimension order. The queries come broadcast (qb: broadcast_queries), so each term is
+   one load of qb, not a broadcast (which takes a vector pipe on AVX2 machines), and is |k - q|:
+   the same bits as |q - k| (the rounded difference only changes sign; q == k gives +0 either
+   way). */
 #define QB_MAX_D 64
 static inline void broadcast_queries(const float* q, int64_t D, int G, float* qb) {
     for (int64_t t = 0; t < G * D; t++)
@@ -130,7 +130,7 @@ static inline __attribute__((always_inline)) void block_l1_wide(const float* q, 
     for (int g = 0; g < G; g++) acc[g] = VLOAD(sums + g * LANES);
 }
 
-/* A scan's queries as block_l1 / block_l1_dims take them (QUERIES_PREPARE in the scan, then
+/* A scan's queries as the block scans take them (QUERIES_PREPARE in the scan, then
    BLOCK_L1 / BLOCK_L1_DIMS per block): broadcast into a buffer on the stack when D <= QB_MAX_D. */
 #define QUERIES_PREPARE(q, D, G) \
     float qb_[8 * QB_MAX_D * PART_LANES]; \
