@@ -46,7 +46,6 @@ import sys
 import time
 
 import _common  # noqa: F401  (puts the checkout on sys.path)
-import numpy as np
 import torch
 
 from _common import build_line, exploration_situations, fmt_ms, interleaved, machine, markdown_table, \

@@ -36,7 +36,6 @@ R, M = 10, 15
 
 def time_ours(n_envs: int, steps: int, kernels: bool = True) -> float:
     from lazyq_torch import native
-    from lazyq_torch.sim import CMOMMT
 
     native.set_enabled(kernels)
     try:
