@@ -150,7 +150,7 @@ EVERY_RANGE = [
     (("policy=lazy_dyna", "policy.discount=1.0"), "policy.discount"),
     (("policy=lazy_dyna", "policy.n_sweeps=-1"), "policy.n_sweeps"),
     (("policy=lazy_grid", "policy.candidates=all"), "policy.candidates"),
-    (("policy=lazy_tiebreak", "policy.secondary=max"), "policy.secondary"),
+    (("policy=lazy_tiebreak", "policy.order=max"), "policy.order"),
     (("policy=lazy_advantage", "policy.baseline=state"), "policy.baseline"),
     (("policy=lazy_advantage", "policy.baseline_size=0"), "policy.baseline_size"),
     (("policy=lazy_coherence", "policy.set_size_rule=auto"), "policy.set_size_rule"),

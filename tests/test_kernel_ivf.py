@@ -1,5 +1,5 @@
 """KernelIVFMatcher: exactness at nprobe >= nlist, recall, per-row determinism, padding, adds
-after training, the torch fallback (DESIGN §4, §7, §8)."""
+after training, the torch fallback (docs/design.md §4, §7, §8)."""
 
 from __future__ import annotations
 

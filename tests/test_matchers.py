@@ -1,4 +1,4 @@
-"""Matchers against a brute-force L1 reference, tie-breaking, validation, chunking (DESIGN §4, §7, §8)."""
+"""Matchers against a brute-force L1 reference, tie-breaking, validation, chunking (docs/design.md §4, §7, §8)."""
 
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from lazyq_torch.testing import check_matcher, check_search_result, reference_di
 
 # Every exact matcher, built on a device (FAISS ignores it: its results follow the queries).
 # IVF with nprobe = nlist scans every list and must be exact. One thread: tiny searches with two
-# stall when the other core is busy (DESIGN §8), which would make the suite slow, not wrong.
+# stall when the other core is busy (docs/design.md §8), which would make the suite slow, not wrong.
 EXACT: dict[str, Callable[..., Matcher]] = {
     "cdist": lambda device, **kw: CdistMatcher(device=device, n_threads=1, **kw),
     "cdist_chunked": lambda device, **kw: CdistMatcher(device=device, max_block_bytes=300, n_threads=1, **kw),

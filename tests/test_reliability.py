@@ -55,13 +55,14 @@ def test_sweep_resumes_skips_complete_jobs_and_redoes_broken_ones(tmp_path):
 def test_a_failing_job_records_why_and_its_siblings_run(tmp_path):
     sweep = tmp_path / "sweep"
     result = lazyq("-m", f"hydra.sweep.dir={sweep}", *TINY, "sim.arena_radius=-1,2")
-    assert result.returncode == 0
+    assert result.returncode == 1  # the siblings ran; the multirun reports its failed job
     jobs = job_dirs(sweep)
     failed = [j for j in jobs.values() if (j / "failed.json").exists()]
     ok = [j for j in jobs.values() if (j / "done.json").exists()]
     assert len(failed) == 1 and len(ok) == 1
     reason = json.loads((failed[0] / "failed.json").read_text())["error"]
     assert "sim.arena_radius=-1" in reason and "must be" in reason
+    assert f"lazyq: failed: {failed[0]}: " in result.stderr
 
 
 def test_unknown_group_option_fails_clearly(tmp_path):

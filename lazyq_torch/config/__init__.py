@@ -8,7 +8,7 @@
   message starts with the argument's name, becomes a config error naming the full key.
 * The nodes without a class are dataclass schemas: :class:`Job` (the top-level options),
   :class:`MemoryOptions` (``memory`` and every ``...memories.<name>``) and the experiment
-  runners' schemas (:mod:`lazyq_torch.experiments.params`); a field declares its value's range.
+  runners' schemas (:mod:`lazyq_torch.config.runners`); a field declares its value's range.
 * Across nodes and against the machine: the device, sizes whose tensors cannot fit in memory,
   memory files (readable, of this job's situation dimension, enough entries) and their use.
 
@@ -25,6 +25,7 @@ from lazyq_torch.config.schema import (
     ConfigError, Found, Job, MemoryOptions, Partial, Schema, check_schema, fail, join_key, option, refuse, walk,
 )
 from lazyq_torch.config.targets import arguments_of, build, check_arguments, check_lazy, locate, nested_targets, refuse_from
+from lazyq_torch.config import runners as _runner_schemas  # noqa: F401, E402 (fills RUNNER_SCHEMAS)
 
 
 def validate(cfg: DictConfig) -> None:

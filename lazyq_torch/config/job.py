@@ -10,7 +10,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from lazyq_torch.config.schema import walk, fail
+from lazyq_torch.config.schema import RUNNER_SCHEMAS, fail, walk
 
 
 def check_device(cfg: DictConfig) -> None:
@@ -145,9 +145,7 @@ def check_memory_paths(cfg: DictConfig) -> None:
         except MemoryFileError as err:
             fail(f"{path}.path", value, f"a lazy memory file ({err})")
         if path == "memory":
-            from lazyq_torch.experiments.params import SCHEMAS
-
-            schema = SCHEMAS.get(runner)
+            schema = RUNNER_SCHEMAS.get(runner)
             needed = schema.entries(cfg.experiment) if schema is not None else None
             if needed is not None and info["n_entries"] < needed[0]:
                 fail(f"{path}.path", value, f"a memory of at least {needed[0]} entries ({needed[1]}); this file "

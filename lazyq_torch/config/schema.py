@@ -111,6 +111,11 @@ class Partial:
     schema: type
 
 
+RUNNER_SCHEMAS: dict[str, type] = {}
+"""The schema of each experiment runner's ``experiment`` node, by runner (filled by
+:mod:`lazyq_torch.config.runners`, which :mod:`lazyq_torch.config` imports)."""
+
+
 def option(spec: Any = ANY) -> Any:
     """A schema field: ``spec`` is a :class:`Check`, a schema class, :class:`Partial` or a node kind."""
     return dataclasses.field(default=None, metadata={"spec": spec})
@@ -274,9 +279,7 @@ def _check_spec(spec: Any, value: Any, path: str, cfg: DictConfig, found: Found)
         if value is not None:
             found.sim_changes.append((path, value))
     elif spec is EXPERIMENT:
-        from lazyq_torch.experiments.params import SCHEMAS
-
-        schema = SCHEMAS.get(str(value.get("runner", ""))) if isinstance(value, DictConfig) else None
+        schema = RUNNER_SCHEMAS.get(str(value.get("runner", ""))) if isinstance(value, DictConfig) else None
         if schema is not None:
             check_schema(schema, value, path, cfg, found)
 

@@ -175,12 +175,13 @@ def check_lazy(cfg: DictConfig, path: str, node: DictConfig) -> None:
                        utilities=torch.randint(-1, 2, (size,), generator=generator),
                        counts=torch.randint(0, 5, (size,), generator=generator) if counts else None)
     values.pop("situation_transform", None)  # its own node, checked by its class
-    aggregator = cfg.get("aggregator")
+    if "aggregator" not in values:  # the job's aggregator group, unless the node has its own (as the app builds it)
+        aggregator = cfg.get("aggregator")
+        values["aggregator"] = build("aggregator", aggregator) if aggregator is not None else "min"
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # K or k larger than a small stand-in memory: clamped
-            locate(path, node)(memory=probe, matcher="cdist", seed=0, **values,
-                                aggregator=build("aggregator", aggregator) if aggregator is not None else "min")
+            locate(path, node)(memory=probe, matcher="cdist", seed=0, **values)
     except (ValueError, TypeError) as err:
         refuse_from(path, values, err, suffix=f" (the memory: {source})" if source else "")
     if isinstance(situation_dim, int) and situation_dim > world_dim:

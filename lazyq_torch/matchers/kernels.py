@@ -1,4 +1,4 @@
-"""Fast exact L1 kernels on CPU and their torch references (DESIGN §4, §8).
+"""Fast exact L1 kernels on CPU and their torch references (docs/design.md §4, §8).
 
 The compiled kernels (``matchers/csrc/knn.c``, built by :mod:`lazyq_torch.native`) compute every L1
 distance as the sequential
@@ -56,7 +56,7 @@ SORTED_LIST_WIDTH = 16
 """Widths up to this keep a sorted vector per query (branch-free insertion) instead of a heap."""
 
 _SMALL_WORK = 1 << 22
-"""Below this many query-key-component triples a call runs on one thread (DESIGN §8: tiny calls
+"""Below this many query-key-component triples a call runs on one thread (docs/design.md §8: tiny calls
 stall with two threads when another process holds a core)."""
 
 

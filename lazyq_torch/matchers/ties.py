@@ -1,4 +1,4 @@
-"""Tie-breaking shared by every matcher backend (DESIGN §4).
+"""Tie-breaking shared by every matcher backend (docs/design.md §4).
 
 Sensor situations are often exactly equal (every "nothing sensed" situation is the zero
 vector), so which of several equidistant memory entries a query gets decides what a lazy

@@ -12,7 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Optional
 
-from lazyq_torch.config import (
+from lazyq_torch.config.schema import (
+    RUNNER_SCHEMAS,
     ANY, BOOL, INT0, INT1, INTS1, MEMORIES, NONNEG, POSITIVE, POSITIVES, PROB, STR, TARGETS, Check, Partial, Schema,
     fail, option,
 )
@@ -146,6 +147,11 @@ class FidelityChoices(Schema):
     action_weight: float = option(NONNEG)
     sensor_encoding: str = option(Check("choice", choices=("proximity", "distance", "distance_zero")))
     team_arena_radius: float = option(POSITIVE)
+    target_speed_ratio: float = option(PROB)
+    cog_approach: str = option(Check("choice", choices=("centroid", "full_speed")))
+    cog_wander_p_change: float = option(PROB)
+    acmommt_robot_weight: float = option(NONNEG)
+    acmommt_shared_target_weight: float = option(PROB)
 
     @classmethod
     def relations(cls, node: Any, path: str, cfg: Any) -> None:
@@ -224,3 +230,5 @@ SCHEMAS: dict[str, type[Schema]] = {
     "lazyq_torch.experiments.fidelity.run": Fidelity,
 }
 """The schema of each runner's ``experiment`` node (a runner not listed here is not checked)."""
+
+RUNNER_SCHEMAS.update(SCHEMAS)
