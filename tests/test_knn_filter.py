@@ -1,4 +1,4 @@
-"""The min filter of the exact kNN kernel (``lq_l1_topk`` on AVX2 + FMA builds, ``knn.c``): the
+"""The min filter of the exact kNN kernel (``lq_l1_topk``, every build, ``knn.c``): the
 same results bit for bit as the fixed-order exact search, whatever the data.
 
 Batched searches of 16 queries or more over dense keys rank every key by an approximate distance
@@ -8,8 +8,8 @@ adversarial near ties: keys whose approximate and exact distances order them dif
 fallbacks were wrong (rows whose kept keys overflow, non-finite or huge values), or if the scales
 broke the bound (huge, tiny and subnormal magnitudes, negative values). The reference is
 :func:`kernels.reference_l1_topk`; for non-finite data (where it has no meaning) a search of one
-row at a time, which never takes the filter. On builds without the filter (AVX-512, SSE2, NEON,
-scalar) the same tests check the exact scans.
+row at a time, which never takes the filter. Every build takes the filter (AVX2, SSE2 / NEON
+vector extensions, scalar); the portability test runs these searches on each.
 """
 
 from __future__ import annotations

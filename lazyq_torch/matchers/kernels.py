@@ -12,19 +12,18 @@ the boundary distance the lowest indices are returned. The tie-breaking's random
 the same input whatever the thread split or the block size, and every fast path gives the same
 results as :func:`reference_l1_topk`.
 
-Keys are packed once in blocks of 16 (:func:`pack`, shape (ceil(N / 16), D, 16)) so one
-AVX-512 register (two AVX2 ones, four SSE2 / NEON ones: :func:`simd_path`) holds one component
-of 16 keys; a search keeps a max-heap of width entries
+Keys are packed once in blocks of 16 (:func:`pack`, shape (ceil(N / 16), D, 16)) so two AVX2
+registers (four SSE2 / NEON ones: :func:`simd_path`) hold one component of 16 keys; a search keeps a max-heap of width entries
 per query and never materialises the (B, N) distance matrix. Widths above
 :data:`HEAP_MAX_WIDTH` (re-searches of huge tie sets) compute dense distance blocks of at most
 ``max_bytes`` and sort them.
 
-On AVX2 + FMA builds (no AVX-512), a search of 16 queries or more over dense keys with a width of
+On every build, a search of 16 queries or more over dense keys with a width of
 at most 16 first ranks every key by the cheaper ``S(k) - 2 sum_j min(k_j, q_j)`` (``|k - q| =
 k + q - 2 min(k, q)``; S the sum of the components), keeps the keys within a rigorous float error
 margin of the running w-th, and sums only those in the fixed order above (``knn.c``: the min
 filter; rows with too many keys within the margin, non-finite or huge values take the exact
-scan): the same results bit for bit, about 1.3x faster on Zen 3.
+scan): the same results bit for bit, faster (benchmarks/README.md).
 
 Every function here needs :func:`available`; callers test it and use torch otherwise. The lazy-Q
 decision in one call (:class:`lazyq_torch.lazy.kernel.LazyKernel`) reuses these distance scans.
@@ -47,7 +46,7 @@ CSRC = Path(__file__).resolve().parent / "csrc"
 """The C files of the matchers' kernels (``knn.c``, ``ivf.c``) and their header ``knn.h``."""
 
 LANES = 16
-"""Keys per packed block (one AVX-512 register of float32)."""
+"""Keys per packed block (the 16 lanes of the kernels' vector type, ``lazyq_simd.h``)."""
 
 HEAP_MAX_WIDTH = 4096
 """Largest width searched with per-query heaps; wider searches sort dense distance blocks."""
@@ -66,7 +65,6 @@ _PTR = ctypes.c_void_p
 
 def declare(lib: ctypes.CDLL) -> None:
     """The ctypes signatures of knn.c's functions (also linked into the lazy-Q decision's library)."""
-    lib.lq_has_avx512.restype = _I64
     lib.lq_simd_path.restype = ctypes.c_char_p
     lib.lq_l1_topk.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR]
     lib.lq_l1_topk.restype = _I64
@@ -117,17 +115,10 @@ def failure() -> Optional[str]:
     return _LIBRARY.failure
 
 
-def has_avx512() -> bool:
-    """Whether the built library uses AVX-512 (False when unavailable)."""
-    lib = library()
-    return bool(lib is not None and lib.lq_has_avx512())
-
-
-SIMD_PATHS = ("avx512", "avx2", "vector", "scalar")
+SIMD_PATHS = ("avx2", "vector", "scalar")
 """The SIMD paths of the C kernels, best first (``csrc/lazyq_simd.h``), chosen when the library is
-built from the compiler's target (``native.build_flags``): AVX-512, AVX2, GCC / clang vector
-extensions (SSE2 on plain x86-64, NEON on ARM), a plain C struct. Each gives the same results bit
-for bit."""
+built from the compiler's target (``native.build_flags``): AVX2, GCC / clang vector extensions
+(SSE2 on plain x86-64, NEON on ARM), a plain C struct. Each gives the same results bit for bit."""
 
 
 def simd_path() -> Optional[str]:
@@ -524,7 +515,6 @@ __all__ = [
     "LANES",
     "available",
     "failure",
-    "has_avx512",
     "simd_path",
     "l1_distances",
     "l1_topk",

@@ -7,9 +7,6 @@
 /* Keys of one tile stay in L2 while every query group of a thread scans them. */
 #define TILE_BYTES (192 * 1024)
 
-/* No AVX-512 path is compiled (lazyq_simd.h): kept for the callers of the library's interface. */
-int64_t lq_has_avx512(void) { return 0; }
-
 /* The SIMD path compiled: "avx2", "vector" or "scalar" (lazyq_simd.h). */
 LQ_DEFINE_SIMD_PATH
 

@@ -11,7 +11,6 @@
 #include "lazyq_simd.h"
 
 /* The exported functions of knn.c. */
-int64_t lq_has_avx512(void);
 const char* lq_simd_path(void);
 int64_t lq_block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* cols);
 int64_t lq_l1_topk(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
