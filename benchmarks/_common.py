@@ -51,7 +51,8 @@ def machine() -> dict[str, Any]:
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "numpy": numpy.__version__,
-        "kernels": f"built, SIMD path {kernels.simd_path()}" if kernels.available()
+        "kernels": f"built, SIMD path {kernels.simd_path()}"
+        if kernels.available()
         else f"unavailable: {native.failure()}",
         "build_flags": " ".join(native.build_flags()),
         "load_average": " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "?",
@@ -107,8 +108,9 @@ def time_once(fn: Callable[[], Any]) -> float:
     return time.perf_counter() - start
 
 
-def interleaved(candidates: dict[str, Callable[[], Any]], repeat: int, warmup: bool = True,
-                budget_s: float = 30.0) -> dict[str, float]:
+def interleaved(
+    candidates: dict[str, Callable[[], Any]], repeat: int, warmup: bool = True, budget_s: float = 30.0
+) -> dict[str, float]:
     """Median seconds per call of each candidate, timed in turn for ``repeat`` rounds.
 
     A candidate whose single call exceeds ``budget_s`` is timed once. Calls shorter than 20 ms

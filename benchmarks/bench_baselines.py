@@ -55,8 +55,8 @@ def measure(n_envs: int, n_robots: int, repeat: int) -> dict[str, float]:
         sim, situations = world(n_envs, n_robots, make())
         new, old = make(), make()
         assert torch.equal(new.act(situations, sim), old.act_torch(situations, sim)), f"{name}: actions differ"
-        candidates[f"{name} new"] = (lambda p=new, s=sim, x=situations: p.act(x, s))
-        candidates[f"{name} old"] = (lambda p=old, s=sim, x=situations: p.act_torch(x, s))
+        candidates[f"{name} new"] = lambda p=new, s=sim, x=situations: p.act(x, s)
+        candidates[f"{name} old"] = lambda p=old, s=sim, x=situations: p.act_torch(x, s)
     stepped, situations = world(n_envs, n_robots, CenterOfGravityPolicy())  # its own copy: stepping moves it
     actions = CenterOfGravityPolicy().act(situations, stepped)
     candidates["sim.step"] = lambda: stepped.step(actions)
@@ -80,19 +80,26 @@ def main() -> None:
         n_envs, n_robots = (int(x) for x in size.lower().split("x"))
         t = measure(n_envs, n_robots, args.repeat)
         step = t["sim.step"]
-        rows.append({
-            "E x R (robots)": f"{n_envs} x {n_robots} ({n_envs * n_robots:,})",
-            "sim.step (ms)": fmt_ms(step),
-            "CoG old (ms)": fmt_ms(t["cog old"]), "CoG new (ms)": fmt_ms(t["cog new"]),
-            "CoG new / step": f"{t['cog new'] / step:.2f}", "CoG old / new": f"{t['cog old'] / t['cog new']:.0f}x",
-            "A-CMOMMT old (ms)": fmt_ms(t["acmommt old"]), "A-CMOMMT new (ms)": fmt_ms(t["acmommt new"]),
-            "A-CMOMMT new / step": f"{t['acmommt new'] / step:.2f}",
-            "A-CMOMMT old / new": f"{t['acmommt old'] / t['acmommt new']:.0f}x",
-        })
+        rows.append(
+            {
+                "E x R (robots)": f"{n_envs} x {n_robots} ({n_envs * n_robots:,})",
+                "sim.step (ms)": fmt_ms(step),
+                "CoG old (ms)": fmt_ms(t["cog old"]),
+                "CoG new (ms)": fmt_ms(t["cog new"]),
+                "CoG new / step": f"{t['cog new'] / step:.2f}",
+                "CoG old / new": f"{t['cog old'] / t['cog new']:.0f}x",
+                "A-CMOMMT old (ms)": fmt_ms(t["acmommt old"]),
+                "A-CMOMMT new (ms)": fmt_ms(t["acmommt new"]),
+                "A-CMOMMT new / step": f"{t['acmommt new'] / step:.2f}",
+                "A-CMOMMT old / new": f"{t['acmommt old'] / t['acmommt new']:.0f}x",
+            }
+        )
         print(markdown_table([rows[-1]]).splitlines()[-1], flush=True)
     print()
-    print(f"M = {M}, per step (one act or one step); {torch.get_num_threads()} torch threads; median of "
-          f"{args.repeat} interleaved rounds; {build_line()}; old = act_torch (torch formulas), new = act")
+    print(
+        f"M = {M}, per step (one act or one step); {torch.get_num_threads()} torch threads; median of "
+        f"{args.repeat} interleaved rounds; {build_line()}; old = act_torch (torch formulas), new = act"
+    )
     print(markdown_table(rows))
     save_json(args.json, {"machine": info, "rows": rows})
 

@@ -63,8 +63,11 @@ def measure(name: str, keys: torch.Tensor, query: torch.Tensor, args: argparse.N
     by_rebuild()
     probe = torch.cat([query, memory["replace"][:5]])
     for k in (1, args.k):
-        for a, b in zip(replaced.search(probe, k, generator=torch.Generator()),
-                        rebuilt.search(probe, k, generator=torch.Generator()), strict=True):
+        for a, b in zip(
+            replaced.search(probe, k, generator=torch.Generator()),
+            rebuilt.search(probe, k, generator=torch.Generator()),
+            strict=True,
+        ):
             if not torch.equal(a, b):
                 raise SystemExit(f"{name}, N={n_keys}: the replaced memory searches unlike the rebuilt one")
     return interleaved({"replace": by_replace, "rebuild": by_rebuild}, args.repeat)
@@ -92,10 +95,16 @@ def main() -> None:
         query = torch.rand(1, args.dim, generator=generator)
         for name in args.matchers:
             times = measure(name, keys, query, args)
-            rows.append({"matcher": name, "N": n_keys, "n new": args.n_new,
-                         "replace + search (ms)": fmt_ms(times["replace"]),
-                         "rebuild + search (ms)": fmt_ms(times["rebuild"]),
-                         "ratio (rebuild / replace)": f"{times['rebuild'] / times['replace']:.1f}x"})
+            rows.append(
+                {
+                    "matcher": name,
+                    "N": n_keys,
+                    "n new": args.n_new,
+                    "replace + search (ms)": fmt_ms(times["replace"]),
+                    "rebuild + search (ms)": fmt_ms(times["rebuild"]),
+                    "ratio (rebuild / replace)": f"{times['rebuild'] / times['replace']:.1f}x",
+                }
+            )
             print(rows[-1], flush=True)
     print()
     print(f"d = {args.dim}, k = {args.k}, one query per search, one thread, median of {args.repeat} rounds")

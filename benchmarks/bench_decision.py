@@ -43,7 +43,8 @@ def team_memory(n_entries: int, seed: int = 1):
     from lazyq_torch.sim import CMOMMT
 
     return explore(CMOMMT(1, 5, 10, arena_radius=3.0, seed=seed), RandomPolicy(1.0), -(-n_entries // 5)).truncate(
-        n_entries)
+        n_entries
+    )
 
 
 def situations(n_robots_total: int, seed: int = 5) -> torch.Tensor:
@@ -71,8 +72,9 @@ class TwoFaissSearches:
         n_queries, K = queries.shape[0], self.n_candidates
         _, candidates = self.situation_index.search(queries, K)
         candidate_actions = self.actions[candidates]  # (B, K, 2)
-        keys = np.concatenate([np.repeat(queries, K, axis=0), self.action_weight * candidate_actions.reshape(-1, 2)],
-                              axis=1)
+        keys = np.concatenate(
+            [np.repeat(queries, K, axis=0), self.action_weight * candidate_actions.reshape(-1, 2)], axis=1
+        )
         _, similar = self.key_index.search(np.ascontiguousarray(keys, dtype=np.float32), self.set_size)
         bounds = self.utilities[similar].reshape(n_queries, K, self.set_size).min(axis=2)
         return candidate_actions[np.arange(n_queries), bounds.argmax(axis=1)]
@@ -111,10 +113,16 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="B up to 300")
     parser.add_argument("--torch-max-batch", type=int, default=300, help="time the torch path up to this B")
     parser.add_argument("--no-variants", action="store_true", help="skip the variants table")
-    parser.add_argument("--matchers", nargs="+", default=list(MATCHERS), choices=MATCHERS,
-                        help="the matchers timed (default: all)")
-    parser.add_argument("--batches", nargs="+", type=int, default=None,
-                        help="the B timed (default: 30 300 10000, or 30 300 with --quick)")
+    parser.add_argument(
+        "--matchers", nargs="+", default=list(MATCHERS), choices=MATCHERS, help="the matchers timed (default: all)"
+    )
+    parser.add_argument(
+        "--batches",
+        nargs="+",
+        type=int,
+        default=None,
+        help="the B timed (default: 30 300 10000, or 30 300 with --quick)",
+    )
     parser.add_argument("--sizes", nargs="+", type=int, default=[600, 10_000], help="the memory sizes N")
     parser.add_argument("--no-torch-path", action="store_true", help="skip the torch path (LAZYQ_KERNELS=0)")
     parser.add_argument("--json", default=None)
@@ -138,8 +146,9 @@ def main() -> None:
     names = sorted(p.stem for p in (Path(CONFIG_DIR) / "policy").glob("lazy_*.yaml"))
     for n_entries in args.sizes:
         memory = team_memory(n_entries)
-        policies = {name: LazyQPolicy(memory, matcher=name, n_candidates=10, set_size=5, aggregator="min")
-                    for name in matchers}
+        policies = {
+            name: LazyQPolicy(memory, matcher=name, n_candidates=10, set_size=5, aggregator="min") for name in matchers
+        }
         torch_only = LazyQPolicy(memory, n_candidates=10, set_size=5, aggregator="min")
         baseline = TwoFaissSearches(memory, n_candidates=10, set_size=5)
         variants = {} if args.no_variants else {name: variant(name, memory) for name in names}
@@ -153,28 +162,43 @@ def main() -> None:
                 candidates["torch path"] = lambda: without_kernels(torch_only.act, queries)
             times = interleaved(candidates, repeat=args.repeat)
             zero = float((queries == 0).all(dim=1).float().mean())
-            row = {"N": n_entries, "B": n_queries, "robots sensing nothing": f"{zero:.0%}",
-                   "baseline (ms)": fmt_ms(times["baseline"])}
+            row = {
+                "N": n_entries,
+                "B": n_queries,
+                "robots sensing nothing": f"{zero:.0%}",
+                "baseline (ms)": fmt_ms(times["baseline"]),
+            }
             for name in matchers:
                 row[f"{name} (ms)"] = fmt_ms(times[name])
                 row[f"{name} speed-up"] = f"{times['baseline'] / times[name]:.1f}x"
             row["torch path (ms)"] = fmt_ms(times.get("torch path"))
-            row["auto vs torch path"] = (f"{times['torch path'] / times['auto']:.1f}x"
-                                         if "torch path" in times and "auto" in times else "-")
+            row["auto vs torch path"] = (
+                f"{times['torch path'] / times['auto']:.1f}x" if "torch path" in times and "auto" in times else "-"
+            )
             row["paths"] = ", ".join(f"{name}: {policies[name].path}" for name in matchers)
             rows.append(row)
             print(markdown_table([row]).splitlines()[-1], flush=True)
             if variants and 30 <= n_queries <= 300:
-                vtimes = interleaved({name: (lambda p=p: p.act(queries)) for name, p in variants.items()},
-                                     repeat=args.repeat)
+                vtimes = interleaved(
+                    {name: (lambda p=p: p.act(queries)) for name, p in variants.items()}, repeat=args.repeat
+                )
                 for name, policy in variants.items():
-                    variant_rows.append({"N": n_entries, "B": n_queries, "config": name, "path": policy.path,
-                                         "act (ms)": fmt_ms(vtimes[name]),
-                                         "vs lazy_q": f"{vtimes[name] / vtimes['lazy_q']:.2f}x"})
-                print(markdown_table(variant_rows[-len(variants):]), flush=True)
+                    variant_rows.append(
+                        {
+                            "N": n_entries,
+                            "B": n_queries,
+                            "config": name,
+                            "path": policy.path,
+                            "act (ms)": fmt_ms(vtimes[name]),
+                            "vs lazy_q": f"{vtimes[name] / vtimes['lazy_q']:.2f}x",
+                        }
+                    )
+                print(markdown_table(variant_rows[-len(variants) :]), flush=True)
     print()
-    print(f"D = 32, K = 10, k = 5, min aggregator; {threads} threads; act of B robots; "
-          f"median of {args.repeat} interleaved rounds; {build_line()}")
+    print(
+        f"D = 32, K = 10, k = 5, min aggregator; {threads} threads; act of B robots; "
+        f"median of {args.repeat} interleaved rounds; {build_line()}"
+    )
     print(markdown_table(rows))
     if variant_rows:
         print()

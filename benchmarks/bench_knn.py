@@ -48,8 +48,17 @@ import time
 import _common  # noqa: F401  (puts the checkout on sys.path)
 import torch
 
-from _common import build_line, exploration_situations, fmt_ms, interleaved, machine, markdown_table, \
-    peak_rss_mb, print_machine, save_json
+from _common import (
+    build_line,
+    exploration_situations,
+    fmt_ms,
+    interleaved,
+    machine,
+    markdown_table,
+    peak_rss_mb,
+    print_machine,
+    save_json,
+)
 
 K = 10
 
@@ -92,7 +101,14 @@ def run_cell(kind: str, dim: int, n_keys: int, n_queries: int, pools: dict, args
     import faiss
     from scipy.spatial import cKDTree
 
-    from lazyq_torch.matchers import AutoMatcher, CdistMatcher, FaissFlatMatcher, FaissIVFMatcher, KernelIVFMatcher, kernels
+    from lazyq_torch.matchers import (
+        AutoMatcher,
+        CdistMatcher,
+        FaissFlatMatcher,
+        FaissIVFMatcher,
+        KernelIVFMatcher,
+        kernels,
+    )
 
     keys = pools[kind]["keys"][:n_keys, :dim].contiguous()
     queries = pools[kind]["queries"][:n_queries, :dim].contiguous()
@@ -141,7 +157,8 @@ def run_cell(kind: str, dim: int, n_keys: int, n_queries: int, pools: dict, args
     if matchers:
         row["ivf recall@10"] = f"{recall_at_k(matchers['m:faiss_ivf'].search(queries, K)[1], keys, queries, K):.3f}"
         row["kernel_ivf recall@10"] = (
-            f"{recall_at_k(matchers['m:kernel_ivf'].search(queries, K)[1], keys, queries, K):.3f}")
+            f"{recall_at_k(matchers['m:kernel_ivf'].search(queries, K)[1], keys, queries, K):.3f}"
+        )
     return row
 
 
@@ -159,8 +176,18 @@ def _time_builds(libraries: dict, keys: torch.Tensor, queries: torch.Tensor, rep
     out_d, out_i = torch.empty(n_queries, K), torch.empty(n_queries, K, dtype=torch.int64)
 
     def search(lib) -> tuple[torch.Tensor, torch.Tensor]:
-        lib.lq_l1_topk(queries.data_ptr(), n_queries, dim, packed.data_ptr(), n_keys, 0, nblocks, K,
-                       out_d.data_ptr(), out_i.data_ptr())
+        lib.lq_l1_topk(
+            queries.data_ptr(),
+            n_queries,
+            dim,
+            packed.data_ptr(),
+            n_keys,
+            0,
+            nblocks,
+            K,
+            out_d.data_ptr(),
+            out_i.data_ptr(),
+        )
         return out_d.clone(), out_i.clone()
 
     results = [search(lib) for lib in libraries.values()]
@@ -219,9 +246,11 @@ def build_comparison(args, pools: dict) -> list[dict]:
                     row.update(_time_builds(libraries, keys, queries, args.repeat))
                     rows.append(row)
                     print(markdown_table([row]).splitlines()[-1], flush=True)
-    print(f"\nprocess CPU ms per search, the least of {args.repeat} rounds (each: every candidate once, shuffled), and "
-          f"in parentheses the median per-round speed relative to {next(iter(libraries))}; 1 thread; the same results "
-          f"bit for bit")
+    print(
+        f"\nprocess CPU ms per search, the least of {args.repeat} rounds (each: every candidate once, shuffled), and "
+        f"in parentheses the median per-round speed relative to {next(iter(libraries))}; 1 thread; the same results "
+        f"bit for bit"
+    )
     print(markdown_table(rows))
     return rows
 
@@ -239,9 +268,12 @@ def memory_check(args) -> None:
     start = time.perf_counter()
     distances, indices = matcher.search(queries, K)
     seconds = time.perf_counter() - start
-    print(f"memory-check: B={queries.shape[0]} N={keys.shape[0]} d=32 k={K} kernel matcher {seconds:.1f} s, "
-          f"peak RSS {peak_rss_mb():.0f} MiB (after data {before:.0f} MiB); a dense B x N float32 matrix would be "
-          f"{queries.shape[0] * keys.shape[0] * 4 / 2**30:.0f} GiB", flush=True)
+    print(
+        f"memory-check: B={queries.shape[0]} N={keys.shape[0]} d=32 k={K} kernel matcher {seconds:.1f} s, "
+        f"peak RSS {peak_rss_mb():.0f} MiB (after data {before:.0f} MiB); a dense B x N float32 matrix would be "
+        f"{queries.shape[0] * keys.shape[0] * 4 / 2**30:.0f} GiB",
+        flush=True,
+    )
 
 
 def main() -> None:
@@ -261,9 +293,13 @@ def main() -> None:
     parser.add_argument("--n-keys", nargs="*", type=int, default=None, help="N values (default: the grid's)")
     parser.add_argument("--batches", nargs="*", type=int, default=None, help="B values (default: the grid's)")
     parser.add_argument("--raw-only", action="store_true", help="only the raw searches (kernel, faiss, torch, ...)")
-    parser.add_argument("--builds", nargs="*", default=None,
-                        help="instead of the grid: the raw kernel of each of these LAZYQ_MARCH builds and FAISS in one "
-                             "process, in process CPU time (e.g. native x86-64-v3 x86-64)")
+    parser.add_argument(
+        "--builds",
+        nargs="*",
+        default=None,
+        help="instead of the grid: the raw kernel of each of these LAZYQ_MARCH builds and FAISS in one "
+        "process, in process CPU time (e.g. native x86-64-v3 x86-64)",
+    )
     args = parser.parse_args()
 
     import faiss
@@ -283,7 +319,7 @@ def main() -> None:
     real = exploration_situations(max(sizes_n) + max(sizes_b), seed=7).situations
     pools = {
         "uniform": {"keys": uniform(max(sizes_n), 32, 0), "queries": uniform(max(sizes_b), 32, 1)},
-        "real": {"keys": real[: max(sizes_n)], "queries": real[max(sizes_n):]},
+        "real": {"keys": real[: max(sizes_n)], "queries": real[max(sizes_n) :]},
     }
     zero = float((pools["real"]["keys"] == 0).all(dim=1).float().mean())
     print(f"real data: {zero:.0%} of the keys are all-zero situations", flush=True)
@@ -299,14 +335,17 @@ def main() -> None:
                     rows.append(row)
                     print(markdown_table([row]).splitlines()[-1], flush=True)
     print()
-    print(f"k = {K}, milliseconds per search (median of {args.repeat} interleaved rounds), "
-          f"{args.threads} threads; faiss/kernel = speed-up of the kernel over FAISS flat (CPU: in process CPU "
-          f"time); {build_line()}")
+    print(
+        f"k = {K}, milliseconds per search (median of {args.repeat} interleaved rounds), "
+        f"{args.threads} threads; faiss/kernel = speed-up of the kernel over FAISS flat (CPU: in process CPU "
+        f"time); {build_line()}"
+    )
     print(markdown_table(rows))
     if args.memory:
         print()
-        result = subprocess.run([sys.executable, __file__, "--memory-only", "--threads", str(args.threads)],
-                                capture_output=True, text=True)
+        result = subprocess.run(
+            [sys.executable, __file__, "--memory-only", "--threads", str(args.threads)], capture_output=True, text=True
+        )
         print(result.stdout.strip() or result.stderr[-2000:])
     save_json(args.json, {"machine": info, "rows": rows})
 

@@ -45,9 +45,21 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 OUTCOMES = ("refused", "identical", "valid_rewrite", "silent", "crash", "hang")
-KINDS = ("bit_flips", "xor_header", "xor_data", "insert", "delete", "truncate", "extend", "header_length",
-         "header_edit", "header_edit_rechecksummed", "data_edit_rechecksummed", "deep_metadata_rechecksummed",
-         "splice")
+KINDS = (
+    "bit_flips",
+    "xor_header",
+    "xor_data",
+    "insert",
+    "delete",
+    "truncate",
+    "extend",
+    "header_length",
+    "header_edit",
+    "header_edit_rechecksummed",
+    "data_edit_rechecksummed",
+    "deep_metadata_rechecksummed",
+    "splice",
+)
 NAMES = ("situations", "actions", "next_situations", "utilities", "counts")
 DTYPES = ("F32", "I8", "I16", "F64", "I32", "BF16", "U8", "XX")
 
@@ -62,12 +74,19 @@ def base_memories():
     def memory(n, d, seed, counts):
         generator = torch.Generator().manual_seed(seed)
         actions = torch.stack([2 * torch.rand(n, generator=generator) - 1, torch.rand(n, generator=generator)], 1)
-        return LazyMemory(situations=torch.rand(n, d, generator=generator), actions=actions,
-                          next_situations=torch.rand(n, d, generator=generator),
-                          utilities=torch.randint(-1, 2, (n,), generator=generator),
-                          counts=torch.randint(0, 20, (n,), generator=generator) if counts else None,
-                          metadata={"n_sectors": 2, "sensor_range": [1.0, 0.5], "note": "a \"quoted\" \\ text",
-                                    "exploration": {"seed": seed, "policy": {"class": "RandomPolicy"}}})
+        return LazyMemory(
+            situations=torch.rand(n, d, generator=generator),
+            actions=actions,
+            next_situations=torch.rand(n, d, generator=generator),
+            utilities=torch.randint(-1, 2, (n,), generator=generator),
+            counts=torch.randint(0, 20, (n,), generator=generator) if counts else None,
+            metadata={
+                "n_sectors": 2,
+                "sensor_range": [1.0, 0.5],
+                "note": 'a "quoted" \\ text',
+                "exploration": {"seed": seed, "policy": {"class": "RandomPolicy"}},
+            },
+        )
 
     return [memory(6, 4, 1, True), memory(9, 3, 2, False), memory(0, 4, 3, True)]
 
@@ -97,8 +116,9 @@ def reference_checksums(header: dict, body: bytes) -> dict:
         if isinstance(start, int) and isinstance(end, int) and 0 <= start <= end <= len(body):
             out[f"sha256_{name}"] = hashlib.sha256(described + body[start:end]).hexdigest()
     metadata = header.get("__metadata__")
-    if isinstance(metadata, dict) and all(isinstance(metadata.get(k), str) for k in ("format", "format_version",
-                                                                                     "metadata")):
+    if isinstance(metadata, dict) and all(
+        isinstance(metadata.get(k), str) for k in ("format", "format_version", "metadata")
+    ):
         text = f"{metadata['format']}\0{metadata['format_version']}\0{metadata['metadata']}"
         out["sha256_metadata"] = hashlib.sha256(text.encode()).hexdigest()
     return out
@@ -148,8 +168,13 @@ def _edit_header(header: dict, rng: random.Random) -> None:
         elif what == 1 and "data_offsets" in info:
             start, end = info["data_offsets"]
             choice = rng.randrange(5)
-            info["data_offsets"] = ([start + 1, end + 1], [end, start], [start, end + rng.choice([-4, -1, 1, 4])],
-                                    [0, 2**64], [-1, end])[choice]
+            info["data_offsets"] = (
+                [start + 1, end + 1],
+                [end, start],
+                [start, end + rng.choice([-4, -1, 1, 4])],
+                [0, 2**64],
+                [-1, end],
+            )[choice]
         elif what == 2 and len(tensors) >= 2:
             a, b = rng.sample(tensors, 2)
             field = rng.choice(["data_offsets", "shape", "dtype"])
@@ -159,8 +184,7 @@ def _edit_header(header: dict, rng: random.Random) -> None:
         elif what == 4 and tensors:
             del header[name]
         elif what == 5:
-            header[rng.choice(["q_values", "extra", "counts"])] = {"dtype": "F32", "shape": [0],
-                                                                   "data_offsets": [0, 0]}
+            header[rng.choice(["q_values", "extra", "counts"])] = {"dtype": "F32", "shape": [0], "data_offsets": [0, 0]}
         elif what == 6:
             metadata["format"] = rng.choice(["pt", "lazyq_torch.memory2", "", None])
         elif what == 7:
@@ -183,13 +207,20 @@ def _edit_header(header: dict, rng: random.Random) -> None:
                 stored["situation_dim"] = rng.choice([1, 3, 4, 5])
             elif choice == 3 and isinstance(stored, dict):
                 stored["added"] = {"value": rng.random()}
-            metadata["metadata"] = (json.dumps(stored, sort_keys=True), json.dumps(stored), "[1, 2]",
-                                    '{"x": NaN}', "{not json", '{"a": 1, "a": 2}')[choice]
+            metadata["metadata"] = (
+                json.dumps(stored, sort_keys=True),
+                json.dumps(stored),
+                "[1, 2]",
+                '{"x": NaN}',
+                "{not json",
+                '{"a": 1, "a": 2}',
+            )[choice]
         elif what == 11:
             keys = [key for key in metadata if key.startswith("sha256_")]
             if keys:
-                metadata[rng.choice(keys)] = rng.choice([hashlib.sha256(b"x").hexdigest(), "0" * 63, "Z" * 64,
-                                                         metadata[rng.choice(keys)]])
+                metadata[rng.choice(keys)] = rng.choice(
+                    [hashlib.sha256(b"x").hexdigest(), "0" * 63, "Z" * 64, metadata[rng.choice(keys)]]
+                )
         elif what == 12:
             header[name] = rng.choice([[1, 2], "x", None, {"dtype": "F32"}, {**info, "extra": 1}])
         else:
@@ -224,8 +255,9 @@ def mutate(bases: list[bytes], rng: random.Random, kind: str) -> tuple[bytes, li
     elif kind == "extend":
         payload += rng.choice([b"\0", b" ", rng.randbytes(rng.randrange(1, 64)), valid])
     elif kind == "header_length":
-        value = rng.choice([0, 1, 7, header_end - 9, header_end - 7, header_end, len(payload), 2**24 + 1, 2**63,
-                            rng.randrange(2**64)])
+        value = rng.choice(
+            [0, 1, 7, header_end - 9, header_end - 7, header_end, len(payload), 2**24 + 1, 2**63, rng.randrange(2**64)]
+        )
         payload[:8] = struct.pack("<Q", max(0, value))
     elif kind in ("header_edit", "header_edit_rechecksummed"):
         header, body = split(valid)
@@ -368,12 +400,28 @@ def run_fuzz(cases: int = 2000, seed: int = 26, timeout: float = 10.0, startup_t
         while start < cases:
             errors = tempfile.TemporaryFile("w+")  # a file: a full pipe would block the worker
             process = subprocess.Popen(
-                [sys.executable, __file__, "--worker", "--seed", str(seed), "--start", str(start),
-                 "--cases", str(cases), "--dir", directory],
-                stdout=subprocess.PIPE, stderr=errors, text=True, env=env)
+                [
+                    sys.executable,
+                    __file__,
+                    "--worker",
+                    "--seed",
+                    str(seed),
+                    "--start",
+                    str(start),
+                    "--cases",
+                    str(cases),
+                    "--dir",
+                    directory,
+                ],
+                stdout=subprocess.PIPE,
+                stderr=errors,
+                text=True,
+                env=env,
+            )
             lines: queue.Queue = queue.Queue()
-            threading.Thread(target=lambda: [lines.put(line) for line in process.stdout] + [lines.put(None)],
-                             daemon=True).start()
+            threading.Thread(
+                target=lambda: [lines.put(line) for line in process.stdout] + [lines.put(None)], daemon=True
+            ).start()
             try:
                 first = lines.get(timeout=startup_timeout)
             except queue.Empty:
@@ -394,8 +442,9 @@ def run_fuzz(cases: int = 2000, seed: int = 26, timeout: float = 10.0, startup_t
                     process.wait()
                     if index < cases:
                         table[kind]["crash"] += 1
-                        failures.append((index, kind, "crash", f"worker exited with {process.returncode}: "
-                                                               f"{_tail(errors)}"))
+                        failures.append(
+                            (index, kind, "crash", f"worker exited with {process.returncode}: {_tail(errors)}")
+                        )
                     break
                 event, number, rest = line.rstrip("\n").split(" ", 2)
                 if event == "begin":
@@ -442,8 +491,10 @@ def main() -> None:
         worker(args.seed, args.start, args.cases, args.dir)
         return
     result = run_fuzz(args.cases, args.seed, args.timeout)
-    print(f"{args.cases} mutations of memory files (seed {args.seed}, {args.timeout:g} s per case), "
-          f"{result['seconds']:.1f} s\n")
+    print(
+        f"{args.cases} mutations of memory files (seed {args.seed}, {args.timeout:g} s per case), "
+        f"{result['seconds']:.1f} s\n"
+    )
     print(markdown(result["table"]))
     for failure in result["failures"][:20]:
         print("FAILURE", *failure)

@@ -64,12 +64,30 @@ def main() -> None:
     out = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="lazyq_paper_"))
     matcher = [f"matcher={args.matcher}"] if args.matcher else []
     if len(args.figures) == 1:  # one job, run as a user runs it (its sweeps on worker processes)
-        command = [sys.executable, "-m", "lazyq_torch", f"experiment={args.figures[0]}", *matcher, "progress=false",
-                   f"hydra.run.dir={out / args.figures[0]}"]
+        command = [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            f"experiment={args.figures[0]}",
+            *matcher,
+            "progress=false",
+            f"hydra.run.dir={out / args.figures[0]}",
+        ]
     else:
-        command = [sys.executable, "-m", "lazyq_torch", "-m", "hydra/launcher=local", f"hydra.launcher.n_jobs={args.n_jobs}",
-                   f"experiment={','.join(args.figures)}", *matcher, "derive_seed=false", "progress=false",
-                   f"hydra.sweep.dir={out}", "hydra.sweep.subdir=${experiment.name}"]
+        command = [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            "-m",
+            "hydra/launcher=local",
+            f"hydra.launcher.n_jobs={args.n_jobs}",
+            f"experiment={','.join(args.figures)}",
+            *matcher,
+            "derive_seed=false",
+            "progress=false",
+            f"hydra.sweep.dir={out}",
+            "hydra.sweep.subdir=${experiment.name}",
+        ]
     print("$", " ".join(command[2:]).replace("$", "\\$"), flush=True)
     steal, children = host_steal(), resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
@@ -97,11 +115,12 @@ def main() -> None:
         rows.append(row)
     print()
     jobs = "one job" if len(args.figures) == 1 else f"{args.n_jobs} jobs at a time"
-    print(f"whole run: {seconds:.1f} s wall, {cpu:.1f} s CPU, {jobs}, "
-          f"host steal {steal_share(steal, host_steal())}")
+    print(f"whole run: {seconds:.1f} s wall, {cpu:.1f} s CPU, {jobs}, host steal {steal_share(steal, host_steal())}")
     print(markdown_table(rows))
     print("every committed table bit-identical" if identical else "some committed tables differ (see above)")
-    save_json(args.json, {"machine": info, "seconds": seconds, "cpu_seconds": cpu, "rows": rows, "identical": identical})
+    save_json(
+        args.json, {"machine": info, "seconds": seconds, "cpu_seconds": cpu, "rows": rows, "identical": identical}
+    )
     if not args.keep:
         shutil.rmtree(out, ignore_errors=True)
 

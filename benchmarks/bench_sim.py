@@ -74,8 +74,18 @@ def time_loop(n_envs: int, steps: int) -> float:
 def time_vmas(n_envs: int, steps: int) -> float:
     import vmas
 
-    env = vmas.make_env("discovery", num_envs=n_envs, device="cpu", continuous_actions=True, seed=0, n_agents=R,
-                        n_targets=M, use_agent_lidar=True, n_lidar_rays_entities=16, n_lidar_rays_agents=16)
+    env = vmas.make_env(
+        "discovery",
+        num_envs=n_envs,
+        device="cpu",
+        continuous_actions=True,
+        seed=0,
+        n_agents=R,
+        n_targets=M,
+        use_agent_lidar=True,
+        n_lidar_rays_entities=16,
+        n_lidar_rays_agents=16,
+    )
     env.reset()
     actions = [torch.rand(n_envs, 2) * 2 - 1 for _ in range(R)]
     env.step(actions)
@@ -113,19 +123,24 @@ def main() -> None:
                 samples["vmas"].append(time_vmas(n_envs, 2 if n_envs >= 1000 else 5))
         per_step = {name: float(np.median(values)) for name, values in samples.items() if values}
         robot_steps = {name: n_envs * R / seconds for name, seconds in per_step.items()}
-        row = {"E": n_envs, "ours (robot-steps/s)": f"{robot_steps['ours']:,.0f}",
-               "ours step (ms)": f"{per_step['ours'] * 1e3:.2f}",
-               "torch path (robot-steps/s)": f"{robot_steps['torch']:,.0f}",
-               "loop (robot-steps/s)": f"{robot_steps['loop']:,.0f}" + (" (scaled)" if loop_envs < n_envs else ""),
-               "ours / loop": f"{robot_steps['ours'] / robot_steps['loop']:.0f}x"}
+        row = {
+            "E": n_envs,
+            "ours (robot-steps/s)": f"{robot_steps['ours']:,.0f}",
+            "ours step (ms)": f"{per_step['ours'] * 1e3:.2f}",
+            "torch path (robot-steps/s)": f"{robot_steps['torch']:,.0f}",
+            "loop (robot-steps/s)": f"{robot_steps['loop']:,.0f}" + (" (scaled)" if loop_envs < n_envs else ""),
+            "ours / loop": f"{robot_steps['ours'] / robot_steps['loop']:.0f}x",
+        }
         if args.vmas:
             row["vmas (robot-steps/s)"] = f"{robot_steps['vmas']:,.0f}"
             row["ours / vmas"] = f"{robot_steps['ours'] / robot_steps['vmas']:.0f}x"
         rows.append(row)
         print(markdown_table([row]).splitlines()[-1], flush=True)
     print()
-    print(f"R = {R}, M = {M}, situations computed every step; {torch.get_num_threads()} torch threads; "
-          f"median of {args.repeat} interleaved rounds")
+    print(
+        f"R = {R}, M = {M}, situations computed every step; {torch.get_num_threads()} torch threads; "
+        f"median of {args.repeat} interleaved rounds"
+    )
     print(markdown_table(rows))
     save_json(args.json, {"machine": info, "rows": rows})
 

@@ -53,14 +53,22 @@ def main() -> None:
         array = queries.numpy()
         candidates = {"faiss": lambda: index.search(array, args.k)}
         for name, matcher in matchers.items():
-            candidates[name] = (lambda m=matcher: m.search(queries, args.k))
+            candidates[name] = lambda m=matcher: m.search(queries, args.k)
         times = interleaved(candidates, args.repeat)
         for name in matchers:
-            rows.append({"B": batch, "matcher": name, "search (us)": f"{times[name] * 1e6:.1f}",
-                         "raw FAISS (us)": f"{times['faiss'] * 1e6:.1f}",
-                         "ours / FAISS": f"{times[name] / times['faiss']:.2f}x"})
-    print(f"\nN = {args.n_keys}, d = {args.dim}, k = {args.k}, one thread, random tie-breaking; median of "
-          f"{args.repeat} interleaved rounds\n")
+            rows.append(
+                {
+                    "B": batch,
+                    "matcher": name,
+                    "search (us)": f"{times[name] * 1e6:.1f}",
+                    "raw FAISS (us)": f"{times['faiss'] * 1e6:.1f}",
+                    "ours / FAISS": f"{times[name] / times['faiss']:.2f}x",
+                }
+            )
+    print(
+        f"\nN = {args.n_keys}, d = {args.dim}, k = {args.k}, one thread, random tie-breaking; median of "
+        f"{args.repeat} interleaved rounds\n"
+    )
     print(markdown_table(rows))
 
 

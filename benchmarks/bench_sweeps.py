@@ -65,11 +65,17 @@ def fig11(quick: bool, extra: list[str], torch_only: bool = False, checkout: Pat
         raise RuntimeError(f"fig11 failed:\n{result.stderr[-3000:]}")
     inner = re.search(r"outputs in .* \(([\d.]+) s\)", result.stdout)
     prefix = "LAZYQ_KERNELS=0 LAZYQ_SWEEP_WORKERS=1 " if torch_only else ""
-    return {"experiment": "fig11" + (" (quick)" if quick else "") + (", torch only, 1 process" if torch_only else "")
-            + label,
-            "command": prefix + "python -m lazyq_torch " + " ".join(overrides + extra),
-            "wall (s)": f"{seconds:.1f}", "job (s)": inner.group(1) if inner else "?", "CPU (s)": f"{cpu:.1f}",
-            "host steal": stolen}
+    return {
+        "experiment": "fig11"
+        + (" (quick)" if quick else "")
+        + (", torch only, 1 process" if torch_only else "")
+        + label,
+        "command": prefix + "python -m lazyq_torch " + " ".join(overrides + extra),
+        "wall (s)": f"{seconds:.1f}",
+        "job (s)": inner.group(1) if inner else "?",
+        "CPU (s)": f"{cpu:.1f}",
+        "host steal": stolen,
+    }
 
 
 def fig4_memory(n_entries: int, seed: int = 0):
@@ -97,8 +103,9 @@ def neighbour_recall(memory, matcher, sample: int, k: int = 10) -> float:
     return float(hits.float().mean())
 
 
-def coherence_rows(quick: bool, nlist: int, nprobe: int, recall_sample: int, kernel_nlist: int = 2048,
-                   kernel_nprobe: int = 48) -> list[dict]:
+def coherence_rows(
+    quick: bool, nlist: int, nprobe: int, recall_sample: int, kernel_nlist: int = 2048, kernel_nprobe: int = 48
+) -> list[dict]:
     from lazyq_torch.coherence import coherence
     from lazyq_torch.matchers import CdistMatcher, FaissIVFMatcher, KernelIVFMatcher
 
@@ -108,15 +115,20 @@ def coherence_rows(quick: bool, nlist: int, nprobe: int, recall_sample: int, ker
     explore_s = time.perf_counter() - start
     fractions = memory.utility_fractions()
     zero = float((memory.situations == 0).all(dim=1).float().mean())
-    print(f"fig4 memory: {n_entries} entries explored in {explore_s:.0f} s; p+/p0/p- = "
-          f"{fractions['positive']:.3f}/{fractions['null']:.3f}/{fractions['negative']:.3f}; "
-          f"{zero:.0%} nothing-sensed situations", flush=True)
+    print(
+        f"fig4 memory: {n_entries} entries explored in {explore_s:.0f} s; p+/p0/p- = "
+        f"{fractions['positive']:.3f}/{fractions['null']:.3f}/{fractions['negative']:.3f}; "
+        f"{zero:.0%} nothing-sensed situations",
+        flush=True,
+    )
     rows, exact = [], None
     for name, matcher in (
         ("exact: kernel", CdistMatcher(kernel=True)),
         (f"approximate: faiss_ivf nlist={nlist} nprobe={nprobe}", FaissIVFMatcher(nlist, nprobe)),
-        (f"approximate: kernel_ivf nlist={kernel_nlist} nprobe={kernel_nprobe}",
-         KernelIVFMatcher(kernel_nlist, kernel_nprobe)),
+        (
+            f"approximate: kernel_ivf nlist={kernel_nlist} nprobe={kernel_nprobe}",
+            KernelIVFMatcher(kernel_nlist, kernel_nprobe),
+        ),
     ):
         start = time.perf_counter()
         table = coherence(memory, range(1, 11), matcher=matcher, seed=0)
@@ -127,9 +139,15 @@ def coherence_rows(quick: bool, nlist: int, nprobe: int, recall_sample: int, ker
         else:
             recall = neighbour_recall(memory, matcher, recall_sample)
             gap = f"{max(abs(a - b) for c in ('positive', 'null', 'negative') for a, b in zip(exact[c], table[c])):.4f}"
-        rows.append({"experiment": f"fig4 coherence, {n_entries} entries", "matcher": name,
-                     "time (s)": f"{seconds:.1f}", "recall@10": f"{recall:.3f}",
-                     "max abs(exact - approximate) class fraction": gap})
+        rows.append(
+            {
+                "experiment": f"fig4 coherence, {n_entries} entries",
+                "matcher": name,
+                "time (s)": f"{seconds:.1f}",
+                "recall@10": f"{recall:.3f}",
+                "max abs(exact - approximate) class fraction": gap,
+            }
+        )
         print(markdown_table([rows[-1]]).splitlines()[-1], flush=True)
     return rows
 
@@ -144,9 +162,14 @@ def main() -> None:
     parser.add_argument("--kernel-nprobe", type=int, default=48, help="nprobe of the KernelIVFMatcher row")
     parser.add_argument("--recall-sample", type=int, default=2000)
     parser.add_argument("--fig11-args", nargs="*", default=[], help="extra Hydra overrides for the fig11 job")
-    parser.add_argument("--compare-ref", default=None,
-                        help="also time the fig11 job of this git ref (a temporary worktree), alternating")
-    parser.add_argument("--rounds", type=int, default=1, help="fig11 runs per checkout (alternating with --compare-ref)")
+    parser.add_argument(
+        "--compare-ref",
+        default=None,
+        help="also time the fig11 job of this git ref (a temporary worktree), alternating",
+    )
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="fig11 runs per checkout (alternating with --compare-ref)"
+    )
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     info = machine()
@@ -157,25 +180,42 @@ def main() -> None:
             checkouts = [(ROOT, "")]
             if args.compare_ref:
                 worktree = Path(stack.enter_context(tempfile.TemporaryDirectory())) / "ref"
-                subprocess.run(["git", "worktree", "add", "--detach", str(worktree), args.compare_ref], cwd=ROOT,
-                               check=True, capture_output=True)
-                stack.callback(subprocess.run, ["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT,
-                               capture_output=True)
+                subprocess.run(
+                    ["git", "worktree", "add", "--detach", str(worktree), args.compare_ref],
+                    cwd=ROOT,
+                    check=True,
+                    capture_output=True,
+                )
+                stack.callback(
+                    subprocess.run,
+                    ["git", "worktree", "remove", "--force", str(worktree)],
+                    cwd=ROOT,
+                    capture_output=True,
+                )
                 checkouts.append((worktree, f" at {args.compare_ref}"))
             for round_ in range(args.rounds):
                 for checkout, label in checkouts:
-                    rows.append(fig11(args.quick, args.fig11_args, checkout=checkout,
-                                      label=label + (f", round {round_ + 1}" if args.rounds > 1 else "")))
+                    rows.append(
+                        fig11(
+                            args.quick,
+                            args.fig11_args,
+                            checkout=checkout,
+                            label=label + (f", round {round_ + 1}" if args.rounds > 1 else ""),
+                        )
+                    )
                     print(markdown_table([rows[-1]]), flush=True)
         if args.quick:  # side by side: the same job with torch only, in one process
             rows.append(fig11(args.quick, args.fig11_args, torch_only=True))
             print(markdown_table([rows[-1]]).splitlines()[-1], flush=True)
     if "coherence" not in args.skip:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", torch.get_num_threads())))
-        rows += coherence_rows(args.quick, args.nlist, args.nprobe, args.recall_sample, args.kernel_nlist,
-                               args.kernel_nprobe)
-    for group in ([r for r in rows if r["experiment"].startswith("fig11")],
-                  [r for r in rows if not r["experiment"].startswith("fig11")]):
+        rows += coherence_rows(
+            args.quick, args.nlist, args.nprobe, args.recall_sample, args.kernel_nlist, args.kernel_nprobe
+        )
+    for group in (
+        [r for r in rows if r["experiment"].startswith("fig11")],
+        [r for r in rows if not r["experiment"].startswith("fig11")],
+    ):
         if group:
             print()
             print(markdown_table(group))

@@ -41,9 +41,19 @@ class ReferenceCMOMMT:
         seed: seed of the numpy generator (reset positions, target turns).
     """
 
-    def __init__(self, n_robots: int, n_targets: int, arena_radius: float = 5.0, sensor_range: float = 1.0,
-                 robot_max_speed: float = 0.1, target_max_speed: float = 0.075, p_turn: float = 0.05,
-                 n_sectors: int = 16, static_targets: bool = False, seed: int = 0) -> None:
+    def __init__(
+        self,
+        n_robots: int,
+        n_targets: int,
+        arena_radius: float = 5.0,
+        sensor_range: float = 1.0,
+        robot_max_speed: float = 0.1,
+        target_max_speed: float = 0.075,
+        p_turn: float = 0.05,
+        n_sectors: int = 16,
+        static_targets: bool = False,
+        seed: int = 0,
+    ) -> None:
         self.n_robots, self.n_targets, self.n_sectors = n_robots, n_targets, n_sectors
         self.arena_radius, self.sensor_range = arena_radius, sensor_range
         self.robot_max_speed, self.target_max_speed = robot_max_speed, target_max_speed
@@ -58,6 +68,7 @@ class ReferenceCMOMMT:
 
     def reset(self) -> np.ndarray:
         """Uniform positions in the disk, uniform headings; returns situations (R, 2S)."""
+
         def in_disk(n: int) -> np.ndarray:
             radius = self.arena_radius * np.sqrt(self.rng.random(n))
             angle = 2.0 * math.pi * self.rng.random(n)
@@ -87,8 +98,9 @@ class ReferenceCMOMMT:
         norm = math.hypot(pos[0], pos[1])
         return pos * (self.arena_radius / norm) if norm > self.arena_radius else pos
 
-    def step(self, actions: np.ndarray, turns: Optional[np.ndarray] = None,
-             new_headings: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, int, int]:
+    def step(
+        self, actions: np.ndarray, turns: Optional[np.ndarray] = None, new_headings: Optional[np.ndarray] = None
+    ) -> tuple[np.ndarray, np.ndarray, int, int]:
         """One step.
 
         Args:
@@ -103,16 +115,20 @@ class ReferenceCMOMMT:
             rotation = min(max(float(actions[r][0]), -1.0), 1.0) * math.pi
             forward = min(max(float(actions[r][1]), 0.0), 1.0) * self.robot_max_speed
             self.robot_heading[r] = wrap_angle(self.robot_heading[r] + rotation)
-            moved = self.robot_pos[r] + forward * np.array([math.cos(self.robot_heading[r]),
-                                                            math.sin(self.robot_heading[r])])
+            moved = self.robot_pos[r] + forward * np.array(
+                [math.cos(self.robot_heading[r]), math.sin(self.robot_heading[r])]
+            )
             self.robot_pos[r] = self._inside(moved)
 
         if not self.static_targets:
             for m in range(self.n_targets):
                 turn = self.rng.random() < self.p_turn if turns is None else bool(turns[m])
                 if turn:
-                    self.target_heading[m] = (wrap_angle(2.0 * math.pi * self.rng.random())
-                                              if new_headings is None else float(new_headings[m]))
+                    self.target_heading[m] = (
+                        wrap_angle(2.0 * math.pi * self.rng.random())
+                        if new_headings is None
+                        else float(new_headings[m])
+                    )
                 heading = self.target_heading[m]
                 unit = np.array([math.cos(heading), math.sin(heading)])
                 pos = self.target_pos[m] + self.target_speed[m] * unit

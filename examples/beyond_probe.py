@@ -56,8 +56,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=8)
     parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--variant", action="append", type=json.loads, default=None,
-                        help="JSON keyword arguments of LazyQPolicy (repeatable)")
+    parser.add_argument(
+        "--variant",
+        action="append",
+        type=json.loads,
+        default=None,
+        help="JSON keyword arguments of LazyQPolicy (repeatable)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     results = probe(args.variant or [{}], args.runs, args.steps)

@@ -81,6 +81,7 @@ class Config:
     @property
     def learner(self) -> str:
         return "MAPPO" if self.centralised_critic else "IPPO"
+
     reward: str = "team"  # or "observed_fraction"
     eval_envs: int = 50
     eval_steps: int = 200
@@ -120,8 +121,9 @@ def make_modules(env: CMOMMTTorchRLEnv, config: Config) -> tuple[ProbabilisticAc
         NormalParamExtractor(),  # (loc, scale) of each action component
     )
     policy = ProbabilisticActor(
-        module=TensorDictModule(policy_net, in_keys=[("agents", "observation")],
-                                out_keys=[("agents", "loc"), ("agents", "scale")]),
+        module=TensorDictModule(
+            policy_net, in_keys=[("agents", "observation")], out_keys=[("agents", "loc"), ("agents", "scale")]
+        ),
         spec=env.full_action_spec_unbatched,
         in_keys=[("agents", "loc"), ("agents", "scale")],
         out_keys=[env.action_key],
@@ -203,8 +205,9 @@ def train(config: Config, log: bool = True) -> tuple[ProbabilisticActor, Curve]:
         if config.reward == "observed_fraction":
             batch.set(("next", *env.reward_key), fraction.unsqueeze(-1).expand(agent_shape).clone())
         with torch.no_grad():
-            loss_module.value_estimator(batch, params=loss_module.critic_network_params,
-                                        target_params=loss_module.target_critic_network_params)
+            loss_module.value_estimator(
+                batch, params=loss_module.critic_network_params, target_params=loss_module.target_critic_network_params
+            )
         buffer.extend(batch.reshape(-1))
         for _ in range(config.epochs):
             for _ in range(config.frames_per_batch // config.minibatch_size):
@@ -218,8 +221,10 @@ def train(config: Config, log: bool = True) -> tuple[ProbabilisticActor, Curve]:
         frames = (iteration + 1) * config.frames_per_batch
         curve.frames.append(frames)
         curve.train.append(float(fraction.mean()))
-        message = (f"iteration {iteration + 1:3d}/{config.n_iters}  observed fraction {curve.train[-1]:.3f}  "
-                   f"training reward/step {float(batch.get(('next', *env.reward_key)).mean()):+.4f}")
+        message = (
+            f"iteration {iteration + 1:3d}/{config.n_iters}  observed fraction {curve.train[-1]:.3f}  "
+            f"training reward/step {float(batch.get(('next', *env.reward_key)).mean()):+.4f}"
+        )
         if (iteration + 1) % config.eval_every == 0 or iteration + 1 == config.n_iters:
             curve.eval_frames.append(frames)
             curve.eval.append(float(evaluate({"learned": LearnedPolicy(policy)}, config)["learned"].mean()))
@@ -271,14 +276,29 @@ def plot(curve: Curve, results: dict[str, torch.Tensor], config: Config, path: P
     FigureCanvasAgg(figure)
     left, right = figure.subplots(1, 2, gridspec_kw=dict(width_ratios=(2, 1)))
     mappo = styles[config.learner]
-    left.plot(curve.eval_frames, curve.eval, color=mappo["color"], linestyle=mappo["linestyle"],
-              marker=mappo["marker"], label=f"{config.learner} (evaluation, deterministic)")
-    left.plot(curve.frames, curve.train, color="tab:purple", linestyle="-.", marker="x", markersize=3, linewidth=0.8,
-              label=f"{config.learner} (training batches, stochastic)")
+    left.plot(
+        curve.eval_frames,
+        curve.eval,
+        color=mappo["color"],
+        linestyle=mappo["linestyle"],
+        marker=mappo["marker"],
+        label=f"{config.learner} (evaluation, deterministic)",
+    )
+    left.plot(
+        curve.frames,
+        curve.train,
+        color="tab:purple",
+        linestyle="-.",
+        marker="x",
+        markersize=3,
+        linewidth=0.8,
+        label=f"{config.learner} (training batches, stochastic)",
+    )
     for name in ("random", "center of gravity"):
         mean, _ = summary(results[name])
-        left.axhline(mean, color=styles[name]["color"], linestyle=styles[name]["linestyle"],
-                     label=f"{name} (evaluation)")
+        left.axhline(
+            mean, color=styles[name]["color"], linestyle=styles[name]["linestyle"], label=f"{name} (evaluation)"
+        )
     left.set_xlabel("environment steps collected")
     left.set_ylabel("mean fraction of targets observed")
     left.set_title(f"learning ({config.n_envs} envs x {config.episode_steps}-step episodes per batch)", fontsize=10)
@@ -286,17 +306,29 @@ def plot(curve: Curve, results: dict[str, torch.Tensor], config: Config, path: P
     names = list(results)
     for x, name in enumerate(names):
         mean, half = summary(results[name])
-        right.bar(x, mean, yerr=half, capsize=4, color=styles[name]["color"], hatch=styles[name]["hatch"],
-                  edgecolor="black", label=name)
+        right.bar(
+            x,
+            mean,
+            yerr=half,
+            capsize=4,
+            color=styles[name]["color"],
+            hatch=styles[name]["hatch"],
+            edgecolor="black",
+            label=name,
+        )
     right.set_xticks(range(len(names)), names, fontsize=8)
     right.set_ylabel("mean fraction of targets observed")
-    right.set_title(f"final evaluation ({config.eval_envs} envs x {config.eval_steps} steps)\nmean and 95% interval",
-                    fontsize=10)
+    right.set_title(
+        f"final evaluation ({config.eval_envs} envs x {config.eval_steps} steps)\nmean and 95% interval", fontsize=10
+    )
     top = min(1.0, 0.1 + max(max(curve.train + curve.eval), *(float(p.max()) for p in results.values())))
     for axes in (left, right):  # one scale, so the two panels compare
         axes.set_ylim(0.0, top)
-    figure.suptitle(f"CMOMMT, R={config.n_robots} robots, M={config.n_targets} targets, "
-                    f"arena radius {config.arena_radius}, reward: {config.reward}", fontsize=10)
+    figure.suptitle(
+        f"CMOMMT, R={config.n_robots} robots, M={config.n_targets} targets, "
+        f"arena radius {config.arena_radius}, reward: {config.reward}",
+        fontsize=10,
+    )
     figure.tight_layout()
     figure.savefig(path, dpi=110)
 
@@ -316,8 +348,13 @@ def main(argv: Optional[list[str]] = None) -> dict[str, torch.Tensor]:
 
     config = replace(Config(), **QUICK) if args.quick else Config()
     overrides = dict(n_iters=args.iters, n_envs=args.envs)
-    config = replace(config, reward=args.reward, centralised_critic=not args.ippo, seed=args.seed,
-                     **{key: value for key, value in overrides.items() if value is not None})
+    config = replace(
+        config,
+        reward=args.reward,
+        centralised_critic=not args.ippo,
+        seed=args.seed,
+        **{key: value for key, value in overrides.items() if value is not None},
+    )
     start = time.perf_counter()
     actor, curve = train(config)
     train_seconds = time.perf_counter() - start
@@ -329,8 +366,10 @@ def main(argv: Optional[list[str]] = None) -> dict[str, torch.Tensor]:
         },
         config,
     )
-    print(f"\ntrained {config.n_iters} x {config.frames_per_batch} environment steps in {train_seconds:.1f} s; "
-          f"evaluation: {config.eval_envs} environments of seed {config.eval_seed}, {config.eval_steps} steps")
+    print(
+        f"\ntrained {config.n_iters} x {config.frames_per_batch} environment steps in {train_seconds:.1f} s; "
+        f"evaluation: {config.eval_envs} environments of seed {config.eval_seed}, {config.eval_steps} steps"
+    )
     print(f"{'policy':<20} {'mean observed':>14} {'95% CI':>18}")
     for name, performance in results.items():
         mean, half = summary(performance)

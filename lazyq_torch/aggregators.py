@@ -123,8 +123,9 @@ class Aggregator(nn.Module):
             the wrong shape.
     """
 
-    def __init__(self, reduction: str | Reduction = "min", *, delta: float = 1e-3,
-                 needs_distances: bool | None = None) -> None:
+    def __init__(
+        self, reduction: str | Reduction = "min", *, delta: float = 1e-3, needs_distances: bool | None = None
+    ) -> None:
         super().__init__()
         if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not math.isfinite(delta) or delta <= 0:
             raise ValueError(f"delta must be a finite number > 0, got {delta!r}")
@@ -134,8 +135,10 @@ class Aggregator(nn.Module):
             if reduction not in names:
                 raise ValueError(f"reduction must be one of {names} or a callable, got {reduction!r}")
             if needs_distances is not None and bool(needs_distances) != (reduction in WEIGHTED_REDUCTIONS):
-                raise ValueError(f"needs_distances must be None or {reduction in WEIGHTED_REDUCTIONS} for the "
-                                 f"{reduction!r} reduction, got {needs_distances!r}")
+                raise ValueError(
+                    f"needs_distances must be None or {reduction in WEIGHTED_REDUCTIONS} for the "
+                    f"{reduction!r} reduction, got {needs_distances!r}"
+                )
             self.name = reduction
             self.needs_distances = reduction in WEIGHTED_REDUCTIONS
             if self.needs_distances:
@@ -179,13 +182,17 @@ class Aggregator(nn.Module):
             if valid.dtype != torch.bool:
                 raise ValueError(f"valid must be a bool tensor, got dtype {valid.dtype}")
         if distances is None and self.needs_distances:
-            raise ValueError(f"distances are needed by the {self.name!r} aggregator (it weights each entry by its "
-                             "distance): pass the search's distances (*, k), forward(values, valid, distances)")
+            raise ValueError(
+                f"distances are needed by the {self.name!r} aggregator (it weights each entry by its "
+                "distance): pass the search's distances (*, k), forward(values, valid, distances)"
+            )
         if distances is not None:
             distances = torch.as_tensor(distances, device=values.device)
             if distances.shape != values.shape:
-                raise ValueError(f"distances must have the shape of values, (*, k) = {tuple(values.shape)}, "
-                                 f"got shape {tuple(distances.shape)}")
+                raise ValueError(
+                    f"distances must have the shape of values, (*, k) = {tuple(values.shape)}, "
+                    f"got shape {tuple(distances.shape)}"
+                )
             if self.needs_distances:
                 if not distances.is_floating_point():
                     distances = distances.to(values.dtype)
@@ -211,5 +218,13 @@ class Aggregator(nn.Module):
         return f"{self.name!r}, delta={self.delta:g}" if self.name in WEIGHTED_REDUCTIONS else repr(self.name)
 
 
-__all__ = ["REDUCTIONS", "WEIGHTED_REDUCTIONS", "Aggregator", "Reduction", "inverse_distance_mean", "masked_max",
-           "masked_mean", "masked_min"]
+__all__ = [
+    "REDUCTIONS",
+    "WEIGHTED_REDUCTIONS",
+    "Aggregator",
+    "Reduction",
+    "inverse_distance_mean",
+    "masked_max",
+    "masked_mean",
+    "masked_min",
+]

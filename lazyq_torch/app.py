@@ -127,8 +127,7 @@ def _hydra_runtime() -> tuple[Optional[Path], list[str], bool]:
         hydra_cfg = HydraConfig.get()
     except (ImportError, ValueError):
         return None, [], False
-    return (Path(hydra_cfg.runtime.output_dir), list(hydra_cfg.overrides.task),
-            hydra_cfg.mode == RunMode.MULTIRUN)
+    return (Path(hydra_cfg.runtime.output_dir), list(hydra_cfg.overrides.task), hydra_cfg.mode == RunMode.MULTIRUN)
 
 
 def derived_seed(base_seed: int, overrides: list[str]) -> int:
@@ -162,8 +161,12 @@ _NOT_OUTPUTS = {"done.json", "failed.json", "lazyq.log", "app.log", "lazyq_torch
 
 
 def _is_output(rel: str) -> bool:
-    return (not rel.startswith(".hydra/") and rel not in _NOT_OUTPUTS and not rel.endswith(".tmp")
-            and ".lazyq-tmp-" not in rel)
+    return (
+        not rel.startswith(".hydra/")
+        and rel not in _NOT_OUTPUTS
+        and not rel.endswith(".tmp")
+        and ".lazyq-tmp-" not in rel
+    )
 
 
 def _file_states(out_dir: Path) -> dict[str, tuple[int, int, int, int]]:
@@ -207,8 +210,10 @@ def check_job_directory(out_dir: Path, sweep_dir: Path) -> None:
     real_job, real_sweep = os.path.realpath(job), os.path.realpath(sweep)
     for inner, outer in ((job, sweep), (real_job, real_sweep)):
         if os.path.commonpath([inner, outer]) != outer:
-            raise UnsafeJobDirectory(f"job directory {out_dir} is not inside its sweep directory {sweep_dir} "
-                                     f"(an override value with '..', or a link?): not running it")
+            raise UnsafeJobDirectory(
+                f"job directory {out_dir} is not inside its sweep directory {sweep_dir} "
+                f"(an override value with '..', or a link?): not running it"
+            )
     if os.path.islink(job):
         raise UnsafeJobDirectory(f"job directory {out_dir} is a symbolic link: not running it")
 
@@ -259,16 +264,20 @@ def job_lock(out_dir: Path):
     info = os.fstat(handle)
     if not stat.S_ISREG(info.st_mode) or info.st_nlink != 1:
         os.close(handle)
-        raise UnsafeJobDirectory(f"{out_dir / LOCK_NAME} is not a regular file of one name (a hard link to "
-                                 f"another file?): not running the job")
+        raise UnsafeJobDirectory(
+            f"{out_dir / LOCK_NAME} is not a regular file of one name (a hard link to "
+            f"another file?): not running the job"
+        )
     try:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(handle, 32, 0).decode(errors="replace").strip()
             who = f"process {holder}" if holder.isdigit() else "another process"
-            print(f"lazyq: {out_dir} is being run by another runner ({who} holds {LOCK_NAME}); "
-                  f"waiting for it to finish", flush=True)
+            print(
+                f"lazyq: {out_dir} is being run by another runner ({who} holds {LOCK_NAME}); waiting for it to finish",
+                flush=True,
+            )
             fcntl.flock(handle, fcntl.LOCK_EX)
         os.ftruncate(handle, 0)
         os.pwrite(handle, f"{os.getpid()}\n".encode(), 0)
@@ -342,8 +351,9 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
 
         writer = SummaryWriter(log_dir=str(out_dir / "tensorboard"))
         writer.add_text("config", "```yaml\n" + config_yaml(cfg) + "\n```")
-    ctx = Context(cfg=cfg, out_dir=out_dir, device=torch.device(cfg.device), progress=_progress(cfg.progress),
-                  writer=writer)
+    ctx = Context(
+        cfg=cfg, out_dir=out_dir, device=torch.device(cfg.device), progress=_progress(cfg.progress), writer=writer
+    )
     runner = hydra.utils.get_method(cfg.experiment.runner)
     start = time.perf_counter()
     result = runner(ctx)
@@ -353,9 +363,16 @@ def run_job(cfg: DictConfig, out_dir: Optional[Path] = None) -> dict:
         writer.add_hparams(flat_hparams(cfg, base_seed, overrides), metrics, run_name=".")
         writer.add_scalar("charts/job_seconds", seconds, 0)
         writer.close()
-    done = {"experiment": cfg.experiment.name, "seconds": seconds, "metrics": ctx.metrics,
-            "base_seed": base_seed, "seed": int(cfg.seed), "overrides": overrides,
-            "config_sha256": config_hash(cfg), "files": _outputs(out_dir, before)}
+    done = {
+        "experiment": cfg.experiment.name,
+        "seconds": seconds,
+        "metrics": ctx.metrics,
+        "base_seed": base_seed,
+        "seed": int(cfg.seed),
+        "overrides": overrides,
+        "config_sha256": config_hash(cfg),
+        "files": _outputs(out_dir, before),
+    }
     _write_json(out_dir / "done.json", done)
     ctx.log(f"outputs in {out_dir} ({seconds:.1f} s)")
     return result
@@ -400,8 +417,10 @@ def _hydra_main(cfg: DictConfig) -> Optional[float]:
                 raise
             log.error(f"lazyq: job {out_dir} failed: {type(err).__name__}: {err}")
             log.error(traceback.format_exc().rstrip(), extra={FILE_ONLY: True})
-            _write_json(out_dir / "failed.json", {"error": f"{type(err).__name__}: {err}", "overrides": overrides,
-                                                  "traceback": traceback.format_exc()})
+            _write_json(
+                out_dir / "failed.json",
+                {"error": f"{type(err).__name__}: {err}", "overrides": overrides, "traceback": traceback.format_exc()},
+            )
     return None
 
 
@@ -448,8 +467,11 @@ class FailedJobs(Callback):
             _FAILED_JOBS.append((path.parent, error.splitlines()[0] if error else "unknown error"))
         if _FAILED_JOBS:
             noun = "job" if len(_FAILED_JOBS) == 1 else "jobs"
-            print(f"lazyq: {len(_FAILED_JOBS)} {noun} of this multirun failed (failed.json in each holds the "
-                  f"error, lazyq.log the traceback):", file=sys.stderr)
+            print(
+                f"lazyq: {len(_FAILED_JOBS)} {noun} of this multirun failed (failed.json in each holds the "
+                f"error, lazyq.log the traceback):",
+                file=sys.stderr,
+            )
             for job_dir, error in _FAILED_JOBS:
                 print(f"lazyq: failed: {job_dir}: {error}", file=sys.stderr)
             sys.stderr.flush()
@@ -468,8 +490,10 @@ def version() -> str:
         except metadata.PackageNotFoundError:
             return "not installed"
 
-    return (f"lazyq_torch {__version__} (torch {installed('torch')}, Hydra {hydra.__version__}, "
-            f"Python {platform.python_version()})")
+    return (
+        f"lazyq_torch {__version__} (torch {installed('torch')}, Hydra {hydra.__version__}, "
+        f"Python {platform.python_version()})"
+    )
 
 
 @contextlib.contextmanager

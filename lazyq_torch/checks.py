@@ -31,7 +31,9 @@ def check_device(tensor: Tensor, name: str) -> None:
     """
     device = tensor.device
     if device.type == "cuda" and not torch.cuda.is_available():
-        build = "this build of torch has no CUDA support" if torch.version.cuda is None else "no CUDA device is available"
+        build = (
+            "this build of torch has no CUDA support" if torch.version.cuda is None else "no CUDA device is available"
+        )
         raise ValueError(f"{name} is on device {device}, but {build}: pass tensors on the CPU (e.g. {name}.cpu())")
 
 
@@ -54,8 +56,9 @@ def check_fits(n_bytes: float, what: str) -> None:
     """Raise ``ValueError`` when ``what`` would need more than the available memory (``n_bytes`` estimated)."""
     available = available_memory_bytes()
     if available is not None and n_bytes > available:
-        raise ValueError(f"{what} would need about {n_bytes:.3g} bytes, more than the {available:.3g} bytes "
-                         f"of memory available")
+        raise ValueError(
+            f"{what} would need about {n_bytes:.3g} bytes, more than the {available:.3g} bytes of memory available"
+        )
 
 
 __all__ = ["all_finite", "available_memory_bytes", "check_device", "check_fits"]

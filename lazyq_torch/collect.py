@@ -244,8 +244,10 @@ def collect(sweep_dir: Path, metric: Optional[str] = None, by: Union[None, str, 
         unknown = [c for c in by if c not in columns]
         if unknown:
             raise ValueError(f"--by {', '.join(map(repr, unknown))}: not a column (columns: {columns})")
-    labels = {job.key: " ".join(f"{k}={job.overrides[k]}" for k in swept if k in job.overrides) or job.key
-              for job in collected}
+    labels = {
+        job.key: " ".join(f"{k}={job.overrides[k]}" for k in swept if k in job.overrides) or job.key
+        for job in collected
+    }
     shared = {label for label in labels.values() if list(labels.values()).count(label) > 1}
     labels = {key: (f"{label} ({key})" if label in shared and label != key else label) for key, label in labels.items()}
     return Collection(rows, columns, collected, skipped, swept, override_columns, metric, list(by), labels)
@@ -264,8 +266,16 @@ def summary(collection: Collection) -> list[dict[str, Any]]:
     out = []
     for (job, *condition), values in groups.items():
         stats = mean_std_ci(values)
-        out.append({"job_dir": job, "label": collection.labels[job], **dict(zip(collection.by, condition)), **stats,
-                    "low": stats["mean"] - stats["ci95"], "high": stats["mean"] + stats["ci95"]})
+        out.append(
+            {
+                "job_dir": job,
+                "label": collection.labels[job],
+                **dict(zip(collection.by, condition)),
+                **stats,
+                "low": stats["mean"] - stats["ci95"],
+                "high": stats["mean"] + stats["ci95"],
+            }
+        )
     return out
 
 
@@ -295,8 +305,12 @@ def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Pat
             series_values.append(value)
     index = {(e["job_dir"], collection.condition(e)): e for e in table}
     # A line only for a numeric sweep of 3+ values (sim.arena_radius=1,3,5); seeds are categories.
-    numeric_x = (len(collection.swept) == 1 and collection.swept[0] != "seed" and len(jobs) >= 3
-                 and all(_is_number(job.overrides.get(collection.swept[0])) for job in collection.jobs))
+    numeric_x = (
+        len(collection.swept) == 1
+        and collection.swept[0] != "seed"
+        and len(jobs) >= 3
+        and all(_is_number(job.overrides.get(collection.swept[0])) for job in collection.jobs)
+    )
 
     fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(jobs) * max(1, len(series_values)) ** 0.5 + 3), 4.5))
     if numeric_x:
@@ -306,8 +320,14 @@ def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Pat
         for value in series_values:
             points = [(x, index.get((job.key, value))) for x, job in zip(xs, order)]
             points = [(x, e) for x, e in points if e is not None]
-            ax.errorbar([x for x, _ in points], [e["mean"] for _, e in points], yerr=[e["std"] for _, e in points],
-                        marker="o", capsize=3, label=value or None)
+            ax.errorbar(
+                [x for x, _ in points],
+                [e["mean"] for _, e in points],
+                yerr=[e["std"] for _, e in points],
+                marker="o",
+                capsize=3,
+                label=value or None,
+            )
         ax.set_xlabel(key)
     else:
         width = 0.8 / max(1, len(series_values))
@@ -320,8 +340,13 @@ def plot(collection: Collection, path: Path, title: Optional[str] = None) -> Pat
                     means.append(entry["mean"])
                     stds.append(entry["std"])
             ax.bar(xs, means, width=width, yerr=stds, capsize=3, label=value or None)
-        ax.set_xticks(range(len(jobs)), [collection.labels[j] for j in jobs], rotation=20 if len(jobs) > 3 else 0,
-                      ha="right" if len(jobs) > 3 else "center", fontsize=8)
+        ax.set_xticks(
+            range(len(jobs)),
+            [collection.labels[j] for j in jobs],
+            rotation=20 if len(jobs) > 3 else 0,
+            ha="right" if len(jobs) > 3 else "center",
+            fontsize=8,
+        )
         ax.set_xlabel(" ".join(collection.swept) or "job")
     ax.set_ylabel(f"{collection.metric} (mean ± std over rows)")
     if collection.by and any(series_values):
@@ -340,8 +365,9 @@ def _format(table: Sequence[dict[str, Any]]) -> str:
     if not table:
         return "(nothing to summarise)"
     columns = list(table[0])
-    cells = [[f"{v:.4f}" if isinstance(v, float) else str(v) for v in (row.get(c, "") for c in columns)]
-             for row in table]
+    cells = [
+        [f"{v:.4f}" if isinstance(v, float) else str(v) for v in (row.get(c, "") for c in columns)] for row in table
+    ]
     widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(columns, widths)), "  ".join("-" * w for w in widths)]
     lines += ["  ".join(v.ljust(w) for v, w in zip(r, widths)) for r in cells]
@@ -353,17 +379,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(
         prog="lazyq-collect",
         description="Concatenate the results.csv of every finished job of a multirun (one column per "
-                    "override, plus the job's directory) into one CSV, and plot the main metric per job.")
+        "override, plus the job's directory) into one CSV, and plot the main metric per job.",
+    )
     parser.add_argument("sweep_dir", type=Path, help="the multirun's hydra.sweep.dir")
     parser.add_argument("--out", type=Path, default=None, help="CSV to write (default SWEEP_DIR/collected.csv)")
     parser.add_argument("--plot", type=Path, default=None, help="PNG to write (default SWEEP_DIR/collected.png)")
     parser.add_argument("--no-plot", action="store_true", help="write the CSV only")
-    parser.add_argument("--metric", default=None,
-                        help=f"column to plot (default: first of {', '.join(METRIC_CANDIDATES)} present)")
-    parser.add_argument("--by", action="append", default=None,
-                        help="column(s) splitting each job's rows into conditions, comma-separated or "
-                             "repeated (default: every column that identifies a condition, e.g. policy and "
-                             "memory_size; '' for none)")
+    parser.add_argument(
+        "--metric", default=None, help=f"column to plot (default: first of {', '.join(METRIC_CANDIDATES)} present)"
+    )
+    parser.add_argument(
+        "--by",
+        action="append",
+        default=None,
+        help="column(s) splitting each job's rows into conditions, comma-separated or "
+        "repeated (default: every column that identifies a condition, e.g. policy and "
+        "memory_size; '' for none)",
+    )
     args = parser.parse_args(argv)
 
     try:
@@ -378,9 +410,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"lazyq-collect: no finished job in {args.sweep_dir}", file=sys.stderr)
         return 1
     out = write_rows(args.out or args.sweep_dir / "collected.csv", collection.rows, collection.columns)
-    print(f"collected {len(collection.rows)} rows from {len(collection.jobs)} jobs "
-          f"({len(collection.skipped)} skipped); swept: {', '.join(collection.swept) or 'nothing'}; "
-          f"conditions by: {', '.join(collection.by) or 'nothing'}")
+    print(
+        f"collected {len(collection.rows)} rows from {len(collection.jobs)} jobs "
+        f"({len(collection.skipped)} skipped); swept: {', '.join(collection.swept) or 'nothing'}; "
+        f"conditions by: {', '.join(collection.by) or 'nothing'}"
+    )
     print(f"wrote {out}")
     if collection.metric is not None:
         print(_format(summary(collection)))

@@ -31,8 +31,7 @@ _O_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
 
 
 @contextlib.contextmanager
-def open_atomic(path: PathLike, mode: str = "w", *, newline: Optional[str] = None,
-                fsync: bool = False) -> Iterator[IO]:
+def open_atomic(path: PathLike, mode: str = "w", *, newline: Optional[str] = None, fsync: bool = False) -> Iterator[IO]:
     """Write ``path`` atomically, following no link: ``with open_atomic(path) as handle: ...``.
 
     The handle is a fresh temporary file ``.<name>.lazyq-tmp-<pid>-<random>`` in the target's
@@ -90,7 +89,7 @@ def remove_stale_temporaries(path: PathLike) -> list[str]:
         return removed
     now = time.time()
     for entry in names:
-        pid_text, _, random_part = entry[len(prefix):].partition("-")
+        pid_text, _, random_part = entry[len(prefix) :].partition("-")
         if not entry.startswith(prefix) or not pid_text.isdigit() or not random_part:
             continue
         candidate = os.path.join(directory, entry)

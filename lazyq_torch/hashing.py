@@ -41,8 +41,12 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_counter_hash.restype = _I64
 
 
-_LIBRARY = native.Library("lazyq_hash", [native.CSRC / "hash.c"], declare=_declare,
-                          fallback="the compiled counter hash is unavailable, using torch")
+_LIBRARY = native.Library(
+    "lazyq_hash",
+    [native.CSRC / "hash.c"],
+    declare=_declare,
+    fallback="the compiled counter hash is unavailable, using torch",
+)
 
 
 def library() -> Optional[ctypes.CDLL]:
@@ -124,8 +128,20 @@ def _native_hash(h: int, counters: tuple, uniform: bool) -> Optional[torch.Tenso
             scalars[r] = int(c) & _MASK32
     out = torch.empty(shape, dtype=torch.float32 if uniform else torch.int64)
     if out.numel():
-        native.check(lib.lq_counter_hash(h, n_rounds, kinds, scalars, pointers, strides, (ctypes.c_int64 * 4)(*grid),
-                                         int(uniform), out.data_ptr()), "lq_counter_hash")
+        native.check(
+            lib.lq_counter_hash(
+                h,
+                n_rounds,
+                kinds,
+                scalars,
+                pointers,
+                strides,
+                (ctypes.c_int64 * 4)(*grid),
+                int(uniform),
+                out.data_ptr(),
+            ),
+            "lq_counter_hash",
+        )
     return out
 
 

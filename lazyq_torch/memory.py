@@ -50,9 +50,19 @@ from lazyq_torch.memory_file import (
 )
 from lazyq_torch.memory_write import remove_stale_temporaries, write_memory_file
 
-__all__ = ["LazyMemory", "MemoryFileError", "MemoryFileNotFoundError", "explore", "inspect_file",
-           "remove_stale_temporaries", "FORMAT_NAME", "FORMAT_VERSION", "MAX_METADATA_DEPTH",
-           "metadata_checksum", "tensor_checksum"]
+__all__ = [
+    "LazyMemory",
+    "MemoryFileError",
+    "MemoryFileNotFoundError",
+    "explore",
+    "inspect_file",
+    "remove_stale_temporaries",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "MAX_METADATA_DEPTH",
+    "metadata_checksum",
+    "tensor_checksum",
+]
 
 _INT16_MAX = 32767
 
@@ -123,9 +133,7 @@ class LazyMemory:
         if tuple(actions.shape) != (n, 2):
             raise ValueError(f"actions must have shape (N, 2) = ({n}, 2), got {tuple(actions.shape)}")
         if tuple(next_situations.shape) != (n, d):
-            raise ValueError(
-                f"next_situations must have shape (N, D) = ({n}, {d}), got {tuple(next_situations.shape)}"
-            )
+            raise ValueError(f"next_situations must have shape (N, D) = ({n}, {d}), got {tuple(next_situations.shape)}")
         if tuple(utilities.shape) != (n,):
             raise ValueError(f"utilities must have shape (N,) = ({n},), got {tuple(utilities.shape)}")
         actions = actions.to(torch.float32)
@@ -155,8 +163,10 @@ class LazyMemory:
         if not isinstance(metadata, Mapping):
             raise ValueError(f"metadata must be a dict or None, got {type(metadata).__name__}")
         if json_depth(metadata) > MAX_METADATA_DEPTH:  # also a dict that contains itself
-            raise ValueError(f"metadata must nest dicts and lists at most {MAX_METADATA_DEPTH} levels deep "
-                             "(what a memory file can hold)")
+            raise ValueError(
+                f"metadata must nest dicts and lists at most {MAX_METADATA_DEPTH} levels deep "
+                "(what a memory file can hold)"
+            )
         try:
             metadata = loads_strict(json.dumps(jsonable(dict(metadata)), allow_nan=False))
             if json_depth(metadata) > MAX_METADATA_DEPTH:  # tensors became lists
@@ -334,8 +344,9 @@ class LazyMemory:
         write_memory_file(path, self._file_tensors(), metadata_text)
 
     @classmethod
-    def load(cls, path: PathLike, device: Union[str, torch.device] = "cpu", *,
-             allow_unverified: bool = False) -> "LazyMemory":
+    def load(
+        cls, path: PathLike, device: Union[str, torch.device] = "cpu", *, allow_unverified: bool = False
+    ) -> "LazyMemory":
         """Read a memory saved by :meth:`save`; never unpickles anything.
 
         The path must be a regular file (a directory, FIFO, socket or device is refused before it

@@ -29,8 +29,18 @@ import safetensors
 import safetensors.torch
 import torch
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "MAX_METADATA_DEPTH", "MemoryFileError", "MemoryFileNotFoundError",
-           "inspect_file", "json_depth", "metadata_checksum", "read_memory_file", "tensor_checksum"]
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "MAX_METADATA_DEPTH",
+    "MemoryFileError",
+    "MemoryFileNotFoundError",
+    "inspect_file",
+    "json_depth",
+    "metadata_checksum",
+    "read_memory_file",
+    "tensor_checksum",
+]
 
 FORMAT_NAME = "lazyq_torch.memory"
 FORMAT_VERSION = "2"  # 2: a sha256 checksum of every tensor and of the metadata
@@ -210,9 +220,13 @@ def _file_kind(mode: int) -> Optional[str]:
     """None for a regular file, else what it is."""
     if stat.S_ISREG(mode):
         return None
-    for test, what in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
-                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-                       (stat.S_ISSOCK, "a socket")):
+    for test, what in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
         if test(mode):
             return what
     return "not a regular file"
@@ -274,8 +288,12 @@ def _read_checked(source, path: str, size: int, fail: Fail, allow_unverified: bo
         if header_only:
             shapes = dict(layout)
             n, d = shapes["situations"]
-            return {"n_entries": n, "situation_dim": d, "format_version": header_metadata["format_version"],
-                    "counts": "counts" in shapes}
+            return {
+                "n_entries": n,
+                "situation_dim": d,
+                "format_version": header_metadata["format_version"],
+                "counts": "counts" in shapes,
+            }
         tensors = {}
         for name, shape in layout:
             st_dtype, torch_dtype, _ = KNOWN[name]
@@ -389,8 +407,13 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
         raise fail(f"corrupt data offsets (tensors stored in the order {order}, expected {list(FILE_ORDER)})")
 
     n, d = shapes["situations"]
-    expected_shapes = {"situations": (n, d), "actions": (n, 2), "next_situations": (n, d), "utilities": (n,),
-                       "counts": (n,)}
+    expected_shapes = {
+        "situations": (n, d),
+        "actions": (n, 2),
+        "next_situations": (n, d),
+        "utilities": (n,),
+        "counts": (n,),
+    }
     for name, shape in shapes.items():
         if shape != expected_shapes[name]:
             raise fail(f"inconsistent shapes: {name} is {shape}, expected {expected_shapes[name]}")
@@ -398,8 +421,13 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
         raise fail(f"inconsistent shapes: situations is {(n, d)}, expected D >= 1")
 
     if verified:
-        expected_keys = {"format", "format_version", "metadata", CHECKSUM_PREFIX + "metadata",
-                         *(CHECKSUM_PREFIX + name for name in shapes)}
+        expected_keys = {
+            "format",
+            "format_version",
+            "metadata",
+            CHECKSUM_PREFIX + "metadata",
+            *(CHECKSUM_PREFIX + name for name in shapes),
+        }
         absent = sorted(expected_keys - set(header_metadata))
         if absent:
             raise fail(f"corrupt header (no checksum entries {absent})")
@@ -409,9 +437,10 @@ def _check_header(header: dict, data_len: int, fail: Fail, allow_unverified: boo
         for key in expected_keys:
             if key.startswith(CHECKSUM_PREFIX) and not _is_sha256_hex(header_metadata[key]):
                 raise fail(f"corrupt header ({key} is not a sha256 hex digest)")
-        if metadata_checksum(FORMAT_NAME, version, header_metadata["metadata"]) != header_metadata[
-            CHECKSUM_PREFIX + "metadata"
-        ]:
+        if (
+            metadata_checksum(FORMAT_NAME, version, header_metadata["metadata"])
+            != header_metadata[CHECKSUM_PREFIX + "metadata"]
+        ):
             raise fail("checksum mismatch for the metadata (the file is corrupt)")
     else:
         extra = sorted(set(header_metadata) - {"format", "format_version", "metadata"})

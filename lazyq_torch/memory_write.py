@@ -55,20 +55,27 @@ def write_memory_file(path: PathLike, tensors: Mapping[str, torch.Tensor], metad
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     name = os.path.basename(path)
-    header_metadata = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": metadata_text,
-                       CHECKSUM_PREFIX + "metadata": metadata_checksum(FORMAT_NAME, FORMAT_VERSION, metadata_text)}
+    header_metadata = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "metadata": metadata_text,
+        CHECKSUM_PREFIX + "metadata": metadata_checksum(FORMAT_NAME, FORMAT_VERSION, metadata_text),
+    }
     stored = {}
     for tensor_name in FILE_ORDER:
         if tensor_name in tensors:
             tensor = tensors[tensor_name].detach().cpu().contiguous()
             stored[tensor_name] = tensor
             header_metadata[CHECKSUM_PREFIX + tensor_name] = tensor_checksum(
-                tensor_name, KNOWN[tensor_name][0], tensor.shape, tensor_bytes(tensor))
+                tensor_name, KNOWN[tensor_name][0], tensor.shape, tensor_bytes(tensor)
+            )
     encoded = safetensors.torch.save(stored, metadata=header_metadata)
     header, data = _deterministic_header(encoded)
     if len(header) - 8 > MAX_HEADER_BYTES:
-        raise ValueError(f"metadata is too large to save: the file's header would take {len(header) - 8} bytes, "
-                         f"more than the {MAX_HEADER_BYTES} a memory file may have")
+        raise ValueError(
+            f"metadata is too large to save: the file's header would take {len(header) - 8} bytes, "
+            f"more than the {MAX_HEADER_BYTES} a memory file may have"
+        )
     remove_stale_temporaries(path)
     tmp_path = os.path.join(directory, f".{name}{_TMP_MARK}{os.getpid()}-{secrets.token_hex(6)}")
     handle = os.open(tmp_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600)

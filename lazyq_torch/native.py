@@ -136,8 +136,15 @@ class Library:
         include_dirs: header folders besides :data:`CSRC` (always on the include path).
     """
 
-    def __init__(self, name: str, sources: Sequence[PathLike], *, declare: Callable[[ctypes.CDLL], None],
-                 fallback: str, include_dirs: Sequence[PathLike] = ()) -> None:
+    def __init__(
+        self,
+        name: str,
+        sources: Sequence[PathLike],
+        *,
+        declare: Callable[[ctypes.CDLL], None],
+        fallback: str,
+        include_dirs: Sequence[PathLike] = (),
+    ) -> None:
         self.name = name
         self.sources = [Path(source) for source in sources]
         self.include_dirs = [CSRC, *(Path(directory) for directory in include_dirs)]
@@ -197,18 +204,24 @@ def build_flags() -> list[str]:
     """
     march = os.environ.get("LAZYQ_MARCH", "").strip() or "native"
     avx512 = march == "native" and "avx512f" in _cpu_signature().split()
-    return [*_FLAGS_BASE, f"-march={march}", *(["-mno-avx512f"] if avx512 else []),
-            *shlex.split(os.environ.get("LAZYQ_CFLAGS", ""))]
+    return [
+        *_FLAGS_BASE,
+        f"-march={march}",
+        *(["-mno-avx512f"] if avx512 else []),
+        *shlex.split(os.environ.get("LAZYQ_CFLAGS", "")),
+    ]
 
 
 _FLAGS_BASE = ["-O3", "-std=gnu11", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off"]
 
-NO_COMPILER = ("no C compiler found, so the compiled kernels are off and torch runs instead: exact kNN "
-               "(matcher=kernel/auto), the lazy-Q decision and the simulator are 2-20x slower (the default "
-               "job 2-3x, a Fig. 11 sweep 10-18x). Install gcc or clang (Debian/Ubuntu: apt install "
-               "gcc; Fedora: dnf install gcc; macOS: xcode-select --install) or point CC at one; libraries "
-               "already built in the cache are used without it. LAZYQ_KERNELS=0 turns the kernels off "
-               "without this warning")
+NO_COMPILER = (
+    "no C compiler found, so the compiled kernels are off and torch runs instead: exact kNN "
+    "(matcher=kernel/auto), the lazy-Q decision and the simulator are 2-20x slower (the default "
+    "job 2-3x, a Fig. 11 sweep 10-18x). Install gcc or clang (Debian/Ubuntu: apt install "
+    "gcc; Fedora: dnf install gcc; macOS: xcode-select --install) or point CC at one; libraries "
+    "already built in the cache are used without it. LAZYQ_KERNELS=0 turns the kernels off "
+    "without this warning"
+)
 
 
 class NoCompilerError(RuntimeError):
@@ -300,9 +313,13 @@ class _CacheDir:
         except OSError as error:
             if not os.path.lexists(path):  # an ancestor is not a directory: nothing there
                 raise FileNotFoundError(errno.ENOENT, "missing", str(path)) from None
-            raise _Untrusted("a symbolic link" if os.path.islink(path) else
-                             "not a directory" if error.errno == errno.ENOTDIR else
-                             f"cannot open it ({error.strerror})") from None
+            raise _Untrusted(
+                "a symbolic link"
+                if os.path.islink(path)
+                else "not a directory"
+                if error.errno == errno.ENOTDIR
+                else f"cannot open it ({error.strerror})"
+            ) from None
         try:
             problem = _why_untrusted(os.fstat(fd), directory=True)
             if problem is None and not _FD_PATHS:  # loaded by path: nobody else may swap an ancestor
@@ -404,7 +421,7 @@ class _CacheDir:
             if not stat.S_ISDIR(info.st_mode):
                 continue
             old = now - info.st_mtime > _STALE_BUILD_SECONDS
-            pid, host = (name[len(_BUILD_MARK):].split("-") + ["", ""])[:2] if not legacy else ("", "")
+            pid, host = (name[len(_BUILD_MARK) :].split("-") + ["", ""])[:2] if not legacy else ("", "")
             dead = pid.isdigit() and host == _host_tag() and not _process_alive(int(pid))
             if old or dead:
                 self._remove_tree(name)
@@ -551,8 +568,10 @@ def compile_library(sources: Sequence[PathLike], name: str, include_dirs: Sequen
                     lib = cache.load(filename)
                 except _Untrusted as problem:
                     problems.append(f"{cache.path / filename}: {problem}")
-                    _warn_once(str(cache.path / filename),
-                               f"not loading {cache.path / filename}: {problem}; building it elsewhere")
+                    _warn_once(
+                        str(cache.path / filename),
+                        f"not loading {cache.path / filename}: {problem}; building it elsewhere",
+                    )
                     continue
                 if lib is not None:
                     return lib
@@ -569,8 +588,7 @@ def compile_library(sources: Sequence[PathLike], name: str, include_dirs: Sequen
     for directory, follow in candidates:  # then: build it in the first trusted directory
         try:
             private = directory is None
-            with _CacheDir.open(_process_private_dir() if private else directory, create=True,
-                                follow=follow) as cache:
+            with _CacheDir.open(_process_private_dir() if private else directory, create=True, follow=follow) as cache:
                 if cache.has(filename):  # built meanwhile by another process, or not to be trusted
                     lib = cache.load(filename)
                     if lib is not None:
@@ -642,8 +660,7 @@ def run_parallel(task: Callable[[int, int], None], n_items: int, n_parts: int) -
         if _pool is None or _pool_size < n_parts - 1:
             if _pool is not None:
                 _pool.shutdown(wait=False)
-            _pool = concurrent.futures.ThreadPoolExecutor(max_workers=n_parts - 1,
-                                                          thread_name_prefix="lazyq_kernel")
+            _pool = concurrent.futures.ThreadPoolExecutor(max_workers=n_parts - 1, thread_name_prefix="lazyq_kernel")
             _pool_size = n_parts - 1
         pool = _pool
     futures = [pool.submit(task, bounds[part], bounds[part + 1]) for part in range(1, n_parts)]

@@ -13,9 +13,38 @@ import math
 from collections.abc import Sequence
 
 # Two-sided 95% Student-t critical values by degrees of freedom (1..30); beyond, the normal 1.96.
-_T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-        2.045, 2.042]
+_T95 = [
+    12.706,
+    4.303,
+    3.182,
+    2.776,
+    2.571,
+    2.447,
+    2.365,
+    2.306,
+    2.262,
+    2.228,
+    2.201,
+    2.179,
+    2.160,
+    2.145,
+    2.131,
+    2.120,
+    2.110,
+    2.101,
+    2.093,
+    2.086,
+    2.080,
+    2.074,
+    2.069,
+    2.064,
+    2.060,
+    2.056,
+    2.052,
+    2.048,
+    2.045,
+    2.042,
+]
 
 #: What a claim says of a quantity: > 0, < 0 or = 0.
 DIRECTIONS = ("greater", "less", "equal")
@@ -85,8 +114,9 @@ def slope_interval(x: Sequence[float], y: Sequence[float]) -> tuple[float, float
     return slope, slope - half, slope + half, n
 
 
-def bootstrap_std_difference(first: Sequence[float], second: Sequence[float], n_bootstrap: int,
-                             seed: int) -> tuple[float, float, float, int]:
+def bootstrap_std_difference(
+    first: Sequence[float], second: Sequence[float], n_bootstrap: int, seed: int
+) -> tuple[float, float, float, int]:
     """(std(second) - std(first), low, high, n): a paired percentile bootstrap over runs.
 
     Run i gives ``first[i]`` and ``second[i]`` (e.g. one memory's smallest and largest prefix on one
@@ -110,5 +140,13 @@ def bootstrap_std_difference(first: Sequence[float], second: Sequence[float], n_
     return value, low, high, n
 
 
-__all__ = ["DIRECTIONS", "VERDICTS", "bootstrap_std_difference", "mean_std_ci", "slope_interval", "t_critical_95",
-           "t_interval", "verdict"]
+__all__ = [
+    "DIRECTIONS",
+    "VERDICTS",
+    "bootstrap_std_difference",
+    "mean_std_ci",
+    "slope_interval",
+    "t_critical_95",
+    "t_interval",
+    "verdict",
+]

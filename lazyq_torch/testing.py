@@ -301,12 +301,15 @@ def check_matcher(make: Callable[[], Any], device: str | torch.device = "cpu", *
 
 
 def _same_search(scenario: str, first: tuple[Tensor, Tensor], second: tuple[Tensor, Tensor]) -> None:
-    _require(torch.equal(first[0].cpu(), second[0].cpu()) and torch.equal(first[1].cpu(), second[1].cpu()),
-             f"[{scenario}] the two searches differ:\n{first}\n{second}")
+    _require(
+        torch.equal(first[0].cpu(), second[0].cpu()) and torch.equal(first[1].cpu(), second[1].cpu()),
+        f"[{scenario}] the two searches differ:\n{first}\n{second}",
+    )
 
 
-def _check_capacity(make: Callable[[], Any], device: torch.device, rand: Callable[..., Tensor], exact: bool,
-                    p: float) -> None:
+def _check_capacity(
+    make: Callable[[], Any], device: torch.device, rand: Callable[..., Tensor], exact: bool, p: float
+) -> None:
     """``len``, ``replace`` and ``remove`` (or their refusal)."""
     matcher = make()
     keys = rand(40, 6)
@@ -317,15 +320,19 @@ def _check_capacity(make: Callable[[], Any], device: torch.device, rand: Callabl
     capabilities = getattr(matcher, "capabilities", None)
     mutable = bool(getattr(capabilities, "mutable", False))
     if not mutable:
-        for name, call in (("remove", lambda: matcher.remove([0])),
-                           ("replace", lambda: matcher.replace([0], keys[:1]))):
+        for name, call in (
+            ("remove", lambda: matcher.remove([0])),
+            ("replace", lambda: matcher.replace([0], keys[:1])),
+        ):
             if not hasattr(matcher, name):
                 continue
             try:
                 call()
             except NotImplementedError as error:
-                _require(type(matcher).__name__ in str(error),
-                         f"[{name}] the refusal must name the matcher ({type(matcher).__name__}): {error}")
+                _require(
+                    type(matcher).__name__ in str(error),
+                    f"[{name}] the refusal must name the matcher ({type(matcher).__name__}): {error}",
+                )
                 continue
             raise AssertionError(f"[{name}] a matcher without capabilities.mutable must raise NotImplementedError")
         return
@@ -344,8 +351,10 @@ def _check_capacity(make: Callable[[], Any], device: torch.device, rand: Callabl
         check_search_result("replace", expected, queries, k, *_search(matcher, queries, k), exact=exact, p=p)
     if exact:  # a query equal to a replaced key finds it at distance 0 under its id
         distances, indices = _search(matcher, new[2:3], 1)
-        _require(indices.cpu().tolist() == [[17]] and float(distances[0, 0]) == 0.0,
-                 f"[replace] the key replaced at id 17 must be its own nearest key, got {indices.tolist()}")
+        _require(
+            indices.cpu().tolist() == [[17]] and float(distances[0, 0]) == 0.0,
+            f"[replace] the key replaced at id 17 must be its own nearest key, got {indices.tolist()}",
+        )
     before = _search(matcher, queries, 5, generator=torch.Generator().manual_seed(3))
     bad = rand(2, 6)
     bad[1, 0] = float("nan")
@@ -362,29 +371,36 @@ def _check_capacity(make: Callable[[], Any], device: torch.device, rand: Callabl
     ):
         _raises_value_error(scenario, call, words)
     _require(matcher.ntotal == 40, f"[refused] a refused replace or remove must keep ntotal (40), got {matcher.ntotal}")
-    _same_search("refused replace or remove", before,
-                 _search(matcher, queries, 5, generator=torch.Generator().manual_seed(3)))
+    _same_search(
+        "refused replace or remove", before, _search(matcher, queries, 5, generator=torch.Generator().manual_seed(3))
+    )
     matcher.remove([])
     removed = [0, 5, 39, 6]
     matcher.remove(torch.tensor(removed, device=device))
     keep = torch.ones(40, dtype=torch.bool)
     keep[removed] = False
     expected = expected[keep.to(expected.device)]
-    _require(matcher.ntotal == 36 and matcher.dim == 6,
-             f"[remove] expected ntotal 36, dim 6 after removing 4 of 40, got {matcher.ntotal}, {matcher.dim}")
+    _require(
+        matcher.ntotal == 36 and matcher.dim == 6,
+        f"[remove] expected ntotal 36, dim 6 after removing 4 of 40, got {matcher.ntotal}, {matcher.dim}",
+    )
     for k in (1, 4, 36, 40):
         check_search_result("remove", expected, queries, k, *_search(matcher, queries, k), exact=exact, p=p)
     if exact:  # ids compact: the key at id 17 before (16 after ids 0, 5 and 6 went) is now id 14
         distances, indices = _search(matcher, new[2:3], 1)
-        _require(indices.cpu().tolist() == [[14]], f"[remove] ids must compact as numpy.delete: the old id 17 "
-                                                   f"must be id 14, got {indices.tolist()}")
+        _require(
+            indices.cpu().tolist() == [[14]],
+            f"[remove] ids must compact as numpy.delete: the old id 17 must be id 14, got {indices.tolist()}",
+        )
     more = rand(3, 6)
     matcher.add(more)
     expected = torch.cat([expected, more])
     check_search_result("add after remove", expected, queries, 6, *_search(matcher, queries, 6), exact=exact, p=p)
     matcher.remove(range(matcher.ntotal))
-    _require(matcher.ntotal == 0 and matcher.dim == 6,
-             f"[remove all] expected ntotal 0 and dim 6 kept, got {matcher.ntotal}, {matcher.dim}")
+    _require(
+        matcher.ntotal == 0 and matcher.dim == 6,
+        f"[remove all] expected ntotal 0 and dim 6 kept, got {matcher.ntotal}, {matcher.dim}",
+    )
     check_search_result("remove all", expected[:0], queries, 2, *_search(matcher, queries, 2), exact=exact, p=p)
     matcher.add(more)
     check_search_result("add after remove all", more, queries, 2, *_search(matcher, queries, 2), exact=exact, p=p)
@@ -403,12 +419,14 @@ def _walk_state(value: Any, where: str) -> None:
         for position, item in enumerate(value):
             _walk_state(item, f"{where}[{position}]")
         return
-    raise AssertionError(f"[state] {where} is a {type(value).__name__}: a state holds tensors and JSON-able values "
-                         "only")
+    raise AssertionError(
+        f"[state] {where} is a {type(value).__name__}: a state holds tensors and JSON-able values only"
+    )
 
 
-def _check_state(make: Callable[[], Any], device: torch.device, generator: torch.Generator, p: float,
-                 exact: bool) -> None:
+def _check_state(
+    make: Callable[[], Any], device: torch.device, generator: torch.Generator, p: float, exact: bool
+) -> None:
     """``state_dict`` / ``load_state_dict`` round trips and refusals."""
     import io
 
@@ -433,8 +451,10 @@ def _check_state(make: Callable[[], Any], device: torch.device, generator: torch
     twin = make()
     twin.add(keys[:3])  # whatever it held is replaced
     twin.load_state_dict(loaded)
-    _require(twin.ntotal == 50 and twin.dim == 6,
-             f"[state] a loaded twin must have ntotal 50, dim 6, got {twin.ntotal}, {twin.dim}")
+    _require(
+        twin.ntotal == 50 and twin.dim == 6,
+        f"[state] a loaded twin must have ntotal 50, dim 6, got {twin.ntotal}, {twin.dim}",
+    )
     for k in (1, 4, 50):
         _same_search(f"state k={k}", _search(matcher, queries, k), _search(twin, queries, k))
     check_search_result("state", keys, queries, 7, *_search(twin, queries, 7), exact=exact, p=p)
@@ -463,8 +483,10 @@ def _check_state(make: Callable[[], Any], device: torch.device, generator: torch
     empty = make().state_dict()
     _walk_state(empty, "empty state")
     target.load_state_dict(empty)
-    _require(target.ntotal == 0 and target.dim is None,
-             f"[state] an empty state must load as an empty matcher, got ntotal {target.ntotal}, dim {target.dim}")
+    _require(
+        target.ntotal == 0 and target.dim is None,
+        f"[state] an empty state must load as an empty matcher, got ntotal {target.ntotal}, dim {target.dim}",
+    )
 
 
 def _check_tie_break(
@@ -634,20 +656,30 @@ def check_aggregator(
                 f"{where} {name} differs from the naive reference:\ngot {output}\nexpected {expected}",
             )
         if weighted:
-            _raises_value_error(f"batch {batch}, no distances",
-                                lambda values=values, valid=valid: aggregator(values, valid), ["distances"])
-            _raises_value_error(f"batch {batch}, distances of another shape",
-                                lambda values=values, valid=valid, distances=distances: aggregator(
-                                    values, valid, distances=distances[..., :-1]), ["distances"])
+            _raises_value_error(
+                f"batch {batch}, no distances",
+                lambda values=values, valid=valid: aggregator(values, valid),
+                ["distances"],
+            )
+            _raises_value_error(
+                f"batch {batch}, distances of another shape",
+                lambda values=values, valid=valid, distances=distances: aggregator(
+                    values, valid, distances=distances[..., :-1]
+                ),
+                ["distances"],
+            )
             if name == "inverse_distance":
                 expected = reference_inverse_distance(values, valid, distances, float(aggregator.delta))
-                _require(bool(torch.isclose(output.cpu().to(torch.float64), expected, rtol=1e-5, atol=1e-6).all()),
-                         f"{where} inverse_distance differs from the naive reference:\ngot {output}\n"
-                         f"expected {expected}")
+                _require(
+                    bool(torch.isclose(output.cpu().to(torch.float64), expected, rtol=1e-5, atol=1e-6).all()),
+                    f"{where} inverse_distance differs from the naive reference:\ngot {output}\nexpected {expected}",
+                )
                 flat = aggregator(values, valid, distances=torch.full_like(distances, 0.7))
                 mean = reference_reduction("mean", values, valid)
-                _require(bool(torch.isclose(flat.cpu().to(torch.float64), mean, rtol=1e-5, atol=1e-6).all()),
-                         f"{where} equal distances must give the plain mean:\ngot {flat}\nexpected {mean}")
+                _require(
+                    bool(torch.isclose(flat.cpu().to(torch.float64), mean, rtol=1e-5, atol=1e-6).all()),
+                    f"{where} equal distances must give the plain mean:\ngot {flat}\nexpected {mean}",
+                )
         perturbed = values.masked_fill(~valid, 100.0)
         far = distances.masked_fill(~valid, 1e6)
         _require(
@@ -672,9 +704,7 @@ def check_aggregator(
         )
         utilities = values.round().to(torch.int8)
         _require(
-            bool(
-                torch.isclose(aggregate(utilities, valid), aggregate(utilities.float(), valid), equal_nan=True).all()
-            ),
+            bool(torch.isclose(aggregate(utilities, valid), aggregate(utilities.float(), valid), equal_nan=True).all()),
             f"{where} int8 utilities must give the same result as their float values",
         )
         _raises_value_error(
@@ -690,9 +720,12 @@ def reference_inverse_distance(values: Tensor, valid: Tensor, distances: Tensor,
     values, valid, distances: (*, k) -> (*) float64 on CPU."""
     k = values.shape[-1]
     rows = []
-    for row, mask, dist in zip(values.detach().cpu().double().reshape(-1, k).tolist(),
-                               valid.cpu().reshape(-1, k).tolist(),
-                               distances.detach().cpu().double().reshape(-1, k).tolist(), strict=True):
+    for row, mask, dist in zip(
+        values.detach().cpu().double().reshape(-1, k).tolist(),
+        valid.cpu().reshape(-1, k).tolist(),
+        distances.detach().cpu().double().reshape(-1, k).tolist(),
+        strict=True,
+    ):
         weights = [1.0 / (d + delta) for d, keep in zip(dist, mask, strict=True) if keep]
         kept = [v for v, keep in zip(row, mask, strict=True) if keep]
         rows.append(sum(w * v for w, v in zip(weights, kept, strict=True)) / sum(weights) if kept else float("-inf"))
@@ -705,8 +738,10 @@ def _policy_factory(policy: Any) -> Callable[[], Any]:
         try:
             template = copy.deepcopy(policy)
         except Exception as error:
-            raise TypeError(f"check_policy: this policy cannot be copied ({error}); pass a factory "
-                            "(a zero-argument callable returning a new policy with the same seed)") from None
+            raise TypeError(
+                f"check_policy: this policy cannot be copied ({error}); pass a factory "
+                "(a zero-argument callable returning a new policy with the same seed)"
+            ) from None
         return lambda: copy.deepcopy(template)
     if callable(policy):
         return policy
@@ -771,35 +806,51 @@ def check_policy(policy: Any, situations: Tensor | None = None, *, sim: Any = No
     for call in range(int(n_calls)):
         where = f"call {call}"
         actions = batched.act(situations, sim)
-        _require(isinstance(actions, Tensor) and tuple(actions.shape) == (E, R, 2),
-                 f"[{where}] act((E, R, D)) must return (E, R, 2) = {(E, R, 2)}, got "
-                 f"{tuple(actions.shape) if isinstance(actions, Tensor) else type(actions).__name__}")
-        _require(actions.is_floating_point() and actions.device == situations.device,
-                 f"[{where}] actions must be floats on {situations.device}, got {actions.dtype} on {actions.device}")
+        _require(
+            isinstance(actions, Tensor) and tuple(actions.shape) == (E, R, 2),
+            f"[{where}] act((E, R, D)) must return (E, R, 2) = {(E, R, 2)}, got "
+            f"{tuple(actions.shape) if isinstance(actions, Tensor) else type(actions).__name__}",
+        )
+        _require(
+            actions.is_floating_point() and actions.device == situations.device,
+            f"[{where}] actions must be floats on {situations.device}, got {actions.dtype} on {actions.device}",
+        )
         _require(bool(torch.isfinite(actions).all()), f"[{where}] actions must be finite")
-        _require(bool(((actions[..., 0] >= -1) & (actions[..., 0] <= 1)).all()),
-                 f"[{where}] rotations must be in [-1, 1] (normalised)")
-        _require(bool(((actions[..., 1] >= 0) & (actions[..., 1] <= 1)).all()),
-                 f"[{where}] forwards must be in [0, 1] (normalised)")
+        _require(
+            bool(((actions[..., 0] >= -1) & (actions[..., 0] <= 1)).all()),
+            f"[{where}] rotations must be in [-1, 1] (normalised)",
+        )
+        _require(
+            bool(((actions[..., 1] >= 0) & (actions[..., 1] <= 1)).all()),
+            f"[{where}] forwards must be in [0, 1] (normalised)",
+        )
         if has_decide:  # a decision per robot (others may draw per (environment, robot) stream)
             from_flat = flat.act(situations.reshape(E * R, D), sim)
-            _require(torch.equal(from_flat.reshape(E, R, 2), actions),
-                     f"[{where}] act of the flat batch (E R, D) differs from act of (E, R, D)")
+            _require(
+                torch.equal(from_flat.reshape(E, R, 2), actions),
+                f"[{where}] act of the flat batch (E R, D) differs from act of (E, R, D)",
+            )
         if has_decide:
             decided, bounds = twin.decide(situations.reshape(E * R, D))
             differ = (decided != actions.reshape(E * R, 2)).any(dim=1)
-            _require(not bool(differ.any()),
-                     f"[{where}] act and decide choose different actions for {int(differ.sum())} of {E * R} robots "
-                     f"(a fast act must run the same rule)")
-            _require(bounds.ndim == 2 and bounds.shape[0] == E * R and not bool(torch.isnan(bounds).any()),
-                     f"[{where}] decide's bounds must be (B, K) without NaN, got {tuple(bounds.shape)}")
+            _require(
+                not bool(differ.any()),
+                f"[{where}] act and decide choose different actions for {int(differ.sum())} of {E * R} robots "
+                f"(a fast act must run the same rule)",
+            )
+            _require(
+                bounds.ndim == 2 and bounds.shape[0] == E * R and not bool(torch.isnan(bounds).any()),
+                f"[{where}] decide's bounds must be (B, K) without NaN, got {tuple(bounds.shape)}",
+            )
         else:
             again = twin.act(situations, sim)
             _require(torch.equal(again, actions), f"[{where}] two copies of the policy act differently")
     if not needs_sim:
         empty = make().act(situations[:0], sim)
-        _require(tuple(torch.as_tensor(empty).shape) == (0, R, 2),
-                 f"an empty batch (0, R, D) must give (0, R, 2), got {tuple(torch.as_tensor(empty).shape)}")
+        _require(
+            tuple(torch.as_tensor(empty).shape) == (0, R, 2),
+            f"an empty batch (0, R, D) must give (0, R, 2), got {tuple(torch.as_tensor(empty).shape)}",
+        )
     if memory is not None:  # a policy that decides from its situations (not the simulator's state)
         bad = situations.clone()
         bad[0, 0, 0] = float("nan")

@@ -243,12 +243,15 @@ def test_inverse_distance_on_a_matchers_search():
     assert bound.item() == pytest.approx(float((weights * returns).sum() / weights.sum()))
 
 
-@pytest.mark.parametrize("distances, message", [
-    (None, "distances are needed by the 'inverse_distance' aggregator"),
-    (torch.ones(2, 2), r"distances must have the shape of values, \(\*, k\) = \(2, 3\), got shape \(2, 2\)"),
-    (-torch.ones(2, 3), "distances must be finite and >= 0 wherever valid is True"),
-    (torch.full((2, 3), float("nan")), "distances must be finite and >= 0"),
-])
+@pytest.mark.parametrize(
+    "distances, message",
+    [
+        (None, "distances are needed by the 'inverse_distance' aggregator"),
+        (torch.ones(2, 2), r"distances must have the shape of values, \(\*, k\) = \(2, 3\), got shape \(2, 2\)"),
+        (-torch.ones(2, 3), "distances must be finite and >= 0 wherever valid is True"),
+        (torch.full((2, 3), float("nan")), "distances must be finite and >= 0"),
+    ],
+)
 def test_inverse_distance_refuses_missing_or_bad_distances(distances, message):
     with pytest.raises(ValueError, match=message):
         Aggregator("inverse_distance")(torch.zeros(2, 3), None, distances)
@@ -263,20 +266,27 @@ def test_unweighted_aggregators_accept_and_ignore_distances():
         Aggregator("min")(values, valid, torch.rand(4, 2))
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(delta=0.0), "delta must be a finite number > 0, got 0.0"),
-    (dict(delta=float("inf")), "delta must be a finite number > 0"),
-    (dict(delta=True), "delta must be a finite number > 0"),
-    (dict(needs_distances=False), "needs_distances must be None or True for the 'inverse_distance' reduction"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(delta=0.0), "delta must be a finite number > 0, got 0.0"),
+        (dict(delta=float("inf")), "delta must be a finite number > 0"),
+        (dict(delta=True), "delta must be a finite number > 0"),
+        (dict(needs_distances=False), "needs_distances must be None or True for the 'inverse_distance' reduction"),
+    ],
+)
 def test_inverse_distance_arguments_are_checked(kwargs, message):
     with pytest.raises(ValueError, match=message):
         Aggregator("inverse_distance", **kwargs)
 
 
 def test_a_callable_that_needs_distances_gets_them():
-    nearest = Aggregator(lambda values, valid, distances: values.gather(-1, distances.masked_fill(
-        ~valid, float("inf")).argmin(-1, keepdim=True)).squeeze(-1), needs_distances=True)
+    nearest = Aggregator(
+        lambda values, valid, distances: values.gather(
+            -1, distances.masked_fill(~valid, float("inf")).argmin(-1, keepdim=True)
+        ).squeeze(-1),
+        needs_distances=True,
+    )
     values = torch.tensor([[1.0, 2.0, 3.0]])
     assert nearest(values, None, torch.tensor([[0.5, 0.1, 0.9]])).item() == 2.0
 
@@ -299,10 +309,13 @@ class _DoesNotAskForDistances(nn.Module):
         return Aggregator("inverse_distance")(values, valid, distances)
 
 
-@pytest.mark.parametrize("broken, message", [
-    (_IgnoresDistances(), "inverse_distance differs from the naive reference"),
-    (_DoesNotAskForDistances(), "no distances] expected ValueError"),
-])
+@pytest.mark.parametrize(
+    "broken, message",
+    [
+        (_IgnoresDistances(), "inverse_distance differs from the naive reference"),
+        (_DoesNotAskForDistances(), "no distances] expected ValueError"),
+    ],
+)
 def test_check_aggregator_catches_weighting_violations(broken, message):
     with pytest.raises(AssertionError, match=message):
         check_aggregator(broken)

@@ -78,7 +78,9 @@ def test_bad_values_name_the_key_and_range(override, key):
 def run_app(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "lazyq_torch", f"hydra.run.dir={tmp_path}", *overrides],
-        capture_output=True, text=True, timeout=600,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
 
 
@@ -117,11 +119,15 @@ def test_default_app_end_to_end(tmp_path):
     assert (tmp_path / "compare.png").stat().st_size > 0
     done = json.loads((tmp_path / "done.json").read_text())
     # by role: the top-level policy is "policy" in every job of a sweep, each baseline "baseline/<name>"
-    assert set(done["metrics"]) == {"performance/policy", "performance/baseline/center_of_gravity",
-                                    "performance/baseline/acmommt"}
+    assert set(done["metrics"]) == {
+        "performance/policy",
+        "performance/baseline/center_of_gravity",
+        "performance/baseline/acmommt",
+    }
     tags = tensorboard_tags(tmp_path / "tensorboard")
-    assert {"policy/observed_fraction", "baseline/acmommt/count",
-            "baseline/center_of_gravity/reward"} <= tags["scalars"]
+    assert {"policy/observed_fraction", "baseline/acmommt/count", "baseline/center_of_gravity/reward"} <= tags[
+        "scalars"
+    ]
     assert "hparam/performance/baseline/acmommt" in tags["scalars"]
     assert "trajectories/policy" in tags["images"]
     assert any(t.startswith("config") for t in tags["tensors"])
@@ -132,15 +138,26 @@ def test_fig2_and_fig6_8_end_to_end(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "fig2" / "fig2.png").exists() and (tmp_path / "fig2" / "trajectories.csv").exists()
 
-    result = run_app(tmp_path / "fig6_8", "experiment=fig6_8", "experiment.robots=[1,3]", "experiment.radii=[1,4]",
-                     "experiment.n_runs=2", "experiment.n_steps=20")
+    result = run_app(
+        tmp_path / "fig6_8",
+        "experiment=fig6_8",
+        "experiment.robots=[1,3]",
+        "experiment.radii=[1,4]",
+        "experiment.n_runs=2",
+        "experiment.n_steps=20",
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     # its cells ran on worker processes: none forked from this threaded process, nothing leaked
     assert "fork()" not in result.stderr and "leaked" not in result.stderr, result.stderr[-3000:]
     with open(tmp_path / "fig6_8" / "results.csv") as handle:
         rows = list(csv.DictReader(handle))
     assert len(rows) == 2 * 2 * 2 * 2  # policies x robots x radii x runs
-    assert {(r["n_robots"], r["arena_radius"]) for r in rows} == {("1", "1.0"), ("1", "4.0"), ("3", "1.0"), ("3", "4.0")}
+    assert {(r["n_robots"], r["arena_radius"]) for r in rows} == {
+        ("1", "1.0"),
+        ("1", "4.0"),
+        ("3", "1.0"),
+        ("3", "4.0"),
+    }
     assert (tmp_path / "fig6_8" / "fig6_8.png").exists()
 
 

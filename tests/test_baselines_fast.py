@@ -26,21 +26,29 @@ from lazyq_torch.sim import CMOMMT
 
 ROOT = Path(__file__).resolve().parents[1]
 
-needs_kernels = pytest.mark.skipif(baseline_kernels.library() is None,
-                                   reason=f"no compiled baselines: {native.failure()}")
+needs_kernels = pytest.mark.skipif(
+    baseline_kernels.library() is None, reason=f"no compiled baselines: {native.failure()}"
+)
 
 POLICIES = {
     "center_of_gravity": CenterOfGravityPolicy,
     "center_of_gravity_full_speed": lambda: CenterOfGravityPolicy(approach="full_speed"),
     "acmommt": ACMOMMTPolicy,
-    "acmommt_variant": lambda: ACMOMMTPolicy(target_repel_until=0.3, target_full_from=0.7, robot_full_until=0.5,
-                                             robot_zero_at=1.3, robot_weight=0.7, shared_target_weight=0.25,
-                                             wander_p_change=0.3),
+    "acmommt_variant": lambda: ACMOMMTPolicy(
+        target_repel_until=0.3,
+        target_full_from=0.7,
+        robot_full_until=0.5,
+        robot_zero_at=1.3,
+        robot_weight=0.7,
+        shared_target_weight=0.25,
+        wander_p_change=0.3,
+    ),
 }
 
 
-def random_world(n_envs: int, n_robots: int, n_targets: int, radius: float, seed: int,
-                 device: str = "cpu") -> tuple[CMOMMT, torch.Tensor]:
+def random_world(
+    n_envs: int, n_robots: int, n_targets: int, radius: float, seed: int, device: str = "cpu"
+) -> tuple[CMOMMT, torch.Tensor]:
     """A world with robots and targets placed at random (per-robot ranges 0.5-1.5, per-env arenas)."""
     generator = torch.Generator().manual_seed(seed)
     ranges = 0.5 + torch.rand(n_robots, generator=generator)
@@ -64,14 +72,17 @@ def both(make, situations: torch.Tensor, sim: CMOMMT) -> tuple[torch.Tensor, tor
 def assert_same_bits(got: torch.Tensor, expected: torch.Tensor) -> None:
     assert got.dtype == expected.dtype == torch.float32 and got.shape == expected.shape
     differing = (got.view(torch.int32) != expected.view(torch.int32)).any(-1).nonzero()
-    assert differing.numel() == 0, (f"{len(differing)} robots differ, first {differing[0].tolist()}: "
-                                    f"{got[tuple(differing[0])].tolist()} vs {expected[tuple(differing[0])].tolist()}")
+    assert differing.numel() == 0, (
+        f"{len(differing)} robots differ, first {differing[0].tolist()}: "
+        f"{got[tuple(differing[0])].tolist()} vs {expected[tuple(differing[0])].tolist()}"
+    )
 
 
 @needs_kernels
 @pytest.mark.parametrize("policy", sorted(POLICIES))
-@pytest.mark.parametrize(("n_envs", "n_robots", "n_targets"), [(1, 1, 1), (7, 2, 15), (5, 5, 0), (3, 10, 15),
-                                                               (4, 33, 17), (2, 17, 40)])
+@pytest.mark.parametrize(
+    ("n_envs", "n_robots", "n_targets"), [(1, 1, 1), (7, 2, 15), (5, 5, 0), (3, 10, 15), (4, 33, 17), (2, 17, 40)]
+)
 @pytest.mark.parametrize("radius", [0.8, 3.0, 9.0])
 def test_act_equals_the_torch_formulas_on_random_states(policy, n_envs, n_robots, n_targets, radius):
     sim, situations = random_world(n_envs, n_robots, n_targets, radius, seed=n_envs * 31 + n_robots + n_targets)
@@ -94,8 +105,11 @@ def placed(robot_pos, target_pos, sensor_range=1.0, heading=0.3) -> tuple[CMOMMT
     target_pos = torch.tensor(target_pos, dtype=torch.float32).reshape(-1, 2)
     sim = CMOMMT(1, robot_pos.shape[0], target_pos.shape[0], arena_radius=20.0, sensor_range=sensor_range, seed=1)
     sim.reset()
-    situations = sim.set_state(robot_pos=robot_pos[None], target_pos=target_pos[None],
-                               robot_heading=torch.full((1, robot_pos.shape[0]), heading))
+    situations = sim.set_state(
+        robot_pos=robot_pos[None],
+        target_pos=target_pos[None],
+        robot_heading=torch.full((1, robot_pos.shape[0]), heading),
+    )
     return sim, situations
 
 
@@ -184,8 +198,15 @@ class SlowWander(RandomPolicy):
 
 @needs_kernels
 @pytest.mark.parametrize("policy", ["center_of_gravity", "acmommt"])
-@pytest.mark.parametrize("wander", [lambda: RandomPolicy(1.0, stream=1001), lambda: RandomPolicy(0.0, stream=1001),
-                                    lambda: SlowWander(0.2, stream=1005)], ids=["always", "never", "torch"])
+@pytest.mark.parametrize(
+    "wander",
+    [
+        lambda: RandomPolicy(1.0, stream=1001),
+        lambda: RandomPolicy(0.0, stream=1001),
+        lambda: SlowWander(0.2, stream=1005),
+    ],
+    ids=["always", "never", "torch"],
+)
 def test_rollouts_with_other_wander_policies(policy, wander):
     (fast, reference), _ = rollout_pair(POLICIES[policy], 9, 6, 4.0, 30, seed=3, wander=wander)
     assert all(torch.equal(got, expected) for got, expected in zip(fast, reference))
@@ -226,8 +247,8 @@ def test_center_of_gravity_at_full_speed_moves_at_full_speed_while_it_senses(dev
     settle = CenterOfGravityPolicy().act(situations, sim)
     assert torch.equal(full[..., 1][sensing], torch.ones_like(full[..., 1][sensing]))
     assert float(settle[0, 0, 1]) == pytest.approx(0.36, abs=1e-3)  # the default settles on a near centroid
-    assert torch.equal(full[..., 0], settle[..., 0])       # the same turn towards the centroid
-    assert torch.equal(full[~sensing], settle[~sensing])   # the same wander
+    assert torch.equal(full[..., 0], settle[..., 0])  # the same turn towards the centroid
+    assert torch.equal(full[~sensing], settle[~sensing])  # the same wander
     with pytest.raises(ValueError, match=r"^approach must be one of \('centroid', 'full_speed'\), got 'fast'"):
         CenterOfGravityPolicy(approach="fast")
 
@@ -283,15 +304,26 @@ def test_every_build_gives_the_same_actions(tmp_path):
     """The library's box tests use lazyq_simd.h's vectors: native, x86-64 (portable vectors) and
     forced scalar builds give the same actions, bit for bit."""
     results = {}
-    for name, march, cflags in (("native", "native", ""), ("x86-64", "x86-64", ""),
-                                ("scalar", "x86-64", "-DLQ_FORCE_SCALAR")):
+    for name, march, cflags in (
+        ("native", "native", ""),
+        ("x86-64", "x86-64", ""),
+        ("scalar", "x86-64", "-DLQ_FORCE_SCALAR"),
+    ):
         cache = tmp_path / name
         (cache / "tmp").mkdir(parents=True)
-        env = {**os.environ, "LAZYQ_MARCH": march, "LAZYQ_CFLAGS": cflags, "LAZYQ_KERNEL_CACHE": str(cache),
-               "XDG_CACHE_HOME": str(cache / "xdg"), "TMPDIR": str(cache / "tmp"), "LAZYQ_KERNELS": "1",
-               "PYTHONWARNINGS": "error::RuntimeWarning"}
-        run = subprocess.run([sys.executable, "-c", WORKLOAD], cwd=ROOT, env=env, capture_output=True, text=True,
-                             timeout=300)
+        env = {
+            **os.environ,
+            "LAZYQ_MARCH": march,
+            "LAZYQ_CFLAGS": cflags,
+            "LAZYQ_KERNEL_CACHE": str(cache),
+            "XDG_CACHE_HOME": str(cache / "xdg"),
+            "TMPDIR": str(cache / "tmp"),
+            "LAZYQ_KERNELS": "1",
+            "PYTHONWARNINGS": "error::RuntimeWarning",
+        }
+        run = subprocess.run(
+            [sys.executable, "-c", WORKLOAD], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+        )
         assert run.returncode == 0, f"{name}: {run.stderr[-3000:]}"
         results[name] = json.loads(run.stdout.strip().splitlines()[-1])
         assert results[name]["built"] and list(cache.glob("lazyq_baselines_*.so")), name

@@ -100,9 +100,7 @@ def test_pseudocode_describes_sets_of_two_to_the_i_minus_one(fractions):
     for name in CLASSES:
         assert pseudo[name] == pytest.approx(exact[name], abs=1e-12)
         assert pseudo[name][:2] == pytest.approx(same_k[name][:2], abs=1e-12)  # k = 1, 2 agree
-    differs = [
-        max(abs(pseudo[name][i] - same_k[name][i]) for name in CLASSES) > 1e-3 for i in range(2, len(steps))
-    ]
+    differs = [max(abs(pseudo[name][i] - same_k[name][i]) for name in CLASSES) > 1e-3 for i in range(2, len(steps))]
     assert all(differs)  # k >= 3
 
 

@@ -31,8 +31,12 @@ def refused(*overrides: str, match: str) -> None:
 
 
 def lazyq(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lazyq_torch", f"hydra.run.dir={tmp_path / 'run'}", *overrides],
-                          capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "lazyq_torch", f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def assert_one_line_config_error(result: subprocess.CompletedProcess, *fragments: str) -> None:
@@ -53,12 +57,19 @@ def memory_file(tmp_path_factory) -> Path:
 # ------------------------------------------------------------------------------ sizes that cannot fit
 @pytest.mark.parametrize(
     "override, key",
-    [("sim.n_robots=1e9", "sim.n_robots"), ("sim.n_targets=1000000000", "sim.n_targets"),
-     ("experiment.n_runs=1000000000000", "experiment.n_runs"), ("memory.n_steps=100000000000", "memory.n_steps")],
+    [
+        ("sim.n_robots=1e9", "sim.n_robots"),
+        ("sim.n_targets=1000000000", "sim.n_targets"),
+        ("experiment.n_runs=1000000000000", "experiment.n_runs"),
+        ("memory.n_steps=100000000000", "memory.n_steps"),
+    ],
 )
 def test_sizes_that_cannot_fit_are_refused_with_the_estimated_bytes(override, key):
-    refused(override, match=re.escape(f"{key}=") + r".*must be small enough to fit in memory: .*need about "
-            r"[0-9.e+]+ bytes, more than the [0-9.e+]+ bytes available")
+    refused(
+        override,
+        match=re.escape(f"{key}=") + r".*must be small enough to fit in memory: .*need about "
+        r"[0-9.e+]+ bytes, more than the [0-9.e+]+ bytes available",
+    )
 
 
 def test_the_default_sizes_fit():
@@ -157,8 +168,10 @@ EVERY_RANGE = [
     (("policy=lazy_smooth", "policy.ring_smoothing=-1"), "policy.ring_smoothing"),
     (("policy=lazy_learned", "policy.situation_transform.hidden_dim=0"), "policy.situation_transform.hidden_dim"),
     (("policy=lazy_learned", "policy.situation_transform.batch_size=0"), "policy.situation_transform.batch_size"),
-    (("policy=lazy_learned", "policy.situation_transform.max_train_entries=1"),
-     "policy.situation_transform.max_train_entries"),
+    (
+        ("policy=lazy_learned", "policy.situation_transform.max_train_entries=1"),
+        "policy.situation_transform.max_train_entries",
+    ),
     (("policy=lazy_learned", "policy.situation_transform.weight_decay=-1"), "policy.situation_transform.weight_decay"),
     (("experiment=beyond", "experiment.fig9.n_runs_baselines=0"), "experiment.fig9.n_runs_baselines"),
     (("experiment=beyond", "experiment.fig9.memory_size=0"), "experiment.fig9.memory_size"),
@@ -179,8 +192,9 @@ def test_every_range_is_refused_by_its_owner_naming_the_full_key(overrides, key)
 def test_a_missing_memory_file_is_one_line_and_exit_2(tmp_path):
     missing = tmp_path / "nonexistent.safetensors"
     result = lazyq(tmp_path, "policy=lazy_q", f"memory.path={missing}")
-    assert_one_line_config_error(result, f"memory.path='{missing}' is not allowed: must be a lazy memory file",
-                                 "no such file")
+    assert_one_line_config_error(
+        result, f"memory.path='{missing}' is not allowed: must be a lazy memory file", "no such file"
+    )
 
 
 def test_a_file_that_is_not_a_memory_is_one_line_and_exit_2(tmp_path):
@@ -195,8 +209,7 @@ def test_a_memory_file_with_bad_tensor_bytes_is_one_line_and_exit_2(tmp_path, me
     data[-1] ^= 0x01
     damaged.write_bytes(bytes(data))
     validate(composed("policy=lazy_q", f"memory.path={damaged}"))  # the header is fine
-    result = lazyq(tmp_path, "policy=lazy_q", f"memory.path={damaged}", "experiment.n_runs=2",
-                   "experiment.n_steps=5")
+    result = lazyq(tmp_path, "policy=lazy_q", f"memory.path={damaged}", "experiment.n_runs=2", "experiment.n_steps=5")
     assert_one_line_config_error(result, "checksum mismatch for tensor utilities", str(damaged))
 
 
@@ -211,24 +224,36 @@ def test_a_directory_fifo_or_device_as_memory_path_is_refused(tmp_path):
 
 @pytest.mark.parametrize("policy", ["random", "center_of_gravity", "acmommt"])
 def test_memory_path_with_a_policy_that_uses_no_memory_is_refused(memory_file, policy):
-    refused(f"policy={policy}", f"memory.path={memory_file}",
-            match=r"memory\.path=.* is not allowed: must be null: no policy of this job uses a memory")
+    refused(
+        f"policy={policy}",
+        f"memory.path={memory_file}",
+        match=r"memory\.path=.* is not allowed: must be null: no policy of this job uses a memory",
+    )
 
 
 def test_memory_path_with_fig11_names_where_its_memories_come_from(memory_file):
     refused("experiment=fig11", f"memory.path={memory_file}", match=r"experiment\.memories\.<name>\.path")
 
 
-@pytest.mark.parametrize("overrides", [["policy=lazy_q"], ["experiment=fig9", "experiment.memory_sizes=[10,40]"],
-                                       ["experiment=fig3", "experiment.memory_size=40"],
-                                       ["experiment=fig2", "policy=lazy_dyna"]])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["policy=lazy_q"],
+        ["experiment=fig9", "experiment.memory_sizes=[10,40]"],
+        ["experiment=fig3", "experiment.memory_size=40"],
+        ["experiment=fig2", "policy=lazy_dyna"],
+    ],
+)
 def test_memory_path_with_a_job_that_uses_the_memory_is_accepted(memory_file, overrides):
     validate(composed(*overrides, f"memory.path={memory_file}"))
 
 
 def test_a_memory_path_inside_an_experiments_memories_is_checked(tmp_path):
-    refused("experiment=fig11", f"experiment.memories.cooperative.path={tmp_path / 'absent.safetensors'}",
-            match=r"experiment\.memories\.cooperative\.path=.*no such file")
+    refused(
+        "experiment=fig11",
+        f"experiment.memories.cooperative.path={tmp_path / 'absent.safetensors'}",
+        match=r"experiment\.memories\.cooperative\.path=.*no such file",
+    )
 
 
 # ------------------------------------------------------------------------------ K and k beyond the memory
@@ -239,10 +264,10 @@ def test_n_candidates_and_set_size_beyond_the_memory_are_clamped_with_a_warning_
     with pytest.warns(UserWarning) as caught:
         clamped = LazyQPolicy(memory, n_candidates=100_000, set_size=10**9, seed=3)
     messages = [str(w.message) for w in caught]
-    assert any("n_candidates=100000 is larger than the memory (N=30 entries): using n_candidates=30" in m
-               for m in messages)
-    assert any("set_size=1000000000 is larger than the memory (N=30 entries): using set_size=30" in m
-               for m in messages)
+    assert any(
+        "n_candidates=100000 is larger than the memory (N=30 entries): using n_candidates=30" in m for m in messages
+    )
+    assert any("set_size=1000000000 is larger than the memory (N=30 entries): using set_size=30" in m for m in messages)
     assert (clamped.n_candidates, clamped.set_size) == (30, 30)
     assert torch.equal(clamped.act(situations), reference.act(situations))
 
@@ -256,8 +281,14 @@ def test_a_policy_within_the_memory_gives_no_warning():
 
 def test_the_issues_huge_n_candidates_runs_through_the_app(tmp_path, memory_file):
     """policy=lazy_q policy.n_candidates=100000 with a 40-entry memory: a warning, then the job runs."""
-    result = lazyq(tmp_path, "policy=lazy_q", "policy.n_candidates=100000", f"memory.path={memory_file}",
-                   "experiment.n_runs=2", "experiment.n_steps=5")
+    result = lazyq(
+        tmp_path,
+        "policy=lazy_q",
+        "policy.n_candidates=100000",
+        f"memory.path={memory_file}",
+        "experiment.n_runs=2",
+        "experiment.n_steps=5",
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "n_candidates=100000 is larger than the memory (N=40 entries)" in result.stderr
     assert (tmp_path / "run" / "results.csv").exists()
@@ -268,8 +299,11 @@ def test_k_of_a_billion_is_a_clear_value_error():
 
     matcher = CdistMatcher()
     matcher.add(torch.rand(10, 3))
-    with pytest.raises(ValueError, match=r"k=1000000000000 is too large: search\(k=1000000000000\) of B=4 queries "
-                                         r"among 10 keys would need about [0-9.e+]+ bytes"):
+    with pytest.raises(
+        ValueError,
+        match=r"k=1000000000000 is too large: search\(k=1000000000000\) of B=4 queries "
+        r"among 10 keys would need about [0-9.e+]+ bytes",
+    ):
         matcher.search(torch.rand(4, 3), 10**12)
 
 
@@ -315,8 +349,12 @@ def test_a_cuda_tensor_to_act_names_the_device(fake_cuda, make_policy):
     sim = CMOMMT(2, 3, 4, seed=0)
     situations = sim.reset()
     memory = explore(CMOMMT(1, 3, 4, seed=1), RandomPolicy(), 5)
-    policy = {"random": RandomPolicy, "center_of_gravity": CenterOfGravityPolicy, "acmommt": ACMOMMTPolicy,
-              "lazy_q": lambda: LazyQPolicy(memory)}[make_policy]()
+    policy = {
+        "random": RandomPolicy,
+        "center_of_gravity": CenterOfGravityPolicy,
+        "acmommt": ACMOMMTPolicy,
+        "lazy_q": lambda: LazyQPolicy(memory),
+    }[make_policy]()
     policy.act(situations, sim)  # fine on the CPU
     with pytest.raises(ValueError, match=r"situations is on device cuda:0"):
         policy.act(fake_cuda(*situations.shape), sim)

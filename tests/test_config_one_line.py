@@ -76,31 +76,53 @@ def memories(tmp_path_factory) -> dict[str, Path]:
     made = {}
     # D = 16 (8 sectors per ring) where the job's world has D = 32.
     made["dim16"] = folder / "dim16.safetensors"
-    explore(CMOMMT(1, 1, 15, arena_radius=1.5, n_sectors=8, static_targets=True, seed=1), RandomPolicy(0.05),
-            40).save(made["dim16"])
+    explore(CMOMMT(1, 1, 15, arena_radius=1.5, n_sectors=8, static_targets=True, seed=1), RandomPolicy(0.05), 40).save(
+        made["dim16"]
+    )
     full = explore(CMOMMT(1, 1, 15, arena_radius=1.5, static_targets=True, seed=1), RandomPolicy(0.05), 40)
     made["n40"] = folder / "n40.safetensors"
     full.save(made["n40"])
     made["no_counts"] = folder / "no_counts.safetensors"
-    LazyMemory(situations=full.situations, actions=full.actions, next_situations=full.next_situations,
-               utilities=full.utilities).save(made["no_counts"])
+    LazyMemory(
+        situations=full.situations, actions=full.actions, next_situations=full.next_situations, utilities=full.utilities
+    ).save(made["no_counts"])
     return made
 
 
 def test_a_memory_of_another_dimension_is_one_line(tmp_path, memories):
-    assert_refused(tmp_path, ("policy=lazy_q", f"memory.path={memories['dim16']}", *SMALL),
-                   "memory.path=", "situation dimension 32", "this file's is 16")
+    assert_refused(
+        tmp_path,
+        ("policy=lazy_q", f"memory.path={memories['dim16']}", *SMALL),
+        "memory.path=",
+        "situation dimension 32",
+        "this file's is 16",
+    )
 
 
 def test_a_memory_with_too_few_entries_is_one_line(tmp_path, memories):
-    assert_refused(tmp_path, ("experiment=fig9", f"memory.path={memories['n40']}", "experiment.n_runs=2",
-                              "experiment.n_runs_lazy=1", "experiment.n_steps=5"),
-                   "memory.path=", "at least 900 entries", "this file has 40")
+    assert_refused(
+        tmp_path,
+        (
+            "experiment=fig9",
+            f"memory.path={memories['n40']}",
+            "experiment.n_runs=2",
+            "experiment.n_runs_lazy=1",
+            "experiment.n_steps=5",
+        ),
+        "memory.path=",
+        "at least 900 entries",
+        "this file has 40",
+    )
 
 
 def test_a_memory_without_counts_for_a_count_utility_is_one_line(tmp_path, memories):
-    assert_refused(tmp_path, ("policy=lazy_count", f"memory.path={memories['no_counts']}", *SMALL),
-                   "policy.utility='count' is not allowed", "counts", "counts: no")
+    assert_refused(
+        tmp_path,
+        ("policy=lazy_count", f"memory.path={memories['no_counts']}", *SMALL),
+        "policy.utility='count' is not allowed",
+        "counts",
+        "counts: no",
+    )
 
 
 def test_a_memory_of_enough_entries_is_accepted(memories):
@@ -112,16 +134,24 @@ def test_situation_dim_beyond_the_memory_is_one_line(tmp_path):
 
 
 def test_situation_dim_beyond_a_memory_file_names_the_file(memories):
-    with pytest.raises(ConfigError, match=r"^policy\.situation_dim=20 is not allowed: must be in \[1, 16\].*"
-                                          r"memory\.path="):
-        validate(composed("policy=lazy_q", "policy.situation_dim=20", "sim.n_sectors=8",
-                          f"memory.path={memories['dim16']}"))
+    with pytest.raises(
+        ConfigError,
+        match=r"^policy\.situation_dim=20 is not allowed: must be in \[1, 16\].*"
+        r"memory\.path=",
+    ):
+        validate(
+            composed("policy=lazy_q", "policy.situation_dim=20", "sim.n_sectors=8", f"memory.path={memories['dim16']}")
+        )
 
 
 # ------------------------------------------------------------------------------ sizes and threads
 def test_a_number_of_steps_whose_records_cannot_fit_is_one_line(tmp_path):
-    line = assert_refused(tmp_path, ("experiment.n_steps=1000000000000",),
-                          "experiment.n_steps=1000000000000 is not allowed", "bytes available")
+    line = assert_refused(
+        tmp_path,
+        ("experiment.n_steps=1000000000000",),
+        "experiment.n_steps=1000000000000 is not allowed",
+        "bytes available",
+    )
     assert re.search(r"\(at most \d+ steps\)", line), line
 
 
@@ -133,8 +163,12 @@ def test_the_steps_of_a_part_are_bounded_too():
 def test_more_threads_than_the_machine_has_is_one_line(tmp_path):
     import os
 
-    assert_refused(tmp_path, ("n_threads=100000",), "n_threads=100000 is not allowed",
-                   f"at most the {os.cpu_count()} CPUs of this machine")
+    assert_refused(
+        tmp_path,
+        ("n_threads=100000",),
+        "n_threads=100000 is not allowed",
+        f"at most the {os.cpu_count()} CPUs of this machine",
+    )
 
 
 def test_as_many_threads_as_the_machine_has_are_accepted():
@@ -145,41 +179,50 @@ def test_as_many_threads_as_the_machine_has_are_accepted():
 
 
 # ------------------------------------------------------------------------------ unknown keys, mistyped values
-@pytest.mark.parametrize("override, fragment", [
-    ("+foo=1", "foo=1 is not allowed: the config has no such option"),
-    ("+sim.foo=1", "sim.foo=1 is not allowed: lazyq_torch.sim.CMOMMT has no argument foo"),
-    ("+experiment.foo=1", "experiment.foo=1 is not allowed: experiment has no such option"),
-    ("+memory.sim.foo=1", "memory.sim.foo=1 is not allowed"),
-    ("memory.save=banana", "memory.save='banana' is not allowed: must be true or false"),
-    ("tensorboard=banana", "tensorboard='banana' is not allowed: must be true or false"),
-    ("sim.static_targets=maybe", "sim.static_targets='maybe' is not allowed: must be true or false"),
-])
+@pytest.mark.parametrize(
+    "override, fragment",
+    [
+        ("+foo=1", "foo=1 is not allowed: the config has no such option"),
+        ("+sim.foo=1", "sim.foo=1 is not allowed: lazyq_torch.sim.CMOMMT has no argument foo"),
+        ("+experiment.foo=1", "experiment.foo=1 is not allowed: experiment has no such option"),
+        ("+memory.sim.foo=1", "memory.sim.foo=1 is not allowed"),
+        ("memory.save=banana", "memory.save='banana' is not allowed: must be true or false"),
+        ("tensorboard=banana", "tensorboard='banana' is not allowed: must be true or false"),
+        ("sim.static_targets=maybe", "sim.static_targets='maybe' is not allowed: must be true or false"),
+    ],
+)
 def test_unknown_keys_and_mistyped_values_are_one_line(tmp_path, override, fragment):
     assert_refused(tmp_path, (override, *SMALL), fragment)
 
 
-@pytest.mark.parametrize("override, match", [
-    ("+policy.foo=1", r"^policy\.foo=1 is not allowed: lazyq_torch\.policies\.RandomPolicy has no argument foo"),
-    ("+experiment.policies.acmommt.foo=1", r"^experiment\.policies\.acmommt\.foo=1 is not allowed"),
-    ("+memory.policy.foo=1", r"^memory\.policy\.foo=1 is not allowed"),
-    ("+memory.foo=1", r"^memory\.foo=1 is not allowed: memory has no such option"),
-    ("sim.n_robots=ten", r"^sim\.n_robots='ten' is not allowed: must be an integer"),
-    ("policy.p_change=often", r"^policy\.p_change='often' is not allowed: must be a number"),
-    ("memory.n_steps=many", r"^memory\.n_steps='many' is not allowed: must be an integer in \[1, inf\)"),
-])
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ("+policy.foo=1", r"^policy\.foo=1 is not allowed: lazyq_torch\.policies\.RandomPolicy has no argument foo"),
+        ("+experiment.policies.acmommt.foo=1", r"^experiment\.policies\.acmommt\.foo=1 is not allowed"),
+        ("+memory.policy.foo=1", r"^memory\.policy\.foo=1 is not allowed"),
+        ("+memory.foo=1", r"^memory\.foo=1 is not allowed: memory has no such option"),
+        ("sim.n_robots=ten", r"^sim\.n_robots='ten' is not allowed: must be an integer"),
+        ("policy.p_change=often", r"^policy\.p_change='often' is not allowed: must be a number"),
+        ("memory.n_steps=many", r"^memory\.n_steps='many' is not allowed: must be an integer in \[1, inf\)"),
+    ],
+)
 def test_unknown_keys_and_mistyped_values_anywhere_name_the_key(override, match):
     with pytest.raises(ConfigError, match=match):
         validate(composed(override))
 
 
 # ------------------------------------------------------------------------------ Hydra's own errors
-@pytest.mark.parametrize("override, fragment", [
-    ("policy=nope", "Could not find 'policy/nope'; Available options in 'policy': acmommt, center_of_gravity"),
-    ("experiment=nope", "Could not find 'experiment/nope'"),
-    ("sim.arena_radius=(", "Error parsing override 'sim.arena_radius=('"),
-    ("sim.arena_radus=3", "Could not override 'sim.arena_radus'"),
-    ("~sim.nothing", "sim.nothing"),
-])
+@pytest.mark.parametrize(
+    "override, fragment",
+    [
+        ("policy=nope", "Could not find 'policy/nope'; Available options in 'policy': acmommt, center_of_gravity"),
+        ("experiment=nope", "Could not find 'experiment/nope'"),
+        ("sim.arena_radius=(", "Error parsing override 'sim.arena_radius=('"),
+        ("sim.arena_radus=3", "Could not override 'sim.arena_radus'"),
+        ("~sim.nothing", "sim.nothing"),
+    ],
+)
 def test_hydras_own_errors_are_one_line(tmp_path, override, fragment):
     assert_refused(tmp_path, (override,), fragment)
 
@@ -193,8 +236,10 @@ def test_a_sweep_of_an_unknown_option_is_one_line(tmp_path):
 
 
 def test_one_line_joins_an_indented_list_and_drops_the_search_path():
-    error = ValueError("In 'config': Could not find 'policy/x'\n\nAvailable options in 'policy':\n\ta\n\tb\n"
-                       "Config search path:\n\tprovider=hydra")
+    error = ValueError(
+        "In 'config': Could not find 'policy/x'\n\nAvailable options in 'policy':\n\ta\n\tb\n"
+        "Config search path:\n\tprovider=hydra"
+    )
     assert one_line(error) == "In 'config': Could not find 'policy/x'; Available options in 'policy': a, b"
 
 

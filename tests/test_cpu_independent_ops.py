@@ -35,17 +35,67 @@ pytestmark = pytest.mark.skipif(not kernels.available(), reason="the compiled ke
 
 # Exact in IEEE arithmetic whatever the vector width (or no arithmetic at all).
 EXACT = {
-    "add.Tensor", "sub.Tensor", "mul.Tensor", "div.Tensor", "neg.default", "abs.default", "sqrt.default",
-    "where.self", "clamp.Tensor", "clamp.default", "clamp_min.default", "clamp_max.default", "remainder.Scalar",
-    "remainder.Tensor", "lt.Scalar", "lt.Tensor", "le.Scalar", "le.Tensor", "gt.Scalar", "gt.Tensor", "ge.Scalar",
-    "ge.Tensor", "eq.Scalar", "eq.Tensor", "ne.Scalar", "ne.Tensor", "aminmax.default", "min.default",
-    "max.default", "isfinite.default", "isnan.default", "floor.default", "round.default",
+    "add.Tensor",
+    "sub.Tensor",
+    "mul.Tensor",
+    "div.Tensor",
+    "neg.default",
+    "abs.default",
+    "sqrt.default",
+    "where.self",
+    "clamp.Tensor",
+    "clamp.default",
+    "clamp_min.default",
+    "clamp_max.default",
+    "remainder.Scalar",
+    "remainder.Tensor",
+    "lt.Scalar",
+    "lt.Tensor",
+    "le.Scalar",
+    "le.Tensor",
+    "gt.Scalar",
+    "gt.Tensor",
+    "ge.Scalar",
+    "ge.Tensor",
+    "eq.Scalar",
+    "eq.Tensor",
+    "ne.Scalar",
+    "ne.Tensor",
+    "aminmax.default",
+    "min.default",
+    "max.default",
+    "isfinite.default",
+    "isnan.default",
+    "floor.default",
+    "round.default",
     # data movement and views
-    "copy_.default", "clone.default", "select.int", "slice.Tensor", "view.default", "alias.default",
-    "unsqueeze.default", "expand.default", "stack.default", "cat.default", "t.default", "transpose.int",
-    "detach.default", "lift_fresh.default", "_local_scalar_dense.default", "_to_copy.default", "index.Tensor",
-    "index_put_.default", "new_zeros.default", "new_empty.default", "empty_like.default", "zeros_like.default",
-    "fill_.Scalar", "contiguous.default", "reshape.default", "_unsafe_view.default", "repeat_interleave.self_int",
+    "copy_.default",
+    "clone.default",
+    "select.int",
+    "slice.Tensor",
+    "view.default",
+    "alias.default",
+    "unsqueeze.default",
+    "expand.default",
+    "stack.default",
+    "cat.default",
+    "t.default",
+    "transpose.int",
+    "detach.default",
+    "lift_fresh.default",
+    "_local_scalar_dense.default",
+    "_to_copy.default",
+    "index.Tensor",
+    "index_put_.default",
+    "new_zeros.default",
+    "new_empty.default",
+    "empty_like.default",
+    "zeros_like.default",
+    "fill_.Scalar",
+    "contiguous.default",
+    "reshape.default",
+    "_unsafe_view.default",
+    "repeat_interleave.self_int",
 }
 # Float ops kept on purpose (see the module docstring).
 KNOWN = {"cos.default", "sin.default", "mean.dim", "mean.default"}
@@ -82,10 +132,12 @@ def _policies():
         "random": lambda: RandomPolicy(0.05),
         "center_of_gravity": CenterOfGravityPolicy,
         "acmommt": ACMOMMTPolicy,
-        "lazy_q cooperative": lambda: LazyQPolicy(memory, matcher="auto", aggregator=Aggregator("min"),
-                                                  set_size=5, seed=0),
-        "lazy_q collective": lambda: LazyQPolicy(memory, matcher="auto", aggregator=Aggregator("min"),
-                                                 set_size=1, situation_dim=16, seed=0),
+        "lazy_q cooperative": lambda: LazyQPolicy(
+            memory, matcher="auto", aggregator=Aggregator("min"), set_size=5, seed=0
+        ),
+        "lazy_q collective": lambda: LazyQPolicy(
+            memory, matcher="auto", aggregator=Aggregator("min"), set_size=1, situation_dim=16, seed=0
+        ),
     }
 
 
@@ -122,8 +174,9 @@ print(torch.backends.cpu.get_cpu_capability(), digest.hexdigest())
 """
 
 
-@pytest.mark.skipif(torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"),
-                    reason="torch's AVX2 CPU kernels do not run here")
+@pytest.mark.skipif(
+    torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"), reason="torch's AVX2 CPU kernels do not run here"
+)
 def test_rollouts_are_the_same_with_torch_s_generic_cpu_kernels():
     """The same rollouts (performance and every position) with torch's AVX2 CPU kernels
     (``ATEN_CPU_CAPABILITY=avx2``, also on an AVX-512 machine) and with its generic ones

@@ -23,8 +23,16 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 MARKDOWN_PAGES = ["README.md", "docs/**/*.md"]
-CODE_FILES = ["lazyq_torch/**/*.py", "lazyq_torch/**/*.c", "lazyq_torch/**/*.h", "conf/**/*.yaml",
-              "examples/*.py", "benchmarks/*.py", "notebooks/*.ipynb", "tests/*.py"]
+CODE_FILES = [
+    "lazyq_torch/**/*.py",
+    "lazyq_torch/**/*.c",
+    "lazyq_torch/**/*.h",
+    "conf/**/*.yaml",
+    "examples/*.py",
+    "benchmarks/*.py",
+    "notebooks/*.ipynb",
+    "tests/*.py",
+]
 TEXT_SUFFIXES = {".py", ".md", ".yaml", ".yml", ".ipynb", ".c", ".h", ".sh", ".toml", ".txt", ""}
 
 # The founding design file's name, spelled so that this file does not match itself.
@@ -216,12 +224,15 @@ def test_no_file_refers_to_the_founding_design_file():
 def test_checker_catches_broken_references():
     """The checks above fail on what they guard against (a guard that cannot fail checks nothing)."""
     page = ROOT / "docs" / "probe.md"  # never written: its lines are checked as if it were there
-    broken = markdown_problems(page, [
-        "## A heading",
-        "see [x](missing.md), ![y](img/nope.png), [z](design.md#99-no-such-section), [w](#no-heading)",
-        "and `results/fig9/no_such_table.csv`; [ok](design.md#8-compiled-kernels), [a](#a-heading)",
-        "![fine](img/fig9.png), `conf/config.yaml`, `results/<fig>/done.json`, [out](https://example.org)",
-    ])
+    broken = markdown_problems(
+        page,
+        [
+            "## A heading",
+            "see [x](missing.md), ![y](img/nope.png), [z](design.md#99-no-such-section), [w](#no-heading)",
+            "and `results/fig9/no_such_table.csv`; [ok](design.md#8-compiled-kernels), [a](#a-heading)",
+            "![fine](img/fig9.png), `conf/config.yaml`, `results/<fig>/done.json`, [out](https://example.org)",
+        ],
+    )
     assert [problem.split(": ", 1)[1] for problem in broken] == [
         "link to a missing file 'missing.md'",
         "link to a missing file 'img/nope.png'",
@@ -249,9 +260,22 @@ def test_mkdocs_builds_strictly(tmp_path):
             pytest.skip(f"{module} is not installed (pip install -e '.[dev]')")
     site = tmp_path / "site"
     result = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "--config-file", str(ROOT / "mkdocs.yml"),
-         "--site-dir", str(site)],
-        check=False, cwd=ROOT, capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "mkdocs",
+            "build",
+            "--strict",
+            "--config-file",
+            str(ROOT / "mkdocs.yml"),
+            "--site-dir",
+            str(site),
+        ],
+        check=False,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, f"mkdocs build --strict failed:\n{result.stdout}\n{result.stderr}"
     memory_page = (site / "api" / "memory" / "index.html").read_text(encoding="utf-8")

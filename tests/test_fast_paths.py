@@ -35,7 +35,8 @@ from lazyq_torch.testing import check_matcher, check_search_result
 
 needs_kernels = pytest.mark.skipif(
     not (kernels.available() and lazy_kernel.available() and hashing.library() and cmommt.library()),
-    reason=f"no compiled kernels: {native.failure()}")
+    reason=f"no compiled kernels: {native.failure()}",
+)
 
 
 def sparse_data(n: int, dim: int, n_queries: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -120,8 +121,9 @@ def test_dense_memo_is_transparent():
     expected = kernels.reference_l1_topk(torch.cat([queries[:5], sparse_data(400, 8, 5, seed=6)[1]]), keys, 350)
     assert torch.equal(mixed[0], expected[0]) and torch.equal(mixed[1], expected[1])
     other = kernels.pack(keys + 1)  # another packed memory never hits the memo
-    assert torch.equal(kernels.l1_topk(queries[10:30], other, 400, 400)[0],
-                       kernels.reference_l1_topk(queries[10:30], keys + 1, 400)[0])
+    assert torch.equal(
+        kernels.l1_topk(queries[10:30], other, 400, 400)[0], kernels.reference_l1_topk(queries[10:30], keys + 1, 400)[0]
+    )
 
 
 def two_kernel_searches(queries, situations, weighted, K, k, tie_break, seed):
@@ -132,12 +134,23 @@ def two_kernel_searches(queries, situations, weighted, K, k, tie_break, seed):
     n = situations.shape[0]
     keys = torch.cat([situations, weighted], dim=1)
     packed_s, packed_k = kernels.pack(situations), kernels.pack(keys)
-    _, candidates = search_with_ties(lambda rows, width: kernels.l1_topk(rows, packed_s, n, width), queries, K, n,
-                                     tie_break=tie_break, generator=torch.Generator().manual_seed(seed))
+    _, candidates = search_with_ties(
+        lambda rows, width: kernels.l1_topk(rows, packed_s, n, width),
+        queries,
+        K,
+        n,
+        tie_break=tie_break,
+        generator=torch.Generator().manual_seed(seed),
+    )
     flat = torch.cat([queries[:, None, :].expand(-1, K, -1), weighted[candidates.clamp_min(0)]], dim=-1)
-    _, similar = search_with_ties(lambda rows, width: kernels.l1_topk(rows, packed_k, n, width),
-                                  flat.reshape(-1, keys.shape[1]), k, n, tie_break=tie_break,
-                                  generator=torch.Generator().manual_seed(seed + 1))
+    _, similar = search_with_ties(
+        lambda rows, width: kernels.l1_topk(rows, packed_k, n, width),
+        flat.reshape(-1, keys.shape[1]),
+        k,
+        n,
+        tie_break=tie_break,
+        generator=torch.Generator().manual_seed(seed + 1),
+    )
     return candidates, similar.reshape(queries.shape[0], K, k)
 
 
@@ -163,10 +176,13 @@ def test_lazy_sets_equal_two_kernel_searches(tie_break, n_entries, K, k, bound):
         neighbours = kernels.l1_topk(keys, kernels.pack(keys), n_entries, k)[1]
     elif bound == "any" and k <= n_entries:
         neighbours = torch.stack([torch.randperm(n_entries, generator=generator)[:k] for _ in range(n_entries)])
-    rules = [(tie_break, draw_tie_seeds(torch.Generator().manual_seed(seed)) if tie_break == "random" else (0, 0))
-             for seed in (5, 6)]
-    candidates, similar = lazy_sets(queries, situations, weighted, K, k, candidate_rule=rules[0],
-                                            key_rule=rules[1], neighbours=neighbours)
+    rules = [
+        (tie_break, draw_tie_seeds(torch.Generator().manual_seed(seed)) if tie_break == "random" else (0, 0))
+        for seed in (5, 6)
+    ]
+    candidates, similar = lazy_sets(
+        queries, situations, weighted, K, k, candidate_rule=rules[0], key_rule=rules[1], neighbours=neighbours
+    )
     expected_candidates, expected_similar = two_kernel_searches(queries, situations, weighted, K, k, tie_break, 5)
     assert torch.equal(candidates, expected_candidates)
     assert torch.equal(similar, expected_similar)
@@ -193,16 +209,16 @@ def test_lazy_sets_skip_only_zero_components(dim):
     from lazyq_torch.matchers.ties import draw_tie_seeds
 
     rules = [("random", draw_tie_seeds(torch.Generator().manual_seed(seed))) for seed in (5, 6)]
-    candidates, similar = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
-                                            key_rule=rules[1])
+    candidates, similar = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0], key_rule=rules[1])
     expected_candidates, expected_similar = two_kernel_searches(queries, situations, weighted, 10, 5, "random", 5)
     assert torch.equal(candidates, expected_candidates)
     assert torch.equal(similar, expected_similar)
 
 
 @needs_kernels
-@pytest.mark.parametrize(("aggregator", "set_size", "situation_dim"), [("min", 5, None), ("mean", 3, None),
-                                                                      ("max", 1, 16)])
+@pytest.mark.parametrize(
+    ("aggregator", "set_size", "situation_dim"), [("min", 5, None), ("mean", 3, None), ("max", 1, 16)]
+)
 def test_act_in_one_call_equals_decide(team_memory, aggregator, set_size, situation_dim):
     """act()'s per-step path (LazyKernel.choose: the decision and the chosen actions in one call)
     returns decide()'s actions and draws the same seeds, step after step; NaN is refused."""
@@ -213,7 +229,7 @@ def test_act_in_one_call_equals_decide(team_memory, aggregator, set_size, situat
     for _ in range(12):
         actions = fast.act(situations)
         assert fast.backend.chooses_in_one_call(30)  # the per-step path ran
-        expected, _ = reference.decide(situations.reshape(-1, situations.shape[-1])[:, :reference.memory.dim])
+        expected, _ = reference.decide(situations.reshape(-1, situations.shape[-1])[:, : reference.memory.dim])
         assert torch.equal(actions, expected.reshape(6, 5, 2))
         situations = sim.step(actions).situations
     bad = situations.clone()
@@ -223,8 +239,9 @@ def test_act_in_one_call_equals_decide(team_memory, aggregator, set_size, situat
 
 
 @needs_kernels
-@pytest.mark.parametrize(("n", "K", "k"), [(300, 10, 5), (300, 10, 1), (300, 4, 3), (300, 12, 17), (7, 10, 5),
-                                           (4, 3, 5)])
+@pytest.mark.parametrize(
+    ("n", "K", "k"), [(300, 10, 5), (300, 10, 1), (300, 4, 3), (300, 12, 17), (7, 10, 5), (4, 3, 5)]
+)
 @pytest.mark.parametrize("levels", [3, 6])
 def test_choose_equals_the_searched_decision(n, K, k, levels):
     """LazyKernel.choose (min: candidates whose bound cannot beat the best so far are not
@@ -237,18 +254,20 @@ def test_choose_equals_the_searched_decision(n, K, k, levels):
     generator = torch.Generator().manual_seed(levels)
     actions = torch.rand((n, 2), generator=generator) * 2 - 1
     actions[::5] = actions[min(2, n - 1)]
-    weights = torch.tensor([0.5 ** i for i in range(levels)])
+    weights = torch.tensor([0.5**i for i in range(levels)])
     utilities = (torch.multinomial(weights, n, replacement=True, generator=generator).float() - 1) * 0.5
     keys = torch.cat([situations, actions], dim=1)
     for neighbours in (None, kernels.l1_topk(keys, kernels.pack(keys), n, k)[1]):
         kernel = LazyKernel(situations, actions, utilities=utilities, neighbours=neighbours)
         for draw in range(3):
             rules = [("random", draw_tie_seeds(torch.Generator().manual_seed(10 * draw + j))) for j in (1, 2)]
-            candidates, _, bounds, best = kernel.search(queries, K, k, candidate_rule=rules[0], key_rule=rules[1],
-                                                        aggregation="min")
+            candidates, _, bounds, best = kernel.search(
+                queries, K, k, candidate_rule=rules[0], key_rule=rules[1], aggregation="min"
+            )
             expected = actions[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)]
-            chosen = kernel.choose(queries, K, k, candidate_rule=rules[0], key_rule=rules[1], aggregation="min",
-                                   action_table=actions)
+            chosen = kernel.choose(
+                queries, K, k, candidate_rule=rules[0], key_rule=rules[1], aggregation="min", action_table=actions
+            )
             assert torch.equal(chosen, expected)
 
 
@@ -257,13 +276,11 @@ def test_lazy_sets_split_over_threads_is_identical():
     situations, queries = sparse_data(500, 32, 400, seed=3)
     weighted = torch.rand(500, 2)
     rules = [("random", (1, 2)), ("random", (3, 4))]
-    one = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
-                            key_rule=rules[1], n_threads=1)
+    one = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0], key_rule=rules[1], n_threads=1)
     native_parts = lazy_kernel._parts
     try:
         lazy_kernel._parts = lambda work, n_items, n_threads: min(3, n_items)
-        split = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0],
-                                  key_rule=rules[1], n_threads=3)
+        split = lazy_sets(queries, situations, weighted, 10, 5, candidate_rule=rules[0], key_rule=rules[1], n_threads=3)
     finally:
         lazy_kernel._parts = native_parts
     assert torch.equal(one[0], split[0]) and torch.equal(one[1], split[1])
@@ -343,8 +360,14 @@ def test_compiled_path_equals_the_reference_with_random_ties(team_memory, radius
     random tie-breaking included, over several calls."""
     dim, set_size = (None, 5) if learner == "cooperative" else (16, 1)
     fused = LazyQPolicy(team_memory, situation_dim=dim, set_size=set_size, seed=3)
-    generic = LazyQPolicy(team_memory, matcher=partial(CdistMatcher, kernel=True), backend="torch",
-                          situation_dim=dim, set_size=set_size, seed=3)
+    generic = LazyQPolicy(
+        team_memory,
+        matcher=partial(CdistMatcher, kernel=True),
+        backend="torch",
+        situation_dim=dim,
+        set_size=set_size,
+        seed=3,
+    )
     queries = sim_situations(radius)[:, : 32 if dim is None else 16]
     for _ in range(3):
         actions_f, bounds_f = fused.decide(queries)
@@ -361,7 +384,9 @@ def test_kernel_aggregation_equals_the_torch_aggregation(team_memory, aggregator
     decide like the generic path (which always aggregates in torch)."""
     from lazyq_torch.aggregators import Aggregator
 
-    reduction = (lambda values, valid: values.masked_fill(~valid, 0.0).sum(-1)) if aggregator == "custom" else aggregator
+    reduction = (
+        (lambda values, valid: values.masked_fill(~valid, 0.0).sum(-1)) if aggregator == "custom" else aggregator
+    )
     matcher = partial(CdistMatcher, kernel=True, tie_break=tie_break)
     fused = LazyQPolicy(team_memory, matcher=matcher, aggregator=Aggregator(reduction), seed=2)
     generic = LazyQPolicy(team_memory, matcher=matcher, aggregator=Aggregator(reduction), backend="torch", seed=2)
@@ -428,8 +453,12 @@ def test_lazy_kernel_checks_its_inputs():
 def test_reference_without_kernels_equals_the_compiled_path_on_exact_data(team_memory, kernels_off):
     """On values whose L1 sums are exact in float32, the torch reference decides like the kernel."""
     memory = team_memory
-    exact = LazyMemory(situations=(memory.situations * 8).round() / 8, actions=(memory.actions * 8).round() / 8,
-                       next_situations=memory.next_situations, utilities=memory.utilities)
+    exact = LazyMemory(
+        situations=(memory.situations * 8).round() / 8,
+        actions=(memory.actions * 8).round() / 8,
+        next_situations=memory.next_situations,
+        utilities=memory.utilities,
+    )
     queries = (sim_situations(3.0) * 8).round() / 8
     torch_path = LazyQPolicy(exact, matcher=partial(CdistMatcher, tie_break="index"))
     out_torch = torch_path.decide(queries)
@@ -475,6 +504,7 @@ def test_native_counter_hash_equals_torch(case):
 
 def dense_sense(sim: CMOMMT) -> tuple[torch.Tensor, torch.Tensor]:
     """The sensing rings as the simulator first computed them: a bearing for every pair."""
+
     def ring(offsets, distances, sensed):
         out = torch.zeros(sim.n_envs, sim.n_robots, sim.n_sectors)
         if offsets.shape[2] == 0:
@@ -528,8 +558,16 @@ def trajectory(sim: CMOMMT, steps: int, seed: int) -> list[torch.Tensor]:
     for _ in range(steps):
         actions = torch.rand(sim.n_envs, sim.n_robots, 2, generator=generator) * 2.4 - 1.2
         result = sim.step(actions)
-        records += [result.situations, result.observed, result.count, result.reward, sim.robot_pos,
-                    sim.robot_heading, sim.target_pos, sim.target_heading]
+        records += [
+            result.situations,
+            result.observed,
+            result.count,
+            result.reward,
+            sim.robot_pos,
+            sim.robot_heading,
+            sim.target_pos,
+            sim.target_heading,
+        ]
     return records
 
 
@@ -556,11 +594,19 @@ def test_native_sensing_on_random_states_equals_torch():
     """Many random placements, headings anywhere (wrapping), ranges and sector counts."""
     generator = torch.Generator().manual_seed(0)
     for n_sectors, radius in ((16, 1.2), (7, 3.0), (1, 0.8)):
-        sim = CMOMMT(64, 6, 11, arena_radius=radius, n_sectors=n_sectors,
-                     sensor_range=torch.tensor([0.3, 0.7, 1.0, 1.0, 1.6, 2.5]))
-        sim.set_state(robot_pos=(torch.rand(64, 6, 2, generator=generator) - 0.5) * 2 * radius,
-                      robot_heading=(torch.rand(64, 6, generator=generator) - 0.5) * 20,
-                      target_pos=(torch.rand(64, 11, 2, generator=generator) - 0.5) * 2 * radius)
+        sim = CMOMMT(
+            64,
+            6,
+            11,
+            arena_radius=radius,
+            n_sectors=n_sectors,
+            sensor_range=torch.tensor([0.3, 0.7, 1.0, 1.0, 1.6, 2.5]),
+        )
+        sim.set_state(
+            robot_pos=(torch.rand(64, 6, 2, generator=generator) - 0.5) * 2 * radius,
+            robot_heading=(torch.rand(64, 6, generator=generator) - 0.5) * 20,
+            target_pos=(torch.rand(64, 11, 2, generator=generator) - 0.5) * 2 * radius,
+        )
         fast, slow, dense = sim._sense(), sim._sense_torch(), dense_sense(sim)
         assert torch.equal(fast[0], dense[0]) and torch.equal(fast[1], dense[1])
         assert torch.equal(slow[0], dense[0]) and torch.equal(slow[1], dense[1])

@@ -41,7 +41,7 @@ def composed(*overrides: str):
         (0.01, 0.2, "greater", "yes"),
         (-0.2, -0.01, "greater", "no"),
         (-0.1, 0.1, "greater", "unresolved"),
-        (0.0, 0.1, "greater", "unresolved"),   # touching 0 is not above it
+        (0.0, 0.1, "greater", "unresolved"),  # touching 0 is not above it
         (-0.2, -0.01, "less", "yes"),
         (0.01, 0.2, "less", "no"),
         (-0.1, 0.1, "less", "unresolved"),
@@ -100,8 +100,13 @@ def test_the_statistics_import_without_torch():
     # lazyq-collect summarizes tidy rows with lazyq_torch.stats on a machine without torch: the
     # bootstrap (which needs torch) imports it when called, not when the module is imported.
     code = "import sys, lazyq_torch.stats; print('torch' in sys.modules)"
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                            cwd=Path(__file__).resolve().parent.parent)
+    result = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parent.parent,
+    )
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "False"
 
@@ -112,14 +117,29 @@ def test_the_entry_module_exports_the_names_of_its_parts():
     from lazyq_torch import stats
     from lazyq_torch.experiments import fidelity_claims, fidelity_parts, fidelity_report
 
-    homes = {name: module for module in (stats, fidelity_claims, fidelity_parts, fidelity_report)
-             for name in dir(module) if not name.startswith("_")}
+    homes = {
+        name: module
+        for module in (stats, fidelity_claims, fidelity_parts, fidelity_report)
+        for name in dir(module)
+        if not name.startswith("_")
+    }
     for name in fidelity.__all__:
         assert hasattr(fidelity, name), name
         if name in homes:
             assert getattr(fidelity, name) is getattr(homes[name], name), name
-    for name in ("run", "GatherTable", "main", "load_jobs", "table", "map_figure", "claim_figure", "CLAIMS",
-                 "VERDICTS", "encode_memory", "EncodedPolicy"):
+    for name in (
+        "run",
+        "GatherTable",
+        "main",
+        "load_jobs",
+        "table",
+        "map_figure",
+        "claim_figure",
+        "CLAIMS",
+        "VERDICTS",
+        "encode_memory",
+        "EncodedPolicy",
+    ):
         assert name in fidelity.__all__, name
 
 
@@ -198,12 +218,12 @@ def test_an_unknown_reading_or_a_reading_of_an_unknown_choice_is_refused():
     "reading, runs",
     [
         ("base", ["fig9", "fig3", "fig4", "fig11"]),
-        ("arena_2", ["fig9", "fig3"]),          # the single-robot memory only
-        ("team_arena_2", ["fig11"]),            # the team memory only
-        ("k_1", ["fig9", "fig11"]),             # the rule, not the coherence analysis
-        ("w_4", ["fig9", "fig3", "fig11"]),     # w enters the coherence's key space too
-        ("speed_25", ["fig9", "fig11"]),        # the worlds (the Fig. 3 explorations' targets are static)
-        ("cog_full_speed", ["fig9"]),           # a baseline of Fig. 9
+        ("arena_2", ["fig9", "fig3"]),  # the single-robot memory only
+        ("team_arena_2", ["fig11"]),  # the team memory only
+        ("k_1", ["fig9", "fig11"]),  # the rule, not the coherence analysis
+        ("w_4", ["fig9", "fig3", "fig11"]),  # w enters the coherence's key space too
+        ("speed_25", ["fig9", "fig11"]),  # the worlds (the Fig. 3 explorations' targets are static)
+        ("cog_full_speed", ["fig9"]),  # a baseline of Fig. 9
         ("cog_wander_redraw", ["fig9"]),
         ("acmommt_shared_double", ["fig9"]),
     ],
@@ -216,8 +236,11 @@ def test_each_reading_runs_the_parts_that_use_its_choices(reading, runs):
 
 
 def test_the_target_speed_enters_fig3_when_its_explorations_move_their_targets():
-    exp = composed("+experiment.readings.mine.target_speed_ratio=0.25",
-                   "+experiment.readings.mine.explore_static_targets=false", "experiment.reading=mine").experiment
+    exp = composed(
+        "+experiment.readings.mine.target_speed_ratio=0.25",
+        "+experiment.readings.mine.explore_static_targets=false",
+        "experiment.reading=mine",
+    ).experiment
     assert planned_parts(exp, *reading_choices(exp))[0] == ["fig9", "fig3", "fig11"]
     exp = composed("experiment.choices.explore_static_targets=false", "experiment.reading=speed_25").experiment
     assert planned_parts(exp, *reading_choices(exp))[0] == ["fig9", "fig3", "fig11"]
@@ -231,8 +254,10 @@ def test_the_target_speed_enters_fig3_when_its_explorations_move_their_targets()
         ("experiment.readings.cog_full_speed.cog_approach=fast", "experiment.readings.cog_full_speed.cog_approach"),
         ("experiment.choices.cog_wander_p_change=2", "experiment.choices.cog_wander_p_change"),
         ("experiment.choices.acmommt_robot_weight=-1", "experiment.choices.acmommt_robot_weight"),
-        ("experiment.readings.acmommt_shared_double.acmommt_shared_target_weight=1.5",
-         "experiment.readings.acmommt_shared_double.acmommt_shared_target_weight"),
+        (
+            "experiment.readings.acmommt_shared_double.acmommt_shared_target_weight=1.5",
+            "experiment.readings.acmommt_shared_double.acmommt_shared_target_weight",
+        ),
     ],
 )
 def test_bad_world_and_baseline_choices_name_the_key_and_range(override, key):
@@ -250,8 +275,10 @@ def test_the_default_reading_is_the_configured_world_and_baselines():
     fidelity.check_configured(ctx, base)
     assert fidelity.target_speed(ctx, base) == 0.075 == float(ctx.cfg.sim.target_max_speed)  # exactly, not 0.75 * 0.1
     assert fidelity.baseline_node(ctx, "acmommt", base) == ctx.exp.policies.acmommt
-    assert fidelity.baseline_node(ctx, "center_of_gravity", base) == {**ctx.exp.policies.center_of_gravity,
-                                                                      "approach": "centroid"}
+    assert fidelity.baseline_node(ctx, "center_of_gravity", base) == {
+        **ctx.exp.policies.center_of_gravity,
+        "approach": "centroid",
+    }
 
 
 @pytest.mark.parametrize(
@@ -259,8 +286,10 @@ def test_the_default_reading_is_the_configured_world_and_baselines():
     [
         ("sim.target_max_speed=0.05", "sim.target_max_speed"),
         ("experiment.policies.acmommt.robot_weight=2", "experiment.policies.acmommt.robot_weight"),
-        ("+experiment.policies.center_of_gravity.approach=full_speed",
-         "experiment.policies.center_of_gravity.approach"),
+        (
+            "+experiment.policies.center_of_gravity.approach=full_speed",
+            "experiment.policies.center_of_gravity.approach",
+        ),
     ],
 )
 def test_a_world_or_baseline_set_around_the_choices_is_refused(override, key):
@@ -302,8 +331,11 @@ def test_skip_unaffected_false_runs_every_part_but_fig4():
 def fake_job(root: Path, reading: str, changed: dict, claims: list[dict], skipped: dict) -> None:
     job = root / reading
     job.mkdir(parents=True)
-    (job / "reading.json").write_text(json.dumps({"reading": reading, "changed": changed, "choices": changed,
-                                                  "parts": [], "skipped": skipped, "seconds": {}}))
+    (job / "reading.json").write_text(
+        json.dumps(
+            {"reading": reading, "changed": changed, "choices": changed, "parts": [], "skipped": skipped, "seconds": {}}
+        )
+    )
     with open(job / "claims.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=["claim", "value", "low", "high", "n", "verdict", "detail"])
         writer.writeheader()
@@ -311,24 +343,54 @@ def fake_job(root: Path, reading: str, changed: dict, claims: list[dict], skippe
 
 
 def test_gather_decides_each_cell_from_its_interval_and_marks_unaffected_readings(tmp_path):
-    fake_job(tmp_path, "base", {}, [
-        {"claim": "lazy_vs_center_of_gravity", "value": -0.08, "low": -0.12, "high": -0.04, "n": 20,
-         "verdict": "yes", "detail": ""},  # a stale verdict in a job's file is not trusted: recomputed
-        {"claim": "null_region", "value": 0.2, "low": 0.15, "high": 0.25, "n": 4, "verdict": "", "detail": ""},
-        {"claim": "awareness", "value": 0.2, "low": 0.1, "high": 0.3, "n": 20, "verdict": "", "detail": ""},
-    ], {})
-    fake_job(tmp_path, "k_1", {"set_size": 1}, [
-        {"claim": "lazy_vs_center_of_gravity", "value": 0.01, "low": -0.03, "high": 0.05, "n": 20,
-         "verdict": "", "detail": ""},
-    ], {"fig3": "not affected by this reading's choices", "fig4": "not in experiment.fig4.readings"})
+    fake_job(
+        tmp_path,
+        "base",
+        {},
+        [
+            {
+                "claim": "lazy_vs_center_of_gravity",
+                "value": -0.08,
+                "low": -0.12,
+                "high": -0.04,
+                "n": 20,
+                "verdict": "yes",
+                "detail": "",
+            },  # a stale verdict in a job's file is not trusted: recomputed
+            {"claim": "null_region", "value": 0.2, "low": 0.15, "high": 0.25, "n": 4, "verdict": "", "detail": ""},
+            {"claim": "awareness", "value": 0.2, "low": 0.1, "high": 0.3, "n": 20, "verdict": "", "detail": ""},
+        ],
+        {},
+    )
+    fake_job(
+        tmp_path,
+        "k_1",
+        {"set_size": 1},
+        [
+            {
+                "claim": "lazy_vs_center_of_gravity",
+                "value": 0.01,
+                "low": -0.03,
+                "high": 0.05,
+                "n": 20,
+                "verdict": "",
+                "detail": "",
+            },
+        ],
+        {"fig3": "not affected by this reading's choices", "fig4": "not in experiment.fig4.readings"},
+    )
     rows = gather(tmp_path, tmp_path / "out")
     got = {(r["claim"], r["reading"]): r["reproduces"] for r in rows}
-    assert got == {("lazy_vs_center_of_gravity", "base"): "no", ("null_region", "base"): "yes",
-                   ("awareness", "base"): "yes", ("lazy_vs_center_of_gravity", "k_1"): "unresolved"}
+    assert got == {
+        ("lazy_vs_center_of_gravity", "base"): "no",
+        ("null_region", "base"): "yes",
+        ("awareness", "base"): "yes",
+        ("lazy_vs_center_of_gravity", "k_1"): "unresolved",
+    }
     summary = (tmp_path / "out" / "summary.md").read_text()
     assert "| lazy_vs_center_of_gravity (Fig. 9) | no | unresolved |" in summary
-    assert "| null_region (Fig. 3) | yes | = base |" in summary      # fig3 does not use k
-    assert "| awareness (Fig. 8) | yes | = base |" in summary         # no open choice enters it
+    assert "| null_region (Fig. 3) | yes | = base |" in summary  # fig3 does not use k
+    assert "| awareness (Fig. 8) | yes | = base |" in summary  # no open choice enters it
     assert "yes under no reading; no under base; unresolved under k_1" in summary
     for name in ("fidelity_map.png", "claim_lazy_vs_center_of_gravity.png", "claim_null_region.png", "results.csv"):
         assert (tmp_path / "out" / name).stat().st_size > 0
@@ -337,12 +399,16 @@ def test_gather_decides_each_cell_from_its_interval_and_marks_unaffected_reading
 
 def test_jobs_are_ordered_by_the_longest_readings_list_their_configs_saved(tmp_path):
     # jobs of an earlier study (a shorter experiment.readings) gathered with those of a newer one
-    for reading, readings in (("a_old", ["base", "a_old"]), ("base", ["base", "a_old"]),
-                              ("z_new", ["base", "z_new", "a_old"])):
+    for reading, readings in (
+        ("a_old", ["base", "a_old"]),
+        ("base", ["base", "a_old"]),
+        ("z_new", ["base", "z_new", "a_old"]),
+    ):
         fake_job(tmp_path, reading, {}, [], {})
         (tmp_path / reading / ".hydra").mkdir()
         (tmp_path / reading / ".hydra" / "config.yaml").write_text(
-            "experiment:\n  readings:\n" + "".join(f"    {name}: {{}}\n" for name in readings))
+            "experiment:\n  readings:\n" + "".join(f"    {name}: {{}}\n" for name in readings)
+        )
     assert [job["reading"] for job in fidelity.load_jobs(tmp_path)] == ["base", "z_new", "a_old"]
 
 
@@ -354,19 +420,39 @@ def test_gather_of_a_directory_without_jobs_says_so(tmp_path):
 
 # ------------------------------------------------------------------------------ the app, end to end
 TINY = [
-    "experiment.fig9.n_runs=3", "experiment.fig9.n_steps=40", "experiment.fig9.memory_sizes=[40,80]",
-    "experiment.fig3.memory_size=300", "experiment.fig3.n_memories=2",
-    "experiment.fig4.memory_sizes=[150,300,600]", "experiment.fig4.n_replicates=1",
-    "experiment.fig11.robots=[2]", "experiment.fig11.radii=[2,3]", "experiment.fig11.n_runs=2",
-    "experiment.fig11.n_steps=30", "tensorboard=false", "hydra.sweep.subdir=${experiment.reading}",
+    "experiment.fig9.n_runs=3",
+    "experiment.fig9.n_steps=40",
+    "experiment.fig9.memory_sizes=[40,80]",
+    "experiment.fig3.memory_size=300",
+    "experiment.fig3.n_memories=2",
+    "experiment.fig4.memory_sizes=[150,300,600]",
+    "experiment.fig4.n_replicates=1",
+    "experiment.fig11.robots=[2]",
+    "experiment.fig11.radii=[2,3]",
+    "experiment.fig11.n_runs=2",
+    "experiment.fig11.n_steps=30",
+    "tensorboard=false",
+    "hydra.sweep.subdir=${experiment.reading}",
 ]
 
 
 def test_a_tiny_multirun_of_two_readings_through_the_app(tmp_path):
     sweep = tmp_path / "sweep"
-    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", "experiment=fidelity",
-                             f"hydra.sweep.dir={sweep}", "experiment.reading=base,k_1,cog_full_speed", *TINY],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            "-m",
+            "experiment=fidelity",
+            f"hydra.sweep.dir={sweep}",
+            "experiment.reading=base,k_1,cog_full_speed",
+            *TINY,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "(claim, reading) values in" in result.stdout
     rows = list(csv.DictReader(open(sweep / "results.csv")))
@@ -377,14 +463,24 @@ def test_a_tiny_multirun_of_two_readings_through_the_app(tmp_path):
     for row in rows:
         assert row["reproduces"] == verdict(float(row["low"]), float(row["high"]), row["direction"])
     assert json.loads((sweep / "k_1" / "reading.json").read_text())["skipped"] == {
-        "fig3": "not affected by this reading's choices", "fig4": "not in experiment.fig4.readings"}
+        "fig3": "not affected by this reading's choices",
+        "fig4": "not in experiment.fig4.readings",
+    }
     # derive_seed=false: both readings were tested on the same worlds (same baseline runs)
-    baselines = [[r for r in csv.DictReader(open(sweep / job / "fig9_runs.csv")) if r["policy"] != "lazy_q_80"
-                  and not r["policy"].startswith("lazy")] for job in ("base", "k_1")]
+    baselines = [
+        [
+            r
+            for r in csv.DictReader(open(sweep / job / "fig9_runs.csv"))
+            if r["policy"] != "lazy_q_80" and not r["policy"].startswith("lazy")
+        ]
+        for job in ("base", "k_1")
+    ]
     assert baselines[0] == baselines[1] and len(baselines[0]) == 9
     # a baseline's reading changes that baseline only, and measures the awareness claim again
-    runs = {job: {(r["policy"], r["run"]): r["performance"]
-                  for r in csv.DictReader(open(sweep / job / "fig9_runs.csv"))} for job in ("base", "cog_full_speed")}
+    runs = {
+        job: {(r["policy"], r["run"]): r["performance"] for r in csv.DictReader(open(sweep / job / "fig9_runs.csv"))}
+        for job in ("base", "cog_full_speed")
+    }
     changed = {key[0] for key in runs["base"] if runs["base"][key] != runs["cog_full_speed"][key]}
     assert changed == {"center_of_gravity"}
     full_speed = {r["claim"] for r in rows if r["reading"] == "cog_full_speed"}
@@ -407,10 +503,14 @@ def test_the_notebook_runs_its_small_setting(tmp_path, monkeypatch):
     monkeypatch.setenv("LAZYQ_RESULTS", str(results))
     monkeypatch.setenv("LAZYQ_SMALL_RUN", str(tmp_path / "fidelity_small"))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                            resources={"metadata": {"path": str(notebooks)}}).execute()
+    nbclient.NotebookClient(
+        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(notebooks)}}
+    ).execute()
     assert (tmp_path / "fidelity_small" / "results.csv").exists() and not any(results.iterdir())
-    text = "\n".join(o.get("text", "") or o.get("data", {}).get("text/markdown", "")
-                     for cell in nb.cells for o in cell.get("outputs", []))
+    text = "\n".join(
+        o.get("text", "") or o.get("data", {}).get("text/markdown", "")
+        for cell in nb.cells
+        for o in cell.get("outputs", [])
+    )
     assert "checks reproduce under at least one reading" in text and "a reduced setting" in text
     assert any("image/png" in o.get("data", {}) for cell in nb.cells for o in cell.get("outputs", []))

@@ -78,8 +78,16 @@ def test_select_ties_equals_the_torch_tie_rule(tie_break):
 
         seeds = tuple(int(x) for x in torch.randint(0, 2**32, (2,), generator=g))
         rows = torch.randint(0, 2**40, (n_rows,), generator=g)
-        expected = search_with_ties(raw_search, torch.arange(n_rows).float()[:, None], width, n_keys,
-                                    tie_break=tie_break, generator=g, seeds=seeds, row_ids=rows)
+        expected = search_with_ties(
+            raw_search,
+            torch.arange(n_rows).float()[:, None],
+            width,
+            n_keys,
+            tie_break=tie_break,
+            generator=g,
+            seeds=seeds,
+            row_ids=rows,
+        )
         got = kernels.select_ties(distances.contiguous(), width, tie_break, seeds, rows)
         assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1]), (trial, n_rows, n_keys, width)
 
@@ -136,8 +144,9 @@ def test_compiled_pruned_choice_equals_the_full_decision(candidates, positive_sh
     g = torch.Generator().manual_seed(7)
     flip = torch.rand(len(memory), generator=g) < positive_share
     memory = memory._replace(utilities=torch.where(flip, torch.ones_like(memory.utilities), memory.utilities))
-    make = partial(LazyQPolicy, memory, candidates=candidates, grid_rotations=9, grid_forwards=3,
-                   set_size=set_size, seed=1)
+    make = partial(
+        LazyQPolicy, memory, candidates=candidates, grid_rotations=9, grid_forwards=3, set_size=set_size, seed=1
+    )
     acting, deciding = make(), make()
     with native.torch_threads(1):  # one part: act takes the pruned choice (as in the app, n_threads: 1)
         for step in range(3):
@@ -165,15 +174,22 @@ def test_reference_act_equals_decide_for_one_robot_and_many(matcher, aggregator,
     """``act`` on the torch reference, batch after batch (one robot in every shape, a few, many):
     ``decide``'s actions and both matchers' generators as after ``decide``, with ties (robots
     sensing nothing) and, from an approximate matcher, padded candidates and padded similar sets."""
-    make = partial(LazyQPolicy, team_memory, matcher=REFERENCE_MATCHERS[matcher], aggregator=aggregator, seed=4,
-                   backend="torch", action_weight=0.5)
+    make = partial(
+        LazyQPolicy,
+        team_memory,
+        matcher=REFERENCE_MATCHERS[matcher],
+        aggregator=aggregator,
+        seed=4,
+        backend="torch",
+        action_weight=0.5,
+    )
     acting, deciding, inspecting = make(), make(), make()
     queries = situations(8, seed=8).reshape(-1, 32)
     queries[::3] = 0.0  # sensing nothing: the zero situation, tied with many entries
     inspecting.decide(queries[:1])  # (its backend is made on first use)
     padded = False
     for step, batch in enumerate([1, 2, 6, 1, 3, 5, 1, 40]):
-        robots = queries[step:step + batch]
+        robots = queries[step : step + batch]
         shape = [(batch, 32), (1, batch, 32)][step % 2] if batch > 1 else [(1, 32), (32,), (1, 1, 32)][step % 3]
         action = acting.act(robots.reshape(shape))
         assert action.shape == shape[:-1] + (2,)
@@ -199,8 +215,8 @@ class HalfFoundFaiss(FaissFlatMatcher):
     def search(self, queries, k, generator=None, **kwargs):
         distances, indices = super().search(queries, k, generator, **kwargs)
         odd = torch.arange(indices.shape[0]) % 2 == 1
-        distances[odd, max(1, k // 2):] = float("inf")
-        indices[odd, max(1, k // 2):] = -1
+        distances[odd, max(1, k // 2) :] = float("inf")
+        indices[odd, max(1, k // 2) :] = -1
         return distances, indices
 
 
@@ -214,7 +230,9 @@ def test_padding_never_wins_and_never_counts(aggregator, team_memory):
     memory = team_memory._replace(utilities=utilities)
     lured = torch.arange(600) >= 590
     actions = torch.where(lured[:, None], team_memory.actions[0], team_memory.actions)
-    lure = team_memory._replace(actions=actions, utilities=torch.where(lured | (torch.arange(600) == 0), 1, -1).to(torch.int8))
+    lure = team_memory._replace(
+        actions=actions, utilities=torch.where(lured | (torch.arange(600) == 0), 1, -1).to(torch.int8)
+    )
     queries = situations(1, seed=3).reshape(-1, 32)
     for memory, weight in ((memory, 1.0), (lure, 100.0)):
         make = partial(LazyQPolicy, memory, matcher=HalfFoundFaiss, aggregator=aggregator, seed=1, action_weight=weight)

@@ -21,14 +21,26 @@ from lazyq_torch.experiments.common import write_csv
 pytestmark = pytest.mark.skipif(os.name != "posix", reason="needs POSIX links")
 
 SWEEP = ["experiment.n_runs=2", "experiment.n_steps=10", "tensorboard=false"]
-OUTPUT_NAMES = ["results.csv", "summary.csv", "compare.png", "done.json", "failed.json",
-                "results.csv.tmp", "summary.csv.tmp", "done.json.tmp"]  # the last three: the old temporaries
+OUTPUT_NAMES = [
+    "results.csv",
+    "summary.csv",
+    "compare.png",
+    "done.json",
+    "failed.json",
+    "results.csv.tmp",
+    "summary.csv.tmp",
+    "done.json.tmp",
+]  # the last three: the old temporaries
 
 
 def snapshot(root: Path) -> dict[str, tuple[int, int, bytes]]:
     """(size, mtime in ns, bytes) of every file under ``root``, and every directory (as None)."""
-    return {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
-            if p.is_file() else None for p in sorted(root.rglob("*"))}
+    return {
+        p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+        if p.is_file()
+        else None
+        for p in sorted(root.rglob("*"))
+    }
 
 
 def victim_files(outside: Path, names: list[str]) -> None:
@@ -38,8 +50,12 @@ def victim_files(outside: Path, names: list[str]) -> None:
 
 
 def run_sweep(sweep: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}", *SWEEP, *args],
-                          capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}", *SWEEP, *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_a_planted_link_in_a_job_directory_touches_nothing_outside_it(tmp_path):
@@ -50,8 +66,10 @@ def test_a_planted_link_in_a_job_directory_touches_nothing_outside_it(tmp_path):
     victim_files(outside, ["lock", "hard_lock", *OUTPUT_NAMES])
     (outside / "events").mkdir()
     (outside / "events" / "keep").write_text("the victim's events")
-    jobs = {r: sweep / f"experiment.n_runs=2,experiment.n_steps=10,sim.arena_radius={r},tensorboard=False"
-            for r in (2, 3, 4)}
+    jobs = {
+        r: sweep / f"experiment.n_runs=2,experiment.n_steps=10,sim.arena_radius={r},tensorboard=False"
+        for r in (2, 3, 4)
+    }
     for job in jobs.values():
         job.mkdir(parents=True)
     (jobs[2] / LOCK_NAME).symlink_to(outside / "lock")
@@ -64,9 +82,13 @@ def test_a_planted_link_in_a_job_directory_touches_nothing_outside_it(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     assert snapshot(outside) == before
     refusals = [line for line in result.stderr.splitlines() if line.startswith("lazyq:")]
-    assert refusals == [f"lazyq: {jobs[2] / LOCK_NAME} is a symbolic link: not running the job",
-                        (f"lazyq: {jobs[3] / LOCK_NAME} is not a regular file of one name (a hard link to another "
-                         f"file?): not running the job")], result.stderr[-3000:]
+    assert refusals == [
+        f"lazyq: {jobs[2] / LOCK_NAME} is a symbolic link: not running the job",
+        (
+            f"lazyq: {jobs[3] / LOCK_NAME} is not a regular file of one name (a hard link to another "
+            f"file?): not running the job"
+        ),
+    ], result.stderr[-3000:]
     assert not (jobs[2] / "results.csv").exists() and not (jobs[3] / "results.csv").exists()
     for name in ["results.csv", "summary.csv", "compare.png", "done.json"]:
         assert (jobs[4] / name).is_file() and not (jobs[4] / name).is_symlink(), name
@@ -80,12 +102,19 @@ def test_a_job_directory_outside_its_sweep_directory_is_refused_and_nothing_dele
     (victim / "tensorboard").mkdir()
     (victim / "tensorboard" / "events.out").write_text("the victim's events")
     before = snapshot(victim)
-    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}",
-                             "experiment.name=../../../../victim"], capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}", "experiment.name=../../../../victim"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 2, result.stderr[-3000:]
     assert [line for line in result.stderr.splitlines() if line.strip()] == [
-        (f"lazyq: job directory {victim} is not inside its sweep directory {sweep} (an override value with '..', "
-         f"or a link?): not running it")]
+        (
+            f"lazyq: job directory {victim} is not inside its sweep directory {sweep} (an override value with '..', "
+            f"or a link?): not running it"
+        )
+    ]
     after = snapshot(victim)
     assert {k: v for k, v in after.items() if not k.startswith(".hydra") and k != "lazyq.log"} == before
 
@@ -96,8 +125,12 @@ def test_check_job_directory(tmp_path):
     check_job_directory(sweep / "a=1", sweep)
     check_job_directory(sweep / "memory.path=" / "data" / "m.bin", sweep)  # a value with slashes: inside
     check_job_directory(sweep, sweep)  # a multirun without overrides (`lazyq -m hydra/launcher=local`)
-    for job in [Path(os.path.abspath(sweep / "+zz=../../../../victim")), sweep / "+zz=.." / ".." / "..",
-                sweep.parent / "compare2", tmp_path / "elsewhere"]:
+    for job in [
+        Path(os.path.abspath(sweep / "+zz=../../../../victim")),
+        sweep / "+zz=.." / ".." / "..",
+        sweep.parent / "compare2",
+        tmp_path / "elsewhere",
+    ]:
         with pytest.raises(UnsafeJobDirectory, match="is not inside its sweep directory"):
             check_job_directory(job, sweep)
     (tmp_path / "elsewhere").mkdir()

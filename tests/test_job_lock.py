@@ -17,8 +17,12 @@ JOB_NAMES = [f"experiment.n_runs=2,experiment.n_steps=10,sim.arena_radius={r}" f
 
 
 def start_sweep(sweep: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}", *SWEEP],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}", *SWEEP],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_two_identical_sweeps_into_one_directory_run_each_job_once(tmp_path):
@@ -52,8 +56,10 @@ def test_a_runner_waits_for_the_holder_of_a_job_lock(tmp_path):
         line = runner.stdout.readline()
         while line and "waiting" not in line:
             line = runner.stdout.readline()
-        assert line.strip() == (f"lazyq: {locked} is being run by another runner (process {os.getpid()} holds "
-                                f"{LOCK_NAME}); waiting for it to finish")
+        assert line.strip() == (
+            f"lazyq: {locked} is being run by another runner (process {os.getpid()} holds "
+            f"{LOCK_NAME}); waiting for it to finish"
+        )
         assert not (locked / "done.json").exists()
     finally:
         os.close(handle)  # releases the lock
@@ -70,8 +76,12 @@ def test_done_json_lists_only_the_outputs_of_the_run_that_finished(tmp_path):
     job.mkdir(parents=True)
     (job / "memory_run7.safetensors").write_bytes(b"left by a killed run of another config")
     (job / "results.csv").write_text("a half-written,row\n")
-    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}", *SWEEP],
-                            capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}", *SWEEP],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     files = json.loads((job / "done.json").read_text())["files"]
     assert "memory_run7.safetensors" not in files

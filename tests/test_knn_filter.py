@@ -209,8 +209,13 @@ def test_most_rows_falling_back_end_the_filter_for_all(dim):
     first = first[torch.randperm(first.shape[0], generator=generator)]
     tile = 192 * 1024 // (dim * 16 * 4) * 16  # knn.c's TILE_BYTES in keys
     assert first.shape[0] <= tile
-    keys = torch.cat([first, torch.rand((tile - first.shape[0], dim), generator=generator) + 3,
-                      queries[21:] + 0.005,  # the others' nearest, just after the tile
-                      torch.rand((3000, dim), generator=generator) * 1.5 - 0.2])
+    keys = torch.cat(
+        [
+            first,
+            torch.rand((tile - first.shape[0], dim), generator=generator) + 3,
+            queries[21:] + 0.005,  # the others' nearest, just after the tile
+            torch.rand((3000, dim), generator=generator) * 1.5 - 0.2,
+        ]
+    )
     for width in (1, 10, 16):
         assert_same_as_reference(queries, keys, width)

@@ -38,11 +38,22 @@ def modules_of(name: str) -> list[str]:
 
 
 FORBIDDEN = {
-    **{module: ["lazyq_torch.matchers", "lazyq_torch.sim", "lazyq_torch.policies", "lazyq_torch.lazy",
-                "lazyq_torch.memory", "lazyq_torch.aggregators", "lazyq_torch.experiments"]
-       for module in GROUND_FLOOR},
-    **{module: ["lazyq_torch.sim", "lazyq_torch.policies", "lazyq_torch.lazy"]
-       for module in modules_of("lazyq_torch.matchers") + modules_of("lazyq_torch.aggregators")},
+    **{
+        module: [
+            "lazyq_torch.matchers",
+            "lazyq_torch.sim",
+            "lazyq_torch.policies",
+            "lazyq_torch.lazy",
+            "lazyq_torch.memory",
+            "lazyq_torch.aggregators",
+            "lazyq_torch.experiments",
+        ]
+        for module in GROUND_FLOOR
+    },
+    **{
+        module: ["lazyq_torch.sim", "lazyq_torch.policies", "lazyq_torch.lazy"]
+        for module in modules_of("lazyq_torch.matchers") + modules_of("lazyq_torch.aggregators")
+    },
     **{module: ["lazyq_torch.matchers"] for module in modules_of("lazyq_torch.sim")},
 }
 """For each module, the packages it must not pull in (directly or not)."""
@@ -78,8 +89,9 @@ for module in sys.argv[1:]:
 @pytest.fixture(scope="module")
 def imports() -> dict[str, dict]:
     """For each module of FORBIDDEN: ``sys.modules`` of a fresh interpreter after ``import module``."""
-    result = subprocess.run([sys.executable, "-c", _IMPORTER, *sorted(FORBIDDEN)], capture_output=True, text=True,
-                            cwd=ROOT, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-c", _IMPORTER, *sorted(FORBIDDEN)], capture_output=True, text=True, cwd=ROOT, timeout=600
+    )
     assert result.returncode == 0, result.stderr
     reports = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
     return {report["module"]: report for report in reports}
@@ -91,7 +103,9 @@ def test_module_imports_only_what_its_layer_allows(module, imports):
     assert "error" not in report, report.get("error")
     loaded = report["loaded"]
     assert module in loaded
-    pulled = [name for name in loaded for banned in FORBIDDEN[module] if name == banned or name.startswith(banned + ".")]
+    pulled = [
+        name for name in loaded for banned in FORBIDDEN[module] if name == banned or name.startswith(banned + ".")
+    ]
     assert not pulled, f"{module} pulls in {pulled}"
 
 
@@ -132,8 +146,11 @@ def _import_graph() -> dict[str, set[str]]:
                 if not (name == "lazyq_torch" or name.startswith("lazyq_torch.")):
                     continue
                 parts = name.split(".")
-                targets.update(prefix for prefix in (".".join(parts[:i]) for i in range(1, len(parts) + 1))
-                               if prefix not in own and _is_module(prefix))
+                targets.update(
+                    prefix
+                    for prefix in (".".join(parts[:i]) for i in range(1, len(parts) + 1))
+                    if prefix not in own and _is_module(prefix)
+                )
         graph[source] = targets - {source}
     return graph
 
@@ -146,7 +163,7 @@ def test_no_import_circle():
         state[module] = 1
         for target in sorted(graph.get(module, ())):
             if state.get(target) == 1:
-                cycle = path[path.index(target):] + [target]
+                cycle = path[path.index(target) :] + [target]
                 pytest.fail("import circle: " + " -> ".join(cycle))
             if target not in state:
                 visit(target, path + [target])
@@ -161,12 +178,23 @@ C_MARKERS = ("#include <", '#include "', "#if defined(", "__m512", "int64_t lq_"
 
 
 def test_no_c_source_in_python_files():
-    offenders = [f"{path.relative_to(ROOT)}: {marker!r}" for path in sorted(PACKAGE.rglob("*.py"))
-                 for marker in C_MARKERS if marker in path.read_text()]
+    offenders = [
+        f"{path.relative_to(ROOT)}: {marker!r}"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        for marker in C_MARKERS
+        if marker in path.read_text()
+    ]
     assert not offenders, offenders
 
 
 def test_every_kernel_is_a_c_file_next_to_its_package():
     sources = {path.relative_to(PACKAGE).as_posix() for path in PACKAGE.rglob("csrc/*") if path.suffix in (".c", ".h")}
-    assert {"csrc/lazyq_simd.h", "csrc/hash.c", "matchers/csrc/knn.c", "matchers/csrc/knn.h", "matchers/csrc/ivf.c",
-            "sim/csrc/cmommt.c", "lazy/csrc/decision.c"} <= sources
+    assert {
+        "csrc/lazyq_simd.h",
+        "csrc/hash.c",
+        "matchers/csrc/knn.c",
+        "matchers/csrc/knn.h",
+        "matchers/csrc/ivf.c",
+        "sim/csrc/cmommt.c",
+        "lazy/csrc/decision.c",
+    } <= sources

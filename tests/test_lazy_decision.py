@@ -56,8 +56,11 @@ def team_memory() -> LazyMemory:
 
 def exact(memory: LazyMemory) -> LazyMemory:
     """The memory on a grid of 1/8: every L1 sum of its situations and actions is exact in float32."""
-    return memory._replace(situations=(memory.situations * 8).round() / 8, actions=(memory.actions * 8).round() / 8,
-                           next_situations=(memory.next_situations * 8).round() / 8)
+    return memory._replace(
+        situations=(memory.situations * 8).round() / 8,
+        actions=(memory.actions * 8).round() / 8,
+        next_situations=(memory.next_situations * 8).round() / 8,
+    )
 
 
 def lazy(name: str, memory: LazyMemory, matcher=None, **kwargs) -> LazyQPolicy:
@@ -205,12 +208,20 @@ class WrappedKernel(Matcher):
         self.inner.reset()
 
 
-@pytest.mark.parametrize(("matcher", "path"), [
-    ("cdist", "compiled"), ("kernel", "compiled"), ("auto", "compiled"), ("faiss_flat", "torch"),
-    ("faiss_ivf", "torch"), ("kernel_ivf", "torch"),
-    (partial(WrappedKernel, declare=True), "compiled"), (partial(WrappedKernel, declare=False), "torch"),
-    (partial(make_matcher, "cdist", p=2.0), "torch"),
-])
+@pytest.mark.parametrize(
+    ("matcher", "path"),
+    [
+        ("cdist", "compiled"),
+        ("kernel", "compiled"),
+        ("auto", "compiled"),
+        ("faiss_flat", "torch"),
+        ("faiss_ivf", "torch"),
+        ("kernel_ivf", "torch"),
+        (partial(WrappedKernel, declare=True), "compiled"),
+        (partial(WrappedKernel, declare=False), "torch"),
+        (partial(make_matcher, "cdist", p=2.0), "torch"),
+    ],
+)
 def test_the_path_follows_the_matchers_capabilities(matcher, path, team_memory):
     policy = LazyQPolicy(team_memory, matcher=matcher, seed=1)
     policy.act(situations_of(1))
@@ -266,16 +277,25 @@ def test_kernel_mean_order_equals_the_torch_comparator(aggregation):
     values = torch.randint(-1, 2, (400,), generator=generator).float() + 0.1 * torch.rand(400, generator=generator)
     kernel = LazyKernel(situations, actions, utilities=values)
     rules = [("random", (11, 12)), ("random", (13, 14))]
-    candidates, similar, bounds, best = kernel.search(queries, 8, 4, candidate_rule=rules[0], key_rule=rules[1],
-                                                      aggregation=aggregation, order="mean")
+    candidates, similar, bounds, best = kernel.search(
+        queries, 8, 4, candidate_rule=rules[0], key_rule=rules[1], aggregation=aggregation, order="mean"
+    )
     sets = Sets(candidates, actions[candidates.clamp_min(0)], candidates >= 0, similar)
     from lazyq_torch.lazy.rule import bounds_of
 
     expected_bounds = bounds_of(values, sets, Aggregator(aggregation))
     assert torch.equal(bounds, expected_bounds)
     assert torch.equal(best, compare(expected_bounds, sets, values, "mean"))
-    chosen = kernel.choose(queries, 8, 4, candidate_rule=rules[0], key_rule=rules[1], aggregation=aggregation,
-                           action_table=actions, order="mean")
+    chosen = kernel.choose(
+        queries,
+        8,
+        4,
+        candidate_rule=rules[0],
+        key_rule=rules[1],
+        aggregation=aggregation,
+        action_table=actions,
+        order="mean",
+    )
     assert torch.equal(chosen, actions[candidates.gather(1, best[:, None]).squeeze(1)])
     if aggregation != "mean":  # (with mean bounds the mean order changes nothing)
         assert not torch.equal(best, bounds.argmax(1))  # the order mattered somewhere
@@ -303,19 +323,33 @@ def test_kernel_grid_candidates_choose_equals_search(n, k):
     from lazyq_torch.matchers.ties import draw_tie_seeds
 
     rules = [("random", (3, 4)), ("random", draw_tie_seeds(torch.Generator().manual_seed(9)))]
-    candidates, similar, bounds, best = kernel.search(queries, grid.shape[0], k, candidate_rule=rules[0],
-                                                      key_rule=rules[1], aggregation="min", grid=grid)
+    candidates, similar, bounds, best = kernel.search(
+        queries, grid.shape[0], k, candidate_rule=rules[0], key_rule=rules[1], aggregation="min", grid=grid
+    )
     assert torch.equal(candidates, order)
     keys = torch.cat((queries[:, None, :].expand(-1, grid.shape[0], -1), grid[order]), dim=-1).reshape(-1, 18)
     memory_keys = torch.cat((situations, actions), dim=1)
     packed = kernels.pack(memory_keys)
-    expected = search_with_ties(lambda rows, w: kernels.l1_topk(rows, packed, n, w), keys, k, n, tie_break="random",
-                                generator=torch.Generator().manual_seed(9))[1]  # draws the key rule's seeds
+    expected = search_with_ties(
+        lambda rows, w: kernels.l1_topk(rows, packed, n, w),
+        keys,
+        k,
+        n,
+        tie_break="random",
+        generator=torch.Generator().manual_seed(9),
+    )[1]  # draws the key rule's seeds
     assert torch.equal(similar.reshape(-1, k), expected)
-    chosen = kernel.choose(queries, grid.shape[0], k, candidate_rule=rules[0], key_rule=rules[1], aggregation="min",
-                           action_table=grid, grid=grid)
+    chosen = kernel.choose(
+        queries,
+        grid.shape[0],
+        k,
+        candidate_rule=rules[0],
+        key_rule=rules[1],
+        aggregation="min",
+        action_table=grid,
+        grid=grid,
+    )
     assert torch.equal(chosen, grid[order.gather(1, best[:, None]).squeeze(1)])
-
 
 
 @needs_kernels
@@ -356,8 +390,11 @@ def test_with_utilities_shares_the_prepared_memory_and_checks_the_values():
     situations = sensor_situations((50,), 8, seed=0)
     kernel = LazyKernel(situations, torch.rand(50, 2, generator=torch.Generator().manual_seed(0)))
     scored = kernel.with_utilities(torch.arange(50.0))
-    assert scored.packed is kernel.packed and kernel.utilities is None and torch.equal(scored.utilities,
-                                                                                       torch.arange(50.0))
+    assert (
+        scored.packed is kernel.packed
+        and kernel.utilities is None
+        and torch.equal(scored.utilities, torch.arange(50.0))
+    )
     fresh = LazyKernel(situations, kernel.actions, utilities=torch.arange(50.0))
     rules = {"candidate_rule": ("random", (1, 2)), "key_rule": ("random", (3, 4)), "aggregation": "min"}
     queries = sensor_situations((20,), 8, seed=1)

@@ -16,9 +16,12 @@ D = 4
 
 def memory_of(situations, actions, utilities, device="cpu") -> LazyMemory:
     situations = torch.tensor(situations, dtype=torch.float32, device=device)
-    return LazyMemory(situations=situations, actions=torch.tensor(actions, dtype=torch.float32, device=device),
-                      next_situations=situations.clone(),
-                      utilities=torch.tensor(utilities, dtype=torch.int8, device=device))
+    return LazyMemory(
+        situations=situations,
+        actions=torch.tensor(actions, dtype=torch.float32, device=device),
+        next_situations=situations.clone(),
+        utilities=torch.tensor(utilities, dtype=torch.int8, device=device),
+    )
 
 
 def two_candidate_memory(device):
@@ -45,8 +48,12 @@ def test_a_set_with_a_negative_loses_to_an_all_null_set(device, backend):
 
 def test_ties_go_to_the_nearest_candidate(device):
     memory = two_candidate_memory(device)
-    memory = LazyMemory(situations=memory.situations, actions=memory.actions, next_situations=memory.next_situations,
-                        utilities=torch.zeros(len(memory), dtype=torch.int8, device=device))
+    memory = LazyMemory(
+        situations=memory.situations,
+        actions=memory.actions,
+        next_situations=memory.next_situations,
+        utilities=torch.zeros(len(memory), dtype=torch.int8, device=device),
+    )
     policy = LazyQPolicy(memory, n_candidates=2, set_size=3)
     actions, bounds = policy.decide(torch.zeros(5, D, device=device))
     assert (bounds == 0).all()
@@ -80,10 +87,16 @@ def dyadic_memory(n=300, d=8, seed=0, device="cpu") -> LazyMemory:
     """Values on a 1/8 grid: every L1 sum is exact in float32, so summation order cannot matter."""
     gen = torch.Generator().manual_seed(seed)
     situations = torch.randint(0, 9, (n, d), generator=gen).float() / 8
-    actions = torch.stack((torch.randint(-8, 9, (n,), generator=gen) / 8, torch.randint(0, 9, (n,), generator=gen) / 8), 1)
+    actions = torch.stack(
+        (torch.randint(-8, 9, (n,), generator=gen) / 8, torch.randint(0, 9, (n,), generator=gen) / 8), 1
+    )
     utilities = torch.randint(-1, 2, (n,), generator=gen).to(torch.int8)
-    return LazyMemory(situations=situations.to(device), actions=actions.float().to(device),
-                      next_situations=situations.to(device), utilities=utilities.to(device))
+    return LazyMemory(
+        situations=situations.to(device),
+        actions=actions.float().to(device),
+        next_situations=situations.to(device),
+        utilities=utilities.to(device),
+    )
 
 
 @pytest.mark.parametrize("matcher", ["cdist", "faiss_flat"])
@@ -157,9 +170,21 @@ def test_lazy_policy_in_the_simulator_beats_random():
 
 def test_fig9_end_to_end_tiny(tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "lazyq_torch", "experiment=fig9", f"hydra.run.dir={tmp_path}",
-         "experiment.memory_sizes=[30,60]", "experiment.n_runs=3", "experiment.n_runs_lazy=2",
-         "experiment.n_steps=25"], capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            "experiment=fig9",
+            f"hydra.run.dir={tmp_path}",
+            "experiment.memory_sizes=[30,60]",
+            "experiment.n_runs=3",
+            "experiment.n_runs_lazy=2",
+            "experiment.n_steps=25",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     import csv
 
@@ -168,16 +193,28 @@ def test_fig9_end_to_end_tiny(tmp_path):
     assert {(r["memory_size"], r["run"]) for r in lazy} == {("30", "0"), ("30", "1"), ("60", "0"), ("60", "1")}
     assert {r["policy"] for r in rows} == {"lazy_q", "random", "center_of_gravity", "acmommt"}
     memories = list(csv.DictReader(open(tmp_path / "memories.csv")))
-    assert len(memories) == 2 and all(abs(float(m["p_positive"]) + float(m["p_null"]) + float(m["p_negative"]) - 1) < 1e-9
-                                      for m in memories)
+    assert len(memories) == 2 and all(
+        abs(float(m["p_positive"]) + float(m["p_null"]) + float(m["p_negative"]) - 1) < 1e-9 for m in memories
+    )
     assert (tmp_path / "fig9.png").exists()
     loaded = LazyMemory.load(tmp_path / "memory_run0.safetensors")
     assert len(loaded) == 60
 
     # the saved memory can be reused: memory.path loads it instead of exploring
     again = subprocess.run(
-        [sys.executable, "-m", "lazyq_torch", "policy=lazy_q", f"memory.path={tmp_path / 'memory_run0.safetensors'}",
-         f"hydra.run.dir={tmp_path / 'reuse'}", "experiment.n_runs=2", "experiment.n_steps=10"],
-        capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            "policy=lazy_q",
+            f"memory.path={tmp_path / 'memory_run0.safetensors'}",
+            f"hydra.run.dir={tmp_path / 'reuse'}",
+            "experiment.n_runs=2",
+            "experiment.n_steps=10",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert again.returncode == 0, again.stderr[-3000:]
     assert "lazy_q" in again.stdout

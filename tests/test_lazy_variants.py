@@ -29,8 +29,9 @@ def memory_of(situations, actions, utilities, counts=None, next_situations=None)
     return LazyMemory(
         situations=situations,
         actions=torch.as_tensor(actions, dtype=torch.float32),
-        next_situations=situations if next_situations is None else torch.as_tensor(next_situations,
-                                                                                    dtype=torch.float32),
+        next_situations=situations
+        if next_situations is None
+        else torch.as_tensor(next_situations, dtype=torch.float32),
         utilities=torch.as_tensor(utilities, dtype=torch.int8),
         counts=None if counts is None else torch.as_tensor(counts, dtype=torch.int16),
     )
@@ -39,11 +40,14 @@ def memory_of(situations, actions, utilities, counts=None, next_situations=None)
 def random_memory(n: int = 120, d: int = 32, seed: int = 0) -> LazyMemory:
     g = torch.Generator().manual_seed(seed)
     actions = torch.stack((2 * torch.rand(n, generator=g) - 1, torch.rand(n, generator=g)), dim=1)
-    return LazyMemory(situations=torch.rand(n, d, generator=g), actions=actions,
-                      next_situations=torch.rand(n, d, generator=g),
-                      utilities=torch.randint(-1, 2, (n,), generator=g, dtype=torch.int8),
-                      counts=torch.randint(0, 6, (n,), generator=g, dtype=torch.int16),
-                      metadata={"n_sectors": 16})
+    return LazyMemory(
+        situations=torch.rand(n, d, generator=g),
+        actions=actions,
+        next_situations=torch.rand(n, d, generator=g),
+        utilities=torch.randint(-1, 2, (n,), generator=g, dtype=torch.int8),
+        counts=torch.randint(0, 6, (n,), generator=g, dtype=torch.int16),
+        metadata={"n_sectors": 16},
+    )
 
 
 # ---------------------------------------------------------------------------------- decision rules
@@ -59,13 +63,15 @@ def test_defaults_are_the_papers_rule(aggregator, set_size):
 
 def two_actions_at_one_situation() -> LazyMemory:
     # Both entries sit at the query's situation; only the stored count tells them apart.
-    return memory_of(situations=[[0.5, 0.0], [0.5, 0.0]], actions=[[0.0, 1.0], [0.5, 0.5]], utilities=[0, 0],
-                     counts=[3, 1])
+    return memory_of(
+        situations=[[0.5, 0.0], [0.5, 0.0]], actions=[[0.0, 1.0], [0.5, 0.5]], utilities=[0, 0], counts=[3, 1]
+    )
 
 
 def test_count_utility_prefers_the_action_followed_by_more_observed_targets():
-    policy = VariantLazyQPolicy(two_actions_at_one_situation(), n_candidates=2, set_size=1, utility="count",
-                                aggregator="mean")
+    policy = VariantLazyQPolicy(
+        two_actions_at_one_situation(), n_candidates=2, set_size=1, utility="count", aggregator="mean"
+    )
     actions, bounds = policy.decide(torch.tensor([[0.5, 0.0]] * 20))
     assert torch.equal(actions, torch.tensor([[0.0, 1.0]] * 20))
     assert sorted(bounds[0].tolist()) == [1.0, 3.0]
@@ -82,8 +88,13 @@ def test_sign_utility_ties_are_random_between_equidistant_candidates():
 def chain_memory() -> LazyMemory:
     """A: action x leads to B, action y to C (both reward 0); at B the reward is +1, at C -1."""
     A, B, C, B2, C2 = [0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [20.0, 0.0], [0.0, 20.0]
-    return memory_of(situations=[A, A, B, C], actions=[[-0.5, 1.0], [0.5, 1.0], [0.0, 0.5], [0.0, 0.5]],
-                     utilities=[0, 0, 1, -1], counts=[1, 1, 2, 0], next_situations=[B, C, B2, C2])
+    return memory_of(
+        situations=[A, A, B, C],
+        actions=[[-0.5, 1.0], [0.5, 1.0], [0.0, 0.5], [0.0, 0.5]],
+        utilities=[0, 0, 1, -1],
+        counts=[1, 1, 2, 0],
+        next_situations=[B, C, B2, C2],
+    )
 
 
 def test_dyna_value_sees_the_reward_two_steps_ahead():
@@ -104,8 +115,9 @@ def test_grid_candidates_propose_actions_the_memory_never_stored_near_the_query(
     # nearest key is the +1 entry, (1, 1) and the never-stored (1, 0), share the best bound:
     # the choice is a random one of them per query, never the stored-only action set.
     memory = memory_of(situations=[[0.0], [0.0]], actions=[[1.0, 1.0], [-1.0, 0.0]], utilities=[1, -1])
-    policy = VariantLazyQPolicy(memory, set_size=1, candidates="grid", grid_rotations=3, grid_forwards=2,
-                                action_weight=1.0)
+    policy = VariantLazyQPolicy(
+        memory, set_size=1, candidates="grid", grid_rotations=3, grid_forwards=2, action_weight=1.0
+    )
     actions, bounds = policy.decide(torch.zeros(60, 1))
     assert bounds.shape == (60, 6)
     grid = action_grid(3, 2)
@@ -113,14 +125,14 @@ def test_grid_candidates_propose_actions_the_memory_never_stored_near_the_query(
     best = {tuple(a) for a in actions.tolist()}
     assert (1.0, 0.0) in best and best <= {(1.0, 1.0), (1.0, 0.0), (0.0, 1.0)}
     assert (bounds.max(dim=1).values == 1).all()
-    assert torch.equal(grid, torch.tensor([[-1.0, 0.0], [-1.0, 1.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0],
-                                           [1.0, 1.0]]))
+    assert torch.equal(grid, torch.tensor([[-1.0, 0.0], [-1.0, 1.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]]))
 
 
 def test_order_mean_breaks_ties_of_the_lower_bound():
     # Action a (3 entries): utilities 0, 1, 1; action b (3 entries): 0, 0, 0. min = 0 for both.
-    memory = memory_of(situations=[[0.0]] * 6, actions=[[0.2, 1.0]] * 3 + [[-0.2, 1.0]] * 3,
-                       utilities=[0, 1, 1, 0, 0, 0])
+    memory = memory_of(
+        situations=[[0.0]] * 6, actions=[[0.2, 1.0]] * 3 + [[-0.2, 1.0]] * 3, utilities=[0, 1, 1, 0, 0, 0]
+    )
     queries = torch.zeros(100, 1)
     nearest = VariantLazyQPolicy(memory, n_candidates=6, set_size=3).decide(queries)[0]
     assert 0 < (nearest[:, 0] == 0.2).sum() < 100  # the paper: a random one of the tied candidates
@@ -131,10 +143,18 @@ def test_order_mean_breaks_ties_of_the_lower_bound():
 def test_situation_baseline_turns_counts_into_advantages():
     # A rich situation 0 (actions A, B: counts 5, 6) and a poor situation 9 (C, D: counts 1, 3).
     A, B, C, D = [-1.0, 0.0], [-1.0, 1.0], [1.0, 0.0], [1.0, 1.0]
-    memory = memory_of(situations=[[0.0], [0.0], [9.0], [9.0]], actions=[A, B, C, D], utilities=[0, 0, 0, 0],
-                       counts=[5, 6, 1, 3])
-    options = dict(utility="count", aggregator="mean", set_size=1, candidates="grid", grid_rotations=2,
-                   grid_forwards=2, action_weight=10.0)
+    memory = memory_of(
+        situations=[[0.0], [0.0], [9.0], [9.0]], actions=[A, B, C, D], utilities=[0, 0, 0, 0], counts=[5, 6, 1, 3]
+    )
+    options = dict(
+        utility="count",
+        aggregator="mean",
+        set_size=1,
+        candidates="grid",
+        grid_rotations=2,
+        grid_forwards=2,
+        action_weight=10.0,
+    )
     advantage = VariantLazyQPolicy(memory, baseline="situation", baseline_size=2, **options)
     assert torch.allclose(advantage.values, torch.tensor([-0.5, 0.5, -1.0, 1.0]))
     # In the poor situation, grid action B's similar set is the rich situation's B entry: a raw
@@ -202,7 +222,11 @@ def test_each_option_belongs_to_one_part_and_unknown_ones_are_refused():
     policy = VariantLazyQPolicy(random_memory(), set_size=3, utility="count", ring_smoothing=1.0, order="mean")
     stages = policy.stages
     assert (stages.rule.set_size, stages.values.utility, stages.transform.ring_smoothing, stages.rule.order) == (
-        3, "count", 1.0, "mean")
+        3,
+        "count",
+        1.0,
+        "mean",
+    )
     assert LazyStages.from_options(**stages.options()) == stages
     base = LazyStages(rule=LazyRule(set_size=2, aggregator="max"))
     assert VariantLazyQPolicy(random_memory(), base).rule.aggregator.name == "max"
@@ -213,13 +237,23 @@ def test_each_option_belongs_to_one_part_and_unknown_ones_are_refused():
             VariantLazyQPolicy(random_memory(), **{old: "mean"})
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"utility": "reward"}, "utility"), ({"candidates": "all"}, "candidates"), ({"order": "max"}, "^order must be one of"), ({"set_size": 0}, "^set_size must be an integer >= 1"),
-    ({"situation_dim": 0}, "^situation_dim must be null or an integer >= 1"), ({"aggregator": "median"}, "median"), ({"aggregator": "inverse_distance"}, "^aggregator 'inverse_distance' weighs by distance"),
-    ({"discount": 1.0, "n_sweeps": 3}, "discount"), ({"discount": 0.5}, "n_sweeps"),
-    ({"baseline": "state"}, "baseline"), ({"set_size_rule": "auto"}, "set_size_rule"),
-    ({"ring_smoothing": -1.0}, "ring_smoothing"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"utility": "reward"}, "utility"),
+        ({"candidates": "all"}, "candidates"),
+        ({"order": "max"}, "^order must be one of"),
+        ({"set_size": 0}, "^set_size must be an integer >= 1"),
+        ({"situation_dim": 0}, "^situation_dim must be null or an integer >= 1"),
+        ({"aggregator": "median"}, "median"),
+        ({"aggregator": "inverse_distance"}, "^aggregator 'inverse_distance' weighs by distance"),
+        ({"discount": 1.0, "n_sweeps": 3}, "discount"),
+        ({"discount": 0.5}, "n_sweeps"),
+        ({"baseline": "state"}, "baseline"),
+        ({"set_size_rule": "auto"}, "set_size_rule"),
+        ({"ring_smoothing": -1.0}, "ring_smoothing"),
+    ],
+)
 def test_bad_options_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         VariantLazyQPolicy(random_memory(), **kwargs)
@@ -227,15 +261,26 @@ def test_bad_options_are_refused(kwargs, message):
 
 def test_count_utility_needs_counts():
     memory = random_memory()
-    without = LazyMemory(situations=memory.situations, actions=memory.actions,
-                         next_situations=memory.next_situations, utilities=memory.utilities)
+    without = LazyMemory(
+        situations=memory.situations,
+        actions=memory.actions,
+        next_situations=memory.next_situations,
+        utilities=memory.utilities,
+    )
     with pytest.raises(ValueError, match="counts"):
         VariantLazyQPolicy(without, utility="count")
 
 
 def test_batched_shapes_and_the_collective_dimension():
-    policy = VariantLazyQPolicy(random_memory(), situation_dim=16, utility="count", aggregator="mean",
-                                discount=0.5, n_sweeps=3, candidates="grid")
+    policy = VariantLazyQPolicy(
+        random_memory(),
+        situation_dim=16,
+        utility="count",
+        aggregator="mean",
+        discount=0.5,
+        n_sweeps=3,
+        candidates="grid",
+    )
     actions = policy.act(torch.rand(2, 3, 32))
     assert actions.shape == (2, 3, 2)
     assert policy.values.shape == (120,)
@@ -271,12 +316,28 @@ def test_beyond_experiment_composes_every_variant():
 # ---------------------------------------------------------------------------------- end to end
 def test_beyond_runs_end_to_end(tmp_path):
     completed = subprocess.run(
-        [sys.executable, "-m", "lazyq_torch", "experiment=beyond", f"hydra.run.dir={tmp_path}", "tensorboard=false",
-         "progress=false", "experiment.fig9.n_runs=2", "experiment.fig9.n_runs_baselines=2",
-         "experiment.fig9.n_steps=4", "experiment.fig9.memory_size=40", "experiment.fig11.robots=[2]",
-         "experiment.fig11.radii=[2]", "experiment.fig11.n_runs=2", "experiment.fig11.n_steps=4",
-         "experiment.fig11.memories.cooperative.n_steps=10", "experiment.fig11.memories.collective.n_steps=40"],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            "experiment=beyond",
+            f"hydra.run.dir={tmp_path}",
+            "tensorboard=false",
+            "progress=false",
+            "experiment.fig9.n_runs=2",
+            "experiment.fig9.n_runs_baselines=2",
+            "experiment.fig9.n_steps=4",
+            "experiment.fig9.memory_size=40",
+            "experiment.fig11.robots=[2]",
+            "experiment.fig11.radii=[2]",
+            "experiment.fig11.n_runs=2",
+            "experiment.fig11.n_steps=4",
+            "experiment.fig11.memories.cooperative.n_steps=10",
+            "experiment.fig11.memories.collective.n_steps=40",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert completed.returncode == 0, completed.stderr[-3000:]
     with open(tmp_path / "summary.csv") as handle:

@@ -27,8 +27,9 @@ from lazyq_torch.testing import check_policy
 
 LEARNED_CONFIGS = sorted(p.stem for p in (Path(CONFIG_DIR) / "policy").glob("lazy_learned*.yaml"))
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-needs_kernels = pytest.mark.skipif(not (kernels.available() and decision_kernel.available()),
-                                   reason="compiled kernels unavailable")
+needs_kernels = pytest.mark.skipif(
+    not (kernels.available() and decision_kernel.available()), reason="compiled kernels unavailable"
+)
 FAST = dict(train_steps=25, batch_size=64)
 
 
@@ -75,8 +76,9 @@ def test_the_embedding_is_a_seeded_function_of_the_memory(embedding, objective, 
     queries = situations_of().reshape(-1, 32)
     assert torch.equal(first(queries), second(queries))
     assert torch.equal(first.loss, second.loss)
-    other_seed = fresh_fit(LearnedEmbedding(embedding=embedding, objective=objective, embedding_dim=dim, seed=1,
-                                            **FAST), team_memory)
+    other_seed = fresh_fit(
+        LearnedEmbedding(embedding=embedding, objective=objective, embedding_dim=dim, seed=1, **FAST), team_memory
+    )
     assert not torch.equal(first(queries), other_seed(queries))
     # another memory, another embedding: it is learned from the memory's tensors
     other_memory = team_memory[torch.arange(len(team_memory)).flip(0)[: len(team_memory) // 2]]
@@ -107,9 +109,12 @@ def test_the_cache_returns_what_training_gives_and_tells_memories_apart(team_mem
 @pytest.mark.parametrize("embedding", EMBEDDINGS)
 def test_components_the_memory_never_varied_do_not_move_the_embedding(embedding, single_robot_memory):
     """A single robot's memory has an empty robots ring: a test situation's robots must not count."""
-    fitted = fresh_fit(LearnedEmbedding(embedding=embedding, objective="count",
-                                        embedding_dim=None if embedding == "ring" else 12, **FAST),
-                       single_robot_memory)
+    fitted = fresh_fit(
+        LearnedEmbedding(
+            embedding=embedding, objective="count", embedding_dim=None if embedding == "ring" else 12, **FAST
+        ),
+        single_robot_memory,
+    )
     queries = situations_of().reshape(-1, 32)
     without_robots = queries.clone()
     without_robots[:, 16:] = 0
@@ -125,8 +130,13 @@ def toy_memory(n: int = 200, seed: int = 0) -> LazyMemory:
     situations = torch.rand(n, 16, generator=g)
     situations[:, 0] = 0.3 + 0.05 * label
     actions = torch.stack((2 * torch.rand(n, generator=g) - 1, torch.rand(n, generator=g)), dim=1)
-    return LazyMemory(situations=situations, actions=actions, next_situations=situations,
-                      utilities=torch.zeros(n, dtype=torch.int8), counts=(3 * label).to(torch.int16))
+    return LazyMemory(
+        situations=situations,
+        actions=actions,
+        next_situations=situations,
+        utilities=torch.zeros(n, dtype=torch.int8),
+        counts=(3 * label).to(torch.int16),
+    )
 
 
 @pytest.mark.parametrize("embedding", ["linear", "mlp"])  # a ring's kernel is the same at every bearing
@@ -141,8 +151,12 @@ def test_a_tiny_embedding_separates_two_situation_classes(embedding):
         return memory.counts[torch.cdist(points, keys, p=1.0).argmin(1)] > 0
 
     raw = (nearest_class(memory.situations, queries.situations) == query_class).float().mean()
-    fitted = fresh_fit(LearnedEmbedding(embedding=embedding, objective="count", embedding_dim=1, train_steps=300,
-                                        batch_size=400, hidden_dim=16), memory)
+    fitted = fresh_fit(
+        LearnedEmbedding(
+            embedding=embedding, objective="count", embedding_dim=1, train_steps=300, batch_size=400, hidden_dim=16
+        ),
+        memory,
+    )
     learned = (nearest_class(fitted(memory.situations), fitted(queries.situations)) == query_class).float().mean()
     assert raw < 0.75
     assert learned == 1.0
@@ -162,8 +176,9 @@ def test_a_ring_embedding_is_a_circular_convolution_started_at_the_raw_rings(sin
     mine = fitted(queries.reshape(-1, 32)).reshape(-1, 2, 16)
     theirs = fitted(rotated.reshape(-1, 32)).reshape(-1, 2, 16)
     assert torch.allclose(mine.roll(3, dims=-1), theirs, atol=2 * QUANTUM)
-    barely = fresh_fit(LearnedEmbedding(embedding="ring", objective="utility", train_steps=1, learning_rate=1e-9),
-                       single_robot_memory)
+    barely = fresh_fit(
+        LearnedEmbedding(embedding="ring", objective="utility", train_steps=1, learning_rate=1e-9), single_robot_memory
+    )
     raw = single_robot_memory.situations
     scale = float(barely(raw[:1]).abs().sum() / raw[:1].abs().sum())
     assert torch.allclose(barely(raw), raw * scale, atol=2 * QUANTUM)
@@ -190,24 +205,33 @@ def test_learned_configs_act_as_they_decide(name, kernels_on, team_memory):
         check_policy(lambda: from_config(name, team_memory), situations_of())
         policy = from_config(name, team_memory)
         policy.act(situations_of(1))
-        assert policy.path == ("compiled" if kernels_on and kernels.available() and decision_kernel.available()
-                               else "torch")
+        assert policy.path == (
+            "compiled" if kernels_on and kernels.available() and decision_kernel.available() else "torch"
+        )
     finally:
         native.set_enabled(True)
 
 
 @needs_kernels
 @pytest.mark.parametrize("embedding_dim", [None, 3, 70])  # 70 > 64: the kernels' dense column path
-@pytest.mark.parametrize("options", [{}, {"situation_dim": 16}, {"ring_smoothing": 2.0},
-                                     {"utility": "count", "aggregator": "mean", "discount": 0.5, "n_sweeps": 2}])
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"situation_dim": 16},
+        {"ring_smoothing": 2.0},
+        {"utility": "count", "aggregator": "mean", "discount": 0.5, "n_sweeps": 2},
+    ],
+)
 def test_compiled_equals_generic_and_torch_in_the_embedding(embedding_dim, options, team_memory):
     """The key is [phi(s), w a] of the embedding's dimension: the compiled call, the generic
     reference over kernel matchers and the reference without kernels give the same decisions and bounds."""
     spec = LearnedEmbedding(objective="utility", embedding_dim=embedding_dim, **FAST)
     queries = situations_of(8).reshape(-1, 32)
     compiled = LazyQPolicy(team_memory, situation_transform=spec, seed=3, **options)
-    generic = LazyQPolicy(team_memory, matcher=partial(KernelMatcher), backend="torch", situation_transform=spec, seed=3,
-                          **options)
+    generic = LazyQPolicy(
+        team_memory, matcher=partial(KernelMatcher), backend="torch", situation_transform=spec, seed=3, **options
+    )
     native.set_enabled(False)
     try:
         torch_fused = LazyQPolicy(team_memory, situation_transform=spec, seed=3, **options)
@@ -261,19 +285,23 @@ def test_the_config_accepts_every_option_of_the_code(key, options):
     """The config keeps no list of its own: LearnedEmbedding checks its options, every one is accepted."""
     for value in options:
         with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-            cfg = compose(config_name="config",
-                          overrides=["policy=lazy_learned", f"policy.situation_transform.{key}={value}"])
+            cfg = compose(
+                config_name="config", overrides=["policy=lazy_learned", f"policy.situation_transform.{key}={value}"]
+            )
         validate(cfg)
 
 
-@pytest.mark.parametrize("override, key", [
-    ("policy.situation_transform.train_steps=0", "policy.situation_transform.train_steps"),
-    ("policy.situation_transform.objective=reward", "policy.situation_transform.objective"),
-    ("policy.situation_transform.embedding_dim=0", "policy.situation_transform.embedding_dim"),
-    ("policy.situation_transform.learning_rate=0", "policy.situation_transform.learning_rate"),
-    ("policy.situation_transform.discount=1.0", "policy.situation_transform.discount"),
-    ("policy.situation_transform.embedding=cnn", "policy.situation_transform.embedding"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("policy.situation_transform.train_steps=0", "policy.situation_transform.train_steps"),
+        ("policy.situation_transform.objective=reward", "policy.situation_transform.objective"),
+        ("policy.situation_transform.embedding_dim=0", "policy.situation_transform.embedding_dim"),
+        ("policy.situation_transform.learning_rate=0", "policy.situation_transform.learning_rate"),
+        ("policy.situation_transform.discount=1.0", "policy.situation_transform.discount"),
+        ("policy.situation_transform.embedding=cnn", "policy.situation_transform.embedding"),
+    ],
+)
 def test_bad_config_values_name_their_key_and_range(override, key):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose(config_name="config", overrides=["policy=lazy_learned", override])
@@ -281,12 +309,18 @@ def test_bad_config_values_name_their_key_and_range(override, key):
         validate(cfg)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"embedding": "cnn"}, "embedding must be one of"), ({"objective": "reward"}, "objective must be one of"),
-    ({"embedding_dim": 0}, r"embedding_dim must be an integer >= 1"), ({"train_steps": 0}, "train_steps"),
-    ({"learning_rate": -1.0}, r"learning_rate must be a number in \(0, inf\)"),
-    ({"discount": 1.0}, r"discount must be a number in \[0, 1\)"), ({"scale": "none"}, "scale must be one of"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"embedding": "cnn"}, "embedding must be one of"),
+        ({"objective": "reward"}, "objective must be one of"),
+        ({"embedding_dim": 0}, r"embedding_dim must be an integer >= 1"),
+        ({"train_steps": 0}, "train_steps"),
+        ({"learning_rate": -1.0}, r"learning_rate must be a number in \(0, inf\)"),
+        ({"discount": 1.0}, r"discount must be a number in \[0, 1\)"),
+        ({"scale": "none"}, "scale must be one of"),
+    ],
+)
 def test_bad_constructor_values_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         LearnedEmbedding(**kwargs)
@@ -308,8 +342,12 @@ def test_a_transform_must_be_a_learned_embedding(team_memory):
 
 
 def test_objectives_that_need_counts_say_so(team_memory):
-    without = LazyMemory(situations=team_memory.situations, actions=team_memory.actions,
-                         next_situations=team_memory.next_situations, utilities=team_memory.utilities)
+    without = LazyMemory(
+        situations=team_memory.situations,
+        actions=team_memory.actions,
+        next_situations=team_memory.next_situations,
+        utilities=team_memory.utilities,
+    )
     with pytest.raises(ValueError, match="counts"):
         LearnedEmbedding(objective="count", **FAST).fit(without)
     LearnedEmbedding(objective="utility", **FAST).fit(without)  # the sign utility is always there

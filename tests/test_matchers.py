@@ -532,7 +532,9 @@ def _tied_raw_search(n_rows: int):
     row = torch.tensor([0.1, 0.2] + [0.5] * 7)
 
     def raw_search(queries, width):
-        return row[:width].expand(queries.shape[0], width).clone(), torch.arange(width).expand(queries.shape[0], width).clone()
+        return row[:width].expand(queries.shape[0], width).clone(), torch.arange(width).expand(
+            queries.shape[0], width
+        ).clone()
 
     return raw_search, torch.zeros(n_rows, 3)
 
@@ -544,8 +546,9 @@ def test_random_ties_draw_uniform_subsets_and_orders():
 
     n_rows = 7000
     raw_search, queries = _tied_raw_search(n_rows)
-    distances, indices = search_with_ties(raw_search, queries, 5, 9, tie_break="random",
-                                          generator=torch.Generator().manual_seed(0))
+    distances, indices = search_with_ties(
+        raw_search, queries, 5, 9, tie_break="random", generator=torch.Generator().manual_seed(0)
+    )
     assert bool((indices[:, :2] == torch.tensor([0, 1])).all())
     assert torch.equal(distances, torch.tensor([0.1, 0.2, 0.5, 0.5, 0.5]).expand(n_rows, 5))
     tied = indices[:, 2:].sort(dim=1).values

@@ -153,22 +153,28 @@ def test_ivf_refuses_remove_and_replace_naming_itself(name):
     matcher = IVF[name]()
     matcher.add(torch.rand(30, 4))
     assert matcher.capabilities.mutable is False
-    for call in (lambda: matcher.remove([0]), lambda: matcher.replace([0], torch.zeros(1, 4)),
-                 lambda: matcher.remove([999])):  # refused before the ids are even looked at
+    for call in (
+        lambda: matcher.remove([0]),
+        lambda: matcher.replace([0], torch.zeros(1, 4)),
+        lambda: matcher.remove([999]),
+    ):  # refused before the ids are even looked at
         with pytest.raises(NotImplementedError, match=type(matcher).__name__ + " cannot .* inverted lists"):
             call()
     assert matcher.ntotal == 30
 
 
-@pytest.mark.parametrize("ids, message", [
-    ([10], r"ids must be in \[0, ntotal=10\), got 10"),
-    ([-1], r"ids must be in \[0, ntotal=10\), got -1"),
-    ([3, 3], "ids must be distinct"),
-    ([[1, 2]], "ids must be a 1-D array"),
-    (torch.tensor([1.5]), "ids must be integers"),
-    (True, "ids must be integers"),
-    ("a", "ids must be"),
-])
+@pytest.mark.parametrize(
+    "ids, message",
+    [
+        ([10], r"ids must be in \[0, ntotal=10\), got 10"),
+        ([-1], r"ids must be in \[0, ntotal=10\), got -1"),
+        ([3, 3], "ids must be distinct"),
+        ([[1, 2]], "ids must be a 1-D array"),
+        (torch.tensor([1.5]), "ids must be integers"),
+        (True, "ids must be integers"),
+        ("a", "ids must be"),
+    ],
+)
 def test_bad_ids_are_refused_with_the_reason(ids, message):
     matcher = CdistMatcher()
     matcher.add(torch.rand(10, 3))
@@ -239,23 +245,29 @@ def _state():
     return matcher.state_dict()
 
 
-@pytest.mark.parametrize("change, message", [
-    (lambda s: {"weight": torch.zeros(2)}, "state is not a matcher state: format None"),
-    (lambda s: {**s, "version": 2}, "state has version 2; this lazyq_torch reads version 1"),
-    (lambda s: {**s, "class": "FaissFlatMatcher"}, "state is a 'FaissFlatMatcher' state, not a 'CdistMatcher' one"),
-    (lambda s: {**s, "config": {**s["config"], "p": 2.0}}, "state config p=2.0 differs from this matcher's p=1.0"),
-    (lambda s: {**s, "config": {"p": 1.0}}, "state config must have the entries"),
-    (lambda s: {**s, "ntotal": 9}, r"state keys must be a float32 tensor of shape \(ntotal, dim\) = \(9, 3\)"),
-    (lambda s: {**s, "keys": s["keys"].double()}, "state keys must be a float32 tensor"),
-    (lambda s: {**s, "keys": s["keys"] * float("inf")}, "state keys contain NaN or infinite values"),
-    (lambda s: {**s, "dim": 0}, "state dim must be None or an integer >= 1"),
-    (lambda s: {**s, "ntotal": -1}, "state ntotal must be an integer >= 0"),
-    (lambda s: {**s, "generator": torch.zeros(5, dtype=torch.uint8)}, "state generator is not a torch CPU generator"),
-    (lambda s: {**s, "extra": {"centroids": torch.zeros(1, 3)}}, "state extra must be empty for a CdistMatcher"),
-    (lambda s: {k: v for k, v in s.items() if k != "generator"}, r"missing entries \['generator'\]"),
-    (lambda s: {**s, "code": "import os"}, r"unexpected entries \['code'\]"),
-    (lambda s: [s], "state must be a dict"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda s: {"weight": torch.zeros(2)}, "state is not a matcher state: format None"),
+        (lambda s: {**s, "version": 2}, "state has version 2; this lazyq_torch reads version 1"),
+        (lambda s: {**s, "class": "FaissFlatMatcher"}, "state is a 'FaissFlatMatcher' state, not a 'CdistMatcher' one"),
+        (lambda s: {**s, "config": {**s["config"], "p": 2.0}}, "state config p=2.0 differs from this matcher's p=1.0"),
+        (lambda s: {**s, "config": {"p": 1.0}}, "state config must have the entries"),
+        (lambda s: {**s, "ntotal": 9}, r"state keys must be a float32 tensor of shape \(ntotal, dim\) = \(9, 3\)"),
+        (lambda s: {**s, "keys": s["keys"].double()}, "state keys must be a float32 tensor"),
+        (lambda s: {**s, "keys": s["keys"] * float("inf")}, "state keys contain NaN or infinite values"),
+        (lambda s: {**s, "dim": 0}, "state dim must be None or an integer >= 1"),
+        (lambda s: {**s, "ntotal": -1}, "state ntotal must be an integer >= 0"),
+        (
+            lambda s: {**s, "generator": torch.zeros(5, dtype=torch.uint8)},
+            "state generator is not a torch CPU generator",
+        ),
+        (lambda s: {**s, "extra": {"centroids": torch.zeros(1, 3)}}, "state extra must be empty for a CdistMatcher"),
+        (lambda s: {k: v for k, v in s.items() if k != "generator"}, r"missing entries \['generator'\]"),
+        (lambda s: {**s, "code": "import os"}, r"unexpected entries \['code'\]"),
+        (lambda s: [s], "state must be a dict"),
+    ],
+)
 def test_a_wrong_state_is_refused_with_the_reason_and_changes_nothing(change, message):
     matcher = CdistMatcher(seed=3, tie_break="random")
     keys = torch.rand(5, 3)
@@ -271,11 +283,15 @@ def test_ivf_state_with_bad_centroids_is_refused():
     matcher = KernelIVFMatcher(nlist=2, nprobe=1, min_points_per_list=4)
     matcher.add(torch.rand(20, 3))
     state = matcher.state_dict()
-    for centroids, message in ((torch.zeros(3, 3), r"1 <= m <= nlist=2"), (torch.zeros(2, 4), r"shape \(m, 3\)"),
-                               (torch.full((2, 3), float("nan")), "NaN")):
+    for centroids, message in (
+        (torch.zeros(3, 3), r"1 <= m <= nlist=2"),
+        (torch.zeros(2, 4), r"shape \(m, 3\)"),
+        (torch.full((2, 3), float("nan")), "NaN"),
+    ):
         with pytest.raises(ValueError, match=message):
             KernelIVFMatcher(nlist=2, nprobe=1, min_points_per_list=4).load_state_dict(
-                {**state, "extra": {"centroids": centroids}})
+                {**state, "extra": {"centroids": centroids}}
+            )
 
 
 def test_load_matcher_refuses_foreign_states():
@@ -291,8 +307,11 @@ def test_state_holds_no_python_objects():
     torch.save(state, buffer)
     buffer.seek(0)
     loaded = torch.load(buffer, weights_only=True)  # raises on anything but tensors and plain values
-    assert loaded["format"] == "lazyq_torch.matcher" and loaded["config"] == {"tie_break": "random", "seed": 3,
-                                                                              "p": 1.0}
+    assert loaded["format"] == "lazyq_torch.matcher" and loaded["config"] == {
+        "tie_break": "random",
+        "seed": 3,
+        "p": 1.0,
+    }
 
 
 # --- metric --------------------------------------------------------------------------------------------
@@ -328,13 +347,16 @@ def test_auto_l2_chooses_faiss_on_cpu_and_never_delegates():
     assert not delegates(CdistMatcher(metric="l2")) and delegates(CdistMatcher(metric="l1"))
 
 
-@pytest.mark.parametrize("build, message", [
-    (lambda: CdistMatcher(metric="cosine"), r"metric must be one of \['l1', 'l2'\], got 'cosine'"),
-    (lambda: FaissFlatMatcher(metric="L2"), r"metric must be one of \['l1', 'l2'\], got 'L2'"),
-    (lambda: AutoMatcher(metric=2), r"metric must be one of"),
-    (lambda: KernelMatcher(metric="l2"), r"metric must be 'l1' for the compiled L1 kernel, got 'l2'"),
-    (lambda: CdistMatcher(3.0, metric="l2"), r"metric='l2' means p=2, got p=3.0 too"),
-])
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: CdistMatcher(metric="cosine"), r"metric must be one of \['l1', 'l2'\], got 'cosine'"),
+        (lambda: FaissFlatMatcher(metric="L2"), r"metric must be one of \['l1', 'l2'\], got 'L2'"),
+        (lambda: AutoMatcher(metric=2), r"metric must be one of"),
+        (lambda: KernelMatcher(metric="l2"), r"metric must be 'l1' for the compiled L1 kernel, got 'l2'"),
+        (lambda: CdistMatcher(3.0, metric="l2"), r"metric='l2' means p=2, got p=3.0 too"),
+    ],
+)
 def test_bad_metric_is_refused(build, message):
     with pytest.raises(ValueError, match=message):
         build()
@@ -464,17 +486,22 @@ class _LoadWithoutGenerator(CdistMatcher):
 
 class _StateWithPythonObjects(CdistMatcher):
     def state_dict(self):
-        return {**super().state_dict(), "config": {"tie_break": self.tie_break, "seed": self.seed, "p": self.p,
-                                                   "device": torch.device("cpu")}}
+        return {
+            **super().state_dict(),
+            "config": {"tie_break": self.tie_break, "seed": self.seed, "p": self.p, "device": torch.device("cpu")},
+        }
 
 
-@pytest.mark.parametrize("broken, message", [
-    (_ReplaceIntoCallersTensor, "replace must never write into the tensors given to add"),
-    (_StalePacked, r"\[replace, k="),
-    (_RemoveLeavesHoles, r"\[remove"),
-    (_LoadWithoutGenerator, r"\[state k="),
-    (_StateWithPythonObjects, r"\[state\] state.config.device is a device"),
-])
+@pytest.mark.parametrize(
+    "broken, message",
+    [
+        (_ReplaceIntoCallersTensor, "replace must never write into the tensors given to add"),
+        (_StalePacked, r"\[replace, k="),
+        (_RemoveLeavesHoles, r"\[remove"),
+        (_LoadWithoutGenerator, r"\[state k="),
+        (_StateWithPythonObjects, r"\[state\] state.config.device is a device"),
+    ],
+)
 def test_check_matcher_catches_broken_capacity_and_state(broken, message):
     if broken is _StalePacked and not kernels.available():
         pytest.skip("compiled kernels not built")

@@ -48,8 +48,15 @@ def bits(tensor: torch.Tensor) -> torch.Tensor:
     return tensor.view(torch.int32) if tensor.dtype == torch.float32 else tensor
 
 
-_STORED_DTYPES = {torch.float32: "F32", torch.float16: "F16", torch.float64: "F64", torch.int8: "I8",
-                  torch.int16: "I16", torch.int32: "I32", torch.int64: "I64"}
+_STORED_DTYPES = {
+    torch.float32: "F32",
+    torch.float16: "F16",
+    torch.float64: "F64",
+    torch.int8: "I8",
+    torch.int16: "I16",
+    torch.int32: "I32",
+    torch.int64: "I64",
+}
 
 
 def checksums(tensors: dict, header: dict) -> dict:
@@ -366,8 +373,14 @@ class TestRefusals:
             ({"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": "{not json"}, "corrupt metadata"),
             ({"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": "[1, 2]"}, "corrupt metadata"),
             ({"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": '{"x": NaN}'}, "corrupt metadata"),
-            ({"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": '{"n_entries": 99}'}, "inconsistent metadata"),
-            ({"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": '{"situation_dim": 2}'}, "inconsistent metadata"),
+            (
+                {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": '{"n_entries": 99}'},
+                "inconsistent metadata",
+            ),
+            (
+                {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": '{"situation_dim": 2}'},
+                "inconsistent metadata",
+            ),
         ],
     )
     def test_foreign_or_newer_header(self, tmp_path, header, reason):
@@ -464,7 +477,9 @@ class TestRefusals:
         data = path.read_bytes()
         (header_len,) = struct.unpack("<Q", data[:8])
         header = json.loads(data[8 : 8 + header_len])
-        last = max((name for name in header if name != "__metadata__"), key=lambda name: header[name]["data_offsets"][0])
+        last = max(
+            (name for name in header if name != "__metadata__"), key=lambda name: header[name]["data_offsets"][0]
+        )
         start, end = header[last]["data_offsets"]
         assert start > 0
         header[last]["data_offsets"] = [0, end - start]  # overlaps the first tensor, leaves a gap at the end
@@ -585,7 +600,9 @@ def test_explore_real_sim(device, n_envs, n_robots, tmp_path):
     counts = torch.stack([result.count for result in sim.results])
     grid = memory.utilities.view(n_steps, n_envs, n_robots)
     assert torch.equal(grid, rewards[..., None].expand(-1, -1, n_robots).to(torch.int8))
-    assert torch.equal(memory.counts.view(n_steps, n_envs, n_robots), counts[..., None].expand(-1, -1, n_robots).to(torch.int16))
+    assert torch.equal(
+        memory.counts.view(n_steps, n_envs, n_robots), counts[..., None].expand(-1, -1, n_robots).to(torch.int16)
+    )
     situations = memory.situations.view(n_steps, n_envs, n_robots, dim)
     next_situations = memory.next_situations.view(n_steps, n_envs, n_robots, dim)
     assert torch.equal(next_situations[:-1], situations[1:])

@@ -191,7 +191,7 @@ def _mutations(valid: bytes, rng: random.Random):
             position = rng.randrange(header_end, len(payload)) if trial % 16 < 8 else rng.randrange(len(payload))
             payload[position] ^= rng.randrange(1, 256)
         elif kind == "truncate":
-            del payload[rng.randrange(len(payload)):]
+            del payload[rng.randrange(len(payload)) :]
         elif kind == "insert":
             position = rng.randrange(len(payload) + 1)
             payload[position:position] = rng.randbytes(rng.choice([1, 2, 4, 8, rng.randrange(1, 64)]))
@@ -205,7 +205,9 @@ def _mutations(valid: bytes, rng: random.Random):
             edited[a][field], edited[b][field] = edited[b][field], edited[a][field]
             payload = bytearray(join(edited, body))
         else:  # a random header length
-            payload[:8] = struct.pack("<Q", rng.choice([0, 1, 7, header_end - 9, header_end - 7, 2**63, rng.randrange(2**64)]))
+            payload[:8] = struct.pack(
+                "<Q", rng.choice([0, 1, 7, header_end - 9, header_end - 7, 2**63, rng.randrange(2**64)])
+            )
         yield kind, bytes(payload)
 
 
@@ -314,7 +316,10 @@ def test_version_1_files_are_refused_with_how_to_resave_and_upgrade(tmp_path):
     path = tmp_path / "old.safetensors"
     memory = make_memory(n=9)
     write_version_1(path, memory)
-    with refuse(path, re.escape("has no checksums") + ".*" + re.escape("LazyMemory.load(path, allow_unverified=True).save(path)")):
+    with refuse(
+        path,
+        re.escape("has no checksums") + ".*" + re.escape("LazyMemory.load(path, allow_unverified=True).save(path)"),
+    ):
         LazyMemory.load(path)
     old = LazyMemory.load(path, allow_unverified=True)
     assert identical(old, memory)
@@ -351,8 +356,9 @@ def test_the_same_memory_gives_the_same_bytes_in_two_processes(tmp_path):
     for hash_seed in ("1", "2"):
         path = tmp_path / f"m{hash_seed}.safetensors"
         env = {**os.environ, "PYTHONHASHSEED": hash_seed}
-        result = subprocess.run([sys.executable, "-c", _SAVE_SCRIPT, str(path)], capture_output=True, text=True,
-                                timeout=120, env=env)
+        result = subprocess.run(
+            [sys.executable, "-c", _SAVE_SCRIPT, str(path)], capture_output=True, text=True, timeout=120, env=env
+        )
         assert result.returncode == 0, result.stderr[-2000:]
         paths.append(path)
     first, second = (p.read_bytes() for p in paths)
@@ -456,8 +462,14 @@ def test_many_metadata_entries_come_out_in_sorted_order(tmp_path):
 
 # ------------------------------------------------------------------------------ an empty memory
 def empty_memory(counts: bool = True) -> LazyMemory:
-    return LazyMemory(situations=torch.zeros(0, 4), actions=torch.zeros(0, 2), next_situations=torch.zeros(0, 4),
-                      utilities=torch.zeros(0), counts=torch.zeros(0) if counts else None, metadata={"n_sectors": 2})
+    return LazyMemory(
+        situations=torch.zeros(0, 4),
+        actions=torch.zeros(0, 2),
+        next_situations=torch.zeros(0, 4),
+        utilities=torch.zeros(0),
+        counts=torch.zeros(0) if counts else None,
+        metadata={"n_sectors": 2},
+    )
 
 
 @pytest.mark.parametrize("counts", [True, False])
@@ -473,11 +485,19 @@ def test_a_well_formed_empty_file_written_by_safetensors_loads(tmp_path):
     """N = 0 tensors (shapes [0, 4], [0, 2], [0]) with checksums computed without lazyq_torch."""
     import hashlib
 
-    tensors = {"situations": torch.zeros(0, 4), "actions": torch.zeros(0, 2), "next_situations": torch.zeros(0, 4),
-               "utilities": torch.zeros(0, dtype=torch.int8)}
+    tensors = {
+        "situations": torch.zeros(0, 4),
+        "actions": torch.zeros(0, 2),
+        "next_situations": torch.zeros(0, 4),
+        "utilities": torch.zeros(0, dtype=torch.int8),
+    }
     text = json.dumps({"n_entries": 0})
-    header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": text,
-              "sha256_metadata": hashlib.sha256(f"{FORMAT_NAME}\0{FORMAT_VERSION}\0{text}".encode()).hexdigest()}
+    header = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "metadata": text,
+        "sha256_metadata": hashlib.sha256(f"{FORMAT_NAME}\0{FORMAT_VERSION}\0{text}".encode()).hexdigest(),
+    }
     for name, tensor in tensors.items():
         dtype = "I8" if name == "utilities" else "F32"
         described = f"{name}\0{dtype}\0{json.dumps(list(tensor.shape))}\0"
@@ -514,7 +534,8 @@ def test_metadata_nested_hundreds_of_levels_with_checksums_recomputed_is_a_memor
     text = '{"a": [' * (depth // 2) + "1" + "]}" * (depth // 2)  # valid JSON, written without recursion
     header["__metadata__"]["metadata"] = text
     header["__metadata__"]["sha256_metadata"] = hashlib.sha256(
-        f"{FORMAT_NAME}\0{FORMAT_VERSION}\0{text}".encode()).hexdigest()
+        f"{FORMAT_NAME}\0{FORMAT_VERSION}\0{text}".encode()
+    ).hexdigest()
     path.write_bytes(join(header, body))
     with refuse(path, f"nested more than {MAX_METADATA_DEPTH} levels deep"):
         LazyMemory.load(path)
@@ -527,8 +548,11 @@ def test_the_deepest_metadata_the_constructor_accepts_saves_and_loads(tmp_path):
     assert LazyMemory.load(path).metadata == memory.metadata
     tensor_leaf = {"x": nested(MAX_METADATA_DEPTH - 2, torch.zeros(1, 1))}  # 1 + 98 + 2 levels
     for too_deep in (nested(MAX_METADATA_DEPTH + 1), nested(990), tensor_leaf):
-        with pytest.raises(ValueError, match=f"^metadata must nest dicts and lists at most {MAX_METADATA_DEPTH}"
-                                              "|^metadata must be JSON-serialisable"):
+        with pytest.raises(
+            ValueError,
+            match=f"^metadata must nest dicts and lists at most {MAX_METADATA_DEPTH}"
+            "|^metadata must be JSON-serialisable",
+        ):
             make_memory(n=3)._replace(metadata=too_deep)
     cycle: dict = {}
     cycle["self"] = cycle
@@ -545,7 +569,10 @@ def test_metadata_too_large_for_a_header_is_refused_by_the_writer_and_nothing_is
 
 
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats(allow_nan=False, allow_infinity=False)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats(allow_nan=False, allow_infinity=False)
     | st.text(max_size=8),
     lambda children: st.lists(children, max_size=3) | st.dictionaries(st.text(max_size=5), children, max_size=3),
     max_leaves=20,

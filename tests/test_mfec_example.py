@@ -86,6 +86,7 @@ def test_action_memory_max_update_dedup_and_capacity(mfec):
     # Exact matches keep the max return and add nothing; the index is extended, not rebuilt.
     memory.write(torch.tensor([[0.0, 0.0], [1.0, 0.0]]), torch.tensor([3.0, 7.0]))
     assert len(memory) == 2 and memory.returns.tolist() == [5.0, 7.0]
+
     # Beyond the capacity new entries overwrite the oldest in place (matcher.replace), never a rebuild.
     def no_rebuild():
         raise AssertionError("a full memory must replace its oldest entries, not rebuild the index")
@@ -102,8 +103,9 @@ def test_action_memory_max_update_dedup_and_capacity(mfec):
     assert memory.estimate(query, 2, mfec.Aggregator("min")) == 4.0
     # NEC's weights 1 / (d + delta): the nearer entry counts more (both are at 0.5 here: the mean).
     assert memory.estimate(query, 2, mfec.Aggregator("inverse_distance")) == pytest.approx(5.5)
-    assert memory.estimate(torch.tensor([[1.25, 0.0]]), 2, mfec.Aggregator("inverse_distance", delta=0.25)) \
-        == pytest.approx((7.0 / 0.5 + 4.0 / 1.0) / (1 / 0.5 + 1 / 1.0))
+    assert memory.estimate(
+        torch.tensor([[1.25, 0.0]]), 2, mfec.Aggregator("inverse_distance", delta=0.25)
+    ) == pytest.approx((7.0 / 0.5 + 4.0 / 1.0) / (1 / 0.5 + 1 / 1.0))
     # The ring goes on: the next entry takes the row of the oldest one left, [1, 0].
     memory.write(torch.tensor([[4.0, 0.0]]), torch.tensor([1.0]))
     assert memory.keys[:, 0].tolist() == [3.0, 4.0, 2.0] and memory.returns.tolist() == [6.0, 1.0, 4.0]
@@ -145,7 +147,8 @@ def test_imports_only_matchers_and_aggregators_from_lazyq_torch():
     assert result.returncode == 0, result.stderr
     loaded = json.loads(result.stdout.strip().splitlines()[-1])
     unexpected = [
-        name for name in loaded
+        name
+        for name in loaded
         if name != "lazyq_torch" and not any(name == a or name.startswith(a + ".") for a in ALLOWED + GROUND_FLOOR)
     ]
     assert not unexpected, f"the example pulled in {unexpected}"

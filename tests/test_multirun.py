@@ -38,8 +38,14 @@ FAILING = "experiment.n_runs=2,experiment.n_steps=10,seed=1,tensorboard=False"  
 
 
 def lazyq(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lazyq_torch", *args], capture_output=True, text=True,
-                          timeout=600, cwd=cwd, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    return subprocess.run(
+        [sys.executable, "-m", "lazyq_torch", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=cwd,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -94,11 +100,13 @@ def check_collects_exactly_the_rows_on_disk(sweep_dir: Path, n_jobs: int) -> col
 # ------------------------------------------------------------------------------ lazyq-collect
 def test_two_multiruns_into_one_directory_and_a_failed_job_collect_the_rows_on_disk(sweeps):
     collection = check_collects_exactly_the_rows_on_disk(sweeps["before_resume"], n_jobs=3)
-    assert [(job.key, reason) for job, reason in collection.skipped] == [
-        (FAILING, collection.skipped[0][1])]
+    assert [(job.key, reason) for job, reason in collection.skipped] == [(FAILING, collection.skipped[0][1])]
     assert collection.skipped[0][1].startswith("failed: IsADirectoryError")
     assert {collection.labels[k] for k in finished_jobs(sweeps["before_resume"])} == {
-        "policy=random", "policy=acmommt", "seed=0 tensorboard=False"}
+        "policy=random",
+        "policy=acmommt",
+        "seed=0 tensorboard=False",
+    }
 
 
 def test_a_resumed_job_collects_the_rows_on_disk(sweeps):
@@ -119,7 +127,8 @@ def test_collect_skips_a_job_whose_results_changed_since_it_finished(sweeps, tmp
     collection = collect.collect(copy)
     assert FAILING not in {job.key for job in collection.jobs}
     assert [(job.key, reason) for job, reason in collection.skipped] == [
-        (FAILING, "results.csv differs from the one its done.json records")]
+        (FAILING, "results.csv differs from the one its done.json records")
+    ]
 
 
 # ------------------------------------------------------------------------------ exit status
@@ -193,8 +202,11 @@ def test_job_logging_sends_warnings_and_errors_to_the_file_and_the_console(tmp_p
     out, err = capfd.readouterr()
     assert out == "a table line\n"
     # the warning as warnings prints it (file:line: category: message, then the source line)
-    assert re.match(r"\S+test_multirun.py:\d+: UserWarning: set_size=5000 is larger than the memory\n"
-                    r"  warnings.warn\(.*\)\n", err), err
+    assert re.match(
+        r"\S+test_multirun.py:\d+: UserWarning: set_size=5000 is larger than the memory\n"
+        r"  warnings.warn\(.*\)\n",
+        err,
+    ), err
     assert err.endswith("lazyq: config error: seed=-1 is not allowed\n")
     text = log_file.read_text()
     assert "[INFO] - a table line" in text
@@ -211,21 +223,32 @@ def test_the_swept_policy_and_the_baseline_of_its_name_keep_separate_rows(sweeps
     assert {r["policy"] for r in read(job / "summary.csv")} == {"acmommt", "center_of_gravity", "acmommt (baseline)"}
     assert (job / "trajectories_acmommt.png").exists() and (job / "trajectories_acmommt_baseline.png").exists()
     metrics = json.loads((job / "done.json").read_text())["metrics"]
-    assert set(metrics) == {"performance/policy", "performance/baseline/center_of_gravity",
-                            "performance/baseline/acmommt"}
+    assert set(metrics) == {
+        "performance/policy",
+        "performance/baseline/center_of_gravity",
+        "performance/baseline/acmommt",
+    }
 
 
 # ------------------------------------------------------------------------------ TensorBoard
 def test_tensorboard_hparams_line_up_across_a_policy_sweep(sweeps):
     from test_sweeps import hparams_of
 
-    jobs = {policy: sweeps["dir"] / f"experiment.n_runs=2,experiment.n_steps=10,policy={policy}"
-            for policy in ("random", "acmommt")}
+    jobs = {
+        policy: sweeps["dir"] / f"experiment.n_runs=2,experiment.n_steps=10,policy={policy}"
+        for policy in ("random", "acmommt")
+    }
     data = {policy: hparams_of(job / "tensorboard") for policy, job in jobs.items()}
     metrics = {policy: d["metrics"] for policy, d in data.items()}
-    assert metrics["random"] == metrics["acmommt"] == {
-        "hparam/performance/policy", "hparam/performance/baseline/center_of_gravity",
-        "hparam/performance/baseline/acmommt"}
+    assert (
+        metrics["random"]
+        == metrics["acmommt"]
+        == {
+            "hparam/performance/policy",
+            "hparam/performance/baseline/center_of_gravity",
+            "hparam/performance/baseline/acmommt",
+        }
+    )
     assert data["random"]["experiment"] == data["acmommt"]["experiment"]
     assert {d["values"]["choice.policy"] for d in data.values()} == {"random", "acmommt"}
     # the metric's value is the swept policy's mean of the job's own summary
@@ -242,8 +265,13 @@ def test_tensorboard_hparams_line_up_across_a_policy_sweep(sweeps):
 # ------------------------------------------------------------------------------ the command line
 def imported_modules(*args: str, env: dict | None = None) -> tuple[subprocess.CompletedProcess, set[str]]:
     """Run ``python -X importtime -m lazyq_torch ARGS``; its output and every module it imported."""
-    result = subprocess.run([sys.executable, "-X", "importtime", "-m", "lazyq_torch", *args], capture_output=True,
-                            text=True, timeout=120, env={**os.environ, **(env or {})})
+    result = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "lazyq_torch", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, **(env or {})},
+    )
     modules = {line.rsplit("|", 1)[1].strip() for line in result.stderr.splitlines() if line.startswith("import time:")}
     return result, modules
 

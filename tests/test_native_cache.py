@@ -22,8 +22,9 @@ import pytest
 
 from lazyq_torch import native
 
-pytestmark = pytest.mark.skipif(native._compiler() is None or os.name != "posix",
-                                reason="needs a C compiler and POSIX file ownership")
+pytestmark = pytest.mark.skipif(
+    native._compiler() is None or os.name != "posix", reason="needs a C compiler and POSIX file ownership"
+)
 
 ROOT = os.geteuid() == 0 if hasattr(os, "geteuid") else False
 NOBODY = 65534
@@ -58,8 +59,11 @@ def plant(directory: Path, filename: str, *, mode: int = 0o666, owner: int | Non
     return target
 
 
-LOADINGS = {"through /proc/self/fd": {}, "by path, ancestors checked": {"_FD_PATHS": False},
-            "by path, no descriptors": {"_FD_PATHS": False, "_BY_FD": False}}
+LOADINGS = {
+    "through /proc/self/fd": {},
+    "by path, ancestors checked": {"_FD_PATHS": False},
+    "by path, no descriptors": {"_FD_PATHS": False, "_BY_FD": False},
+}
 
 
 @pytest.fixture(params=list(LOADINGS))
@@ -110,8 +114,9 @@ def test_a_library_is_built_private_and_loaded_again(probe, tmp_path, loading):
     assert load(source).lq_probe() == 1 and built.stat().st_mtime_ns == mtime  # loaded, not rebuilt
 
 
-@pytest.mark.parametrize("case", ["world-writable directory", "group-writable file", "file owned by another user",
-                                  "symbolic link"])
+@pytest.mark.parametrize(
+    "case", ["world-writable directory", "group-writable file", "file owned by another user", "symbolic link"]
+)
 def test_a_planted_library_is_never_loaded(probe, tmp_path, monkeypatch, case, loading):
     source, filename = probe
     shared = tmp_path / "shared"
@@ -199,7 +204,9 @@ def test_the_build_flags_follow_lazyq_march_and_lazyq_cflags(monkeypatch):
     monkeypatch.setenv("LAZYQ_MARCH", "x86-64-v3")
     monkeypatch.setenv("LAZYQ_CFLAGS", "-mtune=generic -DEXTRA=1")
     flags = native.build_flags()
-    assert "-march=x86-64-v3" in flags and "-march=native" not in flags and flags[-2:] == ["-mtune=generic", "-DEXTRA=1"]
+    assert (
+        "-march=x86-64-v3" in flags and "-march=native" not in flags and flags[-2:] == ["-mtune=generic", "-DEXTRA=1"]
+    )
     assert "-ffp-contract=off" in flags and "-fno-fast-math" in flags
 
 
@@ -240,8 +247,10 @@ RACE_TRIES = int(os.environ.get("LAZYQ_RACE_TRIES", "2000"))
 def compile_c(text: str, target: Path, *flags: str, shared: bool = True) -> Path:
     source = target.with_suffix(".c")
     source.write_text(text)
-    subprocess.run([native._compiler(), *(["-shared", "-fPIC"] if shared else []), *flags, str(source),
-                    "-o", str(target)], check=True)
+    subprocess.run(
+        [native._compiler(), *(["-shared", "-fPIC"] if shared else []), *flags, str(source), "-o", str(target)],
+        check=True,
+    )
     source.unlink()
     return target
 
@@ -302,8 +311,7 @@ def test_a_cache_directory_swapped_while_it_loads_never_loads_the_planted_librar
 
 
 @pytest.mark.slow
-def test_a_cache_directory_swapped_while_it_loads_never_loads_the_planted_library_long(probe, tmp_path,
-                                                                                        monkeypatch):
+def test_a_cache_directory_swapped_while_it_loads_never_loads_the_planted_library_long(probe, tmp_path, monkeypatch):
     source, _ = probe
     counts = swap_race(tmp_path, source, monkeypatch, 20_000)
     assert counts["planted"] == 0 and not counts["constructor_ran"], counts
@@ -345,11 +353,15 @@ def test_what_a_build_killed_during_its_compile_leaves_is_removed_by_the_next(pr
     slow_cc = tmp_path / "slow_cc"
     slow_cc.write_text("#!/bin/sh\nexec sleep 60\n")
     slow_cc.chmod(0o755)
-    env = {**os.environ, "LAZYQ_KERNEL_CACHE": str(cache), "CC": str(slow_cc), "XDG_CACHE_HOME": str(tmp_path / "x"),
-           "PYTHONPATH": os.pathsep.join([str(Path(native.__file__).parent.parent), os.environ.get("PYTHONPATH", "")])}
+    env = {
+        **os.environ,
+        "LAZYQ_KERNEL_CACHE": str(cache),
+        "CC": str(slow_cc),
+        "XDG_CACHE_HOME": str(tmp_path / "x"),
+        "PYTHONPATH": os.pathsep.join([str(Path(native.__file__).parent.parent), os.environ.get("PYTHONPATH", "")]),
+    }
     build = "import sys; from lazyq_torch import native; native.compile_library([sys.argv[1]], 'probe')"
-    builder = subprocess.Popen([sys.executable, "-c", build, str(source)],
-                               env=env, start_new_session=True)
+    builder = subprocess.Popen([sys.executable, "-c", build, str(source)], env=env, start_new_session=True)
     try:
         deadline = time.monotonic() + 60
         while not [p for p in cache.glob("*") if p.is_dir()] and time.monotonic() < deadline:
@@ -375,10 +387,16 @@ def test_a_live_build_s_directory_is_kept_and_an_old_one_removed(tmp_path):
     dead = subprocess.Popen(["true"])
     dead.wait()
     hour_ago = time.time() - 3600
-    names = {"live": f"{mark}{os.getpid()}-{host}-0000", "dead": f"{mark}{dead.pid}-{host}-0000",
-             "old": f"{mark}{os.getpid()}-{host}-1111", "other host": f"{mark}{dead.pid}-0123abcd-0000",
-             "old other host": f"{mark}{dead.pid}-0123abcd-1111", "legacy": "tmpab_cd123", "old legacy": "tmpab_cd456",
-             "not ours": "tmp_results"}
+    names = {
+        "live": f"{mark}{os.getpid()}-{host}-0000",
+        "dead": f"{mark}{dead.pid}-{host}-0000",
+        "old": f"{mark}{os.getpid()}-{host}-1111",
+        "other host": f"{mark}{dead.pid}-0123abcd-0000",
+        "old other host": f"{mark}{dead.pid}-0123abcd-1111",
+        "legacy": "tmpab_cd123",
+        "old legacy": "tmpab_cd456",
+        "not ours": "tmp_results",
+    }
     for key, name in names.items():
         (cache / name).mkdir()
         (cache / name / "half_built.so").write_text("")
@@ -393,8 +411,9 @@ def test_a_live_build_s_directory_is_kept_and_an_old_one_removed(tmp_path):
     with native._CacheDir.open(cache, create=False, follow=False) as opened:
         removed = opened.remove_stale_builds()
     assert sorted(removed) == sorted(names[key] for key in ("dead", "old", "old other host", "old legacy"))
-    assert sorted(p.name for p in cache.iterdir()) == sorted([*(names[k] for k in ("live", "other host", "legacy",
-                                                                                  "not ours")), link.name])
+    assert sorted(p.name for p in cache.iterdir()) == sorted(
+        [*(names[k] for k in ("live", "other host", "legacy", "not ours")), link.name]
+    )
     assert (outside / "kept").exists()
 
 

@@ -27,14 +27,26 @@ TINY = {
     "fig3": ["experiment.memory_size=400", "experiment.set_sizes=[1,2,3,4,5]"],
     "fig4": ["experiment.memory_sizes=[300,600]", "experiment.set_sizes=[1,2,3,4,5]"],
     "fig6_8": ["experiment.robots=[1,4]", "experiment.radii=[1,3,5]", "experiment.n_runs=1", "experiment.n_steps=30"],
-    "fig9": ["experiment.memory_sizes=[50,100]", "experiment.n_runs=3", "experiment.n_runs_lazy=2",
-             "experiment.n_steps=40"],
+    "fig9": [
+        "experiment.memory_sizes=[50,100]",
+        "experiment.n_runs=3",
+        "experiment.n_runs_lazy=2",
+        "experiment.n_steps=40",
+    ],
     "fig10": ["experiment.n_steps=40", "memory.n_steps=200"],
     "fig11": ["experiment.robots=[1,4]", "experiment.radii=[1,3,5]", "experiment.n_runs=1", "experiment.n_steps=30"],
-    "beyond": ["experiment.fig9.n_runs=2", "experiment.fig9.n_runs_baselines=2", "experiment.fig9.n_steps=10",
-               "experiment.fig9.memory_size=60", "experiment.fig11.robots=[2]", "experiment.fig11.radii=[2,4]",
-               "experiment.fig11.n_runs=2", "experiment.fig11.n_steps=10",
-               "experiment.fig11.memories.cooperative.n_steps=20", "experiment.fig11.memories.collective.n_steps=60"],
+    "beyond": [
+        "experiment.fig9.n_runs=2",
+        "experiment.fig9.n_runs_baselines=2",
+        "experiment.fig9.n_steps=10",
+        "experiment.fig9.memory_size=60",
+        "experiment.fig11.robots=[2]",
+        "experiment.fig11.radii=[2,4]",
+        "experiment.fig11.n_runs=2",
+        "experiment.fig11.n_steps=10",
+        "experiment.fig11.memories.cooperative.n_steps=20",
+        "experiment.fig11.memories.collective.n_steps=60",
+    ],
 }
 #: Seconds one notebook may take (kernel start-up, the experiment's start-up and run, plots), and
 #: one cell; generous because the 2 cores are shared (a loaded machine runs this 2-3x slower).
@@ -86,8 +98,9 @@ def test_notebook_runs_its_small_setting(figure, tmp_path, monkeypatch):
     monkeypatch.setenv("LAZYQ_RESULTS_FIG6_8", str(tmp_path / "no_fig6_8"))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     nb = with_tiny_setting(nbformat.read(NOTEBOOKS / f"{figure}.ipynb", as_version=4), figure)
-    client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
-                                     resources={"metadata": {"path": str(NOTEBOOKS)}})
+    client = nbclient.NotebookClient(
+        nb, timeout=CELL_TIMEOUT, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}
+    )
     start = time.perf_counter()
     client.execute()
     seconds = time.perf_counter() - start
@@ -118,7 +131,7 @@ def test_notebook_writes_its_small_run_in_a_folder_of_its_own(figure):
     source = "\n".join(cell.source for cell in nb.cells if cell.cell_type == "code")
     assert 'SMALL_RUN = os.environ.get("LAZYQ_SMALL_RUN")' in source
     assert 'tempfile.mkdtemp(prefix=f"lazyq-{EXPERIMENT}-small-")' in source
-    assert "results.with_name" not in source and "_small\")" not in source
+    assert "results.with_name" not in source and '_small")' not in source
 
 
 def test_a_notebook_without_lazyq_small_run_writes_only_to_a_temporary_directory(tmp_path, monkeypatch):
@@ -133,8 +146,9 @@ def test_a_notebook_without_lazyq_small_run_writes_only_to_a_temporary_directory
     monkeypatch.setenv("TMPDIR", str(temp))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     nb = with_tiny_setting(nbformat.read(NOTEBOOKS / "fig2.ipynb", as_version=4), "fig2")
-    nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
-                            resources={"metadata": {"path": str(NOTEBOOKS)}}).execute()
+    nbclient.NotebookClient(
+        nb, timeout=CELL_TIMEOUT, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}
+    ).execute()
     assert [p.name for p in results_root.iterdir()] == ["fig2"] and not any((results_root / "fig2").iterdir())
     runs = list(temp.glob("lazyq-fig2-small-*"))
     assert len(runs) == 1 and json.loads((runs[0] / "done.json").read_text())["experiment"] == "fig2"

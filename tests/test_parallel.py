@@ -15,8 +15,14 @@ from lazyq_torch.experiments.parallel import map_unordered, start_method
 
 def _report(shared, task):
     """What a worker sees: its process, torch threads, kernel setting, and the shared value."""
-    return {"pid": os.getpid(), "parent": os.getppid(), "threads": torch.get_num_threads(),
-            "kernels": native.enabled(), "shared": shared, "square": task * task}
+    return {
+        "pid": os.getpid(),
+        "parent": os.getppid(),
+        "threads": torch.get_num_threads(),
+        "kernels": native.enabled(),
+        "shared": shared,
+        "square": task * task,
+    }
 
 
 def test_workers_are_not_forked_and_take_the_parents_settings():

@@ -148,27 +148,43 @@ def _run(march: str, cflags: str, cache: Path) -> dict:
     directory the loader looks in (native.cache_dirs) is under it, so nothing built elsewhere is
     loaded."""
     (cache / "tmp").mkdir(parents=True)
-    env = {**os.environ, "LAZYQ_MARCH": march, "LAZYQ_CFLAGS": cflags, "LAZYQ_KERNEL_CACHE": str(cache),
-           "XDG_CACHE_HOME": str(cache / "xdg"), "TMPDIR": str(cache / "tmp"),
-           "LAZYQ_KERNELS": "1", "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "error::RuntimeWarning"}
-    result = subprocess.run([sys.executable, "-c", WORKLOAD], cwd=ROOT, env=env, capture_output=True, text=True,
-                            timeout=300)
+    env = {
+        **os.environ,
+        "LAZYQ_MARCH": march,
+        "LAZYQ_CFLAGS": cflags,
+        "LAZYQ_KERNEL_CACHE": str(cache),
+        "XDG_CACHE_HOME": str(cache / "xdg"),
+        "TMPDIR": str(cache / "tmp"),
+        "LAZYQ_KERNELS": "1",
+        "OMP_NUM_THREADS": "1",
+        "PYTHONWARNINGS": "error::RuntimeWarning",
+    }
+    result = subprocess.run(
+        [sys.executable, "-c", WORKLOAD], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, f"{march} {cflags}: {result.stderr[-3000:]}"
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(shutil.which(os.environ.get("CC") or "cc") is None and shutil.which("gcc") is None,
-                    reason="no C compiler")
+@pytest.mark.skipif(
+    shutil.which(os.environ.get("CC") or "cc") is None and shutil.which("gcc") is None, reason="no C compiler"
+)
 def test_every_simd_path_gives_the_same_results_bit_for_bit(tmp_path):
     settings = _settings()
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        futures = {name: pool.submit(_run, march, cflags, tmp_path / f"cache{i}")
-                   for i, (name, march, cflags, _) in enumerate(settings)}
+        futures = {
+            name: pool.submit(_run, march, cflags, tmp_path / f"cache{i}")
+            for i, (name, march, cflags, _) in enumerate(settings)
+        }
         results = {name: future.result() for name, future in futures.items()}
     for i, (name, march, cflags, expected) in enumerate(settings):
         result = results[name]
-        assert result["paths"] == {"knn": expected, "decision": expected, "ivf": expected,
-                                   "simulator": _sensing_path(expected)}, name
+        assert result["paths"] == {
+            "knn": expected,
+            "decision": expected,
+            "ivf": expected,
+            "simulator": _sensing_path(expected),
+        }, name
         assert f"-march={march}" in result["flags"] and result["policy_path"] == "compiled", name
         built = sorted(p.name.split("_")[1] for p in (tmp_path / f"cache{i}").glob("lazyq_*.so"))
         assert built == ["cmommt", "decision", "hash", "ivf", "knn"], (name, built)  # its own builds, none shared
@@ -183,15 +199,19 @@ def test_native_builds_the_avx2_path_on_avx512_cpus_and_the_forced_march_as_give
     from lazyq_torch import native
 
     avx512 = "flags\t\t: fpu sse2 avx avx2 fma avx512f avx512bw avx512vl"
-    for cpu, march, extra in ((avx512, "", ["-mno-avx512f"]), (avx512, "native", ["-mno-avx512f"]),
-                              (avx512, "x86-64-v4", []), (avx512, "x86-64-v3", []),
-                              ("flags\t\t: fpu sse2 avx avx2 fma", "", [])):
+    for cpu, march, extra in (
+        (avx512, "", ["-mno-avx512f"]),
+        (avx512, "native", ["-mno-avx512f"]),
+        (avx512, "x86-64-v4", []),
+        (avx512, "x86-64-v3", []),
+        ("flags\t\t: fpu sse2 avx avx2 fma", "", []),
+    ):
         monkeypatch.setattr(native, "_cpu_signature", lambda cpu=cpu: cpu)
         monkeypatch.setenv("LAZYQ_MARCH", march)
         monkeypatch.setenv("LAZYQ_CFLAGS", "-DX=1")
         flags = native.build_flags()
         expected = [f"-march={march or 'native'}", *extra, "-DX=1"]
-        assert flags[-len(expected):] == expected and flags.count("-mno-avx512f") == len(extra), (cpu, march, flags)
+        assert flags[-len(expected) :] == expected and flags.count("-mno-avx512f") == len(extra), (cpu, march, flags)
 
 
 # --- cross compilation ------------------------------------------------------------------------
@@ -207,24 +227,38 @@ def _includes(source: Path) -> list[str]:
     return [f"-I{PACKAGE / 'csrc'}", f"-I{source.parent}", f"-I{PACKAGE / 'matchers' / 'csrc'}"]
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ziglang") is None,
-                    reason="the ziglang module (a clang cross compiler: pip install ziglang, in the dev extras) "
-                           "is not installed")
+@pytest.mark.skipif(
+    importlib.util.find_spec("ziglang") is None,
+    reason="the ziglang module (a clang cross compiler: pip install ziglang, in the dev extras) is not installed",
+)
 def test_c_sources_compile_for_aarch64(tmp_path):
     zig = [sys.executable, "-m", "ziglang", "cc"]
     sources = _c_sources()
     assert {p.name for p in sources} >= {"hash.c", "knn.c", "ivf.c", "decision.c", "cmommt.c"}
     for source in sources:
-        result = subprocess.run([*zig, *AARCH64, *_includes(source), "-Werror=implicit-function-declaration",
-                                 "-c", str(source), "-o", str(tmp_path / f"{source.stem}.o")],
-                                capture_output=True, text=True, timeout=300)
+        result = subprocess.run(
+            [
+                *zig,
+                *AARCH64,
+                *_includes(source),
+                "-Werror=implicit-function-declaration",
+                "-c",
+                str(source),
+                "-o",
+                str(tmp_path / f"{source.stem}.o"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert result.returncode == 0, f"{source.relative_to(ROOT)}:\n{result.stderr[-3000:]}"
         assert (tmp_path / f"{source.stem}.o").stat().st_size > 0
     # the path taken there: the portable vector one (NEON through the vector extensions)
     probe = tmp_path / "probe.c"
     probe.write_text('#include "lazyq_simd.h"\nconst char* lq_probe_path = LQ_SIMD_PATH;\n')
-    result = subprocess.run([*zig, *AARCH64, f"-I{PACKAGE / 'csrc'}", "-dM", "-E", str(probe)],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [*zig, *AARCH64, f"-I{PACKAGE / 'csrc'}", "-dM", "-E", str(probe)], capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     macros = set(re.findall(r"^#define (\w+)", result.stdout, flags=re.M))
     assert "__aarch64__" in macros and "LQ_SIMD_VECTOR" in macros

@@ -39,8 +39,11 @@ def test_reference_and_batched_simulator_agree_step_by_step(arena_radius, static
     sim.reset()
     # Some targets start at the wall heading out, so bounces happen within the few steps.
     angle = torch.rand(E, M, generator=generator) * 2 * math.pi
-    radius = torch.where(torch.arange(M) < 3, torch.full((E, M), arena_radius - 0.01),
-                         arena_radius * torch.rand(E, M, generator=generator).sqrt())
+    radius = torch.where(
+        torch.arange(M) < 3,
+        torch.full((E, M), arena_radius - 0.01),
+        arena_radius * torch.rand(E, M, generator=generator).sqrt(),
+    )
     target_pos = torch.stack((radius * angle.cos(), radius * angle.sin()), dim=-1)
     target_heading = torch.where(torch.arange(M) < 3, angle + 0.3, (torch.rand(E, M, generator=generator) - 0.5) * 6)
     target_heading = torch.remainder(target_heading + math.pi, 2 * math.pi) - math.pi
@@ -49,9 +52,13 @@ def test_reference_and_batched_simulator_agree_step_by_step(arena_radius, static
     references = []
     for e in range(E):
         reference = ReferenceCMOMMT(R, M, arena_radius=arena_radius, p_turn=0.0, static_targets=static_targets)
-        start = reference.set_state(sim.robot_pos[e].double().numpy(), sim.robot_heading[e].double().numpy(),
-                                    sim.target_pos[e].double().numpy(), sim.target_heading[e].double().numpy(),
-                                    sim.target_speed[e].double().numpy())
+        start = reference.set_state(
+            sim.robot_pos[e].double().numpy(),
+            sim.robot_heading[e].double().numpy(),
+            sim.target_pos[e].double().numpy(),
+            sim.target_heading[e].double().numpy(),
+            sim.target_speed[e].double().numpy(),
+        )
         np.testing.assert_allclose(start, situations[e].numpy(), atol=1e-5)
         references.append(reference)
 

@@ -17,8 +17,9 @@ from lazyq_torch.sim import CMOMMT
 
 
 def lazyq(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "lazyq_torch", *args], capture_output=True, text=True, timeout=600,
-                          cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "lazyq_torch", *args], capture_output=True, text=True, timeout=600, cwd=cwd
+    )
 
 
 TINY = ["experiment.n_runs=2", "experiment.n_steps=10"]
@@ -78,8 +79,15 @@ def test_unknown_group_option_fails_clearly(tmp_path):
         ("fig2", ["experiment.n_steps=15"]),
         ("fig3", ["experiment.memory_size=300", "experiment.set_sizes=[1,2,3]"]),
         ("fig6_8", ["experiment.robots=[2]", "experiment.radii=[2,3]", "experiment.n_runs=2", "experiment.n_steps=10"]),
-        ("fig9", ["experiment.memory_sizes=[40]", "experiment.n_runs=2", "experiment.n_runs_lazy=1",
-                  "experiment.n_steps=15"]),
+        (
+            "fig9",
+            [
+                "experiment.memory_sizes=[40]",
+                "experiment.n_runs=2",
+                "experiment.n_runs_lazy=1",
+                "experiment.n_steps=15",
+            ],
+        ),
         ("fig11", ["experiment.robots=[3]", "experiment.radii=[2]", "experiment.n_runs=2", "experiment.n_steps=10"]),
     ],
 )

@@ -27,8 +27,7 @@ def polar(distance: float, bearing: float) -> list[float]:
 def test_target_lands_in_its_sector_with_its_proximity(device, sector):
     sim = world(device)
     bearing = (sector + 0.5) * SECTOR
-    situation = sim.set_state(robot_pos=[[[0.0, 0.0]]], robot_heading=[[0.0]],
-                              target_pos=[[polar(0.25, bearing)]])
+    situation = sim.set_state(robot_pos=[[[0.0, 0.0]]], robot_heading=[[0.0]], target_pos=[[polar(0.25, bearing)]])
     ring = situation[0, 0, :S]
     expected = torch.zeros(S, device=device)
     expected[sector] = 1 - 0.25 / 1.0
@@ -39,9 +38,16 @@ def test_target_lands_in_its_sector_with_its_proximity(device, sector):
 def test_nearest_of_two_targets_in_a_sector_wins(device):
     sim = world(device, n_targets=2)
     bearing = 2.5 * SECTOR
-    situation = sim.set_state(robot_pos=[[[1.0, 1.0]]], robot_heading=[[0.0]],
-                              target_pos=[[[1.0 + 0.8 * math.cos(bearing), 1.0 + 0.8 * math.sin(bearing)],
-                                           [1.0 + 0.3 * math.cos(bearing), 1.0 + 0.3 * math.sin(bearing)]]])
+    situation = sim.set_state(
+        robot_pos=[[[1.0, 1.0]]],
+        robot_heading=[[0.0]],
+        target_pos=[
+            [
+                [1.0 + 0.8 * math.cos(bearing), 1.0 + 0.8 * math.sin(bearing)],
+                [1.0 + 0.3 * math.cos(bearing), 1.0 + 0.3 * math.sin(bearing)],
+            ]
+        ],
+    )
     assert situation[0, 0, 2].item() == pytest.approx(0.7, abs=1e-6)
     assert (situation[0, 0, :S] > 0).sum() == 1
 
@@ -68,8 +74,9 @@ def test_robot_never_senses_itself_and_senses_others_in_ring_two(device):
 
 def test_out_of_range_is_zero_and_in_range_is_observed(device):
     sim = world(device, n_targets=2)
-    situation = sim.set_state(robot_pos=[[[0.0, 0.0]]], robot_heading=[[0.0]],
-                              target_pos=[[polar(1.2, 0.1), polar(0.9, 0.1)]])
+    situation = sim.set_state(
+        robot_pos=[[[0.0, 0.0]]], robot_heading=[[0.0]], target_pos=[[polar(1.2, 0.1), polar(0.9, 0.1)]]
+    )
     assert situation[0, 0, 0].item() == pytest.approx(0.1, abs=1e-5)
     assert sim.observed.tolist() == [[False, True]] and sim.count.tolist() == [1]
 
@@ -100,8 +107,9 @@ def test_observed_count_and_reward_against_brute_force(device):
 
 def test_heterogeneous_sensor_ranges_are_honoured(device):
     sim = world(device, n_robots=2, n_targets=2, sensor_range=torch.tensor([0.5, 2.0]))
-    situation = sim.set_state(robot_pos=[[[0.0, 0.0], [3.5, 0.0]]], robot_heading=[[0.0, 0.0]],
-                              target_pos=[[[1.0, 0.0], [3.5, 1.5]]])
+    situation = sim.set_state(
+        robot_pos=[[[0.0, 0.0], [3.5, 0.0]]], robot_heading=[[0.0, 0.0]], target_pos=[[[1.0, 0.0], [3.5, 1.5]]]
+    )
     assert sim.observed.tolist() == [[False, True]]
     assert situation[0, 0, :S].abs().sum() == 0  # 1.0 away, beyond robot 0's 0.5
     assert situation[0, 1, :S].max().item() == pytest.approx(1 - 1.5 / 2.0, abs=1e-6)
@@ -110,8 +118,17 @@ def test_heterogeneous_sensor_ranges_are_honoured(device):
 
 def test_everything_stays_in_the_disk_and_speeds_are_bounded(device):
     speeds = torch.tensor([0.1, 0.05, 0.2])
-    sim = world(device, n_envs=20, n_robots=3, n_targets=5, arena_radius=1.5, robot_max_speed=speeds,
-                target_max_speed=0.05, p_turn=0.2, seed=1)
+    sim = world(
+        device,
+        n_envs=20,
+        n_robots=3,
+        n_targets=5,
+        arena_radius=1.5,
+        robot_max_speed=speeds,
+        target_max_speed=0.05,
+        p_turn=0.2,
+        seed=1,
+    )
     speed0 = sim.target_speed.clone()
     gen = torch.Generator().manual_seed(1)
     for _ in range(300):

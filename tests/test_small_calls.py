@@ -30,8 +30,10 @@ def test_tie_flags_are_the_torch_tests(k, width):
     d = tied_rows(400, width, seed=k * 10 + width)
     count, flags = kernels.tie_flags(d, min(k, width))
     kk = min(k, width)
-    runs = ((d[:, 1:kk] == d[:, :kk - 1]) & torch.isfinite(d[:, 1:kk])).any(dim=1)
-    boundary = (d[:, kk] == d[:, kk - 1]) & torch.isfinite(d[:, kk - 1]) if width > k else torch.zeros(400, dtype=torch.bool)
+    runs = ((d[:, 1:kk] == d[:, : kk - 1]) & torch.isfinite(d[:, 1:kk])).any(dim=1)
+    boundary = (
+        (d[:, kk] == d[:, kk - 1]) & torch.isfinite(d[:, kk - 1]) if width > k else torch.zeros(400, dtype=torch.bool)
+    )
     assert torch.equal((flags & 1).bool(), runs) and torch.equal((flags & 2).bool(), boundary)
     assert count == int((runs | boundary).sum()) and 0 < count < 400
 
@@ -64,8 +66,9 @@ def test_the_c_flags_path_equals_the_torch_path(monkeypatch, tie_break, k):
     matcher.add(keys)
 
     def run():
-        return search_with_ties(matcher._search_raw, queries, k, 500, tie_break=tie_break,
-                                generator=torch.Generator().manual_seed(7))
+        return search_with_ties(
+            matcher._search_raw, queries, k, 500, tie_break=tie_break, generator=torch.Generator().manual_seed(7)
+        )
 
     fast = run()
     monkeypatch.setattr(ties_module, "_tie_flags", lambda distances, k: (-1, None))  # as on an accelerator
@@ -83,9 +86,17 @@ def _select_ties_few(distances, width, tie_break, seeds, rows):
     seed_buffer = torch.tensor(list(seeds), dtype=torch.int64)
 
     def call(mode, out_d, out_i):
-        return lib.lq_select_ties_few(distances.data_ptr(), n_rows, n_keys, width, mode,
-                                      seed_buffer.data_ptr() if mode >= 2 else None, rows.data_ptr(),
-                                      out_d.data_ptr(), out_i.data_ptr())
+        return lib.lq_select_ties_few(
+            distances.data_ptr(),
+            n_rows,
+            n_keys,
+            width,
+            mode,
+            seed_buffer.data_ptr() if mode >= 2 else None,
+            rows.data_ptr(),
+            out_d.data_ptr(),
+            out_i.data_ptr(),
+        )
 
     out_d, out_i = torch.empty(n_rows, width), torch.empty((n_rows, width), dtype=torch.int64)
     if tie_break == "index":
@@ -138,8 +149,14 @@ def test_select_ties_few_reports_what_is_not_finite(tie_break, width):
     """A row whose first distance is not finite (a query with a NaN or an infinity) or with a
     NaN anywhere: -2 (FAISS flat's small search then declines), before any seed is read."""
     g = torch.Generator().manual_seed(width)
-    for row, column, value in [(0, 0, float("nan")), (2, 0, float("inf")), (1, 0, float("-inf")), (2, 37, float("nan")),
-                               (1, 59, float("nan")), (0, 16, float("nan"))]:
+    for row, column, value in [
+        (0, 0, float("nan")),
+        (2, 0, float("inf")),
+        (1, 0, float("-inf")),
+        (2, 37, float("nan")),
+        (1, 59, float("nan")),
+        (0, 16, float("nan")),
+    ]:
         distances = torch.rand(3, 60, generator=g)
         distances[:, 16:] += 10  # past the first 16, blocks the vector compare skips whole
         distances[row, column] = value
@@ -198,8 +215,11 @@ def test_small_searches_equal_the_general_path(name, tie_break, data):
     taken = 0
     for step in range(12):
         batch = [1, 3, 10][step % 3]
-        queries = (torch.randint(0, 3, (batch, 16), generator=g).float() * 0.5 if data == "tied"
-                   else torch.rand(batch, 16, generator=g))
+        queries = (
+            torch.randint(0, 3, (batch, 16), generator=g).float() * 0.5
+            if data == "tied"
+            else torch.rand(batch, 16, generator=g)
+        )
         if data == "tied" and step % 2:
             queries[0] = 0.0  # the "nothing sensed" query: hundreds of entries tied
         k = [1, 4, 10, 15, 40][step % 5]  # 40: past the sorted lists
@@ -220,7 +240,9 @@ def test_small_searches_of_some_rows_equal_the_whole_call(name, data):
     keys = _keys(data, g)
     matcher = SMALL_MATCHERS[name](seed=1)
     matcher.add(keys)
-    queries = torch.rand(12, 16, generator=g) if data == "continuous" else keys[torch.randint(0, 500, (12,), generator=g)]
+    queries = (
+        torch.rand(12, 16, generator=g) if data == "continuous" else keys[torch.randint(0, 500, (12,), generator=g)]
+    )
     state = matcher.generator.get_state()
     whole = _general(matcher).search(queries, 6, generator=torch.Generator().manual_seed(9))
     seeds = draw_tie_seeds(torch.Generator().manual_seed(9))
@@ -242,12 +264,21 @@ def test_small_searches_of_overflowing_distances_equal_the_general_path(name, ti
     queries = torch.rand(6, 8, generator=g)
     queries[1:4, :2] = -3e38  # every distance overflows
     queries[4, 0] = 2e38  # only the distances to keys 1, 4, 7, ... overflow
-    small, general = SMALL_MATCHERS[name](tie_break=tie_break, seed=2), SMALL_MATCHERS[name](tie_break=tie_break, seed=2)
+    small, general = (
+        SMALL_MATCHERS[name](tie_break=tie_break, seed=2),
+        SMALL_MATCHERS[name](tie_break=tie_break, seed=2),
+    )
     small.add(keys)
     general.add(keys)
     general = _general(general)
-    for batch, k in [(slice(0, 6), 5), (slice(1, 2), 3), (slice(0, 1), 7), (slice(1, 4), 120), (slice(4, 5), 20),
-                     (slice(4, 5), 250)]:
+    for batch, k in [
+        (slice(0, 6), 5),
+        (slice(1, 2), 3),
+        (slice(0, 1), 7),
+        (slice(1, 4), 120),
+        (slice(4, 5), 20),
+        (slice(4, 5), 250),
+    ]:
         a = small.search(queries[batch].contiguous(), k)
         b = general.search(queries[batch].contiguous(), k)
         assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]), (batch, k)
@@ -318,8 +349,9 @@ def test_cdist_dense_path_equals_its_torch_search(tie_break, data):
         queries = torch.cat([keys[:40], torch.rand(40, 16, generator=g), torch.zeros(3, 16)])
         for k in (1, 5, 30):
             reference_generator = torch.Generator().manual_seed(11)
-            reference = search_with_ties(matcher._search_raw, queries, k, 500, tie_break=tie_break,
-                                         generator=reference_generator)
+            reference = search_with_ties(
+                matcher._search_raw, queries, k, 500, tie_break=tie_break, generator=reference_generator
+            )
             generator = torch.Generator().manual_seed(11)
             found = _general(matcher).search(queries, k, generator=generator)
             assert torch.equal(found[0], reference[0]) and torch.equal(found[1], reference[1]), (max_block_bytes, k)
@@ -335,8 +367,9 @@ def test_cdist_keeps_its_torch_search_for_p_other_than_1_and_tiny_blocks():
         matcher.add(keys)
         assert not matcher._dense() and matcher._kernel_keys() is None
         generator = torch.Generator().manual_seed(1)
-        reference = search_with_ties(matcher._search_raw, keys[:5], 4, 60, tie_break="random",
-                                     generator=torch.Generator().manual_seed(1))
+        reference = search_with_ties(
+            matcher._search_raw, keys[:5], 4, 60, tie_break="random", generator=torch.Generator().manual_seed(1)
+        )
         found = matcher.search(keys[:5], 4, generator=generator)
         assert torch.equal(found[0], reference[0]) and torch.equal(found[1], reference[1])
 

@@ -37,7 +37,10 @@ def test_the_project_ships_its_launcher_configs():
 
 
 def test_slurm_local_has_the_generic_fields_of_slurm():
-    slurm, local = composed("hydra/launcher=slurm").hydra.launcher, composed("hydra/launcher=slurm_local").hydra.launcher
+    slurm, local = (
+        composed("hydra/launcher=slurm").hydra.launcher,
+        composed("hydra/launcher=slurm_local").hydra.launcher,
+    )
     assert local._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher.LocalLauncher"
     generic = ("timeout_min", "cpus_per_task", "tasks_per_node", "mem_gb", "nodes", "name")
     assert {k: local[k] for k in generic} == {k: slurm[k] for k in generic}
@@ -50,10 +53,25 @@ def test_a_sweep_runs_on_a_local_ray_instance(tmp_path):
     pytest.importorskip("ray")
     pytest.importorskip("hydra_plugins.hydra_ray_launcher")
     sweep_dir = tmp_path / "multirun"
-    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", "hydra/launcher=ray_cluster",
-                             "hydra.launcher.ray.init.address=null", "seed=0,1", "experiment.n_runs=2",
-                             "experiment.n_steps=10", f"hydra.sweep.dir={sweep_dir}", "progress=false"],
-                            capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            "-m",
+            "hydra/launcher=ray_cluster",
+            "hydra.launcher.ray.init.address=null",
+            "seed=0,1",
+            "experiment.n_runs=2",
+            "experiment.n_steps=10",
+            f"hydra.sweep.dir={sweep_dir}",
+            "progress=false",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     jobs = job_dirs(sweep_dir)
     assert len(jobs) == 2 and all((job / "done.json").exists() and (job / "results.csv").exists() for job in jobs)
@@ -62,10 +80,26 @@ def test_a_sweep_runs_on_a_local_ray_instance(tmp_path):
 def test_a_sweep_runs_on_the_slurm_local_launcher(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     sweep_dir = tmp_path / "multirun"
-    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", "hydra/launcher=slurm_local", "seed=0,1",
-                             "experiment.n_runs=2", "experiment.n_steps=10", "hydra.launcher.cpus_per_task=1",
-                             "hydra.launcher.mem_gb=1", f"hydra.sweep.dir={sweep_dir}", "progress=false"],
-                            capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            "-m",
+            "hydra/launcher=slurm_local",
+            "seed=0,1",
+            "experiment.n_runs=2",
+            "experiment.n_steps=10",
+            "hydra.launcher.cpus_per_task=1",
+            "hydra.launcher.mem_gb=1",
+            f"hydra.sweep.dir={sweep_dir}",
+            "progress=false",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     jobs = job_dirs(sweep_dir)
     assert len(jobs) == 2 and all((job / "done.json").exists() and (job / "results.csv").exists() for job in jobs)
@@ -87,8 +121,13 @@ def test_local_launcher_is_joblib_with_two_workers():
 
 
 def test_slurm_launcher_fields_and_overrides():
-    cfg = composed("hydra/launcher=slurm", "hydra.launcher.partition=cpu", "hydra.launcher.timeout_min=30",
-                   "hydra.launcher.cpus_per_task=4", "hydra.launcher.mem_gb=16")
+    cfg = composed(
+        "hydra/launcher=slurm",
+        "hydra.launcher.partition=cpu",
+        "hydra.launcher.timeout_min=30",
+        "hydra.launcher.cpus_per_task=4",
+        "hydra.launcher.mem_gb=16",
+    )
     launcher = cfg.hydra.launcher
     assert launcher._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
     assert (launcher.partition, launcher.timeout_min, launcher.cpus_per_task, launcher.mem_gb) == ("cpu", 30, 4, 16)
@@ -139,8 +178,13 @@ def sweep(tmp_path_factory) -> Path:
     """``lazyq -m hydra/launcher=local experiment=fig9 aggregator=min,max ...``: 2 jobs in parallel."""
     sweep_dir = tmp_path_factory.mktemp("sweep") / "multirun"
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "-m", *SWEEP_OVERRIDES,
-                             f"hydra.sweep.dir={sweep_dir}"], capture_output=True, text=True, timeout=600, env=env)
+    result = subprocess.run(
+        [sys.executable, "-m", "lazyq_torch", "-m", *SWEEP_OVERRIDES, f"hydra.sweep.dir={sweep_dir}"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     return sweep_dir
 
@@ -182,7 +226,9 @@ def test_collect_concatenates_jobs_with_override_columns(sweep, tmp_path):
     assert {r["policy"] for r in rows} == {"random", "center_of_gravity", "acmommt", "lazy_q"}
     by_job = {}
     for row in rows:
-        by_job.setdefault(row["job_dir"], []).append({k: row[k] for k in ("policy", "memory_size", "run", "performance")})
+        by_job.setdefault(row["job_dir"], []).append(
+            {k: row[k] for k in ("policy", "memory_size", "run", "performance")}
+        )
     assert by_job == {name: [dict(r) for r in job_rows] for name, job_rows in per_job.items()}
     assert png.stat().st_size > 0
 
@@ -232,8 +278,12 @@ def test_collect_skips_and_reports_unfinished_jobs(sweep, tmp_path):
     shutil.copytree(sweep, copy)
     unfinished = job_dirs(copy)[1]
     (unfinished / "done.json").unlink()
-    result = subprocess.run([sys.executable, "-m", "lazyq_torch.collect", str(copy), "--no-plot"],
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-m", "lazyq_torch.collect", str(copy), "--no-plot"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr
     assert "skipped job" in result.stderr and unfinished.name in result.stderr and "done.json" in result.stderr
     with open(copy / "collected.csv", newline="") as handle:
@@ -250,8 +300,12 @@ def test_collect_console_script(sweep, tmp_path):
     script = Path(sys.executable).with_name("lazyq-collect")
     if not script.exists():
         pytest.skip("lazyq-collect not installed: pip install -e .")
-    result = subprocess.run([str(script), str(sweep), "--out", str(tmp_path / "c.csv"), "--no-plot"],
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [str(script), str(sweep), "--out", str(tmp_path / "c.csv"), "--no-plot"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr
     assert "collected" in result.stdout and (tmp_path / "c.csv").exists()
 
@@ -305,7 +359,9 @@ def test_tensorboard_shows_the_jobs_side_by_side(sweep):
 def test_the_app_is_named_lazyq():
     cfg = composed("hydra/launcher=slurm")
     assert cfg.hydra.job.name == "lazyq" and cfg.hydra.help.app_name == "lazyq"
-    result = subprocess.run([sys.executable, "-m", "lazyq_torch", "--help"], capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-m", "lazyq_torch", "--help"], capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0 and result.stdout.startswith("lazyq: ") and "powered by Hydra" not in result.stdout
 
 

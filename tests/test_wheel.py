@@ -41,8 +41,7 @@ def installed(tmp_path_factory):
             shutil.copytree(path, source / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "*.so"))
         else:
             shutil.copy2(path, source / name)
-    built = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-w", base / "dist",
-                  source], cwd=base)
+    built = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-w", base / "dist", source], cwd=base)
     assert built.returncode == 0, built.stdout[-2000:] + built.stderr[-3000:]
     (wheel,) = (base / "dist").glob("lazyq_torch-*.whl")
 
@@ -61,8 +60,13 @@ def installed(tmp_path_factory):
     elsewhere.mkdir()
     # every kernel cache directory private to the test, so the libraries are built from the wheel's C files
     (base / "tmp").mkdir()
-    env = {**os.environ, "LAZYQ_KERNEL_CACHE": str(base / "kernel_cache"), "XDG_CACHE_HOME": str(base / "xdg"),
-           "TMPDIR": str(base / "tmp"), "PYTHONDONTWRITEBYTECODE": "1"}
+    env = {
+        **os.environ,
+        "LAZYQ_KERNEL_CACHE": str(base / "kernel_cache"),
+        "XDG_CACHE_HOME": str(base / "xdg"),
+        "TMPDIR": str(base / "tmp"),
+        "PYTHONDONTWRITEBYTECODE": "1",
+    }
     env.pop("PYTHONPATH", None)
     return wheel, bin_dir, elsewhere, env
 
@@ -72,7 +76,9 @@ def test_the_wheel_holds_the_configs_and_the_c_sources(installed):
     names = set(zipfile.ZipFile(wheel).namelist())
     configs = {f"lazyq_torch/conf/{p.relative_to(ROOT / 'conf').as_posix()}" for p in (ROOT / "conf").rglob("*.yaml")}
     assert configs and configs <= names, sorted(configs - names)
-    sources = {p.relative_to(ROOT).as_posix() for p in (ROOT / "lazyq_torch").rglob("csrc/*") if p.suffix in (".c", ".h")}
+    sources = {
+        p.relative_to(ROOT).as_posix() for p in (ROOT / "lazyq_torch").rglob("csrc/*") if p.suffix in (".c", ".h")
+    }
     assert sources and sources <= names, sorted(sources - names)
     modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "lazyq_torch").rglob("*.py")}
     assert modules <= names, f"pyproject.toml's package list misses {sorted(modules - names)}"
@@ -81,8 +87,15 @@ def test_the_wheel_holds_the_configs_and_the_c_sources(installed):
 
 def test_the_installed_package_is_the_wheel_not_the_checkout(installed):
     _, bin_dir, elsewhere, env = installed
-    result = _run([bin_dir / "python", "-c", "import lazyq_torch, lazyq_torch.app as a; print(lazyq_torch.__file__); "
-                   "print(a.CONFIG_DIR)"], cwd=elsewhere, env=env)
+    result = _run(
+        [
+            bin_dir / "python",
+            "-c",
+            "import lazyq_torch, lazyq_torch.app as a; print(lazyq_torch.__file__); print(a.CONFIG_DIR)",
+        ],
+        cwd=elsewhere,
+        env=env,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     module, config_dir = result.stdout.split()
     venv = bin_dir.parent
@@ -120,8 +133,11 @@ def test_lazyq_and_python_m_run_a_tiny_job_with_the_compiled_kernels(installed):
 def test_a_multirun_logs_each_job_and_lazyq_collect_gathers_it_from_another_directory(installed):
     """The installed wheel's job logging (conf/hydra/job_logging) and ``lazyq-collect`` script."""
     _, bin_dir, elsewhere, env = installed
-    result = _run([bin_dir / "lazyq", "-m", "seed=0,1", "experiment.n_runs=2", "experiment.n_steps=10",
-                   "tensorboard=false"], cwd=elsewhere, env=env)
+    result = _run(
+        [bin_dir / "lazyq", "-m", "seed=0,1", "experiment.n_runs=2", "experiment.n_steps=10", "tensorboard=false"],
+        cwd=elsewhere,
+        env=env,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     sweep = elsewhere / "multirun" / "compare"
     jobs = sorted(p.parent for p in sweep.rglob("done.json"))
@@ -138,11 +154,22 @@ def test_a_users_config_directory_adds_options(installed, tmp_path):
     _, bin_dir, elsewhere, env = installed
     mine = tmp_path / "my_conf" / "experiment"
     mine.mkdir(parents=True)
-    (mine / "mine.yaml").write_text("# @package _global_\ndefaults:\n  - compare\n\n"
-                                    "experiment:\n  name: mine\n  n_runs: 2\n  n_steps: 10\n")
+    (mine / "mine.yaml").write_text(
+        "# @package _global_\ndefaults:\n  - compare\n\nexperiment:\n  name: mine\n  n_runs: 2\n  n_steps: 10\n"
+    )
     out = tmp_path / "run"
-    result = _run([bin_dir / "lazyq", "--config-dir", tmp_path / "my_conf", "experiment=mine", f"hydra.run.dir={out}",
-                   "progress=false"], cwd=elsewhere, env=env)
+    result = _run(
+        [
+            bin_dir / "lazyq",
+            "--config-dir",
+            tmp_path / "my_conf",
+            "experiment=mine",
+            f"hydra.run.dir={out}",
+            "progress=false",
+        ],
+        cwd=elsewhere,
+        env=env,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert '"experiment": "mine"' in (out / "done.json").read_text()
     assert len(_performance_rows(out)) == 6
@@ -153,7 +180,9 @@ def test_a_checkout_that_is_not_installed_runs_from_its_conf_folder(tmp_path):
     .pth, so no editable finder); the app reads the checkout's conf/ folder instead."""
     purelib = sysconfig.get_paths()["purelib"]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), purelib])}
-    probe = _run([sys.executable, "-S", "-c", "import lazyq_torch.app as a; print(a.CONFIG_PATH)"], cwd=tmp_path, env=env)
+    probe = _run(
+        [sys.executable, "-S", "-c", "import lazyq_torch.app as a; print(a.CONFIG_PATH)"], cwd=tmp_path, env=env
+    )
     assert probe.returncode == 0, probe.stderr[-3000:]
     assert probe.stdout.strip() == str(ROOT / "conf")
     result = _run([sys.executable, "-S", "-m", "lazyq_torch", "--help"], cwd=tmp_path, env=env)

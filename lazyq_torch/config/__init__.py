@@ -21,10 +21,43 @@ from omegaconf import DictConfig, OmegaConf
 
 from lazyq_torch.config.job import check_device, check_memory_paths, check_sizes
 from lazyq_torch.config.schema import (
-    ANY, BOOL, INT0, INT1, INTS1, MEMORIES, MEMORY, NONNEG, POSITIVE, POSITIVES, PROB, STR, TARGET, TARGETS, Check,
-    ConfigError, Found, Job, MemoryOptions, Partial, Schema, check_schema, fail, join_key, option, refuse, walk,
+    ANY,
+    BOOL,
+    INT0,
+    INT1,
+    INTS1,
+    MEMORIES,
+    MEMORY,
+    NONNEG,
+    POSITIVE,
+    POSITIVES,
+    PROB,
+    STR,
+    TARGET,
+    TARGETS,
+    Check,
+    ConfigError,
+    Found,
+    Job,
+    MemoryOptions,
+    Partial,
+    Schema,
+    check_schema,
+    fail,
+    join_key,
+    option,
+    refuse,
+    walk,
 )
-from lazyq_torch.config.targets import arguments_of, build, check_arguments, check_lazy, locate, nested_targets, refuse_from
+from lazyq_torch.config.targets import (
+    arguments_of,
+    build,
+    check_arguments,
+    check_lazy,
+    locate,
+    nested_targets,
+    refuse_from,
+)
 from lazyq_torch.config import runners as _runner_schemas  # noqa: F401, E402 (fills RUNNER_SCHEMAS)
 
 
@@ -65,6 +98,31 @@ def validate(cfg: DictConfig) -> None:
         check_lazy(cfg, path, node)
 
 
-__all__ = ["ANY", "BOOL", "INT0", "INT1", "INTS1", "MEMORIES", "MEMORY", "NONNEG", "POSITIVE", "POSITIVES", "PROB",
-           "STR", "TARGET", "TARGETS", "Check", "ConfigError", "Job", "MemoryOptions", "Partial", "Schema",
-           "check_arguments", "check_schema", "fail", "option", "refuse", "validate"]
+__all__ = [
+    "ANY",
+    "BOOL",
+    "INT0",
+    "INT1",
+    "INTS1",
+    "MEMORIES",
+    "MEMORY",
+    "NONNEG",
+    "POSITIVE",
+    "POSITIVES",
+    "PROB",
+    "STR",
+    "TARGET",
+    "TARGETS",
+    "Check",
+    "ConfigError",
+    "Job",
+    "MemoryOptions",
+    "Partial",
+    "Schema",
+    "check_arguments",
+    "check_schema",
+    "fail",
+    "option",
+    "refuse",
+    "validate",
+]

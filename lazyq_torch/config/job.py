@@ -36,8 +36,14 @@ def _largest(cfg: DictConfig, names: tuple[str, ...], default: int = 1) -> tuple
     """(dotted path, value) of the largest numeric value under any of ``names``, lists included."""
     best = ("", default)
     for path, name, value in walk(cfg, ""):
-        if name in names and not path.startswith("hydra.") and isinstance(value, (int, float)) \
-                and not isinstance(value, bool) and math.isfinite(value) and value > best[1]:
+        if (
+            name in names
+            and not path.startswith("hydra.")
+            and isinstance(value, (int, float))
+            and not isinstance(value, bool)
+            and math.isfinite(value)
+            and value > best[1]
+        ):
             best = (path.split("[")[0], int(value))
     return best
 
@@ -64,19 +70,35 @@ def check_sizes(cfg: DictConfig) -> None:
     robots_key, n_robots = _largest(cfg, ("n_robots", "robots"))
     targets_key, n_targets = _largest(cfg, ("n_targets", "n_targets_max"))
     _, n_sectors = _largest(cfg, ("n_sectors",), 16)
-    per_env = 20 * n_robots * n_targets + 20 * n_robots * n_robots + 12 * n_robots * 2 * n_sectors \
+    per_env = (
+        20 * n_robots * n_targets
+        + 20 * n_robots * n_robots
+        + 12 * n_robots * 2 * n_sectors
         + 32 * (n_robots + n_targets)
+    )
     needed = float(n_envs) * per_env
     if needed > available:
         key, value = max(((env_key, n_envs), (robots_key, n_robots), (targets_key, n_targets)), key=lambda kv: kv[1])
-        fail(key or "sim", value, f"small enough to fit in memory: {n_envs} envs x {n_robots} robots x {n_targets} "
-             f"targets need about {needed:.3g} bytes, more than the {available:.3g} bytes available")
+        fail(
+            key or "sim",
+            value,
+            f"small enough to fit in memory: {n_envs} envs x {n_robots} robots x {n_targets} "
+            f"targets need about {needed:.3g} bytes, more than the {available:.3g} bytes available",
+        )
     for path, _, value in walk(cfg.get("experiment"), "experiment"):
-        if path.rsplit(".", 1)[-1] == "n_steps" and isinstance(value, int) and not isinstance(value, bool) \
-                and float(value) * n_envs * 20 > available:
-            fail(path, value, f"small enough to fit in memory: {value} steps x {n_envs} envs of per-step records "
-                 f"need about {float(value) * n_envs * 20:.3g} bytes, more than the {available:.3g} bytes available "
-                 f"(at most {available // (20 * n_envs)} steps)")
+        if (
+            path.rsplit(".", 1)[-1] == "n_steps"
+            and isinstance(value, int)
+            and not isinstance(value, bool)
+            and float(value) * n_envs * 20 > available
+        ):
+            fail(
+                path,
+                value,
+                f"small enough to fit in memory: {value} steps x {n_envs} envs of per-step records "
+                f"need about {float(value) * n_envs * 20:.3g} bytes, more than the {available:.3g} bytes available "
+                f"(at most {available // (20 * n_envs)} steps)",
+            )
     for path, node in _memory_nodes(cfg):
         if node.get("path") or not isinstance(node.get("n_steps"), int):
             continue
@@ -84,8 +106,12 @@ def check_sizes(cfg: DictConfig) -> None:
         entries = float(node.n_steps) * int(sim.get("n_envs", 1) or 1) * int(sim.get("n_robots", 1) or 1)
         needed = entries * (2 * 2 * n_sectors * 4 + 8 + 1 + 2)
         if needed > available:
-            fail(f"{path}.n_steps", node.n_steps, f"small enough to fit in memory: {entries:.3g} entries need about "
-                 f"{needed:.3g} bytes, more than the {available:.3g} bytes available")
+            fail(
+                f"{path}.n_steps",
+                node.n_steps,
+                f"small enough to fit in memory: {entries:.3g} entries need about "
+                f"{needed:.3g} bytes, more than the {available:.3g} bytes available",
+            )
 
 
 def _memory_nodes(cfg: DictConfig) -> list[tuple[str, DictConfig]]:
@@ -101,8 +127,9 @@ def _memory_nodes(cfg: DictConfig) -> list[tuple[str, DictConfig]]:
             value = node[key] if not OmegaConf.is_missing(node, key) else None
             sub = f"{path}.{key}" if path else str(key)
             if key == "memories" and isinstance(value, DictConfig):
-                nodes.extend((f"{sub}.{name}", value[name]) for name in value.keys()
-                             if isinstance(value[name], DictConfig))
+                nodes.extend(
+                    (f"{sub}.{name}", value[name]) for name in value.keys() if isinstance(value[name], DictConfig)
+                )
             elif isinstance(value, DictConfig) and sub != "hydra":
                 visit(value, sub)
 
@@ -111,10 +138,17 @@ def _memory_nodes(cfg: DictConfig) -> list[tuple[str, DictConfig]]:
 
 
 # Which runners read the top-level ``memory`` node: always, or through a lazy policy.
-_MEMORY_RUNNERS = {"lazyq_torch.experiments.fig3_4.run_fig3", "lazyq_torch.experiments.fig3_4.run_fig4",
-                   "lazyq_torch.experiments.fig9.run", "lazyq_torch.experiments.beyond.run"}
-_POLICY_RUNNERS = {"lazyq_torch.experiments.compare.run", "lazyq_torch.experiments.fig2.run",
-                   "lazyq_torch.experiments.fig6_8.run"}
+_MEMORY_RUNNERS = {
+    "lazyq_torch.experiments.fig3_4.run_fig3",
+    "lazyq_torch.experiments.fig3_4.run_fig4",
+    "lazyq_torch.experiments.fig9.run",
+    "lazyq_torch.experiments.beyond.run",
+}
+_POLICY_RUNNERS = {
+    "lazyq_torch.experiments.compare.run",
+    "lazyq_torch.experiments.fig2.run",
+    "lazyq_torch.experiments.fig6_8.run",
+}
 _OWN_MEMORY_RUNNERS = {"lazyq_torch.experiments.fig11.run"}
 
 
@@ -148,19 +182,30 @@ def check_memory_paths(cfg: DictConfig) -> None:
             schema = RUNNER_SCHEMAS.get(runner)
             needed = schema.entries(cfg.experiment) if schema is not None else None
             if needed is not None and info["n_entries"] < needed[0]:
-                fail(f"{path}.path", value, f"a memory of at least {needed[0]} entries ({needed[1]}); this file "
-                     f"has {info['n_entries']}")
+                fail(
+                    f"{path}.path",
+                    value,
+                    f"a memory of at least {needed[0]} entries ({needed[1]}); this file has {info['n_entries']}",
+                )
     value = OmegaConf.select(cfg, "memory.path")
     if value in (None, ""):
         return
     if runner in _OWN_MEMORY_RUNNERS:
-        fail("memory.path", value, f"null with experiment={OmegaConf.select(cfg, 'experiment.name')}, which reads "
-             "its memories from experiment.memories.<name>.path")
+        fail(
+            "memory.path",
+            value,
+            f"null with experiment={OmegaConf.select(cfg, 'experiment.name')}, which reads "
+            "its memories from experiment.memories.<name>.path",
+        )
     if runner in _MEMORY_RUNNERS:
         return
     if runner in _POLICY_RUNNERS:
         policies = [cfg.get("policy"), *((OmegaConf.select(cfg, "experiment.policies") or {}).values())]
         if not any(_is_lazy(node) for node in policies):
             target = str(OmegaConf.select(cfg, "policy._target_") or "?").rsplit(".", 1)[-1]
-            fail("memory.path", value, f"null: no policy of this job uses a memory (policy is {target}; "
-                 "a lazy policy such as policy=lazy_q does)")
+            fail(
+                "memory.path",
+                value,
+                f"null: no policy of this job uses a memory (policy is {target}; "
+                "a lazy policy such as policy=lazy_q does)",
+            )

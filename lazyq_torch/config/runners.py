@@ -14,8 +14,23 @@ from typing import Any, Optional
 
 from lazyq_torch.config.schema import (
     RUNNER_SCHEMAS,
-    ANY, BOOL, INT0, INT1, INTS1, MEMORIES, NONNEG, POSITIVE, POSITIVES, PROB, STR, TARGETS, Check, Partial, Schema,
-    fail, option,
+    ANY,
+    BOOL,
+    INT0,
+    INT1,
+    INTS1,
+    MEMORIES,
+    NONNEG,
+    POSITIVE,
+    POSITIVES,
+    PROB,
+    STR,
+    TARGETS,
+    Check,
+    Partial,
+    Schema,
+    fail,
+    option,
 )
 
 _PARTS_BEYOND = ("fig9", "fig11")

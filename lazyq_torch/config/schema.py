@@ -230,8 +230,11 @@ def check_schema(schema: type, node: Any, path: str, cfg: DictConfig, found: Fou
     fields = {f.name: f.metadata.get("spec", ANY) for f in dataclasses.fields(schema)}
     for key in node.keys():
         if not str(key).startswith("_") and str(key) not in fields:
-            refuse(join_key(path, key), value_of(node, key), f"{path or 'the config'} has no such option (its options: "
-                   f"{', '.join(fields)})")
+            refuse(
+                join_key(path, key),
+                value_of(node, key),
+                f"{path or 'the config'} has no such option (its options: {', '.join(fields)})",
+            )
     for name, spec in fields.items():
         if name in node:
             _check_spec(spec, value_of(node, name), join_key(path, name), cfg, found)

@@ -51,8 +51,12 @@ def _type_ok(hint: Any, value: Any) -> bool:
     if hint is bool:
         return isinstance(value, bool)
     if hint is int:
-        return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) \
+        return (
+            not isinstance(value, bool)
+            and isinstance(value, (int, float))
+            and math.isfinite(value)
             and int(value) == value
+        )
     if hint is float:
         return not isinstance(value, bool) and isinstance(value, (int, float))
     if hint is str:
@@ -81,8 +85,11 @@ def check_arguments(path: str, node: DictConfig) -> None:
         if value == "???":
             fail(sub, value, "set (it is mandatory)")
         if names is not None and key not in names:
-            refuse(sub, value, f"{node._target_} has no argument {key} (its arguments: "
-                   f"{', '.join(sorted(names - {'self'}))})")
+            refuse(
+                sub,
+                value,
+                f"{node._target_} has no argument {key} (its arguments: {', '.join(sorted(names - {'self'}))})",
+            )
         if isinstance(value, DictConfig) and "_target_" in value:
             check_arguments(sub, value)
         elif key in hints and not isinstance(value, (DictConfig, ListConfig)) and not _type_ok(hints[key], value):
@@ -108,7 +115,7 @@ def refuse_from(path: str, values: dict, err: Exception, where: Optional[dict] =
     match = re.match(r"([A-Za-z_]\w*)", message)
     if match and match.group(1) in values:
         name = match.group(1)
-        reason = re.sub(r"^=\S*", "", message[match.end():]).strip(" :,")
+        reason = re.sub(r"^=\S*", "", message[match.end() :]).strip(" :,")
         key = (where or {}).get(name, join_key(path, name))
         refuse(key, values[name], reason + suffix)
     raise ConfigError(f"{path}: {message}{suffix}")
@@ -130,9 +137,9 @@ def _memory_of(cfg: DictConfig, path: str) -> tuple[str, Optional[DictConfig]]:
     ``experiment.policies.<name>`` when there is one, else ``memory``."""
     head, _, name = path.rpartition(".")
     if head.endswith(".policies"):
-        own = OmegaConf.select(cfg, f"{head[:-len('.policies')]}.memories.{name}")
+        own = OmegaConf.select(cfg, f"{head[: -len('.policies')]}.memories.{name}")
         if isinstance(own, DictConfig):
-            return f"{head[:-len('.policies')]}.memories.{name}", own
+            return f"{head[: -len('.policies')]}.memories.{name}", own
     return "memory", cfg.get("memory")
 
 
@@ -142,13 +149,16 @@ def _shape_of(cfg: DictConfig, path: str, node: Optional[DictConfig]) -> tuple[i
         from lazyq_torch.memory import inspect_file
 
         info = inspect_file(resolve_path(node.path))
-        return (int(info["n_entries"]), int(info["situation_dim"]), bool(info["counts"]),
-                f"{path}.path={node.path!r} (N={info['n_entries']}, D={info['situation_dim']}, "
-                f"counts: {'yes' if info['counts'] else 'no'})")
+        return (
+            int(info["n_entries"]),
+            int(info["situation_dim"]),
+            bool(info["counts"]),
+            f"{path}.path={node.path!r} (N={info['n_entries']}, D={info['situation_dim']}, "
+            f"counts: {'yes' if info['counts'] else 'no'})",
+        )
     sim = OmegaConf.merge(cfg.sim, node.get("sim") or {}) if node is not None else cfg.sim
     steps = int(node.get("n_steps", 1)) if node is not None else 1
-    return steps * int(sim.get("n_envs", 1)) * int(sim.get("n_robots", 1)), 2 * int(sim.get("n_sectors", 16)), \
-        True, ""
+    return steps * int(sim.get("n_envs", 1)) * int(sim.get("n_robots", 1)), 2 * int(sim.get("n_sectors", 16)), True, ""
 
 
 PROBE_ENTRIES = 64
@@ -163,17 +173,23 @@ def check_lazy(cfg: DictConfig, path: str, node: DictConfig) -> None:
     values = arguments_of(node)
     situation_dim = values.get("situation_dim")
     if source and situation_dim is None and dim != world_dim:
-        fail(f"{memory_path}.path", memory_node.path, f"a memory of this job's situation dimension {world_dim} "
-             f"(2 x sim.n_sectors); this file's is {dim}")
+        fail(
+            f"{memory_path}.path",
+            memory_node.path,
+            f"a memory of this job's situation dimension {world_dim} (2 x sim.n_sectors); this file's is {dim}",
+        )
     from lazyq_torch.memory import LazyMemory
 
     size = max(1, min(n, PROBE_ENTRIES))
     generator = torch.Generator().manual_seed(0)
     situations = torch.rand(size, dim, generator=generator)
-    probe = LazyMemory(situations=situations, actions=torch.rand(size, 2, generator=generator) * torch.tensor([2., 1.])
-                       - torch.tensor([1., 0.]), next_situations=situations.roll(1, 0),
-                       utilities=torch.randint(-1, 2, (size,), generator=generator),
-                       counts=torch.randint(0, 5, (size,), generator=generator) if counts else None)
+    probe = LazyMemory(
+        situations=situations,
+        actions=torch.rand(size, 2, generator=generator) * torch.tensor([2.0, 1.0]) - torch.tensor([1.0, 0.0]),
+        next_situations=situations.roll(1, 0),
+        utilities=torch.randint(-1, 2, (size,), generator=generator),
+        counts=torch.randint(0, 5, (size,), generator=generator) if counts else None,
+    )
     values.pop("situation_transform", None)  # its own node, checked by its class
     if "aggregator" not in values:  # the job's aggregator group, unless the node has its own (as the app builds it)
         aggregator = cfg.get("aggregator")
@@ -185,5 +201,8 @@ def check_lazy(cfg: DictConfig, path: str, node: DictConfig) -> None:
     except (ValueError, TypeError) as err:
         refuse_from(path, values, err, suffix=f" (the memory: {source})" if source else "")
     if isinstance(situation_dim, int) and situation_dim > world_dim:
-        fail(f"{path}.situation_dim", situation_dim, f"at most this job's situation dimension {world_dim} "
-             "(2 x sim.n_sectors)")
+        fail(
+            f"{path}.situation_dim",
+            situation_dim,
+            f"at most this job's situation dimension {world_dim} (2 x sim.n_sectors)",
+        )

@@ -20,8 +20,7 @@ try:
     from pettingzoo import ParallelEnv
 except ImportError as err:  # pragma: no cover - exercised in a subprocess by the tests
     raise ImportError(
-        "lazyq_torch.envs needs the optional dependencies PettingZoo and Gymnasium: "
-        "pip install 'lazyq_torch[envs]'"
+        "lazyq_torch.envs needs the optional dependencies PettingZoo and Gymnasium: pip install 'lazyq_torch[envs]'"
     ) from err
 
 from lazyq_torch.sim import CMOMMT, observed_fraction
@@ -247,9 +246,7 @@ class CMOMMTParallelEnv(ParallelEnv):
         if target_pos.shape[0]:
             colors = np.where(observed, "tab:red", "tab:gray")
             axes.scatter(target_pos[:, 0], target_pos[:, 1], s=20, c=colors, marker="x", zorder=3)
-        axes.text(
-            -radius, radius, f"t={self.t} count={int(sim.count[0])}", fontsize=8, verticalalignment="top"
-        )
+        axes.text(-radius, radius, f"t={self.t} count={int(sim.count[0])}", fontsize=8, verticalalignment="top")
         canvas.draw()
         return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 

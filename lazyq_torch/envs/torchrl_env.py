@@ -179,8 +179,10 @@ class CMOMMTTorchRLEnv(EnvBase):
             device=device,
         )
         self.full_done_spec = Composite(
-            {key: Categorical(2, shape=(E, 1), dtype=torch.bool, device=device) for key in
-             ("done", "terminated", "truncated")},
+            {
+                key: Categorical(2, shape=(E, 1), dtype=torch.bool, device=device)
+                for key in ("done", "terminated", "truncated")
+            },
             shape=(E,),
             device=device,
         )

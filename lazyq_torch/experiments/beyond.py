@@ -30,7 +30,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from lazyq_torch.experiments.common import (
-    Context, build_sim, format_table, mean_std_ci, save_figure, summarize, write_csv, _pyplot,
+    Context,
+    build_sim,
+    format_table,
+    mean_std_ci,
+    save_figure,
+    summarize,
+    write_csv,
+    _pyplot,
 )
 from lazyq_torch.experiments.fig6_8 import sweep_grid, sweep_workers
 from lazyq_torch.experiments.lazy import get_memory, lazy_policy
@@ -103,24 +110,35 @@ def run_fig9(ctx: Context) -> tuple[list[dict], list[dict], list[dict]]:
     baselines = build_sim(ctx, n_envs=n_baseline_runs, **world)
     for name, node in exp.baselines.items():
         result = rollout(baselines, make_policy(ctx, node), n_steps, seed=seed, progress=ctx.progress, desc=name)
-        rows.extend({"part": "fig9", "policy": name, "learner": "baseline", "run": r, "performance": v}
-                    for r, v in enumerate(result.performance.tolist()))
+        rows.extend(
+            {"part": "fig9", "policy": name, "learner": "baseline", "run": r, "performance": v}
+            for r, v in enumerate(result.performance.tolist())
+        )
 
     variants = exp.variants
     # Memories first (they are recorded in memories.csv and saved by this process), then the
     # runs, independent of each other, on worker processes like sweep_grid's cells.
-    memories = [get_memory(ctx, ctx.cfg.memory, seed=seed + 1000 + r, tag=f"memory_fig9_run{r}",
-                           n_entries=int(part.memory_size)) for r in range(n_runs)]
+    memories = [
+        get_memory(
+            ctx, ctx.cfg.memory, seed=seed + 1000 + r, tag=f"memory_fig9_run{r}", n_entries=int(part.memory_size)
+        )
+        for r in range(n_runs)
+    ]
     lazy: dict[int, dict[str, float]] = {}
     with tqdm(total=n_runs, desc="beyond fig9", disable=not ctx.progress) as bar:
-        for r, performance in map_unordered(_fig9_run, (ctx, memories, variants, world, n_steps), range(n_runs),
-                                            sweep_workers(n_runs, work=n_runs * len(variants) * n_steps
-                                                          * int(world["n_robots"]))):
+        for r, performance in map_unordered(
+            _fig9_run,
+            (ctx, memories, variants, world, n_steps),
+            range(n_runs),
+            sweep_workers(n_runs, work=n_runs * len(variants) * n_steps * int(world["n_robots"])),
+        ):
             lazy[r] = performance
             bar.update(1)
     for name in variants:
-        rows.extend({"part": "fig9", "policy": name, "learner": "lazy", "run": r, "performance": lazy[r][name]}
-                    for r in range(n_runs))
+        rows.extend(
+            {"part": "fig9", "policy": name, "learner": "lazy", "run": r, "performance": lazy[r][name]}
+            for r in range(n_runs)
+        )
 
     summary = [_with_interval({"part": "fig9", **row}) for row in summarize(rows, by=["policy"], value="performance")]
     by_policy = {row["policy"]: row for row in summary}
@@ -133,12 +151,18 @@ def run_fig9(ctx: Context) -> tuple[list[dict], list[dict], list[dict]]:
         for name in variants:
             mine = by_policy[name]
             paired = _paired([runs[name][r] for r in range(n_runs)], [runs[COG][r] for r in range(n_runs)])
-            comparisons.append({
-                "part": "fig9", "variant": name, "comparison": f"{name} vs {COG}",
-                "mean": mine["mean"], "reference_mean": cog["mean"], "difference": mine["mean"] - cog["mean"],
-                **paired,
-                "target_reached": bool(mine["low"] > cog["high"]),  # non-overlapping 95% intervals
-            })
+            comparisons.append(
+                {
+                    "part": "fig9",
+                    "variant": name,
+                    "comparison": f"{name} vs {COG}",
+                    "mean": mine["mean"],
+                    "reference_mean": cog["mean"],
+                    "difference": mine["mean"] - cog["mean"],
+                    **paired,
+                    "target_reached": bool(mine["low"] > cog["high"]),  # non-overlapping 95% intervals
+                }
+            )
     for row in summary:
         ctx.metrics[f"fig9/{row['policy']}"] = row["mean"]
     save_figure(_fig9_figure(summary, part), ctx.out_dir / "beyond_fig9.png", ctx, "beyond/fig9")
@@ -168,8 +192,11 @@ def _fig9_figure(summary: list[dict], part: DictConfig):
         ax.axvspan(cog["low"], cog["high"], color="tab:orange", alpha=0.2, label="center-of-gravity 95% CI")
         ax.legend(fontsize=8, loc="lower right")
     ax.set_xlabel("performance (mean fraction of targets observed, 95% t-interval)")
-    ax.set_title(f"Fig. 9 setting: R={part.n_robots}, M={part.n_targets}, radius {part.arena_radius}, "
-                 f"memory {part.memory_size}, {part.n_steps} steps", fontsize=9)
+    ax.set_title(
+        f"Fig. 9 setting: R={part.n_robots}, M={part.n_targets}, radius {part.arena_radius}, "
+        f"memory {part.memory_size}, {part.n_steps} steps",
+        fontsize=9,
+    )
     fig.tight_layout()
     return fig
 
@@ -201,20 +228,31 @@ def run_fig11(ctx: Context) -> tuple[list[dict], list[dict], list[dict]]:
     rows = []
     for row in grid_rows:
         name, _, learner = row["policy"].partition(":")
-        rows.append({"part": "fig11", "policy": row["policy"], "variant": name, "learner": learner or "baseline",
-                     "n_robots": row["n_robots"], "arena_radius": row["arena_radius"], "run": row["run"],
-                     "performance": row["performance"]})
+        rows.append(
+            {
+                "part": "fig11",
+                "policy": row["policy"],
+                "variant": name,
+                "learner": learner or "baseline",
+                "n_robots": row["n_robots"],
+                "arena_radius": row["arena_radius"],
+                "run": row["run"],
+                "performance": row["performance"],
+            }
+        )
 
-    cells = [_with_interval(row) for row in summarize(rows, by=["policy", "n_robots", "arena_radius"],
-                                                      value="performance")]
+    cells = [
+        _with_interval(row) for row in summarize(rows, by=["policy", "n_robots", "arena_radius"], value="performance")
+    ]
     write_csv(ctx.out_dir / "fig11_cells.csv", cells)
     # Grid level: each run's average over the cells is one sample (n = n_runs).
     per_run: dict = {}
     for row in rows:
         per_run.setdefault((row["policy"], row["run"]), []).append(row["performance"])
     grid_rows_avg = [{"policy": p, "run": r, "performance": sum(v) / len(v)} for (p, r), v in per_run.items()]
-    summary = [_with_interval({"part": "fig11", **row})
-               for row in summarize(grid_rows_avg, by=["policy"], value="performance")]
+    summary = [
+        _with_interval({"part": "fig11", **row}) for row in summarize(grid_rows_avg, by=["policy"], value="performance")
+    ]
 
     cell_mean = {(r["policy"], r["n_robots"], r["arena_radius"]): r for r in cells}
     by_cell_run = {(r["policy"], r["n_robots"], r["arena_radius"], r["run"]): r["performance"] for r in rows}
@@ -222,24 +260,33 @@ def run_fig11(ctx: Context) -> tuple[list[dict], list[dict], list[dict]]:
     gains = {}
     for name in exp.variants:
         coop, coll = f"{name}:cooperative", f"{name}:collective"
-        gain = torch.tensor([[cell_mean[(coop, n, a)]["mean"] - cell_mean[(coll, n, a)]["mean"] for a in radii]
-                             for n in robots])
+        gain = torch.tensor(
+            [[cell_mean[(coop, n, a)]["mean"] - cell_mean[(coll, n, a)]["mean"] for a in radii] for n in robots]
+        )
         significant = 0
         for n in robots:
             for a in radii:
-                diff = _paired([by_cell_run[(coop, n, a, r)] for r in range(n_runs)],
-                               [by_cell_run[(coll, n, a, r)] for r in range(n_runs)])
+                diff = _paired(
+                    [by_cell_run[(coop, n, a, r)] for r in range(n_runs)],
+                    [by_cell_run[(coll, n, a, r)] for r in range(n_runs)],
+                )
                 significant += int(diff["paired_diff"] - diff["paired_ci95"] > 0)
         gains[name] = gain
         share = float((gain > 0).float().mean())
-        comparisons.append({
-            "part": "fig11", "variant": name, "comparison": f"{coop} vs {coll}",
-            "mean": float(next(r["mean"] for r in summary if r["policy"] == coop)),
-            "reference_mean": float(next(r["mean"] for r in summary if r["policy"] == coll)),
-            "difference": float(gain.mean()), "cells": gain.numel(), "share_cells_better": share,
-            "share_cells_significant": significant / gain.numel(),
-            "target_reached": bool(share > 0.5),  # better on most of the grid
-        })
+        comparisons.append(
+            {
+                "part": "fig11",
+                "variant": name,
+                "comparison": f"{coop} vs {coll}",
+                "mean": float(next(r["mean"] for r in summary if r["policy"] == coop)),
+                "reference_mean": float(next(r["mean"] for r in summary if r["policy"] == coll)),
+                "difference": float(gain.mean()),
+                "cells": gain.numel(),
+                "share_cells_better": share,
+                "share_cells_significant": significant / gain.numel(),
+                "target_reached": bool(share > 0.5),  # better on most of the grid
+            }
+        )
         ctx.metrics[f"fig11/{name}/share_cells_better"] = share
     for row in summary:
         ctx.metrics[f"fig11/{row['policy']}"] = row["mean"]
@@ -254,8 +301,9 @@ def _fig11_figure(gains: dict, robots: list[int], radii: list[float]):
     n = len(gains)
     n_cols = min(4, n)
     n_rows = -(-n // n_cols)
-    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.3 * n_cols + 1.2, 3.3 * n_rows), squeeze=False,
-                             layout="constrained")  # titles and axis labels never overlap
+    fig, axes = plt.subplots(
+        n_rows, n_cols, figsize=(3.3 * n_cols + 1.2, 3.3 * n_rows), squeeze=False, layout="constrained"
+    )  # titles and axis labels never overlap
     vmax = max(float(g.abs().max()) for g in gains.values()) or 1.0
     for ax in axes.flat[n:]:
         ax.set_visible(False)
@@ -267,6 +315,7 @@ def _fig11_figure(gains: dict, robots: list[int], radii: list[float]):
         ax.set_ylabel("robots", fontsize=8)
         ax.set_title(f"{name}: {float((gain > 0).float().mean()):.0%} of cells > 0", fontsize=9)
     fig.colorbar(image, ax=list(axes.flat[:n]), shrink=0.9, label="cooperative - collective")
-    fig.suptitle("Fig. 11 grid: each variant's cooperative (32-d, team memory) minus collective (16-d) learner",
-                 fontsize=10)
+    fig.suptitle(
+        "Fig. 11 grid: each variant's cooperative (32-d, team memory) minus collective (16-d) learner", fontsize=10
+    )
     return fig

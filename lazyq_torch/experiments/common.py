@@ -146,8 +146,9 @@ def _pyplot():
     return plt
 
 
-def trajectory_figure(robot_pos: torch.Tensor, target_pos: torch.Tensor, arena_radius: float,
-                      sensor_range: Sequence[float], title: str):
+def trajectory_figure(
+    robot_pos: torch.Tensor, target_pos: torch.Tensor, arena_radius: float, sensor_range: Sequence[float], title: str
+):
     """The paper's Fig. 2 / Fig. 10 style plot of one environment.
 
     Args:
@@ -162,8 +163,16 @@ def trajectory_figure(robot_pos: torch.Tensor, target_pos: torch.Tensor, arena_r
     for r in range(robot_pos.shape[1]):
         ax.plot(robot_pos[:, r, 0], robot_pos[:, r, 1], ":", lw=0.8, color="tab:blue")
         ax.plot(*robot_pos[-1, r], "o", color="tab:blue", ms=7)
-        ax.add_patch(plt.Circle(tuple(robot_pos[-1, r].tolist()), float(sensor_range[r]), fill=False,
-                                color="tab:blue", alpha=0.4, lw=0.8))
+        ax.add_patch(
+            plt.Circle(
+                tuple(robot_pos[-1, r].tolist()),
+                float(sensor_range[r]),
+                fill=False,
+                color="tab:blue",
+                alpha=0.4,
+                lw=0.8,
+            )
+        )
     for m in range(target_pos.shape[1]):
         ax.plot(target_pos[:, m, 0], target_pos[:, m, 1], ".", ms=1.5, color="tab:red")
         ax.plot(*target_pos[-1, m], "s", color="tab:red", ms=6)
@@ -191,8 +200,14 @@ def save_figure(fig, path: Path, ctx: Optional[Context] = None, tag: Optional[st
     return Path(path)
 
 
-def heatmap_figure(grids: Sequence[tuple[str, Any]], x_values: Sequence[float], y_values: Sequence[int],
-                   x_label: str = "arena radius", y_label: str = "robots", diverging: Sequence[bool] = ()):
+def heatmap_figure(
+    grids: Sequence[tuple[str, Any]],
+    x_values: Sequence[float],
+    y_values: Sequence[int],
+    x_label: str = "arena radius",
+    y_label: str = "robots",
+    diverging: Sequence[bool] = (),
+):
     """Side-by-side heat maps of (len(y), len(x)) grids, e.g. performance over robots x radius."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(grids), figsize=(5.2 * len(grids), 4.6), squeeze=False)

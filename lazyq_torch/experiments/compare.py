@@ -34,8 +34,15 @@ def run(ctx: Context) -> dict:
     for selected in chosen:
         name, tag = selected.label, selected.tag
         policy = make_policy(ctx, selected.node)
-        result = rollout(sim, policy, int(exp.n_steps), seed=int(ctx.cfg.seed), record_trajectories=True,
-                         progress=ctx.progress, desc=name)
+        result = rollout(
+            sim,
+            policy,
+            int(exp.n_steps),
+            seed=int(ctx.cfg.seed),
+            record_trajectories=True,
+            progress=ctx.progress,
+            desc=name,
+        )
         curves[name] = result.observed_fraction.mean(1).cpu()
         for run_index, value in enumerate(result.performance.tolist()):
             rows.append({"policy": name, "run": run_index, "performance": value})
@@ -47,8 +54,13 @@ def run(ctx: Context) -> dict:
                 ctx.writer.add_scalar(f"{tag}/count", mean_count[t], t + 1)
                 ctx.writer.add_scalar(f"{tag}/reward", mean_reward[t], t + 1)
             ctx.writer.add_scalar(f"charts/{tag}/steps_per_second", result.n_steps / result.seconds, 0)
-        fig = trajectory_figure(result.robot_pos[:, 0], result.target_pos[:, 0], float(sim.arena_radius[0]),
-                                sim.sensor_range.tolist(), f"{name}: environment 0")
+        fig = trajectory_figure(
+            result.robot_pos[:, 0],
+            result.target_pos[:, 0],
+            float(sim.arena_radius[0]),
+            sim.sensor_range.tolist(),
+            f"{name}: environment 0",
+        )
         save_figure(fig, ctx.out_dir / f"trajectories_{selected.file_name}.png", ctx, f"trajectories/{tag}")
 
     summary = summarize(rows, by=["policy"], value="performance")
@@ -66,11 +78,15 @@ def run(ctx: Context) -> dict:
     left.set_ylabel("fraction of targets observed (mean over runs)")
     left.legend()
     names = [row["policy"] for row in summary]
-    right.bar(names, [row["mean"] for row in summary], yerr=[row["ci95"] for row in summary], capsize=4,
-              color="tab:gray")
+    right.bar(
+        names, [row["mean"] for row in summary], yerr=[row["ci95"] for row in summary], capsize=4, color="tab:gray"
+    )
     right.set_ylabel("performance (mean, 95% CI)")
-    right.set_title(f"R={sim.n_robots}, M={sim.n_targets}, radius={float(sim.arena_radius[0]):g}, "
-                    f"{exp.n_runs} runs x {exp.n_steps} steps", fontsize=9)
+    right.set_title(
+        f"R={sim.n_robots}, M={sim.n_targets}, radius={float(sim.arena_radius[0]):g}, "
+        f"{exp.n_runs} runs x {exp.n_steps} steps",
+        fontsize=9,
+    )
     fig.tight_layout()
     save_figure(fig, ctx.out_dir / "compare.png", ctx, "summary/compare")
     ctx.log(format_table(summary, ["policy", "n", "mean", "std", "ci95"]))

@@ -37,34 +37,98 @@ from lazyq_torch.config import fail
 from lazyq_torch.experiments.common import Context, format_table, write_csv
 from lazyq_torch.files import write_text
 from lazyq_torch.experiments.fidelity_claims import (
-    CLAIMS, CLAIMS_BY_NAME, PART_CHOICES, PARTS, READING_INDEPENDENT, Claim, measurement, part_choices,
+    CLAIMS,
+    CLAIMS_BY_NAME,
+    PART_CHOICES,
+    PARTS,
+    READING_INDEPENDENT,
+    Claim,
+    measurement,
+    part_choices,
 )
 from lazyq_torch.experiments.fidelity_parts import (
-    PART_RUNNERS, EncodedPolicy, baseline_node, encode_memory, encoded_lazy_policy, explore_batch, lazy_node,
-    part_fig3, part_fig4, part_fig9, part_fig11, single_robot_node, target_speed,
+    PART_RUNNERS,
+    EncodedPolicy,
+    baseline_node,
+    encode_memory,
+    encoded_lazy_policy,
+    explore_batch,
+    lazy_node,
+    part_fig3,
+    part_fig4,
+    part_fig9,
+    part_fig11,
+    single_robot_node,
+    target_speed,
 )
 from lazyq_torch.experiments.fidelity_report import (
-    cell, claim_figure, gather, load_jobs, map_figure, summary_markdown, table,
+    cell,
+    claim_figure,
+    gather,
+    load_jobs,
+    map_figure,
+    summary_markdown,
+    table,
 )
 from lazyq_torch.stats import (
-    DIRECTIONS, VERDICTS, bootstrap_std_difference, slope_interval, t_interval, verdict,
+    DIRECTIONS,
+    VERDICTS,
+    bootstrap_std_difference,
+    slope_interval,
+    t_interval,
+    verdict,
 )
 
 __all__ = [
-    "CLAIMS", "CLAIMS_BY_NAME", "DIRECTIONS", "PARTS", "PART_CHOICES", "PART_RUNNERS", "READING_INDEPENDENT",
-    "VERDICTS", "Claim", "EncodedPolicy", "GatherTable", "baseline_node", "bootstrap_std_difference", "cell",
-    "check_configured", "claim_figure", "part_choices", "target_speed",
-    "encode_memory", "encoded_lazy_policy", "explore_batch", "gather", "lazy_node", "load_jobs", "main",
-    "map_figure", "measurement", "part_fig3", "part_fig4", "part_fig9", "part_fig11", "planned_parts",
-    "reading_choices", "run", "single_robot_node", "slope_interval", "summary_markdown", "t_interval", "table",
+    "CLAIMS",
+    "CLAIMS_BY_NAME",
+    "DIRECTIONS",
+    "PARTS",
+    "PART_CHOICES",
+    "PART_RUNNERS",
+    "READING_INDEPENDENT",
+    "VERDICTS",
+    "Claim",
+    "EncodedPolicy",
+    "GatherTable",
+    "baseline_node",
+    "bootstrap_std_difference",
+    "cell",
+    "check_configured",
+    "claim_figure",
+    "part_choices",
+    "target_speed",
+    "encode_memory",
+    "encoded_lazy_policy",
+    "explore_batch",
+    "gather",
+    "lazy_node",
+    "load_jobs",
+    "main",
+    "map_figure",
+    "measurement",
+    "part_fig3",
+    "part_fig4",
+    "part_fig9",
+    "part_fig11",
+    "planned_parts",
+    "reading_choices",
+    "run",
+    "single_robot_node",
+    "slope_interval",
+    "summary_markdown",
+    "t_interval",
+    "table",
     "verdict",
 ]
 
 
 #: The allowed values of the choices of the world and of the baselines: (test, the allowed range).
 CHOICE_RULES = {
-    "target_speed_ratio": (lambda v: _number(v) and 0.0 <= v <= 1.0, "a number in [0, 1] (targets no faster "
-                           "than the robots: paper section 3)"),
+    "target_speed_ratio": (
+        lambda v: _number(v) and 0.0 <= v <= 1.0,
+        "a number in [0, 1] (targets no faster than the robots: paper section 3)",
+    ),
     "cog_approach": (lambda v: v in ("centroid", "full_speed"), "one of centroid, full_speed"),
     "cog_wander_p_change": (lambda v: _number(v) and 0.0 <= v <= 1.0, "a probability in [0, 1]"),
     "acmommt_robot_weight": (lambda v: _number(v) and 0.0 <= v < math.inf, "a number >= 0"),
@@ -86,8 +150,9 @@ def reading_choices(exp: DictConfig) -> tuple[dict, dict]:
     for reading, changes in readings.items():
         unknown = set(changes or {}) - set(base)
         if unknown:
-            fail(f"experiment.readings.{reading}", sorted(unknown)[0], "a key of experiment.choices: " +
-                 ", ".join(base))
+            fail(
+                f"experiment.readings.{reading}", sorted(unknown)[0], "a key of experiment.choices: " + ", ".join(base)
+            )
     for key, (test, allowed) in CHOICE_RULES.items():
         if key in base and not test(base[key]):
             fail(f"experiment.choices.{key}", base[key], allowed)
@@ -110,17 +175,27 @@ def check_configured(ctx: Context, base: dict) -> None:
     speed = target_speed(ctx, base)
     configured = float(OmegaConf.select(ctx.cfg, "sim.target_max_speed", default=speed))
     if configured != speed:
-        fail("sim.target_max_speed", configured, f"experiment.choices.target_speed_ratio x sim.robot_max_speed = "
-             f"{speed} with experiment=fidelity (set experiment.choices.target_speed_ratio instead)")
-    for name, key, choice, default in (("center_of_gravity", "approach", "cog_approach", "centroid"),
-                                       ("center_of_gravity", "wander_p_change", "cog_wander_p_change", 0.05),
-                                       ("acmommt", "robot_weight", "acmommt_robot_weight", 1.0),
-                                       ("acmommt", "shared_target_weight", "acmommt_shared_target_weight", 0.1)):
+        fail(
+            "sim.target_max_speed",
+            configured,
+            f"experiment.choices.target_speed_ratio x sim.robot_max_speed = "
+            f"{speed} with experiment=fidelity (set experiment.choices.target_speed_ratio instead)",
+        )
+    for name, key, choice, default in (
+        ("center_of_gravity", "approach", "cog_approach", "centroid"),
+        ("center_of_gravity", "wander_p_change", "cog_wander_p_change", 0.05),
+        ("acmommt", "robot_weight", "acmommt_robot_weight", 1.0),
+        ("acmommt", "shared_target_weight", "acmommt_shared_target_weight", 0.1),
+    ):
         node = ctx.exp.policies[name]
         value = node[key] if key in node else default
         if value != base[choice]:
-            fail(f"experiment.policies.{name}.{key}", value, f"experiment.choices.{choice} = {base[choice]!r} with "
-                 f"experiment=fidelity (set experiment.choices.{choice} instead)")
+            fail(
+                f"experiment.policies.{name}.{key}",
+                value,
+                f"experiment.choices.{choice} = {base[choice]!r} with "
+                f"experiment=fidelity (set experiment.choices.{choice} instead)",
+            )
 
 
 def planned_parts(exp: DictConfig, base: dict, choices: dict) -> tuple[list[str], dict[str, str]]:
@@ -154,15 +229,20 @@ def run(ctx: Context) -> dict:
     """One reading: every part it affects, ``claims.csv`` and ``reading.json`` in the job directory."""
     exp = ctx.exp
     if ctx.cfg.memory.get("path"):
-        fail("memory.path", ctx.cfg.memory.path, "null with experiment=fidelity, which explores the memories of "
-             "every reading itself")
+        fail(
+            "memory.path",
+            ctx.cfg.memory.path,
+            "null with experiment=fidelity, which explores the memories of every reading itself",
+        )
     base, choices = reading_choices(exp)
     check_configured(ctx, base)
     parts, skipped = planned_parts(exp, base, choices)
     reading = str(exp.reading)
     changed = {key: value for key, value in choices.items() if value != base[key]}
-    ctx.log(f"fidelity: reading {reading} ({', '.join(f'{k}={v}' for k, v in changed.items()) or 'the defaults'}); "
-            f"parts {', '.join(parts) or 'none'}" + "".join(f"; {p} skipped: {why}" for p, why in skipped.items()))
+    ctx.log(
+        f"fidelity: reading {reading} ({', '.join(f'{k}={v}' for k, v in changed.items()) or 'the defaults'}); "
+        f"parts {', '.join(parts) or 'none'}" + "".join(f"; {p} skipped: {why}" for p, why in skipped.items())
+    )
     rows, seconds = [], {}
     for part in parts:
         start = time.perf_counter()
@@ -170,9 +250,22 @@ def run(ctx: Context) -> dict:
         seconds[part] = time.perf_counter() - start
         ctx.log(f"fidelity: {part} done in {seconds[part]:.1f} s")
     write_csv(ctx.out_dir / "claims.csv", rows)
-    write_text(ctx.out_dir / "reading.json", json.dumps({
-        "reading": reading, "changed": changed, "choices": choices, "parts": parts, "skipped": skipped,
-        "seconds": seconds}, indent=2, sort_keys=True) + "\n")
+    write_text(
+        ctx.out_dir / "reading.json",
+        json.dumps(
+            {
+                "reading": reading,
+                "changed": changed,
+                "choices": choices,
+                "parts": parts,
+                "skipped": skipped,
+                "seconds": seconds,
+            },
+            indent=2,
+            sort_keys=True,
+        )
+        + "\n",
+    )
     for row in rows:
         ctx.metrics[f"claim/{row['claim']}"] = row["value"]
     ctx.log(format_table(rows, ["claim", "value", "low", "high", "n", "verdict"]))
@@ -208,16 +301,21 @@ class GatherTable(Callback):
             print(f"lazyq: fidelity: {err}", file=sys.stderr)
             return
         counts = {v: sum(row["reproduces"] == v for row in rows) for v in VERDICTS}
-        print(f"lazyq: fidelity: {len(rows)} (claim, reading) values in {sweep_dir}/results.csv and summary.md "
-              f"({counts['yes']} yes, {counts['no']} no, {counts['unresolved']} unresolved)", flush=True)
+        print(
+            f"lazyq: fidelity: {len(rows)} (claim, reading) values in {sweep_dir}/results.csv and summary.md "
+            f"({counts['yes']} yes, {counts['no']} no, {counts['unresolved']} unresolved)",
+            flush=True,
+        )
 
 
 def main(argv: Optional[Iterable[str]] = None) -> int:
     """``python -m lazyq_torch.experiments.fidelity SWEEP_DIR [OUT_DIR]``: gather a sweep's table."""
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m lazyq_torch.experiments.fidelity",
-                                     description="Gather the jobs of an experiment=fidelity sweep into one table.")
+    parser = argparse.ArgumentParser(
+        prog="python -m lazyq_torch.experiments.fidelity",
+        description="Gather the jobs of an experiment=fidelity sweep into one table.",
+    )
     parser.add_argument("sweep_dir", type=Path)
     parser.add_argument("out_dir", type=Path, nargs="?")
     args = parser.parse_args(None if argv is None else list(argv))
@@ -232,4 +330,3 @@ def main(argv: Optional[Iterable[str]] = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-

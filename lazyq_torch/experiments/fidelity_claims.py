@@ -24,10 +24,28 @@ BASELINE_CHOICES = {"cog_approach", "cog_wander_p_change", "acmommt_robot_weight
 AWARENESS_CHOICES = WORLD_CHOICES | BASELINE_CHOICES
 
 PART_CHOICES = {
-    "fig9": {"explore_arena_radius", "explore_static_targets", "n_targets_min", "n_targets_max", "max_rotation",
-             "n_candidates", "set_size", "action_weight", "sensor_encoding"} | WORLD_CHOICES | BASELINE_CHOICES,
-    "fig3": {"explore_arena_radius", "explore_static_targets", "n_targets_min", "n_targets_max", "max_rotation",
-             "action_weight", "sensor_encoding"},
+    "fig9": {
+        "explore_arena_radius",
+        "explore_static_targets",
+        "n_targets_min",
+        "n_targets_max",
+        "max_rotation",
+        "n_candidates",
+        "set_size",
+        "action_weight",
+        "sensor_encoding",
+    }
+    | WORLD_CHOICES
+    | BASELINE_CHOICES,
+    "fig3": {
+        "explore_arena_radius",
+        "explore_static_targets",
+        "n_targets_min",
+        "n_targets_max",
+        "max_rotation",
+        "action_weight",
+        "sensor_encoding",
+    },
     "fig11": {"team_arena_radius", "max_rotation", "n_candidates", "set_size", "action_weight", "sensor_encoding"}
     | WORLD_CHOICES,
 }
@@ -69,55 +87,117 @@ class Claim:
 
 
 CLAIMS: tuple[Claim, ...] = (
-    Claim("lazy_vs_random", "Fig. 9", "fig9", "greater",
-          "lazy Q (largest memory) - random, paired worlds",
-          "there is an important performance gain associated with the lazy Q-learning over a purely random "
-          "selection policy"),
-    Claim("lazy_vs_center_of_gravity", "Fig. 9", "fig9", "greater",
-          "lazy Q (largest memory) - center-of-gravity, paired worlds",
-          "lazy Q-learning performs better than the user-defined non-cooperative policy"),
-    Claim("acmommt_vs_lazy", "Fig. 9", "fig9", "greater",
-          "A-CMOMMT - lazy Q (largest memory), paired worlds",
-          "the lazy Q-learned behavior performance cannot reach the level of the A-CMOMMT performance"),
-    Claim("memory_size_mean", "Fig. 9", "fig9", "greater",
-          "lazy Q: largest - smallest memory (prefixes of one exploration per run), paired",
-          "As to decide what memory size fits better for a given application, we are only able to point out "
-          "that the larger the better"),
-    Claim("memory_size_spread", "Fig. 9", "fig9", "less",
-          "std of lazy Q over runs: largest - smallest memory (paired bootstrap)",
-          "a larger size of the lazy memory implies a smaller standard deviation"),
-    Claim("awareness", "Fig. 8", "fig9", "greater",
-          "A-CMOMMT - center-of-gravity on the Fig. 9 setting, paired (a spot check of Fig. 8; no choice of the "
-          "memory or of the rule enters it)",
-          "taking into account the other robots improves the overall performance of the team"),
-    Claim("null_region", "Fig. 3", "fig3", "greater",
-          "null sets at k = 10: memory - incoherent (over memories)",
-          "null rewards lead to null rewards in similar situations"),
-    Claim("negative_region", "Fig. 3", "fig3", "less",
-          "negative sets at k = 10: memory - incoherent (over memories)",
-          "negative rewards tend to be associated with similar situations"),
-    Claim("positives_incoherent", "Fig. 3", "fig3", "equal",
-          "positive sets at k = positive_set_size: memory - incoherent (over memories)",
-          "the measured values ... are identical to the incoherent memory ones for the positive rewards"),
-    Claim("gain_with_k", "Fig. 4", "fig3", "greater",
-          "null gain (memory - incoherent) at k = 10 minus at k = 2 (over memories)",
-          "gain is directly proportional ... to the size of the set of similar situations"),
-    Claim("null_gain_with_size", "Fig. 4", "fig4", "greater",
-          "slope of the null gain at k = set_size per tenfold memory size (independent explorations)",
-          "gain is directly proportional to the size of the memory"),
-    Claim("negative_gain_with_size", "Fig. 4", "fig4", "less",
-          "slope of the negative gain (memory - incoherent, < 0) at k = set_size per tenfold memory size",
-          "gain is directly proportional to the size of the memory ... (c) Negative rewards are less numerous"),
-    Claim("p_positive", "Sec. 4", "fig3", "equal", "p+ of a 10,000-entry memory - the paper's 0.210",
-          "r+(1) = 0.210"),
-    Claim("p_null", "Sec. 4", "fig3", "equal", "p0 of a 10,000-entry memory - the paper's 0.578",
-          "r0(1) = 0.578"),
-    Claim("p_negative", "Sec. 4", "fig3", "equal", "p- of a 10,000-entry memory - the paper's 0.212",
-          "r-(1) = 0.212"),
-    Claim("cooperative_vs_collective", "Fig. 11", "fig11", "greater",
-          "cooperative (32-d, pessimistic) - collective (16-d) lazy Q, mean over the grid, paired worlds",
-          "the results show that this algorithm accounts for increased performance of the group of robots vs. "
-          "a non-cooperative group"),
+    Claim(
+        "lazy_vs_random",
+        "Fig. 9",
+        "fig9",
+        "greater",
+        "lazy Q (largest memory) - random, paired worlds",
+        "there is an important performance gain associated with the lazy Q-learning over a purely random "
+        "selection policy",
+    ),
+    Claim(
+        "lazy_vs_center_of_gravity",
+        "Fig. 9",
+        "fig9",
+        "greater",
+        "lazy Q (largest memory) - center-of-gravity, paired worlds",
+        "lazy Q-learning performs better than the user-defined non-cooperative policy",
+    ),
+    Claim(
+        "acmommt_vs_lazy",
+        "Fig. 9",
+        "fig9",
+        "greater",
+        "A-CMOMMT - lazy Q (largest memory), paired worlds",
+        "the lazy Q-learned behavior performance cannot reach the level of the A-CMOMMT performance",
+    ),
+    Claim(
+        "memory_size_mean",
+        "Fig. 9",
+        "fig9",
+        "greater",
+        "lazy Q: largest - smallest memory (prefixes of one exploration per run), paired",
+        "As to decide what memory size fits better for a given application, we are only able to point out "
+        "that the larger the better",
+    ),
+    Claim(
+        "memory_size_spread",
+        "Fig. 9",
+        "fig9",
+        "less",
+        "std of lazy Q over runs: largest - smallest memory (paired bootstrap)",
+        "a larger size of the lazy memory implies a smaller standard deviation",
+    ),
+    Claim(
+        "awareness",
+        "Fig. 8",
+        "fig9",
+        "greater",
+        "A-CMOMMT - center-of-gravity on the Fig. 9 setting, paired (a spot check of Fig. 8; no choice of the "
+        "memory or of the rule enters it)",
+        "taking into account the other robots improves the overall performance of the team",
+    ),
+    Claim(
+        "null_region",
+        "Fig. 3",
+        "fig3",
+        "greater",
+        "null sets at k = 10: memory - incoherent (over memories)",
+        "null rewards lead to null rewards in similar situations",
+    ),
+    Claim(
+        "negative_region",
+        "Fig. 3",
+        "fig3",
+        "less",
+        "negative sets at k = 10: memory - incoherent (over memories)",
+        "negative rewards tend to be associated with similar situations",
+    ),
+    Claim(
+        "positives_incoherent",
+        "Fig. 3",
+        "fig3",
+        "equal",
+        "positive sets at k = positive_set_size: memory - incoherent (over memories)",
+        "the measured values ... are identical to the incoherent memory ones for the positive rewards",
+    ),
+    Claim(
+        "gain_with_k",
+        "Fig. 4",
+        "fig3",
+        "greater",
+        "null gain (memory - incoherent) at k = 10 minus at k = 2 (over memories)",
+        "gain is directly proportional ... to the size of the set of similar situations",
+    ),
+    Claim(
+        "null_gain_with_size",
+        "Fig. 4",
+        "fig4",
+        "greater",
+        "slope of the null gain at k = set_size per tenfold memory size (independent explorations)",
+        "gain is directly proportional to the size of the memory",
+    ),
+    Claim(
+        "negative_gain_with_size",
+        "Fig. 4",
+        "fig4",
+        "less",
+        "slope of the negative gain (memory - incoherent, < 0) at k = set_size per tenfold memory size",
+        "gain is directly proportional to the size of the memory ... (c) Negative rewards are less numerous",
+    ),
+    Claim("p_positive", "Sec. 4", "fig3", "equal", "p+ of a 10,000-entry memory - the paper's 0.210", "r+(1) = 0.210"),
+    Claim("p_null", "Sec. 4", "fig3", "equal", "p0 of a 10,000-entry memory - the paper's 0.578", "r0(1) = 0.578"),
+    Claim("p_negative", "Sec. 4", "fig3", "equal", "p- of a 10,000-entry memory - the paper's 0.212", "r-(1) = 0.212"),
+    Claim(
+        "cooperative_vs_collective",
+        "Fig. 11",
+        "fig11",
+        "greater",
+        "cooperative (32-d, pessimistic) - collective (16-d) lazy Q, mean over the grid, paired worlds",
+        "the results show that this algorithm accounts for increased performance of the group of robots vs. "
+        "a non-cooperative group",
+    ),
 )
 CLAIMS_BY_NAME = {claim.name: claim for claim in CLAIMS}
 #: Claims that no choice of the memory or of the rule enters: measured in the ``base`` job and in
@@ -128,10 +208,18 @@ READING_INDEPENDENT = frozenset({"awareness"})
 def measurement(claim: str, reading: str, value: float, low: float, high: float, n: int, **detail: Any) -> dict:
     """One row of ``claims.csv``: the claim's value, interval and verdict under one reading."""
     spec = CLAIMS_BY_NAME[claim]
-    return {"claim": claim, "figure": spec.figure, "reading": reading, "value": float(value), "low": float(low),
-            "high": float(high), "n": int(n), "direction": spec.direction,
-            "verdict": verdict(float(low), float(high), spec.direction),
-            "detail": "; ".join(f"{k}={_short(v)}" for k, v in detail.items())}
+    return {
+        "claim": claim,
+        "figure": spec.figure,
+        "reading": reading,
+        "value": float(value),
+        "low": float(low),
+        "high": float(high),
+        "n": int(n),
+        "direction": spec.direction,
+        "verdict": verdict(float(low), float(high), spec.direction),
+        "detail": "; ".join(f"{k}={_short(v)}" for k, v in detail.items()),
+    }
 
 
 def _short(value: Any) -> str:

@@ -37,8 +37,10 @@ def load_jobs(sweep_dir: Path) -> list[dict]:
         if not (job_dir / "reading.json").exists():
             continue
         info = json.loads((job_dir / "reading.json").read_text())
-        claims = [{**row, **{k: _number(row[k]) for k in ("value", "low", "high")}, "n": int(_number(row["n"]))}
-                  for row in read_csv(claims_path)]
+        claims = [
+            {**row, **{k: _number(row[k]) for k in ("value", "low", "high")}, "n": int(_number(row["n"]))}
+            for row in read_csv(claims_path)
+        ]
         jobs.append({**info, "dir": str(job_dir), "claims": claims})
     labels: dict[str, int] = {}
     for job in jobs:  # two jobs of one reading (e.g. a choice swept directly): name them by their changes
@@ -67,10 +69,22 @@ def table(jobs: Sequence[dict]) -> list[dict]:
         changed = ", ".join(f"{k}={v}" for k, v in sorted(job["changed"].items())) or "(defaults)"
         for row in job["claims"]:
             spec = CLAIMS_BY_NAME[row["claim"]]
-            rows.append({"claim": row["claim"], "figure": spec.figure, "reading": job["label"], "changed": changed,
-                         "value": row["value"], "low": row["low"], "high": row["high"], "n": row["n"],
-                         "direction": spec.direction, "reproduces": verdict(row["low"], row["high"], spec.direction),
-                         "detail": row.get("detail", ""), "quantity": spec.quantity})
+            rows.append(
+                {
+                    "claim": row["claim"],
+                    "figure": spec.figure,
+                    "reading": job["label"],
+                    "changed": changed,
+                    "value": row["value"],
+                    "low": row["low"],
+                    "high": row["high"],
+                    "n": row["n"],
+                    "direction": spec.direction,
+                    "reproduces": verdict(row["low"], row["high"], spec.direction),
+                    "detail": row.get("detail", ""),
+                    "quantity": spec.quantity,
+                }
+            )
     return rows
 
 
@@ -90,35 +104,55 @@ def summary_markdown(jobs: Sequence[dict], rows: Sequence[dict]) -> str:
     by_label = {job["label"]: job for job in jobs}
     by_key = {(row["claim"], row["reading"]): row for row in rows}
     claims = [c for c in CLAIMS if any(row["claim"] == c.name for row in rows)]
-    lines = ["# Reproduction map of the paper's open choices", "",
-             f"{len(jobs)} readings x {len(claims)} claims. A value is the quantity named in the claim's row; "
-             "[low, high] its 95% interval. Verdict: a claim that a quantity is > 0 (or < 0) reproduces "
-             "(**yes**) when the whole interval is on that side of 0, is contradicted (**no**) when it is on "
-             "the other side, and is **unresolved** when the interval holds 0; a claim of no difference "
-             "(= 0) reproduces when the interval holds 0. \"= base\": the reading changes no choice that the "
-             "claim's measurement uses.", "",
-             "## Readings", "", "| reading | changes |", "|---|---|"]
-    lines += [f"| {job['label']} | {', '.join(f'{k}={v}' for k, v in sorted(job['changed'].items())) or '(defaults)'} |"
-              for job in jobs]
-    lines += ["", "## Verdicts", "", "| claim | " + " | ".join(labels) + " |",
-              "|---|" + "---|" * len(labels)]
+    lines = [
+        "# Reproduction map of the paper's open choices",
+        "",
+        f"{len(jobs)} readings x {len(claims)} claims. A value is the quantity named in the claim's row; "
+        "[low, high] its 95% interval. Verdict: a claim that a quantity is > 0 (or < 0) reproduces "
+        "(**yes**) when the whole interval is on that side of 0, is contradicted (**no**) when it is on "
+        "the other side, and is **unresolved** when the interval holds 0; a claim of no difference "
+        '(= 0) reproduces when the interval holds 0. "= base": the reading changes no choice that the '
+        "claim's measurement uses.",
+        "",
+        "## Readings",
+        "",
+        "| reading | changes |",
+        "|---|---|",
+    ]
+    lines += [
+        f"| {job['label']} | {', '.join(f'{k}={v}' for k, v in sorted(job['changed'].items())) or '(defaults)'} |"
+        for job in jobs
+    ]
+    lines += ["", "## Verdicts", "", "| claim | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
     for claim in claims:
-        lines.append(f"| {claim.name} ({claim.figure}) | " +
-                     " | ".join(cell(by_label, by_key, claim, label) for label in labels) + " |")
+        lines.append(
+            f"| {claim.name} ({claim.figure}) | "
+            + " | ".join(cell(by_label, by_key, claim, label) for label in labels)
+            + " |"
+        )
     lines += ["", "## Which readings reproduce each claim", ""]
     for claim in claims:
         measured = [row for row in rows if row["claim"] == claim.name]
         groups = {v: [row["reading"] for row in measured if row["reproduces"] == v] for v in VERDICTS}
-        lines.append(f"- **{claim.name}** ({claim.figure}: \"{claim.paper}\"): yes under "
-                     f"{', '.join(groups['yes']) or 'no reading'}; no under {', '.join(groups['no']) or 'none'}; "
-                     f"unresolved under {', '.join(groups['unresolved']) or 'none'}.")
-    lines += ["", "## Values", "", "| claim | quantity | reading | value | 95% interval | n | reproduces? | detail |",
-              "|---|---|---|---|---|---|---|---|"]
+        lines.append(
+            f'- **{claim.name}** ({claim.figure}: "{claim.paper}"): yes under '
+            f"{', '.join(groups['yes']) or 'no reading'}; no under {', '.join(groups['no']) or 'none'}; "
+            f"unresolved under {', '.join(groups['unresolved']) or 'none'}."
+        )
+    lines += [
+        "",
+        "## Values",
+        "",
+        "| claim | quantity | reading | value | 95% interval | n | reproduces? | detail |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for claim in claims:
         for row in (r for r in rows if r["claim"] == claim.name):
-            lines.append(f"| {claim.name} | {claim.quantity} | {row['reading']} | {row['value']:+.4f} | "
-                         f"[{row['low']:+.4f}, {row['high']:+.4f}] | {row['n']} | {row['reproduces']} | "
-                         f"{row['detail']} |")
+            lines.append(
+                f"| {claim.name} | {claim.quantity} | {row['reading']} | {row['value']:+.4f} | "
+                f"[{row['low']:+.4f}, {row['high']:+.4f}] | {row['n']} | {row['reproduces']} | "
+                f"{row['detail']} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -169,8 +203,11 @@ def map_figure(jobs: Sequence[dict], rows: Sequence[dict]):
             ax.text(j, i, text[code], ha="center", va="center", fontsize=7)
     ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=7)
     ax.set_yticks(range(len(claims)), [f"{c.name} ({c.figure})" for c in claims], fontsize=7)
-    ax.set_title("Does the claim reproduce under this reading?\nyes / no / ? unresolved (the interval holds 0) / "
-                 "= as base (the reading changes nothing it uses)", fontsize=8)
+    ax.set_title(
+        "Does the claim reproduce under this reading?\nyes / no / ? unresolved (the interval holds 0) / "
+        "= as base (the reading changes nothing it uses)",
+        fontsize=8,
+    )
     fig.tight_layout()
     return fig
 

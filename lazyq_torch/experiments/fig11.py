@@ -18,27 +18,46 @@ def run(ctx: Context) -> dict:
         "cooperative": get_memory(ctx, exp.memories.cooperative, seed=seed + 1, tag="memory_cooperative"),
         "collective": get_memory(ctx, exp.memories.collective, seed=seed + 2, tag="memory_collective"),
     }
-    makers = {name: functools.partial(lazy_policy, ctx, exp.policies[name], memory=memories[name])
-              for name in ("cooperative", "collective")}
+    makers = {
+        name: functools.partial(lazy_policy, ctx, exp.policies[name], memory=memories[name])
+        for name in ("cooperative", "collective")
+    }
     rows = sweep_grid(ctx, makers, robots, radii, int(exp.n_runs), int(exp.n_steps), desc="fig11")
     summary = summarize(rows, by=["policy", "n_robots", "arena_radius"], value="performance")
     write_csv(ctx.out_dir / "results.csv", rows)
     write_csv(ctx.out_dir / "summary.csv", summary)
     coop, coll = grid_of(summary, "cooperative", robots, radii), grid_of(summary, "collective", robots, radii)
     gain = coop - coll
-    grids = [("cooperative (32-d, pessimistic)", coop), ("collective (16-d)", coll),
-             ("Fig. 11: cooperative - collective", gain)]
-    save_figure(heatmap_figure(grids, radii, robots, diverging=(False, False, True)), ctx.out_dir / "fig11.png",
-                ctx, "summary/fig11")
+    grids = [
+        ("cooperative (32-d, pessimistic)", coop),
+        ("collective (16-d)", coll),
+        ("Fig. 11: cooperative - collective", gain),
+    ]
+    save_figure(
+        heatmap_figure(grids, radii, robots, diverging=(False, False, True)),
+        ctx.out_dir / "fig11.png",
+        ctx,
+        "summary/fig11",
+    )
     save_figure(surface_figure(grids, robots, radii), ctx.out_dir / "fig11_surfaces.png")
     share = float((gain > 0).float().mean())
-    ctx.metrics.update({"performance/cooperative": float(coop.mean()), "performance/collective": float(coll.mean()),
-                        "gain/mean": float(gain.mean()), "gain/max": float(gain.max()),
-                        "gain/share_positive": share})
-    ctx.log(format_table([
-        {"learner": "cooperative", "mean over grid": float(coop.mean()), "max": float(coop.max())},
-        {"learner": "collective", "mean over grid": float(coll.mean()), "max": float(coll.max())},
-        {"learner": "gain", "mean over grid": float(gain.mean()), "max": float(gain.max())},
-    ]))
+    ctx.metrics.update(
+        {
+            "performance/cooperative": float(coop.mean()),
+            "performance/collective": float(coll.mean()),
+            "gain/mean": float(gain.mean()),
+            "gain/max": float(gain.max()),
+            "gain/share_positive": share,
+        }
+    )
+    ctx.log(
+        format_table(
+            [
+                {"learner": "cooperative", "mean over grid": float(coop.mean()), "max": float(coop.max())},
+                {"learner": "collective", "mean over grid": float(coll.mean()), "max": float(coll.max())},
+                {"learner": "gain", "mean over grid": float(gain.mean()), "max": float(gain.max())},
+            ]
+        )
+    )
     ctx.log(f"cooperative beats collective on {share:.0%} of the grid")
     return {"summary": summary}

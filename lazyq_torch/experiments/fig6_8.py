@@ -71,8 +71,9 @@ def sweep_workers(n_tasks: int, work: int | None = None) -> int:
     return max(1, min(cpus, n_tasks))
 
 
-def sweep_grid(ctx: Context, policies: dict, robots: list[int], radii: list[float], n_runs: int,
-               n_steps: int, desc: str = "sweep") -> list[dict]:
+def sweep_grid(
+    ctx: Context, policies: dict, robots: list[int], radii: list[float], n_runs: int, n_steps: int, desc: str = "sweep"
+) -> list[dict]:
     """Performance of each policy on every (team size, radius, run) cell: tidy rows.
 
     Environment ``e = radius_index * n_runs + run`` of team size index ``i`` draws the random
@@ -101,8 +102,15 @@ def sweep_grid(ctx: Context, policies: dict, robots: list[int], radii: list[floa
     for task in tasks:
         _, n_robots, name = task
         for e, value in enumerate(results[task]):
-            rows.append({"policy": name, "n_robots": n_robots, "arena_radius": float(radii[e // n_runs]),
-                         "run": e % n_runs, "performance": value})
+            rows.append(
+                {
+                    "policy": name,
+                    "n_robots": n_robots,
+                    "arena_radius": float(radii[e // n_runs]),
+                    "run": e % n_runs,
+                    "performance": value,
+                }
+            )
     return rows
 
 
@@ -115,8 +123,9 @@ def grid_of(summary: list[dict], policy: str, robots: list[int], radii: list[flo
 def surface_figure(grids, robots, radii):
     plt = _pyplot()
     fig = plt.figure(figsize=(5.2 * len(grids), 4.6))
-    x, y = torch.meshgrid(torch.tensor(radii, dtype=torch.float32), torch.tensor(robots, dtype=torch.float32),
-                          indexing="xy")
+    x, y = torch.meshgrid(
+        torch.tensor(radii, dtype=torch.float32), torch.tensor(robots, dtype=torch.float32), indexing="xy"
+    )
     for i, (title, grid) in enumerate(grids):
         ax = fig.add_subplot(1, len(grids), i + 1, projection="3d")
         ax.plot_surface(x.numpy(), y.numpy(), grid.numpy(), cmap="viridis", edgecolor="none")
@@ -139,17 +148,27 @@ def run(ctx: Context) -> dict:
 
     cog, acm = grid_of(summary, "center_of_gravity", robots, radii), grid_of(summary, "acmommt", robots, radii)
     gain = acm - cog
-    grids = [("Fig. 6: center of gravity", cog), ("Fig. 7: A-CMOMMT", acm), ("Fig. 8: A-CMOMMT - center of gravity", gain)]
-    save_figure(heatmap_figure(grids, radii, robots, diverging=(False, False, True)), ctx.out_dir / "fig6_8.png",
-                ctx, "summary/fig6_8")
+    grids = [
+        ("Fig. 6: center of gravity", cog),
+        ("Fig. 7: A-CMOMMT", acm),
+        ("Fig. 8: A-CMOMMT - center of gravity", gain),
+    ]
+    save_figure(
+        heatmap_figure(grids, radii, robots, diverging=(False, False, True)),
+        ctx.out_dir / "fig6_8.png",
+        ctx,
+        "summary/fig6_8",
+    )
     save_figure(surface_figure(grids, robots, radii), ctx.out_dir / "fig6_8_surfaces.png")
 
-    ctx.metrics.update({
-        "performance/center_of_gravity": float(cog.mean()),
-        "performance/acmommt": float(acm.mean()),
-        "gain/mean": float(gain.mean()),
-        "gain/max": float(gain.max()),
-    })
+    ctx.metrics.update(
+        {
+            "performance/center_of_gravity": float(cog.mean()),
+            "performance/acmommt": float(acm.mean()),
+            "gain/mean": float(gain.mean()),
+            "gain/max": float(gain.max()),
+        }
+    )
     if ctx.writer is not None:
         for i, n_robots in enumerate(robots):
             ctx.writer.add_scalar("fig6_8/center_of_gravity", float(cog[i].mean()), n_robots)
@@ -157,10 +176,14 @@ def run(ctx: Context) -> dict:
             ctx.writer.add_scalar("fig6_8/gain", float(gain[i].mean()), n_robots)
     best = torch.argmax(gain).item()
     r_best, a_best = robots[best // len(radii)], radii[best % len(radii)]
-    ctx.log(format_table([
-        {"policy": "center_of_gravity", "mean over grid": float(cog.mean()), "max": float(cog.max())},
-        {"policy": "acmommt", "mean over grid": float(acm.mean()), "max": float(acm.max())},
-        {"policy": "gain (acmommt - cog)", "mean over grid": float(gain.mean()), "max": float(gain.max())},
-    ]))
+    ctx.log(
+        format_table(
+            [
+                {"policy": "center_of_gravity", "mean over grid": float(cog.mean()), "max": float(cog.max())},
+                {"policy": "acmommt", "mean over grid": float(acm.mean()), "max": float(acm.max())},
+                {"policy": "gain (acmommt - cog)", "mean over grid": float(gain.mean()), "max": float(gain.max())},
+            ]
+        )
+    )
     ctx.log(f"largest gain {float(gain.max()):.3f} at {r_best} robots, radius {a_best:g}")
     return {"summary": summary}

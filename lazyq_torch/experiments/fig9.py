@@ -9,7 +9,13 @@ tested on the same world (initial placement and target paths) as baseline run r:
 from __future__ import annotations
 
 from lazyq_torch.experiments.common import (
-    Context, build_sim, format_table, save_figure, summarize, write_csv, _pyplot,
+    Context,
+    build_sim,
+    format_table,
+    save_figure,
+    summarize,
+    write_csv,
+    _pyplot,
 )
 from lazyq_torch.experiments.lazy import get_memory, lazy_policy
 from lazyq_torch.experiments.policies import make_policy, selected_name
@@ -24,10 +30,13 @@ def run(ctx: Context) -> dict:
     rows = []
     baselines = build_sim(ctx, n_envs=int(exp.n_runs))
     for name, node in exp.policies.items():
-        result = rollout(baselines, make_policy(ctx, node), int(exp.n_steps), seed=seed, progress=ctx.progress,
-                         desc=name)
-        rows.extend({"policy": name, "memory_size": 0, "run": r, "performance": v}
-                    for r, v in enumerate(result.performance.tolist()))
+        result = rollout(
+            baselines, make_policy(ctx, node), int(exp.n_steps), seed=seed, progress=ctx.progress, desc=name
+        )
+        rows.extend(
+            {"policy": name, "memory_size": 0, "run": r, "performance": v}
+            for r, v in enumerate(result.performance.tolist())
+        )
 
     lazy_name = selected_name(ctx)
     bar = tqdm(total=int(exp.n_runs_lazy) * len(sizes), desc=lazy_name, disable=not ctx.progress)
@@ -37,8 +46,14 @@ def run(ctx: Context) -> dict:
         for size in sizes:
             policy = lazy_policy(ctx, ctx.cfg.policy, memory=memory.truncate(size))
             result = rollout(sim, policy, int(exp.n_steps), seed=seed)
-            rows.append({"policy": lazy_name, "memory_size": size, "run": run_index,
-                         "performance": float(result.performance[0])})
+            rows.append(
+                {
+                    "policy": lazy_name,
+                    "memory_size": size,
+                    "run": run_index,
+                    "performance": float(result.performance[0]),
+                }
+            )
             bar.update(1)
     bar.close()
 
@@ -74,9 +89,15 @@ def figure(summary: list[dict], lazy_name: str, n_runs_lazy: int):
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     lazy_rows = sorted((r for r in summary if r["policy"] == lazy_name), key=lambda r: int(r["memory_size"]))
-    ax.errorbar([int(r["memory_size"]) for r in lazy_rows], [float(r["mean"]) for r in lazy_rows],
-                yerr=[float(r["std"]) for r in lazy_rows], marker="o", capsize=3, color="tab:blue",
-                label=f"{lazy_name} ({n_runs_lazy} runs, mean ± std)")
+    ax.errorbar(
+        [int(r["memory_size"]) for r in lazy_rows],
+        [float(r["mean"]) for r in lazy_rows],
+        yerr=[float(r["std"]) for r in lazy_rows],
+        marker="o",
+        capsize=3,
+        color="tab:blue",
+        label=f"{lazy_name} ({n_runs_lazy} runs, mean ± std)",
+    )
     spare = iter(["tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
     for row in summary:
         if int(row["memory_size"]) == 0:

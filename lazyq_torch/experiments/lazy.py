@@ -36,8 +36,14 @@ def explore_memory(ctx: Context, node: DictConfig, seed: int, n_entries: Optiona
     return memory if n_entries is None else memory.truncate(int(n_entries))
 
 
-def get_memory(ctx: Context, node: Optional[DictConfig] = None, *, seed: Optional[int] = None, tag: str = "memory",
-               n_entries: Optional[int] = None) -> LazyMemory:
+def get_memory(
+    ctx: Context,
+    node: Optional[DictConfig] = None,
+    *,
+    seed: Optional[int] = None,
+    tag: str = "memory",
+    n_entries: Optional[int] = None,
+) -> LazyMemory:
     """The memory of a job: loaded from ``node.path`` when set, else explored (and saved)."""
     node = ctx.cfg.memory if node is None else node
     seed = int(ctx.cfg.seed) if seed is None else int(seed)
@@ -57,8 +63,16 @@ def record_memory(ctx: Context, tag: str, memory: LazyMemory) -> None:
     """Append the memory's p+/p0/p- (docs/design.md §3.3) to <job dir>/memories.csv."""
     fractions = memory.utility_fractions()
     rows = getattr(ctx, "_memory_rows", [])
-    rows.append({"memory": tag, "entries": len(memory), "dim": memory.dim, "p_positive": fractions["positive"],
-                 "p_null": fractions["null"], "p_negative": fractions["negative"]})
+    rows.append(
+        {
+            "memory": tag,
+            "entries": len(memory),
+            "dim": memory.dim,
+            "p_positive": fractions["positive"],
+            "p_null": fractions["null"],
+            "p_negative": fractions["negative"],
+        }
+    )
     ctx._memory_rows = rows  # type: ignore[attr-defined]
     write_csv(ctx.out_dir / "memories.csv", rows)
 

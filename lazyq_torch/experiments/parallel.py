@@ -46,8 +46,9 @@ def _call(task: Any) -> tuple[Any, Any]:
     return task, function(shared, task)
 
 
-def map_unordered(function: Callable[[Any, Task], Any], shared: Any, tasks: Iterable[Task],
-                  workers: int) -> Iterator[tuple[Task, Any]]:
+def map_unordered(
+    function: Callable[[Any, Task], Any], shared: Any, tasks: Iterable[Task], workers: int
+) -> Iterator[tuple[Task, Any]]:
     """Yield ``(task, function(shared, task))`` for every task, in completion order.
 
     With ``workers <= 1`` every task runs here, in order. Otherwise ``function`` (a module-level
@@ -62,8 +63,11 @@ def map_unordered(function: Callable[[Any, Task], Any], shared: Any, tasks: Iter
     from lazyq_torch import native
 
     context = multiprocessing.get_context(start_method())
-    with context.Pool(min(workers, len(tasks)), initializer=_initialize,
-                      initargs=(function, shared, torch.get_num_threads(), native.enabled())) as pool:
+    with context.Pool(
+        min(workers, len(tasks)),
+        initializer=_initialize,
+        initargs=(function, shared, torch.get_num_threads(), native.enabled()),
+    ) as pool:
         yield from pool.imap_unordered(_call, tasks)
         pool.close()  # every result is in: let the workers exit on their own
         pool.join()

@@ -123,7 +123,9 @@ class CompiledStages:
     path = "compiled"
 
     @staticmethod
-    def supports(rule: LazyRule, device: torch.device, situation_matcher: Matcher, key_matcher: Matcher) -> Optional[str]:
+    def supports(
+        rule: LazyRule, device: torch.device, situation_matcher: Matcher, key_matcher: Matcher
+    ) -> Optional[str]:
         """None when this backend computes ``rule`` exactly on ``device``, else why not."""
         if device.type != "cpu":
             return f"the compiled kernels run on CPU, the queries are on {device}"
@@ -180,8 +182,9 @@ class CompiledStages:
             return kernels.l1_topk(rows, packed, n_keys, w, n_threads=threads)
 
         matcher = self.situation_matcher
-        return search_with_ties(raw_search, queries, int(width), n_keys, tie_break=matcher.tie_break,
-                                generator=matcher.generator)[1]
+        return search_with_ties(
+            raw_search, queries, int(width), n_keys, tie_break=matcher.tie_break, generator=matcher.generator
+        )[1]
 
     def _rules(self) -> list[tuple[str, tuple[int, int]]]:
         """Each matcher's tie rule and the seeds of this call (one draw from its generator; with
@@ -198,9 +201,17 @@ class CompiledStages:
         # The kernel splits a large call over the threads itself; the small torch ops around it
         # run faster on one (two threads stall when another process holds a core).
         with torch_threads(1 if torch.get_num_threads() > 1 else None):
-            return self.kernel.search(situations, self.rule.width, self.rule.set_size, candidate_rule=rules[0],
-                                      key_rule=rules[1], aggregation=aggregation, order=self.rule.order,
-                                      n_threads=threads, grid=self.weighted_grid)
+            return self.kernel.search(
+                situations,
+                self.rule.width,
+                self.rule.set_size,
+                candidate_rule=rules[0],
+                key_rule=rules[1],
+                aggregation=aggregation,
+                order=self.rule.order,
+                n_threads=threads,
+                grid=self.weighted_grid,
+            )
 
     def sets(self, situations: Tensor) -> Sets:
         candidates, similar, _, _ = self._search(situations, None)
@@ -221,8 +232,12 @@ class CompiledStages:
         known = self._one_call.get(key)
         if known is None:
             actions = self.memory.actions
-            known = (self.aggregation is not None and actions.dtype == torch.float32 and actions.is_contiguous()
-                     and self.kernel.parts(n_queries, self.rule.width, key[1]) == 1)
+            known = (
+                self.aggregation is not None
+                and actions.dtype == torch.float32
+                and actions.is_contiguous()
+                and self.kernel.parts(n_queries, self.rule.width, key[1]) == 1
+            )
             self._one_call[key] = known
         return known
 
@@ -234,11 +249,17 @@ class CompiledStages:
         states = [generator.get_state() for generator in generators]  # a refused call draws nothing
         rules = self._rules()
         try:
-            return self.kernel.choose(situations if situations.is_contiguous() else situations.contiguous(),
-                                      self.rule.width, self.rule.set_size, candidate_rule=rules[0], key_rule=rules[1],
-                                      aggregation=self.aggregation, order=self.rule.order,
-                                      action_table=self.memory.actions if self.grid is None else self.grid,
-                                      grid=self.weighted_grid)
+            return self.kernel.choose(
+                situations if situations.is_contiguous() else situations.contiguous(),
+                self.rule.width,
+                self.rule.set_size,
+                candidate_rule=rules[0],
+                key_rule=rules[1],
+                aggregation=self.aggregation,
+                order=self.rule.order,
+                action_table=self.memory.actions if self.grid is None else self.grid,
+                grid=self.weighted_grid,
+            )
         except ValueError as error:
             failure = error
         for generator, state in zip(generators, states):
@@ -247,5 +268,11 @@ class CompiledStages:
         raise failure
 
 
-__all__ = ["NEIGHBOUR_BOUND_MAX_ENTRIES", "CompiledStages", "TorchStages", "builtin_aggregation", "delegates",
-           "require_finite"]
+__all__ = [
+    "NEIGHBOUR_BOUND_MAX_ENTRIES",
+    "CompiledStages",
+    "TorchStages",
+    "builtin_aggregation",
+    "delegates",
+    "require_finite",
+]

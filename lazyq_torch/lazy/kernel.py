@@ -41,14 +41,47 @@ _PTR = ctypes.c_void_p
 
 def _declare(lib: ctypes.CDLL) -> None:
     kernels.declare(lib)  # knn.c is linked in: lq_block_columns, lq_unique_rows, ...
-    lib.lq_lazy_sets.argtypes = [_PTR, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32,
-                                 ctypes.c_uint32, _I64, ctypes.c_uint32, ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _I64,
-                                 _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _I64]
+    lib.lq_lazy_sets.argtypes = [
+        _PTR,
+        _I64,
+        _I64,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _I64,
+        _I64,
+        _I64,
+        _I64,
+        ctypes.c_uint32,
+        ctypes.c_uint32,
+        _I64,
+        ctypes.c_uint32,
+        ctypes.c_uint32,
+        _I64,
+        _PTR,
+        _PTR,
+        _PTR,
+        _I64,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _I64,
+        _I64,
+    ]
     lib.lq_lazy_sets.restype = _I64
 
 
-_LIBRARY = native.Library("lazyq_decision", [CSRC / "decision.c", kernels.CSRC / "knn.c"], declare=_declare,
-                          include_dirs=[kernels.CSRC], fallback="the compiled lazy-Q decision is unavailable")
+_LIBRARY = native.Library(
+    "lazyq_decision",
+    [CSRC / "decision.c", kernels.CSRC / "knn.c"],
+    declare=_declare,
+    include_dirs=[kernels.CSRC],
+    fallback="the compiled lazy-Q decision is unavailable",
+)
 
 
 def library() -> Optional[ctypes.CDLL]:
@@ -81,8 +114,13 @@ class LazyKernel:
             give exact results; near ones make the scans cheap. ``-1`` anywhere in a row: no bound for it.
     """
 
-    def __init__(self, situations: Tensor, weighted_actions: Tensor, utilities: Tensor | None = None,
-                 neighbours: Tensor | None = None) -> None:
+    def __init__(
+        self,
+        situations: Tensor,
+        weighted_actions: Tensor,
+        utilities: Tensor | None = None,
+        neighbours: Tensor | None = None,
+    ) -> None:
         situations = situations.detach().to("cpu", torch.float32).contiguous()
         self.n_keys, self.dim = situations.shape
         self.packed = pack(situations)
@@ -91,8 +129,12 @@ class LazyKernel:
         lib = library()
         if lib is not None and self.dim <= 64:
             self.block_columns = torch.empty(self.packed.shape[0], dtype=torch.int64)
-            native.check(lib.lq_block_columns(self.packed.data_ptr(), self.dim, self.packed.shape[0],
-                                              self.block_columns.data_ptr()), "lq_block_columns")
+            native.check(
+                lib.lq_block_columns(
+                    self.packed.data_ptr(), self.dim, self.packed.shape[0], self.block_columns.data_ptr()
+                ),
+                "lq_block_columns",
+            )
         self.actions = weighted_actions.detach().to("cpu", torch.float32).contiguous()
         if tuple(self.actions.shape) != (self.n_keys, 2):
             raise ValueError(f"weighted_actions must have shape (N, 2) = {(self.n_keys, 2)}")
@@ -102,7 +144,9 @@ class LazyKernel:
         if neighbours is not None:
             neighbours = neighbours.detach().to("cpu", torch.int64).contiguous()
             if neighbours.ndim != 2 or neighbours.shape[0] != self.n_keys:
-                raise ValueError(f"neighbours must have shape (N, k) with N = {self.n_keys}, got {tuple(neighbours.shape)}")
+                raise ValueError(
+                    f"neighbours must have shape (N, k) with N = {self.n_keys}, got {tuple(neighbours.shape)}"
+                )
             if self.n_keys and not bool(((neighbours >= -1) & (neighbours < self.n_keys)).all()):
                 raise ValueError("neighbours must hold entry indices in [0, N) or -1")
             self.neighbours = neighbours
@@ -110,8 +154,10 @@ class LazyKernel:
 
     def _frozen(self) -> None:
         # The addresses of the frozen tensors, for the per-step calls (the tensors live as long as self).
-        self._pointers = tuple(None if t is None else t.data_ptr() for t in (
-            self.packed, self.actions, self.columns, self.neighbours, self.utilities, self.block_columns))
+        self._pointers = tuple(
+            None if t is None else t.data_ptr()
+            for t in (self.packed, self.actions, self.columns, self.neighbours, self.utilities, self.block_columns)
+        )
         self._checked_table: tuple[Tensor, int] | None = None  # the last action table checked, for its width
 
     def _checked_utilities(self, utilities: Tensor) -> Tensor:
@@ -130,10 +176,19 @@ class LazyKernel:
         other._frozen()
         return other
 
-    def search(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
-               key_rule: tuple[str, tuple[int, int]], aggregation: str | None = None, order: str = "nearest",
-               n_threads: int | None = None,
-               grid: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+    def search(
+        self,
+        queries: Tensor,
+        n_candidates: int,
+        set_size: int,
+        *,
+        candidate_rule: tuple[str, tuple[int, int]],
+        key_rule: tuple[str, tuple[int, int]],
+        aggregation: str | None = None,
+        order: str = "nearest",
+        n_threads: int | None = None,
+        grid: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """Both searches of a lazy-Q decision in one call, ties broken as the matchers break them.
 
         Candidates: the K nearest entries of each situation; similar sets: for each (robot,
@@ -182,19 +237,46 @@ class LazyKernel:
         block_columns = None if self.block_columns is None else self.block_columns.data_ptr()
 
         def task(start: int, stop: int) -> None:
-            _check_lazy(lib.lq_lazy_sets(
-                native.pointer(queries[start:stop]), stop - start, self.dim, native.pointer(self.packed),
-                native.pointer(table), native.pointer(self.columns), neighbours, n_keys, K, k,
-                int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, start,
-                native.pointer(candidates[start:]), native.pointer(similar[start:]), utilities, code,
-                native.pointer(bounds[start:]) if code else None, native.pointer(best[start:]) if code else None,
-                None, None, block_columns, None, n_actions, int(n_actions >= 0)))
+            _check_lazy(
+                lib.lq_lazy_sets(
+                    native.pointer(queries[start:stop]),
+                    stop - start,
+                    self.dim,
+                    native.pointer(self.packed),
+                    native.pointer(table),
+                    native.pointer(self.columns),
+                    neighbours,
+                    n_keys,
+                    K,
+                    k,
+                    int(c_rule == "random"),
+                    ca,
+                    cb,
+                    int(s_rule == "random"),
+                    sa,
+                    sb,
+                    start,
+                    native.pointer(candidates[start:]),
+                    native.pointer(similar[start:]),
+                    utilities,
+                    code,
+                    native.pointer(bounds[start:]) if code else None,
+                    native.pointer(best[start:]) if code else None,
+                    None,
+                    None,
+                    block_columns,
+                    None,
+                    n_actions,
+                    int(n_actions >= 0),
+                )
+            )
 
         native.run_parallel(task, n_queries, self.parts(n_queries, K, n_threads))
         return candidates, similar, bounds, best
 
-    def _check_call(self, n_candidates: int, set_size: int, aggregation: str | None,
-                    order: str = "nearest") -> tuple[int, int, int]:
+    def _check_call(
+        self, n_candidates: int, set_size: int, aggregation: str | None, order: str = "nearest"
+    ) -> tuple[int, int, int]:
         """K, k and the aggregation's code (0: none; + 8 for the ``"mean"`` order) of a call, or
         ``ValueError``."""
         K, k = int(n_candidates), int(set_size)
@@ -233,9 +315,19 @@ class LazyKernel:
         work = self.n_keys * n_queries * (self.dim + 4 * int(n_candidates))
         return _parts(work, max(int(n_queries), 1), n_threads)
 
-    def choose(self, queries: Tensor, n_candidates: int, set_size: int, *, candidate_rule: tuple[str, tuple[int, int]],
-               key_rule: tuple[str, tuple[int, int]], aggregation: str, action_table: Tensor,
-               order: str = "nearest", grid: Tensor | None = None) -> Tensor:
+    def choose(
+        self,
+        queries: Tensor,
+        n_candidates: int,
+        set_size: int,
+        *,
+        candidate_rule: tuple[str, tuple[int, int]],
+        key_rule: tuple[str, tuple[int, int]],
+        aggregation: str,
+        action_table: Tensor,
+        order: str = "nearest",
+        grid: Tensor | None = None,
+    ) -> Tensor:
         """Only the decision of :meth:`search` with an aggregation: ``action_table[candidates[b,
         best[b]].clamp(min=0)]`` (B, 2), gathered in the call, in one thread, nothing else returned
         (the per-step path of ``LazyQPolicy.act``). With ``"min"``, a robot's candidates are
@@ -256,14 +348,23 @@ class LazyKernel:
         if aggregation is None:
             raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got None")
         K, k, code = self._check_call(n_candidates, set_size, aggregation, order)
-        if not (queries.dtype == torch.float32 and queries.device.type == "cpu" and queries.is_contiguous()
-                and queries.ndim == 2 and queries.shape[1] == self.dim):
+        if not (
+            queries.dtype == torch.float32
+            and queries.device.type == "cpu"
+            and queries.is_contiguous()
+            and queries.ndim == 2
+            and queries.shape[1] == self.dim
+        ):
             raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")
         table, n_actions = self._grid(grid, K)
         width = self.n_keys if n_actions < 0 else n_actions
         if self._checked_table is None or action_table is not self._checked_table[0] or width != self._checked_table[1]:
-            if not (action_table.dtype == torch.float32 and action_table.device.type == "cpu"
-                    and action_table.is_contiguous() and tuple(action_table.shape) == (width, 2)):
+            if not (
+                action_table.dtype == torch.float32
+                and action_table.device.type == "cpu"
+                and action_table.is_contiguous()
+                and tuple(action_table.shape) == (width, 2)
+            ):
                 raise ValueError(f"action_table must be a contiguous float32 tensor of shape ({width}, 2)")
             self._checked_table = (action_table, width)
         chosen = torch.empty((n_queries, 2), dtype=torch.float32)
@@ -273,10 +374,39 @@ class LazyKernel:
         packed, actions, columns, neighbours, utilities, block_columns = self._pointers
         if n_actions >= 0:
             actions, neighbours = table.data_ptr(), None
-        _check_lazy(lib.lq_lazy_sets(
-            queries.data_ptr(), n_queries, self.dim, packed, actions, columns, neighbours, self.n_keys, K, k,
-            int(c_rule == "random"), ca, cb, int(s_rule == "random"), sa, sb, 0, None, None, utilities, code, None,
-            None, action_table.data_ptr(), chosen.data_ptr(), block_columns, None, n_actions, int(n_actions >= 0)))
+        _check_lazy(
+            lib.lq_lazy_sets(
+                queries.data_ptr(),
+                n_queries,
+                self.dim,
+                packed,
+                actions,
+                columns,
+                neighbours,
+                self.n_keys,
+                K,
+                k,
+                int(c_rule == "random"),
+                ca,
+                cb,
+                int(s_rule == "random"),
+                sa,
+                sb,
+                0,
+                None,
+                None,
+                utilities,
+                code,
+                None,
+                None,
+                action_table.data_ptr(),
+                chosen.data_ptr(),
+                block_columns,
+                None,
+                n_actions,
+                int(n_actions >= 0),
+            )
+        )
         return chosen
 
 
@@ -287,14 +417,22 @@ def _check_lazy(status: int) -> None:
 
 
 def lazy_sets(
-    queries: Tensor, situations: Tensor, weighted_actions: Tensor, n_candidates: int, set_size: int, *,
-    candidate_rule: tuple[str, tuple[int, int]], key_rule: tuple[str, tuple[int, int]],
-    neighbours: Tensor | None = None, n_threads: int | None = None,
+    queries: Tensor,
+    situations: Tensor,
+    weighted_actions: Tensor,
+    n_candidates: int,
+    set_size: int,
+    *,
+    candidate_rule: tuple[str, tuple[int, int]],
+    key_rule: tuple[str, tuple[int, int]],
+    neighbours: Tensor | None = None,
+    n_threads: int | None = None,
 ) -> tuple[Tensor, Tensor]:
     """:meth:`LazyKernel.search` of a memory prepared for this one call: (candidates, similar)."""
     kernel = LazyKernel(situations, weighted_actions, neighbours=neighbours)
-    candidates, similar, _, _ = kernel.search(queries, n_candidates, set_size, candidate_rule=candidate_rule,
-                                              key_rule=key_rule, n_threads=n_threads)
+    candidates, similar, _, _ = kernel.search(
+        queries, n_candidates, set_size, candidate_rule=candidate_rule, key_rule=key_rule, n_threads=n_threads
+    )
     return candidates, similar
 
 

@@ -65,7 +65,7 @@ EMBEDDINGS = ("linear", "mlp", "ring")
 OBJECTIVES = ("count", "utility", "transition", "inverse", "bisimulation")
 SCALES = ("input", "learned")
 
-QUANTUM = 2.0 ** -12
+QUANTUM = 2.0**-12
 """The embedding's output grid: components are multiples of 2^-12, so every L1 sum of an
 embedding below 4096 is exact in float32 and the torch and compiled backends, which add in
 different orders, find the same distances (bit-for-bit equal decisions)."""
@@ -96,16 +96,19 @@ def _integer(name: str, value, low: int) -> int:
     return int(value)
 
 
-def _number(name: str, value, low: float, high: float | None = None, low_open: bool = False,
-            high_open: bool = False) -> float:
+def _number(
+    name: str, value, low: float, high: float | None = None, low_open: bool = False, high_open: bool = False
+) -> float:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value == value
     if ok:
         ok = (value > low if low_open else value >= low) and (
-            high is None or (value < high if high_open else value <= high))
+            high is None or (value < high if high_open else value <= high)
+        )
     if not ok:
         left, right = "(" if low_open else "[", ")" if high_open or high is None else "]"
-        raise ValueError(f"{name} must be a number in {left}{low:g}, {'inf' if high is None else f'{high:g}'}{right}, "
-                         f"got {value!r}")
+        raise ValueError(
+            f"{name} must be a number in {left}{low:g}, {'inf' if high is None else f'{high:g}'}{right}, got {value!r}"
+        )
     return float(value)
 
 
@@ -117,8 +120,9 @@ class FittedEmbedding:
         ``loss``: (steps,) the training losses (for inspection).
     """
 
-    def __init__(self, spec: "LearnedEmbedding", mask: Tensor, weights: dict[str, Tensor], scale: float,
-                 loss: Tensor) -> None:
+    def __init__(
+        self, spec: "LearnedEmbedding", mask: Tensor, weights: dict[str, Tensor], scale: float, loss: Tensor
+    ) -> None:
         self.spec = spec
         self.mask = mask.detach().to(torch.float32)
         if spec.embedding == "ring":  # applied as its (D, D) map
@@ -285,9 +289,11 @@ class LearnedEmbedding:
         d = D if self.embedding_dim is None else int(self.embedding_dim)
         n_sectors = int(memory.n_sectors or 16)
         if self.embedding == "ring" and (D % n_sectors or d != D):
-            raise ValueError(f"embedding='ring' needs embedding_dim null and a situation dimension D={D} that is a "
-                             f"multiple of the ring's {n_sectors} sectors")
-        varies = (torch.cat((situations, next_situations)).amax(0) > torch.cat((situations, next_situations)).amin(0))
+            raise ValueError(
+                f"embedding='ring' needs embedding_dim null and a situation dimension D={D} that is a "
+                f"multiple of the ring's {n_sectors} sectors"
+            )
+        varies = torch.cat((situations, next_situations)).amax(0) > torch.cat((situations, next_situations)).amin(0)
         mask = varies.to(torch.float32)
         inputs, next_inputs = situations * mask, next_situations * mask
         weights = self._initial_weights(D, d, device, generator, n_sectors)
@@ -299,8 +305,9 @@ class LearnedEmbedding:
         with torch.enable_grad():
             for step in range(int(self.train_steps)):
                 batch = self._batch(len(memory), generator, device)
-                loss = self._loss(weights, head, inputs, next_inputs, memory.actions, targets, batch,
-                                  float(action_weight), generator)
+                loss = self._loss(
+                    weights, head, inputs, next_inputs, memory.actions, targets, batch, float(action_weight), generator
+                )
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 optimiser.step()
@@ -316,8 +323,9 @@ class LearnedEmbedding:
                 scale = float(raw / learned) if float(learned) > 0 else 1.0
         return FittedEmbedding(self, mask, weights, scale, losses)
 
-    def _initial_weights(self, D: int, d: int, device, generator: torch.Generator,
-                         n_sectors: int = 16) -> dict[str, Tensor]:
+    def _initial_weights(
+        self, D: int, d: int, device, generator: torch.Generator, n_sectors: int = 16
+    ) -> dict[str, Tensor]:
         if self.embedding == "ring":
             kernels = torch.zeros(D // n_sectors, n_sectors)
             kernels[:, 0] = 1.0  # the identity: raw rings
@@ -326,12 +334,14 @@ class LearnedEmbedding:
             if d == D:
                 out = torch.eye(D)
             else:
-                out = torch.randn(D, d, generator=generator) / D ** 0.5
+                out = torch.randn(D, d, generator=generator) / D**0.5
             return {"out": out.to(device).requires_grad_()}
         h = int(self.hidden_dim)
-        return {"hidden": (torch.randn(D, h, generator=generator) / D ** 0.5).to(device).requires_grad_(),
-                "hidden_bias": torch.zeros(h, device=device).requires_grad_(),
-                "out": (torch.randn(h, d, generator=generator) / h ** 0.5).to(device).requires_grad_()}
+        return {
+            "hidden": (torch.randn(D, h, generator=generator) / D**0.5).to(device).requires_grad_(),
+            "hidden_bias": torch.zeros(h, device=device).requires_grad_(),
+            "out": (torch.randn(h, d, generator=generator) / h**0.5).to(device).requires_grad_(),
+        }
 
     def _head(self, d: int, D: int, device, generator: torch.Generator) -> dict[str, Tensor]:
         """The transition objective's decoder ``[phi, a] -> [s', count]`` (one hidden layer)."""
@@ -339,10 +349,12 @@ class LearnedEmbedding:
             return {}
         h = int(self.hidden_dim)
         n_in, n_out = (d + 2, D + 1) if self.objective == "transition" else (2 * d, 2)
-        return {"w1": (torch.randn(n_in, h, generator=generator) / n_in ** 0.5).to(device).requires_grad_(),
-                "b1": torch.zeros(h, device=device).requires_grad_(),
-                "w2": (torch.randn(h, n_out, generator=generator) / h ** 0.5).to(device).requires_grad_(),
-                "b2": torch.zeros(n_out, device=device).requires_grad_()}
+        return {
+            "w1": (torch.randn(n_in, h, generator=generator) / n_in**0.5).to(device).requires_grad_(),
+            "b1": torch.zeros(h, device=device).requires_grad_(),
+            "w2": (torch.randn(h, n_out, generator=generator) / h**0.5).to(device).requires_grad_(),
+            "b2": torch.zeros(n_out, device=device).requires_grad_(),
+        }
 
     def _targets(self, memory: LazyMemory) -> Tensor:
         if self.objective in ("utility", "inverse"):
@@ -385,7 +397,8 @@ class LearnedEmbedding:
         with torch.no_grad():
             phi_next = _forward(self.embedding, weights, next_inputs)
             wanted = (targets[batch] - targets[other]).abs() + self.discount * (
-                phi_next[batch] - phi_next[other]).abs().sum(-1)
+                phi_next[batch] - phi_next[other]
+            ).abs().sum(-1)
         return (((phi[batch] - phi[other]).abs().sum(-1) - wanted) ** 2).mean()
 
 
@@ -395,5 +408,13 @@ def embed_memory(memory: LazyMemory, embedding: FittedEmbedding) -> LazyMemory:
     return memory._replace(situations=embedding(memory.situations), next_situations=embedding(memory.next_situations))
 
 
-__all__ = ["EMBEDDINGS", "OBJECTIVES", "QUANTUM", "SCALES", "FittedEmbedding", "LearnedEmbedding", "embed_memory",
-           "memory_digest"]
+__all__ = [
+    "EMBEDDINGS",
+    "OBJECTIVES",
+    "QUANTUM",
+    "SCALES",
+    "FittedEmbedding",
+    "LearnedEmbedding",
+    "embed_memory",
+    "memory_digest",
+]

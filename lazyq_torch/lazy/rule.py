@@ -101,9 +101,11 @@ class LazyRule:
         if not isinstance(self.aggregator, Aggregator):
             object.__setattr__(self, "aggregator", Aggregator(self.aggregator))
         if self.aggregator.needs_distances:
-            raise ValueError(f"aggregator {self.aggregator.name!r} weighs by distance, which the lazy rule does not "
-                             f"give its similar sets (they are compared by value): use min, mean, max or a "
-                             f"callable of (values, valid)")
+            raise ValueError(
+                f"aggregator {self.aggregator.name!r} weighs by distance, which the lazy rule does not "
+                f"give its similar sets (they are compared by value): use min, mean, max or a "
+                f"callable of (values, valid)"
+            )
         if self.candidates not in CANDIDATES:
             raise ValueError(f"candidates must be one of {CANDIDATES}, got {self.candidates!r}")
         if self.order not in ORDERS:

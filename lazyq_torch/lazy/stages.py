@@ -49,8 +49,10 @@ class TransformSpec:
         if isinstance(learned, dict):
             object.__setattr__(self, "situation_transform", LearnedEmbedding(**learned))
         elif learned is not None and not isinstance(learned, LearnedEmbedding):
-            raise TypeError(f"situation_transform must be a LearnedEmbedding, a dict of its options or None, "
-                            f"got {type(learned).__name__}")
+            raise TypeError(
+                f"situation_transform must be a LearnedEmbedding, a dict of its options or None, "
+                f"got {type(learned).__name__}"
+            )
 
 
 _PARTS = {"rule": LazyRule, "values": ValueSpec, "transform": TransformSpec}
@@ -81,8 +83,11 @@ class LazyStages:
 
     def options(self) -> dict[str, Any]:
         """Every option by name (the inverse of :meth:`from_options`)."""
-        return {field.name: getattr(getattr(self, part), field.name)
-                for part, kind in _PARTS.items() for field in dataclasses.fields(kind)}
+        return {
+            field.name: getattr(getattr(self, part), field.name)
+            for part, kind in _PARTS.items()
+            for field in dataclasses.fields(kind)
+        }
 
 
 __all__ = ["LazyStages", "TransformSpec"]

@@ -17,8 +17,9 @@ def ring_weights(sigma: float, n_sectors: int, device: torch.device | str = "cpu
     return weights / weights.sum(0, keepdim=True)
 
 
-def smooth_rings(situations: torch.Tensor, sigma: float, n_sectors: int,
-                 weights: torch.Tensor | None = None) -> torch.Tensor:
+def smooth_rings(
+    situations: torch.Tensor, sigma: float, n_sectors: int, weights: torch.Tensor | None = None
+) -> torch.Tensor:
     """Circular Gaussian blur of every ring of ``n_sectors`` sectors (a ring-sensor similarity).
 
     Each ring of the situation (D = n_rings * n_sectors) is multiplied by the (S, S) circulant

@@ -94,8 +94,13 @@ def situation_baseline(values: Tensor, neighbours: Tensor) -> Tensor:
     return gathered.sum(1) / valid.sum(1).clamp_min(1)
 
 
-def entry_values(memory: LazyMemory, spec: ValueSpec, rule: LazyRule, sets: Callable[[Tensor], Sets],
-                 situation_search: Callable[[Tensor, int], Tensor]) -> Tensor:
+def entry_values(
+    memory: LazyMemory,
+    spec: ValueSpec,
+    rule: LazyRule,
+    sets: Callable[[Tensor], Sets],
+    situation_search: Callable[[Tensor, int], Tensor],
+) -> Tensor:
     """The values (N,) float32 of the memory's entries under ``spec``.
 
     Args:
@@ -112,8 +117,9 @@ def entry_values(memory: LazyMemory, spec: ValueSpec, rule: LazyRule, sets: Call
     return values
 
 
-def coherent_set_size(memory: LazyMemory, set_sizes: Sequence[int] = range(2, 11), action_weight: float = 1.0,
-                      seed: int = 0) -> int:
+def coherent_set_size(
+    memory: LazyMemory, set_sizes: Sequence[int] = range(2, 11), action_weight: float = 1.0, seed: int = 0
+) -> int:
     """The set size whose negative sets are most coherent (section 4, Fig. 3 and 4).
 
     For each k, the fraction of negative sets of the real memory P-(k) is compared with an
@@ -139,5 +145,14 @@ def coherent_set_size(memory: LazyMemory, set_sizes: Sequence[int] = range(2, 11
     return sizes[max(range(len(sizes)), key=lambda i: (deficits[i], -sizes[i]))]
 
 
-__all__ = ["BASELINES", "SET_SIZE_RULES", "UTILITIES", "ValueSpec", "base_utility", "coherent_set_size",
-           "entry_values", "situation_baseline", "value_iteration"]
+__all__ = [
+    "BASELINES",
+    "SET_SIZE_RULES",
+    "UTILITIES",
+    "ValueSpec",
+    "base_utility",
+    "coherent_set_size",
+    "entry_values",
+    "situation_baseline",
+    "value_iteration",
+]

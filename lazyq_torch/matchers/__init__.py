@@ -120,8 +120,10 @@ def load_matcher(state: Mapping[str, Any], **kwargs: Any) -> Matcher:
     cls = classes.get(state.get("class"))
     config = state.get("config")
     if cls is None:
-        raise ValueError(f"state is a {state.get('class')!r} state; load_matcher builds {sorted(classes)} "
-                         "(build another class yourself, then call its load_state_dict)")
+        raise ValueError(
+            f"state is a {state.get('class')!r} state; load_matcher builds {sorted(classes)} "
+            "(build another class yourself, then call its load_state_dict)"
+        )
     if not isinstance(config, Mapping):
         raise ValueError(f"state config must be a dict, got {type(config).__name__}")
     try:

@@ -78,8 +78,9 @@ class AutoMatcher(Matcher):
         device = self.device.type if self.device is not None else None
         on_cpu = device in (None, "cpu")
         engine = ("kernel" if self._kernel_on_cpu() else "faiss") if on_cpu else "torch"
-        return MatcherCapabilities(exact=True, metric=self.metric, engine=engine, device=device,
-                                   delegate=self.metric == "l1", mutable=True)
+        return MatcherCapabilities(
+            exact=True, metric=self.metric, engine=engine, device=device, delegate=self.metric == "l1", mutable=True
+        )
 
     def _kernel_on_cpu(self) -> bool:
         return self.metric == "l1" and self.kernel and kernels.available()
@@ -100,8 +101,9 @@ class AutoMatcher(Matcher):
         if self._backend is None:
             device = self.device if self.device is not None else keys.device
             if device.type == "cpu" and self._kernel_on_cpu():
-                self._backend = KernelMatcher(n_threads=self.n_threads, max_block_bytes=self.max_block_bytes,
-                                              tie_break=self.tie_break)
+                self._backend = KernelMatcher(
+                    n_threads=self.n_threads, max_block_bytes=self.max_block_bytes, tie_break=self.tie_break
+                )
             elif device.type == "cpu":
                 self._backend = FaissFlatMatcher(metric=self.metric, n_threads=self.n_threads, tie_break=self.tie_break)
             else:

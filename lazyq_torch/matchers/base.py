@@ -23,8 +23,13 @@ from torch import Tensor
 
 from lazyq_torch.checks import all_finite, check_device, check_fits
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.ties import (DEFAULT_MAX_BLOCK_BYTES, TieSeeds, check_tie_break, draw_tie_seeds,
-                                       search_with_ties)
+from lazyq_torch.matchers.ties import (
+    DEFAULT_MAX_BLOCK_BYTES,
+    TieSeeds,
+    check_tie_break,
+    draw_tie_seeds,
+    search_with_ties,
+)
 
 ArrayLike = Any
 """A torch tensor, a numpy array, or anything ``torch.as_tensor`` takes."""
@@ -89,8 +94,10 @@ def check_device_argument(device: Any, name: str = "device") -> torch.device | N
             build = "this torch has no CUDA" if torch.version.cuda is None else "no CUDA device is available"
             raise ValueError(f"{name} must be 'cpu' on this machine, got {str(device)!r} ({build})")
         if parsed.index is not None and parsed.index >= torch.cuda.device_count():
-            raise ValueError(f"{name} must be 'cpu' or 'cuda:0'..'cuda:{torch.cuda.device_count() - 1}' on this "
-                             f"machine, got {str(device)!r}")
+            raise ValueError(
+                f"{name} must be 'cpu' or 'cuda:0'..'cuda:{torch.cuda.device_count() - 1}' on this "
+                f"machine, got {str(device)!r}"
+            )
     elif parsed.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
         raise ValueError(f"{name} must be 'cpu' on this machine, got {str(device)!r} (MPS is not available)")
     return parsed
@@ -144,10 +151,16 @@ def check_centroids(matcher: Matcher, extra: dict[str, Tensor], keys: Tensor) ->
     centroids = extra.get("centroids")
     if centroids is None:
         return
-    if (centroids.dtype != torch.float32 or centroids.ndim != 2 or not 1 <= centroids.shape[0] <= matcher.nlist
-            or centroids.shape[1] != keys.shape[1]):
-        raise ValueError(f"state extra centroids must be float32 of shape (m, {keys.shape[1]}) with 1 <= m <= "
-                         f"nlist={matcher.nlist}, got {centroids.dtype} {tuple(centroids.shape)}")
+    if (
+        centroids.dtype != torch.float32
+        or centroids.ndim != 2
+        or not 1 <= centroids.shape[0] <= matcher.nlist
+        or centroids.shape[1] != keys.shape[1]
+    ):
+        raise ValueError(
+            f"state extra centroids must be float32 of shape (m, {keys.shape[1]}) with 1 <= m <= "
+            f"nlist={matcher.nlist}, got {centroids.dtype} {tuple(centroids.shape)}"
+        )
     if not bool(torch.isfinite(centroids).all()):
         raise ValueError("state extra centroids contain NaN or infinite values")
 
@@ -370,8 +383,9 @@ class Matcher(abc.ABC):
         ids = check_ids(ids, self._ntotal)
         keys = as_matrix(keys, "keys", "n", self._dim) if self._dim is not None or ids.numel() else None
         if keys is not None and keys.shape[0] != ids.numel():
-            raise ValueError(f"keys must have one row per id, shape ({ids.numel()}, {self._dim}), "
-                             f"got shape {tuple(keys.shape)}")
+            raise ValueError(
+                f"keys must have one row per id, shape ({ids.numel()}, {self._dim}), got shape {tuple(keys.shape)}"
+            )
         if ids.numel():
             self.replace_keys(ids, keys)
 
@@ -382,8 +396,15 @@ class Matcher(abc.ABC):
         if getattr(type(self), hook) is getattr(Matcher, hook):
             raise NotImplementedError(f"{type(self).__name__} cannot {operation} keys: {self.IMMUTABLE_REASON}")
 
-    def search(self, queries: ArrayLike, k: int, generator: torch.Generator | None = None, *,
-               seeds: TieSeeds | None = None, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def search(
+        self,
+        queries: ArrayLike,
+        k: int,
+        generator: torch.Generator | None = None,
+        *,
+        seeds: TieSeeds | None = None,
+        rows: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
         """The k nearest keys of each query by the matcher's distance (L1 unless ``metric="l2"``).
 
         Args:
@@ -411,8 +432,10 @@ class Matcher(abc.ABC):
         queries = as_matrix(queries, "queries", "B", self._dim)
         n_queries = queries.shape[0]
         if rows is not None and (not isinstance(rows, Tensor) or rows.shape != (n_queries,)):
-            raise ValueError(f"rows must be a ({n_queries},) tensor of the queries' row numbers, got "
-                             f"{tuple(rows.shape) if isinstance(rows, Tensor) else type(rows).__name__}")
+            raise ValueError(
+                f"rows must be a ({n_queries},) tensor of the queries' row numbers, got "
+                f"{tuple(rows.shape) if isinstance(rows, Tensor) else type(rows).__name__}"
+            )
         if k > self._ntotal:  # only padding beyond ntotal: refuse a k whose (B, k) results cannot fit
             try:
                 check_fits(12.0 * n_queries * k, f"search(k={k}) of B={n_queries} queries among {self._ntotal} keys")
@@ -429,8 +452,9 @@ class Matcher(abc.ABC):
         if queries.device.type == "cpu" and kernels.available():  # the compiled tie selection
             packed = self._kernel_keys() if k <= kernels.SMALL_SEARCH_WIDTH else None
             if packed is not None and n_queries * self._ntotal * self._dim < SMALL_SEARCH_WORK:
-                return kernels.search_ties(queries.contiguous(), packed[0], self._ntotal, k, packed[1],
-                                           self.tie_break, seeds, rows)
+                return kernels.search_ties(
+                    queries.contiguous(), packed[0], self._ntotal, k, packed[1], self.tie_break, seeds, rows
+                )
             found = self._search_dense(queries, k, seeds, rows) if self._dense() else None
             if found is not None:
                 return found
@@ -480,10 +504,17 @@ class Matcher(abc.ABC):
         if keys is None:
             keys = torch.zeros((0, self._dim or 0), dtype=torch.float32)
         keys = keys.detach().to("cpu", torch.float32).contiguous().clone()
-        return {"format": STATE_FORMAT, "version": STATE_VERSION, "class": type(self).__name__,
-                "config": json.loads(json.dumps(self.state_config())), "ntotal": self._ntotal, "dim": self._dim,
-                "keys": keys, "generator": self._generator.get_state(),
-                "extra": {name: tensor.detach().cpu().clone() for name, tensor in self.extra_state().items()}}
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "class": type(self).__name__,
+            "config": json.loads(json.dumps(self.state_config())),
+            "ntotal": self._ntotal,
+            "dim": self._dim,
+            "keys": keys,
+            "generator": self._generator.get_state(),
+            "extra": {name: tensor.detach().cpu().clone() for name, tensor in self.extra_state().items()},
+        }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Replace this matcher's keys and generator state by those of ``state`` (a
@@ -509,23 +540,32 @@ class Matcher(abc.ABC):
             raise _state_error(f"is a {state['class']!r} state, not a {type(self).__name__!r} one")
         config, ours = state["config"], json.loads(json.dumps(self.state_config()))
         if not isinstance(config, Mapping) or set(config) != set(ours):
-            raise _state_error(f"config must have the entries {sorted(ours)}, got "
-                               f"{sorted(config) if isinstance(config, Mapping) else type(config).__name__}")
+            raise _state_error(
+                f"config must have the entries {sorted(ours)}, got "
+                f"{sorted(config) if isinstance(config, Mapping) else type(config).__name__}"
+            )
         for name in sorted(ours):
             if config[name] != ours[name]:
-                raise _state_error(f"config {name}={config[name]!r} differs from this matcher's {name}={ours[name]!r}: "
-                                   f"build the matcher with {name}={config[name]!r} (or use load_matcher(state))")
+                raise _state_error(
+                    f"config {name}={config[name]!r} differs from this matcher's {name}={ours[name]!r}: "
+                    f"build the matcher with {name}={config[name]!r} (or use load_matcher(state))"
+                )
         ntotal, dim, keys = state["ntotal"], state["dim"], state["keys"]
         if isinstance(ntotal, bool) or not isinstance(ntotal, int) or ntotal < 0:
             raise _state_error(f"ntotal must be an integer >= 0, got {ntotal!r}")
         if dim is not None and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
             raise _state_error(f"dim must be None or an integer >= 1, got {dim!r}")
         expected = (ntotal, dim if dim is not None else 0)
-        if not isinstance(keys, Tensor) or keys.dtype != torch.float32 or tuple(keys.shape) != expected \
-                or (dim is None and ntotal):
-            raise _state_error(f"keys must be a float32 tensor of shape (ntotal, dim) = {expected}, got "
-                               + (f"{keys.dtype} {tuple(keys.shape)}" if isinstance(keys, Tensor)
-                                  else type(keys).__name__))
+        if (
+            not isinstance(keys, Tensor)
+            or keys.dtype != torch.float32
+            or tuple(keys.shape) != expected
+            or (dim is None and ntotal)
+        ):
+            raise _state_error(
+                f"keys must be a float32 tensor of shape (ntotal, dim) = {expected}, got "
+                + (f"{keys.dtype} {tuple(keys.shape)}" if isinstance(keys, Tensor) else type(keys).__name__)
+            )
         keys = keys.detach().to("cpu").contiguous()
         if not all_finite(keys):
             raise _state_error("keys contain NaN or infinite values")
@@ -633,8 +673,9 @@ class Matcher(abc.ABC):
         width k + 1 and re-searches of the rows tied at the k-th distance (the same results)."""
         raise NotImplementedError
 
-    def _search_dense(self, queries: Tensor, k: int, seeds: TieSeeds | None,
-                      rows: Tensor | None) -> tuple[Tensor, Tensor] | None:
+    def _search_dense(
+        self, queries: Tensor, k: int, seeds: TieSeeds | None, rows: Tensor | None
+    ) -> tuple[Tensor, Tensor] | None:
         """:meth:`search` by :meth:`_distances` blocks and the compiled tie selection; None when
         a distance overflowed to +inf (the general path then searches, with the same seeds)."""
         n_queries = queries.shape[0]

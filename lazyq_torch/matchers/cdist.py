@@ -169,8 +169,14 @@ class CdistMatcher(Matcher):
         the compiled decision kernel), else the p-norm (never delegated)."""
         device = None if self.device is None else self.device.type
         metric = "l1" if self.p == 1.0 else f"l{self.p:g}"
-        return MatcherCapabilities(exact=True, metric=metric, engine="kernel" if self.uses_kernel else "torch",
-                                   device=device, delegate=self.p == 1.0, mutable=True)
+        return MatcherCapabilities(
+            exact=True,
+            metric=metric,
+            engine="kernel" if self.uses_kernel else "torch",
+            device=device,
+            delegate=self.p == 1.0,
+            mutable=True,
+        )
 
     @property
     def metric(self) -> str:
@@ -233,14 +239,13 @@ class CdistMatcher(Matcher):
 
     def _on_cpu_l1(self) -> bool:
         """p = 1 with the keys on CPU (and the compiled kernels built)."""
-        return (self.p == 1.0 and (self.device is None or self.device.type == "cpu") and kernels.available())
+        return self.p == 1.0 and (self.device is None or self.device.type == "cpu") and kernels.available()
 
     def _dense(self) -> bool:
         """The dense search path (torch's distances, the compiled tie selection) for the torch
         searches of p = 1 on CPU, when one query row against every key fits ``max_block_bytes``;
         p != 1, accelerators and the kernel keep their own searches."""
-        return (not self.uses_kernel and self._on_cpu_l1()
-                and 4 * max(1, self._ntotal) <= self.max_block_bytes)
+        return not self.uses_kernel and self._on_cpu_l1() and 4 * max(1, self._ntotal) <= self.max_block_bytes
 
     def _dense_rows(self) -> int:
         return max(1, min(self.DENSE_BLOCK, self.max_block_bytes // 4) // self._ntotal)
@@ -259,8 +264,15 @@ class CdistMatcher(Matcher):
         keys = self.keys
         if self.uses_kernel:
             packed, columns = self._packed_keys()
-            return kernels.l1_topk(queries, packed, keys.shape[0], k, n_threads=self.n_threads,
-                                   max_bytes=self.max_block_bytes, columns=columns)
+            return kernels.l1_topk(
+                queries,
+                packed,
+                keys.shape[0],
+                k,
+                n_threads=self.n_threads,
+                max_bytes=self.max_block_bytes,
+                columns=columns,
+            )
         queries = queries.to(keys.device)
         n_queries, n_keys = queries.shape[0], keys.shape[0]
         rows, columns = block_shape(n_queries, n_keys, self.max_block_bytes)
@@ -320,13 +332,29 @@ class KernelMatcher(CdistMatcher):
         [[0, 1]]
     """
 
-    def __init__(self, *, metric: str = "l1", n_threads: int | None = None,
-                 max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES, tie_break: str = "random", seed: int = 0) -> None:
+    def __init__(
+        self,
+        *,
+        metric: str = "l1",
+        n_threads: int | None = None,
+        max_block_bytes: int = DEFAULT_MAX_BLOCK_BYTES,
+        tie_break: str = "random",
+        seed: int = 0,
+    ) -> None:
         if metric != "l1":
-            raise ValueError(f"metric must be 'l1' for the compiled L1 kernel, got {metric!r}: "
-                             "use CdistMatcher(metric='l2') or AutoMatcher(metric='l2') for L2")
-        super().__init__(1.0, device="cpu", max_block_bytes=max_block_bytes, n_threads=n_threads,
-                         tie_break=tie_break, seed=seed, kernel=True)
+            raise ValueError(
+                f"metric must be 'l1' for the compiled L1 kernel, got {metric!r}: "
+                "use CdistMatcher(metric='l2') or AutoMatcher(metric='l2') for L2"
+            )
+        super().__init__(
+            1.0,
+            device="cpu",
+            max_block_bytes=max_block_bytes,
+            n_threads=n_threads,
+            tie_break=tie_break,
+            seed=seed,
+            kernel=True,
+        )
 
     def state_config(self) -> dict:
         config = super().state_config()

@@ -96,8 +96,9 @@ class FaissFlatMatcher(_FaissMatcher):
         seed: seed of the tie-breaking generator.
     """
 
-    def __init__(self, *, metric: str = "l1", n_threads: int | None = None, tie_break: str = "random",
-                 seed: int = 0) -> None:
+    def __init__(
+        self, *, metric: str = "l1", n_threads: int | None = None, tie_break: str = "random", seed: int = 0
+    ) -> None:
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
         self.metric = check_metric(metric)
         self._keys: np.ndarray | None = None  # a numpy view of the index's key storage
@@ -105,8 +106,9 @@ class FaissFlatMatcher(_FaissMatcher):
     @property
     def capabilities(self) -> MatcherCapabilities:
         """Exact L1 (or L2) on CPU, never delegated: with this matcher FAISS does the searches."""
-        return MatcherCapabilities(exact=True, metric=self.metric, engine="faiss", device="cpu", delegate=False,
-                                   mutable=True)
+        return MatcherCapabilities(
+            exact=True, metric=self.metric, engine="faiss", device="cpu", delegate=False, mutable=True
+        )
 
     def state_config(self) -> dict:
         return {**super().state_config(), "metric": self.metric}
@@ -161,8 +163,9 @@ class FaissFlatMatcher(_FaissMatcher):
         if self.metric == "l2":
             return self._l2_distances(queries)
         with faiss_threads(self.n_threads):
-            distances = self._faiss.pairwise_distances(_to_numpy(queries), self._stored_keys(),
-                                                       metric=self._faiss.METRIC_L1)
+            distances = self._faiss.pairwise_distances(
+                _to_numpy(queries), self._stored_keys(), metric=self._faiss.METRIC_L1
+            )
         return torch.from_numpy(distances)
 
     def _l2_distances(self, queries: Tensor) -> Tensor:
@@ -172,8 +175,16 @@ class FaissFlatMatcher(_FaissMatcher):
         array = _to_numpy(queries)
         distances = np.empty((array.shape[0], stored.shape[0]), dtype=np.float32)
         with faiss_threads(self.n_threads):
-            faiss.pairwise_extra_distances(stored.shape[1], array.shape[0], faiss.swig_ptr(array), stored.shape[0],
-                                           faiss.swig_ptr(stored), faiss.METRIC_L2, 0, faiss.swig_ptr(distances))
+            faiss.pairwise_extra_distances(
+                stored.shape[1],
+                array.shape[0],
+                faiss.swig_ptr(array),
+                stored.shape[0],
+                faiss.swig_ptr(stored),
+                faiss.METRIC_L2,
+                0,
+                faiss.swig_ptr(distances),
+            )
         return torch.from_numpy(np.sqrt(distances, out=distances))
 
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -184,7 +195,7 @@ class FaissFlatMatcher(_FaissMatcher):
         block = max(1, (64 * 2**20) // (4 * self._index.ntotal))  # (rows, N) distances: <= 64 MiB
         out_d, out_i = [], []
         for start in range(0, queries.shape[0], block):
-            distances = self._distances(queries[start:start + block])
+            distances = self._distances(queries[start : start + block])
             values, indices = torch.topk(distances, k, dim=1, largest=False, sorted=True)
             out_d.append(values)
             out_i.append(indices)
@@ -254,12 +265,18 @@ class FaissIVFMatcher(_FaissMatcher):
         """Approximate L1 on CPU (FAISS does the searches)."""
         return MatcherCapabilities(exact=False, metric="l1", engine="faiss", device="cpu", delegate=False)
 
-    IMMUTABLE_REASON = ("its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
-                        "or use an exact matcher: cdist, kernel, faiss_flat or auto)")
+    IMMUTABLE_REASON = (
+        "its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
+        "or use an exact matcher: cdist, kernel, faiss_flat or auto)"
+    )
 
     def state_config(self) -> dict:
-        return {**super().state_config(), "nlist": self.nlist, "nprobe": self.nprobe,
-                "min_points_per_list": self.min_points_per_list}
+        return {
+            **super().state_config(),
+            "nlist": self.nlist,
+            "nprobe": self.nprobe,
+            "min_points_per_list": self.min_points_per_list,
+        }
 
     def stored_keys(self) -> Tensor:
         """The keys in id order: the pending keys before training, else read from the inverted lists."""

@@ -54,14 +54,35 @@ _SMALL_WORK = 1 << 22
 
 
 def _declare(lib: ctypes.CDLL) -> None:
-    lib.lq_ivf_search.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR,
-                                  _PTR, _I64, _PTR, _PTR]
+    lib.lq_ivf_search.argtypes = [
+        _PTR,
+        _I64,
+        _I64,
+        _PTR,
+        _I64,
+        _I64,
+        _I64,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _I64,
+        _PTR,
+        _PTR,
+    ]
     lib.lq_ivf_search.restype = _I64
     lib.lq_simd_path.restype = ctypes.c_char_p
 
 
-_LIBRARY = native.Library("lazyq_ivf", [kernels.CSRC / "ivf.c"], declare=_declare,
-                          fallback="the KernelIVFMatcher scan does not build, using torch")
+_LIBRARY = native.Library(
+    "lazyq_ivf",
+    [kernels.CSRC / "ivf.c"],
+    declare=_declare,
+    fallback="the KernelIVFMatcher scan does not build, using torch",
+)
 
 
 def library() -> Optional[ctypes.CDLL]:
@@ -170,10 +191,14 @@ class KernelIVFMatcher(Matcher):
         seed: int = 0,
     ) -> None:
         super().__init__(tie_break=tie_break, seed=seed)
-        for name, value, low in (("nlist", nlist, 1), ("nprobe", nprobe, 1),
-                                 ("min_points_per_list", min_points_per_list, 1),
-                                 ("train_points_per_list", train_points_per_list, 1),
-                                 ("max_block_bytes", max_block_bytes, 1), ("kmeans_iters", kmeans_iters, 0)):
+        for name, value, low in (
+            ("nlist", nlist, 1),
+            ("nprobe", nprobe, 1),
+            ("min_points_per_list", min_points_per_list, 1),
+            ("train_points_per_list", train_points_per_list, 1),
+            ("max_block_bytes", max_block_bytes, 1),
+            ("kmeans_iters", kmeans_iters, 0),
+        ):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
         if n_threads is not None and n_threads < 1:
@@ -202,13 +227,20 @@ class KernelIVFMatcher(Matcher):
         """Approximate L1 on CPU (its lists are what is searched: never delegated)."""
         return MatcherCapabilities(exact=False, metric="l1", engine="kernel", device="cpu", delegate=False)
 
-    IMMUTABLE_REASON = ("its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
-                        "or use an exact matcher: cdist, kernel, faiss_flat or auto)")
+    IMMUTABLE_REASON = (
+        "its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
+        "or use an exact matcher: cdist, kernel, faiss_flat or auto)"
+    )
 
     def state_config(self) -> dict:
-        return {**super().state_config(), "nlist": self.nlist, "nprobe": self.nprobe,
-                "min_points_per_list": self.min_points_per_list, "train_points_per_list": self.train_points_per_list,
-                "kmeans_iters": self.kmeans_iters}
+        return {
+            **super().state_config(),
+            "nlist": self.nlist,
+            "nprobe": self.nprobe,
+            "min_points_per_list": self.min_points_per_list,
+            "train_points_per_list": self.train_points_per_list,
+            "kmeans_iters": self.kmeans_iters,
+        }
 
     def stored_keys(self) -> Tensor:
         return self.keys
@@ -288,8 +320,15 @@ class KernelIVFMatcher(Matcher):
             from lazyq_torch.matchers.faiss_backends import faiss_threads, import_faiss
 
             faiss = import_faiss()
-            kmeans = faiss.Kmeans(dim, nlist, niter=self.kmeans_iters, seed=self.seed, min_points_per_centroid=1,
-                                  max_points_per_centroid=n_sample, verbose=False)
+            kmeans = faiss.Kmeans(
+                dim,
+                nlist,
+                niter=self.kmeans_iters,
+                seed=self.seed,
+                min_points_per_centroid=1,
+                max_points_per_centroid=n_sample,
+                verbose=False,
+            )
             with faiss_threads(self.n_threads):
                 kmeans.train(np.ascontiguousarray(sample.numpy()))
             centroids = torch.from_numpy(np.array(kmeans.centroids, dtype=np.float32).reshape(nlist, dim))
@@ -305,12 +344,16 @@ class KernelIVFMatcher(Matcher):
         if n_lists >= nlist:
             return torch.arange(nlist).expand(points.shape[0], nlist).contiguous()
         if kernels.available():
-            return kernels.l1_topk(points, self._packed_centroids, nlist, n_lists, n_threads=self.n_threads,
-                                   max_bytes=self.max_block_bytes)[1].contiguous()
+            return kernels.l1_topk(
+                points, self._packed_centroids, nlist, n_lists, n_threads=self.n_threads, max_bytes=self.max_block_bytes
+            )[1].contiguous()
         rows = max(1, self.max_block_bytes // (12 * nlist))
-        out = [kernels.reference_l1_distances(points[start : start + rows], self._centroids)
-               .sort(dim=1, stable=True).indices[:, :n_lists]
-               for start in range(0, points.shape[0], rows)]
+        out = [
+            kernels.reference_l1_distances(points[start : start + rows], self._centroids)
+            .sort(dim=1, stable=True)
+            .indices[:, :n_lists]
+            for start in range(0, points.shape[0], rows)
+        ]
         return torch.cat(out) if out else torch.empty((0, n_lists), dtype=torch.int64)
 
     def _packed_layout(self) -> dict[str, Tensor]:
@@ -378,15 +421,37 @@ class KernelIVFMatcher(Matcher):
             return distances, indices
         nlist, nprobe = self._centroids.shape[0], self.effective_nprobe
         sparse = "masks" in layout
-        keys = ([1, None, native.pointer(layout["masks"]), native.pointer(layout["values"]),
-                 native.pointer(layout["value_starts"])] if sparse else [0, native.pointer(layout["packed"]), None, None, None])
+        keys = (
+            [
+                1,
+                None,
+                native.pointer(layout["masks"]),
+                native.pointer(layout["values"]),
+                native.pointer(layout["value_starts"]),
+            ]
+            if sparse
+            else [0, native.pointer(layout["packed"]), None, None, None]
+        )
         lists = [native.pointer(layout[name]) for name in ("list_blocks", "sizes", "ids")]
         centroids = native.pointer(self._packed_centroids)
 
         def task(start: int, stop: int) -> None:
-            native.check(lib.lq_ivf_search(native.pointer(queries[start:]), stop - start, dim, centroids, nlist, nprobe,
-                                           *keys, *lists, k, native.pointer(distances[start:]),
-                                           native.pointer(indices[start:])), "lq_ivf_search")
+            native.check(
+                lib.lq_ivf_search(
+                    native.pointer(queries[start:]),
+                    stop - start,
+                    dim,
+                    centroids,
+                    nlist,
+                    nprobe,
+                    *keys,
+                    *lists,
+                    k,
+                    native.pointer(distances[start:]),
+                    native.pointer(indices[start:]),
+                ),
+                "lq_ivf_search",
+            )
 
         work = n_queries * dim * (nlist + self._ntotal * nprobe // nlist)
         threads = native.n_threads() if self.n_threads is None else self.n_threads

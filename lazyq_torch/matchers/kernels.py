@@ -86,15 +86,33 @@ def declare(lib: ctypes.CDLL) -> None:
     lib.lq_tie_flags.restype = _I64
     lib.lq_select_ties.argtypes = [_PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32, ctypes.c_uint32, _PTR, _PTR, _PTR]
     lib.lq_select_ties.restype = _I64
-    lib.lq_search_ties.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR, _I64, _I64, ctypes.c_uint32, ctypes.c_uint32,
-                                   _PTR, _PTR, _PTR]
+    lib.lq_search_ties.argtypes = [
+        _PTR,
+        _I64,
+        _I64,
+        _PTR,
+        _I64,
+        _PTR,
+        _I64,
+        _I64,
+        ctypes.c_uint32,
+        ctypes.c_uint32,
+        _PTR,
+        _PTR,
+        _PTR,
+    ]
     lib.lq_search_ties.restype = _I64
     lib.lq_select_ties_few.argtypes = [_PTR, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR]
     lib.lq_select_ties_few.restype = _I64
 
 
-_LIBRARY = native.Library("lazyq_knn", [CSRC / "knn.c"], declare=declare, include_dirs=[CSRC],
-                          fallback="compiled kernels unavailable, using torch fallbacks")
+_LIBRARY = native.Library(
+    "lazyq_knn",
+    [CSRC / "knn.c"],
+    declare=declare,
+    include_dirs=[CSRC],
+    fallback="compiled kernels unavailable, using torch fallbacks",
+)
 
 
 def library() -> Optional[ctypes.CDLL]:
@@ -170,8 +188,14 @@ def sparse_columns(packed: Tensor) -> Optional[Tensor]:
 
 
 def l1_topk(
-    queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_threads: int | None = None,
-    max_bytes: int = 256 * 2**20, columns: Union[Tensor, None, str] = FIND_COLUMNS,
+    queries: Tensor,
+    packed: Tensor,
+    n_keys: int,
+    width: int,
+    *,
+    n_threads: int | None = None,
+    max_bytes: int = 256 * 2**20,
+    columns: Union[Tensor, None, str] = FIND_COLUMNS,
 ) -> tuple[Tensor, Tensor]:
     """Exact top-``width`` L1 neighbours, rows ascending by (distance, index).
 
@@ -212,17 +236,32 @@ def l1_topk(
     else:
         search = lib.lq_l1_topk_cols
         extra = (None if columns is None else native.pointer(columns),)
+
     def task(start: int, stop: int) -> None:
-        native.check(search(native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed),
-                            n_keys, 0, n_blocks, width, *extra, native.pointer(distances[start:stop]),
-                            native.pointer(indices[start:stop])), "lq_l1_topk")
+        native.check(
+            search(
+                native.pointer(queries[start:stop]),
+                stop - start,
+                dim,
+                native.pointer(packed),
+                n_keys,
+                0,
+                n_blocks,
+                width,
+                *extra,
+                native.pointer(distances[start:stop]),
+                native.pointer(indices[start:stop]),
+            ),
+            "lq_l1_topk",
+        )
 
     native.run_parallel(task, n_queries, parts)
     return distances, indices
 
 
-def _topk_split_keys(lib, queries: Tensor, packed: Tensor, n_keys: int, width: int,
-                     parts: int) -> tuple[Tensor, Tensor]:
+def _topk_split_keys(
+    lib, queries: Tensor, packed: Tensor, n_keys: int, width: int, parts: int
+) -> tuple[Tensor, Tensor]:
     """Few queries, many keys: each thread scans a range of key blocks, then the lists merge."""
     n_queries, dim = queries.shape
     n_blocks = packed.shape[0]
@@ -232,13 +271,26 @@ def _topk_split_keys(lib, queries: Tensor, packed: Tensor, n_keys: int, width: i
 
     def task(start: int, stop: int) -> None:
         for part in range(start, stop):
-            native.check(lib.lq_l1_topk(native.pointer(queries), n_queries, dim, native.pointer(packed), n_keys,
-                                        bounds[part], bounds[part + 1], width, native.pointer(distances[part]),
-                                        native.pointer(indices[part])), "lq_l1_topk")
+            native.check(
+                lib.lq_l1_topk(
+                    native.pointer(queries),
+                    n_queries,
+                    dim,
+                    native.pointer(packed),
+                    n_keys,
+                    bounds[part],
+                    bounds[part + 1],
+                    width,
+                    native.pointer(distances[part]),
+                    native.pointer(indices[part]),
+                ),
+                "lq_l1_topk",
+            )
 
     native.run_parallel(task, parts, parts)
-    return merge_canonical(distances.transpose(0, 1).reshape(n_queries, -1),
-                           indices.transpose(0, 1).reshape(n_queries, -1), width)
+    return merge_canonical(
+        distances.transpose(0, 1).reshape(n_queries, -1), indices.transpose(0, 1).reshape(n_queries, -1), width
+    )
 
 
 def merge_canonical(distances: Tensor, indices: Tensor, width: int) -> tuple[Tensor, Tensor]:
@@ -266,8 +318,9 @@ def tie_flags(distances: Tensor, k: int) -> tuple[int, Tensor]:
     return int(count), flags
 
 
-def select_ties(distances: Tensor, width: int, tie_break: str, seeds: Optional[tuple[int, int]],
-                rows: Tensor) -> tuple[Tensor, Tensor]:
+def select_ties(
+    distances: Tensor, width: int, tie_break: str, seeds: Optional[tuple[int, int]], rows: Tensor
+) -> tuple[Tensor, Tensor]:
     """Each row's first ``width`` entries of a full distance matrix by the matchers' tie rule.
 
     Args:
@@ -290,9 +343,21 @@ def select_ties(distances: Tensor, width: int, tie_break: str, seeds: Optional[t
         rows = rows.to(torch.int64).contiguous()
     out_d = torch.empty((n_rows, width), dtype=torch.float32)
     out_i = torch.empty((n_rows, width), dtype=torch.int64)
-    native.check(lib.lq_select_ties(native.pointer(distances), n_rows, n_keys, width, int(random), sa, sb,
-                                    native.pointer(rows), native.pointer(out_d), native.pointer(out_i)),
-                 "lq_select_ties")
+    native.check(
+        lib.lq_select_ties(
+            native.pointer(distances),
+            n_rows,
+            n_keys,
+            width,
+            int(random),
+            sa,
+            sb,
+            native.pointer(rows),
+            native.pointer(out_d),
+            native.pointer(out_i),
+        ),
+        "lq_select_ties",
+    )
     return out_d, out_i
 
 
@@ -300,8 +365,16 @@ SMALL_SEARCH_WIDTH = SORTED_LIST_WIDTH - 1
 """Largest k of :func:`search_ties` (its k + 1 fit the sorted lists)."""
 
 
-def search_ties(queries: Tensor, packed: Tensor, n_keys: int, k: int, columns: Optional[Tensor], tie_break: str,
-                seeds: Optional[tuple[int, int]], rows: Optional[Tensor] = None) -> Optional[tuple[Tensor, Tensor]]:
+def search_ties(
+    queries: Tensor,
+    packed: Tensor,
+    n_keys: int,
+    k: int,
+    columns: Optional[Tensor],
+    tie_break: str,
+    seeds: Optional[tuple[int, int]],
+    rows: Optional[Tensor] = None,
+) -> Optional[tuple[Tensor, Tensor]]:
     """A whole ``Matcher.search`` of a few queries in one compiled call (C ``lq_search_ties``).
 
     The top k + 1 by the fused scan; a row whose k + 1 show a tie (the tests of
@@ -335,9 +408,21 @@ def search_ties(queries: Tensor, packed: Tensor, n_keys: int, k: int, columns: O
     out_i = torch.from_numpy(np.empty((n_rows, k), np.int64))
     if rows is not None and (rows.dtype != torch.int64 or not rows.is_contiguous()):
         rows = rows.to(torch.int64).contiguous()
-    status = lib.lq_search_ties(queries.data_ptr(), n_rows, queries.shape[1], packed.data_ptr(), n_keys,
-                                None if columns is None else columns.data_ptr(), k, 2 if deferred else int(random),
-                                sa, sb, None if rows is None else rows.data_ptr(), out_d.data_ptr(), out_i.data_ptr())
+    status = lib.lq_search_ties(
+        queries.data_ptr(),
+        n_rows,
+        queries.shape[1],
+        packed.data_ptr(),
+        n_keys,
+        None if columns is None else columns.data_ptr(),
+        k,
+        2 if deferred else int(random),
+        sa,
+        sb,
+        None if rows is None else rows.data_ptr(),
+        out_d.data_ptr(),
+        out_i.data_ptr(),
+    )
     if status == -2:
         return None
     native.check(min(status, 0), "lq_search_ties")
@@ -346,8 +431,9 @@ def search_ties(queries: Tensor, packed: Tensor, n_keys: int, k: int, columns: O
         if status:
             again = (out_i[:, 0] == -2).nonzero().squeeze(1)
             numbers = again if rows is None else rows[again]
-            out_d[again], out_i[again] = search_ties(queries[again].contiguous(), packed, n_keys, k, columns,
-                                                     "random", drawn, numbers.contiguous())
+            out_d[again], out_i[again] = search_ties(
+                queries[again].contiguous(), packed, n_keys, k, columns, "random", drawn, numbers.contiguous()
+            )
     return out_d, out_i
 
 
@@ -362,8 +448,17 @@ def l1_distances(queries: Tensor, packed: Tensor, n_keys: int, *, n_threads: int
         return out
 
     def task(start: int, stop: int) -> None:
-        native.check(lib.lq_l1_dense(native.pointer(queries[start:stop]), stop - start, dim, native.pointer(packed),
-                                     n_keys, native.pointer(out[start:stop])), "lq_l1_dense")
+        native.check(
+            lib.lq_l1_dense(
+                native.pointer(queries[start:stop]),
+                stop - start,
+                dim,
+                native.pointer(packed),
+                n_keys,
+                native.pointer(out[start:stop]),
+            ),
+            "lq_l1_dense",
+        )
 
     native.run_parallel(task, n_queries, _parts(n_queries * n_keys * dim, n_queries, n_threads))
     return out
@@ -375,8 +470,9 @@ _MEMO_ENTRIES = 1 << 22
 _memo: tuple = ()  # (weakref to packed, n_keys, rows (U, D), distances (U, N), indices (U, N))
 
 
-def _dense_topk(queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_threads: int | None,
-                max_bytes: int) -> tuple[Tensor, Tensor]:
+def _dense_topk(
+    queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_threads: int | None, max_bytes: int
+) -> tuple[Tensor, Tensor]:
     """Wide widths: dense distance rows (8 at a time per thread) fully sorted in C.
 
     The re-searches of a tie set come in rounds of growing width over the same queries (see
@@ -395,7 +491,7 @@ def _dense_topk(queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_t
     if memo and memo[0]() is packed and memo[1] == n_keys:
         cached_rows = memo[2]
         _, inverse, first = unique_rows(torch.cat((cached_rows, queries)), return_first=True)
-        found = first[inverse[cached_rows.shape[0]:]]  # the first equal row: a cached one if any
+        found = first[inverse[cached_rows.shape[0] :]]  # the first equal row: a cached one if any
         hits = torch.where(found < cached_rows.shape[0], found, hits)
     missing = (hits < 0).nonzero().squeeze(1)
     full_d = torch.empty((missing.numel(), n_keys), dtype=torch.float32)
@@ -404,9 +500,19 @@ def _dense_topk(queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_t
         rows = queries.index_select(0, missing)
 
         def task(start: int, stop: int) -> None:
-            native.check(lib.lq_l1_select(native.pointer(rows[start:stop]), stop - start, dim, native.pointer(packed),
-                                          n_keys, n_keys, native.pointer(full_d[start:stop]),
-                                          native.pointer(full_i[start:stop])), "lq_l1_select")
+            native.check(
+                lib.lq_l1_select(
+                    native.pointer(rows[start:stop]),
+                    stop - start,
+                    dim,
+                    native.pointer(packed),
+                    n_keys,
+                    n_keys,
+                    native.pointer(full_d[start:stop]),
+                    native.pointer(full_i[start:stop]),
+                ),
+                "lq_l1_select",
+            )
 
         native.run_parallel(task, rows.shape[0], _parts(rows.shape[0] * n_keys * dim, rows.shape[0], n_threads))
     if missing.numel() == n_queries:
@@ -452,8 +558,9 @@ def unique_rows(rows: Tensor, return_first: bool = False):
     first = torch.empty(rows.shape[0], dtype=torch.int64)
     if rows.shape[0] == 0:
         return (rows, inverse, first) if return_first else (rows, inverse)
-    n_unique = lib.lq_unique_rows(native.pointer(rows), rows.shape[0], rows.shape[1], native.pointer(inverse),
-                                  native.pointer(first))
+    n_unique = lib.lq_unique_rows(
+        native.pointer(rows), rows.shape[0], rows.shape[1], native.pointer(inverse), native.pointer(first)
+    )
     native.check(0 if n_unique >= 0 else -1, "lq_unique_rows")
     first = first[:n_unique]
     distinct = rows.index_select(0, first)
@@ -472,8 +579,9 @@ def unique_rows_sorted(rows: Tensor) -> tuple[Tensor, Tensor]:
     first = torch.empty(rows.shape[0], dtype=torch.int64)
     if rows.shape[0] == 0:
         return rows.clone(), inverse
-    n_unique = lib.lq_unique_rows_sorted(native.pointer(rows), rows.shape[0], rows.shape[1], native.pointer(inverse),
-                                         native.pointer(first))
+    n_unique = lib.lq_unique_rows_sorted(
+        native.pointer(rows), rows.shape[0], rows.shape[1], native.pointer(inverse), native.pointer(first)
+    )
     native.check(0 if n_unique >= 0 else -1, "lq_unique_rows_sorted")
     return rows.index_select(0, first[:n_unique]), inverse
 

@@ -192,8 +192,15 @@ def search_with_ties(
             raw_search, queries, rows, first_distances[rows], first_indices[rows], k, ntotal, max_bytes
         ):
             distances[chunk_rows], indices[chunk_rows] = _select_at_boundary(
-                candidate_distances, candidate_indices, owner, numbers(chunk_rows), k, tie_break, seeds, max_bytes,
-                ntotal
+                candidate_distances,
+                candidate_indices,
+                owner,
+                numbers(chunk_rows),
+                k,
+                tie_break,
+                seeds,
+                max_bytes,
+                ntotal,
             )
 
     return _padded(distances, indices, k)
@@ -222,8 +229,16 @@ _DENSE_LIST_SHARE = 16
 all its empty situations) is selected from dense rows by the compiled pass, not sorted per row."""
 
 
-def _select_dense(distances: Tensor, indices: Tensor, owner: Tensor, rows: Tensor, k: int,
-                  seeds: Optional[TieSeeds], ntotal: int, max_bytes: int) -> tuple[Tensor, Tensor]:
+def _select_dense(
+    distances: Tensor,
+    indices: Tensor,
+    owner: Tensor,
+    rows: Tensor,
+    k: int,
+    seeds: Optional[TieSeeds],
+    ntotal: int,
+    max_bytes: int,
+) -> tuple[Tensor, Tensor]:
     """:func:`_select_at_boundary` (``"random"``, CPU) by the compiled tie selection: each row's
     list scattered into a dense row over every key, ``+inf`` off the list (every entry within the
     k-th distance is on it, and that distance is finite, so no ``+inf`` is selected), a chunk of
@@ -241,17 +256,26 @@ def _select_dense(distances: Tensor, indices: Tensor, owner: Tensor, rows: Tenso
         on_list = list_indices >= 0
         dense = torch.full((lists.numel(), ntotal), float("inf"), dtype=torch.float32)
         dense[torch.arange(lists.numel())[:, None].expand_as(list_indices)[on_list], list_indices[on_list]] = (
-            list_distances[on_list])
-        chunk_d, chunk_i = kernels.select_ties(dense[inverse].contiguous(), k, "random", seeds,
-                                               rows[start : start + chunk])
+            list_distances[on_list]
+        )
+        chunk_d, chunk_i = kernels.select_ties(
+            dense[inverse].contiguous(), k, "random", seeds, rows[start : start + chunk]
+        )
         out_d.append(chunk_d)
         out_i.append(chunk_i)
     return torch.cat(out_d), torch.cat(out_i)
 
 
 def _select_at_boundary(
-    distances: Tensor, indices: Tensor, owner: Tensor, rows: Tensor, k: int, tie_break: str,
-    seeds: Optional[TieSeeds], max_bytes: int, ntotal: Optional[int] = None,
+    distances: Tensor,
+    indices: Tensor,
+    owner: Tensor,
+    rows: Tensor,
+    k: int,
+    tie_break: str,
+    seeds: Optional[TieSeeds],
+    max_bytes: int,
+    ntotal: Optional[int] = None,
 ) -> tuple[Tensor, Tensor]:
     """Final (R, k) rows from candidate lists shared by several rows.
 
@@ -270,8 +294,13 @@ def _select_at_boundary(
     if tie_break == "index":
         distances, indices = order_rows(distances, indices, tie_break)
         return distances[owner, :k], indices[owner, :k]
-    if (ntotal is not None and distances.device.type == "cpu" and distances.dtype == torch.float32
-            and _DENSE_LIST_SHARE * distances.shape[1] >= ntotal and kernels.available()):
+    if (
+        ntotal is not None
+        and distances.device.type == "cpu"
+        and distances.dtype == torch.float32
+        and _DENSE_LIST_SHARE * distances.shape[1] >= ntotal
+        and kernels.available()
+    ):
         return _select_dense(distances, indices, owner, rows, k, seeds, ntotal, max_bytes)
     # Each row orders its own copy of the list by its own keys, a chunk of rows at a time.
     chunk = max(1, max_bytes // (_BYTES_PER_CANDIDATE * distances.shape[1]))

@@ -115,9 +115,15 @@ class ACMOMMTPolicy(Policy):
     def _params_for_kernel(self) -> torch.Tensor:
         """(7,) the Python floats of the torch formulas (their differences as Python computes
         them) as the float32 values torch's ops use, rebuilt when an attribute changed."""
-        values = (self.target_repel_until, self.target_full_from, self.target_full_from - self.target_repel_until,
-                  self.robot_full_until, self.robot_zero_at - self.robot_full_until, self.robot_weight,
-                  self.shared_target_weight)
+        values = (
+            self.target_repel_until,
+            self.target_full_from,
+            self.target_full_from - self.target_repel_until,
+            self.robot_full_until,
+            self.robot_zero_at - self.robot_full_until,
+            self.robot_weight,
+            self.shared_target_weight,
+        )
         if self._kernel_params[0] != values:
             self._kernel_params = (values, torch.tensor(values, dtype=torch.float32))
         return self._kernel_params[1]

@@ -39,8 +39,12 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.lq_acmommt.restype = _I64
 
 
-_LIBRARY = native.Library("lazyq_baselines", [Path(__file__).resolve().parent / "csrc" / "baselines.c"],
-                          declare=_declare, fallback="the compiled baseline policies are unavailable, using torch")
+_LIBRARY = native.Library(
+    "lazyq_baselines",
+    [Path(__file__).resolve().parent / "csrc" / "baselines.c"],
+    declare=_declare,
+    fallback="the compiled baseline policies are unavailable, using torch",
+)
 
 
 def library() -> Optional[ctypes.CDLL]:
@@ -55,8 +59,9 @@ def usable(situations: torch.Tensor, sim: CMOMMT) -> Optional[ctypes.CDLL]:
     return library()
 
 
-def _wander_step(situations: torch.Tensor, sim: CMOMMT,
-                 wander: RandomPolicy) -> tuple[bool, int, float, Optional[torch.Tensor]]:
+def _wander_step(
+    situations: torch.Tensor, sim: CMOMMT, wander: RandomPolicy
+) -> tuple[bool, int, float, Optional[torch.Tensor]]:
     """(in the kernel, hash prefix, p_change, held) of the wander policy's step.
 
     A :class:`RandomPolicy` with its default draws takes its step in the kernel: its draws
@@ -67,8 +72,11 @@ def _wander_step(situations: torch.Tensor, sim: CMOMMT,
     takes its actions as held ones that never change (p_change -1).
     """
     E, R = sim.n_envs, sim.n_robots
-    if (type(wander) is RandomPolicy and getattr(wander, "max_rotation", 1.0) == 1.0
-            and wander.new_episodes(sim) is None):
+    if (
+        type(wander) is RandomPolicy
+        and getattr(wander, "max_rotation", 1.0) == 1.0
+        and wander.new_episodes(sim) is None
+    ):
         held = wander._held
         if held is None or held.shape != (E, R, 2) or sim.t == 0:
             held = None
@@ -78,8 +86,9 @@ def _wander_step(situations: torch.Tensor, sim: CMOMMT,
     return False, 0, -1.0, wander.act(situations, sim).to("cpu", torch.float32).contiguous()
 
 
-def _call(function, situations: torch.Tensor, sim: CMOMMT, per_robot: torch.Tensor,
-          wander: RandomPolicy, extra: tuple = ()) -> torch.Tensor:
+def _call(
+    function, situations: torch.Tensor, sim: CMOMMT, per_robot: torch.Tensor, wander: RandomPolicy, extra: tuple = ()
+) -> torch.Tensor:
     """Run ``function`` over the environments of ``sim``; ``per_robot`` is its (R,) or params
     argument, ``extra`` its arguments after the common ones. The wander policy's step is taken
     in the kernel too (:func:`_wander_step`)."""
@@ -88,9 +97,24 @@ def _call(function, situations: torch.Tensor, sim: CMOMMT, per_robot: torch.Tens
     target_pos, sensor_range = sim.target_pos.contiguous(), sim.sensor_range.contiguous()
     in_kernel, prefix, p_change, held = _wander_step(situations, sim, wander)
     wander_actions, actions = torch.empty(E, R, 2), torch.empty(E, R, 2)
-    args = (R, M, robot_pos.data_ptr(), robot_heading.data_ptr(), target_pos.data_ptr(), sensor_range.data_ptr(),
-            per_robot.data_ptr(), prefix, sim.env_offset, p_change, None if held is None else held.data_ptr(),
-            wander_actions.data_ptr(), math.pi, TWO_PI, actions.data_ptr(), *extra)
+    args = (
+        R,
+        M,
+        robot_pos.data_ptr(),
+        robot_heading.data_ptr(),
+        target_pos.data_ptr(),
+        sensor_range.data_ptr(),
+        per_robot.data_ptr(),
+        prefix,
+        sim.env_offset,
+        p_change,
+        None if held is None else held.data_ptr(),
+        wander_actions.data_ptr(),
+        math.pi,
+        TWO_PI,
+        actions.data_ptr(),
+        *extra,
+    )
 
     def task(start: int, stop: int) -> None:
         native.check(function(start, stop, *args), function.__name__)
@@ -102,8 +126,9 @@ def _call(function, situations: torch.Tensor, sim: CMOMMT, per_robot: torch.Tens
     return actions
 
 
-def center_of_gravity(lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, wander: RandomPolicy,
-                      full_speed: bool = False) -> torch.Tensor:
+def center_of_gravity(
+    lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, wander: RandomPolicy, full_speed: bool = False
+) -> torch.Tensor:
     """:meth:`CenterOfGravityPolicy.act <lazyq_torch.policies.CenterOfGravityPolicy.act>` in the kernel.
 
     Args:
@@ -118,12 +143,14 @@ def center_of_gravity(lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, w
     Returns:
         actions (E, R, 2) float32.
     """
-    return _call(lib.lq_center_of_gravity, situations, sim, sim.robot_max_speed.contiguous(), wander,
-                 (int(bool(full_speed)),))
+    return _call(
+        lib.lq_center_of_gravity, situations, sim, sim.robot_max_speed.contiguous(), wander, (int(bool(full_speed)),)
+    )
 
 
-def acmommt(lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, wander: RandomPolicy,
-            params: torch.Tensor) -> torch.Tensor:
+def acmommt(
+    lib: ctypes.CDLL, situations: torch.Tensor, sim: CMOMMT, wander: RandomPolicy, params: torch.Tensor
+) -> torch.Tensor:
     """:meth:`ACMOMMTPolicy.act <lazyq_torch.policies.ACMOMMTPolicy.act>` in the kernel.
 
     Args:

@@ -56,8 +56,9 @@ class CenterOfGravityPolicy(Policy):
         check_device(situations, "situations")
         lib = baseline_kernels.usable(situations, sim)
         if lib is not None:
-            return baseline_kernels.center_of_gravity(lib, situations, sim, self.wander,
-                                                      full_speed=self.approach == "full_speed")
+            return baseline_kernels.center_of_gravity(
+                lib, situations, sim, self.wander, full_speed=self.approach == "full_speed"
+            )
         wander = self.wander.act(situations, sim)
         return self._decide_torch(sim, wander)
 

@@ -79,8 +79,16 @@ class LazyQPolicy(Policy):
     ``decide(queries (B, D)) -> (actions (B, 2), bounds (B, K))``.
     """
 
-    def __init__(self, memory: LazyMemory, stages: Optional[LazyStages] = None, *, matcher: MatcherSpec = "cdist",
-                 backend: str = "auto", seed: int = 0, **options) -> None:
+    def __init__(
+        self,
+        memory: LazyMemory,
+        stages: Optional[LazyStages] = None,
+        *,
+        matcher: MatcherSpec = "cdist",
+        backend: str = "auto",
+        seed: int = 0,
+        **options,
+    ) -> None:
         if not isinstance(memory, LazyMemory):
             raise TypeError(f"memory must be a LazyMemory, got {type(memory).__name__}")
         if len(memory) == 0:
@@ -97,25 +105,33 @@ class LazyQPolicy(Policy):
             self.n_sectors = int(transform.n_sectors or memory.n_sectors or 16)
             memory = memory._replace(
                 situations=smooth_rings(memory.situations, transform.ring_smoothing, self.n_sectors),
-                next_situations=smooth_rings(memory.next_situations, transform.ring_smoothing, self.n_sectors))
+                next_situations=smooth_rings(memory.next_situations, transform.ring_smoothing, self.n_sectors),
+            )
         if transform.situation_dim is not None:
             if transform.situation_dim > memory.dim:
-                raise ValueError(f"situation_dim={transform.situation_dim} must be in [1, {memory.dim}] "
-                                 f"(the memory's situation dimension)")
+                raise ValueError(
+                    f"situation_dim={transform.situation_dim} must be in [1, {memory.dim}] "
+                    f"(the memory's situation dimension)"
+                )
             memory = memory.select_dims(transform.situation_dim)
         learned = transform.situation_transform
         # Learned from the memory alone (its own tensors), once, when the memory is set.
         self.embedding: Optional[FittedEmbedding] = None if learned is None else learned.fit(memory, rule.action_weight)
         self._matched_memory = memory if self.embedding is None else embed_memory(memory, self.embedding)
         if rule.set_size_rule == "coherence":
-            rule = dataclasses.replace(rule, set_size=coherent_set_size(
-                self._matched_memory, rule.coherence_set_sizes, rule.action_weight, seed))
+            rule = dataclasses.replace(
+                rule,
+                set_size=coherent_set_size(self._matched_memory, rule.coherence_set_sizes, rule.action_weight, seed),
+            )
         # More candidates or a larger similar set than the memory has entries only pads (padded
         # entries never win), and a huge K or k made the searches take minutes: clamp to N.
         for name in ("n_candidates", "set_size"):
             if getattr(rule, name) > len(memory) and (name == "set_size" or rule.candidates == "memory"):
-                warnings.warn(f"{name}={getattr(rule, name)} is larger than the memory (N={len(memory)} entries): "
-                              f"using {name}={len(memory)} (the same decisions)", stacklevel=2)
+                warnings.warn(
+                    f"{name}={getattr(rule, name)} is larger than the memory (N={len(memory)} entries): "
+                    f"using {name}={len(memory)} (the same decisions)",
+                    stacklevel=2,
+                )
                 rule = dataclasses.replace(rule, **{name: len(memory)})
         self.rule, self.transform = rule, transform
         self.stages = LazyStages(rule, self.value_spec, transform)
@@ -127,8 +143,9 @@ class LazyQPolicy(Policy):
         self._situation_matcher = self._make_matcher(0)
         self._key_matcher = self._make_matcher(1)
         if backend == "compiled" and not (delegates(self._situation_matcher) and delegates(self._key_matcher)):
-            raise ValueError("backend='compiled' needs exact L1 matchers that delegate their searches "
-                             "(cdist, kernel, auto)")
+            raise ValueError(
+                "backend='compiled' needs exact L1 matchers that delegate their searches (cdist, kernel, auto)"
+            )
         self.backend: Optional[Union[CompiledStages, TorchStages]] = None
         self._ring_weights: Optional[torch.Tensor] = None
         self._device: Optional[torch.device] = None
@@ -140,13 +157,18 @@ class LazyQPolicy(Policy):
 
     def __repr__(self) -> str:
         defaults = LazyStages().options()
-        changed = [f", {name}={value}" for name, value in self.stages.options().items()
-                   if name not in ("n_candidates", "set_size", "action_weight", "aggregator")
-                   and value != defaults[name]]
+        changed = [
+            f", {name}={value}"
+            for name, value in self.stages.options().items()
+            if name not in ("n_candidates", "set_size", "action_weight", "aggregator") and value != defaults[name]
+        ]
         rule = self.rule
-        return (f"LazyQPolicy(N={len(self.memory)}, D={self.memory.dim}, n_candidates={rule.n_candidates}, "
-                f"set_size={rule.set_size}, action_weight={rule.action_weight}, aggregator={rule.aggregator.name}"
-                + "".join(changed) + ")")
+        return (
+            f"LazyQPolicy(N={len(self.memory)}, D={self.memory.dim}, n_candidates={rule.n_candidates}, "
+            f"set_size={rule.set_size}, action_weight={rule.action_weight}, aggregator={rule.aggregator.name}"
+            + "".join(changed)
+            + ")"
+        )
 
     # ------------------------------------------------------------------ set-up
     def _make_matcher(self, offset: int) -> Matcher:
@@ -176,8 +198,7 @@ class LazyQPolicy(Policy):
             backend = CompiledStages(matched, self.rule, *matchers)
         else:
             backend = TorchStages(matched, self.rule, *matchers)
-        backend.set_values(entry_values(matched, self.value_spec, self.rule, backend.sets,
-                                        backend.situation_search))
+        backend.set_values(entry_values(matched, self.value_spec, self.rule, backend.sets, backend.situation_search))
         self.backend = backend
         if self.transform.ring_smoothing > 0:
             self._ring_weights = ring_weights(self.transform.ring_smoothing, self.n_sectors, device)
@@ -205,8 +226,10 @@ class LazyQPolicy(Policy):
         dim, width = self.memory.dim, situations.shape[-1] if situations.ndim else 0
         needed = dim if self.situation_dim is None else self.situation_dim
         if situations.ndim < 1 or width < needed or (self.situation_dim is None and width != dim):
-            raise ValueError(f"{name} must have shape (..., {dim}) to match the memory's situation dimension "
-                             f"D={dim}, got {tuple(situations.shape)}")
+            raise ValueError(
+                f"{name} must have shape (..., {dim}) to match the memory's situation dimension "
+                f"D={dim}, got {tuple(situations.shape)}"
+            )
         queries = situations if situations.ndim == 2 else situations.reshape(-1, width)
         if width != dim:
             queries = queries[:, :dim]

@@ -19,5 +19,14 @@ VariantLazyQPolicy = LazyQPolicy
 
 SECONDARIES = ORDERS
 
-__all__ = ["VariantLazyQPolicy", "action_grid", "coherent_set_size", "smooth_rings", "UTILITIES", "BASELINES",
-           "SET_SIZE_RULES", "CANDIDATES", "SECONDARIES"]
+__all__ = [
+    "VariantLazyQPolicy",
+    "action_grid",
+    "coherent_set_size",
+    "smooth_rings",
+    "UTILITIES",
+    "BASELINES",
+    "SET_SIZE_RULES",
+    "CANDIDATES",
+    "SECONDARIES",
+]

@@ -34,8 +34,9 @@ class RandomPolicy(Policy):
     selected, after a masked one (:meth:`new_episodes`).
     """
 
-    def __init__(self, p_change: float = 1.0, stream: int = STREAM_POLICY_BASE, seed: int = 0,
-                 max_rotation: float = 1.0) -> None:
+    def __init__(
+        self, p_change: float = 1.0, stream: int = STREAM_POLICY_BASE, seed: int = 0, max_rotation: float = 1.0
+    ) -> None:
         if not (0.0 <= p_change <= 1.0):
             raise ValueError(f"p_change must be in [0, 1], got {p_change}")
         if not (0.0 <= max_rotation <= 1.0):

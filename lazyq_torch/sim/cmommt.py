@@ -31,20 +31,75 @@ _U32 = ctypes.c_uint32
 
 
 def _declare(lib: ctypes.CDLL) -> None:
-    lib.lq_sense.argtypes = [_I64, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _F32, _F32, _PTR, _PTR, _PTR, _PTR,
-                             _PTR]
+    lib.lq_sense.argtypes = [
+        _I64,
+        _I64,
+        _I64,
+        _I64,
+        _I64,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _F32,
+        _F32,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+    ]
     lib.lq_sense.restype = _I64
-    lib.lq_step_headings.argtypes = [_I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _U32, _U32, _I64, _F32, _PTR,
-                                     _PTR, _F32, _F32]
+    lib.lq_step_headings.argtypes = [
+        _I64,
+        _I64,
+        _I64,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _I64,
+        _U32,
+        _U32,
+        _I64,
+        _F32,
+        _PTR,
+        _PTR,
+        _F32,
+        _F32,
+    ]
     lib.lq_step_headings.restype = _I64
-    lib.lq_step_positions.argtypes = [_I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR, _PTR, _PTR,
-                                      _PTR, _PTR, _PTR, _PTR, _PTR]
+    lib.lq_step_positions.argtypes = [
+        _I64,
+        _I64,
+        _I64,
+        _I64,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _I64,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+    ]
     lib.lq_step_positions.restype = _I64
     lib.lq_simd_path.restype = ctypes.c_char_p
 
 
-_LIBRARY = native.Library("lazyq_cmommt", [Path(__file__).resolve().parent / "csrc" / "cmommt.c"], declare=_declare,
-                          fallback="the compiled simulator kernels are unavailable, using torch")
+_LIBRARY = native.Library(
+    "lazyq_cmommt",
+    [Path(__file__).resolve().parent / "csrc" / "cmommt.c"],
+    declare=_declare,
+    fallback="the compiled simulator kernels are unavailable, using torch",
+)
 
 
 def library() -> Optional[ctypes.CDLL]:
@@ -58,6 +113,7 @@ def simd_path() -> Optional[str]:
     :data:`lazyq_torch.matchers.kernels.SIMD_PATHS`), or None when it is unavailable."""
     lib = library()
     return None if lib is None else lib.lq_simd_path().decode()
+
 
 # Random streams of the counter-based generator (lazyq_torch.sim.rng): one per use, so that
 # adding a draw for one quantity never shifts the draws of another.
@@ -237,7 +293,14 @@ class CMOMMT:
     def _uniform(self, stream: int, agent_ids: torch.Tensor, draw: int = 0) -> torch.Tensor:
         """(E, len(agent_ids)) uniforms for the current episode and step."""
         return counter_uniform(
-            self.seed, stream, self.episode, self.t, self._env_ids[:, None], agent_ids[None, :], draw, device=self.device
+            self.seed,
+            stream,
+            self.episode,
+            self.t,
+            self._env_ids[:, None],
+            agent_ids[None, :],
+            draw,
+            device=self.device,
         )
 
     def agent_uniform(self, stream: int, n: int = 1) -> torch.Tensor:
@@ -282,8 +345,10 @@ class CMOMMT:
         if mask is not None:
             mask = torch.as_tensor(mask, device=self.device)
             if mask.dtype != torch.bool or mask.shape not in ((self.n_envs,), (self.n_envs, 1)):
-                raise ValueError(f"mask must be a bool tensor of shape ({self.n_envs},) or ({self.n_envs}, 1), "
-                                 f"got {mask.dtype} {tuple(mask.shape)}")
+                raise ValueError(
+                    f"mask must be a bool tensor of shape ({self.n_envs},) or ({self.n_envs}, 1), "
+                    f"got {mask.dtype} {tuple(mask.shape)}"
+                )
             if seed is not None:
                 raise ValueError("seed reseeds the whole batch: call reset(seed=...) without a mask")
             mask = mask.reshape(self.n_envs)
@@ -324,8 +389,9 @@ class CMOMMT:
         step 0 of that episode, the same for an int and a tensor of equal values."""
 
         def uniform(stream: int, agent_ids: torch.Tensor) -> torch.Tensor:
-            return counter_uniform(self.seed, stream, episode, 0, self._env_ids[:, None], agent_ids[None, :], 0,
-                                   device=self.device)
+            return counter_uniform(
+                self.seed, stream, episode, 0, self._env_ids[:, None], agent_ids[None, :], 0, device=self.device
+            )
 
         def in_disk(stream_r: int, stream_a: int, agent_ids: torch.Tensor) -> torch.Tensor:
             radius = self.arena_radius[:, None] * uniform(stream_r, agent_ids).sqrt()
@@ -443,14 +509,36 @@ class CMOMMT:
         move_targets = not self.static_targets and M > 0
         target_heading = self.target_heading.contiguous()
         turned_heading = torch.empty(E, M) if move_targets else target_heading
-        prefixes = (counter_prefix(self.seed, _STREAM_TARGET_TURN, self.episode, t),
-                    counter_prefix(self.seed, _STREAM_TARGET_NEW_HEADING, self.episode, t)) if move_targets else (0, 0)
+        prefixes = (
+            (
+                counter_prefix(self.seed, _STREAM_TARGET_TURN, self.episode, t),
+                counter_prefix(self.seed, _STREAM_TARGET_NEW_HEADING, self.episode, t),
+            )
+            if move_targets
+            else (0, 0)
+        )
         pi, two_pi, _ = self._float32_constants
-        native.check(lib.lq_step_headings(E, R, M, actions.data_ptr(), self.robot_heading.contiguous().data_ptr(),
-                                          self.robot_max_speed.data_ptr(), robot_heading.data_ptr(), forward.data_ptr(),
-                                          int(move_targets), *prefixes, self.env_offset, self._p_turn32,
-                                          target_heading.data_ptr(), turned_heading.data_ptr(), pi, two_pi),
-                     "lq_step_headings")
+        native.check(
+            lib.lq_step_headings(
+                E,
+                R,
+                M,
+                actions.data_ptr(),
+                self.robot_heading.contiguous().data_ptr(),
+                self.robot_max_speed.data_ptr(),
+                robot_heading.data_ptr(),
+                forward.data_ptr(),
+                int(move_targets),
+                *prefixes,
+                self.env_offset,
+                self._p_turn32,
+                target_heading.data_ptr(),
+                turned_heading.data_ptr(),
+                pi,
+                two_pi,
+            ),
+            "lq_step_headings",
+        )
         robot_cos, robot_sin = robot_heading.cos(), robot_heading.sin()
         robot_pos = torch.empty(E, R, 2)
         if move_targets:
@@ -460,10 +548,24 @@ class CMOMMT:
             target_cos = target_sin = target_pos = target_heading_out = turned_heading
         old_robot_pos, old_target_pos = self.robot_pos.contiguous(), self.target_pos.contiguous()
         target_speed = self.target_speed.contiguous()
-        args = (R, M, old_robot_pos.data_ptr(), robot_cos.data_ptr(), robot_sin.data_ptr(), forward.data_ptr(),
-                robot_pos.data_ptr(), int(move_targets), old_target_pos.data_ptr(), turned_heading.data_ptr(),
-                target_cos.data_ptr(), target_sin.data_ptr(), target_speed.data_ptr(), target_pos.data_ptr(),
-                target_heading_out.data_ptr(), self.arena_radius.data_ptr())
+        args = (
+            R,
+            M,
+            old_robot_pos.data_ptr(),
+            robot_cos.data_ptr(),
+            robot_sin.data_ptr(),
+            forward.data_ptr(),
+            robot_pos.data_ptr(),
+            int(move_targets),
+            old_target_pos.data_ptr(),
+            turned_heading.data_ptr(),
+            target_cos.data_ptr(),
+            target_sin.data_ptr(),
+            target_speed.data_ptr(),
+            target_pos.data_ptr(),
+            target_heading_out.data_ptr(),
+            self.arena_radius.data_ptr(),
+        )
 
         def task(start: int, stop: int) -> None:
             native.check(lib.lq_step_positions(start, stop, *args), "lq_step_positions")
@@ -579,8 +681,20 @@ class CMOMMT:
             rewards = (None, None, None)
         # Python floats become float32 scalars in the torch version's ops.
         _, two_pi, scale = self._float32_constants
-        args = (R, M, S, robot_pos.data_ptr(), robot_heading.data_ptr(), target_pos.data_ptr(), sensor_range.data_ptr(),
-                two_pi, scale, situations.data_ptr(), observed.data_ptr(), *rewards)
+        args = (
+            R,
+            M,
+            S,
+            robot_pos.data_ptr(),
+            robot_heading.data_ptr(),
+            target_pos.data_ptr(),
+            sensor_range.data_ptr(),
+            two_pi,
+            scale,
+            situations.data_ptr(),
+            observed.data_ptr(),
+            *rewards,
+        )
 
         def task(start: int, stop: int) -> None:
             native.check(lib.lq_sense(start, stop, *args), "lq_sense")
@@ -624,8 +738,9 @@ class CMOMMT:
             sector = (bearing * (self.n_sectors / TWO_PI)).floor().long().clamp_(0, S - 1)
             proximity = 1.0 - distances / self.sensor_range[owners % R]
             # Nearest entity of the sector = largest proximity.
-            situations.view(-1).scatter_reduce_(0, owners * (2 * S) + columns + sector, proximity, reduce="amax",
-                                                include_self=True)
+            situations.view(-1).scatter_reduce_(
+                0, owners * (2 * S) + columns + sector, proximity, reduce="amax", include_self=True
+            )
         observed = t_sensed.any(dim=1)
         return situations, observed
 
