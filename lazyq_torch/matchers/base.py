@@ -35,7 +35,7 @@ ArrayLike = Any
 """A torch tensor, a numpy array, or anything ``torch.as_tensor`` takes."""
 
 
-def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None) -> Tensor:
+def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None, finite: bool = True) -> Tensor:
     """Convert ``data`` to a finite float32 tensor of shape (rows, dim), or raise ``ValueError``.
 
     Args:
@@ -43,6 +43,7 @@ def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None) -> Tensor:
         name: what ``data`` is, for the error message (``"keys"``, ``"queries"``).
         rows: the letter of the first axis in the message (``"N"``, ``"B"``).
         dim: the required D, or None to accept any D >= 1.
+        finite: check that every value is finite (:func:`not_finite` is the message).
 
     Returns:
         (N, D) float32 tensor on ``data``'s device (CPU for numpy), detached.
@@ -55,7 +56,9 @@ def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None) -> Tensor:
     else:
         if isinstance(data, Tensor):
             check_device(data, name)
-        tensor = torch.as_tensor(data).detach()
+            tensor = data.detach() if data.requires_grad else data
+        else:
+            tensor = torch.as_tensor(data)
     expected = f"({rows}, {dim if dim is not None else 'D'})"
     if tensor.ndim != 2:
         raise ValueError(f"{name} must be a 2-D array of shape {expected}, got shape {tuple(tensor.shape)}")
@@ -65,11 +68,17 @@ def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None) -> Tensor:
         )
     if tensor.shape[1] < 1:
         raise ValueError(f"{name} must have shape {expected} with D >= 1, got shape {tuple(tensor.shape)}")
-    tensor = tensor.to(torch.float32)
+    if tensor.dtype != torch.float32:
+        tensor = tensor.to(torch.float32)
     # After the float32 conversion, so float64 values that overflow float32 are caught too.
-    if not all_finite(tensor):
-        raise ValueError(f"{name} of shape {tuple(tensor.shape)} contain NaN or infinite values")
+    if finite and not all_finite(tensor):
+        raise ValueError(not_finite(name, tensor))
     return tensor
+
+
+def not_finite(name: str, tensor: Tensor) -> str:
+    """The message of a matrix with a NaN or an infinity."""
+    return f"{name} of shape {tuple(tensor.shape)} contain NaN or infinite values"
 
 
 def check_k(k: int) -> int:
@@ -305,6 +314,7 @@ class Matcher(abc.ABC):
         self.seed = int(seed)
         # On CPU whatever the keys' device: the same seed then draws the same tie keys everywhere.
         self._generator = torch.Generator().manual_seed(self.seed)
+        self._seed_buffer = torch.empty(2, dtype=torch.int64)  # the small call's seed draw, without an allocation
         self._dim: int | None = None
         self._ntotal = 0
 
@@ -429,8 +439,16 @@ class Matcher(abc.ABC):
                 D differs from the keys', or a value is not finite.
         """
         k = check_k(k)
-        queries = as_matrix(queries, "queries", "B", self._dim)
+        # finite values: checked here, or by the compiled small call itself before it draws (below)
+        queries = as_matrix(queries, "queries", "B", self._dim, finite=False)
         n_queries = queries.shape[0]
+        packed = None
+        if queries.device.type == "cpu" and k <= kernels.SMALL_SEARCH_WIDTH and kernels.available():
+            packed = self._kernel_keys()
+            if packed is not None and n_queries * self._ntotal * self._dim >= SMALL_SEARCH_WORK:
+                packed = None
+        if packed is None and not all_finite(queries):
+            raise ValueError(not_finite("queries", queries))
         if rows is not None and (not isinstance(rows, Tensor) or rows.shape != (n_queries,)):
             raise ValueError(
                 f"rows must be a ({n_queries},) tensor of the queries' row numbers, got "
@@ -447,14 +465,19 @@ class Matcher(abc.ABC):
                 torch.full((n_queries, k), -1, dtype=torch.int64, device=queries.device),
             )
         generator = self._generator if generator is None else generator
+        if packed is not None and n_queries and self._ntotal:  # one compiled call, which checks finiteness
+            deferred = seeds
+            if seeds is None and self.tie_break == "random":  # drawn once the queries are known finite
+                deferred = lambda: draw_tie_seeds(generator, self._seed_buffer)  # noqa: E731
+            found = kernels.search_ties(
+                queries.contiguous(), packed[0], self._ntotal, k, packed[1], self.tie_break, deferred, rows
+            )
+            if found is None:
+                raise ValueError(not_finite("queries", queries))
+            return found
         if seeds is None and self.tie_break == "random":
             seeds = draw_tie_seeds(generator)  # the call's one draw, whichever path searches
         if queries.device.type == "cpu" and kernels.available():  # the compiled tie selection
-            packed = self._kernel_keys() if k <= kernels.SMALL_SEARCH_WIDTH else None
-            if packed is not None and n_queries * self._ntotal * self._dim < SMALL_SEARCH_WORK:
-                return kernels.search_ties(
-                    queries.contiguous(), packed[0], self._ntotal, k, packed[1], self.tie_break, seeds, rows
-                )
             found = self._search_dense(queries, k, seeds, rows) if self._dense() else None
             if found is not None:
                 return found
