@@ -4,7 +4,7 @@
 defaults:
   - _self_
   - sim: default
-  - matcher: cdist
+  - matcher: auto  # the fastest exact L1 matcher on the device (the compiled kernel on CPU)
   - aggregator: min
   - policy: random
   - memory: single_robot   # used by lazy policies (built by exploration, or memory.path=FILE)
