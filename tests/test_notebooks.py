@@ -89,7 +89,10 @@ def outputs_text(nb) -> str:
     return "\n".join(parts)
 
 
-@pytest.mark.parametrize("figure", FIGURES)
+# Two notebooks in the default run (the CI budget); every notebook with -m slow.
+@pytest.mark.parametrize(
+    "figure", [f if f in ("fig2", "fig9") else pytest.param(f, marks=pytest.mark.slow) for f in FIGURES]
+)
 def test_notebook_runs_its_small_setting(figure, tmp_path, monkeypatch):
     results = tmp_path / figure
     results.mkdir()
