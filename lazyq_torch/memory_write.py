@@ -10,15 +10,14 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import stat
 import struct
 import sys
-import time
 from typing import Mapping
 
 import safetensors.torch
 import torch
 
+from lazyq_torch.files import TMP_MARK, remove_stale_temporaries
 from lazyq_torch.memory_file import (
     CHECKSUM_PREFIX,
     FILE_ORDER,
@@ -35,8 +34,6 @@ from lazyq_torch.memory_file import (
 __all__ = ["remove_stale_temporaries", "write_memory_file"]
 
 # Temporary files of a save: ".<name>.lazyq-tmp-<pid>-<random>" beside the target.
-_TMP_MARK = ".lazyq-tmp-"
-_STALE_SECONDS = 24 * 3600
 
 
 def write_memory_file(path: PathLike, tensors: Mapping[str, torch.Tensor], metadata_text: str) -> None:
@@ -77,7 +74,7 @@ def write_memory_file(path: PathLike, tensors: Mapping[str, torch.Tensor], metad
             f"more than the {MAX_HEADER_BYTES} a memory file may have"
         )
     remove_stale_temporaries(path)
-    tmp_path = os.path.join(directory, f".{name}{_TMP_MARK}{os.getpid()}-{secrets.token_hex(6)}")
+    tmp_path = os.path.join(directory, f".{name}{TMP_MARK}{os.getpid()}-{secrets.token_hex(6)}")
     handle = os.open(tmp_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600)
     try:
         with os.fdopen(handle, "wb") as sink:
@@ -126,53 +123,3 @@ def _fsync_directory(directory: str) -> None:
         pass
     finally:
         os.close(handle)
-
-
-def remove_stale_temporaries(path: PathLike) -> list[str]:
-    """Remove the temporary files that killed saves to ``path`` left behind; return their paths.
-
-    A temporary file ``.<name>.lazyq-tmp-<pid>-<random>`` is stale when process ``pid`` no
-    longer exists on this machine or the file is older than a day; a live save's file is kept.
-    """
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    prefix = f".{os.path.basename(path)}{_TMP_MARK}"
-    removed = []
-    try:
-        names = os.listdir(directory)
-    except OSError:
-        return removed
-    now = time.time()
-    for entry in names:
-        if not entry.startswith(prefix):
-            continue
-        pid_text, _, random_part = entry[len(prefix) :].partition("-")
-        if not pid_text.isdigit() or not random_part:
-            continue
-        candidate = os.path.join(directory, entry)
-        try:
-            info = os.lstat(candidate)
-        except OSError:
-            continue
-        if not stat.S_ISREG(info.st_mode):
-            continue
-        if _process_alive(int(pid_text)) and now - info.st_mtime < _STALE_SECONDS:
-            continue
-        try:
-            os.unlink(candidate)
-            removed.append(candidate)
-        except OSError:
-            pass
-    return removed
-
-
-def _process_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, OSError):
-        return True  # someone else's live process (or unknowable): keep its file
-    return True
