@@ -62,7 +62,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from lazyq_torch.matchers.auto import AutoMatcher
-from lazyq_torch.matchers.base import STATE_FORMAT, Matcher, MatcherCapabilities
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
+from lazyq_torch.matchers.state import STATE_FORMAT
 from lazyq_torch.matchers.cdist import CdistMatcher, KernelMatcher
 from lazyq_torch.matchers.faiss_backends import FaissFlatMatcher, FaissIVFMatcher
 from lazyq_torch.matchers.kernel_ivf import KernelIVFMatcher

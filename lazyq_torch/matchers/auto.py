@@ -8,7 +8,8 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_device_argument
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
+from lazyq_torch.matchers.inputs import check_device_argument
 from lazyq_torch.matchers.cdist import METRICS, CdistMatcher, KernelMatcher, check_metric
 from lazyq_torch.matchers.faiss_backends import FaissFlatMatcher
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES

@@ -12,17 +12,16 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-import json
-import numbers
 from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch.checks import all_finite, check_device, check_fits
+from lazyq_torch.checks import all_finite, check_fits
 from lazyq_torch.matchers import kernels
+from lazyq_torch.matchers.inputs import ArrayLike, as_matrix, check_device_argument, check_ids, check_k, not_finite
+from lazyq_torch.matchers.state import STATE_FORMAT, STATE_VERSION, check_centroids, load_state, state_error, state_of
 from lazyq_torch.matchers.ties import (
     DEFAULT_MAX_BLOCK_BYTES,
     TieSeeds,
@@ -31,147 +30,20 @@ from lazyq_torch.matchers.ties import (
     search_with_ties,
 )
 
-ArrayLike = Any
-"""A torch tensor, a numpy array, or anything ``torch.as_tensor`` takes."""
-
-
-def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None, finite: bool = True) -> Tensor:
-    """Convert ``data`` to a finite float32 tensor of shape (rows, dim), or raise ``ValueError``.
-
-    Args:
-        data: (N, D) tensor or array.
-        name: what ``data`` is, for the error message (``"keys"``, ``"queries"``).
-        rows: the letter of the first axis in the message (``"N"``, ``"B"``).
-        dim: the required D, or None to accept any D >= 1.
-        finite: check that every value is finite (:func:`not_finite` is the message).
-
-    Returns:
-        (N, D) float32 tensor on ``data``'s device (CPU for numpy), detached.
-    """
-    if isinstance(data, np.ndarray):
-        with np.errstate(over="ignore"):  # overflow to inf is reported below as a ValueError
-            array = np.asarray(data, dtype=np.float32)
-        # torch.from_numpy warns on read-only arrays (e.g. np.broadcast_to, memory maps).
-        tensor = torch.from_numpy(array if array.flags.writeable else array.copy())
-    else:
-        if isinstance(data, Tensor):
-            check_device(data, name)
-            tensor = data.detach() if data.requires_grad else data
-        else:
-            tensor = torch.as_tensor(data)
-    expected = f"({rows}, {dim if dim is not None else 'D'})"
-    if tensor.ndim != 2:
-        raise ValueError(f"{name} must be a 2-D array of shape {expected}, got shape {tuple(tensor.shape)}")
-    if dim is not None and tensor.shape[1] != dim:
-        raise ValueError(
-            f"{name} must have shape {expected} (D = {dim} was fixed by the first add), got shape {tuple(tensor.shape)}"
-        )
-    if tensor.shape[1] < 1:
-        raise ValueError(f"{name} must have shape {expected} with D >= 1, got shape {tuple(tensor.shape)}")
-    if tensor.dtype != torch.float32:
-        tensor = tensor.to(torch.float32)
-    # After the float32 conversion, so float64 values that overflow float32 are caught too.
-    if finite and not all_finite(tensor):
-        raise ValueError(not_finite(name, tensor))
-    return tensor
-
-
-def not_finite(name: str, tensor: Tensor) -> str:
-    """The message of a matrix with a NaN or an infinity."""
-    return f"{name} of shape {tuple(tensor.shape)} contain NaN or infinite values"
-
-
-def check_k(k: int) -> int:
-    """Return ``k`` as an int or raise ``ValueError`` unless it is an integer >= 1."""
-    if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
-        raise ValueError(f"k must be an integer >= 1, got {k!r}")
-    return int(k)
-
-
-def check_device_argument(device: Any, name: str = "device") -> torch.device | None:
-    """``device`` as a ``torch.device`` (None stays None), or a one-line ``ValueError`` naming
-    ``name`` when it is not a device or not one this torch can use here (CUDA without CUDA, a
-    CUDA index past the devices there are, MPS where it is not available)."""
-    if device is None:
-        return None
-    try:
-        parsed = torch.device(device)
-    except (RuntimeError, TypeError, ValueError):
-        raise ValueError(f"{name} must be a torch device such as 'cpu', 'cuda' or 'cuda:0', got {device!r}") from None
-    if parsed.type == "cuda":
-        if not torch.cuda.is_available():
-            build = "this torch has no CUDA" if torch.version.cuda is None else "no CUDA device is available"
-            raise ValueError(f"{name} must be 'cpu' on this machine, got {str(device)!r} ({build})")
-        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
-            raise ValueError(
-                f"{name} must be 'cpu' or 'cuda:0'..'cuda:{torch.cuda.device_count() - 1}' on this "
-                f"machine, got {str(device)!r}"
-            )
-    elif parsed.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
-        raise ValueError(f"{name} must be 'cpu' on this machine, got {str(device)!r} (MPS is not available)")
-    return parsed
-
-
-def check_ids(ids: ArrayLike, ntotal: int) -> Tensor:
-    """``ids`` as a (n,) int64 CPU tensor of distinct ids in [0, ntotal), in the given order, or
-    ``ValueError``. Takes an int, a sequence, a numpy array or a tensor (any device) of integers."""
-    if isinstance(ids, (bool, np.bool_)):
-        raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got {ids!r}")
-    try:  # numpy for the checks: a few microseconds where torch's small ops take tens
-        array = ids.detach().cpu().numpy() if isinstance(ids, Tensor) else np.asarray(ids)
-    except (TypeError, ValueError, RuntimeError):
-        raise ValueError(f"ids must be a 1-D array of integers, got {type(ids).__name__}") from None
-    if array.ndim == 0:
-        array = array.reshape(1)
-    if array.ndim != 1:
-        raise ValueError(f"ids must be a 1-D array of integers, got shape {array.shape}")
-    if array.size == 0:
-        return torch.empty(0, dtype=torch.int64)
-    if array.dtype.kind not in "iu":
-        raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got dtype {array.dtype}")
-    low, high = int(array.min()), int(array.max())
-    if low < 0 or high >= ntotal:
-        raise ValueError(f"ids must be in [0, ntotal={ntotal}), got {low if low < 0 else high}")
-    ordered = np.sort(array)
-    if array.size > 1 and not (ordered[1:] != ordered[:-1]).all():
-        raise ValueError(f"ids must be distinct, got {array.size} ids of which {np.unique(array).size} are distinct")
-    return torch.from_numpy(np.ascontiguousarray(array, dtype=np.int64))
-
-
-STATE_FORMAT = "lazyq_torch.matcher"
-"""The ``"format"`` entry of every :meth:`Matcher.state_dict`."""
-
-STATE_VERSION = 1
-"""The ``"version"`` entry of the states this module writes and reads."""
-
-_STATE_ENTRIES = ("format", "version", "class", "config", "ntotal", "dim", "keys", "generator", "extra")
-
-
-def _state_error(message: str) -> ValueError:
-    return ValueError(f"state {message}")
-
-
-def check_centroids(matcher: Matcher, extra: dict[str, Tensor], keys: Tensor) -> None:
-    """``ValueError`` unless ``extra`` is empty or holds ``centroids`` (m, D) float32 finite with
-    1 <= m <= the matcher's nlist and D the keys' (the IVF matchers' saved training)."""
-    unexpected = sorted(set(extra) - {"centroids"})
-    if unexpected:
-        raise ValueError(f"state extra has unexpected entries {unexpected} for a {type(matcher).__name__}")
-    centroids = extra.get("centroids")
-    if centroids is None:
-        return
-    if (
-        centroids.dtype != torch.float32
-        or centroids.ndim != 2
-        or not 1 <= centroids.shape[0] <= matcher.nlist
-        or centroids.shape[1] != keys.shape[1]
-    ):
-        raise ValueError(
-            f"state extra centroids must be float32 of shape (m, {keys.shape[1]}) with 1 <= m <= "
-            f"nlist={matcher.nlist}, got {centroids.dtype} {tuple(centroids.shape)}"
-        )
-    if not bool(torch.isfinite(centroids).all()):
-        raise ValueError("state extra centroids contain NaN or infinite values")
+__all__ = [  # the input checks and the state helpers are also importable from here (their former home)
+    "STATE_FORMAT",
+    "STATE_VERSION",
+    "ArrayLike",
+    "Matcher",
+    "MatcherCapabilities",
+    "as_matrix",
+    "check_centroids",
+    "check_device_argument",
+    "check_ids",
+    "check_k",
+    "joined",
+    "not_finite",
+]
 
 
 def joined(chunks: list[Tensor]) -> Tensor | None:
@@ -184,22 +56,9 @@ def joined(chunks: list[Tensor]) -> Tensor | None:
     return chunks[0]
 
 
-_ROW_NUMBERS = torch.arange(256)
-"""Row numbers 0, 1, ... of a call, shared (read only) by the small searches' tie selections."""
-
-
 SMALL_SEARCH_WORK = 1 << 22
 """Below this many query-key-component terms (B N D) a search of the compiled L1 scan is one
 compiled call (:meth:`Matcher._kernel_keys`)."""
-
-
-def row_numbers(n_rows: int) -> Tensor:
-    """(>= n_rows,) int64 CPU contiguous: 0, 1, ..., the rows' numbers of a call of ``n_rows``
-    queries (a shared tensor, grown when needed; read it, never write it)."""
-    global _ROW_NUMBERS
-    if _ROW_NUMBERS.shape[0] < n_rows:
-        _ROW_NUMBERS = torch.arange(max(n_rows, 2 * _ROW_NUMBERS.shape[0]))
-    return _ROW_NUMBERS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -523,21 +382,7 @@ class Matcher(abc.ABC):
         Raises:
             NotImplementedError: the backend does not implement :meth:`stored_keys`.
         """
-        keys = self.stored_keys() if self._ntotal else None
-        if keys is None:
-            keys = torch.zeros((0, self._dim or 0), dtype=torch.float32)
-        keys = keys.detach().to("cpu", torch.float32).contiguous().clone()
-        return {
-            "format": STATE_FORMAT,
-            "version": STATE_VERSION,
-            "class": type(self).__name__,
-            "config": json.loads(json.dumps(self.state_config())),
-            "ntotal": self._ntotal,
-            "dim": self._dim,
-            "keys": keys,
-            "generator": self._generator.get_state(),
-            "extra": {name: tensor.detach().cpu().clone() for name, tensor in self.extra_state().items()},
-        }
+        return state_of(self)
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Replace this matcher's keys and generator state by those of ``state`` (a
@@ -549,65 +394,7 @@ class Matcher(abc.ABC):
                 configuration, or its entries are missing, unexpected, inconsistent or not finite
                 (the message says which); the matcher is then unchanged.
         """
-        if not isinstance(state, Mapping):
-            raise _state_error(f"must be a dict from Matcher.state_dict(), got {type(state).__name__}")
-        if state.get("format") != STATE_FORMAT:
-            raise _state_error(f"is not a matcher state: format {state.get('format')!r}, expected {STATE_FORMAT!r}")
-        if state.get("version") != STATE_VERSION:
-            raise _state_error(f"has version {state.get('version')!r}; this lazyq_torch reads version {STATE_VERSION}")
-        missing = [name for name in _STATE_ENTRIES if name not in state]
-        unexpected = sorted(str(name) for name in state if name not in _STATE_ENTRIES)
-        if missing or unexpected:
-            raise _state_error(f"has missing entries {missing} / unexpected entries {unexpected}")
-        if state["class"] != type(self).__name__:
-            raise _state_error(f"is a {state['class']!r} state, not a {type(self).__name__!r} one")
-        config, ours = state["config"], json.loads(json.dumps(self.state_config()))
-        if not isinstance(config, Mapping) or set(config) != set(ours):
-            raise _state_error(
-                f"config must have the entries {sorted(ours)}, got "
-                f"{sorted(config) if isinstance(config, Mapping) else type(config).__name__}"
-            )
-        for name in sorted(ours):
-            if config[name] != ours[name]:
-                raise _state_error(
-                    f"config {name}={config[name]!r} differs from this matcher's {name}={ours[name]!r}: "
-                    f"build the matcher with {name}={config[name]!r} (or use load_matcher(state))"
-                )
-        ntotal, dim, keys = state["ntotal"], state["dim"], state["keys"]
-        if isinstance(ntotal, bool) or not isinstance(ntotal, int) or ntotal < 0:
-            raise _state_error(f"ntotal must be an integer >= 0, got {ntotal!r}")
-        if dim is not None and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
-            raise _state_error(f"dim must be None or an integer >= 1, got {dim!r}")
-        expected = (ntotal, dim if dim is not None else 0)
-        if (
-            not isinstance(keys, Tensor)
-            or keys.dtype != torch.float32
-            or tuple(keys.shape) != expected
-            or (dim is None and ntotal)
-        ):
-            raise _state_error(
-                f"keys must be a float32 tensor of shape (ntotal, dim) = {expected}, got "
-                + (f"{keys.dtype} {tuple(keys.shape)}" if isinstance(keys, Tensor) else type(keys).__name__)
-            )
-        keys = keys.detach().to("cpu").contiguous()
-        if not all_finite(keys):
-            raise _state_error("keys contain NaN or infinite values")
-        generator_state = state["generator"]
-        probe = torch.Generator()
-        try:
-            probe.set_state(generator_state)
-        except (RuntimeError, TypeError, ValueError) as error:
-            raise _state_error(f"generator is not a torch CPU generator state ({error})") from None
-        extra = state["extra"]
-        if not isinstance(extra, Mapping) or not all(isinstance(t, Tensor) for t in extra.values()):
-            raise _state_error("extra must be a dict of tensors")
-        self.check_extra_state(dict(extra), keys)
-        self.reset()
-        if dim is not None:
-            self._dim = int(dim)
-        self.load_keys(keys.clone(), {name: tensor.detach().cpu().contiguous() for name, tensor in extra.items()})
-        self._ntotal = int(ntotal)
-        self._generator.set_state(generator_state)
+        load_state(self, state)
 
     def stored_keys(self) -> Tensor:
         """Hook: the stored keys (ntotal, D) float32 in id order (any device), for :meth:`state_dict`;
@@ -623,7 +410,7 @@ class Matcher(abc.ABC):
         :meth:`load_keys` can load with ``keys``; called before anything changes. Default: no
         entries."""
         if extra:
-            raise _state_error(f"extra must be empty for a {type(self).__name__}, got entries {sorted(extra)}")
+            raise state_error(f"extra must be empty for a {type(self).__name__}, got entries {sorted(extra)}")
 
     def load_keys(self, keys: Tensor, extra: dict[str, Tensor]) -> None:
         """Hook: store the checked keys (N, D) float32 CPU (N may be 0) and ``extra`` of a state

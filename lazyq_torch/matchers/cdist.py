@@ -10,7 +10,8 @@ from torch import Tensor
 
 from lazyq_torch import native
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_device_argument, joined
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
+from lazyq_torch.matchers.inputs import check_device_argument
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 from lazyq_torch.native import torch_threads  # also importable from here (its former home)
 

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_centroids
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
+from lazyq_torch.matchers.state import check_centroids
 from lazyq_torch.matchers.cdist import check_metric
 
 

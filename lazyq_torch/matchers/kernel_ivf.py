@@ -38,7 +38,8 @@ from torch import Tensor
 
 from lazyq_torch import native
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, check_centroids, joined
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
+from lazyq_torch.matchers.state import check_centroids
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
 _I64 = ctypes.c_int64
