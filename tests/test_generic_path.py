@@ -2,7 +2,7 @@
 
 * ``Matcher.search(..., seeds=, rows=)`` returns exactly the given rows of the call whose seeds
   they are, for every matcher;
-* ``kernels.select_ties`` over a full distance matrix equals ``search_with_ties`` (the torch tie
+* ``kernel_ties.select_ties`` over a full distance matrix equals ``search_with_ties`` (the torch tie
   rule) on data full of ties, and FAISS flat's dense search equals its torch tie path;
 * ``LazyQPolicy.act`` on the torch reference (FAISS, IVF, or kernel matchers with
   ``backend="torch"``) is ``decide``'s choice for one robot and for many, with padded
@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from lazyq_torch import native
-from lazyq_torch.matchers import FaissFlatMatcher, FaissIVFMatcher, KernelMatcher, kernels, make_matcher
+from lazyq_torch.matchers import FaissFlatMatcher, FaissIVFMatcher, KernelMatcher, kernel_ties, kernels, make_matcher
 from lazyq_torch.matchers.base import MatcherCapabilities
 from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
 from lazyq_torch.memory import LazyMemory, explore
@@ -88,7 +88,7 @@ def test_select_ties_equals_the_torch_tie_rule(tie_break):
             seeds=seeds,
             row_ids=rows,
         )
-        got = kernels.select_ties(distances.contiguous(), width, tie_break, seeds, rows)
+        got = kernel_ties.select_ties(distances.contiguous(), width, tie_break, seeds, rows)
         assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1]), (trial, n_rows, n_keys, width)
 
 

@@ -650,7 +650,7 @@ def test_wide_tie_lists_selected_from_dense_rows_equal_the_sorted_lists(k):
 def test_wide_tie_lists_from_dense_rows_stay_within_max_bytes(monkeypatch):
     """Each chunk of the dense selection allocates its lists' dense rows, their gather in row
     order and the lists' entries: together within max_bytes (each alone was, twice over not)."""
-    from lazyq_torch.matchers import kernels, ties
+    from lazyq_torch.matchers import kernel_ties, ties
 
     generator = torch.Generator().manual_seed(3)
     n_keys, width, n_lists, n_rows, k = 600, 80, 40, 60, 3
@@ -660,7 +660,7 @@ def test_wide_tie_lists_from_dense_rows_stay_within_max_bytes(monkeypatch):
     rows = torch.arange(n_rows)
     seeds = ties.draw_tie_seeds(generator)
     chunk_bytes: list[int] = []
-    full, select = torch.full, kernels.select_ties
+    full, select = torch.full, kernel_ties.select_ties
 
     def recording_full(size, value, **kwargs):
         out = full(size, value, **kwargs)
@@ -674,7 +674,7 @@ def test_wide_tie_lists_from_dense_rows_stay_within_max_bytes(monkeypatch):
         return select(dense, *args)
 
     monkeypatch.setattr(torch, "full", recording_full)
-    monkeypatch.setattr(kernels, "select_ties", recording_select)
+    monkeypatch.setattr(kernel_ties, "select_ties", recording_select)
     max_bytes = 10 * 4 * n_keys  # 10 dense rows
     got = ties._select_at_boundary(distances, indices, owner, rows, k, "random", seeds, max_bytes, n_keys)
     monkeypatch.undo()

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lazyq_torch.matchers import CdistMatcher, kernels, make_matcher
+from lazyq_torch.matchers import CdistMatcher, kernel_ties, kernels, make_matcher
 from lazyq_torch.matchers import cdist as cdist_module
 from lazyq_torch.matchers import ties as ties_module
 from lazyq_torch.matchers.ties import draw_tie_seeds, search_with_ties
@@ -28,7 +28,7 @@ def tied_rows(n_rows: int, width: int, seed: int) -> torch.Tensor:
 @pytest.mark.parametrize("k, width", [(1, 2), (5, 6), (5, 5), (8, 3)])
 def test_tie_flags_are_the_torch_tests(k, width):
     d = tied_rows(400, width, seed=k * 10 + width)
-    count, flags = kernels.tie_flags(d, min(k, width))
+    count, flags = kernel_ties.tie_flags(d, min(k, width))
     kk = min(k, width)
     runs = ((d[:, 1:kk] == d[:, : kk - 1]) & torch.isfinite(d[:, 1:kk])).any(dim=1)
     boundary = (
@@ -138,7 +138,7 @@ def test_select_ties_few_is_select_ties(tie_break, data, width):
             distances[:, 0] = torch.rand(n_rows, generator=g)  # a finite first distance
         rows = torch.randint(0, 1000, (n_rows,), generator=g)
         seeds = tuple(int(x) for x in torch.randint(0, 2**32, (2,), generator=g))
-        reference = kernels.select_ties(distances.contiguous(), width, tie_break, seeds, rows)
+        reference = kernel_ties.select_ties(distances.contiguous(), width, tie_break, seeds, rows)
         status, out_d, out_i = _select_ties_few(distances.contiguous(), width, tie_break, seeds, rows)
         assert status == 0 and torch.equal(out_d, reference[0]) and torch.equal(out_i, reference[1]), n_keys
 

@@ -25,7 +25,12 @@ from torch import Tensor
 from lazyq_torch import native
 from lazyq_torch.checks import all_finite
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.kernels import AGGREGATIONS, HEAP_MAX_WIDTH, _as_queries, _parts, pack
+from lazyq_torch.matchers.kernels import HEAP_MAX_WIDTH, _as_queries, _parts, pack
+
+AGGREGATIONS = {"min": 1, "mean": 2, "max": 3}
+"""The aggregations :class:`LazyKernel` computes in the kernel (codes of
+``lq_lazy_sets``)."""
+
 
 CSRC = Path(__file__).resolve().parent / "csrc"
 """The C file of the decision (``decision.c``)."""

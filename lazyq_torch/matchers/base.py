@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.checks import all_finite, check_fits
-from lazyq_torch.matchers import kernels
+from lazyq_torch.matchers import kernel_ties, kernels
 from lazyq_torch.matchers.inputs import ArrayLike, as_matrix, check_device_argument, check_ids, check_k, not_finite
 from lazyq_torch.matchers.state import STATE_FORMAT, STATE_VERSION, check_centroids, load_state, state_error, state_of
 from lazyq_torch.matchers.ties import (
@@ -302,7 +302,7 @@ class Matcher(abc.ABC):
         queries = as_matrix(queries, "queries", "B", self._dim, finite=False)
         n_queries = queries.shape[0]
         packed = None
-        if queries.device.type == "cpu" and k <= kernels.SMALL_SEARCH_WIDTH and kernels.available():
+        if queries.device.type == "cpu" and k <= kernel_ties.SMALL_SEARCH_WIDTH and kernels.available():
             packed = self._kernel_keys()
             if packed is not None and n_queries * self._ntotal * self._dim >= SMALL_SEARCH_WORK:
                 packed = None
@@ -328,7 +328,7 @@ class Matcher(abc.ABC):
             deferred = seeds
             if seeds is None and self.tie_break == "random":  # drawn once the queries are known finite
                 deferred = lambda: draw_tie_seeds(generator, self._seed_buffer)  # noqa: E731
-            found = kernels.search_ties(
+            found = kernel_ties.search_ties(
                 queries.contiguous(), packed[0], self._ntotal, k, packed[1], self.tie_break, deferred, rows
             )
             if found is None:
@@ -459,7 +459,7 @@ class Matcher(abc.ABC):
         """The packed keys and block columns (:func:`~lazyq_torch.matchers.kernels.pack`,
         :func:`~lazyq_torch.matchers.kernels.sparse_columns`) when this backend's raw search is
         the compiled L1 scan of them: :meth:`search` then makes a small call in one compiled
-        call (:func:`~lazyq_torch.matchers.kernels.search_ties`, the same results). None (the
+        call (:func:`~lazyq_torch.matchers.kernel_ties.search_ties`, the same results). None (the
         default) for every other engine."""
         return None
 
@@ -479,7 +479,7 @@ class Matcher(abc.ABC):
         """(B, N) float32 CPU contiguous: every key's distance to each query (B, D) float32 CPU,
         bit for bit as the backend's raw search computes them. A backend that can compute them
         cheaply overrides this; :meth:`search` then selects each row's k with the tie rule in one
-        compiled pass (:func:`~lazyq_torch.matchers.kernels.select_ties`) instead of a search of
+        compiled pass (:func:`~lazyq_torch.matchers.kernel_ties.select_ties`) instead of a search of
         width k + 1 and re-searches of the rows tied at the k-th distance (the same results)."""
         raise NotImplementedError
 
@@ -498,7 +498,7 @@ class Matcher(abc.ABC):
                 distances = self._distances(queries[start:stop])
                 if not all_finite(distances):
                     return None
-                d, i = kernels.select_ties(distances, k, self.tie_break, seeds, rows[start:stop])
+                d, i = kernel_ties.select_ties(distances, k, self.tie_break, seeds, rows[start:stop])
                 out_d.append(d)
                 out_i.append(i)
         if len(out_d) == 1:

@@ -36,7 +36,6 @@ import weakref
 from pathlib import Path
 from typing import Optional, Union
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -303,140 +302,6 @@ def merge_canonical(distances: Tensor, indices: Tensor, width: int) -> tuple[Ten
     return distances[:, :width].contiguous(), indices[:, :width].contiguous()
 
 
-def tie_flags(distances: Tensor, k: int) -> tuple[int, Tensor]:
-    """Which rows of top-w results (B, w) ascending, CPU float32 contiguous, need tie-breaking:
-    (the number of such rows, flags (B,) uint8: 2 when the k-th distance is finite and equals
-    the (k+1)-th, | 1 when two neighbouring finite distances among the first k are equal).
-
-    One pass in C (``lq_tie_flags``); the same tests as the torch expressions of
-    :func:`lazyq_torch.matchers.ties.search_with_ties`, which uses it on CPU.
-    """
-    lib = library()
-    n_rows, width = distances.shape
-    flags = torch.empty(n_rows, dtype=torch.uint8)
-    count = lib.lq_tie_flags(native.pointer(distances), n_rows, width, k, native.pointer(flags))
-    return int(count), flags
-
-
-def select_ties(
-    distances: Tensor, width: int, tie_break: str, seeds: Optional[tuple[int, int]], rows: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Each row's first ``width`` entries of a full distance matrix by the matchers' tie rule.
-
-    Args:
-        distances: (B, N) CPU float32 contiguous, finite: every key's distance to each query.
-        width: >= 1; past N the rows are padded with ``+inf`` / ``-1``.
-        tie_break: ``"random"`` (by (distance, key, index), the keys of :mod:`~lazyq_torch.matchers.ties`
-            from ``seeds`` and the row numbers ``rows``) or ``"index"`` (by (distance, index)).
-        rows: (B,) int64, the rows' numbers in their search call.
-
-    Returns:
-        distances (B, width) float32 and indices (B, width) int64: what
-        :func:`~lazyq_torch.matchers.ties.search_with_ties` returns for these distances (C
-        ``lq_select_ties``, one pass per row).
-    """
-    lib = library()
-    n_rows, n_keys = distances.shape
-    random = tie_break == "random"
-    sa, sb = seeds if random else (0, 0)
-    if rows.dtype != torch.int64 or not rows.is_contiguous():
-        rows = rows.to(torch.int64).contiguous()
-    out_d = torch.empty((n_rows, width), dtype=torch.float32)
-    out_i = torch.empty((n_rows, width), dtype=torch.int64)
-    native.check(
-        lib.lq_select_ties(
-            native.pointer(distances),
-            n_rows,
-            n_keys,
-            width,
-            int(random),
-            sa,
-            sb,
-            native.pointer(rows),
-            native.pointer(out_d),
-            native.pointer(out_i),
-        ),
-        "lq_select_ties",
-    )
-    return out_d, out_i
-
-
-SMALL_SEARCH_WIDTH = SORTED_LIST_WIDTH - 1
-"""Largest k of :func:`search_ties` (its k + 1 fit the sorted lists)."""
-
-
-def search_ties(
-    queries: Tensor,
-    packed: Tensor,
-    n_keys: int,
-    k: int,
-    columns: Optional[Tensor],
-    tie_break: str,
-    seeds: Optional[tuple[int, int]],
-    rows: Optional[Tensor] = None,
-) -> Optional[tuple[Tensor, Tensor]]:
-    """A whole ``Matcher.search`` of a few queries in one compiled call (C ``lq_search_ties``).
-
-    The top k + 1 by the fused scan; a row whose k + 1 show a tie (the tests of
-    :func:`tie_flags`) is selected again from all its distances by the tie rule
-    (:func:`select_ties`'s). The same results as :func:`~lazyq_torch.matchers.ties.search_with_ties`
-    over :func:`l1_topk`, without its Python steps: what a per-step search of one robot costs.
-
-    Args:
-        queries: (B, D) CPU float32 contiguous.
-        packed, n_keys, columns: the keys (:func:`pack`, N, :func:`sparse_columns` or None).
-        k: 1 <= k <= :data:`SMALL_SEARCH_WIDTH`.
-        tie_break, seeds, rows: the tie rule, the call's seeds (``"random"``) and the rows'
-            numbers (None: 0 .. B-1).
-
-        seeds may be a callable for ``"random"``: it draws the call's seeds and is called only
-        once the queries are known to be finite (a refused call draws nothing, as on the general
-        path), after one pass that resolves every row whose result needs no tie keys; the rows
-        that need them are then searched again with the seeds.
-
-    Returns:
-        (distances (B, k), indices (B, k)), or None when a query is not finite (the caller
-        raises its own message).
-    """
-    lib = library()
-    n_rows = queries.shape[0]
-    random = tie_break == "random"
-    deferred = random and callable(seeds)
-    sa, sb = seeds if random and not deferred else (0, 0)
-    # numpy allocates a small output in a third less time than torch.empty (a per-step call)
-    out_d = torch.from_numpy(np.empty((n_rows, k), np.float32))
-    out_i = torch.from_numpy(np.empty((n_rows, k), np.int64))
-    if rows is not None and (rows.dtype != torch.int64 or not rows.is_contiguous()):
-        rows = rows.to(torch.int64).contiguous()
-    status = lib.lq_search_ties(
-        queries.data_ptr(),
-        n_rows,
-        queries.shape[1],
-        packed.data_ptr(),
-        n_keys,
-        None if columns is None else columns.data_ptr(),
-        k,
-        2 if deferred else int(random),
-        sa,
-        sb,
-        None if rows is None else rows.data_ptr(),
-        out_d.data_ptr(),
-        out_i.data_ptr(),
-    )
-    if status == -2:
-        return None
-    native.check(min(status, 0), "lq_search_ties")
-    if deferred:  # the call's draw, then the rows marked for their tie keys (lq_search_ties mode 2)
-        drawn = seeds()
-        if status:
-            again = (out_i[:, 0] == -2).nonzero().squeeze(1)
-            numbers = again if rows is None else rows[again]
-            out_d[again], out_i[again] = search_ties(
-                queries[again].contiguous(), packed, n_keys, k, columns, "random", drawn, numbers.contiguous()
-            )
-    return out_d, out_i
-
-
 def l1_distances(queries: Tensor, packed: Tensor, n_keys: int, *, n_threads: int | None = None) -> Tensor:
     """Every distance (B, N) float32, the kernel's summation order (= :func:`reference_l1_distances`)."""
     lib = library()
@@ -537,11 +402,6 @@ def _dense_topk(
     return distances, indices
 
 
-AGGREGATIONS = {"min": 1, "mean": 2, "max": 3}
-"""The aggregations :class:`lazyq_torch.lazy.kernel.LazyKernel` computes in the kernel (codes of
-``lq_lazy_sets``)."""
-
-
 def unique_rows(rows: Tensor, return_first: bool = False):
     """Distinct rows (bit for bit) in order of first occurrence, and the inverse map.
 
@@ -617,8 +477,6 @@ def reference_l1_topk(queries: Tensor, keys: Tensor, width: int) -> tuple[Tensor
 __all__ = [
     "FIND_COLUMNS",
     "sparse_columns",
-    "tie_flags",
-    "AGGREGATIONS",
     "HEAP_MAX_WIDTH",
     "LANES",
     "available",

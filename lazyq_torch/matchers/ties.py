@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from lazyq_torch.hashing import counter_hash
-from lazyq_torch.matchers import kernels
+from lazyq_torch.matchers import kernel_ties, kernels
 
 TIE_BREAKS = ("random", "index")
 """Accepted values of a matcher's ``tie_break``."""
@@ -207,12 +207,12 @@ def search_with_ties(
 
 
 def _tie_flags(distances: Tensor, k: int) -> tuple[int, Optional[Tensor]]:
-    """(rows flagged, the rows' tie flags) by one C pass (:func:`~lazyq_torch.matchers.kernels.tie_flags`)
+    """(rows flagged, the rows' tie flags) by one C pass (:func:`~lazyq_torch.matchers.kernel_ties.tie_flags`)
     for CPU results where the kernels build, else (-1, None): the torch expressions of
     search_with_ties decide."""
     if distances.device.type != "cpu" or distances.dtype != torch.float32 or not kernels.available():
         return -1, None
-    return kernels.tie_flags(distances.contiguous(), k)
+    return kernel_ties.tie_flags(distances.contiguous(), k)
 
 
 def _padded(distances: Tensor, indices: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -242,7 +242,7 @@ def _select_dense(
     """:func:`_select_at_boundary` (``"random"``, CPU) by the compiled tie selection: each row's
     list scattered into a dense row over every key, ``+inf`` off the list (every entry within the
     k-th distance is on it, and that distance is finite, so no ``+inf`` is selected), a chunk of
-    rows within ``max_bytes`` at a time (:func:`~lazyq_torch.matchers.kernels.select_ties`: one
+    rows within ``max_bytes`` at a time (:func:`~lazyq_torch.matchers.kernel_ties.select_ties`: one
     pass per row instead of a sort of the whole list by each row's keys; the same results).
 
     A chunk of c rows holds at most c lists' dense rows, their gather in row order (4 N bytes a
@@ -258,7 +258,7 @@ def _select_dense(
         dense[torch.arange(lists.numel())[:, None].expand_as(list_indices)[on_list], list_indices[on_list]] = (
             list_distances[on_list]
         )
-        chunk_d, chunk_i = kernels.select_ties(
+        chunk_d, chunk_i = kernel_ties.select_ties(
             dense[inverse].contiguous(), k, "random", seeds, rows[start : start + chunk]
         )
         out_d.append(chunk_d)
