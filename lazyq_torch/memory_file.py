@@ -312,9 +312,9 @@ def _read_checked(source, path: str, size: int, fail: Fail, allow_unverified: bo
 
 class _SafeOpen:
     """``safetensors.safe_open`` of the very file already opened as ``fd`` (through
-    ``/proc/self/fd`` where the platform has it), reading with ``pread`` where the installed
-    safetensors can (no memory map: a file that shrinks while it is read is an error, not a
-    SIGBUS); any refusal by safetensors becomes a :class:`MemoryFileError`."""
+    ``/proc/self/fd`` where the platform has it), reading with ``pread`` (safetensors >= 0.8; no
+    memory map: a file that shrinks while it is read is an error, not a SIGBUS); any refusal by
+    safetensors becomes a :class:`MemoryFileError`."""
 
     def __init__(self, fd: int, path: str, fail: Fail):
         self.name = f"/proc/self/fd/{fd}" if os.path.isdir("/proc/self/fd") else path
@@ -323,10 +323,7 @@ class _SafeOpen:
 
     def __enter__(self):
         try:
-            try:
-                self.handle = safetensors.safe_open(self.name, framework="pt", backend="pread")
-            except TypeError:  # a safetensors without the pread backend
-                self.handle = safetensors.safe_open(self.name, framework="pt")
+            self.handle = safetensors.safe_open(self.name, framework="pt", backend="pread")
             return self.handle.__enter__()
         except (safetensors.SafetensorError, OSError, ValueError) as exc:
             raise self.fail(f"corrupt file (safetensors: {exc})") from None
