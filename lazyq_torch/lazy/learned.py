@@ -274,7 +274,7 @@ class LearnedEmbedding:
     def _fit(self, memory: LazyMemory, action_weight: float) -> FittedEmbedding:
         # One torch thread on CPU: the same weights whatever the caller's setting (torch's CPU
         # reductions split by thread count), those of the app's runs (n_threads: 1), and no stall
-        # of these small ops when another process holds a core (2 threads: 5-8x slower then).
+        # of these small ops when another process holds a core (docs/design.md §8).
         with torch_threads(1 if memory.device.type == "cpu" else None):
             return self._fit_here(memory, action_weight)
 

@@ -22,16 +22,15 @@ class AutoMatcher(Matcher):
     compiled L1 kernel (:class:`~lazyq_torch.matchers.cdist.KernelMatcher`) where it builds on
     this machine, else :class:`FaissFlatMatcher`; keys on an accelerator -> :class:`CdistMatcher`
     there (FAISS would copy everything to CPU and back). ``kernel=False`` skips the kernel.
-    With ``metric="l2"``: FAISS flat L2 on CPU (its per-pair sums, 3-4x faster than
+    With ``metric="l2"``: FAISS flat L2 on CPU (its per-pair sums, faster than
     ``torch.cdist(p=2)`` there), ``torch.cdist(p=2)`` on an accelerator; the L1 kernel is not used.
 
     ``remove``, ``replace`` and the state are the chosen backend's (a loaded state chooses its
     backend again, on this machine).
 
-    Measured on the development machine (``benchmarks/bench_knn.py``; d = 32, k = 10, one
-    thread): the kernel is never slower than FAISS flat and several times faster from N = 10k,
-    B = 300 on; FAISS flat is 2x faster than ``torch.cdist`` + ``topk`` at every size, tiny ones
-    included, so there is no size threshold.
+    There is no size threshold: the kernel is not slower than FAISS flat at any size, nor FAISS
+    flat than ``torch.cdist`` + ``topk`` (``benchmarks/bench_knn.py``, figures in
+    ``benchmarks/README.md``).
 
     Args:
         metric: ``"l1"`` (default) or ``"l2"``.

@@ -136,7 +136,7 @@ class FaissFlatMatcher(_FaissMatcher):
     """From this width on, a search takes FAISS's pairwise L1 distances (``faiss.pairwise_distances``,
     the same float sums as its search, bit for bit) and selects with ``torch.topk``: FAISS's
     heap costs ``log(width)`` per key, so its width-N searches (the re-searches of rows tied at
-    the k-th distance) were 10x slower than all the distances."""
+    the k-th distance) cost more than all the distances."""
 
     def _add(self, keys: Tensor) -> None:
         if self._index is None:

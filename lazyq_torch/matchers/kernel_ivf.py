@@ -7,8 +7,8 @@ centroids are nearest to it (L1), and the distances to the keys scanned are exac
 the kernels' fixed order (bit-equal to :func:`~lazyq_torch.matchers.kernels.reference_l1_distances`,
 so to ``CdistMatcher(kernel=True)``).
 
-Why not FAISS ``IndexIVFFlat(METRIC_L1)``: its L1 k-means is slow (~40 s for 1024 lists of
-200,000 keys in d = 34 on the development machine) and its list scans are per-vector L1 calls.
+Why not FAISS ``IndexIVFFlat(METRIC_L1)``: its L1 k-means is slow on large memories and its
+list scans are per-vector L1 calls (``benchmarks/bench_sweeps.py``, ``benchmarks/README.md``).
 Here the centroids are sampled keys (optionally L2 k-means centroids of a sample), the lists
 are stored in blocks of 16 keys, list after list, and one compiled call per batch does the
 rest for every query: its distances to the centroids, its ``nprobe`` nearest lists, and the
@@ -129,9 +129,9 @@ class KernelIVFMatcher(Matcher):
     centroids are its first ``nlist`` distinct rows (``kmeans_iters = 0``, the default), or the
     L2 k-means centroids of the sample (``faiss.Kmeans``, ``kmeans_iters`` iterations). Every
     key then goes to the list whose centroid is nearest *in L1* (ties to the lower list). On the
-    Fig. 4 memory, k-means lists give a higher recall per probed list (0.945 against 0.918 at
-    nlist 1024, nprobe 16) but are less even (more keys scanned per list) and take ~5 s to train
-    instead of ~1 s; sampled keys win at equal time. The index is trained once: keys added later
+    Fig. 4 memory, k-means lists give a higher recall per probed list but are less even (more
+    keys scanned per list) and take several times longer to train; sampled keys win at equal
+    time. The index is trained once: keys added later
     go to their nearest list (the packed lists are rebuilt at the next search, O(N));
     :meth:`reset` forgets the training.
 
@@ -147,10 +147,8 @@ class KernelIVFMatcher(Matcher):
     queries' device (CPU for numpy). Memory: the keys as added, plus the packed lists (about a
     third of that for sparse keys).
 
-    Measured on the Fig. 4 memory of 200,000 entries (d = 34, 2 vCPUs shared with another job;
-    ``benchmarks/bench_sweeps.py``): nlist 2048, nprobe 48 gives recall@10 0.973 and the whole
-    coherence computation takes ~14 s, training included (nprobe 40: 0.965 in ~13 s), against
-    68-108 s for FAISS ``IndexIVFFlat`` at recall 0.98 (nlist 1024, nprobe 32).
+    The defaults (nlist 2048, nprobe 48) are those of the approximate Fig. 4 coherence at
+    200,000 entries (``benchmarks/bench_sweeps.py``: recall and time in ``benchmarks/README.md``).
 
     Without the compiled kernels (no C compiler, ``LAZYQ_KERNELS=0``) the assignment and the
     scan run in torch with the same summation order (:func:`~lazyq_torch.matchers.kernels.reference_l1_distances`):
