@@ -1,5 +1,5 @@
 """What the app writes into job and sweep directories that another user may share: never through
-a link planted there, never outside the job directory (lazyq_torch/app.py, lazyq_torch/files.py).
+a link planted there, never outside the job directory (lazyq_torch/app/job_dir.py, lazyq_torch/files.py).
 
 The attacker pre-creates a predictable job directory (``<sweep>/<overrides>``) holding links to
 files of the victim's (``outside``); the run must leave every one of them as it was.
