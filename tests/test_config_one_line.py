@@ -248,3 +248,33 @@ def test_a_job_error_after_the_config_is_not_a_config_error(tmp_path):
     result, _ = lazyq(tmp_path, "experiment.runner=lazyq_torch.experiments.compare.no_such_runner", *SMALL)
     assert result.returncode == 1, result.stderr[-3000:]
     assert "Traceback" in result.stderr and "lazyq: config error" not in result.stderr
+
+
+def test_a_hydra_error_once_hydra_has_called_the_job_is_the_jobs(monkeypatch, capsys):
+    """Before any job, Hydra's (and OmegaConf's) errors are one-line config errors, exit code 2; once
+    Hydra has called the job's task, such an error raised inside the job keeps Hydra's report, exit
+    code 1 (the task marks the start before its first check, in the module that reads the mark)."""
+    from hydra._internal import utils as hydra_internal
+    from hydra.errors import HydraException
+
+    from lazyq_torch.app import errors
+    from lazyq_torch.app.job import _hydra_main
+
+    def failing():
+        raise HydraException("inside the job")
+
+    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
+    monkeypatch.setattr(errors, "_job_started", False)
+    with errors._hydra_errors_as_config_errors(), pytest.raises(SystemExit) as exited:
+        hydra_internal.run_and_report(failing)
+    assert exited.value.code == 2
+    assert "lazyq: config error: inside the job" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # the task, given a config it refuses: the job has started
+        _hydra_main(composed("sim.arena_radius=-2"))
+    assert errors._job_started
+    capsys.readouterr()
+    with errors._hydra_errors_as_config_errors(), pytest.raises(SystemExit) as exited:
+        hydra_internal.run_and_report(failing)
+    assert exited.value.code == 1
+    report = capsys.readouterr().err
+    assert "inside the job" in report and "lazyq: config error" not in report, report
