@@ -76,7 +76,7 @@ class CdistMatcher(Matcher):
 
     On CPU for ``p = 1`` where the compiled kernels build, the distances are still
     ``torch.cdist``'s, but each row's k are selected by the compiled tie rule in one pass
-    (:func:`~lazyq_torch.matchers.kernels.select_ties`, the same results as the top-k and
+    (:func:`~lazyq_torch.matchers.kernel_ties.select_ties`, the same results as the top-k and
     re-searches of tied rows), in blocks within ``max_block_bytes``. Other ``p`` and
     accelerators keep ``torch.cdist`` + ``topk``. (Its sums are the kernels' bit for bit,
     :func:`cdist_sums_as_kernels`: the compiled lazy-Q engine, which the lazy policy uses for
