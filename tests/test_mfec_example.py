@@ -19,7 +19,7 @@ pytest.importorskip("gymnasium")
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "mfec_cartpole.py"
 ALLOWED = ("lazyq_torch.matchers", "lazyq_torch.aggregators")
-GROUND_FLOOR = ("lazyq_torch.native", "lazyq_torch.checks", "lazyq_torch.hashing")
+GROUND_FLOOR = ("lazyq_torch.native", "lazyq_torch.checks", "lazyq_torch.hashing", "lazyq_torch.files")
 """What the matchers themselves stand on (they import nothing else of the package)."""
 
 

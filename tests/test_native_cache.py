@@ -1,4 +1,4 @@
-"""The kernel cache (lazyq_torch/native.py): where libraries go, what is never loaded, and what
+"""The kernel cache (lazyq_torch/native/cache.py, build.py): where libraries go, what is never loaded, and what
 works without a compiler.
 
 Each test builds a one-function probe library (``lq_probe`` returns 1) into cache directories
@@ -39,8 +39,8 @@ def probe(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     (tmp_path / "tmp").mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
-    monkeypatch.setattr(native, "_private_dir", None)
-    monkeypatch.setattr(native, "_warned", set())
+    monkeypatch.setattr(native.cache, "_private_dir", None)
+    monkeypatch.setattr(native.build, "_warned", set())
     filename = f"probe_{native._digest([source.resolve()], [], native.build_flags())}.so"
     return source, filename
 
@@ -70,10 +70,10 @@ LOADINGS = {
 def loading(request, monkeypatch):
     """Each way the cache can be checked and loaded: Linux's, other POSIX systems', and by path
     alone (no ``O_NOFOLLOW`` or ``dir_fd``)."""
-    if request.param == "through /proc/self/fd" and not native._FD_PATHS:
+    if request.param == "through /proc/self/fd" and not native.cache._FD_PATHS:
         pytest.skip("no /proc/self/fd here")
     for name, value in LOADINGS[request.param].items():
-        monkeypatch.setattr(native, name, value)
+        monkeypatch.setattr(native.cache, name, value)
     return request.param
 
 
@@ -172,8 +172,8 @@ def test_a_cached_library_loads_without_a_compiler(probe, tmp_path, monkeypatch)
     def no_subprocess(*args, **kwargs):
         raise AssertionError(f"nothing may be run without a compiler: {args}")
 
-    monkeypatch.setattr(native, "_compiler", lambda: None)
-    monkeypatch.setattr(native.subprocess, "run", no_subprocess)
+    monkeypatch.setattr(native.build, "_compiler", lambda: None)
+    monkeypatch.setattr(subprocess, "run", no_subprocess)
     assert load(source).lq_probe() == 1  # the key needs no compiler
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty"))
     with pytest.raises(native.NoCompilerError, match="2-20x slower.*apt install gcc"):
@@ -282,14 +282,14 @@ def swap_race(tmp_path: Path, source: Path, monkeypatch, tries: int) -> dict[str
         os.chmod(planted, 0o777)
     swapper = compile_c(SWAPPER, tmp_path / "swapper", shared=False)
     monkeypatch.setenv("LAZYQ_KERNEL_CACHE", str(cache))
-    monkeypatch.setattr(native, "_compiler", lambda: None)  # a try that finds no trusted library fails fast
+    monkeypatch.setattr(native.build, "_compiler", lambda: None)  # a try that finds no trusted library fails fast
     counts = {"good": 0, "planted": 0, "refused": 0}
     process = subprocess.Popen([str(swapper), str(cache), str(planted), str(shared / "aside")])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             for i in range(tries):
-                monkeypatch.setattr(native, "_digest", lambda *args, i=i: f"{i:016x}")
+                monkeypatch.setattr(native.build, "_digest", lambda *args, i=i: f"{i:016x}")
                 try:
                     value = load(source).lq_probe()
                 except native.NoCompilerError:
@@ -421,7 +421,7 @@ def test_without_proc_a_cache_whose_ancestor_others_may_write_is_refused(probe, 
     """Where no descriptor pins the library (no /proc/self/fd), another user able to write an
     ancestor (not sticky) could swap the cache between the check and the load: refused."""
     source, _ = probe
-    monkeypatch.setattr(native, "_FD_PATHS", False)
+    monkeypatch.setattr(native.cache, "_FD_PATHS", False)
     shared = tmp_path / "shared"
     (shared / "cache").mkdir(parents=True, mode=0o700)
     os.chmod(shared, 0o777)
