@@ -2,125 +2,43 @@
 
 E environments x R robots x M targets, every quantity one tensor with the leading
 environment dimension, no Python loop over environments, robots or targets.
+
+:class:`CMOMMT` holds the state and its checks, draws the random numbers, resets episodes and
+steps; how agents move is :mod:`lazyq_torch.sim.motion`, what robots sense
+:mod:`lazyq_torch.sim.sensing`, and the compiled kernels that do both on CPU
+:mod:`lazyq_torch.sim.kernels` (their :func:`library` and :func:`simd_path` are re-exported here).
 """
 
 from __future__ import annotations
 
-import ctypes
-import functools
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Optional, Union
 
 import torch
 
-from lazyq_torch import native
 from lazyq_torch.checks import all_finite, check_device
 from lazyq_torch.native import torch_threads
-from lazyq_torch.sim.rng import counter_prefix, counter_uniform
+from lazyq_torch.sim import kernels, motion, sensing
+from lazyq_torch.sim.kernels import library, simd_path
+from lazyq_torch.sim.motion import TWO_PI, wrap_angle
+from lazyq_torch.sim.rng import (
+    STREAM_POLICY_BASE,
+    STREAM_ROBOT_ANGLE,
+    STREAM_ROBOT_HEADING,
+    STREAM_ROBOT_RADIUS,
+    STREAM_TARGET_ANGLE,
+    STREAM_TARGET_HEADING,
+    STREAM_TARGET_NEW_HEADING,
+    STREAM_TARGET_RADIUS,
+    STREAM_TARGET_SPEED,
+    STREAM_TARGET_TURN,
+    counter_uniform,
+)
 
 TensorLike = Union[float, int, torch.Tensor]
 
-TWO_PI = 2.0 * math.pi
-
-_I64 = ctypes.c_int64
-_PTR = ctypes.c_void_p
-_F32 = ctypes.c_float
-_U32 = ctypes.c_uint32
-
-
-def _declare(lib: ctypes.CDLL) -> None:
-    lib.lq_sense.argtypes = [
-        _I64,
-        _I64,
-        _I64,
-        _I64,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _F32,
-        _F32,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-    ]
-    lib.lq_sense.restype = _I64
-    lib.lq_step_headings.argtypes = [
-        _I64,
-        _I64,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _I64,
-        _U32,
-        _U32,
-        _I64,
-        _F32,
-        _PTR,
-        _PTR,
-        _F32,
-        _F32,
-    ]
-    lib.lq_step_headings.restype = _I64
-    lib.lq_step_positions.argtypes = [
-        _I64,
-        _I64,
-        _I64,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-    ]
-    lib.lq_step_positions.restype = _I64
-    lib.lq_simd_path.restype = ctypes.c_char_p
-
-
-_LIBRARY = native.Library(
-    "lazyq_cmommt",
-    [Path(__file__).resolve().parent / "csrc" / "cmommt.c"],
-    declare=_declare,
-    fallback="the compiled simulator kernels are unavailable, using torch",
-)
-
-
-def library() -> Optional[ctypes.CDLL]:
-    """The simulator's compiled sensing and motion (``sim/csrc/cmommt.c``), built on first use;
-    None when disabled or unbuildable (then :class:`CMOMMT` runs in torch, with the same results)."""
-    return _LIBRARY.get()
-
-
-def simd_path() -> Optional[str]:
-    """The SIMD path the simulator library was built with (see
-    :data:`lazyq_torch.matchers.kernels.SIMD_PATHS`), or None when it is unavailable."""
-    lib = library()
-    return None if lib is None else lib.lq_simd_path().decode()
-
-
-# Random streams of the counter-based generator (lazyq_torch.sim.rng): one per use, so that
-# adding a draw for one quantity never shifts the draws of another.
-_STREAM_ROBOT_RADIUS, _STREAM_ROBOT_ANGLE, _STREAM_ROBOT_HEADING = 1, 2, 3
-_STREAM_TARGET_RADIUS, _STREAM_TARGET_ANGLE, _STREAM_TARGET_HEADING = 4, 5, 6
-_STREAM_TARGET_SPEED, _STREAM_TARGET_TURN, _STREAM_TARGET_NEW_HEADING = 7, 8, 9
-STREAM_POLICY_BASE = 1000  # policies draw from streams >= this (see CMOMMT.agent_uniform)
+__all__ = ["CMOMMT", "STREAM_POLICY_BASE", "TWO_PI", "StepResult", "library", "simd_path", "wrap_angle"]
 
 
 @dataclass
@@ -138,11 +56,6 @@ class StepResult:
     observed: torch.Tensor
     count: torch.Tensor
     reward: torch.Tensor
-
-
-def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
-    """Wrap angles to [-pi, pi)."""
-    return torch.remainder(angle + math.pi, TWO_PI) - math.pi
 
 
 class CMOMMT:
@@ -398,11 +311,11 @@ class CMOMMT:
             angle = TWO_PI * uniform(stream_a, agent_ids)
             return torch.stack((radius * angle.cos(), radius * angle.sin()), dim=-1)
 
-        robot_pos = in_disk(_STREAM_ROBOT_RADIUS, _STREAM_ROBOT_ANGLE, self._robot_ids)
-        robot_heading = wrap_angle(TWO_PI * uniform(_STREAM_ROBOT_HEADING, self._robot_ids))
-        target_pos = in_disk(_STREAM_TARGET_RADIUS, _STREAM_TARGET_ANGLE, self._target_ids)
-        target_heading = wrap_angle(TWO_PI * uniform(_STREAM_TARGET_HEADING, self._target_ids))
-        target_speed = self.target_max_speed * uniform(_STREAM_TARGET_SPEED, self._target_ids)
+        robot_pos = in_disk(STREAM_ROBOT_RADIUS, STREAM_ROBOT_ANGLE, self._robot_ids)
+        robot_heading = wrap_angle(TWO_PI * uniform(STREAM_ROBOT_HEADING, self._robot_ids))
+        target_pos = in_disk(STREAM_TARGET_RADIUS, STREAM_TARGET_ANGLE, self._target_ids)
+        target_heading = wrap_angle(TWO_PI * uniform(STREAM_TARGET_HEADING, self._target_ids))
+        target_speed = self.target_max_speed * uniform(STREAM_TARGET_SPEED, self._target_ids)
         return robot_pos, robot_heading, target_pos, target_heading, target_speed
 
     def set_state(
@@ -471,123 +384,25 @@ class CMOMMT:
         actions = actions.to(torch.float32)
         if not all_finite(actions):
             raise ValueError("actions must be finite (got NaN or inf)")
-        if self.device.type == "cpu":
-            lib = library()
-            if lib is not None:
-                # The kernels split large steps over the threads themselves; torch's few small ops
-                # here run on one (two OpenMP threads stall when another process holds a core).
-                threads = torch.get_num_threads()
-                with torch_threads(1 if threads > 1 else None):
-                    return self._step_native(lib, actions, threads)
-        rotation = actions[..., 0].clamp(-1.0, 1.0) * math.pi
-        forward = actions[..., 1].clamp(0.0, 1.0) * self.robot_max_speed
-
-        # Robots rotate, then move; they stop at the wall.
-        self.robot_heading = wrap_angle(self.robot_heading + rotation)
-        direction = torch.stack((self.robot_heading.cos(), self.robot_heading.sin()), dim=-1)
-        self.robot_pos = self._project_inside(self.robot_pos + forward[..., None] * direction)
-
-        self.t += 1
-        if not self.static_targets and self.n_targets > 0:
-            self._move_targets()
-
-        situations, observed = self._sense()
-        count = observed.sum(-1)
-        reward = torch.sign(count - self.count)
-        self.observed, self.count = observed, count
-        return StepResult(situations=situations, observed=observed, count=count, reward=reward)
-
-    def _step_native(self, lib, actions: torch.Tensor, threads: int = 1) -> StepResult:
-        """:meth:`step` in the compiled kernels (CPU): the same float32 operations in the same
-        order and the same counter-based uniforms, torch computing only the cos / sin of the
-        headings (bit-identical trajectories, checked in tests/test_fast_paths.py)."""
-        E, R, M = self.n_envs, self.n_robots, self.n_targets
-        actions = actions.contiguous()
-        robot_heading = torch.empty(E, R)
-        forward = torch.empty(E, R)
-        t = self.t + 1
-        move_targets = not self.static_targets and M > 0
-        target_heading = self.target_heading.contiguous()
-        turned_heading = torch.empty(E, M) if move_targets else target_heading
-        prefixes = (
-            (
-                counter_prefix(self.seed, _STREAM_TARGET_TURN, self.episode, t),
-                counter_prefix(self.seed, _STREAM_TARGET_NEW_HEADING, self.episode, t),
-            )
-            if move_targets
-            else (0, 0)
-        )
-        pi, two_pi, _ = self._float32_constants
-        native.check(
-            lib.lq_step_headings(
-                E,
-                R,
-                M,
-                actions.data_ptr(),
-                self.robot_heading.contiguous().data_ptr(),
-                self.robot_max_speed.data_ptr(),
-                robot_heading.data_ptr(),
-                forward.data_ptr(),
-                int(move_targets),
-                *prefixes,
-                self.env_offset,
-                self._p_turn32,
-                target_heading.data_ptr(),
-                turned_heading.data_ptr(),
-                pi,
-                two_pi,
-            ),
-            "lq_step_headings",
-        )
-        robot_cos, robot_sin = robot_heading.cos(), robot_heading.sin()
-        robot_pos = torch.empty(E, R, 2)
-        if move_targets:
-            target_cos, target_sin = turned_heading.cos(), turned_heading.sin()
-            target_pos, target_heading_out = torch.empty(E, M, 2), torch.empty(E, M)
+        lib = library() if self.device.type == "cpu" else None
+        if lib is not None:
+            # The kernels split large steps over the threads themselves; torch's few small ops
+            # here run on one (two OpenMP threads stall when another process holds a core).
+            threads = torch.get_num_threads()
+            with torch_threads(1 if threads > 1 else None):
+                situations, observed, count, reward = kernels.step(lib, self, actions, threads)
         else:
-            target_cos = target_sin = target_pos = target_heading_out = turned_heading
-        old_robot_pos, old_target_pos = self.robot_pos.contiguous(), self.target_pos.contiguous()
-        target_speed = self.target_speed.contiguous()
-        args = (
-            R,
-            M,
-            old_robot_pos.data_ptr(),
-            robot_cos.data_ptr(),
-            robot_sin.data_ptr(),
-            forward.data_ptr(),
-            robot_pos.data_ptr(),
-            int(move_targets),
-            old_target_pos.data_ptr(),
-            turned_heading.data_ptr(),
-            target_cos.data_ptr(),
-            target_sin.data_ptr(),
-            target_speed.data_ptr(),
-            target_pos.data_ptr(),
-            target_heading_out.data_ptr(),
-            self.arena_radius.data_ptr(),
-        )
-
-        def task(start: int, stop: int) -> None:
-            native.check(lib.lq_step_positions(start, stop, *args), "lq_step_positions")
-
-        native.run_parallel(task, E, 1 if E * (R + M) < 200_000 else threads)
-        self.t = t
-        self.robot_heading, self.robot_pos = robot_heading, robot_pos
-        if move_targets:
-            self.target_pos, self.target_heading = target_pos, target_heading_out
-        situations, observed, count, reward = self._sense_native(lib, threads, previous_count=self.count)
+            self.robot_pos, self.robot_heading = motion.move_robots(
+                self.robot_pos, self.robot_heading, actions, self.robot_max_speed, self.arena_radius
+            )
+            self.t += 1
+            if not self.static_targets and self.n_targets > 0:
+                self._move_targets()
+            situations, observed = self._sense()
+            count = observed.sum(-1)
+            reward = torch.sign(count - self.count)
         self.observed, self.count = observed, count
         return StepResult(situations=situations, observed=observed, count=count, reward=reward)
-
-    @functools.cached_property
-    def _float32_constants(self) -> tuple[float, float, float]:
-        """pi, 2 pi and S / (2 pi) as the float32 values torch's ops use for those Python floats."""
-        values = torch.tensor([math.pi, TWO_PI, self.n_sectors / TWO_PI], dtype=torch.float32).tolist()
-        return values[0], values[1], values[2]
-
-    @functools.cached_property
-    def _p_turn32(self) -> float:
-        return float(torch.tensor(self.p_turn, dtype=torch.float32))
 
     def situations(self) -> torch.Tensor:
         """Situations (E, R, 2S) of the current state."""
@@ -595,37 +410,14 @@ class CMOMMT:
 
     # ------------------------------------------------------------------ dynamics
     def _project_inside(self, pos: torch.Tensor) -> torch.Tensor:
-        radius = self.arena_radius.view(-1, *([1] * (pos.ndim - 2)))
-        norm = torch.linalg.vector_norm(pos, dim=-1)
-        scale = torch.where(norm > radius, radius / norm.clamp_min(1e-12), torch.ones_like(norm))
-        return pos * scale[..., None]
+        return motion.project_inside(pos, self.arena_radius)
 
     def _move_targets(self) -> None:
-        turn = self._uniform(_STREAM_TARGET_TURN, self._target_ids) < self.p_turn
-        new_heading = wrap_angle(TWO_PI * self._uniform(_STREAM_TARGET_NEW_HEADING, self._target_ids))
-        heading = torch.where(turn, new_heading, self.target_heading)
-        unit = torch.stack((heading.cos(), heading.sin()), dim=-1)
-        pos = self.target_pos + self.target_speed[..., None] * unit
-
-        # Reflection at the wall: mirror the overshoot back inside along the normal and the
-        # heading about the wall normal (a small-step approximation of the exact bounce point,
-        # exact for radial motion; speeds are far below the radius).
-        radius = self.arena_radius[:, None]
-        norm = torch.linalg.vector_norm(pos, dim=-1)
-        outside = norm > radius
-        normal = pos / norm.clamp_min(1e-12)[..., None]
-        reflected_pos = pos - 2.0 * (norm - radius)[..., None] * normal
-        mirrored = unit - 2.0 * (unit * normal).sum(-1, keepdim=True) * normal
-        pos = torch.where(outside[..., None], reflected_pos, pos)
-        self.target_pos = self._project_inside(pos)
-        # atan2 only where a target bounced (few of them); on strided views like the dense
-        # version's, so torch takes the same (scalar) atan2 and the headings are bit-identical.
-        bounced = outside.reshape(-1).nonzero().squeeze(1)
-        if bounced.numel():
-            rows = mirrored.reshape(-1, 2).index_select(0, bounced)
-            heading = heading.clone()
-            heading.view(-1)[bounced] = torch.atan2(rows[:, 1], rows[:, 0])
-        self.target_heading = heading
+        turn = self._uniform(STREAM_TARGET_TURN, self._target_ids) < self.p_turn
+        new_heading = wrap_angle(TWO_PI * self._uniform(STREAM_TARGET_NEW_HEADING, self._target_ids))
+        self.target_pos, self.target_heading = motion.move_targets(
+            self.target_pos, self.target_heading, self.target_speed, self.arena_radius, turn, new_heading
+        )
 
     # ------------------------------------------------------------------ sensing
     def target_offsets(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -634,10 +426,7 @@ class CMOMMT:
         Returns:
             offsets (E, R, M, 2), distances (E, R, M), sensed (E, R, M) bool (distance <= range).
         """
-        offsets = self.target_pos[:, None, :, :] - self.robot_pos[:, :, None, :]
-        distances = torch.linalg.vector_norm(offsets, dim=-1)
-        sensed = distances <= self.sensor_range[None, :, None]
-        return offsets, distances, sensed
+        return sensing.target_offsets(self.robot_pos, self.target_pos, self.sensor_range)
 
     def robot_offsets(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """World-frame offsets from each robot (dim 1) to each other robot (dim 2).
@@ -646,10 +435,7 @@ class CMOMMT:
             offsets (E, R, R, 2), distances (E, R, R), sensed (E, R, R) bool, False on the
             diagonal (a robot never senses itself).
         """
-        offsets = self.robot_pos[:, None, :, :] - self.robot_pos[:, :, None, :]
-        distances = torch.linalg.vector_norm(offsets, dim=-1)
-        sensed = (distances <= self.sensor_range[None, :, None]) & ~self._self_mask
-        return offsets, distances, sensed
+        return sensing.robot_offsets(self.robot_pos, self.sensor_range, self._self_mask)
 
     def _sense(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Situations (E, R, 2S) and observed (E, M): the compiled kernel on CPU, else torch.
@@ -660,89 +446,14 @@ class CMOMMT:
         if self.device.type == "cpu":
             lib = library()
             if lib is not None:
-                return self._sense_native(lib)
+                return kernels.sense(lib, self)
         return self._sense_torch()
 
-    def _sense_native(self, lib, threads: Optional[int] = None, previous_count: Optional[torch.Tensor] = None):
-        """Situations and observed (with ``previous_count`` (E,) also count and reward) in the kernel."""
-        E, R, M, S = self.n_envs, self.n_robots, self.n_targets, self.n_sectors
-        robot_pos = self.robot_pos.contiguous()
-        robot_heading = self.robot_heading.contiguous()
-        target_pos = self.target_pos.contiguous()
-        sensor_range = self.sensor_range.contiguous()
-        situations = torch.zeros(E, R, 2 * S)
-        observed = torch.zeros(E, M, dtype=torch.bool)
-        with_reward = previous_count is not None
-        if with_reward:
-            previous_count = previous_count.contiguous()
-            count, reward = torch.empty(E, dtype=torch.int64), torch.empty(E, dtype=torch.int64)
-            rewards = (previous_count.data_ptr(), count.data_ptr(), reward.data_ptr())
-        else:
-            rewards = (None, None, None)
-        # Python floats become float32 scalars in the torch version's ops.
-        _, two_pi, scale = self._float32_constants
-        args = (
-            R,
-            M,
-            S,
-            robot_pos.data_ptr(),
-            robot_heading.data_ptr(),
-            target_pos.data_ptr(),
-            sensor_range.data_ptr(),
-            two_pi,
-            scale,
-            situations.data_ptr(),
-            observed.data_ptr(),
-            *rewards,
-        )
-
-        def task(start: int, stop: int) -> None:
-            native.check(lib.lq_sense(start, stop, *args), "lq_sense")
-
-        work = E * R * (M + R)
-        native.run_parallel(task, E, 1 if work < 200_000 else (threads or native.n_threads()))
-        if with_reward:
-            return situations, observed, count, reward
-        return situations, observed
-
     def _sense_torch(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Situations (E, R, 2S) and observed (E, M) with torch ops (any device).
-
-        Ring component = proximity ``1 - d / range`` of the nearest sensed entity of its sector
-        (the largest proximity). Only sensed pairs (a few percent of all robot-entity pairs)
-        get a bearing: the atan2, the sector and the scatter run on those alone; bearings are
-        computed from strided (n, 2) views, as the dense (E, R, M, 2) offsets would give them,
-        so torch uses the same atan2 and the results are those of the dense computation bit for
-        bit (unsensed pairs only ever contributed proximity 0 to a max over non-negatives).
-        """
-        E, R, S = self.n_envs, self.n_robots, self.n_sectors
-        t_off, t_dist, t_sensed = self.target_offsets()
-        r_off, r_dist, r_sensed = self.robot_offsets()
-        situations = torch.zeros(E, R, 2 * S, device=self.device)
-        offsets, distances, owners, columns = [], [], [], []
-        for column, (off, dist, sensed) in enumerate(((t_off, t_dist, t_sensed), (r_off, r_dist, r_sensed))):
-            if sensed.shape[2] == 0:
-                continue
-            pairs = sensed.reshape(-1).nonzero().squeeze(1)
-            if not pairs.numel():
-                continue
-            offsets.append(off.reshape(-1, 2).index_select(0, pairs))
-            distances.append(dist.reshape(-1).index_select(0, pairs))
-            owners.append(pairs // sensed.shape[2])  # e * R + r, the sensing robot
-            columns.append(torch.full_like(pairs, column * S))
-        if offsets:
-            offsets, distances = torch.cat(offsets), torch.cat(distances)
-            owners, columns = torch.cat(owners), torch.cat(columns)
-            bearing = torch.atan2(offsets[:, 1], offsets[:, 0]) - self.robot_heading.reshape(-1)[owners]
-            bearing = torch.remainder(bearing, TWO_PI)
-            sector = (bearing * (self.n_sectors / TWO_PI)).floor().long().clamp_(0, S - 1)
-            proximity = 1.0 - distances / self.sensor_range[owners % R]
-            # Nearest entity of the sector = largest proximity.
-            situations.view(-1).scatter_reduce_(
-                0, owners * (2 * S) + columns + sector, proximity, reduce="amax", include_self=True
-            )
-        observed = t_sensed.any(dim=1)
-        return situations, observed
+        """Situations (E, R, 2S) and observed (E, M) with torch ops (any device)."""
+        return sensing.sense(
+            self.robot_pos, self.robot_heading, self.target_pos, self.sensor_range, self._self_mask, self.n_sectors
+        )
 
 
 def _check_int(name: str, value, minimum: int) -> None:

@@ -1,9 +1,9 @@
-/* The CMOMMT simulator's sensing and motion (lazyq_torch.sim.cmommt), op for op the float32
-   operations of its torch version. */
+/* The CMOMMT simulator's sensing and motion (called by lazyq_torch.sim.kernels), op for op the
+   float32 operations of its torch version (lazyq_torch.sim.sensing, lazyq_torch.sim.motion). */
 #include "lazyq_simd.h"
 
 /* ------------------------------------------------------------------ CMOMMT sensing
-   The sensing rings of lazyq_torch.sim.CMOMMT._sense_torch, op for op in float32: offsets by
+   The sensing rings of lazyq_torch.sim.sensing.sense, op for op in float32: offsets by
    subtraction, distance sqrt(fma(dy, dy, dx * dx)) (torch's vector_norm over a last axis of 2),
    bearing atan2f (torch's scalar atan2 on strided views is the C library's), Python-style
    remainder (exact fmod), sector floor(bearing * (S / 2 pi)) clamped, proximity 1 - d / range,
@@ -207,7 +207,7 @@ int64_t lq_sense(int64_t e0, int64_t e1, int64_t R, int64_t M, int64_t S, const 
 }
 
 /* ------------------------------------------------------------------ CMOMMT motion
-   lazyq_torch.sim.CMOMMT.step's torch ops, op for op in float32 (no fused multiply-add: the
+   lazyq_torch.sim.CMOMMT.step's torch ops (lazyq_torch.sim.motion), op for op in float32 (no fused multiply-add: the
    library is built with -ffp-contract=off), except the cos / sin of the headings, which torch
    computes between the two calls (its vectorised cos / sin are not the C library's):
    lq_step_headings before them, lq_step_positions after. Python scalars enter torch's ops as
@@ -248,7 +248,7 @@ int64_t lq_step_headings(int64_t E, int64_t R, int64_t M, const float* actions, 
     return 0;
 }
 
-/* Scale a position back onto the disk when outside (CMOMMT._project_inside). */
+/* Scale a position back onto the disk when outside (lazyq_torch.sim.motion.project_inside). */
 static inline void project_inside(float* x, float* y, float radius) {
     float norm = norm2(*x, *y);
     float scale = norm > radius ? radius / (norm > 1e-12f ? norm : 1e-12f) : 1.0f;
