@@ -358,7 +358,7 @@ def test_what_a_build_killed_during_its_compile_leaves_is_removed_by_the_next(pr
         "LAZYQ_KERNEL_CACHE": str(cache),
         "CC": str(slow_cc),
         "XDG_CACHE_HOME": str(tmp_path / "x"),
-        "PYTHONPATH": os.pathsep.join([str(Path(native.__file__).parent.parent), os.environ.get("PYTHONPATH", "")]),
+        "PYTHONPATH": os.pathsep.join([str(Path(native.__file__).parents[2]), os.environ.get("PYTHONPATH", "")]),
     }
     build = "import sys; from lazyq_torch import native; native.compile_library([sys.argv[1]], 'probe')"
     builder = subprocess.Popen([sys.executable, "-c", build, str(source)], env=env, start_new_session=True)

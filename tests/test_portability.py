@@ -206,7 +206,7 @@ def test_native_builds_the_avx2_path_on_avx512_cpus_and_the_forced_march_as_give
         (avx512, "x86-64-v3", []),
         ("flags\t\t: fpu sse2 avx avx2 fma", "", []),
     ):
-        monkeypatch.setattr(native, "_cpu_signature", lambda cpu=cpu: cpu)
+        monkeypatch.setattr(native.toolchain, "_cpu_signature", lambda cpu=cpu: cpu)
         monkeypatch.setenv("LAZYQ_MARCH", march)
         monkeypatch.setenv("LAZYQ_CFLAGS", "-DX=1")
         flags = native.build_flags()
