@@ -49,9 +49,8 @@ _LIBRARY = native.Library(
 )
 
 
-def library() -> Optional[ctypes.CDLL]:
-    """The compiled hash, built on first use; None when disabled or unbuildable."""
-    return _LIBRARY.get()
+library = _LIBRARY.get
+"""The compiled hash, built on first use; None when disabled or unbuildable."""
 
 
 def _mul32(x: torch.Tensor, const: int) -> torch.Tensor:

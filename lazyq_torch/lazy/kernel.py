@@ -17,7 +17,6 @@ from __future__ import annotations
 import copy
 import ctypes
 from pathlib import Path
-from typing import Optional
 
 import torch
 from torch import Tensor
@@ -88,21 +87,10 @@ _LIBRARY = native.Library(
     fallback="the compiled lazy-Q decision is unavailable",
 )
 
-
-def library() -> Optional[ctypes.CDLL]:
-    """The loaded decision library, building it on the first call; None when disabled or unbuildable."""
-    return _LIBRARY.get()
-
-
-def available() -> bool:
-    """Whether :class:`LazyKernel` can run in this process."""
-    return _LIBRARY.available()
-
-
-def simd_path() -> Optional[str]:
-    """The SIMD path the decision library was built with (:data:`kernels.SIMD_PATHS`), or None."""
-    lib = library()
-    return None if lib is None else lib.lq_simd_path().decode()
+# The decision library (built on first use; None / False where disabled or unbuildable) and its SIMD path.
+library = _LIBRARY.get
+available = _LIBRARY.available
+simd_path = _LIBRARY.simd_path
 
 
 class LazyKernel:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import ctypes
 import numbers
-from typing import Optional
 
 import numpy as np
 import torch
@@ -75,7 +74,6 @@ def _declare(lib: ctypes.CDLL) -> None:
         _PTR,
     ]
     lib.lq_ivf_search.restype = _I64
-    lib.lq_simd_path.restype = ctypes.c_char_p
 
 
 _LIBRARY = native.Library(
@@ -85,23 +83,11 @@ _LIBRARY = native.Library(
     fallback="the KernelIVFMatcher scan does not build, using torch",
 )
 
-
-def library() -> Optional[ctypes.CDLL]:
-    """The compiled list scan (``matchers/csrc/ivf.c``), built on first use; None when the kernels
-    are disabled (``LAZYQ_KERNELS=0``, ``native.set_enabled(False)``) or it does not build
-    (reported once as a ``RuntimeWarning``)."""
-    return _LIBRARY.get()
-
-
-def available() -> bool:
-    """Whether :class:`KernelIVFMatcher` searches run compiled in this process."""
-    return library() is not None
-
-
-def simd_path() -> Optional[str]:
-    """The SIMD path the list scan was built with (:data:`kernels.SIMD_PATHS`), or None."""
-    lib = library()
-    return None if lib is None else lib.lq_simd_path().decode()
+# The compiled list scan (``matchers/csrc/ivf.c``, built on first use; None / False where the kernels
+# are disabled or it does not build: the torch path then gives the same results) and its SIMD path.
+library = _LIBRARY.get
+available = _LIBRARY.available
+simd_path = _LIBRARY.simd_path
 
 
 def _first_distinct(rows: Tensor) -> Tensor:

@@ -64,7 +64,6 @@ _PTR = ctypes.c_void_p
 
 def declare(lib: ctypes.CDLL) -> None:
     """The ctypes signatures of knn.c's functions (also linked into the lazy-Q decision's library)."""
-    lib.lq_simd_path.restype = ctypes.c_char_p
     lib.lq_l1_topk.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR]
     lib.lq_l1_topk.restype = _I64
     lib.lq_l1_dense.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR]
@@ -113,36 +112,18 @@ _LIBRARY = native.Library(
     fallback="compiled kernels unavailable, using torch fallbacks",
 )
 
-
-def library() -> Optional[ctypes.CDLL]:
-    """The loaded k-NN library, building it on the first call; None when disabled or unbuildable.
-
-    A build failure is reported once as a ``RuntimeWarning`` and remembered (:func:`failure`).
-    """
-    return _LIBRARY.get()
-
-
-def available() -> bool:
-    """Whether the compiled kernels can be used in this process."""
-    return _LIBRARY.available()
-
-
-def failure() -> Optional[str]:
-    """Why the k-NN library could not be built or loaded, or None."""
-    return _LIBRARY.failure
+# The k-NN library (built on first use; None / False where disabled or unbuildable, the failure
+# reported once as a RuntimeWarning), why it failed, and its SIMD path (one of SIMD_PATHS).
+library = _LIBRARY.get
+available = _LIBRARY.available
+failure = _LIBRARY.failure
+simd_path = _LIBRARY.simd_path
 
 
 SIMD_PATHS = ("avx2", "vector", "scalar")
 """The SIMD paths of the C kernels, best first (``csrc/lazyq_simd.h``), chosen when the library is
 built from the compiler's target (``native.build_flags``): AVX2, GCC / clang vector extensions
 (SSE2 on plain x86-64, NEON on ARM), a plain C struct. Each gives the same results bit for bit."""
-
-
-def simd_path() -> Optional[str]:
-    """The SIMD path the k-NN library was built with (one of :data:`SIMD_PATHS`), or None when it
-    is unavailable."""
-    lib = library()
-    return None if lib is None else lib.lq_simd_path().decode()
 
 
 def pack(keys: Tensor) -> Tensor:

@@ -108,6 +108,8 @@ class Library:
 
     def _build(self) -> ctypes.CDLL:
         lib = compile_library(self.sources, self.name, self.include_dirs)
+        if hasattr(lib, "lq_simd_path"):  # every library built on lazyq_simd.h
+            lib.lq_simd_path.restype = ctypes.c_char_p
         self._declare(lib)
         return lib
 
@@ -122,10 +124,15 @@ class Library:
         """True when the kernels are enabled and this library built."""
         return self.get() is not None
 
-    @property
     def failure(self) -> Optional[str]:
         """Why the library could not be built or loaded, or None."""
         return self._loader.failure
+
+    def simd_path(self) -> Optional[str]:
+        """The SIMD path the library was built with (``avx2``, ``vector`` or ``scalar``:
+        ``csrc/lazyq_simd.h``), or None when it is unavailable."""
+        lib = self.get()
+        return None if lib is None else lib.lq_simd_path().decode()
 
 
 def failure() -> Optional[str]:

@@ -47,9 +47,8 @@ _LIBRARY = native.Library(
 )
 
 
-def library() -> Optional[ctypes.CDLL]:
-    """The compiled baselines, built on first use; None when disabled or unbuildable."""
-    return _LIBRARY.get()
+library = _LIBRARY.get
+"""The compiled baselines, built on first use; None when disabled or unbuildable."""
 
 
 def usable(situations: torch.Tensor, sim: CMOMMT) -> Optional[ctypes.CDLL]:

@@ -89,7 +89,6 @@ def _declare(lib: ctypes.CDLL) -> None:
         _PTR,
     ]
     lib.lq_step_positions.restype = _I64
-    lib.lq_simd_path.restype = ctypes.c_char_p
 
 
 _LIBRARY = native.Library(
@@ -99,18 +98,10 @@ _LIBRARY = native.Library(
     fallback="the compiled simulator kernels are unavailable, using torch",
 )
 
-
-def library() -> Optional[ctypes.CDLL]:
-    """The simulator's compiled sensing and motion (``sim/csrc/cmommt.c``), built on first use;
-    None when disabled or unbuildable (then :class:`CMOMMT` runs in torch, with the same results)."""
-    return _LIBRARY.get()
-
-
-def simd_path() -> Optional[str]:
-    """The SIMD path the simulator library was built with (see
-    :data:`lazyq_torch.matchers.kernels.SIMD_PATHS`), or None when it is unavailable."""
-    lib = library()
-    return None if lib is None else lib.lq_simd_path().decode()
+# The simulator's compiled sensing and motion (None where disabled or unbuildable: CMOMMT then
+# runs in torch, with the same results) and its SIMD path.
+library = _LIBRARY.get
+simd_path = _LIBRARY.simd_path
 
 
 def step(lib: ctypes.CDLL, sim, actions: torch.Tensor, threads: int = 1) -> tuple[torch.Tensor, ...]:
