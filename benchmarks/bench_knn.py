@@ -228,7 +228,7 @@ def build_comparison(args, pools: dict) -> list[dict]:
         for march in args.builds:
             os.environ["LAZYQ_MARCH"] = march
             lib = native.compile_library([kernels.CSRC / "knn.c"], "lazyq_knn", [native.CSRC, kernels.CSRC])
-            kernels.declare(lib)
+            native.declare(lib, kernels.SIGNATURES)
             libraries[f"{march} ({lib.lq_simd_path().decode()})"] = lib
     finally:
         if saved is None:

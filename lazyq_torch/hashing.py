@@ -32,19 +32,18 @@ _MASK32 = 0xFFFFFFFF
 _M1 = 0x7FEB352D
 _M2 = 0x846CA68B
 _GOLDEN = 0x9E3779B9
-_I64 = ctypes.c_int64
-_PTR = ctypes.c_void_p
 
 
-def _declare(lib: ctypes.CDLL) -> None:
-    lib.lq_counter_hash.argtypes = [ctypes.c_uint32, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _I64, _PTR]
-    lib.lq_counter_hash.restype = _I64
+_SIGNATURES = {
+    "lq_counter_hash": "u i p p p p p i p",
+}
+"""The function of ``hash.c`` and its argument codes (:func:`lazyq_torch.native.declare`)."""
 
 
 _LIBRARY = native.Library(
     "lazyq_hash",
     [native.CSRC / "hash.c"],
-    declare=_declare,
+    signatures=_SIGNATURES,
     fallback="the compiled counter hash is unavailable, using torch",
 )
 

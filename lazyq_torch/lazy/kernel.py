@@ -15,7 +15,6 @@ Every method needs :func:`available`; callers test it (``LazyQPolicy`` tests
 from __future__ import annotations
 
 import copy
-import ctypes
 from pathlib import Path
 
 import torch
@@ -39,50 +38,18 @@ ORDERS = ("nearest", "mean")
 ORDER_MEAN = 8
 """Added to an aggregation's code for the ``"mean"`` order (``decision.c``)."""
 
-_I64 = ctypes.c_int64
-_PTR = ctypes.c_void_p
 
-
-def _declare(lib: ctypes.CDLL) -> None:
-    kernels.declare(lib)  # knn.c is linked in: lq_block_columns, lq_unique_rows, ...
-    lib.lq_lazy_sets.argtypes = [
-        _PTR,
-        _I64,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _I64,
-        _I64,
-        _I64,
-        _I64,
-        ctypes.c_uint32,
-        ctypes.c_uint32,
-        _I64,
-        ctypes.c_uint32,
-        ctypes.c_uint32,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _I64,
-        _I64,
-    ]
-    lib.lq_lazy_sets.restype = _I64
+_SIGNATURES = {
+    **kernels.SIGNATURES,
+    "lq_lazy_sets": "p i i p p p p i i i i u u i u u i p p p i p p p p p p i i",
+}
+"""``decision.c``'s function and its argument codes, with ``knn.c``'s (linked in)."""
 
 
 _LIBRARY = native.Library(
     "lazyq_decision",
     [CSRC / "decision.c", kernels.CSRC / "knn.c"],
-    declare=_declare,
+    signatures=_SIGNATURES,
     include_dirs=[kernels.CSRC],
     fallback="the compiled lazy-Q decision is unavailable",
 )

@@ -28,7 +28,6 @@ results bit for bit (slowly: it computes every distance).
 
 from __future__ import annotations
 
-import ctypes
 import numbers
 
 import numpy as np
@@ -41,8 +40,6 @@ from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
 from lazyq_torch.matchers.state import check_centroids
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
-_I64 = ctypes.c_int64
-_PTR = ctypes.c_void_p
 
 SPARSE_MIN_ZERO_FRACTION = 0.5
 """Keys with at least this fraction of zero components are stored sparse (only the other
@@ -53,33 +50,16 @@ _SMALL_WORK = 1 << 22
 :mod:`~lazyq_torch.matchers.kernels`)."""
 
 
-def _declare(lib: ctypes.CDLL) -> None:
-    lib.lq_ivf_search.argtypes = [
-        _PTR,
-        _I64,
-        _I64,
-        _PTR,
-        _I64,
-        _I64,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _I64,
-        _PTR,
-        _PTR,
-    ]
-    lib.lq_ivf_search.restype = _I64
+_SIGNATURES = {
+    "lq_ivf_search": "p i i p i i i p p p p p p p i p p",
+}
+"""The list scan of ``ivf.c`` and its argument codes (:func:`lazyq_torch.native.declare`)."""
 
 
 _LIBRARY = native.Library(
     "lazyq_ivf",
     [kernels.CSRC / "ivf.c"],
-    declare=_declare,
+    signatures=_SIGNATURES,
     fallback="the KernelIVFMatcher scan does not build, using torch",
 )
 

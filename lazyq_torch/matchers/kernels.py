@@ -31,7 +31,6 @@ decision in one call (:class:`lazyq_torch.lazy.kernel.LazyKernel`) reuses these 
 
 from __future__ import annotations
 
-import ctypes
 import weakref
 from pathlib import Path
 from typing import Optional, Union
@@ -58,56 +57,28 @@ _SMALL_WORK = 1 << 22
 stall with two threads when another process holds a core)."""
 
 
-_I64 = ctypes.c_int64
-_PTR = ctypes.c_void_p
-
-
-def declare(lib: ctypes.CDLL) -> None:
-    """The ctypes signatures of knn.c's functions (also linked into the lazy-Q decision's library)."""
-    lib.lq_l1_topk.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR]
-    lib.lq_l1_topk.restype = _I64
-    lib.lq_l1_dense.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR]
-    lib.lq_l1_dense.restype = _I64
-    lib.lq_l1_select.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _PTR, _PTR]
-    lib.lq_l1_select.restype = _I64
-    lib.lq_unique_rows.argtypes = [_PTR, _I64, _I64, _PTR, _PTR]
-    lib.lq_unique_rows.restype = _I64
-    lib.lq_unique_rows_sorted.argtypes = [_PTR, _I64, _I64, _PTR, _PTR]
-    lib.lq_unique_rows_sorted.restype = _I64
-    lib.lq_block_columns.argtypes = [_PTR, _I64, _I64, _PTR]
-    lib.lq_block_columns.restype = _I64
-    lib.lq_l1_topk_cols.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR]
-    lib.lq_l1_topk_cols.restype = _I64
-    lib.lq_sparse_columns.argtypes = [_PTR, _I64, _I64, _I64, _PTR]
-    lib.lq_sparse_columns.restype = _I64
-    lib.lq_tie_flags.argtypes = [_PTR, _I64, _I64, _I64, _PTR]
-    lib.lq_tie_flags.restype = _I64
-    lib.lq_select_ties.argtypes = [_PTR, _I64, _I64, _I64, _I64, ctypes.c_uint32, ctypes.c_uint32, _PTR, _PTR, _PTR]
-    lib.lq_select_ties.restype = _I64
-    lib.lq_search_ties.argtypes = [
-        _PTR,
-        _I64,
-        _I64,
-        _PTR,
-        _I64,
-        _PTR,
-        _I64,
-        _I64,
-        ctypes.c_uint32,
-        ctypes.c_uint32,
-        _PTR,
-        _PTR,
-        _PTR,
-    ]
-    lib.lq_search_ties.restype = _I64
-    lib.lq_select_ties_few.argtypes = [_PTR, _I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR]
-    lib.lq_select_ties_few.restype = _I64
+SIGNATURES = {
+    "lq_l1_topk": "p i i p i i i i p p",
+    "lq_l1_dense": "p i i p i p",
+    "lq_l1_select": "p i i p i i p p",
+    "lq_unique_rows": "p i i p p",
+    "lq_unique_rows_sorted": "p i i p p",
+    "lq_block_columns": "p i i p",
+    "lq_l1_topk_cols": "p i i p i i i i p p p",
+    "lq_sparse_columns": "p i i i p",
+    "lq_tie_flags": "p i i i p",
+    "lq_select_ties": "p i i i i u u p p p",
+    "lq_search_ties": "p i i p i p i i u u p p p",
+    "lq_select_ties_few": "p i i i i p p p p",
+}
+"""The functions of ``knn.c`` and their argument codes (:func:`lazyq_torch.native.declare`); also
+linked into the lazy-Q decision's library."""
 
 
 _LIBRARY = native.Library(
     "lazyq_knn",
     [CSRC / "knn.c"],
-    declare=declare,
+    signatures=SIGNATURES,
     include_dirs=[CSRC],
     fallback="compiled kernels unavailable, using torch fallbacks",
 )

@@ -53,7 +53,7 @@ from collections.abc import Sequence
 from lazyq_torch.native.build import compile_library
 from lazyq_torch.native.cache import cache_dirs
 from lazyq_torch.native.calls import check, n_threads, pointer, run_parallel, torch_threads
-from lazyq_torch.native.library import CSRC, BuildOnce, Library, enabled, failure, set_enabled
+from lazyq_torch.native.library import ARGUMENT_TYPES, CSRC, BuildOnce, Library, declare, enabled, failure, set_enabled
 from lazyq_torch.native.toolchain import NO_COMPILER, NoCompilerError, build_flags
 
 # Internals the tests call (read, not patch: see above).
@@ -62,6 +62,7 @@ from lazyq_torch.native.cache import _BUILD_MARK as _BUILD_MARK, _CacheDir as _C
 from lazyq_torch.native.toolchain import _compiler as _compiler
 
 __all__: Sequence[str] = [
+    "ARGUMENT_TYPES",
     "CSRC",
     "NO_COMPILER",
     "BuildOnce",
@@ -71,6 +72,7 @@ __all__: Sequence[str] = [
     "cache_dirs",
     "check",
     "compile_library",
+    "declare",
     "enabled",
     "failure",
     "n_threads",

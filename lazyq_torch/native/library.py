@@ -14,7 +14,7 @@ import ctypes
 import os
 import threading
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Optional
 
@@ -80,13 +80,37 @@ class BuildOnce:
         self._lock = threading.Lock()
 
 
+ARGUMENT_TYPES = {"p": ctypes.c_void_p, "i": ctypes.c_int64, "u": ctypes.c_uint32, "f": ctypes.c_float}
+"""The argument codes of a signature (:func:`declare`): a pointer (a tensor's data, or None),
+``int64_t``, ``uint32_t``, ``float``."""
+
+
+def declare(lib: ctypes.CDLL, signatures: Mapping[str, str]) -> None:
+    """Set the ctypes signatures of ``lib``'s functions.
+
+    Args:
+        lib: a loaded library.
+        signatures: ``{function name: argument codes}``, the codes of :data:`ARGUMENT_TYPES`
+            separated by spaces, in the C order (e.g. ``"p i i p"`` for ``(const float*,
+            int64_t, int64_t, float*)``). Every function returns an ``int64_t`` (its status or its
+            count); ``lq_simd_path``, which every library built on ``lazyq_simd.h`` has, returns a
+            string.
+    """
+    for name, codes in signatures.items():
+        function = getattr(lib, name)
+        function.argtypes = [ARGUMENT_TYPES[code] for code in codes.split()]
+        function.restype = ctypes.c_int64
+    if hasattr(lib, "lq_simd_path"):
+        lib.lq_simd_path.restype = ctypes.c_char_p
+
+
 class Library:
     """One package's compiled library: its C files, built on first use (:func:`compile_library`).
 
     Args:
         name: the library's file name in the cache (``<name>_<digest>.so``).
         sources: its ``.c`` files, compiled together into one shared object.
-        declare: sets the ctypes signatures of the loaded library's functions.
+        signatures: the library's functions and their argument types (:func:`declare`).
         fallback: what the ``RuntimeWarning`` says when it does not build.
         include_dirs: header folders besides :data:`CSRC` (always on the include path).
     """
@@ -96,21 +120,19 @@ class Library:
         name: str,
         sources: Sequence[PathLike],
         *,
-        declare: Callable[[ctypes.CDLL], None],
+        signatures: Mapping[str, str],
         fallback: str,
         include_dirs: Sequence[PathLike] = (),
     ) -> None:
         self.name = name
         self.sources = [Path(source) for source in sources]
         self.include_dirs = [CSRC, *(Path(directory) for directory in include_dirs)]
-        self._declare = declare
+        self.signatures = dict(signatures)
         self._loader = BuildOnce(self._build, fallback)
 
     def _build(self) -> ctypes.CDLL:
         lib = compile_library(self.sources, self.name, self.include_dirs)
-        if hasattr(lib, "lq_simd_path"):  # every library built on lazyq_simd.h
-            lib.lq_simd_path.restype = ctypes.c_char_p
-        self._declare(lib)
+        declare(lib, self.signatures)
         return lib
 
     def get(self) -> Optional[ctypes.CDLL]:

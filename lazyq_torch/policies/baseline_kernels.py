@@ -22,27 +22,22 @@ from lazyq_torch.policies.random import RandomPolicy
 from lazyq_torch.sim.cmommt import CMOMMT, TWO_PI
 from lazyq_torch.sim.rng import counter_prefix
 
-_I64 = ctypes.c_int64
-_PTR = ctypes.c_void_p
-_F32 = ctypes.c_float
-_U32 = ctypes.c_uint32
 
 _PARALLEL_WORK = 200_000
 """Robot-entity pairs of a call above which it is split over the threads (as the simulator's)."""
 
 
-def _declare(lib: ctypes.CDLL) -> None:
-    common = [_I64, _I64, _I64, _I64, _PTR, _PTR, _PTR, _PTR, _PTR, _U32, _I64, _F32, _PTR, _PTR, _F32, _F32, _PTR]
-    lib.lq_center_of_gravity.argtypes = [*common, _I64]
-    lib.lq_center_of_gravity.restype = _I64
-    lib.lq_acmommt.argtypes = common
-    lib.lq_acmommt.restype = _I64
+_SIGNATURES = {
+    "lq_center_of_gravity": "i i i i p p p p p u i f p p f f p i",
+    "lq_acmommt": "i i i i p p p p p u i f p p f f p",
+}
+"""The functions of ``baselines.c`` and their argument codes (:func:`lazyq_torch.native.declare`)."""
 
 
 _LIBRARY = native.Library(
     "lazyq_baselines",
     [Path(__file__).resolve().parent / "csrc" / "baselines.c"],
-    declare=_declare,
+    signatures=_SIGNATURES,
     fallback="the compiled baseline policies are unavailable, using torch",
 )
 

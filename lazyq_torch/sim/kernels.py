@@ -22,79 +22,19 @@ from lazyq_torch import native
 from lazyq_torch.sim.motion import TWO_PI
 from lazyq_torch.sim.rng import STREAM_TARGET_NEW_HEADING, STREAM_TARGET_TURN, counter_prefix
 
-_I64 = ctypes.c_int64
-_PTR = ctypes.c_void_p
-_F32 = ctypes.c_float
-_U32 = ctypes.c_uint32
 
-
-def _declare(lib: ctypes.CDLL) -> None:
-    lib.lq_sense.argtypes = [
-        _I64,
-        _I64,
-        _I64,
-        _I64,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _F32,
-        _F32,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-    ]
-    lib.lq_sense.restype = _I64
-    lib.lq_step_headings.argtypes = [
-        _I64,
-        _I64,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _I64,
-        _U32,
-        _U32,
-        _I64,
-        _F32,
-        _PTR,
-        _PTR,
-        _F32,
-        _F32,
-    ]
-    lib.lq_step_headings.restype = _I64
-    lib.lq_step_positions.argtypes = [
-        _I64,
-        _I64,
-        _I64,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _I64,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-        _PTR,
-    ]
-    lib.lq_step_positions.restype = _I64
+_SIGNATURES = {
+    "lq_sense": "i i i i i p p p p f f p p p p p",
+    "lq_step_headings": "i i i p p p p p i u u i f p p f f",
+    "lq_step_positions": "i i i i p p p p p i p p p p p p p p",
+}
+"""The functions of ``cmommt.c`` and their argument codes (:func:`lazyq_torch.native.declare`)."""
 
 
 _LIBRARY = native.Library(
     "lazyq_cmommt",
     [Path(__file__).resolve().parent / "csrc" / "cmommt.c"],
-    declare=_declare,
+    signatures=_SIGNATURES,
     fallback="the compiled simulator kernels are unavailable, using torch",
 )
 
