@@ -4,8 +4,8 @@ bit for bit, and C sources that compile for other machines.
 * Each build setting (``LAZYQ_MARCH`` native, x86-64-v4 on an AVX-512 CPU, x86-64-v3, x86-64;
   x86-64 with ``-DLQ_FORCE_SCALAR``) builds every library in its own cache directory, in a
   subprocess, and runs a fixed workload: exact kNN searches with ties (sorted lists, heaps, dense
-  selections, sparse and dense keys) and on continuous keys (the min filter, on every path), a
-  kernel IVF search, a simulator rollout and lazy-Q ``act`` steps
+  selections, sparse and dense keys, many all-zero keys and queries) and on continuous keys (the
+  min filter, on every path), a kernel IVF search, a simulator rollout and lazy-Q ``act`` steps
   (random ties, min aggregation: the pruned choice). The hashes of the outputs must agree, and
   each library must report the SIMD path its setting selects (AVX2 on an AVX-512 CPU too: the
   kernels have no AVX-512 code, and the loader builds ``native`` with ``-mno-avx512f`` there).
@@ -68,6 +68,14 @@ u = torch.Generator().manual_seed(1)
 uniform, uniform_queries = torch.rand(1500, 32, generator=u) * 2 - 1, torch.rand(41, 32, generator=u) * 2 - 1
 add("topk_uniform_10", *kernels.l1_topk(uniform_queries, kernels.pack(uniform), 1500, 10))
 add("topk_uniform_shifted_16", *kernels.l1_topk(uniform_queries + 1000, kernels.pack(uniform + 1000), 1500, 16))
+# half the keys all-zero and 17 zero queries (a memory's "nothing sensed"): rows whose w-th distance is 0
+# stop early, in the block-column scan (sparse keys) and the min filter's fallbacks (dense keys)
+zero_queries = torch.cat([torch.zeros(17, 32), queries, -uniform_queries[:9]])
+for name, keys in (("sparse", sparse), ("dense", uniform[:701])):
+    zeroed = keys.clone()
+    zeroed[::2] = 0.0
+    found = [kernels.l1_topk(zero_queries, kernels.pack(zeroed), 701, w) for w in (1, 10, 16, 40)]
+    add(f"topk_zeros_{name}", *[t for pair in found for t in pair])
 ivf = KernelIVFMatcher(nlist=8, nprobe=3, seed=0)
 ivf.add(dense)
 add("ivf", *ivf.search(queries, 7))
@@ -189,7 +197,7 @@ def test_every_simd_path_gives_the_same_results_bit_for_bit(tmp_path):
         built = sorted(p.name.split("_")[1] for p in (tmp_path / f"cache{i}").glob("lazyq_*.so"))
         assert built == ["cmommt", "decision", "hash", "ivf", "knn"], (name, built)  # its own builds, none shared
     reference = results[settings[0][0]]["hashes"]
-    assert len(reference) == 25  # every output above
+    assert len(reference) == 27  # every output above
     for name, result in results.items():
         differing = sorted(key for key in reference if result["hashes"].get(key) != reference[key])
         assert not differing, f"{name} differs from {settings[0][0]} in {differing}"

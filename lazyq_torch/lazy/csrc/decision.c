@@ -811,20 +811,19 @@ static void situation_distances(lq_workspace* w, int64_t g0, int64_t G) {
     int64_t D = w->a.D, Np = w->Np, nblocks = w->nblocks;
     const float *P = w->a.P, *Qg = w->Qu + g0 * D;
     float* ds8 = ALIGNED(w->ds8);
-    /* sparse_scan skips the components zero in every one of the G situations and a block; with
-       none (e.g. blurred rings: lazyq_torch.lazy.transforms.smooth_rings) dense_scan gives the
-       same values without the per-block column test */
+    /* dense_scan with the block columns skips the components zero in every one of the G
+       situations and a block; where there are none (e.g. blurred rings:
+       lazyq_torch.lazy.transforms.smooth_rings) it takes no columns: the same values without
+       the per-block column test */
     int dense = 1;
     for (int64_t j = 0; j < D && dense; j++) {
         int zero = 1;
         for (int64_t g = 0; g < G && zero; g++) zero = Qg[g * D + j] == 0.0f;
         dense = !zero;
     }
-    if (w->cols && !dense) {
-        if (G == 8) sparse_scan(8, Qg, D, P, Np, 0, nblocks, w->cols, ds8);
-        else for (int64_t g = 0; g < G; g++) sparse_scan(1, Qg + g * D, D, P, Np, 0, nblocks, w->cols, ds8 + g * Np);
-    } else if (G == 8) dense_scan(8, Qg, D, P, Np, 0, nblocks, ds8);
-    else for (int64_t g = 0; g < G; g++) dense_scan(1, Qg + g * D, D, P, Np, 0, nblocks, ds8 + g * Np);
+    const uint64_t* cols = dense ? NULL : w->cols;
+    if (G == 8) dense_scan(8, Qg, D, P, Np, 0, nblocks, cols, ds8);
+    else for (int64_t g = 0; g < G; g++) dense_scan(1, Qg + g * D, D, P, Np, 0, nblocks, cols, ds8 + g * Np);
 }
 
 /* Fixed candidates: the situation's top-wc (w->ci) by field, for nearest_kth and refute_pairs. */

@@ -70,19 +70,25 @@ int64_t lq_block_columns(const float* P, int64_t D, int64_t nblocks, uint64_t* c
 }
 
 /* ------------------------------------------------------------------ top-w searches
-   With cols (block-column masks, see above), only the components nonzero in the block or in
-   one of the G queries are summed (block_l1_dims_qb: the same sums bit for bit). */
+   Queries q (G, D) offered to the top-w slots slot[0 .. G) (worst: their admission bounds) over
+   blocks [b0, b1). With cols (block-column masks, see above), only the components nonzero in the
+   block or in one of the G queries are summed (block_l1_dims_qb: the same sums bit for bit). A
+   row whose bound is 0 is final: its w entries are at +0, no distance (a sum of |x| from +0) is
+   below, and an equal one has a higher index (keys come in index order; the parts of a split
+   search merge canonically); the scan stops once all G rows are. */
 static inline __attribute__((always_inline)) void topk_scan(
     int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1, const uint64_t* cols,
-    const topw* t, int64_t s0, float* worst)
+    const topw* t, const int64_t* slot, float* worst)
 {
     vec acc[8];
     float tmp[LANES];
     uint64_t qcols = cols ? query_columns(q, D, G) : 0;
     QUERIES_PREPARE(q, D, G);
     for (int64_t b = b0; b < b1; b++) {
-        if (cols) BLOCK_L1_DIMS(q, D, P + b * D * LANES, G, qcols | cols[b], acc);
-        else BLOCK_L1(q, D, P + b * D * LANES, G, acc);
+        int g = 0;
+        while (g < G && worst[g] == 0.0f) g++;
+        if (g == G) return;
+        BLOCK_L1(q, D, P + b * D * LANES, G, cols, qcols | cols[b], acc);
         int64_t base = b * LANES;
         lanemask valid = valid_lanes(base, n);
         for (int g = 0; g < G; g++) {
@@ -93,7 +99,7 @@ static inline __attribute__((always_inline)) void topk_scan(
             do {
                 int l = __builtin_ctz((unsigned)m);
                 m &= m - 1;
-                if (tmp[l] < bound) bound = topw_offer(t, s0 + g, tmp[l], base + l);
+                if (tmp[l] < bound) bound = topw_offer(t, slot[g], tmp[l], base + l);
             } while (m);
             worst[g] = bound;
         }
@@ -156,8 +162,8 @@ static uint64_t* sparse_columns(const float* P, int64_t D, int64_t b0, int64_t b
    overflow) and finite (no NaN or inf: else the exact scan, for the whole call (keys) or the
    row (a query)). A row whose kept keys overflow FILTER_CAP (many keys within the margin of
    each other: ties, discrete data) at block b is searched exactly from b on, after its kept keys
-   before b (the same argument on the keys seen so far); when most rows of a chunk fell back
-   after a tile, all do. */
+   before b (the same argument on the keys seen so far; with w of them at distance 0 the scan
+   stops at once: topk_scan); when most rows of a chunk fell back after a tile, all do. */
 #define FILTER_G (NPARTS <= 2 ? 5 : 2)  /* queries per group: 10 (AVX2) or 8 accumulators, the key parts, a query */
 #define FILTER_CAP 64       /* kept keys per row before it falls back to the exact scan */
 #define FILTER_MIN_QUERIES 16  /* below this the per-call key sums are not repaid */
@@ -315,7 +321,7 @@ static __attribute__((noinline)) void filter_finish(l1_filter* f, int64_t r, con
         exact_l1(q, D, P, ix + k0, m, d);
         for (int k = 0; k < m; k++) if (d[k] < bound) bound = topw_offer(t, s, d[k], ix[k0 + k]);
     }
-    if (resume >= 0 && resume < b1) topk_scan(1, q, D, P, n, resume, b1, NULL, t, s, &bound);
+    if (resume >= 0 && resume < b1) topk_scan(1, q, D, P, n, resume, b1, NULL, t, &s, &bound);
 }
 
 /* lq_l1_topk_cols's dense search (cols NULL, w <= SL) through the filter into t; returns 1
@@ -393,33 +399,46 @@ done:
     return status;
 }
 
+/* Rows in lq_l1_topk_cols's order: by their nonzero components (the first 64), then index. */
+typedef struct { uint64_t cols; int64_t row; } query_key;
+
+static int query_key_cmp(const void* x, const void* y) {
+    const query_key *a = (const query_key*)x, *b = (const query_key*)y;
+    return a->cols != b->cols ? (a->cols > b->cols) - (a->cols < b->cols) : (a->row > b->row) - (a->row < b->row);
+}
+
 /* lq_l1_topk with the block columns given (cols[b] for every block b, e.g. lq_block_columns of
    the whole memory, computed once), or NULL for the dense scan: the same results either way. */
 int64_t lq_l1_topk_cols(const float* Q, int64_t nq, int64_t D, const float* P, int64_t n,
                         int64_t b0, int64_t b1, int64_t w, const uint64_t* cols, float* out_d, int64_t* out_i) {
+    /* per row of the exact scan: its key, slot and bound, and the rows in that order (Qs) */
+    int64_t rows = nq > 0 ? nq : 1, done = 0, tile = tile_blocks(D);
+    char* work = (char*)malloc((size_t)rows * (sizeof(query_key) + sizeof(int64_t) + sizeof(float) * (D + 1)));
     topw t;
-    float* worst = (float*)malloc(sizeof(float) * (nq > 0 ? nq : 1));
-    if (!worst || topw_init(&t, nq, w, out_d, out_i)) { free(worst); return -1; }
-    for (int64_t r = 0; r < nq; r++) worst[r] = INFINITY;
-    if (!cols && w <= SL && D >= 1 && D <= QB_MAX_D && nq >= FILTER_MIN_QUERIES && b1 > b0) {
-        int64_t done = filter_topk(Q, nq, D, P, n, b0, b1, w, &t);
-        if (done != 0) {
-            topw_finish(&t, nq);
-            free(worst);
-            return done < 0 ? -1 : 0;
-        }
+    if (!work || topw_init(&t, nq, w, out_d, out_i)) { free(work); return -1; }
+    query_key* order = (query_key*)work; int64_t* slot = (int64_t*)(order + rows);
+    float *worst = (float*)(slot + rows), *Qs = worst + rows;
+    if (!cols && w <= SL && D >= 1 && D <= QB_MAX_D && nq >= FILTER_MIN_QUERIES && b1 > b0)
+        done = filter_topk(Q, nq, D, P, n, b0, b1, w, &t);
+    /* else the exact scan, its rows grouped by their nonzero components (a row's sums and offers
+       do not depend on its group): rows alike share a group (fewer components to sum), and the
+       queries at distance 0 from w keys (a memory's zero situations) fill groups that stop early */
+    for (int64_t r = 0; r < nq && !done; r++)
+        order[r] = (query_key){ query_columns(Q + r * D, D < 64 ? D : 64, 1), r };
+    if (!done) qsort(order, (size_t)nq, sizeof(query_key), query_key_cmp);
+    for (int64_t r = 0; r < nq && !done; r++) {
+        slot[r] = order[r].row; worst[r] = INFINITY;
+        memcpy(Qs + r * D, Q + slot[r] * D, sizeof(float) * D);
     }
-    int64_t tile = tile_blocks(D);
-    for (int64_t t0 = b0; t0 < b1; t0 += tile) {
-        int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
-        int64_t r = 0;
-        for (; r + 8 <= nq; r += 8) topk_scan(8, Q + r * D, D, P, n, t0, t1, cols, &t, r, worst + r);
-        for (; r + 4 <= nq; r += 4) topk_scan(4, Q + r * D, D, P, n, t0, t1, cols, &t, r, worst + r);
-        for (; r < nq; r++) topk_scan(1, Q + r * D, D, P, n, t0, t1, cols, &t, r, worst + r);
+    for (int64_t t0 = b0; t0 < b1 && !done; t0 += tile) {
+        int64_t t1 = t0 + tile < b1 ? t0 + tile : b1, r = 0;
+        for (; r + 8 <= nq; r += 8) topk_scan(8, Qs + r * D, D, P, n, t0, t1, cols, &t, slot + r, worst + r);
+        for (; r + 4 <= nq; r += 4) topk_scan(4, Qs + r * D, D, P, n, t0, t1, cols, &t, slot + r, worst + r);
+        for (; r < nq; r++) topk_scan(1, Qs + r * D, D, P, n, t0, t1, cols, &t, slot + r, worst + r);
     }
     topw_finish(&t, nq);
-    free(worst);
-    return 0;
+    free(work);
+    return done < 0 ? -1 : 0;
 }
 
 /* Exact top-w by (distance, index) of queries Q (nq, D) over key blocks [b0, b1) of P (n keys).
@@ -461,8 +480,8 @@ int64_t lq_l1_dense(const float* Q, int64_t nq, int64_t D, const float* P, int64
     for (int64_t t0 = 0; t0 < nblocks; t0 += tile) {
         int64_t t1 = t0 + tile < nblocks ? t0 + tile : nblocks;
         int64_t r = 0;
-        for (; r + 8 <= nq; r += 8) dense_scan(8, Q + r * D, D, P, n, t0, t1, out + r * n);
-        for (; r < nq; r++) dense_scan(1, Q + r * D, D, P, n, t0, t1, out + r * n);
+        for (; r + 8 <= nq; r += 8) dense_scan(8, Q + r * D, D, P, n, t0, t1, NULL, out + r * n);
+        for (; r < nq; r++) dense_scan(1, Q + r * D, D, P, n, t0, t1, NULL, out + r * n);
     }
     return 0;
 }
@@ -504,8 +523,8 @@ int64_t lq_l1_select(const float* Q, int64_t nq, int64_t D, const float* P, int6
     if (!rows || !keys || !index) { free(rows); free(keys); free(index); return -1; }
     for (int64_t r0 = 0; r0 < nq; r0 += 8) {
         int64_t g_count = nq - r0 < 8 ? nq - r0 : 8;
-        if (g_count == 8) dense_scan(8, Q + r0 * D, D, P, n, 0, nblocks, rows);
-        else for (int64_t g = 0; g < g_count; g++) dense_scan(1, Q + (r0 + g) * D, D, P, n, 0, nblocks, rows + g * n);
+        if (g_count == 8) dense_scan(8, Q + r0 * D, D, P, n, 0, nblocks, NULL, rows);
+        else for (int64_t g = 0; g < g_count; g++) dense_scan(1, Q + (r0 + g) * D, D, P, n, 0, nblocks, NULL, rows + g * n);
         for (int64_t g = 0; g < g_count; g++) {
             memcpy(keys, rows + g * n, sizeof(uint32_t) * n);
             for (int64_t i = 0; i < n; i++) index[i] = (int32_t)i;

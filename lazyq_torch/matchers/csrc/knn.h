@@ -129,18 +129,18 @@ static inline __attribute__((always_inline)) void block_l1_wide(const float* q, 
     for (int g = 0; g < G; g++) acc[g] = VLOAD(sums + g * LANES);
 }
 
-/* A scan's queries as the block scans take them (QUERIES_PREPARE in the scan, then
-   BLOCK_L1 / BLOCK_L1_DIMS per block): broadcast into a buffer on the stack when D <= QB_MAX_D. */
+/* A scan's queries as the block scans take them (QUERIES_PREPARE in the scan, then BLOCK_L1 per
+   block: over the components dims with cols, else all): broadcast into a buffer on the stack
+   when D <= QB_MAX_D. */
 #define QUERIES_PREPARE(q, D, G) \
     float qb_[8 * QB_MAX_D * PART_LANES]; \
     int qb_ok_ = (D) <= QB_MAX_D; \
     if (qb_ok_) broadcast_queries((q), (D), (G), qb_)
-#define BLOCK_L1(q, D, kb, G, acc) \
-    do { if (qb_ok_) block_l1_qb(qb_, (D), (kb), (G), (acc)); else block_l1_wide((q), (D), (kb), (G), (acc)); } while (0)
-#define BLOCK_L1_DIMS(q, D, kb, G, dims, acc) \
+#define BLOCK_L1(q, D, kb, G, cols, dims, acc) \
     do { \
-        if (qb_ok_) block_l1_dims_qb(qb_, (D), (kb), (G), (dims), (acc)); \
-        else block_l1_wide((q), (D), (kb), (G), (acc)); \
+        if (!qb_ok_) block_l1_wide((q), (D), (kb), (G), (acc)); \
+        else if (cols) block_l1_dims_qb(qb_, (D), (kb), (G), (dims), (acc)); \
+        else block_l1_qb(qb_, (D), (kb), (G), (acc)); \
     } while (0)
 
 /* Bit j set when component j of some of the G queries q (G, D) is nonzero (D <= 64). */
@@ -151,36 +151,19 @@ static inline uint64_t query_columns(const float* q, int64_t D, int G) {
     return m;
 }
 
+/* Every distance of the G queries q to the keys of blocks [b0, b1): out (G, n). With cols
+   (lq_block_columns), the components zero in the G queries and in a whole block are skipped: the
+   same values bit for bit, in a fraction of the time on sparse situations. */
 static inline __attribute__((always_inline)) void dense_scan(
-    int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1, float* out)
-{
-    vec acc[8];
-    float tmp[LANES];
-    QUERIES_PREPARE(q, D, G);
-    for (int64_t b = b0; b < b1; b++) {
-        BLOCK_L1(q, D, P + b * D * LANES, G, acc);
-        int64_t base = b * LANES, count = n - base < LANES ? n - base : LANES;
-        for (int g = 0; g < G; g++) {
-            if (count == LANES) { VSTORE(out + g * n + base, acc[g]); continue; }
-            VSTORE(tmp, acc[g]);
-            memcpy(out + g * n + base, tmp, sizeof(float) * count);
-        }
-    }
-}
-
-/* dense_scan skipping the components that are zero in the G queries and in a whole block
-   (cols: lq_block_columns): the same values bit for bit, in a fraction of the time on sparse
-   situations. */
-static inline __attribute__((always_inline)) void sparse_scan(
     int G, const float* q, int64_t D, const float* P, int64_t n, int64_t b0, int64_t b1, const uint64_t* cols,
     float* out)
 {
     vec acc[8];
     float tmp[LANES];
-    uint64_t qcols = query_columns(q, D, G);
+    uint64_t qcols = cols ? query_columns(q, D, G) : 0;
     QUERIES_PREPARE(q, D, G);
     for (int64_t b = b0; b < b1; b++) {
-        BLOCK_L1_DIMS(q, D, P + b * D * LANES, G, qcols | cols[b], acc);
+        BLOCK_L1(q, D, P + b * D * LANES, G, cols, qcols | cols[b], acc);
         int64_t base = b * LANES, count = n - base < LANES ? n - base : LANES;
         for (int g = 0; g < G; g++) {
             if (count == LANES) { VSTORE(out + g * n + base, acc[g]); continue; }
@@ -189,6 +172,5 @@ static inline __attribute__((always_inline)) void sparse_scan(
         }
     }
 }
-
 
 #endif /* LAZYQ_KNN_H */
