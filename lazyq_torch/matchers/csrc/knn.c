@@ -85,9 +85,9 @@ static inline __attribute__((always_inline)) void topk_scan(
     uint64_t qcols = cols ? query_columns(q, D, G) : 0;
     QUERIES_PREPARE(q, D, G);
     for (int64_t b = b0; b < b1; b++) {
-        int g = 0;
-        while (g < G && worst[g] == 0.0f) g++;
-        if (g == G) return;
+        int final = 0;
+        while (final < G && worst[final] == 0.0f) final++;
+        if (final == G) return;
         BLOCK_L1(q, D, P + b * D * LANES, G, cols, qcols | cols[b], acc);
         int64_t base = b * LANES;
         lanemask valid = valid_lanes(base, n);
