@@ -21,7 +21,7 @@ import pytest
 import torch
 
 from lazyq_torch import native
-from lazyq_torch.matchers import kernels
+from lazyq_torch.matchers import kernel_ties, kernels
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason=f"no compiled kernels: {native.failure()}")
 
@@ -117,8 +117,8 @@ def test_narrow_and_wide_rows(dim):
 def test_the_small_call_path(dense):
     keys, queries = zero_heavy(32, dense, seed=2)
     packed = kernels.pack(keys)
-    for k in (1, 9, kernels.SMALL_SEARCH_WIDTH):
+    for k in (1, 9, kernel_ties.SMALL_SEARCH_WIDTH):
         expected = kernels.reference_l1_topk(queries, keys, k)
         for columns in (kernels.sparse_columns(packed), None):
-            got = kernels.search_ties(queries, packed, N_KEYS, k, columns, "index", None)
+            got = kernel_ties.search_ties(queries, packed, N_KEYS, k, columns, "index", None)
             assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1])
