@@ -84,6 +84,7 @@ def run_app(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow  # in the default run: test_config_one_line.py's one-line refusals of out-of-range values
 def test_bad_config_exits_nonzero_with_one_line(tmp_path):
     result = run_app(tmp_path, "sim.arena_radius=-2")
     assert result.returncode != 0
@@ -91,6 +92,7 @@ def test_bad_config_exits_nonzero_with_one_line(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.slow  # default run: test_config_one_line.py::test_hydras_own_errors_are_one_line, sim.arena_radus=3
 def test_misspelled_key_exits_nonzero(tmp_path):
     result = run_app(tmp_path, "sim.arena_radus=3")
     assert result.returncode != 0

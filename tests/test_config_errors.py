@@ -189,17 +189,27 @@ def test_every_range_is_refused_by_its_owner_naming_the_full_key(overrides, key)
 
 
 # ------------------------------------------------------------------------------ memory.path
+def one_line_config_error(*overrides: str) -> str:
+    """The app's config check in this process: the message of its ConfigError, one line (the
+    app prints it after ``lazyq: config error: `` and exits with 2: the subprocess tests here)."""
+    with pytest.raises(ConfigError) as caught:
+        validate(composed(*overrides))
+    message = str(caught.value)
+    assert message and "\n" not in message, message
+    return message
+
+
 def test_a_missing_memory_file_is_one_line_and_exit_2(tmp_path):
     missing = tmp_path / "nonexistent.safetensors"
-    result = lazyq(tmp_path, "policy=lazy_q", f"memory.path={missing}")
-    assert_one_line_config_error(
-        result, f"memory.path='{missing}' is not allowed: must be a lazy memory file", "no such file"
-    )
+    message = one_line_config_error("policy=lazy_q", f"memory.path={missing}")
+    assert message.startswith(f"memory.path='{missing}' is not allowed: must be a lazy memory file"), message
+    assert "no such file" in message, message
 
 
 def test_a_file_that_is_not_a_memory_is_one_line_and_exit_2(tmp_path):
-    result = lazyq(tmp_path, "policy=lazy_q", "memory.path=/etc/passwd")
-    assert_one_line_config_error(result, "memory.path='/etc/passwd' is not allowed", "corrupt header")
+    message = one_line_config_error("policy=lazy_q", "memory.path=/etc/passwd")
+    assert message.startswith("memory.path='/etc/passwd' is not allowed"), message
+    assert "corrupt header" in message, message
 
 
 def test_a_memory_file_with_bad_tensor_bytes_is_one_line_and_exit_2(tmp_path, memory_file):

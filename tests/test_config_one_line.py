@@ -69,6 +69,19 @@ def composed(*overrides: str):
         return compose(config_name="config", overrides=list(overrides))
 
 
+def refused_in_process(overrides: tuple[str, ...], *fragments: str) -> str:
+    """The app's config check in this process: a ConfigError whose message (the app's line after
+    ``lazyq: config error: ``) is one line naming ``fragments``. A subprocess test of the same
+    error family checks the exit code, the one stderr line and the CPU time."""
+    with pytest.raises(ConfigError) as caught:
+        validate(composed(*overrides))
+    message = str(caught.value)
+    assert "\n" not in message and message.strip() == message and message, message
+    for fragment in fragments:
+        assert fragment in message, message
+    return message
+
+
 # ------------------------------------------------------------------------------ memories that do not fit the job
 @pytest.fixture(scope="module")
 def memories(tmp_path_factory) -> dict[str, Path]:
@@ -99,9 +112,9 @@ def test_a_memory_of_another_dimension_is_one_line(tmp_path, memories):
     )
 
 
-def test_a_memory_with_too_few_entries_is_one_line(tmp_path, memories):
-    assert_refused(
-        tmp_path,
+def test_a_memory_with_too_few_entries_is_one_line(memories):
+    # the app's exit code 2 and one line for a memory that does not fit: the test above
+    refused_in_process(
         (
             "experiment=fig9",
             f"memory.path={memories['n40']}",
@@ -115,9 +128,8 @@ def test_a_memory_with_too_few_entries_is_one_line(tmp_path, memories):
     )
 
 
-def test_a_memory_without_counts_for_a_count_utility_is_one_line(tmp_path, memories):
-    assert_refused(
-        tmp_path,
+def test_a_memory_without_counts_for_a_count_utility_is_one_line(memories):
+    refused_in_process(
         ("policy=lazy_count", f"memory.path={memories['no_counts']}", *SMALL),
         "policy.utility='count' is not allowed",
         "counts",
@@ -179,20 +191,33 @@ def test_as_many_threads_as_the_machine_has_are_accepted():
 
 
 # ------------------------------------------------------------------------------ unknown keys, mistyped values
+UNKNOWN_AND_MISTYPED = [
+    ("+foo=1", "foo=1 is not allowed: the config has no such option"),
+    ("+sim.foo=1", "sim.foo=1 is not allowed: lazyq_torch.sim.CMOMMT has no argument foo"),
+    ("+experiment.foo=1", "experiment.foo=1 is not allowed: experiment has no such option"),
+    ("+memory.sim.foo=1", "memory.sim.foo=1 is not allowed"),
+    ("memory.save=banana", "memory.save='banana' is not allowed: must be true or false"),
+    ("tensorboard=banana", "tensorboard='banana' is not allowed: must be true or false"),
+    ("sim.static_targets=maybe", "sim.static_targets='maybe' is not allowed: must be true or false"),
+]
+
+
 @pytest.mark.parametrize(
     "override, fragment",
     [
-        ("+foo=1", "foo=1 is not allowed: the config has no such option"),
-        ("+sim.foo=1", "sim.foo=1 is not allowed: lazyq_torch.sim.CMOMMT has no argument foo"),
-        ("+experiment.foo=1", "experiment.foo=1 is not allowed: experiment has no such option"),
-        ("+memory.sim.foo=1", "memory.sim.foo=1 is not allowed"),
-        ("memory.save=banana", "memory.save='banana' is not allowed: must be true or false"),
-        ("tensorboard=banana", "tensorboard='banana' is not allowed: must be true or false"),
-        ("sim.static_targets=maybe", "sim.static_targets='maybe' is not allowed: must be true or false"),
+        # an unknown key and a mistyped value through the app; every case in process below, and
+        # through the app with -m slow
+        pytest.param(*case, marks=[] if case[0] in ("+foo=1", "memory.save=banana") else [pytest.mark.slow])
+        for case in UNKNOWN_AND_MISTYPED
     ],
 )
 def test_unknown_keys_and_mistyped_values_are_one_line(tmp_path, override, fragment):
     assert_refused(tmp_path, (override, *SMALL), fragment)
+
+
+@pytest.mark.parametrize("override, fragment", UNKNOWN_AND_MISTYPED)
+def test_unknown_keys_and_mistyped_values_are_one_line_in_process(override, fragment):
+    refused_in_process((override, *SMALL), fragment)
 
 
 @pytest.mark.parametrize(
@@ -213,18 +238,39 @@ def test_unknown_keys_and_mistyped_values_anywhere_name_the_key(override, match)
 
 
 # ------------------------------------------------------------------------------ Hydra's own errors
+HYDRA_ERRORS = [
+    ("policy=nope", "Could not find 'policy/nope'; Available options in 'policy': acmommt, center_of_gravity"),
+    ("experiment=nope", "Could not find 'experiment/nope'"),
+    ("sim.arena_radius=(", "Error parsing override 'sim.arena_radius=('"),
+    ("sim.arena_radus=3", "Could not override 'sim.arena_radus'"),
+    ("~sim.nothing", "sim.nothing"),
+]
+
+
 @pytest.mark.parametrize(
     "override, fragment",
     [
-        ("policy=nope", "Could not find 'policy/nope'; Available options in 'policy': acmommt, center_of_gravity"),
-        ("experiment=nope", "Could not find 'experiment/nope'"),
-        ("sim.arena_radius=(", "Error parsing override 'sim.arena_radius=('"),
-        ("sim.arena_radus=3", "Could not override 'sim.arena_radus'"),
-        ("~sim.nothing", "sim.nothing"),
+        # a multi-line listing and a key not in the config through the app; every case in process
+        # below, and through the app with -m slow
+        pytest.param(*case, marks=[] if case[0] in ("policy=nope", "sim.arena_radus=3") else [pytest.mark.slow])
+        for case in HYDRA_ERRORS
     ],
 )
 def test_hydras_own_errors_are_one_line(tmp_path, override, fragment):
     assert_refused(tmp_path, (override,), fragment)
+
+
+@pytest.mark.parametrize("override, fragment", HYDRA_ERRORS)
+def test_hydras_own_errors_are_one_line_in_process(override, fragment):
+    """Hydra's exception for the override, as the app prints it (:func:`one_line`)."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    with pytest.raises((HydraException, OmegaConfBaseException)) as caught:
+        composed(override)
+    line = one_line(caught.value)
+    assert "\n" not in line and line.strip() == line, line
+    assert fragment in line, line
 
 
 def test_a_sweep_of_an_unknown_option_is_one_line(tmp_path):
