@@ -66,36 +66,64 @@ def test_a_failing_job_records_why_and_its_siblings_run(tmp_path):
     assert f"lazyq: failed: {failed[0]}: " in result.stderr
 
 
+@pytest.mark.slow  # default run: test_config_one_line.py::test_hydras_own_errors_are_one_line, policy=nope
 def test_unknown_group_option_fails_clearly(tmp_path):
     result = lazyq(f"hydra.run.dir={tmp_path}", "policy=telepathy")
     assert result.returncode != 0
     assert "telepathy" in result.stderr and "Traceback" not in result.stderr
 
 
+SAME_SEED = [
+    ("compare", TINY),
+    ("fig2", ["experiment.n_steps=15"]),
+    ("fig3", ["experiment.memory_size=300", "experiment.set_sizes=[1,2,3]"]),
+    ("fig6_8", ["experiment.robots=[2]", "experiment.radii=[2,3]", "experiment.n_runs=2", "experiment.n_steps=10"]),
+    (
+        "fig9",
+        [
+            "experiment.memory_sizes=[40]",
+            "experiment.n_runs=2",
+            "experiment.n_runs_lazy=1",
+            "experiment.n_steps=15",
+        ],
+    ),
+    ("fig11", ["experiment.robots=[3]", "experiment.radii=[2]", "experiment.n_runs=2", "experiment.n_steps=10"]),
+]
+"""Each experiment on a tiny setting."""
+
+
 @pytest.mark.parametrize(
     "experiment, overrides",
-    [
-        ("compare", TINY),
-        ("fig2", ["experiment.n_steps=15"]),
-        ("fig3", ["experiment.memory_size=300", "experiment.set_sizes=[1,2,3]"]),
-        ("fig6_8", ["experiment.robots=[2]", "experiment.radii=[2,3]", "experiment.n_runs=2", "experiment.n_steps=10"]),
-        (
-            "fig9",
-            [
-                "experiment.memory_sizes=[40]",
-                "experiment.n_runs=2",
-                "experiment.n_runs_lazy=1",
-                "experiment.n_steps=15",
-            ],
-        ),
-        ("fig11", ["experiment.robots=[3]", "experiment.radii=[2]", "experiment.n_runs=2", "experiment.n_steps=10"]),
-    ],
+    # two processes of the default experiment; every experiment twice in one process below, and in
+    # two processes with -m slow
+    [pytest.param(*case, marks=[] if case[0] == "compare" else [pytest.mark.slow]) for case in SAME_SEED],
 )
 def test_same_seed_gives_bit_identical_results(tmp_path, experiment, overrides):
     outputs = []
     for name in ("a", "b"):
         result = lazyq(f"experiment={experiment}", f"hydra.run.dir={tmp_path / name}", *overrides)
         assert result.returncode == 0, result.stderr[-2000:]
+        outputs.append((tmp_path / name / "results.csv").read_bytes())
+    assert outputs[0] == outputs[1]
+
+
+@pytest.mark.parametrize(
+    "experiment, overrides",
+    # the default experiment's two processes above cover it in the default run
+    [pytest.param(*case, marks=[pytest.mark.slow] if case[0] == "compare" else []) for case in SAME_SEED],
+)
+def test_same_seed_gives_bit_identical_results_in_one_process(tmp_path, experiment, overrides):
+    """The app's job (:func:`~lazyq_torch.app.run_job`) twice in this process: nothing the first
+    run leaves behind (generators, caches, thread pools) changes the second's results."""
+    from hydra import compose, initialize_config_dir
+
+    from lazyq_torch.app import CONFIG_DIR, run_job
+
+    outputs = []
+    for name in ("a", "b"):
+        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+            cfg = compose(config_name="config", overrides=[f"experiment={experiment}", "progress=false", *overrides])
+        run_job(cfg, tmp_path / name)
         outputs.append((tmp_path / name / "results.csv").read_bytes())
     assert outputs[0] == outputs[1]
 
