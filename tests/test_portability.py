@@ -166,12 +166,36 @@ def _run(march: str, cflags: str, cache: Path) -> dict:
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.skipif(
+def _one_setting_per_path(settings: list[tuple[str, str, str, str]]) -> list[tuple[str, str, str, str]]:
+    """The first setting of each SIMD path: native, then x86-64 (vector) and the forced scalar
+    build; x86-64-v3 and -v4 build the path native builds on an AVX2 CPU, with other flags."""
+    paths: dict[str, tuple[str, str, str, str]] = {}
+    for setting in settings:
+        paths.setdefault(setting[3], setting)
+    return list(paths.values())
+
+
+NEEDS_A_COMPILER = pytest.mark.skipif(
     shutil.which(os.environ.get("CC") or "cc") is None and shutil.which("gcc") is None, reason="no C compiler"
 )
+
+
+@NEEDS_A_COMPILER
 def test_every_simd_path_gives_the_same_results_bit_for_bit(tmp_path):
-    settings = _settings()
-    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+    """One build setting per SIMD path, side by side (3 builds at once: on 2 cores, faster than
+    2 and then 1); every setting of this machine with -m slow."""
+    settings = _one_setting_per_path(_settings())
+    check_settings(tmp_path, settings, workers=len(settings))
+
+
+@pytest.mark.slow
+@NEEDS_A_COMPILER
+def test_every_build_setting_gives_the_same_results_bit_for_bit(tmp_path):
+    check_settings(tmp_path, _settings(), workers=2)
+
+
+def check_settings(tmp_path: Path, settings: list[tuple[str, str, str, str]], workers: int) -> None:
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
         futures = {
             name: pool.submit(_run, march, cflags, tmp_path / f"cache{i}")
             for i, (name, march, cflags, _) in enumerate(settings)
