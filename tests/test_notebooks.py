@@ -89,10 +89,9 @@ def outputs_text(nb) -> str:
     return "\n".join(parts)
 
 
-# Two notebooks in the default run (the CI budget); every notebook with -m slow.
-@pytest.mark.parametrize(
-    "figure", [f if f in ("fig2", "fig9") else pytest.param(f, marks=pytest.mark.slow) for f in FIGURES]
-)
+# Two notebooks in the default run (the CI budget): fig9 here, fig2 in the test without
+# LAZYQ_SMALL_RUN below (the same checks of its run); every notebook with -m slow.
+@pytest.mark.parametrize("figure", [f if f == "fig9" else pytest.param(f, marks=pytest.mark.slow) for f in FIGURES])
 def test_notebook_runs_its_small_setting(figure, tmp_path, monkeypatch):
     results = tmp_path / figure
     results.mkdir()
@@ -109,11 +108,15 @@ def test_notebook_runs_its_small_setting(figure, tmp_path, monkeypatch):
     seconds = time.perf_counter() - start
     assert seconds < NOTEBOOK_TIMEOUT, f"{figure}.ipynb took {seconds:.0f} s"
 
-    small = tmp_path / f"{figure}_small"
+    assert not any(results.iterdir()), "the small run must not write into RESULTS"
+    check_small_run(nb, tmp_path / f"{figure}_small", figure)
+
+
+def check_small_run(nb, small: Path, figure: str) -> None:
+    """The executed notebook ``nb`` ran its small setting into ``small``: its figure, its checks, its plots."""
     done = json.loads((small / "done.json").read_text())
     assert done["experiment"] == figure
     text = outputs_text(nb)
-    assert not any(results.iterdir()), "the small run must not write into RESULTS"
     if figure == "beyond":  # a study, not a figure of the paper: its verdict is about the issue's targets
         assert (small / "beyond_fig9.png").stat().st_size > 0 and (small / "beyond_fig11.png").stat().st_size > 0
         assert "above center-of-gravity" in text and "cooperative beats its collective" in text
@@ -149,9 +152,13 @@ def test_a_notebook_without_lazyq_small_run_writes_only_to_a_temporary_directory
     monkeypatch.setenv("TMPDIR", str(temp))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     nb = with_tiny_setting(nbformat.read(NOTEBOOKS / "fig2.ipynb", as_version=4), "fig2")
+    start = time.perf_counter()
     nbclient.NotebookClient(
         nb, timeout=CELL_TIMEOUT, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}
     ).execute()
+    seconds = time.perf_counter() - start
+    assert seconds < NOTEBOOK_TIMEOUT, f"fig2.ipynb took {seconds:.0f} s"
     assert [p.name for p in results_root.iterdir()] == ["fig2"] and not any((results_root / "fig2").iterdir())
     runs = list(temp.glob("lazyq-fig2-small-*"))
     assert len(runs) == 1 and json.loads((runs[0] / "done.json").read_text())["experiment"] == "fig2"
+    check_small_run(nb, runs[0], "fig2")  # what test_notebook_runs_its_small_setting checks of the others
