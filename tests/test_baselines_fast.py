@@ -303,12 +303,9 @@ print(json.dumps({"digest": digest.hexdigest(), "built": baseline_kernels.librar
 def test_every_build_gives_the_same_actions(tmp_path):
     """The library's box tests use lazyq_simd.h's vectors: native, x86-64 (portable vectors) and
     forced scalar builds give the same actions, bit for bit."""
-    results = {}
-    for name, march, cflags in (
-        ("native", "native", ""),
-        ("x86-64", "x86-64", ""),
-        ("scalar", "x86-64", "-DLQ_FORCE_SCALAR"),
-    ):
+    import concurrent.futures
+
+    def build_and_run(name: str, march: str, cflags: str) -> dict:
         cache = tmp_path / name
         (cache / "tmp").mkdir(parents=True)
         env = {
@@ -325,6 +322,12 @@ def test_every_build_gives_the_same_actions(tmp_path):
             [sys.executable, "-c", WORKLOAD], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
         )
         assert run.returncode == 0, f"{name}: {run.stderr[-3000:]}"
-        results[name] = json.loads(run.stdout.strip().splitlines()[-1])
-        assert results[name]["built"] and list(cache.glob("lazyq_baselines_*.so")), name
+        result = json.loads(run.stdout.strip().splitlines()[-1])
+        assert result["built"] and list(cache.glob("lazyq_baselines_*.so")), name
+        return result
+
+    builds = (("native", "native", ""), ("x86-64", "x86-64", ""), ("scalar", "x86-64", "-DLQ_FORCE_SCALAR"))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(builds)) as pool:  # side by side: on 2 cores, faster
+        futures = {name: pool.submit(build_and_run, name, march, cflags) for name, march, cflags in builds}
+        results = {name: future.result() for name, future in futures.items()}
     assert len({result["digest"] for result in results.values()}) == 1, results
