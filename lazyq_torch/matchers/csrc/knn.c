@@ -234,10 +234,11 @@ static void filter_hits(l1_filter* f, int64_t r, const float* v, int64_t base, l
     f->count[r] = count;
 }
 
-/* A of G queries (broadcast in qb) to the keys of blocks [t0, t1), offered to rows r0.. of f.
-   Sk: S(k) of every key from block 0 of the call (sb0). */
+/* A of G queries (q: their rows, D apart) to the keys of blocks [t0, t1), offered to rows r0..
+   of f. Sk: S(k) of every key from block 0 of the call (sb0). Each query component is broadcast
+   from q by its load (no broadcast copy of the queries: less to keep in L1). */
 static inline __attribute__((always_inline)) void filter_scan(
-    int G, const float* qb, int64_t D, const float* P, int64_t n, const float* Sk, int64_t sb0, int64_t t0,
+    int G, const float* q, int64_t D, const float* P, int64_t n, const float* Sk, int64_t sb0, int64_t t0,
     int64_t t1, l1_filter* f, int64_t r0)
 {
     float a[5 * LANES];
@@ -245,27 +246,27 @@ static inline __attribute__((always_inline)) void filter_scan(
         const float* kb = P + b * D * LANES;
         part m[5][NPARTS], k[NPARTS], one = PSET1(1.0f), minus2 = PSET1(-2.0f);
         for (int g = 0; g < G; g++) for (int p = 0; p < NPARTS; p++) m[g][p] = PZERO();
+#pragma GCC unroll 2
         for (int64_t j = 0; j < D; j++) {
             for (int p = 0; p < NPARTS; p++) k[p] = PLOAD(kb + j * LANES + p * PART_LANES);
 #pragma GCC unroll 8
             for (int g = 0; g < G; g++) {
-                part qv = PLOAD(qb + (g * D + j) * PART_LANES);
-                PKEEP(qv);  /* one load of the query for every part, not one folded into each min */
+                part qv = PSET1(q[g * D + j]);
+                PKEEP(qv);  /* one load of the component for every part, not one folded into each min */
                 for (int p = 0; p < NPARTS; p++) m[g][p] = PMUL_ADD(PMIN(k[p], qv), one, m[g][p]);
             }
         }
-        /* A, and whether any lane is at most its row's threshold: few blocks have one, so the
-           lanes are only looked at then (and no call is made while the sums are in registers) */
+        /* A, and whether any lane is at most its row's threshold (their least lane per row): few
+           blocks have one, so the lanes are only looked at then (no call while the sums are in
+           registers) */
         const float* s = Sk + (b - sb0) * LANES;
         part A[5][NPARTS];
-        pmask c[5][NPARTS], any = PLE(PSET1(1.0f), PZERO());
+        pmask any = PLE(PSET1(1.0f), PZERO());
         for (int g = 0; g < G; g++) {
-            part t = PSET1(f->thr[r0 + g]);
-            for (int p = 0; p < NPARTS; p++) {
-                A[g][p] = PMUL_ADD(m[g][p], minus2, PLOAD(s + p * PART_LANES));
-                c[g][p] = PLE(A[g][p], t);
-                any = POR(any, c[g][p]);
-            }
+            for (int p = 0; p < NPARTS; p++) A[g][p] = PMUL_ADD(m[g][p], minus2, PLOAD(s + p * PART_LANES));
+            part lo = A[g][0];
+            for (int p = 1; p < NPARTS; p++) lo = PMIN(lo, A[g][p]);
+            any = POR(any, PLE(lo, PSET1(f->thr[r0 + g])));
         }
         if (!PANY(any)) continue;
         int64_t base = b * LANES;
@@ -273,7 +274,7 @@ static inline __attribute__((always_inline)) void filter_scan(
         for (int g = 0; g < G; g++) {
             hits[g] = 0;
             for (int p = 0; p < NPARTS; p++) {
-                hits[g] |= PBITS(c[g][p]) << (p * PART_LANES);
+                hits[g] |= PBITS(PLE(A[g][p], PSET1(f->thr[r0 + g]))) << (p * PART_LANES);
                 PSTORE(a + g * LANES + p * PART_LANES, A[g][p]);
             }
             hits[g] &= valid;
@@ -379,15 +380,13 @@ static int64_t filter_topk(const float* Q, int64_t nq, int64_t D, const float* P
             int64_t t1 = t0 + tile < b1 ? t0 + tile : b1;
             for (int64_t r = 0; r < c1 - c0; r += FILTER_G) {
                 int G = c1 - c0 - r < FILTER_G ? (int)(c1 - c0 - r) : FILTER_G;
-                float qb[FILTER_G * QB_MAX_D * PART_LANES];
                 const float* q = Q + (c0 + r) * D;
-                broadcast_queries(q, D, G, qb);
                 switch (G) {
-                    case 5: filter_scan(5, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
-                    case 4: filter_scan(4, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
-                    case 3: filter_scan(3, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
-                    case 2: filter_scan(2, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
-                    default: filter_scan(1, qb, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    case 5: filter_scan(5, q, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    case 4: filter_scan(4, q, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    case 3: filter_scan(3, q, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    case 2: filter_scan(2, q, D, P, n, Sk, b0, t0, t1, &f, r); break;
+                    default: filter_scan(1, q, D, P, n, Sk, b0, t0, t1, &f, r); break;
                 }
             }
             if (t1 < b1 && filter_give_up(&f, c1 - c0, t1)) break;
