@@ -29,6 +29,7 @@ from lazyq_torch.config.schema import (
     Check,
     Partial,
     Schema,
+    check_target_range,
     fail,
     option,
 )
@@ -112,24 +113,36 @@ class Fig11(Grid):
 
 
 @dataclass
-class BeyondFig9(Schema):
+class TeamPart(Schema):
+    """A Fig. 9-like part (of ``beyond`` and ``fidelity``): one team, its world, runs and steps."""
+
     n_robots: int = option(INT1)
     n_targets: int = option(INT0)
     arena_radius: float = option(POSITIVE)
-    memory_size: int = option(INT1)
     n_runs: int = option(INT1)
-    n_runs_baselines: int = option(INT1)
     n_steps: int = option(INT1)
 
 
 @dataclass
-class BeyondFig11(Schema):
+class GridPart(Schema):
+    """A Fig. 11-like part (of ``beyond`` and ``fidelity``): robots x radii with the memories."""
+
     robots: Any = option(INTS1)
     radii: Any = option(POSITIVES)
     n_runs: int = option(INT1)
     n_steps: int = option(INT1)
     n_targets: int = option(INT0)
     memories: Any = option(MEMORIES)
+
+
+@dataclass
+class BeyondFig9(TeamPart):
+    memory_size: int = option(INT1)
+    n_runs_baselines: int = option(INT1)
+
+
+@dataclass
+class BeyondFig11(GridPart):
     collective: Any = option(ANY)  # overrides of a variant's node: checked with the variant's class
 
 
@@ -170,18 +183,11 @@ class FidelityChoices(Schema):
 
     @classmethod
     def relations(cls, node: Any, path: str, cfg: Any) -> None:
-        low, high = node.get("n_targets_min"), node.get("n_targets_max")
-        if isinstance(low, int) and isinstance(high, int) and low > high:
-            fail(f"{path}.n_targets_min", low, f"<= {path}.n_targets_max={high}")
+        check_target_range(node, path)
 
 
 @dataclass
-class FidelityFig9(Schema):
-    n_robots: int = option(INT1)
-    n_targets: int = option(INT0)
-    arena_radius: float = option(POSITIVE)
-    n_steps: int = option(INT1)
-    n_runs: int = option(INT1)
+class FidelityFig9(TeamPart):
     memory_sizes: Any = option(INTS1)
 
 
@@ -202,16 +208,6 @@ class FidelityFig4(Schema):
 
 
 @dataclass
-class FidelityFig11(Schema):
-    robots: Any = option(INTS1)
-    radii: Any = option(POSITIVES)
-    n_runs: int = option(INT1)
-    n_steps: int = option(INT1)
-    n_targets: int = option(INT0)
-    memories: Any = option(MEMORIES)
-
-
-@dataclass
 class Fidelity(_Experiment):
     reading: str = option(STR)
     parts: Any = option(Check("choice", choices=_PARTS_FIDELITY, many=True))
@@ -222,7 +218,7 @@ class Fidelity(_Experiment):
     fig9: Any = option(FidelityFig9)
     fig3: Any = option(FidelityFig3)
     fig4: Any = option(FidelityFig4)
-    fig11: Any = option(FidelityFig11)
+    fig11: Any = option(GridPart)
     memories: Any = option(MEMORIES)
     policies: Any = option(TARGETS)
 

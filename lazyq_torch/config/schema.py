@@ -175,9 +175,14 @@ class MemoryOptions(Schema):
 
     @classmethod
     def relations(cls, node: Any, path: str, cfg: DictConfig) -> None:
-        low, high = node.get("n_targets_min"), node.get("n_targets_max")
-        if isinstance(low, int) and isinstance(high, int) and low > high:
-            fail(f"{path}.n_targets_min", low, f"<= {path}.n_targets_max={high}")
+        check_target_range(node, path)
+
+
+def check_target_range(node: Any, path: str) -> None:
+    """A one-line config error unless the node's ``n_targets_min <= n_targets_max`` (when both are integers)."""
+    low, high = node.get("n_targets_min"), node.get("n_targets_max")
+    if isinstance(low, int) and isinstance(high, int) and low > high:
+        fail(f"{path}.n_targets_min", low, f"<= {path}.n_targets_max={high}")
 
 
 # ---------------------------------------------------------------------------------- walking the tree
