@@ -66,14 +66,17 @@ def identical(a: LazyMemory, b: LazyMemory) -> bool:
     return True
 
 
-def split(data: bytes) -> tuple[dict, bytes]:
-    (header_len,) = struct.unpack("<Q", data[:8])
-    return json.loads(data[8 : 8 + header_len]), data[8 + header_len :]
+def _fuzz_module():
+    """``benchmarks/bench_memory_fuzz.py``: the fuzz itself and the raw file helpers (``split`` a file
+    into its header and body, ``join`` them back), written there without lazyq_torch."""
+    spec = importlib.util.spec_from_file_location("bench_memory_fuzz", ROOT / "benchmarks" / "bench_memory_fuzz.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-def join(header: dict, body: bytes) -> bytes:
-    text = json.dumps(header).encode()
-    return struct.pack("<Q", len(text)) + text + body
+_FUZZ = _fuzz_module()
+split, join = _FUZZ.split, _FUZZ.join
 
 
 def refuse(path, reason: str):
@@ -605,15 +608,8 @@ def test_a_header_length_of_a_gigabyte_is_refused_without_reading_it(tmp_path):
 
 
 # ------------------------------------------------------------------------------ the mutation fuzz
-def _fuzz_module():
-    spec = importlib.util.spec_from_file_location("bench_memory_fuzz", ROOT / "benchmarks" / "bench_memory_fuzz.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _check_fuzz(cases: int) -> dict:
-    fuzz = _fuzz_module()
+    fuzz = _FUZZ
     result = fuzz.run_fuzz(cases=cases, seed=26, timeout=30.0)
     table = result["table"]
     totals = {outcome: sum(counts[outcome] for counts in table.values()) for outcome in fuzz.OUTCOMES}
