@@ -61,6 +61,13 @@ SMALL_SEARCH_WORK = 1 << 22
 compiled call (:meth:`Matcher._kernel_keys`)."""
 
 
+INVERTED_LISTS_REASON = (
+    "its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
+    "or use an exact matcher: cdist, kernel, faiss_flat or auto)"
+)
+"""Why the IVF matchers refuse :meth:`Matcher.remove` and :meth:`Matcher.replace` (their ``IMMUTABLE_REASON``)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class MatcherCapabilities:
     """What a matcher's searches are, for consumers that choose their path from it (the lazy

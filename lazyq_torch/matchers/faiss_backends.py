@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
+from lazyq_torch.matchers.base import INVERTED_LISTS_REASON, Matcher, MatcherCapabilities
 from lazyq_torch.matchers.state import check_centroids
 from lazyq_torch.matchers.cdist import check_metric
 
@@ -266,10 +266,7 @@ class FaissIVFMatcher(_FaissMatcher):
         """Approximate L1 on CPU (FAISS does the searches)."""
         return MatcherCapabilities(exact=False, metric="l1", engine="faiss", device="cpu", delegate=False)
 
-    IMMUTABLE_REASON = (
-        "its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
-        "or use an exact matcher: cdist, kernel, faiss_flat or auto)"
-    )
+    IMMUTABLE_REASON = INVERTED_LISTS_REASON
 
     def state_config(self) -> dict:
         return {

@@ -36,7 +36,7 @@ from torch import Tensor
 
 from lazyq_torch import native
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
+from lazyq_torch.matchers.base import INVERTED_LISTS_REASON, Matcher, MatcherCapabilities, joined
 from lazyq_torch.matchers.state import check_centroids
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
@@ -192,10 +192,7 @@ class KernelIVFMatcher(Matcher):
         """Approximate L1 on CPU (its lists are what is searched: never delegated)."""
         return MatcherCapabilities(exact=False, metric="l1", engine="kernel", device="cpu", delegate=False)
 
-    IMMUTABLE_REASON = (
-        "its inverted lists are trained on the keys as added (rebuild it with reset() and add(), "
-        "or use an exact matcher: cdist, kernel, faiss_flat or auto)"
-    )
+    IMMUTABLE_REASON = INVERTED_LISTS_REASON
 
     def state_config(self) -> dict:
         return {
