@@ -11,11 +11,7 @@ SIMD build of the library.
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -24,7 +20,6 @@ from lazyq_torch import native
 from lazyq_torch.policies import ACMOMMTPolicy, CenterOfGravityPolicy, RandomPolicy, baseline_kernels
 from lazyq_torch.sim import CMOMMT
 
-ROOT = Path(__file__).resolve().parents[1]
 
 needs_kernels = pytest.mark.skipif(
     baseline_kernels.library() is None, reason=f"no compiled baselines: {native.failure()}"
@@ -300,30 +295,14 @@ print(json.dumps({"digest": digest.hexdigest(), "built": baseline_kernels.librar
 
 @needs_kernels
 @pytest.mark.skipif(os.uname().machine not in ("x86_64", "AMD64"), reason="x86-64 build settings")
-def test_every_build_gives_the_same_actions(tmp_path):
+def test_every_build_gives_the_same_actions(tmp_path, isolated_build):
     """The library's box tests use lazyq_simd.h's vectors: native, x86-64 (portable vectors) and
     forced scalar builds give the same actions, bit for bit."""
     import concurrent.futures
 
     def build_and_run(name: str, march: str, cflags: str) -> dict:
-        cache = tmp_path / name
-        (cache / "tmp").mkdir(parents=True)
-        env = {
-            **os.environ,
-            "LAZYQ_MARCH": march,
-            "LAZYQ_CFLAGS": cflags,
-            "LAZYQ_KERNEL_CACHE": str(cache),
-            "XDG_CACHE_HOME": str(cache / "xdg"),
-            "TMPDIR": str(cache / "tmp"),
-            "LAZYQ_KERNELS": "1",
-            "PYTHONWARNINGS": "error::RuntimeWarning",
-        }
-        run = subprocess.run(
-            [sys.executable, "-c", WORKLOAD], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
-        )
-        assert run.returncode == 0, f"{name}: {run.stderr[-3000:]}"
-        result = json.loads(run.stdout.strip().splitlines()[-1])
-        assert result["built"] and list(cache.glob("lazyq_baselines_*.so")), name
+        result = isolated_build(WORKLOAD, march, cflags, tmp_path / name)
+        assert result["built"] and list((tmp_path / name).glob("lazyq_baselines_*.so")), name
         return result
 
     builds = (("native", "native", ""), ("x86-64", "x86-64", ""), ("scalar", "x86-64", "-DLQ_FORCE_SCALAR"))

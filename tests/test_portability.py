@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import importlib.util
-import json
 import os
 import platform
 import re
@@ -151,29 +150,6 @@ def _sensing_path(path: str) -> str:
     return path if path == "avx2" else "scalar"
 
 
-def _run(march: str, cflags: str, cache: Path) -> dict:
-    """The workload's results with the libraries built for (march, cflags) in cache: every
-    directory the loader looks in (native.cache_dirs) is under it, so nothing built elsewhere is
-    loaded."""
-    (cache / "tmp").mkdir(parents=True)
-    env = {
-        **os.environ,
-        "LAZYQ_MARCH": march,
-        "LAZYQ_CFLAGS": cflags,
-        "LAZYQ_KERNEL_CACHE": str(cache),
-        "XDG_CACHE_HOME": str(cache / "xdg"),
-        "TMPDIR": str(cache / "tmp"),
-        "LAZYQ_KERNELS": "1",
-        "OMP_NUM_THREADS": "1",
-        "PYTHONWARNINGS": "error::RuntimeWarning",
-    }
-    result = subprocess.run(
-        [sys.executable, "-c", WORKLOAD], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
-    )
-    assert result.returncode == 0, f"{march} {cflags}: {result.stderr[-3000:]}"
-    return json.loads(result.stdout.strip().splitlines()[-1])
-
-
 def _one_setting_per_path(settings: list[tuple[str, str, str, str]]) -> list[tuple[str, str, str, str]]:
     """The first setting of each SIMD path: native, then x86-64 (vector) and the forced scalar
     build; x86-64-v3 and -v4 build the path native builds on an AVX2 CPU, with other flags."""
@@ -189,23 +165,23 @@ NEEDS_A_COMPILER = pytest.mark.skipif(
 
 
 @NEEDS_A_COMPILER
-def test_every_simd_path_gives_the_same_results_bit_for_bit(tmp_path):
+def test_every_simd_path_gives_the_same_results_bit_for_bit(tmp_path, isolated_build):
     """One build setting per SIMD path, side by side (3 builds at once: on 2 cores, faster than
     2 and then 1); every setting of this machine with -m slow."""
     settings = _one_setting_per_path(_settings())
-    check_settings(tmp_path, settings, workers=len(settings))
+    check_settings(tmp_path, settings, len(settings), isolated_build)
 
 
 @pytest.mark.slow
 @NEEDS_A_COMPILER
-def test_every_build_setting_gives_the_same_results_bit_for_bit(tmp_path):
-    check_settings(tmp_path, _settings(), workers=2)
+def test_every_build_setting_gives_the_same_results_bit_for_bit(tmp_path, isolated_build):
+    check_settings(tmp_path, _settings(), 2, isolated_build)
 
 
-def check_settings(tmp_path: Path, settings: list[tuple[str, str, str, str]], workers: int) -> None:
+def check_settings(tmp_path: Path, settings: list[tuple[str, str, str, str]], workers: int, run) -> None:
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
         futures = {
-            name: pool.submit(_run, march, cflags, tmp_path / f"cache{i}")
+            name: pool.submit(run, WORKLOAD, march, cflags, tmp_path / f"cache{i}")
             for i, (name, march, cflags, _) in enumerate(settings)
         }
         results = {name: future.result() for name, future in futures.items()}
