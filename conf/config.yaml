@@ -42,4 +42,5 @@ hydra:
     # Deterministic sweep layout: re-running the same `lazyq -m ...` command resumes it
     # (complete jobs are skipped, checked by checksum; unfinished ones are redone).
     dir: multirun/${experiment.name}
-    subdir: ${hydra.job.override_dirname}
+    # One name per job, '/' and '%' percent-encoded: a value with '..' or a path stays inside dir.
+    subdir: ${lazyq_job_dirname:${hydra.job.override_dirname}}

@@ -95,7 +95,30 @@ def test_a_planted_link_in_a_job_directory_touches_nothing_outside_it(tmp_path):
     assert not (jobs[4] / "tensorboard").is_symlink()
 
 
+def test_override_values_with_slashes_or_dots_name_one_job_directory_inside_the_sweep(tmp_path):
+    """A job's directory is its overrides with '/' and '%' percent-encoded: a value with '..' stays
+    inside the sweep directory (nothing, not even Hydra's .hydra/, is written where it pointed),
+    and values that are paths of one another (v, v/w) are sibling jobs, not nested ones."""
+    sweep = tmp_path / "a" / "b" / "sweep"
+    victim = tmp_path / "a" / "victim"  # where <sweep>/experiment.name=../../../../victim would lead
+    victim_files(victim, ["done.json", "failed.json"])
+    before = snapshot(tmp_path / "a")
+    result = run_sweep(sweep, "experiment.name=../../../../victim,v,v/w%")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert snapshot(victim) == {k[len("victim/") :]: v for k, v in before.items() if k.startswith("victim/")}
+    assert sorted(p.name for p in victim.iterdir()) == ["done.json", "failed.json"]
+    prefix = "experiment.n_runs=2,experiment.n_steps=10,experiment.name="
+    assert {p.name for p in sweep.iterdir() if p.is_dir()} == {
+        f"{prefix}..%2F..%2F..%2F..%2Fvictim,tensorboard=False",
+        f"{prefix}v,tensorboard=False",
+        f"{prefix}v%2Fw%25,tensorboard=False",
+    }
+    assert all((job / "done.json").is_file() for job in sweep.iterdir() if job.is_dir())
+
+
 def test_a_job_directory_outside_its_sweep_directory_is_refused_and_nothing_deleted(tmp_path):
+    """With Hydra's own layout (``hydra.sweep.subdir=${hydra.job.override_dirname}``, values as
+    given) a value with '..' leads out of the sweep directory: refused in one line, exit 2."""
     sweep = tmp_path / "a" / "b" / "sweep"
     victim = tmp_path / "a" / "victim"  # where <sweep>/experiment.name=../../../../victim leads
     victim_files(victim, ["done.json", "failed.json"])
@@ -103,7 +126,15 @@ def test_a_job_directory_outside_its_sweep_directory_is_refused_and_nothing_dele
     (victim / "tensorboard" / "events.out").write_text("the victim's events")
     before = snapshot(victim)
     result = subprocess.run(
-        [sys.executable, "-m", "lazyq_torch", "-m", f"hydra.sweep.dir={sweep}", "experiment.name=../../../../victim"],
+        [
+            sys.executable,
+            "-m",
+            "lazyq_torch",
+            "-m",
+            f"hydra.sweep.dir={sweep}",
+            "hydra.sweep.subdir=${hydra.job.override_dirname}",
+            "experiment.name=../../../../victim",
+        ],
         capture_output=True,
         text=True,
         timeout=600,

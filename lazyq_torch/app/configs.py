@@ -2,7 +2,8 @@
 
 The configs are the repository's ``conf/`` folder, installed as the package ``lazyq_torch.conf``
 (Hydra reads it as ``pkg://lazyq_torch.conf``); a checkout that is not installed reads its
-``conf/`` folder. ``${range:start,stop[,step]}`` in a config is ``list(range(start, stop, step))``.
+``conf/`` folder. ``${range:start,stop[,step]}`` in a config is ``list(range(start, stop, step))``;
+``${lazyq_job_dirname:...}`` is :func:`job_dirname` (a multirun job's directory name).
 """
 
 from __future__ import annotations
@@ -12,7 +13,16 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+
+def job_dirname(override_dirname: object) -> str:
+    """A multirun job's directory name: Hydra's override dirname with ``%`` and ``/`` percent-encoded,
+    so every job directory is one name directly in its sweep directory, whatever the values
+    (``+zz=../../victim`` cannot lead out of it, ``a=x`` and ``a=x/y`` cannot nest one job in another)."""
+    return str(override_dirname).replace("%", "%25").replace("/", "%2F")
+
+
 OmegaConf.register_new_resolver("range", lambda start, stop, step=1: list(range(start, stop, step)), replace=True)
+OmegaConf.register_new_resolver("lazyq_job_dirname", job_dirname, replace=True)
 
 CONFIG_PACKAGE = "lazyq_torch.conf"
 """The app's configs: the repository's ``conf/`` folder, installed as this package."""
