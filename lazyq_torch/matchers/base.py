@@ -153,11 +153,8 @@ class Matcher(abc.ABC):
         return self._generator
 
     def add(self, keys: ArrayLike) -> None:
-        """Append keys (N, D), converted to float32 (N may be 0; the first call fixes D).
-
-        Raises:
-            ValueError: keys are not 2-D, D differs from the fixed one, or a value is not finite.
-        """
+        """Append keys (N, D), converted to float32 (N may be 0; the first call fixes D); ``ValueError``
+        when they are not 2-D, D differs from the fixed one, or a value is not finite."""
         keys = as_matrix(keys, "keys", "N", self._dim)
         if self._dim is None:
             self._dim = int(keys.shape[1])
@@ -166,12 +163,8 @@ class Matcher(abc.ABC):
             self._ntotal += int(keys.shape[0])
 
     def remove(self, ids: ArrayLike) -> None:
-        """Delete the keys of ``ids`` (distinct integers in [0, ntotal)) and compact, as ``numpy.delete``.
-
-        Raises:
-            NotImplementedError: this matcher cannot remove keys (the IVF matchers).
-            ValueError: an id out of range, repeated or not an integer.
-        """
+        """Delete the keys of ``ids`` and compact, as ``numpy.delete``; ``ValueError`` unless the ids are
+        distinct integers in [0, ntotal), ``NotImplementedError`` where the matcher cannot (IVF)."""
         self._require_mutable("remove")
         ids = check_ids(ids, self._ntotal)
         if ids.numel():
@@ -179,12 +172,8 @@ class Matcher(abc.ABC):
             self._ntotal -= int(ids.numel())
 
     def replace(self, ids: ArrayLike, keys: ArrayLike) -> None:
-        """Overwrite in place: key ``ids[i]`` becomes ``keys[i]`` (ids (n,) distinct in [0, ntotal), keys (n, D)).
-
-        Raises:
-            NotImplementedError: this matcher cannot replace keys (the IVF matchers).
-            ValueError: an id out of range, repeated or not an integer; keys not (n, D) or not finite.
-        """
+        """Overwrite in place: key ``ids[i]`` becomes ``keys[i]``; ``ValueError`` unless the ids are distinct
+        integers in [0, ntotal) and keys (n, D) finite, ``NotImplementedError`` where the matcher cannot (IVF)."""
         self._require_mutable("replace")
         ids = check_ids(ids, self._ntotal)
         keys = as_matrix(keys, "keys", "n", self._dim) if self._dim is not None or ids.numel() else None
@@ -196,7 +185,6 @@ class Matcher(abc.ABC):
             self.replace_keys(ids, keys)
 
     def _require_mutable(self, operation: str) -> None:
-        """``NotImplementedError`` unless the backend implements the hook of ``operation``."""
         hook = f"{operation}_keys"
         if getattr(type(self), hook) is getattr(Matcher, hook):
             raise NotImplementedError(f"{type(self).__name__} cannot {operation} keys: {self.IMMUTABLE_REASON}")
@@ -293,26 +281,20 @@ class Matcher(abc.ABC):
         return {"tie_break": self.tie_break, "seed": self.seed}
 
     def state_dict(self) -> dict[str, Any]:
-        """The matcher's state: CPU tensors and JSON-able values only, safe for ``torch.load(weights_only=True)``.
+        """The matcher's state, CPU tensors and JSON-able values only (safe for ``torch.load(weights_only=True)``);
+        ``NotImplementedError`` where the backend does not implement :meth:`stored_keys`.
 
         Returns:
             ``format`` (:data:`STATE_FORMAT`), ``version``, ``class`` (the class name), ``config``
             (:meth:`state_config`), ``ntotal``, ``dim``, ``keys`` ((ntotal, D) float32, (0, 0)
             before the first add), ``generator`` (uint8) and ``extra`` (:meth:`extra_state`).
-
-        Raises:
-            NotImplementedError: the backend does not implement :meth:`stored_keys`.
         """
         return state_of(self)
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Take the keys and generator state of ``state``, a :meth:`state_dict` of the same class and config.
-
-        Raises:
-            ValueError: ``state`` is not a matcher state, of another version, class or configuration,
-                or its entries are missing, unexpected, inconsistent or not finite (the message says
-                which); the matcher is then unchanged.
-        """
+        """Take the keys and generator state of ``state``, a :meth:`state_dict` of the same class and
+        config; else ``ValueError`` naming the reason (format, version, class, config, or entries missing,
+        unexpected, inconsistent or not finite), the matcher unchanged."""
         load_state(self, state)
 
     def stored_keys(self) -> Tensor:
@@ -340,7 +322,7 @@ class Matcher(abc.ABC):
         return f"{type(self).__name__}({fields})"
 
     def _describe(self) -> str:
-        """Backend-specific ``key=value, `` fields for :meth:`__repr__`."""
+        """Backend-specific ``key=value, `` fields of the repr."""
         return ""
 
     @abc.abstractmethod
@@ -385,7 +367,7 @@ class Matcher(abc.ABC):
         return type(self)._distances is not Matcher._distances
 
     def _dense_rows(self) -> int:
-        """Query rows per block of the dense path (:data:`DENSE_BLOCK` distances, at least one row)."""
+        """Query rows per block of the dense path."""
         return max(1, self.DENSE_BLOCK // self._ntotal)
 
     def _distances(self, queries: Tensor) -> Tensor:
