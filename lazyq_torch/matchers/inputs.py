@@ -1,5 +1,4 @@
-"""Input checks of the matcher interface: every :class:`~lazyq_torch.matchers.Matcher` entry
-point validates its arguments with these before any backend sees them (docs/design.md §7)."""
+"""Input checks of the :class:`~lazyq_torch.matchers.Matcher` entry points (docs/design.md §7.1)."""
 
 from __future__ import annotations
 
@@ -17,29 +16,23 @@ ArrayLike = Any
 
 
 def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None, finite: bool = True) -> Tensor:
-    """Convert ``data`` to a finite float32 tensor of shape (rows, dim), or raise ``ValueError``.
+    """``data`` (N, D) as a detached float32 tensor on its device (CPU for numpy), or ``ValueError``.
 
     Args:
-        data: (N, D) tensor or array.
-        name: what ``data`` is, for the error message (``"keys"``, ``"queries"``).
-        rows: the letter of the first axis in the message (``"N"``, ``"B"``).
+        name, rows: what ``data`` is and the letter of its first axis, for messages (``"keys"``, ``"N"``).
         dim: the required D, or None to accept any D >= 1.
-        finite: check that every value is finite (:func:`not_finite` is the message).
-
-    Returns:
-        (N, D) float32 tensor on ``data``'s device (CPU for numpy), detached.
+        finite: also refuse a NaN or an infinity (:func:`not_finite` is the message).
     """
     if isinstance(data, np.ndarray):
         with np.errstate(over="ignore"):  # overflow to inf is reported below as a ValueError
             array = np.asarray(data, dtype=np.float32)
         # torch.from_numpy warns on read-only arrays (e.g. np.broadcast_to, memory maps).
         tensor = torch.from_numpy(array if array.flags.writeable else array.copy())
+    elif isinstance(data, Tensor):
+        check_device(data, name)
+        tensor = data.detach() if data.requires_grad else data
     else:
-        if isinstance(data, Tensor):
-            check_device(data, name)
-            tensor = data.detach() if data.requires_grad else data
-        else:
-            tensor = torch.as_tensor(data)
+        tensor = torch.as_tensor(data)
     expected = f"({rows}, {dim if dim is not None else 'D'})"
     if tensor.ndim != 2:
         raise ValueError(f"{name} must be a 2-D array of shape {expected}, got shape {tuple(tensor.shape)}")
@@ -49,9 +42,7 @@ def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None, finite: bo
         )
     if tensor.shape[1] < 1:
         raise ValueError(f"{name} must have shape {expected} with D >= 1, got shape {tuple(tensor.shape)}")
-    if tensor.dtype != torch.float32:
-        tensor = tensor.to(torch.float32)
-    # After the float32 conversion, so float64 values that overflow float32 are caught too.
+    tensor = tensor.to(torch.float32)  # before the finiteness check: float64 values may overflow float32
     if finite and not all_finite(tensor):
         raise ValueError(not_finite(name, tensor))
     return tensor
@@ -70,9 +61,8 @@ def check_k(k: int) -> int:
 
 
 def check_device_argument(device: Any, name: str = "device") -> torch.device | None:
-    """``device`` as a ``torch.device`` (None stays None), or a one-line ``ValueError`` naming
-    ``name`` when it is not a device or not one this torch can use here (CUDA without CUDA, a
-    CUDA index past the devices there are, MPS where it is not available)."""
+    """``device`` as a ``torch.device`` (None stays None), or a ``ValueError`` naming ``name`` when it
+    is not a device this torch can use here (CUDA without CUDA, a CUDA index past the devices, MPS)."""
     if device is None:
         return None
     try:
@@ -94,16 +84,15 @@ def check_device_argument(device: Any, name: str = "device") -> torch.device | N
 
 
 def check_ids(ids: ArrayLike, ntotal: int) -> Tensor:
-    """``ids`` as a (n,) int64 CPU tensor of distinct ids in [0, ntotal), in the given order, or
-    ``ValueError``. Takes an int, a sequence, a numpy array or a tensor (any device) of integers."""
+    """``ids`` (an int, a sequence, an array or a tensor) as (n,) int64 CPU distinct ids in [0, ntotal), in
+    order, or ``ValueError``."""
     if isinstance(ids, (bool, np.bool_)):
         raise ValueError(f"ids must be integers in [0, ntotal={ntotal}), got {ids!r}")
-    try:  # numpy for the checks: a few microseconds where torch's small ops take tens
+    try:  # numpy for the checks: cheaper than torch's small ops
         array = ids.detach().cpu().numpy() if isinstance(ids, Tensor) else np.asarray(ids)
     except (TypeError, ValueError, RuntimeError):
         raise ValueError(f"ids must be a 1-D array of integers, got {type(ids).__name__}") from None
-    if array.ndim == 0:
-        array = array.reshape(1)
+    array = np.atleast_1d(array)
     if array.ndim != 1:
         raise ValueError(f"ids must be a 1-D array of integers, got shape {array.shape}")
     if array.size == 0:
