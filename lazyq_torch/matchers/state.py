@@ -1,6 +1,4 @@
-"""Matcher states: what :meth:`Matcher.state_dict` saves and :meth:`Matcher.load_state_dict`
-checks before it changes anything (tensors and JSON-able values only, so a state saved with
-``torch.save`` loads with ``weights_only=True`` and never unpickles code)."""
+"""Matcher states: what :meth:`Matcher.state_dict` saves and :meth:`Matcher.load_state_dict` checks (docs/design.md §7.1)."""
 
 from __future__ import annotations
 
@@ -31,8 +29,7 @@ def state_error(message: str) -> ValueError:
 
 
 def check_centroids(matcher: Matcher, extra: dict[str, Tensor], keys: Tensor) -> None:
-    """``ValueError`` unless ``extra`` is empty or holds ``centroids`` (m, D) float32 finite with
-    1 <= m <= the matcher's nlist and D the keys' (the IVF matchers' saved training)."""
+    """``ValueError`` unless ``extra`` is empty or holds the IVF ``centroids`` (m, D) float32 finite, 1 <= m <= nlist."""
     unexpected = sorted(set(extra) - {"centroids"})
     if unexpected:
         raise ValueError(f"state extra has unexpected entries {unexpected} for a {type(matcher).__name__}")
@@ -41,15 +38,14 @@ def check_centroids(matcher: Matcher, extra: dict[str, Tensor], keys: Tensor) ->
         return
     if (
         centroids.dtype != torch.float32
-        or centroids.ndim != 2
-        or not 1 <= centroids.shape[0] <= matcher.nlist
-        or centroids.shape[1] != keys.shape[1]
+        or centroids.shape[1:] != keys.shape[1:]
+        or not 1 <= len(centroids) <= matcher.nlist
     ):
         raise ValueError(
             f"state extra centroids must be float32 of shape (m, {keys.shape[1]}) with 1 <= m <= "
             f"nlist={matcher.nlist}, got {centroids.dtype} {tuple(centroids.shape)}"
         )
-    if not bool(torch.isfinite(centroids).all()):
+    if not all_finite(centroids):
         raise ValueError("state extra centroids contain NaN or infinite values")
 
 
@@ -73,8 +69,7 @@ def state_of(matcher: Matcher) -> dict[str, Any]:
 
 
 def load_state(matcher: Matcher, state: Mapping[str, Any]) -> None:
-    """:meth:`Matcher.load_state_dict`: every entry of ``state`` is checked, then ``matcher``'s
-    keys and generator are replaced (a refused state leaves it unchanged)."""
+    """:meth:`Matcher.load_state_dict`: every entry is checked before ``matcher`` changes."""
     if not isinstance(state, Mapping):
         raise state_error(f"must be a dict from Matcher.state_dict(), got {type(state).__name__}")
     if state.get("format") != STATE_FORMAT:
@@ -104,7 +99,7 @@ def load_state(matcher: Matcher, state: Mapping[str, Any]) -> None:
         raise state_error(f"ntotal must be an integer >= 0, got {ntotal!r}")
     if dim is not None and (isinstance(dim, bool) or not isinstance(dim, int) or dim < 1):
         raise state_error(f"dim must be None or an integer >= 1, got {dim!r}")
-    expected = (ntotal, dim if dim is not None else 0)
+    expected = (ntotal, dim or 0)
     if (
         not isinstance(keys, Tensor)
         or keys.dtype != torch.float32
@@ -119,9 +114,8 @@ def load_state(matcher: Matcher, state: Mapping[str, Any]) -> None:
     if not all_finite(keys):
         raise state_error("keys contain NaN or infinite values")
     generator_state = state["generator"]
-    probe = torch.Generator()
     try:
-        probe.set_state(generator_state)
+        torch.Generator().set_state(generator_state)
     except (RuntimeError, TypeError, ValueError) as error:
         raise state_error(f"generator is not a torch CPU generator state ({error})") from None
     extra = state["extra"]
@@ -129,8 +123,7 @@ def load_state(matcher: Matcher, state: Mapping[str, Any]) -> None:
         raise state_error("extra must be a dict of tensors")
     matcher.check_extra_state(dict(extra), keys)
     matcher.reset()
-    if dim is not None:
-        matcher._dim = int(dim)
+    matcher._dim = None if dim is None else int(dim)
     matcher.load_keys(keys.clone(), {name: tensor.detach().cpu().contiguous() for name, tensor in extra.items()})
     matcher._ntotal = int(ntotal)
     matcher._generator.set_state(generator_state)
