@@ -1,39 +1,10 @@
-"""k-nearest-neighbour matchers (L1; L2 on the exact ones) behind one small interface
-(docs/design.md §4, §7, §8).
+"""k-nearest-neighbour matchers (L1; L2 on the exact ones) behind one interface (docs/design.md §7).
 
-Every matcher has ``add(keys (N, D))``, ``search(queries (B, D), k) -> (distances (B, k),
-indices (B, k))``, ``ntotal`` (also ``len(matcher)``), ``dim``, ``reset()`` and
-``state_dict()`` / ``load_state_dict()`` (tensors and JSON-able values only: see
-:class:`Matcher`); the exact ones also ``remove(ids)`` (deletes and compacts the ids) and
-``replace(ids, keys)`` (overwrites in place, ids kept: a capacity-bounded memory) and take
-``metric="l1" | "l2"`` (the compiled kernel: L1 only). Distances are true distances (float32,
-ascending; never squared), indices int64, the keys' rows; ``k > ntotal`` pads
-with ``+inf`` / ``-1``. Equal distances, common in sensor data (every "nothing sensed"
-situation is the zero vector), are broken uniformly at random per query from the matcher's
-seeded generator (``tie_break="random"``), or to the lower index (``tie_break="index"``).
-
-Backends:
-
-* :class:`CdistMatcher`: ``torch.cdist(p=1)`` + ``topk`` by blocks, on any device, exact.
-* :class:`KernelMatcher` (``"kernel"``): the compiled exact L1 kernel, CPU (``torch.cdist``
-  where it does not build); the fastest exact backend on CPU.
-* :class:`FaissFlatMatcher`: FAISS ``IndexFlat`` with ``METRIC_L1`` (or ``METRIC_L2``), CPU, exact.
-* :class:`FaissIVFMatcher`: FAISS ``IndexIVFFlat`` with ``METRIC_L1``, CPU, approximate
-  (exact when ``nprobe >= nlist``).
-* :class:`KernelIVFMatcher` (``"kernel_ivf"``): an inverted file scanned by the compiled L1
-  kernel, CPU, approximate (exact when ``nprobe >= nlist``); several times faster than
-  ``faiss_ivf`` at the same recall on large memories.
-* :class:`AutoMatcher` (``"auto"``): the kernel for CPU keys where it builds (else FAISS flat),
-  cdist for accelerator keys.
-
-Each matcher states its :attr:`~Matcher.capabilities` (:class:`MatcherCapabilities`: exact or
-not, metric, engine, device, whether a consumer may compute its searches with another exact
-engine, and whether it can remove and replace keys): the lazy policy chooses its path from them.
-A new backend implements the hooks listed in :class:`Matcher`'s docstring and is checked by
-:func:`lazyq_torch.testing.check_matcher`.
-
-This package imports nothing from the simulator, the memory or the policies, so any learner
-can reuse it.
+Every matcher has ``add``, ``search`` (true distances, ascending; ``k > ntotal`` pads with ``+inf`` /
+``-1``), ``ntotal``, ``dim``, ``reset`` and ``state_dict`` / ``load_state_dict``; the exact ones also
+``remove`` and ``replace``. Equal distances are broken uniformly at random per query from the
+matcher's seeded generator, or to the lower index. The backends, their capabilities and how to
+write one: docs/design.md §7.1, §7.2 and :class:`Matcher`.
 
 Example:
     >>> import torch
@@ -81,39 +52,24 @@ MATCHERS: dict[str, type[Matcher]] = {
 
 
 def make_matcher(name: str, **kwargs: Any) -> Matcher:
-    """Build a matcher by name.
-
-    Args:
-        name: one of ``"cdist"``, ``"kernel"``, ``"faiss_flat"``, ``"faiss_ivf"``, ``"kernel_ivf"``, ``"auto"``.
-        **kwargs: the constructor arguments of that class (e.g. ``nlist``, ``nprobe``,
-            ``tie_break``, ``seed``, ``device``).
-
-    Returns:
-        A new, empty matcher.
+    """A new, empty matcher of class ``MATCHERS[name]`` built with ``kwargs``.
 
     Raises:
-        ValueError: unknown name; a constructor argument out of range (its name first, e.g.
-            ``device`` when this torch cannot use it).
+        ValueError: unknown name; a constructor argument out of range (its name first).
     """
-    try:
-        matcher_class = MATCHERS[name]
-    except KeyError:
-        raise ValueError(f"unknown matcher {name!r}; expected one of {sorted(MATCHERS)}") from None
-    return matcher_class(**kwargs)
+    if name not in MATCHERS:
+        raise ValueError(f"unknown matcher {name!r}; expected one of {sorted(MATCHERS)}")
+    return MATCHERS[name](**kwargs)
 
 
 def load_matcher(state: Mapping[str, Any], **kwargs: Any) -> Matcher:
-    """A new matcher of the class and configuration saved in ``state`` (a
-    :meth:`Matcher.state_dict`), holding its keys and generator state.
+    """A new matcher of the class and config saved in ``state`` (a :meth:`Matcher.state_dict`), holding its keys.
 
     Args:
-        state: the saved state (e.g. ``torch.load(path, weights_only=True)``).
-        **kwargs: constructor arguments that do not change results (``n_threads``,
-            ``max_block_bytes``, ``device``).
+        **kwargs: constructor arguments that do not change results (``n_threads``, ``max_block_bytes``, ``device``).
 
     Raises:
-        ValueError: ``state`` is not a state of one of :data:`MATCHERS`, or
-            :meth:`Matcher.load_state_dict` refuses it.
+        ValueError: ``state`` is not a state of one of :data:`MATCHERS`, or :meth:`Matcher.load_state_dict` refuses it.
     """
     if not isinstance(state, Mapping) or state.get("format") != STATE_FORMAT:
         raise ValueError(f"state is not a matcher state (no format {STATE_FORMAT!r}): use Matcher.state_dict()")
