@@ -1,4 +1,4 @@
-"""``auto``: the fastest exact backend for where the keys live."""
+"""``auto``: the fastest exact backend for where the keys live (docs/design.md §7.1)."""
 
 from __future__ import annotations
 
@@ -16,32 +16,20 @@ from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
 
 class AutoMatcher(Matcher):
-    """Exact k-NN by the fastest exact backend, chosen at the first :meth:`add`.
+    """Exact k-NN by the fastest exact backend for where the keys live, chosen at the first :meth:`add`.
 
-    Rule: keys on a CPU device (``device``, else the first keys' device; numpy is CPU) -> the
-    compiled L1 kernel (:class:`~lazyq_torch.matchers.cdist.KernelMatcher`) where it builds on
-    this machine, else :class:`FaissFlatMatcher`; keys on an accelerator -> :class:`CdistMatcher`
-    there (FAISS would copy everything to CPU and back). ``kernel=False`` skips the kernel.
-    With ``metric="l2"``: FAISS flat L2 on CPU (its per-pair sums, faster than
-    ``torch.cdist(p=2)`` there), ``torch.cdist(p=2)`` on an accelerator; the L1 kernel is not used.
-
-    ``remove``, ``replace`` and the state are the chosen backend's (a loaded state chooses its
-    backend again, on this machine).
-
-    There is no size threshold: the kernel is not slower than FAISS flat at any size, nor FAISS
-    flat than ``torch.cdist`` + ``topk`` (``benchmarks/bench_knn.py``, figures in
-    ``benchmarks/README.md``).
+    CPU keys (``device``, else the first keys'): :class:`KernelMatcher` where the kernel builds (L1,
+    ``kernel=True``), else :class:`FaissFlatMatcher`; accelerator keys: :class:`CdistMatcher` there
+    (docs/design.md §7.1). ``remove``, ``replace`` and the state are the backend's; a loaded state
+    chooses its backend again, on this machine.
 
     Args:
         metric: ``"l1"`` (default) or ``"l2"``.
-        device: where keys live; None follows the first added keys. A device this torch cannot
-            use (``"cuda"`` without CUDA) is refused here.
-        n_threads: threads during ``add``/``search`` of the chosen backend; None leaves the
-            global setting.
+        device: where keys live (refused here when this torch cannot use it); None follows the first keys.
+        n_threads: threads of the chosen backend; None leaves the global setting.
         max_block_bytes: distance block budget of the cdist backend and the tie candidates.
-        tie_break: ``"random"`` (default) or ``"index"``.
-        seed: seed of the tie-breaking generator.
-        kernel: on CPU, prefer the compiled L1 kernel to FAISS flat where it builds (default True).
+        tie_break, seed: the tie rule and the seed of its generator.
+        kernel: on CPU, prefer the compiled L1 kernel to FAISS flat where it builds.
     """
 
     def __init__(
@@ -65,14 +53,12 @@ class AutoMatcher(Matcher):
 
     @property
     def backend(self) -> Matcher | None:
-        """The backend chosen at the first add (None before it); it does the raw searches only,
-        the tie-breaking uses this matcher's generator."""
+        """The backend chosen at the first add (None before it): it does the raw searches, this matcher the ties."""
         return self._backend
 
     @property
     def capabilities(self) -> MatcherCapabilities:
-        """Exact, of its metric; delegable for L1 (any exact L1 engine gives its neighbours); the
-        engine is the chosen backend's (before the first add: the one it would choose on CPU)."""
+        """Exact, delegable for L1; the engine is the chosen backend's (before the first add: the one it would choose)."""
         if self._backend is not None:
             return dataclasses.replace(self._backend.capabilities, delegate=self.metric == "l1")
         device = self.device.type if self.device is not None else None
@@ -100,20 +86,15 @@ class AutoMatcher(Matcher):
     def _add(self, keys: Tensor) -> None:
         if self._backend is None:
             device = self.device if self.device is not None else keys.device
-            if device.type == "cpu" and self._kernel_on_cpu():
-                self._backend = KernelMatcher(
-                    n_threads=self.n_threads, max_block_bytes=self.max_block_bytes, tie_break=self.tie_break
-                )
-            elif device.type == "cpu":
-                self._backend = FaissFlatMatcher(metric=self.metric, n_threads=self.n_threads, tie_break=self.tie_break)
-            else:
+            common = {"n_threads": self.n_threads, "tie_break": self.tie_break}
+            if device.type != "cpu":
                 self._backend = CdistMatcher(
-                    METRICS[self.metric],
-                    device=device,
-                    n_threads=self.n_threads,
-                    max_block_bytes=self.max_block_bytes,
-                    tie_break=self.tie_break,
+                    METRICS[self.metric], device=device, max_block_bytes=self.max_block_bytes, **common
                 )
+            elif self._kernel_on_cpu():
+                self._backend = KernelMatcher(max_block_bytes=self.max_block_bytes, **common)
+            else:
+                self._backend = FaissFlatMatcher(metric=self.metric, **common)
         self._backend.add(keys)
 
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
