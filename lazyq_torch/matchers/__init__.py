@@ -1,10 +1,8 @@
-"""k-nearest-neighbour matchers (L1; L2 on the exact ones) behind one interface (docs/design.md §7).
+"""k-nearest-neighbour matchers (L1, or L2 where one takes ``metric="l2"``) behind one interface (docs/design.md §7).
 
-Every matcher has ``add``, ``search`` (true distances, ascending; ``k > ntotal`` pads with ``+inf`` /
-``-1``), ``ntotal``, ``dim``, ``reset`` and ``state_dict`` / ``load_state_dict``; the exact ones also
-``remove`` and ``replace``. Equal distances are broken uniformly at random per query from the
-matcher's seeded generator, or to the lower index. The backends, their capabilities and how to
-write one: docs/design.md §7.1, §7.2 and :class:`Matcher`.
+Every matcher has ``add``, ``search`` (true distances, ascending, ties broken per query; ``k > ntotal``
+pads with ``+inf`` / ``-1``), ``ntotal``, ``dim``, ``reset`` and ``state_dict``; the exact ones also
+``remove`` and ``replace``. The backends and how to write one: docs/design.md §7.1 and :class:`Matcher`.
 
 Example:
     >>> import torch

@@ -58,7 +58,7 @@ class AutoMatcher(Matcher):
 
     @property
     def capabilities(self) -> MatcherCapabilities:
-        """Exact, delegable for L1; the engine is the chosen backend's (before the first add: the one it would choose)."""
+        """Exact, delegable for L1; the engine is the chosen backend's (before the first add: the one it would pick)."""
         if self._backend is not None:
             return dataclasses.replace(self._backend.capabilities, delegate=self.metric == "l1")
         device = self.device.type if self.device is not None else None

@@ -93,7 +93,7 @@ class Matcher(abc.ABC):
     keeps more than its keys. The base calls each hook only with the validated inputs its docstring
     states, and keeps ``ntotal``, ``dim``, padding, devices and ties. Override :attr:`capabilities`
     (the default is the most cautious) and extend :meth:`state_config` with every setting that
-    changes results. The former hook names ``_add``, ``_search_raw`` and ``_reset`` are aliases.
+    changes results. ``_add``, ``_search_raw`` and ``_reset`` are aliases of the three hooks.
 
     Args:
         tie_break: ``"random"`` (default) or ``"index"``.
@@ -332,8 +332,8 @@ class Matcher(abc.ABC):
 
     @abc.abstractmethod
     def raw_search(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
-        """Hook: top k of ``queries`` (B, D) float32 finite, B >= 1, 1 <= k <= ntotal (also wider
-        re-searches of tied rows). Alias ``_search_raw``.
+        """Hook: top k (within the backend's candidates) of ``queries`` (B, D) float32 finite, B >= 1,
+        1 <= k <= ntotal (also wider re-searches of tied rows). Alias ``_search_raw``.
 
         Returns (distances (B, k) float32 ascending, indices (B, k) int64), ties in any order,
         padded with ``+inf`` / ``-1``, on any device. Bit-equal keys must give bit-equal distances,

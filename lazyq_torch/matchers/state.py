@@ -1,4 +1,5 @@
-"""Matcher states: what :meth:`Matcher.state_dict` saves and :meth:`Matcher.load_state_dict` checks (docs/design.md §7.1)."""
+"""Matcher states: what :meth:`Matcher.state_dict` saves and :meth:`Matcher.load_state_dict` checks
+(docs/design.md §7.1)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ def state_error(message: str) -> ValueError:
 
 
 def check_centroids(matcher: Matcher, extra: dict[str, Tensor], keys: Tensor) -> None:
-    """``ValueError`` unless ``extra`` is empty or holds the IVF ``centroids`` (m, D) float32 finite, 1 <= m <= nlist."""
+    """``ValueError`` unless ``extra`` is empty or holds IVF ``centroids`` (m, D) float32 finite, 1 <= m <= nlist."""
     unexpected = sorted(set(extra) - {"centroids"})
     if unexpected:
         raise ValueError(f"state extra has unexpected entries {unexpected} for a {type(matcher).__name__}")
