@@ -1,32 +1,7 @@
-"""Fast exact L1 kernels on CPU and their torch references (docs/design.md §4, §8).
+"""Exact L1 k-NN kernels on CPU (bindings of ``csrc/knn.c``) and their torch references.
 
-The compiled kernels (``matchers/csrc/knn.c``, built by :mod:`lazyq_torch.native`) compute every L1
-distance as the sequential
-float32 sum ``acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j|``, for every key alike, so
-bit-equal keys give bit-equal distances (the tie-breaking of :mod:`~lazyq_torch.matchers.ties`
-compares distances exactly). :func:`reference_l1_distances` computes the same sums with torch
-ops in the same order; the fast paths are tested equal to it bit for bit.
-
-The top-width results are *canonical*: rows ascending by (distance, index), so among keys at
-the boundary distance the lowest indices are returned. The tie-breaking's random draws then see
-the same input whatever the thread split or the block size, and every fast path gives the same
-results as :func:`reference_l1_topk`.
-
-Keys are packed once in blocks of 16 (:func:`pack`, shape (ceil(N / 16), D, 16)) so two AVX2
-registers (four SSE2 / NEON ones: :func:`simd_path`) hold one component of 16 keys; a search keeps a max-heap of width entries
-per query and never materialises the (B, N) distance matrix. Widths above
-:data:`HEAP_MAX_WIDTH` (re-searches of huge tie sets) compute dense distance blocks of at most
-``max_bytes`` and sort them.
-
-On every build, a search of 16 queries or more over dense keys with a width of
-at most 16 first ranks every key by the cheaper ``S(k) - 2 sum_j min(k_j, q_j)`` (``|k - q| =
-k + q - 2 min(k, q)``; S the sum of the components), keeps the keys within a rigorous float error
-margin of the running w-th, and sums only those in the fixed order above (``knn.c``: the min
-filter; rows with too many keys within the margin, non-finite or huge values take the exact
-scan): the same results bit for bit, faster (benchmarks/README.md).
-
-Every function here needs :func:`available`; callers test it and use torch otherwise. The lazy-Q
-decision in one call (:class:`lazyq_torch.lazy.kernel.LazyKernel`) reuses these distance scans.
+Packing, canonical (distance, index) order, search strategies and the min filter: docs/design.md §8.
+Every function here needs :func:`available`; callers test it and use torch otherwise.
 """
 
 from __future__ import annotations
@@ -53,9 +28,7 @@ SORTED_LIST_WIDTH = 16
 """Widths up to this keep a sorted vector per query (branch-free insertion) instead of a heap."""
 
 _SMALL_WORK = 1 << 22
-"""Below this many query-key-component triples a call runs on one thread (docs/design.md §8: tiny calls
-stall with two threads when another process holds a core)."""
-
+"""Below this many query-key-component triples a call runs on one thread (docs/design.md §8)."""
 
 SIGNATURES = {
     "lq_l1_topk": "p i i p i i i i p p",
@@ -71,9 +44,8 @@ SIGNATURES = {
     "lq_search_ties": "p i i p i p i i u u p p p",
     "lq_select_ties_few": "p i i i i p p p p",
 }
-"""The functions of ``knn.c`` and their argument codes (:func:`lazyq_torch.native.declare`); also
+"""The functions of ``knn.c`` and their argument codes (:func:`lazyq_torch.native.declare`), also
 linked into the lazy-Q decision's library."""
-
 
 _LIBRARY = native.Library(
     "lazyq_knn",
@@ -90,18 +62,28 @@ available = _LIBRARY.available
 failure = _LIBRARY.failure
 simd_path = _LIBRARY.simd_path
 
-
 SIMD_PATHS = ("avx2", "vector", "scalar")
-"""The SIMD paths of the C kernels, best first (``csrc/lazyq_simd.h``), chosen when the library is
-built from the compiler's target (``native.build_flags``): AVX2, GCC / clang vector extensions
-(SSE2 on plain x86-64, NEON on ARM), a plain C struct. Each gives the same results bit for bit."""
+"""The SIMD paths of the C kernels, best first (docs/design.md §8); each gives the same results bit for bit."""
+
+
+def _call(name: str, *args) -> int:
+    """``knn.c``'s ``name`` on ``args`` (tensors passed as pointers); ``MemoryError`` where it returns -1."""
+    result = getattr(library(), name)(*[native.pointer(a) if isinstance(a, Tensor) else a for a in args])
+    native.check(min(result, 0), name)
+    return result
+
+
+def _over_rows(name: str, queries: Tensor, args: tuple, outs: tuple[Tensor, ...], parts: int) -> None:
+    """``name(queries, B, D, *args, *outs)`` over ``parts`` slices of the query rows (and of ``outs``) in parallel."""
+
+    def task(start: int, stop: int) -> None:
+        _call(name, queries[start:stop], stop - start, queries.shape[1], *args, *(out[start:stop] for out in outs))
+
+    native.run_parallel(task, queries.shape[0], parts)
 
 
 def pack(keys: Tensor) -> Tensor:
-    """Pack keys (N, D) float32 CPU into blocks of 16: (ceil(N / 16), D, 16), zero padded.
-
-    Padded lanes are never returned (the kernels mask lanes past N).
-    """
+    """Pack keys (N, D) float32 CPU into blocks of 16: (ceil(N / 16), D, 16), zero padded (lanes past N never returned)."""
     n_keys, dim = keys.shape
     n_blocks = -(-n_keys // LANES)
     padded = keys.new_zeros((n_blocks * LANES, dim), dtype=torch.float32)
@@ -120,22 +102,28 @@ def _parts(work: int, n_items: int, n_threads: int | None) -> int:
     return 1 if work < _SMALL_WORK else min(threads, n_items)
 
 
+def _padded(distances: Tensor, indices: Tensor, width: int) -> tuple[Tensor, Tensor]:
+    """Rows (R, <= width) padded to ``width`` columns with ``+inf`` / ``-1``."""
+    if distances.shape[1] < width:
+        n_rows, pad = distances.shape[0], width - distances.shape[1]
+        distances = torch.cat([distances, distances.new_full((n_rows, pad), float("inf"))], dim=1)
+        indices = torch.cat([indices, indices.new_full((n_rows, pad), -1)], dim=1)
+    return distances, indices
+
+
 FIND_COLUMNS = "find"
 """``l1_topk(columns=FIND_COLUMNS)``: the kernel finds the block columns of the keys in each call."""
 
 
 def sparse_columns(packed: Tensor) -> Optional[Tensor]:
-    """The block columns of packed keys (int64 (n_blocks,): bit j set when component j is
-    nonzero in some key of the block) when the keys are sparse enough for the scans to skip
-    components (at most 3/4 of the block columns nonzero, D <= 64), else None (the dense scan).
-
-    A constant of the keys: a matcher computes it once and passes it to every
-    :func:`l1_topk` (``columns=``) instead of the kernel finding it in each call.
+    """The block columns of packed keys (int64 (n_blocks,): bit j set when component j is nonzero in
+    some key of the block) when the keys are sparse enough for the scans to skip components (at
+    most 3/4 of the block columns nonzero, D <= 64), else None (the dense scan). A constant of the
+    keys, computed once and passed to every :func:`l1_topk` (``columns=``).
     """
     n_blocks, dim = packed.shape[0], packed.shape[1]
     columns = torch.empty(max(n_blocks, 1), dtype=torch.int64)
-    sparse = library().lq_sparse_columns(native.pointer(packed), dim, 0, n_blocks, native.pointer(columns))
-    return columns if sparse else None
+    return columns if _call("lq_sparse_columns", packed, dim, 0, n_blocks, columns) else None
 
 
 def l1_topk(
@@ -156,21 +144,17 @@ def l1_topk(
         n_keys: N.
         width: 1 <= width; columns past N are padded with ``+inf`` / ``-1``.
         n_threads: threads for large calls; None = ``torch.get_num_threads()``.
-        max_bytes: budget of one dense distance block (only for widths above
-            :data:`HEAP_MAX_WIDTH` or above N / 4, which sort dense rows).
-        columns: :func:`sparse_columns` of ``packed`` (a tensor, or None for the dense scan),
-            computed once by the caller; by default the kernel finds them in each call. The
-            results are the same whichever is given.
+        max_bytes: budget of one dense distance block (widths above :data:`HEAP_MAX_WIDTH` or N / 4).
+        columns: :func:`sparse_columns` of ``packed`` (or None: the dense scan); by default the
+            kernel finds them in each call. The results are the same whichever is given.
 
     Returns:
         distances (B, width) float32 and indices (B, width) int64, on CPU.
     """
-    lib = library()
     dim = packed.shape[1]
     queries = _as_queries(queries, dim)
     n_queries = queries.shape[0]
-    if width > HEAP_MAX_WIDTH or (width > SORTED_LIST_WIDTH and 4 * width > n_keys):
-        # A large share of the keys (re-searches of big tie sets): sorting dense rows is cheaper.
+    if width > HEAP_MAX_WIDTH or (width > SORTED_LIST_WIDTH and 4 * width > n_keys):  # a large share of the keys
         return _dense_topk(queries, packed, n_keys, width, n_threads=n_threads, max_bytes=max_bytes)
     distances = torch.empty((n_queries, width), dtype=torch.float32)
     indices = torch.empty((n_queries, width), dtype=torch.int64)
@@ -179,64 +163,23 @@ def l1_topk(
     n_blocks = packed.shape[0]
     parts = _parts(n_queries * n_keys * dim, max(n_queries, n_blocks), n_threads)
     if parts > 1 and n_queries < 8 * parts:
-        return _topk_split_keys(lib, queries, packed, n_keys, width, parts)
-
-    if isinstance(columns, str):
-        search = lib.lq_l1_topk
-        extra: tuple = ()
-    else:
-        search = lib.lq_l1_topk_cols
-        extra = (None if columns is None else native.pointer(columns),)
-
-    def task(start: int, stop: int) -> None:
-        native.check(
-            search(
-                native.pointer(queries[start:stop]),
-                stop - start,
-                dim,
-                native.pointer(packed),
-                n_keys,
-                0,
-                n_blocks,
-                width,
-                *extra,
-                native.pointer(distances[start:stop]),
-                native.pointer(indices[start:stop]),
-            ),
-            "lq_l1_topk",
-        )
-
-    native.run_parallel(task, n_queries, parts)
+        return _topk_split_keys(queries, packed, n_keys, width, parts)
+    name, extra = ("lq_l1_topk", ()) if isinstance(columns, str) else ("lq_l1_topk_cols", (columns,))
+    _over_rows(name, queries, (packed, n_keys, 0, n_blocks, width, *extra), (distances, indices), parts)
     return distances, indices
 
 
-def _topk_split_keys(
-    lib, queries: Tensor, packed: Tensor, n_keys: int, width: int, parts: int
-) -> tuple[Tensor, Tensor]:
+def _topk_split_keys(queries: Tensor, packed: Tensor, n_keys: int, width: int, parts: int) -> tuple[Tensor, Tensor]:
     """Few queries, many keys: each thread scans a range of key blocks, then the lists merge."""
     n_queries, dim = queries.shape
-    n_blocks = packed.shape[0]
     distances = torch.empty((parts, n_queries, width), dtype=torch.float32)
     indices = torch.empty((parts, n_queries, width), dtype=torch.int64)
-    bounds = [n_blocks * part // parts for part in range(parts + 1)]
+    bounds = [packed.shape[0] * part // parts for part in range(parts + 1)]
 
     def task(start: int, stop: int) -> None:
         for part in range(start, stop):
-            native.check(
-                lib.lq_l1_topk(
-                    native.pointer(queries),
-                    n_queries,
-                    dim,
-                    native.pointer(packed),
-                    n_keys,
-                    bounds[part],
-                    bounds[part + 1],
-                    width,
-                    native.pointer(distances[part]),
-                    native.pointer(indices[part]),
-                ),
-                "lq_l1_topk",
-            )
+            lo, hi = bounds[part], bounds[part + 1]  # this part's key blocks
+            _call("lq_l1_topk", queries, n_queries, dim, packed, n_keys, lo, hi, width, distances[part], indices[part])
 
     native.run_parallel(task, parts, parts)
     return merge_canonical(
@@ -256,28 +199,13 @@ def merge_canonical(distances: Tensor, indices: Tensor, width: int) -> tuple[Ten
 
 def l1_distances(queries: Tensor, packed: Tensor, n_keys: int, *, n_threads: int | None = None) -> Tensor:
     """Every distance (B, N) float32, the kernel's summation order (= :func:`reference_l1_distances`)."""
-    lib = library()
     dim = packed.shape[1]
     queries = _as_queries(queries, dim)
     n_queries = queries.shape[0]
     out = torch.empty((n_queries, n_keys), dtype=torch.float32)
     if n_queries == 0 or n_keys == 0:
         return out
-
-    def task(start: int, stop: int) -> None:
-        native.check(
-            lib.lq_l1_dense(
-                native.pointer(queries[start:stop]),
-                stop - start,
-                dim,
-                native.pointer(packed),
-                n_keys,
-                native.pointer(out[start:stop]),
-            ),
-            "lq_l1_dense",
-        )
-
-    native.run_parallel(task, n_queries, _parts(n_queries * n_keys * dim, n_queries, n_threads))
+    _over_rows("lq_l1_dense", queries, (packed, n_keys), (out,), _parts(n_queries * n_keys * dim, n_queries, n_threads))
     return out
 
 
@@ -290,15 +218,9 @@ _memo: tuple = ()  # (weakref to packed, n_keys, rows (U, D), distances (U, N), 
 def _dense_topk(
     queries: Tensor, packed: Tensor, n_keys: int, width: int, *, n_threads: int | None, max_bytes: int
 ) -> tuple[Tensor, Tensor]:
-    """Wide widths: dense distance rows (8 at a time per thread) fully sorted in C.
-
-    The re-searches of a tie set come in rounds of growing width over the same queries (see
-    :mod:`~lazyq_torch.matchers.ties`); each row is sorted completely anyway, so the last call's
-    sorted rows are remembered (for the same packed keys, up to :data:`_MEMO_ENTRIES`) and a
-    later call takes its prefix instead of searching again. A pure memo: results are unchanged.
-    """
+    """Wide widths: dense distance rows fully sorted in C; the last call's sorted rows are
+    remembered (for the same packed tensor) and reused by a later call for the same queries."""
     global _memo
-    lib = library()
     n_queries, dim = queries.shape
     if n_keys >= 2**31:
         raise ValueError("the wide selection kernel packs indices in 32 bits: N must be < 2**31")
@@ -315,23 +237,8 @@ def _dense_topk(
     full_i = torch.empty((missing.numel(), n_keys), dtype=torch.int64)
     if missing.numel():
         rows = queries.index_select(0, missing)
-
-        def task(start: int, stop: int) -> None:
-            native.check(
-                lib.lq_l1_select(
-                    native.pointer(rows[start:stop]),
-                    stop - start,
-                    dim,
-                    native.pointer(packed),
-                    n_keys,
-                    n_keys,
-                    native.pointer(full_d[start:stop]),
-                    native.pointer(full_i[start:stop]),
-                ),
-                "lq_l1_select",
-            )
-
-        native.run_parallel(task, rows.shape[0], _parts(rows.shape[0] * n_keys * dim, rows.shape[0], n_threads))
+        parts = _parts(rows.shape[0] * n_keys * dim, rows.shape[0], n_threads)
+        _over_rows("lq_l1_select", rows, (packed, n_keys, n_keys), (full_d, full_i), parts)
     if missing.numel() == n_queries:
         distances, indices = full_d[:, :keep], full_i[:, :keep]
     elif not missing.numel():
@@ -344,70 +251,44 @@ def _dense_topk(
         found_rows = (hits >= 0).nonzero().squeeze(1)
         distances[found_rows] = memo[3].index_select(0, hits[found_rows])[:, :keep]
         indices[found_rows] = memo[4].index_select(0, hits[found_rows])[:, :keep]
-    if keep < width:  # only when width > N: pad
-        distances = torch.cat((distances, distances.new_full((n_queries, width - keep), float("inf"))), dim=1)
-        indices = torch.cat((indices, indices.new_full((n_queries, width - keep), -1)), dim=1)
-    else:
-        distances, indices = distances.contiguous(), indices.contiguous()
     if missing.numel() and missing.numel() * n_keys <= _MEMO_ENTRIES:
         _memo = (weakref.ref(packed), n_keys, queries.index_select(0, missing), full_d, full_i)
-    return distances, indices
+    return _padded(distances.contiguous(), indices.contiguous(), width)
+
+
+def _unique(name: str, rows: Tensor) -> tuple[Tensor, Tensor]:
+    """``name``'s inverse map (B,) of float32 CPU contiguous ``rows`` into its distinct rows, and their first rows."""
+    inverse = torch.empty(rows.shape[0], dtype=torch.int64)
+    first = torch.empty(rows.shape[0], dtype=torch.int64)
+    if rows.shape[0]:
+        first = first[: _call(name, rows, rows.shape[0], rows.shape[1], inverse, first)]
+    return inverse, first
 
 
 def unique_rows(rows: Tensor, return_first: bool = False):
-    """Distinct rows (bit for bit) in order of first occurrence, and the inverse map.
-
-    Args:
-        rows: (B, D) float32.
-        return_first: also return the first row of each distinct row.
-
-    Returns:
-        unique (U, D) and inverse (B,) int64 with ``unique[inverse] == rows`` (and first (U,)).
-    """
-    lib = library()
+    """The distinct rows (bit for bit) of float32 rows (B, D) in order of first occurrence: unique
+    (U, D) and inverse (B,) int64 with ``unique[inverse] == rows`` (and, ``return_first``, first (U,):
+    the row number of each one's first occurrence)."""
     rows = rows.detach().to("cpu", torch.float32).contiguous()
-    inverse = torch.empty(rows.shape[0], dtype=torch.int64)
-    first = torch.empty(rows.shape[0], dtype=torch.int64)
-    if rows.shape[0] == 0:
-        return (rows, inverse, first) if return_first else (rows, inverse)
-    n_unique = lib.lq_unique_rows(
-        native.pointer(rows), rows.shape[0], rows.shape[1], native.pointer(inverse), native.pointer(first)
-    )
-    native.check(0 if n_unique >= 0 else -1, "lq_unique_rows")
-    first = first[:n_unique]
+    inverse, first = _unique("lq_unique_rows", rows)
     distinct = rows.index_select(0, first)
     return (distinct, inverse, first) if return_first else (distinct, inverse)
 
 
 def unique_rows_sorted(rows: Tensor) -> tuple[Tensor, Tensor]:
-    """Exactly ``torch.unique(rows, dim=0, return_inverse=True)`` for float32 CPU rows, fast.
-
-    Distinct rows sorted lexicographically by value (``-0 == +0``), and the inverse map (B,).
-    torch's CPU ``unique_dim`` compares rows with one tensor op each (tens of ms for 10k rows).
-    """
-    lib = library()
+    """Exactly ``torch.unique(rows, dim=0, return_inverse=True)`` for float32 CPU rows, fast: the
+    distinct rows sorted lexicographically by value (``-0 == +0``), and the inverse map (B,)."""
     rows = rows.detach().contiguous()
-    inverse = torch.empty(rows.shape[0], dtype=torch.int64)
-    first = torch.empty(rows.shape[0], dtype=torch.int64)
-    if rows.shape[0] == 0:
-        return rows.clone(), inverse
-    n_unique = lib.lq_unique_rows_sorted(
-        native.pointer(rows), rows.shape[0], rows.shape[1], native.pointer(inverse), native.pointer(first)
-    )
-    native.check(0 if n_unique >= 0 else -1, "lq_unique_rows_sorted")
-    return rows.index_select(0, first[:n_unique]), inverse
+    inverse, first = _unique("lq_unique_rows_sorted", rows)
+    return rows.index_select(0, first), inverse
 
 
 # ---------------------------------------------------------------------- torch references
 
 
 def reference_l1_distances(queries: Tensor, keys: Tensor) -> Tensor:
-    """(B, N) float32 L1 distances summed in the kernels' order, with torch ops (any device).
-
-    ``acc = 0; for j in 0..D-1: acc = acc + |q_j - k_j|``: the specification the kernels are
-    tested against bit for bit. Torch's CPU ``torch.cdist(p=1)`` sums each pair in this order too
-    (:func:`~lazyq_torch.matchers.cdist.cdist_sums_as_kernels` checks it); other devices need not.
-    """
+    """(B, N) float32 L1 distances summed in the kernels' order (docs/design.md §8), with torch ops
+    on any device: the specification the kernels are tested against bit for bit."""
     queries = queries.to(torch.float32)
     keys = keys.to(torch.float32)
     acc = torch.zeros((queries.shape[0], keys.shape[0]), dtype=torch.float32, device=queries.device)
