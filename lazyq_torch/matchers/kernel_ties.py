@@ -1,9 +1,5 @@
-"""The matchers' tie rule in compiled code (docs/design.md §7): bindings of ``knn.c``'s tie
+"""The matchers' tie rule in compiled code (docs/design.md §7.3): bindings of ``knn.c``'s tie
 selections, the same results as :func:`~lazyq_torch.matchers.ties.search_with_ties`.
-
-* :func:`tie_flags`: which rows of a top-w search need tie-breaking (one pass);
-* :func:`select_ties`: each row's first k of a full distance matrix by the tie rule;
-* :func:`search_ties`: a whole small ``Matcher.search`` (scan, tie test, selection) in one call.
 
 Every function here needs :func:`lazyq_torch.matchers.kernels.available`.
 """
@@ -17,22 +13,15 @@ import torch
 from torch import Tensor
 
 from lazyq_torch import native
-from lazyq_torch.matchers.kernels import SORTED_LIST_WIDTH, library
+from lazyq_torch.matchers.kernels import SORTED_LIST_WIDTH, _call, library
 
 
 def tie_flags(distances: Tensor, k: int) -> tuple[int, Tensor]:
     """Which rows of top-w results (B, w) ascending, CPU float32 contiguous, need tie-breaking:
     (the number of such rows, flags (B,) uint8: 2 when the k-th distance is finite and equals
-    the (k+1)-th, | 1 when two neighbouring finite distances among the first k are equal).
-
-    One pass in C (``lq_tie_flags``); the same tests as the torch expressions of
-    :func:`lazyq_torch.matchers.ties.search_with_ties`, which uses it on CPU.
-    """
-    lib = library()
-    n_rows, width = distances.shape
-    flags = torch.empty(n_rows, dtype=torch.uint8)
-    count = lib.lq_tie_flags(native.pointer(distances), n_rows, width, k, native.pointer(flags))
-    return int(count), flags
+    the (k+1)-th, | 1 when two neighbouring finite distances among the first k are equal)."""
+    flags = torch.empty(distances.shape[0], dtype=torch.uint8)
+    return int(_call("lq_tie_flags", distances, distances.shape[0], distances.shape[1], k, flags)), flags
 
 
 def select_ties(
@@ -43,16 +32,14 @@ def select_ties(
     Args:
         distances: (B, N) CPU float32 contiguous, finite: every key's distance to each query.
         width: >= 1; past N the rows are padded with ``+inf`` / ``-1``.
-        tie_break: ``"random"`` (by (distance, key, index), the keys of :mod:`~lazyq_torch.matchers.ties`
-            from ``seeds`` and the row numbers ``rows``) or ``"index"`` (by (distance, index)).
+        tie_break: ``"random"`` (by (distance, key, index), the tie keys from ``seeds`` and the
+            row numbers ``rows``) or ``"index"`` (by (distance, index)).
         rows: (B,) int64, the rows' numbers in their search call.
 
     Returns:
-        distances (B, width) float32 and indices (B, width) int64: what
-        :func:`~lazyq_torch.matchers.ties.search_with_ties` returns for these distances (C
-        ``lq_select_ties``, one pass per row).
+        distances (B, width) float32 and indices (B, width) int64, as
+        :func:`~lazyq_torch.matchers.ties.search_with_ties` returns them for these distances.
     """
-    lib = library()
     n_rows, n_keys = distances.shape
     random = tie_break == "random"
     sa, sb = seeds if random else (0, 0)
@@ -60,21 +47,7 @@ def select_ties(
         rows = rows.to(torch.int64).contiguous()
     out_d = torch.empty((n_rows, width), dtype=torch.float32)
     out_i = torch.empty((n_rows, width), dtype=torch.int64)
-    native.check(
-        lib.lq_select_ties(
-            native.pointer(distances),
-            n_rows,
-            n_keys,
-            width,
-            int(random),
-            sa,
-            sb,
-            native.pointer(rows),
-            native.pointer(out_d),
-            native.pointer(out_i),
-        ),
-        "lq_select_ties",
-    )
+    _call("lq_select_ties", distances, n_rows, n_keys, width, int(random), sa, sb, rows, out_d, out_i)
     return out_d, out_i
 
 
@@ -92,24 +65,19 @@ def search_ties(
     seeds: Optional[tuple[int, int]],
     rows: Optional[Tensor] = None,
 ) -> Optional[tuple[Tensor, Tensor]]:
-    """A whole ``Matcher.search`` of a few queries in one compiled call (C ``lq_search_ties``).
-
-    The top k + 1 by the fused scan; a row whose k + 1 show a tie (the tests of
-    :func:`tie_flags`) is selected again from all its distances by the tie rule
-    (:func:`select_ties`'s). The same results as :func:`~lazyq_torch.matchers.ties.search_with_ties`
-    over :func:`l1_topk`, without its Python steps: what a per-step search of one robot costs.
+    """A whole ``Matcher.search`` of a few queries in one compiled call (C ``lq_search_ties``): the
+    top k + 1 by the fused scan, rows with a tie (:func:`tie_flags`) selected again from all their
+    distances (:func:`select_ties`); the results of :func:`~lazyq_torch.matchers.ties.search_with_ties`.
 
     Args:
         queries: (B, D) CPU float32 contiguous.
-        packed, n_keys, columns: the keys (:func:`pack`, N, :func:`sparse_columns` or None).
+        packed, n_keys, columns: the keys (:func:`~lazyq_torch.matchers.kernels.pack`, N,
+            :func:`~lazyq_torch.matchers.kernels.sparse_columns` or None).
         k: 1 <= k <= :data:`SMALL_SEARCH_WIDTH`.
-        tie_break, seeds, rows: the tie rule, the call's seeds (``"random"``) and the rows'
-            numbers (None: 0 .. B-1).
-
-        seeds may be a callable for ``"random"``: it draws the call's seeds and is called only
-        once the queries are known to be finite (a refused call draws nothing, as on the general
-        path), after one pass that resolves every row whose result needs no tie keys; the rows
-        that need them are then searched again with the seeds.
+        tie_break, seeds, rows: the tie rule, the call's seeds and the rows' numbers (None: 0 .. B-1).
+            For ``"random"``, seeds may be a callable that draws them: it is called only once the
+            queries are known to be finite (a refused call draws nothing), and only the rows that
+            need tie keys are searched again with them.
 
     Returns:
         (distances (B, k), indices (B, k)), or None when a query is not finite (the caller
