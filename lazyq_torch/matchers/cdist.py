@@ -13,7 +13,7 @@ from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
 from lazyq_torch.matchers.inputs import check_device_argument
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
-from lazyq_torch.native import torch_threads  # also importable from here (its former home)
+from lazyq_torch.native import torch_threads  # re-exported
 
 METRICS = {"l1": 1.0, "l2": 2.0}
 """The named metrics of the exact matchers and their Minkowski exponents."""
@@ -30,16 +30,8 @@ _SUMS_AS_KERNELS: dict[int, bool] = {}
 
 
 def cdist_sums_as_kernels(dim: int) -> bool:
-    """Whether this torch's CPU ``torch.cdist(p=1)`` of D = ``dim`` components gives the compiled
-    kernels' distances bit for bit: each pair summed ``acc = acc + |q_j - k_j|`` for j = 0..D-1
-    (:func:`~lazyq_torch.matchers.kernels.reference_l1_distances`).
-
-    Torch's CPU cdist runs one sequential loop per pair (``aten/src/ATen/native/cpu/
-    DistanceOpsKernel.cpp``, ``run_parallel_cdist``: the sum of a pair does not depend on how many
-    keys or queries a call has, nor on blocks or threads), so it does; this checks it once per D
-    on probe data whose sums differ in any other order (values spread over six decades), so that
-    a torch summing otherwise keeps torch's distances. False where the kernels do not build.
-    """
+    """Whether this torch's CPU ``torch.cdist(p=1)`` of ``dim`` components gives the compiled kernels'
+    distances bit for bit (docs/design.md §8), checked once per D; False where the kernels do not build."""
     known = _SUMS_AS_KERNELS.get(dim)
     if known is None:
         if not kernels.available():
@@ -54,11 +46,8 @@ def cdist_sums_as_kernels(dim: int) -> bool:
 
 
 def block_shape(n_queries: int, n_keys: int, max_block_bytes: int) -> tuple[int, int]:
-    """(query rows, key columns) of a float32 distance block within ``max_block_bytes``.
-
-    Whole database rows are preferred (no top-k merges); the database is split only when a
-    single query row against all N keys exceeds the budget.
-    """
+    """(query rows, key columns) of a float32 distance block within ``max_block_bytes``: whole key
+    rows unless one query row against all N keys exceeds the budget."""
     budget = max(1, max_block_bytes // 4)
     if n_keys <= budget:
         return max(1, min(n_queries, budget // n_keys)), n_keys
@@ -66,47 +55,17 @@ def block_shape(n_queries: int, n_keys: int, max_block_bytes: int) -> tuple[int,
 
 
 class CdistMatcher(Matcher):
-    """Exact k-NN by ``torch.cdist`` + ``topk`` on the keys' device.
-
-    Distances are computed block by block (queries x keys, each block at most
-    ``max_block_bytes`` of float32) with running top-k merges, so a search of B = 100k queries
-    against N = 200k keys never materialises the (B, N) matrix. ``torch.cdist`` computes each
-    pair with the same reduction order whatever its position, so bit-equal keys give bit-equal
-    distances, which exact tie detection needs.
-
-    On CPU for ``p = 1`` where the compiled kernels build, the distances are still
-    ``torch.cdist``'s, but each row's k are selected by the compiled tie rule in one pass
-    (:func:`~lazyq_torch.matchers.kernel_ties.select_ties`, the same results as the top-k and
-    re-searches of tied rows), in blocks within ``max_block_bytes``. Other ``p`` and
-    accelerators keep ``torch.cdist`` + ``topk``. (Its sums are the kernels' bit for bit,
-    :func:`cdist_sums_as_kernels`: the compiled lazy-Q engine, which the lazy policy uses for
-    delegating matchers, then decides as this matcher's searches do.)
-
-    With ``kernel=True``, on CPU and for ``p = 1``, searches run in the compiled kernel of
-    :mod:`lazyq_torch.matchers.kernels` instead: distances and running top-k selection fused
-    block by block (several times faster than FAISS flat, see ``benchmarks/README.md``), no
-    distance matrix at all, distances summed in the fixed order of
-    :func:`~lazyq_torch.matchers.kernels.reference_l1_distances` and rows canonical by
-    (distance, index). Where the kernel cannot be built (no C compiler, ``LAZYQ_KERNELS=0``) the
-    matcher silently keeps ``torch.cdist``.
-
-    :meth:`~lazyq_torch.matchers.Matcher.replace` writes the new keys into the stored keys
-    (and into the kernel's packed keys, when made) in place, O(n D) for n keys;
-    :meth:`~lazyq_torch.matchers.Matcher.remove` compacts the keys (O(N D)) and packs them again
-    at the next search.
+    """Exact k-NN by ``torch.cdist`` + ``topk`` by blocks on the keys' device (docs/design.md §7.1),
+    or with ``kernel=True`` by the compiled L1 kernel on CPU (:class:`KernelMatcher`).
 
     Args:
-        p: Minkowski exponent. The matcher contract (and every other backend) is L1, ``p=1``;
-            other values give true ``p``-norm distances (never powered).
-        metric: ``"l1"`` (p = 1) or ``"l2"`` (p = 2, torch.cdist's exact per-pair sums, never
-            the matmul form); None (default) takes ``p``. A ``metric`` and a different ``p``
-            are refused.
-        device: where keys are stored and distances computed; None keeps them on the device of
-            the first added keys (CPU for numpy). A device this torch cannot use (``"cuda"``
-            without CUDA) is refused here.
+        p: Minkowski exponent: 1 (L1, the matcher contract) or another, true ``p``-norm distances.
+        metric: ``"l1"`` (p = 1) or ``"l2"`` (p = 2, exact per-pair sums, never the matmul form);
+            None (default) takes ``p``; a ``metric`` with a different ``p`` is refused.
+        device: where keys are stored and distances computed; None: the device of the first added
+            keys (CPU for numpy). A device this torch cannot use is refused here.
         max_block_bytes: memory budget of one distance block (default 256 MiB).
-        n_threads: torch intra-op threads during ``add``/``search`` on CPU; None leaves the
-            global setting.
+        n_threads: torch intra-op threads during ``add``/``search`` on CPU; None leaves the global setting.
         tie_break: ``"random"`` (default) or ``"index"``.
         seed: seed of the tie-breaking generator.
         kernel: use the compiled L1 kernel on CPU when ``p = 1`` (default False: torch.cdist).
@@ -161,20 +120,16 @@ class CdistMatcher(Matcher):
     @property
     def uses_kernel(self) -> bool:
         """Whether searches run in the compiled kernel (``kernel=True``, CPU keys, p = 1, built)."""
-        device = self.device if self.device is not None else torch.device("cpu")
-        return self.kernel and self.p == 1.0 and device.type == "cpu" and kernels.available()
+        return self.kernel and self._on_cpu_l1()
 
     @property
     def capabilities(self) -> MatcherCapabilities:
-        """Exact; L1 for p = 1 (delegable: a lazy policy computes its searches fused, on CPU in
-        the compiled decision kernel), else the p-norm (never delegated)."""
-        device = None if self.device is None else self.device.type
-        metric = "l1" if self.p == 1.0 else f"l{self.p:g}"
+        """Exact; delegable for p = 1 (the lazy policy's compiled engine may compute its searches)."""
         return MatcherCapabilities(
             exact=True,
-            metric=metric,
+            metric=self.metric,
             engine="kernel" if self.uses_kernel else "torch",
-            device=device,
+            device=None if self.device is None else self.device.type,
             delegate=self.p == 1.0,
             mutable=True,
         )
@@ -223,9 +178,7 @@ class CdistMatcher(Matcher):
             lib, pointer, columns = kernels.library(), native.pointer(packed), native.pointer(self._columns)
             for block in np.unique(blocks).tolist():
                 lib.lq_sparse_columns(pointer, packed.shape[1], block, block + 1, columns)
-        # A new tensor object over the same storage: the wide searches' memo of sorted rows
-        # (kernels._dense_topk) is keyed by the packed tensor's identity and must not take these
-        # keys for the old ones.
+        # A new tensor object over the same storage: the memo of kernels._dense_topk is keyed by identity.
         self._packed = packed.view(packed.shape)
 
     def _describe(self) -> str:
@@ -239,26 +192,21 @@ class CdistMatcher(Matcher):
         return self._packed, self._columns
 
     def _on_cpu_l1(self) -> bool:
-        """p = 1 with the keys on CPU (and the compiled kernels built)."""
+        """p = 1 with the keys on CPU and the compiled kernels built."""
         return self.p == 1.0 and (self.device is None or self.device.type == "cpu") and kernels.available()
 
     def _dense(self) -> bool:
-        """The dense search path (torch's distances, the compiled tie selection) for the torch
-        searches of p = 1 on CPU, when one query row against every key fits ``max_block_bytes``;
-        p != 1, accelerators and the kernel keep their own searches."""
-        return not self.uses_kernel and self._on_cpu_l1() and 4 * max(1, self._ntotal) <= self.max_block_bytes
+        # torch's searches of p = 1 on CPU, when one query row against every key fits max_block_bytes
+        return not self.kernel and self._on_cpu_l1() and 4 * max(1, self._ntotal) <= self.max_block_bytes
 
     def _dense_rows(self) -> int:
         return max(1, min(self.DENSE_BLOCK, self.max_block_bytes // 4) // self._ntotal)
 
     def _distances(self, queries: Tensor) -> Tensor:
-        """``torch.cdist(p=1)`` of the queries and every key (the torch search's own distances:
-        cdist sums each pair alone, whatever the block), for the dense path."""
         with torch_threads(self.n_threads):
             return torch.cdist(queries, self.keys, p=1.0, compute_mode="donot_use_mm_for_euclid_dist")
 
     def _kernel_keys(self) -> tuple[Tensor, Tensor | None] | None:
-        """The packed keys where the compiled kernel is this matcher's engine (``kernel=True``)."""
         return self._packed_keys() if self.uses_kernel and self._ntotal else None
 
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -290,8 +238,7 @@ class CdistMatcher(Matcher):
     def _block_top_k(self, queries: Tensor, keys: Tensor, k: int, columns: int) -> tuple[Tensor, Tensor]:
         """Sorted top-k of ``queries`` (b, D) over ``keys`` (N, D), k <= N, by blocks of ``columns`` keys."""
         best_distances = best_indices = None
-        for start in range(0, keys.shape[0], columns):
-            # Never the matmul path: it is not exact, so duplicates could differ in the last bit.
+        for start in range(0, keys.shape[0], columns):  # never the matmul form: duplicates must be bit-equal
             block = torch.cdist(
                 queries, keys[start : start + columns], p=self.p, compute_mode="donot_use_mm_for_euclid_dist"
             )
@@ -309,20 +256,13 @@ class CdistMatcher(Matcher):
 
 
 class KernelMatcher(CdistMatcher):
-    """Exact L1 k-NN by the compiled CPU kernel (:func:`lazyq_torch.matchers.kernels.l1_topk`).
-
-    Keys packed in blocks of 16 and searched with the selection fused into the distance loop (no
-    (B, N) matrix); distances summed in the fixed order of
-    :func:`~lazyq_torch.matchers.kernels.reference_l1_distances`, rows canonical by (distance,
-    index), ties then broken by the matcher contract. Several times faster than FAISS flat from
-    N = 10k on (``benchmarks/README.md``). Where the kernel does not build (no C compiler,
-    ``LAZYQ_KERNELS=0``) it searches with ``torch.cdist`` (whose CPU sums are the kernel's, see
-    :func:`cdist_sums_as_kernels`; the build failure is reported once as a ``RuntimeWarning``).
+    """Exact L1 k-NN by the compiled CPU kernel (:func:`lazyq_torch.matchers.kernels.l1_topk`;
+    docs/design.md §8); ``torch.cdist`` where the kernel does not build (one ``RuntimeWarning``).
 
     Args:
         metric: ``"l1"`` only (the kernel's arithmetic); L2 is :class:`CdistMatcher` or ``auto``.
         n_threads: threads of large calls (None: ``torch.get_num_threads()``).
-        max_block_bytes: budget of a dense block for very wide searches.
+        max_block_bytes: budget of a dense block of very wide searches.
         tie_break: ``"random"`` (default) or ``"index"``.
         seed: seed of the tie-breaking generator.
 
