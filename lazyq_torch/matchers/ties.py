@@ -112,27 +112,18 @@ def search_with_ties(
 
     width = min(k + 1, ntotal)
     distances, indices = raw_search(queries, width)
-    n_rows = distances.shape[0]
     flagged, flags = _tie_flags(distances, min(k, width))
     if flagged == 0:  # continuous data on CPU: no ties, nothing else runs
         return kernels._padded(distances[:, :k].contiguous(), indices[:, :k].contiguous(), k)
-    if width > k:
-        if flags is None:
-            kth = distances[:, k - 1]
-            boundary = (distances[:, k] == kth) & torch.isfinite(kth)
-        else:
-            boundary = (flags & 2).bool()
-        first_distances, first_indices = distances, indices
-        distances, indices = distances[:, :k].clone(), indices[:, :k].clone()
-    else:
-        boundary = torch.zeros(n_rows, dtype=torch.bool, device=distances.device)
-
-    # Equal-distance runs inside rows that need no more candidates: reorder only those rows, so
-    # continuous data pays one comparison per entry.
-    if flags is None:
+    first_distances, first_indices = distances, indices
+    distances, indices = distances[:, :k].clone(), indices[:, :k].clone()
+    if flags is None:  # the tests of tie_flags in torch
         runs = ((distances[:, 1:] == distances[:, :-1]) & torch.isfinite(distances[:, 1:])).any(dim=1)
+        kth = distances[:, -1]
+        boundary = (first_distances[:, -1] == kth) & torch.isfinite(kth) if width > k else torch.zeros_like(runs)
     else:
-        runs = (flags & 1).bool()
+        runs, boundary = (flags & 1).bool(), (flags & 2).bool()
+    # Equal-distance runs inside rows that need no more candidates: reorder only those rows.
     rows = (runs & ~boundary).nonzero().squeeze(1)
     if rows.numel():
         distances[rows], indices[rows] = order_rows(distances[rows], indices[rows], tie_break, seeds, numbers(rows))
