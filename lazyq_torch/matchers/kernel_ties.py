@@ -1,8 +1,6 @@
-"""The matchers' tie rule in compiled code (docs/design.md §7.3): bindings of ``knn.c``'s tie
-selections, the same results as :func:`~lazyq_torch.matchers.ties.search_with_ties`.
-
-Every function here needs :func:`lazyq_torch.matchers.kernels.available`.
-"""
+"""The matchers' tie rule in compiled code (docs/design.md §7.3): bindings of ``knn.c``'s tie selections,
+the results of :func:`~lazyq_torch.matchers.ties.search_with_ties`; each needs
+:func:`lazyq_torch.matchers.kernels.available`."""
 
 from __future__ import annotations
 

@@ -1,6 +1,5 @@
 """Tie-breaking shared by every matcher backend: a backend's exact top-k (its ``raw_search``)
-made into the matcher contract, ties broken per query by the rule of docs/design.md §7.3.
-"""
+made into the matcher contract, ties broken per query by the rule of docs/design.md §7.3."""
 
 from __future__ import annotations
 
