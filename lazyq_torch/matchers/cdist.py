@@ -3,12 +3,10 @@ the compiled CPU kernel of :mod:`lazyq_torch.matchers.kernels` (``kernel=True``)
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch import native
 from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.base import Matcher, MatcherCapabilities, joined
 from lazyq_torch.matchers.inputs import check_device_argument
@@ -175,9 +173,8 @@ class CdistMatcher(Matcher):
         blocks, lanes = np.divmod(ids.numpy(), kernels.LANES)
         packed[torch.from_numpy(blocks), :, torch.from_numpy(lanes)] = keys.to("cpu")
         if self._columns is not None:  # the block columns of the blocks written, recomputed
-            lib, pointer, columns = kernels.library(), native.pointer(packed), native.pointer(self._columns)
             for block in np.unique(blocks).tolist():
-                lib.lq_sparse_columns(pointer, packed.shape[1], block, block + 1, columns)
+                kernels._call("lq_sparse_columns", packed, packed.shape[1], block, block + 1, self._columns)
         # A new tensor object over the same storage: the memo of kernels._dense_topk is keyed by identity.
         self._packed = packed.view(packed.shape)
 
