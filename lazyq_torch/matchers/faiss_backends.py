@@ -1,9 +1,8 @@
 """FAISS backends: exact ``IndexFlat`` (``METRIC_L1``, or ``METRIC_L2`` square-rooted) and
-approximate ``IndexIVFFlat`` with ``METRIC_L1``.
+approximate ``IndexIVFFlat`` with ``METRIC_L1`` (docs/design.md §7.1, §7.6).
 
-FAISS runs on CPU: keys and queries are copied to contiguous float32 numpy arrays, results come
-back to the queries' device. FAISS's ``METRIC_L1`` distances are true L1 sums (not squared);
-its ``FLT_MAX`` padding is turned into ``+inf``.
+FAISS runs on CPU on float32 numpy copies; results come back to the queries' device, FAISS's
+``FLT_MAX`` padding as ``+inf``.
 """
 
 from __future__ import annotations
@@ -16,9 +15,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lazyq_torch.matchers.base import INVERTED_LISTS_REASON, Matcher, MatcherCapabilities
-from lazyq_torch.matchers.state import check_centroids
+from lazyq_torch.matchers.base import Matcher, MatcherCapabilities
 from lazyq_torch.matchers.cdist import check_metric
+from lazyq_torch.matchers.ivf import InvertedFileMatcher
 
 
 def import_faiss() -> Any:
@@ -32,10 +31,7 @@ def import_faiss() -> Any:
 
 @contextlib.contextmanager
 def faiss_threads(n_threads: int | None) -> Iterator[None]:
-    """Run the block with ``n_threads`` OpenMP threads in FAISS, restoring the setting after.
-
-    None leaves the global setting alone; nothing is changed at import time (docs/design.md §8).
-    """
+    """Run the block with ``n_threads`` OpenMP threads in FAISS (None: the global setting, docs/design.md §8)."""
     if n_threads is None:
         yield
         return
@@ -80,14 +76,9 @@ class _FaissMatcher(Matcher):
 class FaissFlatMatcher(_FaissMatcher):
     """Exact k-NN by ``faiss.IndexFlat(D, faiss.METRIC_L1)``, the fastest exact backend on CPU.
 
-    With ``metric="l2"`` the index is ``IndexFlat(D, METRIC_L2)`` and every distance is FAISS's
-    per-pair squared L2 sum (``faiss.pairwise_extra_distances``, never the BLAS form, whose
-    rounding depends on the other keys), square-rooted: true L2 distances, bit-equal for
-    bit-equal keys.
-
-    :meth:`~lazyq_torch.matchers.Matcher.replace` writes the new keys into the index's own
-    storage (O(n D)); :meth:`~lazyq_torch.matchers.Matcher.remove` is FAISS's ``remove_ids``,
-    which compacts the storage as the matcher contract says (O(N D)).
+    With ``metric="l2"`` every distance is FAISS's per-pair squared L2 sum (never the BLAS form,
+    whose rounding depends on the other keys), square-rooted: bit-equal for bit-equal keys.
+    ``replace`` writes the index's own storage (O(n D)); ``remove`` is FAISS's ``remove_ids`` (O(N D)).
 
     Args:
         metric: ``"l1"`` (default) or ``"l2"``.
@@ -106,7 +97,6 @@ class FaissFlatMatcher(_FaissMatcher):
 
     @property
     def capabilities(self) -> MatcherCapabilities:
-        """Exact L1 (or L2) on CPU, never delegated: with this matcher FAISS does the searches."""
         return MatcherCapabilities(
             exact=True, metric=self.metric, engine="faiss", device="cpu", delegate=False, mutable=True
         )
@@ -128,15 +118,12 @@ class FaissFlatMatcher(_FaissMatcher):
             raise RuntimeError(f"FAISS removed {removed} of {ids.numel()} keys")
 
     def replace_keys(self, ids: Tensor, keys: Tensor) -> None:
-        # IndexFlat keeps nothing derived from its keys (no norms for METRIC_L1 / METRIC_L2 in
-        # the base IndexFlat): writing its storage is the whole update.
+        # IndexFlat keeps nothing derived from its keys: writing its storage is the whole update.
         self._stored_keys()[ids.numpy()] = _to_numpy(keys)
 
     WIDE_SEARCH = 64
-    """From this width on, a search takes FAISS's pairwise L1 distances (``faiss.pairwise_distances``,
-    the same float sums as its search, bit for bit) and selects with ``torch.topk``: FAISS's
-    heap costs ``log(width)`` per key, so its width-N searches (the re-searches of rows tied at
-    the k-th distance) cost more than all the distances."""
+    """From this width on a search selects from FAISS's pairwise L1 distances (the same sums as its
+    search) with ``torch.topk``: FAISS's heap costs ``log(width)`` per key."""
 
     def _add(self, keys: Tensor) -> None:
         if self._index is None:
@@ -151,16 +138,14 @@ class FaissFlatMatcher(_FaissMatcher):
         self._keys = None
 
     def _stored_keys(self) -> np.ndarray:
-        """(N, D) a numpy view of the index's own key storage."""
+        """(N, D) a numpy view of the index's key storage."""
         if self._keys is None:
             index = self._index
             self._keys = self._faiss.rev_swig_ptr(index.get_xb(), index.ntotal * index.d).reshape(index.ntotal, index.d)
         return self._keys
 
     def _distances(self, queries: Tensor) -> Tensor:
-        """FAISS's pairwise L1 distances (``faiss.pairwise_distances``: the same float sums as its
-        search, bit for bit); :meth:`search` then selects with the compiled tie rule, one pass
-        per row, instead of FAISS's heap and a wide re-search of the tied rows."""
+        """FAISS's pairwise distances (B, N), the same float sums as its search."""
         if self.metric == "l2":
             return self._l2_distances(queries)
         with faiss_threads(self.n_threads):
@@ -170,8 +155,7 @@ class FaissFlatMatcher(_FaissMatcher):
         return torch.from_numpy(distances)
 
     def _l2_distances(self, queries: Tensor) -> Tensor:
-        """True L2 distances (B, N): FAISS's per-pair squared sums (``pairwise_extra_distances``,
-        whose sum for a pair does not depend on the other keys), square-rooted in place."""
+        """True L2 distances (B, N): FAISS's per-pair squared sums, square-rooted in place."""
         faiss, stored = self._faiss, self._stored_keys()
         array = _to_numpy(queries)
         distances = np.empty((array.shape[0], stored.shape[0]), dtype=np.float32)
@@ -189,8 +173,7 @@ class FaissFlatMatcher(_FaissMatcher):
         return torch.from_numpy(np.sqrt(distances, out=distances))
 
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
-        """FAISS's search; from :attr:`WIDE_SEARCH` on, its pairwise distances and ``torch.topk``
-        (the raw search of the torch tie path, taken when the compiled kernels are off)."""
+        """FAISS's search; from :attr:`WIDE_SEARCH` on (and for L2), its pairwise distances and ``torch.topk``."""
         if k < self.WIDE_SEARCH and self.metric == "l1":  # L2: always the per-pair sums (see the class)
             return super()._search_raw(queries, k)
         block = max(1, (64 * 2**20) // (4 * self._index.ntotal))  # (rows, N) distances: <= 64 MiB
@@ -203,21 +186,10 @@ class FaissFlatMatcher(_FaissMatcher):
         return torch.cat(out_d), torch.cat(out_i)
 
 
-class FaissIVFMatcher(_FaissMatcher):
-    """Approximate k-NN by ``faiss.IndexIVFFlat(quantizer, D, nlist, faiss.METRIC_L1)``.
-
-    The paper's "clustering method to pre-select the situations": keys are clustered into
-    ``nlist`` lists by k-means, and a query scans only the ``nprobe`` lists nearest to it.
-    Returned distances are exact L1 distances of the keys scanned; ``nprobe >= nlist`` scans
-    everything and is exact.
-
-    Training is lazy. Keys are buffered until there are ``nlist * min_points_per_list`` of them
-    (then the index is trained on them and later adds go straight in) or until the first
-    search, whichever comes first. A first search on fewer keys trains with
-    ``nlist = max(1, ntotal // min_points_per_list)`` lists instead (k-means needs points per
-    centroid, 39 being FAISS's own minimum), and ``nprobe`` is capped at the lists there are;
-    see :attr:`effective_nlist` / :attr:`effective_nprobe`. The index is trained once:
-    keys added later are assigned to the existing lists; :meth:`reset` forgets the training.
+class FaissIVFMatcher(InvertedFileMatcher, _FaissMatcher):
+    """Approximate k-NN by ``faiss.IndexIVFFlat(quantizer, D, nlist, faiss.METRIC_L1)``: k-means
+    lists, trained lazily (docs/design.md §7.6); distances are the exact L1 distances of the keys
+    scanned, and ``nprobe >= nlist`` is exact.
 
     Args:
         nlist: number of inverted lists (k-means centroids).
@@ -227,6 +199,8 @@ class FaissIVFMatcher(_FaissMatcher):
         tie_break: ``"random"`` (default) or ``"index"``.
         seed: seed of the tie-breaking generator and of k-means.
     """
+
+    ENGINE = "faiss"
 
     def __init__(
         self,
@@ -239,45 +213,15 @@ class FaissIVFMatcher(_FaissMatcher):
         seed: int = 0,
     ) -> None:
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
-        for name, value in (("nlist", nlist), ("nprobe", nprobe), ("min_points_per_list", min_points_per_list)):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1, got {value!r}")
-        self.nlist = int(nlist)
-        self.nprobe = int(nprobe)
-        self.min_points_per_list = int(min_points_per_list)
+        self._set_sizes(False, nlist=(nlist, 1), nprobe=(nprobe, 1), min_points_per_list=(min_points_per_list, 1))
         self._pending: list[np.ndarray] = []
         self._quantizer: Any = None
 
-    @property
-    def effective_nlist(self) -> int | None:
-        """The number of lists the index was trained with; None before training."""
-        return None if self._index is None else int(self._index.nlist)
-
-    @property
-    def effective_nprobe(self) -> int | None:
-        """The number of lists a search scans; None before training."""
-        return None if self._index is None else int(self._index.nprobe)
-
-    def _describe(self) -> str:
-        return f"nlist={self.nlist}, nprobe={self.nprobe}, "
-
-    @property
-    def capabilities(self) -> MatcherCapabilities:
-        """Approximate L1 on CPU (FAISS does the searches)."""
-        return MatcherCapabilities(exact=False, metric="l1", engine="faiss", device="cpu", delegate=False)
-
-    IMMUTABLE_REASON = INVERTED_LISTS_REASON
-
-    def state_config(self) -> dict:
-        return {
-            **super().state_config(),
-            "nlist": self.nlist,
-            "nprobe": self.nprobe,
-            "min_points_per_list": self.min_points_per_list,
-        }
+    def _trained(self) -> tuple[int, int] | None:
+        return None if self._index is None else (int(self._index.nlist), int(self._index.nprobe))
 
     def stored_keys(self) -> Tensor:
-        """The keys in id order: the pending keys before training, else read from the inverted lists."""
+        """The pending keys before training, else the keys read from the inverted lists, in id order."""
         if self._index is None:
             return torch.from_numpy(np.concatenate(self._pending))
         faiss, index = self._faiss, self._index
@@ -292,14 +236,11 @@ class FaissIVFMatcher(_FaissMatcher):
         return torch.from_numpy(keys)
 
     def extra_state(self) -> dict[str, Tensor]:
-        """The centroids (effective nlist, D) once trained: a reloaded index has the same lists."""
+        """The centroids (effective nlist, D) once trained."""
         if self._index is None:
             return {}
         centroids = self._faiss.rev_swig_ptr(self._quantizer.get_xb(), self._quantizer.ntotal * self._quantizer.d)
         return {"centroids": torch.from_numpy(centroids.reshape(self._quantizer.ntotal, self._quantizer.d).copy())}
-
-    def check_extra_state(self, extra: dict[str, Tensor], keys: Tensor) -> None:
-        check_centroids(self, extra, keys)
 
     def load_keys(self, keys: Tensor, extra: dict[str, Tensor]) -> None:
         array = np.ascontiguousarray(keys.numpy())

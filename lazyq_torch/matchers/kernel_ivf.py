@@ -1,34 +1,10 @@
-"""Approximate L1 k-NN: an inverted file scanned by a compiled L1 kernel.
+"""Approximate L1 k-NN: an inverted file scanned by a compiled L1 kernel (docs/design.md §7.6).
 
-:class:`KernelIVFMatcher` is the paper's "clustering method to pre-select the situations" with
-the exact L1 arithmetic of :mod:`lazyq_torch.matchers.kernels`: the keys are split into
-``nlist`` lists by their nearest centroid (L1), a query scans the ``nprobe`` lists whose
-centroids are nearest to it (L1), and the distances to the keys scanned are exact, summed in
-the kernels' fixed order (bit-equal to :func:`~lazyq_torch.matchers.kernels.reference_l1_distances`,
-so to ``CdistMatcher(kernel=True)``).
-
-Why not FAISS ``IndexIVFFlat(METRIC_L1)``: its L1 k-means is slow on large memories and its
-list scans are per-vector L1 calls (``benchmarks/bench_sweeps.py``, ``benchmarks/README.md``).
-Here the centroids are sampled keys (optionally L2 k-means centroids of a sample), the lists
-are stored in blocks of 16 keys, list after list, and one compiled call per batch does the
-rest for every query: its distances to the centroids, its ``nprobe`` nearest lists, and the
-scan of their blocks (8 blocks summed side by side, wherever they lie) with a running top-width.
-Sparse keys (most components zero, as the sensor situations) are stored without their zeros
-and expanded back in registers: the scan reads memory more than it computes, and reads ~4x
-less. Probing per query matters: scanning, for a group of queries sharing a list, the lists
-nearest to that list's centroid (so that one kernel call serves the group) drops recall@10 on
-the Fig. 4 memory from 0.95 to 0.75 (nlist 1024, nprobe 16, k-means centroids).
-
-The compiled function is specific to this index (``matchers/csrc/ivf.c``, on the vector ops and
-heaps of ``lazyq_torch/csrc/lazyq_simd.h``) and is built by :mod:`lazyq_torch.native` like every
-library, with the same compiler, flags and cache directories; it is not used with
-``LAZYQ_KERNELS=0`` or after ``native.set_enabled(False)``. Otherwise a torch path gives the same
-results bit for bit (slowly: it computes every distance).
+The list scan is ``matchers/csrc/ivf.c``, built by :mod:`lazyq_torch.native` like every library;
+where the kernels are off or it does not build, a torch path gives the same results bit for bit.
 """
 
 from __future__ import annotations
-
-import numbers
 
 import numpy as np
 import torch
@@ -36,18 +12,16 @@ from torch import Tensor
 
 from lazyq_torch import native
 from lazyq_torch.matchers import kernels
-from lazyq_torch.matchers.base import INVERTED_LISTS_REASON, Matcher, MatcherCapabilities, joined
-from lazyq_torch.matchers.state import check_centroids
+from lazyq_torch.matchers.base import joined
+from lazyq_torch.matchers.ivf import InvertedFileMatcher
 from lazyq_torch.matchers.ties import DEFAULT_MAX_BLOCK_BYTES
 
 
 SPARSE_MIN_ZERO_FRACTION = 0.5
-"""Keys with at least this fraction of zero components are stored sparse (only the other
-components, expanded back during the scan): a scan reads memory more than it computes."""
+"""Keys with at least this fraction of zero components are stored sparse (only the other components)."""
 
 _SMALL_WORK = 1 << 22
-"""Below this many query-key-component triples a search runs on one thread (as in
-:mod:`~lazyq_torch.matchers.kernels`)."""
+"""Below this many query-key-component triples a search runs on one thread."""
 
 
 _SIGNATURES = {
@@ -63,8 +37,7 @@ _LIBRARY = native.Library(
     fallback="the KernelIVFMatcher scan does not build, using torch",
 )
 
-# The compiled list scan (``matchers/csrc/ivf.c``, built on first use; None / False where the kernels
-# are disabled or it does not build: the torch path then gives the same results) and its SIMD path.
+# The compiled list scan (None / False where the kernels are off or it does not build) and its SIMD path.
 library = _LIBRARY.get
 available = _LIBRARY.available
 simd_path = _LIBRARY.simd_path
@@ -81,45 +54,14 @@ def _first_distinct(rows: Tensor) -> Tensor:
     return first.sort().values
 
 
-class KernelIVFMatcher(Matcher):
-    """Approximate L1 k-NN by an inverted file scanned by a compiled L1 kernel (CPU).
+class KernelIVFMatcher(InvertedFileMatcher):
+    """Approximate L1 k-NN by an inverted file scanned by a compiled L1 kernel (CPU, docs/design.md §7.6).
 
-    Training is lazy, as in :class:`~lazyq_torch.matchers.FaissIVFMatcher`: keys are buffered
-    until there are ``nlist * min_points_per_list`` of them or until the first search, whichever
-    comes first; with fewer keys then, ``nlist = max(1, ntotal // min_points_per_list)`` lists
-    are trained (fewer still if the keys have fewer distinct rows), and ``nprobe`` is capped at
-    the lists there are (:attr:`effective_nlist`, :attr:`effective_nprobe`).
-
-    Training draws a sample of ``nlist * train_points_per_list`` keys (from a generator seeded
-    with a mix of ``seed``, so that it is no evaluation sample drawn with ``seed`` itself); the
-    centroids are its first ``nlist`` distinct rows (``kmeans_iters = 0``, the default), or the
-    L2 k-means centroids of the sample (``faiss.Kmeans``, ``kmeans_iters`` iterations). Every
-    key then goes to the list whose centroid is nearest *in L1* (ties to the lower list). On the
-    Fig. 4 memory, k-means lists give a higher recall per probed list but are less even (more
-    keys scanned per list) and take several times longer to train; sampled keys win at equal
-    time. The index is trained once: keys added later
-    go to their nearest list (the packed lists are rebuilt at the next search, O(N));
-    :meth:`reset` forgets the training.
-
-    A search assigns each query to its ``nprobe`` nearest lists in L1 (ties to the lower list,
-    so the same row always probes the same lists) and returns the exact top-k of the keys in
-    them, rows ascending by (distance, index). Each row is a deterministic function of the query
-    row alone, whatever the batch or the width, as the tie-breaking of
-    :mod:`~lazyq_torch.matchers.ties` requires; ``nprobe >= nlist`` scans every key and gives
-    exactly the raw results of ``CdistMatcher(kernel=True)`` (distances bit for bit). Fewer than
-    k keys in the probed lists pad with ``+inf`` / ``-1``.
-
-    Keys are stored and searched on CPU whatever their device; results come back on the
-    queries' device (CPU for numpy). Memory: the keys as added, plus the packed lists (about a
-    third of that for sparse keys).
-
-    The defaults (nlist 2048, nprobe 48) are those of the approximate Fig. 4 coherence at
-    200,000 entries (``benchmarks/bench_sweeps.py``: recall and time in ``benchmarks/README.md``).
-
-    Without the compiled kernels (no C compiler, ``LAZYQ_KERNELS=0``) the assignment and the
-    scan run in torch with the same summation order (:func:`~lazyq_torch.matchers.kernels.reference_l1_distances`):
-    same results bit for bit, at the cost of computing every distance (blocks of at most
-    ``max_block_bytes``).
+    A search returns the exact top-k of the keys in each query's ``nprobe`` nearest lists (L1),
+    rows ascending by (distance, index), each row a function of its query row alone; fewer keys
+    pad with ``+inf`` / ``-1``. ``nprobe >= nlist`` gives exactly the raw results of
+    ``CdistMatcher(kernel=True)``. Keys are stored and searched on CPU; results come back on the
+    queries' device. The defaults are those of the approximate Fig. 4 coherence at 200,000 entries.
 
     Args:
         nlist: number of inverted lists.
@@ -142,6 +84,9 @@ class KernelIVFMatcher(Matcher):
         ([[0.5, 1.5]], [[0, 1]])
     """
 
+    ENGINE = "kernel"
+    CONFIG = (*InvertedFileMatcher.CONFIG, "train_points_per_list", "kmeans_iters")
+
     def __init__(
         self,
         nlist: int = 2048,
@@ -156,28 +101,19 @@ class KernelIVFMatcher(Matcher):
         seed: int = 0,
     ) -> None:
         super().__init__(tie_break=tie_break, seed=seed)
-        for name, value, low in (
-            ("nlist", nlist, 1),
-            ("nprobe", nprobe, 1),
-            ("min_points_per_list", min_points_per_list, 1),
-            ("train_points_per_list", train_points_per_list, 1),
-            ("max_block_bytes", max_block_bytes, 1),
-            ("kmeans_iters", kmeans_iters, 0),
-        ):
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        self._set_sizes(
+            True,
+            nlist=(nlist, 1),
+            nprobe=(nprobe, 1),
+            min_points_per_list=(min_points_per_list, 1),
+            train_points_per_list=(train_points_per_list, 1),
+            max_block_bytes=(max_block_bytes, 1),
+            kmeans_iters=(kmeans_iters, 0),
+        )
         if n_threads is not None and n_threads < 1:
             raise ValueError(f"n_threads must be None or >= 1, got {n_threads!r}")
-        self.nlist = int(nlist)
-        self.nprobe = int(nprobe)
-        self.min_points_per_list = int(min_points_per_list)
-        self.train_points_per_list = int(train_points_per_list)
-        self.kmeans_iters = int(kmeans_iters)
-        self.max_block_bytes = int(max_block_bytes)
         self.n_threads = n_threads
         self._reset()
-
-    # ----------------------------------------------------------------- state
 
     def _reset(self) -> None:
         self._chunks: list[Tensor] = []  # keys as added, CPU float32
@@ -187,32 +123,11 @@ class KernelIVFMatcher(Matcher):
         self._packed_centroids: Tensor | None = None
         self._layout: dict[str, Tensor] | None = None  # see _packed_layout
 
-    @property
-    def capabilities(self) -> MatcherCapabilities:
-        """Approximate L1 on CPU (its lists are what is searched: never delegated)."""
-        return MatcherCapabilities(exact=False, metric="l1", engine="kernel", device="cpu", delegate=False)
-
-    IMMUTABLE_REASON = INVERTED_LISTS_REASON
-
-    def state_config(self) -> dict:
-        return {
-            **super().state_config(),
-            "nlist": self.nlist,
-            "nprobe": self.nprobe,
-            "min_points_per_list": self.min_points_per_list,
-            "train_points_per_list": self.train_points_per_list,
-            "kmeans_iters": self.kmeans_iters,
-        }
-
     def stored_keys(self) -> Tensor:
         return self.keys
 
     def extra_state(self) -> dict[str, Tensor]:
-        """The centroids once trained (each key's list is its nearest centroid: recomputed on load)."""
         return {} if self._centroids is None else {"centroids": self._centroids}
-
-    def check_extra_state(self, extra: dict[str, Tensor], keys: Tensor) -> None:
-        check_centroids(self, extra, keys)
 
     def load_keys(self, keys: Tensor, extra: dict[str, Tensor]) -> None:
         if keys.shape[0]:
@@ -222,15 +137,10 @@ class KernelIVFMatcher(Matcher):
             self._centroids = centroids.contiguous()
             self._packed_centroids = kernels.pack(self._centroids)
 
-    @property
-    def effective_nlist(self) -> int | None:
-        """The number of lists the index was trained with; None before training."""
-        return None if self._centroids is None else int(self._centroids.shape[0])
-
-    @property
-    def effective_nprobe(self) -> int | None:
-        """The number of lists a search scans; None before training."""
-        return None if self._centroids is None else min(self.nprobe, int(self._centroids.shape[0]))
+    def _trained(self) -> tuple[int, int] | None:
+        if self._centroids is None:
+            return None
+        return int(self._centroids.shape[0]), min(self.nprobe, int(self._centroids.shape[0]))
 
     @property
     def keys(self) -> Tensor | None:
@@ -253,16 +163,11 @@ class KernelIVFMatcher(Matcher):
             self._layout = None
         return joined(self._list_chunks)
 
-    def _describe(self) -> str:
-        return f"nlist={self.nlist}, nprobe={self.nprobe}, "
-
     def _add(self, keys: Tensor) -> None:
         self._chunks.append(keys.detach().to("cpu", torch.float32).contiguous())
         self._layout = None
         if self._centroids is None and self._ntotal + keys.shape[0] >= self.nlist * self.min_points_per_list:
             self._train(self._ntotal + keys.shape[0])
-
-    # ----------------------------------------------------------------- training
 
     def _train(self, n_keys: int) -> None:
         keys = self.keys
@@ -364,8 +269,6 @@ class KernelIVFMatcher(Matcher):
         """Whether the packed lists store only the components that are not zero; None before a search."""
         return None if self._layout is None else "masks" in self._layout
 
-    # ----------------------------------------------------------------- search
-
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
         if self._centroids is None:
             self._train(self._ntotal)
@@ -375,45 +278,28 @@ class KernelIVFMatcher(Matcher):
             return self._torch_search(queries, self._nearest_lists(queries, self.effective_nprobe), k)
         layout = self._packed_layout()
         n_queries, dim = queries.shape
-        # No tensor op but these two here: small ones stall with 2 torch threads on a busy machine
-        # (docs/design.md §8). The compiled call picks each query's lists and scans them.
+        # No tensor op but these two: small ones stall with 2 torch threads on a busy machine (docs/design.md §8).
         distances = torch.empty((n_queries, k), dtype=torch.float32)
         indices = torch.empty((n_queries, k), dtype=torch.int64)
         if n_queries == 0:
             return distances, indices
         nlist, nprobe = self._centroids.shape[0], self.effective_nprobe
-        sparse = "masks" in layout
-        keys = (
-            [
-                1,
-                None,
-                native.pointer(layout["masks"]),
-                native.pointer(layout["values"]),
-                native.pointer(layout["value_starts"]),
-            ]
-            if sparse
-            else [0, native.pointer(layout["packed"]), None, None, None]
-        )
+        if "masks" in layout:
+            keys = [1, None, *(native.pointer(layout[name]) for name in ("masks", "values", "value_starts"))]
+        else:
+            keys = [0, native.pointer(layout["packed"]), None, None, None]
         lists = [native.pointer(layout[name]) for name in ("list_blocks", "sizes", "ids")]
-        centroids = native.pointer(self._packed_centroids)
+        shared = [dim, native.pointer(self._packed_centroids), nlist, nprobe, *keys, *lists, k]
 
         def task(start: int, stop: int) -> None:
-            native.check(
-                lib.lq_ivf_search(
-                    native.pointer(queries[start:]),
-                    stop - start,
-                    dim,
-                    centroids,
-                    nlist,
-                    nprobe,
-                    *keys,
-                    *lists,
-                    k,
-                    native.pointer(distances[start:]),
-                    native.pointer(indices[start:]),
-                ),
-                "lq_ivf_search",
+            status = lib.lq_ivf_search(
+                native.pointer(queries[start:]),
+                stop - start,
+                *shared,
+                native.pointer(distances[start:]),
+                native.pointer(indices[start:]),
             )
+            native.check(status, "lq_ivf_search")
 
         work = n_queries * dim * (nlist + self._ntotal * nprobe // nlist)
         threads = native.n_threads() if self.n_threads is None else self.n_threads
