@@ -61,16 +61,13 @@ class _FaissMatcher(Matcher):
 
     def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
         with faiss_threads(self.n_threads):
-            distances, indices = self._index_for_search().search(_to_numpy(queries), k)
+            distances, indices = self._index.search(_to_numpy(queries), k)
         distances, indices = torch.from_numpy(distances), torch.from_numpy(indices)
         distances[indices < 0] = float("inf")
         return distances, indices
 
     def _reset(self) -> None:
         self._index = None
-
-    def _index_for_search(self) -> Any:
-        return self._index
 
 
 class FaissFlatMatcher(_FaissMatcher):
@@ -145,19 +142,11 @@ class FaissFlatMatcher(_FaissMatcher):
         return self._keys
 
     def _distances(self, queries: Tensor) -> Tensor:
-        """FAISS's pairwise distances (B, N), the same float sums as its search."""
-        if self.metric == "l2":
-            return self._l2_distances(queries)
-        with faiss_threads(self.n_threads):
-            distances = self._faiss.pairwise_distances(
-                _to_numpy(queries), self._stored_keys(), metric=self._faiss.METRIC_L1
-            )
-        return torch.from_numpy(distances)
-
-    def _l2_distances(self, queries: Tensor) -> Tensor:
-        """True L2 distances (B, N): FAISS's per-pair squared sums, square-rooted in place."""
-        faiss, stored = self._faiss, self._stored_keys()
-        array = _to_numpy(queries)
+        """(B, N): FAISS's pairwise L1 distances (the sums of its search), or its per-pair squared L2 sums square-rooted."""
+        faiss, array, stored = self._faiss, _to_numpy(queries), self._stored_keys()
+        if self.metric == "l1":
+            with faiss_threads(self.n_threads):
+                return torch.from_numpy(faiss.pairwise_distances(array, stored, metric=faiss.METRIC_L1))
         distances = np.empty((array.shape[0], stored.shape[0]), dtype=np.float32)
         with faiss_threads(self.n_threads):
             faiss.pairwise_extra_distances(
@@ -177,13 +166,11 @@ class FaissFlatMatcher(_FaissMatcher):
         if k < self.WIDE_SEARCH and self.metric == "l1":  # L2: always the per-pair sums (see the class)
             return super()._search_raw(queries, k)
         block = max(1, (64 * 2**20) // (4 * self._index.ntotal))  # (rows, N) distances: <= 64 MiB
-        out_d, out_i = [], []
-        for start in range(0, queries.shape[0], block):
-            distances = self._distances(queries[start : start + block])
-            values, indices = torch.topk(distances, k, dim=1, largest=False, sorted=True)
-            out_d.append(values)
-            out_i.append(indices)
-        return torch.cat(out_d), torch.cat(out_i)
+        parts = [
+            torch.topk(self._distances(queries[start : start + block]), k, dim=1, largest=False, sorted=True)
+            for start in range(0, queries.shape[0], block)
+        ]
+        return torch.cat([part.values for part in parts]), torch.cat([part.indices for part in parts])
 
 
 class FaissIVFMatcher(InvertedFileMatcher, _FaissMatcher):
@@ -272,10 +259,10 @@ class FaissIVFMatcher(InvertedFileMatcher, _FaissMatcher):
         self._pending = []
         self._quantizer = None
 
-    def _index_for_search(self) -> Any:
+    def _search_raw(self, queries: Tensor, k: int) -> tuple[Tensor, Tensor]:
         if self._index is None:
             self._train()
-        return self._index
+        return super()._search_raw(queries, k)
 
     def _train(self) -> None:
         faiss = self._faiss

@@ -22,12 +22,10 @@ class InvertedFileMatcher(Matcher):
     IMMUTABLE_REASON = INVERTED_LISTS_REASON
 
     def _set_sizes(self, integer: bool, **sizes: tuple[Any, int]) -> None:
-        """Set each ``name=(value, low)`` as an int, ``ValueError`` naming it when below ``low`` (or,
-        with ``integer``, not an integer)."""
+        """Set each ``name=(value, low)`` as an int; ``ValueError`` below ``low`` (or not an integer, with ``integer``)."""
         for name, (value, low) in sizes.items():
-            if integer and (isinstance(value, bool) or not isinstance(value, numbers.Integral)) or value < low:
+            if (integer and (isinstance(value, bool) or not isinstance(value, numbers.Integral))) or value < low:
                 raise ValueError(f"{name} must be {'an integer ' if integer else ''}>= {low}, got {value!r}")
-        for name, (value, _) in sizes.items():
             setattr(self, name, int(value))
 
     def _trained(self) -> tuple[int, int] | None:

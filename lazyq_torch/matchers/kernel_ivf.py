@@ -24,9 +24,7 @@ _SMALL_WORK = 1 << 22
 """Below this many query-key-component triples a search runs on one thread."""
 
 
-_SIGNATURES = {
-    "lq_ivf_search": "p i i p i i i p p p p p p p i p p",
-}
+_SIGNATURES = {"lq_ivf_search": "p i i p i i i p p p p p p p i p p"}
 """The list scan of ``ivf.c`` and its argument codes (:func:`lazyq_torch.native.declare`)."""
 
 
@@ -68,11 +66,9 @@ class KernelIVFMatcher(InvertedFileMatcher):
         nprobe: number of lists scanned per query.
         min_points_per_list: keys per list required to train with the full ``nlist``.
         train_points_per_list: training sample size per list (the sample is at most every key).
-        kmeans_iters: L2 k-means iterations on the sample (needs FAISS); 0 takes sampled keys
-            as centroids.
+        kmeans_iters: L2 k-means iterations on the sample (needs FAISS); 0 takes sampled keys as centroids.
         max_block_bytes: memory budget of one block of the torch path and of the tie re-searches.
-        n_threads: threads of large searches (and of k-means); None = ``torch.get_num_threads()``
-            for the searches and FAISS's global setting for k-means.
+        n_threads: threads of large searches and of k-means; None: ``torch.get_num_threads()`` / FAISS's setting.
         tie_break: ``"random"`` (default) or ``"index"``.
         seed: seed of the tie-breaking generator, of the training sample and of k-means.
 
