@@ -226,8 +226,7 @@ class FaissIVFMatcher(InvertedFileMatcher, _FaissMatcher):
         """The centroids (effective nlist, D) once trained."""
         if self._index is None:
             return {}
-        centroids = self._faiss.rev_swig_ptr(self._quantizer.get_xb(), self._quantizer.ntotal * self._quantizer.d)
-        return {"centroids": torch.from_numpy(centroids.reshape(self._quantizer.ntotal, self._quantizer.d).copy())}
+        return {"centroids": torch.from_numpy(self._quantizer.reconstruct_n(0, self._quantizer.ntotal))}
 
     def load_keys(self, keys: Tensor, extra: dict[str, Tensor]) -> None:
         array = np.ascontiguousarray(keys.numpy())

@@ -169,8 +169,7 @@ class KernelIVFMatcher(InvertedFileMatcher):
         keys = self.keys
         dim = keys.shape[1]
         nlist = min(self.nlist, max(1, n_keys // self.min_points_per_list))
-        # Not seed itself: a sample drawn like an evaluation sample (torch.randperm(N) seeded with
-        # the same seed) would make its queries the centroids, and their recall perfect.
+        # Not seed itself: a sample drawn like an evaluation sample would make its queries the centroids.
         generator = torch.Generator().manual_seed((self.seed * 0x9E3779B1 + 0x4B495646) % 2**63)
         n_sample = min(n_keys, nlist * self.train_points_per_list)
         # + 0.0 turns -0.0 into +0.0 (same L1 distances), so rows equal by value are equal by bits.
