@@ -1,51 +1,8 @@
-"""A situation embedding learned from the lazy memory alone (beyond the paper, docs/beyond.md).
-
-The paper compares situations by L1 over the raw sensor rings. Here a small map
-``phi: (..., D) -> (..., d)`` is fitted to the memory's own tensors (situations, actions, next
-situations, team rewards and counts: what the paper's learner sees; never the simulator), and
-the matchers then search ``phi(s)`` and the keys ``[phi(s), w a]`` instead of the raw situations.
-It is a situation transform of the one rule (:mod:`lazyq_torch.lazy.rule`): memory and queries
-go through the same ``phi`` before any matching, so every matcher and backend works on it
-unchanged (the embedding is a float32 tensor of dimension d).
+"""A situation embedding learned from the lazy memory alone (docs/design.md §4.5; the study: docs/beyond.md).
 
 :class:`LearnedEmbedding` is the configuration (``conf/policy/lazy_learned*.yaml``); its
-:meth:`~LearnedEmbedding.fit` trains on a memory and returns a :class:`FittedEmbedding`.
-
-Models (``embedding``):
-
-* ``"linear"``: ``phi(s) = s W`` (D x d); with d = D it starts at the identity (the raw metric),
-  else at a seeded random projection;
-* ``"mlp"``: one hidden layer, ``phi(s) = tanh(s W1 + b1) W2``;
-* ``"ring"``: a learned circular convolution of each sensor ring (S weights per ring, the same at
-  every bearing, d = D), started at the identity: the ring blur of ``ring_smoothing`` with a
-  kernel fitted to the memory instead of a Gaussian (``n_sectors`` from the memory's metadata,
-  else 16).
-
-Objectives (``objective``), all computed from memory tensors:
-
-* ``"count"``: nearness predicts the team count after the step. Metric learning for kernel
-  regression (Weinberger and Tesauro 2007) with the L1 distance the matchers use: each entry's
-  count is predicted by the softmax over ``-|phi(s_i) - phi(s_j)|_1 / (bandwidth * mean)`` of
-  the other entries' counts (leave one out), and the squared error is minimised.
-* ``"utility"``: the same over the key space the similar sets search,
-  ``|phi(s_i) - phi(s_j)|_1 + w |a_i - a_j|_1``, predicting the sign utility (the team reward
-  that followed a_j): nearness of keys predicts the next-step reward.
-* ``"transition"``: phi is the bottleneck of a forward model ``(phi(s_j), a_j) -> (s'_j, count_j)``
-  (an MLP decoder, squared error): the part of a situation that predicts what an action leads to.
-* ``"inverse"``: an inverse model ``(phi(s_j), phi(s'_j)) -> a_j`` (an MLP decoder, squared
-  error; Pathak et al. 2017): the part of a situation that the robot's own action changes.
-* ``"bisimulation"``: ``|phi(s_i) - phi(s_j)|_1`` is fitted to
-  ``|c_i - c_j| + discount |phi(s'_i) - phi(s'_j)|_1`` (target held fixed per step) over random
-  pairs: an L1 bisimulation-style metric (Zhang et al. 2021, "Deep bisimulation for control")
-  on the count.
-
-Input components that never vary in the memory (e.g. the robots ring of a single-robot memory)
-are masked out: the memory says nothing about them, so they must not move the embedding of a
-test situation. After training the embedding is rescaled so that the mean L1 distance between
-memory situations equals the raw one (``scale="input"``; the action weight keeps its meaning) or
-kept as trained (``scale="learned"``), and rounded to multiples of :data:`QUANTUM` (exact L1 sums:
-every backend finds the same distances). Training is full-batch or seeded minibatch Adam on the
-memory's device, seeded by ``seed``: the same memory gives the same embedding.
+:meth:`~LearnedEmbedding.fit` trains ``phi: (..., D) -> (..., d)`` on a memory's tensors and returns a
+:class:`FittedEmbedding`; :func:`embed_memory` applies it to a memory.
 """
 
 from __future__ import annotations
@@ -66,15 +23,11 @@ OBJECTIVES = ("count", "utility", "transition", "inverse", "bisimulation")
 SCALES = ("input", "learned")
 
 QUANTUM = 2.0**-12
-"""The embedding's output grid: components are multiples of 2^-12, so every L1 sum of an
-embedding below 4096 is exact in float32 and the torch and compiled backends, which add in
-different orders, find the same distances (bit-for-bit equal decisions)."""
+"""The embedding's output grid: its L1 sums below 4096 are exact in float32 (docs/design.md §4.5)."""
 
 _FITTED: "OrderedDict[tuple, FittedEmbedding]" = OrderedDict()
 _FITTED_MAX = 16
-"""Embeddings already trained in this process, by (spec, action weight, memory digest): training
-is deterministic, so a second policy over the same memory (every team size of a Fig. 11 sweep)
-gets the same embedding without training again."""
+"""The last embeddings trained in this process, by (spec, action weight, device, memory digest)."""
 
 
 def memory_digest(memory: LazyMemory) -> str:
@@ -91,24 +44,18 @@ def memory_digest(memory: LazyMemory) -> str:
 
 
 def _integer(name: str, value, low: int) -> int:
+    """``value`` if an int >= low; stricter than ``lazy.rule._integer``, which accepts 3.0."""
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     return int(value)
 
 
-def _number(
-    name: str, value, low: float, high: float | None = None, low_open: bool = False, high_open: bool = False
-) -> float:
+def _number(name: str, value, low: float, high: float | None = None, low_open: bool = False) -> float:
+    """``value`` if a number in [low, high) (``(low`` when ``low_open``; no high: up to inf included)."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value == value
-    if ok:
-        ok = (value > low if low_open else value >= low) and (
-            high is None or (value < high if high_open else value <= high)
-        )
-    if not ok:
-        left, right = "(" if low_open else "[", ")" if high_open or high is None else "]"
-        raise ValueError(
-            f"{name} must be a number in {left}{low:g}, {'inf' if high is None else f'{high:g}'}{right}, got {value!r}"
-        )
+    if not (ok and (value > low if low_open else value >= low) and (high is None or value < high)):
+        high_text = "inf" if high is None else f"{high:g}"
+        raise ValueError(f"{name} must be a number in {'(' if low_open else '['}{low:g}, {high_text}), got {value!r}")
     return float(value)
 
 
@@ -175,36 +122,35 @@ def _forward(embedding: str, weights: dict[str, Tensor], inputs: Tensor) -> Tens
     return torch.tanh(inputs @ weights["hidden"] + weights["hidden_bias"]) @ weights["out"]
 
 
-def _pairwise_l1(a: Tensor, b: Tensor) -> Tensor:
-    """(n, m) L1 distances of rows, differentiable (torch.cdist with p = 1 has a backward)."""
-    return torch.cdist(a, b, p=1.0)
+def _trainable(rows: int, cols: int, generator: torch.Generator, device) -> Tensor:
+    """A seeded random (rows, cols) weight of variance 1 / rows on ``device``, to be trained."""
+    return (torch.randn(rows, cols, generator=generator) / rows**0.5).to(device).requires_grad_()
 
 
-def _mean_pairwise_l1(x: Tensor, generator: torch.Generator, n_pairs: int = 4096) -> Tensor:
-    n = x.shape[0]
-    i = torch.randint(0, n, (n_pairs,), generator=generator).to(x.device)
-    j = torch.randint(0, n, (n_pairs,), generator=generator).to(x.device)
+def _mean_pairwise_l1(x: Tensor, seed: int, n_pairs: int = 4096) -> Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    i = torch.randint(0, x.shape[0], (n_pairs,), generator=generator).to(x.device)
+    j = torch.randint(0, x.shape[0], (n_pairs,), generator=generator).to(x.device)
     return (x[i] - x[j]).abs().sum(-1).mean()
 
 
 @dataclasses.dataclass(frozen=True)
 class LearnedEmbedding:
-    """How to learn a situation embedding from a memory (a situation transform of the lazy rule).
+    """How to learn a situation embedding from a memory (docs/design.md §4.5).
 
     Args:
-        embedding: ``"linear"`` or ``"mlp"``.
-        objective: ``"count"``, ``"utility"``, ``"transition"`` or ``"bisimulation"`` (module docstring).
+        embedding: one of :data:`EMBEDDINGS` (``"linear"``, ``"mlp"``, ``"ring"``).
+        objective: one of :data:`OBJECTIVES` (``"count"``, ``"utility"``, ``"transition"``, ``"inverse"``,
+            ``"bisimulation"``).
         embedding_dim: d >= 1; None: d = D (the linear map then starts at the identity).
-        hidden_dim: width of the mlp's hidden layer (and of the transition decoder).
+        hidden_dim: width of the mlp's hidden layer (and of the transition / inverse decoder).
         train_steps: Adam steps (>= 1).
         learning_rate: Adam's step size (> 0).
         weight_decay: L2 penalty on the weights (>= 0).
-        batch_size: entries per step (the queries of the kernel objectives); the whole memory
-            when it is smaller.
+        batch_size: entries per step; the whole memory when it is smaller.
         max_train_entries: a larger memory is subsampled (seeded) to this many entries for training.
         discount: of the bisimulation objective, in [0, 1).
-        bandwidth: of the kernel objectives (> 0): the softmax weights ``exp(-dist / (bandwidth *
-            mean dist))``, so they depend on the metric's shape, not its scale.
+        bandwidth: of the kernel objectives (> 0), in units of the mean distance.
         scale: ``"input"`` (mean L1 distance of the memory's situations kept) or ``"learned"``.
         seed: seed of the initial weights and of the minibatches.
 
@@ -228,27 +174,22 @@ class LearnedEmbedding:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.embedding not in EMBEDDINGS:
-            raise ValueError(f"embedding must be one of {EMBEDDINGS}, got {self.embedding!r}")
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
-        if self.scale not in SCALES:
-            raise ValueError(f"scale must be one of {SCALES}, got {self.scale!r}")
+        for name, options in (("embedding", EMBEDDINGS), ("objective", OBJECTIVES), ("scale", SCALES)):
+            if getattr(self, name) not in options:
+                raise ValueError(f"{name} must be one of {options}, got {getattr(self, name)!r}")
         if self.embedding_dim is not None:
             _integer("embedding_dim", self.embedding_dim, 1)
-        _integer("hidden_dim", self.hidden_dim, 1)
-        _integer("train_steps", self.train_steps, 1)
-        _integer("batch_size", self.batch_size, 1)
+        for name in ("hidden_dim", "train_steps", "batch_size"):
+            _integer(name, getattr(self, name), 1)
         _integer("max_train_entries", self.max_train_entries, 2)
         _integer("seed", self.seed, 0)
         _number("learning_rate", self.learning_rate, 0.0, low_open=True)
         _number("weight_decay", self.weight_decay, 0.0)
-        _number("discount", self.discount, 0.0, 1.0, high_open=True)
+        _number("discount", self.discount, 0.0, 1.0)
         _number("bandwidth", self.bandwidth, 0.0, low_open=True)
 
-    # ------------------------------------------------------------------ training
     def fit(self, memory: LazyMemory, action_weight: float = 1.0) -> FittedEmbedding:
-        """Train the embedding on ``memory`` (its tensors only) and return it.
+        """Train the embedding on ``memory`` (its tensors only), or return the one already trained on it.
 
         Args:
             memory: N >= 2 entries of dimension D (counts needed by ``count``, ``transition``
@@ -263,124 +204,101 @@ class LearnedEmbedding:
         if self.objective not in ("utility", "inverse") and memory.counts is None:
             raise ValueError(f"objective={self.objective!r} needs a memory with counts")
         key = (self, float(action_weight), str(memory.device), memory_digest(memory))
-        fitted = _FITTED.get(key)
-        if fitted is None:
-            fitted = self._fit(memory, float(action_weight))
-            _FITTED[key] = fitted
+        if key not in _FITTED:
+            _FITTED[key] = self._fit(memory, float(action_weight))
             while len(_FITTED) > _FITTED_MAX:
                 _FITTED.popitem(last=False)
-        return fitted
+        return _FITTED[key]
 
     def _fit(self, memory: LazyMemory, action_weight: float) -> FittedEmbedding:
-        # One torch thread on CPU: the same weights whatever the caller's setting (torch's CPU
-        # reductions split by thread count), those of the app's runs (n_threads: 1), and no stall
-        # of these small ops when another process holds a core (docs/design.md §8).
+        """Train without the cache, on one torch thread on CPU (docs/design.md §4.5)."""
         with torch_threads(1 if memory.device.type == "cpu" else None):
-            return self._fit_here(memory, action_weight)
-
-    def _fit_here(self, memory: LazyMemory, action_weight: float) -> FittedEmbedding:
-        device = memory.device
-        generator = torch.Generator().manual_seed(int(self.seed))
-        n = len(memory)
-        if n > self.max_train_entries:
-            memory = memory[torch.randperm(n, generator=generator)[: self.max_train_entries].to(device)]
-        situations, next_situations = memory.situations, memory.next_situations
-        D = situations.shape[1]
-        d = D if self.embedding_dim is None else int(self.embedding_dim)
-        n_sectors = int(memory.n_sectors or 16)
-        if self.embedding == "ring" and (D % n_sectors or d != D):
-            raise ValueError(
-                f"embedding='ring' needs embedding_dim null and a situation dimension D={D} that is a "
-                f"multiple of the ring's {n_sectors} sectors"
-            )
-        varies = torch.cat((situations, next_situations)).amax(0) > torch.cat((situations, next_situations)).amin(0)
-        mask = varies.to(torch.float32)
-        inputs, next_inputs = situations * mask, next_situations * mask
-        weights = self._initial_weights(D, d, device, generator, n_sectors)
-        head = self._head(d, D, device, generator)
-        parameters = [*weights.values(), *head.values()]
-        optimiser = torch.optim.Adam(parameters, lr=float(self.learning_rate), weight_decay=float(self.weight_decay))
-        targets = self._targets(memory)
-        losses = torch.empty(int(self.train_steps))
-        with torch.enable_grad():
-            for step in range(int(self.train_steps)):
-                batch = self._batch(len(memory), generator, device)
-                loss = self._loss(
-                    weights, head, inputs, next_inputs, memory.actions, targets, batch, float(action_weight), generator
+            device = memory.device
+            generator = torch.Generator().manual_seed(int(self.seed))
+            if len(memory) > self.max_train_entries:
+                memory = memory[torch.randperm(len(memory), generator=generator)[: self.max_train_entries].to(device)]
+            n = len(memory)
+            situations, next_situations = memory.situations, memory.next_situations
+            D = situations.shape[1]
+            d = D if self.embedding_dim is None else int(self.embedding_dim)
+            n_sectors = int(memory.n_sectors or 16)
+            if self.embedding == "ring" and (D % n_sectors or d != D):
+                raise ValueError(
+                    f"embedding='ring' needs embedding_dim null and a situation dimension D={D} that is a "
+                    f"multiple of the ring's {n_sectors} sectors"
                 )
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                optimiser.step()
-                losses[step] = float(loss.detach())
-        with torch.no_grad():
-            embedded = _forward(self.embedding, weights, inputs)
-            scale = 1.0
-            if self.scale == "input":
-                pairs = torch.Generator().manual_seed(int(self.seed) + 1)
-                raw = _mean_pairwise_l1(situations, pairs)
-                pairs = torch.Generator().manual_seed(int(self.seed) + 1)
-                learned = _mean_pairwise_l1(embedded, pairs)
-                scale = float(raw / learned) if float(learned) > 0 else 1.0
-        return FittedEmbedding(self, mask, weights, scale, losses)
+            both = torch.cat((situations, next_situations))
+            mask = (both.amax(0) > both.amin(0)).to(torch.float32)  # components that never vary are dropped
+            inputs, next_inputs = situations * mask, next_situations * mask
+            weights = self._initial_weights(D, d, device, generator, n_sectors)
+            head = self._head(d, D, device, generator)
+            optimiser = torch.optim.Adam(
+                [*weights.values(), *head.values()], lr=float(self.learning_rate), weight_decay=float(self.weight_decay)
+            )
+            values = memory.utilities if self.objective in ("utility", "inverse") else memory.counts
+            targets = values.to(torch.float32)
+            if self.objective != "bisimulation":
+                spread = targets.std()
+                targets = (targets - targets.mean()) / (spread if float(spread) > 0 else 1.0)
+            losses = torch.empty(int(self.train_steps))
+            with torch.enable_grad():
+                for step in range(int(self.train_steps)):
+                    if n <= self.batch_size:
+                        batch = torch.arange(n, device=device)
+                    else:
+                        batch = torch.randperm(n, generator=generator)[: int(self.batch_size)].to(device)
+                    loss = self._loss(
+                        weights, head, inputs, next_inputs, memory.actions, targets, batch, action_weight, generator
+                    )
+                    optimiser.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimiser.step()
+                    losses[step] = float(loss.detach())
+            with torch.no_grad():
+                scale = 1.0
+                if self.scale == "input":
+                    learned = _mean_pairwise_l1(_forward(self.embedding, weights, inputs), int(self.seed) + 1)
+                    raw = _mean_pairwise_l1(situations, int(self.seed) + 1)
+                    scale = float(raw / learned) if float(learned) > 0 else 1.0
+            return FittedEmbedding(self, mask, weights, scale, losses)
 
-    def _initial_weights(
-        self, D: int, d: int, device, generator: torch.Generator, n_sectors: int = 16
-    ) -> dict[str, Tensor]:
+    def _initial_weights(self, D: int, d: int, device, generator: torch.Generator, n_sectors: int) -> dict[str, Tensor]:
         if self.embedding == "ring":
             kernels = torch.zeros(D // n_sectors, n_sectors)
             kernels[:, 0] = 1.0  # the identity: raw rings
             return {"kernels": kernels.to(device).requires_grad_()}
+        if self.embedding == "linear" and d == D:
+            return {"out": torch.eye(D).to(device).requires_grad_()}
         if self.embedding == "linear":
-            if d == D:
-                out = torch.eye(D)
-            else:
-                out = torch.randn(D, d, generator=generator) / D**0.5
-            return {"out": out.to(device).requires_grad_()}
+            return {"out": _trainable(D, d, generator, device)}
         h = int(self.hidden_dim)
         return {
-            "hidden": (torch.randn(D, h, generator=generator) / D**0.5).to(device).requires_grad_(),
+            "hidden": _trainable(D, h, generator, device),
             "hidden_bias": torch.zeros(h, device=device).requires_grad_(),
-            "out": (torch.randn(h, d, generator=generator) / h**0.5).to(device).requires_grad_(),
+            "out": _trainable(h, d, generator, device),
         }
 
     def _head(self, d: int, D: int, device, generator: torch.Generator) -> dict[str, Tensor]:
-        """The transition objective's decoder ``[phi, a] -> [s', count]`` (one hidden layer)."""
+        """The decoder of the transition (``[phi, a] -> [s', count]``) or inverse objective."""
         if self.objective not in ("transition", "inverse"):
             return {}
         h = int(self.hidden_dim)
         n_in, n_out = (d + 2, D + 1) if self.objective == "transition" else (2 * d, 2)
         return {
-            "w1": (torch.randn(n_in, h, generator=generator) / n_in**0.5).to(device).requires_grad_(),
+            "w1": _trainable(n_in, h, generator, device),
             "b1": torch.zeros(h, device=device).requires_grad_(),
-            "w2": (torch.randn(h, n_out, generator=generator) / h**0.5).to(device).requires_grad_(),
+            "w2": _trainable(h, n_out, generator, device),
             "b2": torch.zeros(n_out, device=device).requires_grad_(),
         }
-
-    def _targets(self, memory: LazyMemory) -> Tensor:
-        if self.objective in ("utility", "inverse"):
-            values = memory.utilities.to(torch.float32)
-        else:
-            values = memory.counts.to(torch.float32)
-        if self.objective != "bisimulation":
-            spread = values.std()
-            values = (values - values.mean()) / (spread if float(spread) > 0 else 1.0)
-        return values
-
-    def _batch(self, n: int, generator: torch.Generator, device) -> Tensor:
-        if n <= self.batch_size:
-            return torch.arange(n, device=device)
-        return torch.randperm(n, generator=generator)[: int(self.batch_size)].to(device)
 
     def _loss(self, weights, head, inputs, next_inputs, actions, targets, batch, action_weight, generator) -> Tensor:
         phi = _forward(self.embedding, weights, inputs)
         if self.objective in ("count", "utility"):
-            distances = _pairwise_l1(phi[batch], phi)
+            distances = torch.cdist(phi[batch], phi, p=1.0)
             if self.objective == "utility":
-                distances = distances + action_weight * _pairwise_l1(actions[batch], actions)
-            # in units of the mean distance: the loss depends on the metric's shape, not its scale
+                distances = distances + action_weight * torch.cdist(actions[batch], actions, p=1.0)
             distances = distances / (self.bandwidth * distances.mean().clamp_min(1e-12))
-            # leave one out: an entry never predicts itself
-            distances[torch.arange(batch.shape[0], device=batch.device), batch] = float("inf")
+            distances[torch.arange(batch.shape[0], device=batch.device), batch] = float("inf")  # leave one out
             predicted = torch.softmax(-distances, dim=1) @ targets
             return ((predicted - targets[batch]) ** 2).mean()
         if self.objective in ("transition", "inverse"):
@@ -392,19 +310,17 @@ class LearnedEmbedding:
                 wanted = actions[batch]
             out = torch.relu(given @ head["w1"] + head["b1"]) @ head["w2"] + head["b2"]
             return ((out - wanted) ** 2).mean()
-        # bisimulation: pairs (batch, a permutation of it)
+        # bisimulation: pairs (batch, a permutation of it), the target held fixed
         other = batch[torch.randperm(batch.shape[0], generator=generator).to(batch.device)]
         with torch.no_grad():
             phi_next = _forward(self.embedding, weights, next_inputs)
-            wanted = (targets[batch] - targets[other]).abs() + self.discount * (
-                phi_next[batch] - phi_next[other]
-            ).abs().sum(-1)
+            next_distances = (phi_next[batch] - phi_next[other]).abs().sum(-1)
+            wanted = (targets[batch] - targets[other]).abs() + self.discount * next_distances
         return (((phi[batch] - phi[other]).abs().sum(-1) - wanted) ** 2).mean()
 
 
 def embed_memory(memory: LazyMemory, embedding: FittedEmbedding) -> LazyMemory:
-    """The memory with situations and next situations embedded, (N, d) each (actions,
-    utilities and counts unchanged): what the matchers search."""
+    """The memory with situations and next situations embedded, (N, d) each (the rest unchanged)."""
     return memory._replace(situations=embedding(memory.situations), next_situations=embedding(memory.next_situations))
 
 
