@@ -1,19 +1,7 @@
-"""Per-entry values: what a similar set's entries are worth to the aggregator.
+"""Per-entry values: what a similar set's entries are worth to the aggregator (docs/design.md §4.5).
 
-The paper's value of entry j is its utility, the sign of the team count's change
-``sign(count_j - count_{j-1})`` (:attr:`LazyMemory.utilities`). The options answer questions the
-paper leaves open, each computed once per memory from what the paper's learner sees (the memory's
-situations, actions, next situations, team rewards and counts; never the simulator):
-
-* ``utility="count"``: the team count after the step (the paper's stored M, the objective itself);
-* ``discount`` / ``n_sweeps``: a value over the memory's own transitions (section 5: "an exact Q
-  could be used ... in a way very similar to Dyna-Q"): ``Q_0 = u``, each sweep
-  ``Q(j) = u_j + discount * V(s'_j)``, V being the decision rule's own best bound at ``s'_j``
-  over similar sets that now hold Q (the N next situations are searched once);
-* ``baseline="situation"``: minus the mean value of the ``baseline_size`` entries nearest by
-  situation alone (an advantage ``Q(s, a) - V(s)``).
-
-The set size may also come from the memory: :func:`coherent_set_size` (section 4).
+:class:`ValueSpec` chooses them (the sign utility, the team count, a Dyna-style Q, an advantage);
+:func:`coherent_set_size` chooses the set size from the memory's coherence.
 """
 
 from __future__ import annotations
@@ -34,7 +22,14 @@ BASELINES = ("none", "situation")
 
 @dataclasses.dataclass(frozen=True)
 class ValueSpec:
-    """How the per-entry values are computed (the defaults are the paper's: the sign utility)."""
+    """How the per-entry values are computed (docs/design.md §4.5; the defaults are the paper's sign utility).
+
+    Args:
+        utility: one of :data:`UTILITIES`.
+        discount: in [0, 1); > 0 needs ``n_sweeps`` >= 1.
+        n_sweeps: >= 0 sweeps of the Dyna-style Q.
+        baseline: one of :data:`BASELINES`; baseline_size: >= 1 entries of the situation baseline.
+    """
 
     utility: str = "sign"
     discount: float = 0.0
@@ -61,20 +56,15 @@ class ValueSpec:
 
 def base_utility(memory: LazyMemory, utility: str) -> Tensor:
     """u (N,) float32: the team reward's sign (paper) or the team count after the step."""
-    if utility == "count":
-        return memory.counts.to(torch.float32)
-    return memory.utilities.to(torch.float32)
+    return (memory.counts if utility == "count" else memory.utilities).to(torch.float32)
 
 
 def value_iteration(utilities: Tensor, next_sets: Sets, rule: LazyRule, discount: float, n_sweeps: int) -> Tensor:
-    """Q over the memory's own transitions (Dyna-style, paper section 5).
+    """Q (N,) float32 after ``n_sweeps`` sweeps of ``Q(j) = u_j + discount * V(s'_j)`` (docs/design.md §4.5).
 
     Args:
         utilities: (N,) float32 u.
         next_sets: the decision's searches at the N next situations (searched once).
-
-    Returns:
-        (N,) float32 after ``n_sweeps`` sweeps of ``Q(j) = u_j + discount * V(s'_j)``.
     """
     values = utilities
     for _ in range(int(n_sweeps)):
@@ -84,11 +74,7 @@ def value_iteration(utilities: Tensor, next_sets: Sets, rule: LazyRule, discount
 
 
 def situation_baseline(values: Tensor, neighbours: Tensor) -> Tensor:
-    """V(s_j) (N,): the mean value of the entries ``neighbours`` (N, b) nearest to s_j by situation.
-
-    Subtracting it turns a value into an advantage: what the action added, whatever the
-    situation was worth.
-    """
+    """V(s_j) (N,): the mean value of the entries ``neighbours`` (N, b) (``-1``: padding) nearest to s_j."""
     valid = neighbours >= 0
     gathered = values[neighbours.clamp_min(0)].masked_fill(~valid, 0.0)
     return gathered.sum(1) / valid.sum(1).clamp_min(1)
@@ -120,22 +106,14 @@ def entry_values(
 def coherent_set_size(
     memory: LazyMemory, set_sizes: Sequence[int] = range(2, 11), action_weight: float = 1.0, seed: int = 0
 ) -> int:
-    """The set size whose negative sets are most coherent (section 4, Fig. 3 and 4).
-
-    For each k, the fraction of negative sets of the real memory P-(k) is compared with an
-    incoherent memory's, exactly ``1 - (1 - p-)^k``: the relative deficit
-    ``1 - P-(k) / P-_incoherent(k)`` is the share of the chance negatives that the memory avoids
-    because its negative entries lie in regions. The k with the largest relative deficit is
-    returned; ties go to the smaller k, and a memory without negative entries gives the smallest k.
+    """The k of ``set_sizes`` (those <= N) whose negative sets are most coherent (docs/design.md §4.5, §5).
 
     Args:
-        memory: the lazy memory (N entries); set sizes above N are dropped.
-        set_sizes: candidate k values.
         action_weight: w of the key space.
         seed: tie-breaking seed of the coherence matcher.
 
     Returns:
-        k, an int from ``set_sizes`` (1 when none fits the memory).
+        k, an int from ``set_sizes`` (the smaller on ties; 1 when none fits the memory).
     """
     sizes = sorted({int(k) for k in set_sizes if 1 <= int(k) <= len(memory)}) or [1]
     real = coherence(memory, set_sizes=sizes, seed=seed, action_weight=action_weight)
