@@ -1,4 +1,4 @@
-"""Situation transforms applied before any matching, to memory and queries alike."""
+"""Situation transforms applied before any matching, to memory and queries alike (docs/design.md §4.5)."""
 
 from __future__ import annotations
 
@@ -20,14 +20,7 @@ def ring_weights(sigma: float, n_sectors: int, device: torch.device | str = "cpu
 def smooth_rings(
     situations: torch.Tensor, sigma: float, n_sectors: int, weights: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """Circular Gaussian blur of every ring of ``n_sectors`` sectors (a ring-sensor similarity).
-
-    Each ring of the situation (D = n_rings * n_sectors) is multiplied by the (S, S) circulant
-    matrix ``W[i, j] = exp(-d(i, j)^2 / (2 sigma^2))``, columns normalised to sum 1, with
-    ``d(i, j) = min(|i - j|, S - |i - j|)``. Sums of proximities per ring are kept; zero rings
-    (nothing sensed) stay zero. L1 over raw rings treats sector i and sector i + 1 as unrelated
-    dimensions; the blur makes nearby bearings near. It uses the ring's layout (docs/design.md
-    §2: sector i neighbours i +/- 1, cyclically), a property of the sensor, not of the task.
+    """Circular Gaussian blur of every ring of ``n_sectors`` sectors (each ring times :func:`ring_weights`).
 
     Args:
         situations: (..., D) float32, D a multiple of ``n_sectors``.
@@ -36,7 +29,7 @@ def smooth_rings(
         weights: :func:`ring_weights` ``(sigma, n_sectors)`` on the situations' device, if at hand.
 
     Returns:
-        (..., D) float32.
+        (..., D) float32: sums per ring kept, zero rings stay zero.
 
     >>> smooth_rings(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), 1.0, 4).sum().item()
     1.0
@@ -46,32 +39,22 @@ def smooth_rings(
         raise ValueError(f"situation dimension {D} is not a multiple of the ring's {n_sectors} sectors")
     if weights is None:
         weights = ring_weights(sigma, n_sectors, situations.device)
-    # one (rings, S) @ (S, S) product: what the batched matmul folds its batch into, in half the
-    # time of its dispatch (act's queries are blurred at every step)
+    # one (rings, S) @ (S, S) product: faster than a batched matmul's dispatch (act blurs every step)
     rings = situations.to(torch.float32).reshape(-1, n_sectors)
     return torch.mm(rings, weights).reshape(situations.shape)
 
 
-#: Readings of "each sensor measures the distance to the nearest target" (paper sections 3 and 6.2)
-#: as situation components, for a sector whose nearest entity is at distance d <= range:
-#: ``proximity`` ``1 - d / range``, 0 when nothing is sensed (the simulator's own encoding);
-#: ``distance`` ``d / range``, 1 (the sensor's maximum reading) when nothing is sensed;
-#: ``distance_zero`` ``d / range``, 0 when nothing is sensed (a sensor that reads 0 without echo).
+#: Readings of a sector's sensor as situation components (docs/design.md §4.5).
 SENSOR_ENCODINGS = ("proximity", "distance", "distance_zero")
 
 
 def encode_situations(situations: torch.Tensor, encoding: str) -> torch.Tensor:
     """Re-encode proximity situations (the simulator's ``1 - d / range``, 0 = nothing sensed).
 
-    A situation transform: apply it to the memory's situations and next situations and to every
-    query alike. ``distance`` is ``1 - p`` in every component, so L1 distances, and with them
-    every search, set and decision, are exactly those of ``proximity`` (L1 is invariant under
-    ``x -> 1 - x``); ``distance_zero`` is a different metric: a target at the robot (d = 0) reads
-    like an empty sector, and one at the edge of the range like a near one.
-
     Args:
         situations: (..., D) float32 proximities in [0, 1].
-        encoding: one of :data:`SENSOR_ENCODINGS`.
+        encoding: one of :data:`SENSOR_ENCODINGS`: ``proximity``; ``distance`` ``1 - p`` (the same
+            L1 distances and decisions); ``distance_zero`` ``1 - p`` but 0 where nothing is sensed.
 
     Returns:
         (..., D) float32; ``proximity`` returns ``situations`` itself.
