@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from lazyq_torch import native
-from lazyq_torch.matchers import CdistMatcher, KernelIVFMatcher, kernel_ivf, kernels, make_matcher
+from lazyq_torch.matchers import CdistMatcher, KernelIVFMatcher, kernel_ivf, kernels, load_matcher, make_matcher
 from lazyq_torch.testing import check_matcher, check_search_result
 
 needs_kernels = pytest.mark.skipif(not kernel_ivf.available(), reason=f"no compiled kernels: {native.failure()}")
@@ -224,6 +224,29 @@ def test_make_matcher_and_validation():
         with pytest.raises(ValueError):
             KernelIVFMatcher(**bad)
     assert "nlist=3, nprobe=2" in repr(KernelIVFMatcher(3, 2))
+
+
+def test_sizes_are_integers_and_every_setting_that_changes_results_is_saved():
+    for bad in (2.5, True, "8"):
+        with pytest.raises((ValueError, TypeError), match="nlist must be an integer >= 1"):
+            KernelIVFMatcher(bad, 2)
+    capabilities = KernelIVFMatcher(4, 2).capabilities
+    assert (capabilities.engine, capabilities.exact, capabilities.delegate, capabilities.mutable) == (
+        "kernel",
+        False,
+        False,
+        False,
+    )
+    settings = {"min_points_per_list": 5, "train_points_per_list": 7, "kmeans_iters": 2, "seed": 3}
+    matcher = KernelIVFMatcher(6, 3, **settings)
+    keys, queries = tied_data(200, 10)
+    matcher.add(keys)
+    found = matcher.search(queries, 4)
+    twin = load_matcher(matcher.state_dict())
+    assert {name: getattr(twin, name) for name in settings} == settings
+    assert (twin.nlist, twin.nprobe) == (6, 3)
+    assert all(torch.equal(a, b) for a, b in zip(twin.search(queries, 4), matcher.search(queries, 4)))
+    assert found[0].shape == (10, 4)
 
 
 # --- without the compiled kernels ---------------------------------------------------------------

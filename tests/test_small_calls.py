@@ -402,3 +402,26 @@ def test_cdist_sums_as_kernels_detects_another_order(monkeypatch):
     matcher = CdistMatcher()
     matcher.add(torch.rand(50, 16))
     assert matcher._kernel_keys() is None and matcher._dense()
+
+
+@pytest.mark.skipif(not kernels.available(), reason="no compiled kernels")
+@pytest.mark.parametrize("name", ["kernel", "auto"])
+def test_a_small_search_is_one_compiled_call_and_a_large_one_is_not(monkeypatch, name):
+    """Below base.SMALL_SEARCH_WORK query-key-component terms (and k <= SMALL_SEARCH_WIDTH) a CPU
+    search of the kernel's packed keys is one compiled call (kernel_ties.search_ties); at or above
+    it, or wider, the general path searches."""
+    from lazyq_torch.matchers import base
+
+    calls = []
+    original = kernel_ties.search_ties
+    monkeypatch.setattr(kernel_ties, "search_ties", lambda *a, **kw: calls.append(a[0].shape) or original(*a, **kw))
+    dim, n_keys = 8, 1024
+    matcher = make_matcher(name, seed=0)
+    matcher.add(torch.rand(n_keys, dim, generator=torch.Generator().manual_seed(0)))
+    largest = (base.SMALL_SEARCH_WORK - 1) // (n_keys * dim)
+    matcher.search(torch.rand(1, dim), 10)
+    matcher.search(torch.rand(largest, dim), kernel_ties.SMALL_SEARCH_WIDTH)
+    assert calls == [(1, dim), (largest, dim)]
+    matcher.search(torch.rand(largest + 1, dim), 10)
+    matcher.search(torch.rand(1, dim), kernel_ties.SMALL_SEARCH_WIDTH + 1)
+    assert len(calls) == 2
