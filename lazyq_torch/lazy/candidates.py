@@ -11,14 +11,11 @@ from lazyq_torch.matchers.ties import TieSeeds, draw_tie_seeds, order_rows
 
 
 def action_grid(n_rotations: int, n_forwards: int, device: Union[str, torch.device] = "cpu") -> Tensor:
-    """A fixed grid of normalised actions.
+    """A fixed grid of normalised actions, (n_rotations * n_forwards, 2) float32, rotation-major.
 
     Args:
-        n_rotations: number of rotations, evenly spaced in [-1, 1] (1 gives rotation 0).
-        n_forwards: number of forward fractions, evenly spaced in [0, 1] (1 gives forward 1).
-
-    Returns:
-        (n_rotations * n_forwards, 2) float32, rotation-major.
+        n_rotations: rotations evenly spaced in [-1, 1] (1 gives rotation 0).
+        n_forwards: forward fractions evenly spaced in [0, 1] (1 gives forward 1).
 
     >>> action_grid(3, 2).tolist()
     [[-1.0, 0.0], [-1.0, 1.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]]
@@ -32,9 +29,8 @@ def action_grid(n_rotations: int, n_forwards: int, device: Union[str, torch.devi
 
 
 def grid_order(n_rows: int, n_grid: int, tie_break: str, seeds: TieSeeds | None, device: torch.device) -> Tensor:
-    """(n_rows, G) the grid rows in each robot's order: every grid action is "at distance 0", so
-    the situation matcher's tie rule orders them (a uniform random permutation per robot for
-    ``"random"``, drawn from the call's seeds as a search's ties are; the grid order for ``"index"``)."""
+    """(n_rows, G) the grid rows in each robot's order: all at distance 0, ordered by ``tie_break``
+    with ``seeds`` as a search's ties are (``"index"``: the grid order)."""
     indices = torch.arange(n_grid, device=device).expand(n_rows, n_grid)
     if tie_break == "index":
         return indices.contiguous()
@@ -44,9 +40,8 @@ def grid_order(n_rows: int, n_grid: int, tie_break: str, seeds: TieSeeds | None,
 
 
 def grid_candidates(grid: Tensor, n_rows: int, matcher, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-    """Stage 2 with grid candidates: ids (B, G) (grid rows in each robot's order), actions
-    (B, G, 2), validity (B, G), ordered by ``matcher``'s tie rule (one seed draw from its
-    generator per call, as a search of the situations draws)."""
+    """Grid candidates: ids (B, G) (grid rows), actions (B, G, 2), validity (B, G), in the order of
+    ``matcher``'s tie rule (one seed draw from its generator, as a search draws)."""
     seeds = draw_tie_seeds(matcher.generator) if matcher.tie_break == "random" else None
     order = grid_order(n_rows, grid.shape[0], matcher.tie_break, seeds, device)
     return order, grid[order], torch.ones(order.shape, dtype=torch.bool, device=device)

@@ -1,11 +1,5 @@
-"""The stage choices of a lazy-Q policy as one object (docs/design.md §4): :class:`LazyStages`.
-
-Three parts, each validating its own values: the rule (:class:`~lazyq_torch.lazy.rule.LazyRule`:
-candidates, similar sets, aggregator, comparator), the per-entry values
-(:class:`~lazyq_torch.lazy.values.ValueSpec`) and the situation transform (:class:`TransformSpec`).
-:meth:`LazyStages.from_options` takes their options by name, flat, as a config node or
-``LazyQPolicy(memory, set_size=3, utility="count")`` gives them; each name belongs to one part.
-"""
+"""A lazy-Q policy's stage choices as one object, :class:`LazyStages` (docs/design.md §4.3): the rule,
+the per-entry values and the situation transform, each validating its own options."""
 
 from __future__ import annotations
 
@@ -22,14 +16,11 @@ class TransformSpec:
     """What is applied to memory and queries alike before any matching (the defaults: nothing).
 
     Args:
-        situation_dim: use only the first ``situation_dim`` components (16 = the targets ring:
-            the collective learner); None uses all.
-        ring_smoothing: sigma > 0, in sectors, of a ring blur
-            (:func:`~lazyq_torch.lazy.transforms.smooth_rings`); 0: raw situations.
+        situation_dim: use only the first ``situation_dim`` components (16: the targets ring); None: all.
+        ring_smoothing: sigma, in sectors, of a ring blur (:func:`~lazyq_torch.lazy.transforms.smooth_rings`); 0: none.
         n_sectors: sectors per ring of the blur (None: the memory's metadata, else 16).
-        situation_transform: a :class:`~lazyq_torch.lazy.learned.LearnedEmbedding` (or a dict of
-            its options, e.g. from JSON) learned from the memory, after ``situation_dim`` and the
-            blur; memory and queries are then matched in the embedding.
+        situation_transform: a :class:`~lazyq_torch.lazy.learned.LearnedEmbedding` (or a dict of its
+            options) learned from the memory after ``situation_dim`` and the blur.
     """
 
     situation_dim: Optional[int] = None
