@@ -1,15 +1,6 @@
-"""The lazy-Q decision in one compiled call (docs/design.md §4, §8): :class:`LazyKernel` and :func:`lazy_sets`.
-
-Both searches of a decision (the K candidates of each situation, then the k nearest keys of each
-(robot, candidate)), their tie-breaking as :mod:`lazyq_torch.matchers.ties` breaks ties, and the
-aggregation run in ``lq_lazy_sets`` (``lazy/csrc/decision.c``, built by :mod:`lazyq_torch.native`
-together with the matchers' ``knn.c``, whose distance scans it reuses): equal bit for bit to two
-searches of the kernel matchers. Its stages (distinct situations, their distances, the
-candidates, the pairs and their key scans, the aggregation or the pruned choice, the chosen
-actions) share one workspace per call.
-
-Every method needs :func:`available`; callers test it (``LazyQPolicy`` tests
-:func:`lazyq_torch.matchers.kernels.available`) and use torch otherwise.
+"""The lazy-Q decision in one compiled call, ``lq_lazy_sets`` of ``lazy/csrc/decision.c``
+(docs/design.md §7.2, §8): :class:`LazyKernel` and :func:`lazy_sets`, equal bit for bit to two
+searches of the kernel matchers. Every method needs :func:`available` (callers test it).
 """
 
 from __future__ import annotations
@@ -22,30 +13,21 @@ from torch import Tensor
 
 from lazyq_torch import native
 from lazyq_torch.checks import all_finite
+from lazyq_torch.lazy.rule import ORDERS
 from lazyq_torch.matchers import kernels
 from lazyq_torch.matchers.kernels import HEAP_MAX_WIDTH, _as_queries, _parts, pack
 
 AGGREGATIONS = {"min": 1, "mean": 2, "max": 3}
-"""The aggregations :class:`LazyKernel` computes in the kernel (codes of
-``lq_lazy_sets``)."""
-
-
+"""The aggregations :class:`LazyKernel` computes in the kernel (codes of ``lq_lazy_sets``)."""
 CSRC = Path(__file__).resolve().parent / "csrc"
 """The C file of the decision (``decision.c``)."""
-
-ORDERS = ("nearest", "mean")
-"""The comparator orders among equal bounds the kernel computes."""
 ORDER_MEAN = 8
 """Added to an aggregation's code for the ``"mean"`` order (``decision.c``)."""
-
 
 _SIGNATURES = {
     **kernels.SIGNATURES,
     "lq_lazy_sets": "p i i p p p p i i i i u u i u u i p p p i p p p p p p i i",
 }
-"""``decision.c``'s function and its argument codes, with ``knn.c``'s (linked in)."""
-
-
 _LIBRARY = native.Library(
     "lazyq_decision",
     [CSRC / "decision.c", kernels.CSRC / "knn.c"],
@@ -67,11 +49,9 @@ class LazyKernel:
         situations: (N, D) memory situations.
         weighted_actions: (N, 2) the memory's weighted actions y.
         utilities: optional (N,) utilities, for the aggregation in the kernel.
-        neighbours: optional (N, k) int64, for each entry e some k entries near its own key
-            ``[s_e, y_e]`` (e.g. its k nearest, :func:`~lazyq_torch.matchers.kernels.l1_topk` of
-            the keys): their distances to a query key ``[s, y_e]`` bound that key's k-th distance,
-            so the similar-set scans admit only entries below the bound. Any k distinct entries
-            give exact results; near ones make the scans cheap. ``-1`` anywhere in a row: no bound for it.
+        neighbours: optional (N, k) int64, for each entry e some k distinct entries (near ones make
+            the scans cheap, any give exact results) whose distances to a query key ``[s, y_e]``
+            bound that key's k-th distance; ``-1`` anywhere in a row: no bound for it.
     """
 
     def __init__(
@@ -129,8 +109,7 @@ class LazyKernel:
         return utilities
 
     def with_utilities(self, utilities: Tensor) -> "LazyKernel":
-        """The same prepared memory (packed situations, actions, neighbours shared, not rebuilt)
-        with other per-entry utilities (N,), checked as the constructor checks them."""
+        """The same prepared memory (shared, not rebuilt) with other utilities (N,), checked."""
         other = copy.copy(self)
         other.utilities = self._checked_utilities(utilities)
         other._frozen()
@@ -153,36 +132,29 @@ class LazyKernel:
 
         Candidates: the K nearest entries of each situation; similar sets: for each (robot,
         candidate c) the k nearest entries to the key ``[s, y_max(c, 0)]`` in the key space
-        ``[s_i, y_i]``. Each search breaks its ties as
-        :func:`lazyq_torch.matchers.ties.search_with_ties` does with its rule and seeds (key rows
-        numbered ``b K + c``), over the kernel's distances: equal bit for bit to a
-        :func:`~lazyq_torch.matchers.kernels.l1_topk`-backed matcher searching the situations, then the keys.
+        ``[s_i, y_i]``, each search's ties as :func:`~lazyq_torch.matchers.ties.search_with_ties`
+        breaks them (key rows numbered ``b K + c``).
 
         Args:
             queries: (B, D) situations s.
-            n_candidates: K >= 1; set_size: k >= 1 (both <= :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH` - 1; the
-                neighbours, if any, must have k columns).
+            n_candidates, set_size: K, k in [1, :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`)
+                (the neighbours, if any, must have k columns).
             candidate_rule, key_rule: ``(tie_break, seeds)`` of each search (seeds of
                 :func:`~lazyq_torch.matchers.ties.draw_tie_seeds`; ignored for ``"index"``).
             aggregation: ``"min"``, ``"mean"`` or ``"max"`` to also compute the bounds and the
-                comparator's choice in the kernel (needs the utilities), as
-                :class:`~lazyq_torch.aggregators.Aggregator` and ``LazyQPolicy`` do.
-            order: the comparator's order among equal bounds, ``"nearest"`` (the first) or
-                ``"mean"`` (the greatest mean of the similar set first, as
-                :func:`lazyq_torch.lazy.rule.compare`).
-            grid: (K, 2) weighted actions proposed to every robot instead of the memory's, each
-                robot's order drawn in the call by ``candidate_rule`` (all at distance 0: by tie
-                key, then index), as :func:`lazyq_torch.lazy.candidates.grid_order` draws it;
-                candidates are grid rows (the neighbours are not used: they bound memory entries' keys).
+                comparator's choice (needs the utilities).
+            order: the comparator's order among equal bounds (:func:`lazyq_torch.lazy.rule.compare`).
+            grid: (K, 2) weighted actions proposed to every robot instead of the memory's, in an
+                order per robot drawn by ``candidate_rule`` (:func:`lazyq_torch.lazy.candidates.grid_order`);
+                candidates are then grid rows.
 
         Returns:
             candidates (B, K) and similar (B, K, k) int64 entry indices, padded with -1; with an
             aggregation, the bounds (B, K) float32 (``-inf`` for padding) and best (B,) int64,
             the first candidate of the greatest bound; else None, None.
         """
-        lib = library()
         queries = _as_queries(queries, self.dim)
-        n_queries, n_keys = queries.shape[0], self.n_keys
+        n_queries = queries.shape[0]
         K, k, code = self._check_call(n_candidates, set_size, aggregation, order)
         table, n_actions = self._grid(grid, K)
         candidates = torch.empty((n_queries, K), dtype=torch.int64)
@@ -191,54 +163,60 @@ class LazyKernel:
         best = torch.empty(n_queries, dtype=torch.int64) if code else None
         if n_queries == 0:
             return candidates, similar, bounds, best
-        (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
-        neighbours = None if self.neighbours is None or n_actions != -1 else native.pointer(self.neighbours)
-        utilities = None if self.utilities is None else native.pointer(self.utilities)
-        block_columns = None if self.block_columns is None else self.block_columns.data_ptr()
 
         def task(start: int, stop: int) -> None:
-            _check_lazy(
-                lib.lq_lazy_sets(
-                    native.pointer(queries[start:stop]),
-                    stop - start,
-                    self.dim,
-                    native.pointer(self.packed),
-                    native.pointer(table),
-                    native.pointer(self.columns),
-                    neighbours,
-                    n_keys,
-                    K,
-                    k,
-                    int(c_rule == "random"),
-                    ca,
-                    cb,
-                    int(s_rule == "random"),
-                    sa,
-                    sb,
-                    start,
-                    native.pointer(candidates[start:]),
-                    native.pointer(similar[start:]),
-                    utilities,
-                    code,
-                    native.pointer(bounds[start:]) if code else None,
-                    native.pointer(best[start:]) if code else None,
-                    None,
-                    None,
-                    block_columns,
-                    None,
-                    n_actions,
-                    int(n_actions >= 0),
-                )
-            )
+            scored = (bounds[start:].data_ptr(), best[start:].data_ptr()) if code else (None, None)
+            outputs = (candidates[start:].data_ptr(), similar[start:].data_ptr(), *scored, None, None)
+            rows = (queries[start:stop].data_ptr(), stop - start, start)
+            self._lazy_sets(rows, outputs, (K, k, code), (table, n_actions), (candidate_rule, key_rule))
 
         native.run_parallel(task, n_queries, self.parts(n_queries, K, n_threads))
         return candidates, similar, bounds, best
 
+    def _lazy_sets(self, rows: tuple, outputs: tuple, widths: tuple, grid: tuple, rules: tuple) -> None:
+        """One ``lq_lazy_sets`` call. rows: the queries' address, their count, the first one's row;
+        outputs: candidates, similar, bounds, best, action_table, chosen (addresses or None);
+        widths: :meth:`_check_call`'s; grid: :meth:`_grid`'s; rules: the candidate and key rules."""
+        (queries, n_queries, row0), (K, k, code), (table, n_actions) = rows, widths, grid
+        candidates, similar, bounds, best, action_table, chosen = outputs
+        packed, actions, columns, neighbours, utilities, block_columns = self._pointers
+        if n_actions >= 0:  # a grid: its actions, no neighbour bound (that bounds memory entries' keys)
+            actions, neighbours = table.data_ptr(), None
+        status = library().lq_lazy_sets(
+            queries,
+            n_queries,
+            self.dim,
+            packed,
+            actions,
+            columns,
+            neighbours,
+            self.n_keys,
+            K,
+            k,
+            *_tie_arguments(rules[0]),
+            *_tie_arguments(rules[1]),
+            row0,
+            candidates,
+            similar,
+            utilities,
+            code,
+            bounds,
+            best,
+            action_table,
+            chosen,
+            block_columns,
+            None,
+            n_actions,
+            int(n_actions >= 0),
+        )
+        if status == -2:
+            raise ValueError("queries must be finite (got NaN or inf)")
+        native.check(status, "lq_lazy_sets")
+
     def _check_call(
         self, n_candidates: int, set_size: int, aggregation: str | None, order: str = "nearest"
     ) -> tuple[int, int, int]:
-        """K, k and the aggregation's code (0: none; + 8 for the ``"mean"`` order) of a call, or
-        ``ValueError``."""
+        """K, k and the aggregation's code (0: none; + ORDER_MEAN for ``"mean"``), or ``ValueError``."""
         K, k = int(n_candidates), int(set_size)
         if not (1 <= K < HEAP_MAX_WIDTH and 1 <= k < HEAP_MAX_WIDTH):
             raise ValueError(f"n_candidates and set_size must be in [1, {HEAP_MAX_WIDTH - 1}], got {K} and {k}")
@@ -253,8 +231,7 @@ class LazyKernel:
         return K, k, AGGREGATIONS[aggregation] | (ORDER_MEAN if order == "mean" else 0)
 
     def _grid(self, grid: Tensor | None, K: int) -> tuple[Tensor, int]:
-        """The candidates' weighted action table and its rows: the grid's (checked), or the
-        memory's (-1: the memory's own candidates)."""
+        """The candidates' weighted actions and their count: the grid's (checked), or the memory's and -1."""
         if grid is None:
             return self.actions, -1
         table = self._table(grid, "grid")
@@ -270,8 +247,7 @@ class LazyKernel:
         return table
 
     def parts(self, n_queries: int, n_candidates: int, n_threads: int | None = None) -> int:
-        """How many threads :meth:`search` splits a batch of ``n_queries`` over (1: one call,
-        what :meth:`choose` always makes)."""
+        """How many threads :meth:`search` splits a batch over (1: one call, as :meth:`choose` makes)."""
         work = self.n_keys * n_queries * (self.dim + 4 * int(n_candidates))
         return _parts(work, max(int(n_queries), 1), n_threads)
 
@@ -288,14 +264,9 @@ class LazyKernel:
         order: str = "nearest",
         grid: Tensor | None = None,
     ) -> Tensor:
-        """Only the decision of :meth:`search` with an aggregation: ``action_table[candidates[b,
-        best[b]].clamp(min=0)]`` (B, 2), gathered in the call, in one thread, nothing else returned
-        (the per-step path of ``LazyQPolicy.act``). With ``"min"``, a robot's candidates are
-        taken nearest first and a candidate's similar set is searched only when its bound could
-        beat the best bound so far: it cannot when fewer than k entries have a greater utility,
-        or when an entry of utility <= the best (the candidate itself or one of its precomputed
-        near keys) is strictly nearer than the k-th nearest entry of greater utility. Same
-        choice as :meth:`search`, most scans skipped (rewards are mostly 0).
+        """Only the decision of :meth:`search` with an aggregation, ``action_table[candidates[b,
+        best[b]].clamp(min=0)]`` (B, 2), gathered in the same one-thread call (the per-step path of
+        ``LazyQPolicy.act``); with ``"min"`` the scans that cannot beat the best bound are skipped.
 
         Args:
             queries: (B, D) float32 CPU, contiguous (not copied: checked for finiteness in the call).
@@ -303,7 +274,6 @@ class LazyKernel:
                 with a grid, (G, 2): the rows the chosen candidates index.
             grid: as :meth:`search`.
         """
-        lib = library()
         n_queries = queries.shape[0]
         if aggregation is None:
             raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got None")
@@ -330,50 +300,16 @@ class LazyKernel:
         chosen = torch.empty((n_queries, 2), dtype=torch.float32)
         if n_queries == 0:
             return chosen
-        (c_rule, (ca, cb)), (s_rule, (sa, sb)) = candidate_rule, key_rule
-        packed, actions, columns, neighbours, utilities, block_columns = self._pointers
-        if n_actions >= 0:
-            actions, neighbours = table.data_ptr(), None
-        _check_lazy(
-            lib.lq_lazy_sets(
-                queries.data_ptr(),
-                n_queries,
-                self.dim,
-                packed,
-                actions,
-                columns,
-                neighbours,
-                self.n_keys,
-                K,
-                k,
-                int(c_rule == "random"),
-                ca,
-                cb,
-                int(s_rule == "random"),
-                sa,
-                sb,
-                0,
-                None,
-                None,
-                utilities,
-                code,
-                None,
-                None,
-                action_table.data_ptr(),
-                chosen.data_ptr(),
-                block_columns,
-                None,
-                n_actions,
-                int(n_actions >= 0),
-            )
+        outputs = (None, None, None, None, action_table.data_ptr(), chosen.data_ptr())
+        self._lazy_sets(
+            (queries.data_ptr(), n_queries, 0), outputs, (K, k, code), (table, n_actions), (candidate_rule, key_rule)
         )
         return chosen
 
 
-def _check_lazy(status: int) -> None:
-    if status == -2:
-        raise ValueError("queries must be finite (got NaN or inf)")
-    native.check(status, "lq_lazy_sets")
+def _tie_arguments(rule: tuple[str, tuple[int, int]]) -> tuple[int, int, int]:
+    tie_break, (seed_a, seed_b) = rule
+    return int(tie_break == "random"), seed_a, seed_b
 
 
 def lazy_sets(
