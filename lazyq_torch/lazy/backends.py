@@ -1,20 +1,6 @@
-"""Backends of the lazy-Q rule (docs/design.md §7): two computations of one decision.
-
-* :class:`TorchStages`, the reference (any device, any matcher): the candidates by the situation
-  matcher's own search (or the action grid), the similar sets by the key matcher's own search of
-  the keys ``[s, w a_c]``, scored by the torch stages of :mod:`lazyq_torch.lazy.rule`
-  (:func:`~lazyq_torch.lazy.rule.decide`).
-* :class:`CompiledStages`, the compiled engine on the CPU (:class:`~lazyq_torch.lazy.kernel.LazyKernel`):
-  both searches with both matchers' tie rules (one seed draw from each matcher's generator), the
-  built-in aggregations, the comparator and, for ``act`` under ``min``, the pessimistic pruning, in
-  one call per batch; equal bit for bit to the reference over kernel matchers (key distances
-  summed exactly as a plain L1 search of ``[s, w a_c]``). It says what it supports
-  (:meth:`CompiledStages.supports`): exact L1 matchers that delegate, memory candidates or an
-  action grid, K and k below :data:`~lazyq_torch.matchers.kernels.HEAP_MAX_WIDTH`, any finite
-  per-entry values, any situation transform (applied before it). A custom aggregator is scored
-  by the torch stages over its sets.
-
-Outside what the compiled engine supports the reference runs: never a different rule.
+"""The two backends of the lazy-Q rule (docs/design.md §7.2): :class:`TorchStages`, the reference
+(any device, any matcher), and :class:`CompiledStages`, the compiled CPU engine, used only inside
+what :meth:`CompiledStages.supports` and equal to the reference bit for bit there.
 """
 
 from __future__ import annotations
@@ -37,8 +23,7 @@ from lazyq_torch.memory import LazyMemory
 from lazyq_torch.native import torch_threads
 
 NEIGHBOUR_BOUND_MAX_ENTRIES = 20_000
-"""Largest memory whose entries' k nearest keys the compiled engine computes once (an N x N
-search): they bound the similar-set scans. Larger memories scan without the bound (same results)."""
+"""Largest memory whose entries' k nearest keys (an N x N search, once) bound the compiled similar-set scans."""
 
 _BUILTIN = {"min": masked_min, "mean": masked_mean, "max": masked_max}
 
@@ -61,7 +46,31 @@ def builtin_aggregation(rule: LazyRule) -> Optional[str]:
     return name if rule.aggregator.reduction is _BUILTIN.get(name) else None
 
 
-class TorchStages:
+class _Backend:
+    """What both backends share: the matchers (the situation matcher filled), the values and the
+    torch scoring of :func:`lazyq_torch.lazy.rule.decide` over :meth:`sets`."""
+
+    def __init__(self, memory: LazyMemory, rule: LazyRule, situation_matcher: Matcher, key_matcher: Matcher) -> None:
+        self.memory, self.rule = memory, rule
+        self.situation_matcher, self.key_matcher = situation_matcher, key_matcher
+        situation_matcher.reset()
+        situation_matcher.add(memory.situations)
+        key_matcher.reset()
+        self.values: Optional[Tensor] = None
+
+    def set_values(self, values: Tensor) -> None:
+        """The per-entry values the similar sets gather."""
+        self.values = values
+
+    def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
+        return lazy_rule.decide(self, self.rule, self.values, situations)
+
+    def act(self, situations: Tensor) -> Tensor:
+        require_finite(situations)
+        return self.decide(situations)[0]
+
+
+class TorchStages(_Backend):
     """The reference: the rule's searches by the matchers themselves, in torch (any device).
 
     Args:
@@ -73,49 +82,33 @@ class TorchStages:
     path = "torch"
 
     def __init__(self, memory: LazyMemory, rule: LazyRule, situation_matcher: Matcher, key_matcher: Matcher) -> None:
-        self.memory, self.rule = memory, rule
-        self.situation_matcher, self.key_matcher = situation_matcher, key_matcher
-        situation_matcher.reset()
-        situation_matcher.add(memory.situations)
-        key_matcher.reset()
+        super().__init__(memory, rule, situation_matcher, key_matcher)
         key_matcher.add(memory.keys(rule.action_weight))
         self.grid = None if rule.grid is None else rule.grid.to(memory.device, torch.float32)
-        self.values: Optional[Tensor] = None
-
-    def set_values(self, values: Tensor) -> None:
-        """The per-entry values the similar sets gather."""
-        self.values = values
 
     def situation_search(self, situations: Tensor, width: int) -> Tensor:
         """Indices (n, width) of the nearest entries by situation, the situation matcher's ties."""
         return self.situation_matcher.search(situations, width)[1]
 
-    def candidates(self, situations: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Stage 2: candidate ids (B, K), actions (B, K, 2), validity (B, K)."""
-        if self.rule.candidates == "grid":
-            return grid_candidates(self.grid, situations.shape[0], self.situation_matcher, situations.device)
-        _, ids = self.situation_matcher.search(situations, self.rule.n_candidates)  # nearest first
-        return ids, self.memory.actions[ids.clamp_min(0)], ids >= 0
-
     def sets(self, situations: Tensor) -> Sets:
-        """Stages 2 and 3: the candidates, then the key matcher's k nearest keys of ``[s, w a_c]``."""
-        ids, actions, valid = self.candidates(situations)
+        """The candidates (the situation matcher's nearest first, or the grid), then the key
+        matcher's k nearest keys of ``[s, w a_c]``."""
+        if self.rule.candidates == "grid":
+            ids, actions, valid = grid_candidates(
+                self.grid, situations.shape[0], self.situation_matcher, situations.device
+            )
+        else:
+            ids = self.situation_search(situations, self.rule.n_candidates)
+            actions, valid = self.memory.actions[ids.clamp_min(0)], ids >= 0
         B, K, _ = actions.shape
         keys = torch.cat((situations[:, None, :].expand(B, K, -1), self.rule.action_weight * actions), dim=-1)
         _, similar = self.key_matcher.search(keys.reshape(B * K, keys.shape[-1]), self.rule.set_size)
         return Sets(ids, actions, valid, similar.reshape(B, K, self.rule.set_size))
 
-    def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
-        return lazy_rule.decide(self, self.rule, self.values, situations)
 
-    def act(self, situations: Tensor) -> Tensor:
-        require_finite(situations)
-        return self.decide(situations)[0]
-
-
-class CompiledStages:
-    """The compiled engine: the rule's searches (and, for the built-in reductions, its scoring
-    and, in ``act``, its pruned choice) in one call of :class:`~lazyq_torch.lazy.kernel.LazyKernel`.
+class CompiledStages(_Backend):
+    """The compiled engine: the rule's searches (and, for the built-in reductions, its scoring and,
+    in ``act``, its pruned choice) in one call of :class:`~lazyq_torch.lazy.kernel.LazyKernel`.
 
     Args as :class:`TorchStages`; the memory is on CPU.
     """
@@ -138,15 +131,9 @@ class CompiledStages:
         return None
 
     def __init__(self, memory: LazyMemory, rule: LazyRule, situation_matcher: Matcher, key_matcher: Matcher) -> None:
-        self.memory, self.rule = memory, rule
-        self.situation_matcher, self.key_matcher = situation_matcher, key_matcher
-        situation_matcher.reset()
-        situation_matcher.add(memory.situations)
-        key_matcher.reset()
+        super().__init__(memory, rule, situation_matcher, key_matcher)
         self.neighbours = None
         if len(memory) <= NEIGHBOUR_BOUND_MAX_ENTRIES:
-            # Each entry's k nearest keys bound the k-th distance of a robot's key with that
-            # entry's action, so the similar-set scans skip most entries (exact results).
             keys = memory.keys(rule.action_weight)
             self.neighbours = kernels.l1_topk(keys, kernels.pack(keys), len(memory), rule.set_size)[1]
         self.weighted_actions = rule.action_weight * memory.actions
@@ -154,17 +141,14 @@ class CompiledStages:
         self.aggregation = builtin_aggregation(rule)
         self._seeds = torch.empty(2, dtype=torch.int64, device=situation_matcher.generator.device)
         self.grid = self.weighted_grid = None
-        if rule.candidates == "grid":
-            # Grid actions are no memory entry's: the kernel proposes them to every robot, in an
-            # order drawn by the situation matcher's tie rule (as the torch stages' grid_order).
+        if rule.candidates == "grid":  # proposed to every robot in the situation matcher's tie order
             self.grid = rule.grid.to(torch.float32).contiguous()
             self.weighted_grid = (rule.action_weight * self.grid).contiguous()
-        self.values: Optional[Tensor] = None
+        self._table = memory.actions if self.grid is None else self.grid  # what candidates index
 
     def set_values(self, values: Tensor) -> None:
-        """The per-entry values the kernel aggregates (rebuilds the prepared memory with them;
-        its ``mean`` sums in similar-set order, as :func:`~lazyq_torch.aggregators.masked_mean`)."""
-        self.values = values
+        """The per-entry values the kernel aggregates (the prepared memory rebuilt with them)."""
+        super().set_values(values)
         self.kernel = self.kernel.with_utilities(values)
         self._one_call: dict[tuple[int, int], bool] = {}
 
@@ -174,60 +158,53 @@ class CompiledStages:
 
     def situation_search(self, situations: Tensor, width: int) -> Tensor:
         """A kernel search of the situations with the situation matcher's ties (its one draw)."""
-        packed, n_keys = self.kernel.packed, self.kernel.n_keys
-        queries = situations.to(torch.float32).contiguous()
-        threads = self._threads()
+        packed, n_keys, threads = self.kernel.packed, self.kernel.n_keys, self._threads()
 
         def raw_search(rows: Tensor, w: int) -> tuple[Tensor, Tensor]:
             return kernels.l1_topk(rows, packed, n_keys, w, n_threads=threads)
 
         matcher = self.situation_matcher
+        queries = situations.to(torch.float32).contiguous()
         return search_with_ties(
             raw_search, queries, int(width), n_keys, tie_break=matcher.tie_break, generator=matcher.generator
         )[1]
 
-    def _rules(self) -> list[tuple[str, tuple[int, int]]]:
-        """Each matcher's tie rule and the seeds of this call (one draw from its generator; with
-        grid candidates the situation matcher's rule orders the grid, as the torch stages do)."""
+    def _call(self) -> dict:
+        """The kernel call's widths, order, grid and both matchers' tie rules with this call's
+        seeds (one draw from each random matcher's generator)."""
         rules = []
         for matcher in (self.situation_matcher, self.key_matcher):
             seeds = draw_tie_seeds(matcher.generator, self._seeds) if matcher.tie_break == "random" else (0, 0)
             rules.append((matcher.tie_break, seeds))
-        return rules
+        return dict(
+            n_candidates=self.rule.width,
+            set_size=self.rule.set_size,
+            candidate_rule=rules[0],
+            key_rule=rules[1],
+            order=self.rule.order,
+            grid=self.weighted_grid,
+        )
 
     def _search(self, situations: Tensor, aggregation: Optional[str]):
-        rules = self._rules()
-        threads = self._threads()
+        call, threads = self._call(), self._threads()
         # The kernel splits a large call over the threads itself; the small torch ops around it
         # run faster on one (two threads stall when another process holds a core).
         with torch_threads(1 if torch.get_num_threads() > 1 else None):
-            return self.kernel.search(
-                situations,
-                self.rule.width,
-                self.rule.set_size,
-                candidate_rule=rules[0],
-                key_rule=rules[1],
-                aggregation=aggregation,
-                order=self.rule.order,
-                n_threads=threads,
-                grid=self.weighted_grid,
-            )
+            return self.kernel.search(situations, aggregation=aggregation, n_threads=threads, **call)
 
     def sets(self, situations: Tensor) -> Sets:
         candidates, similar, _, _ = self._search(situations, None)
-        actions = (self.grid if self.grid is not None else self.memory.actions)[candidates.clamp_min(0)]
-        return Sets(candidates, actions, candidates >= 0, similar)
+        return Sets(candidates, self._table[candidates.clamp_min(0)], candidates >= 0, similar)
 
     def decide(self, situations: Tensor) -> tuple[Tensor, Tensor]:
         if self.aggregation is None:  # a custom aggregator: torch scoring of the kernel's sets
-            return lazy_rule.decide(self, self.rule, self.values, situations)
+            return super().decide(situations)
         candidates, _, bounds, best = self._search(situations, self.aggregation)
-        table = self.grid if self.grid is not None else self.memory.actions
-        return table[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)], bounds
+        return self._table[candidates.gather(1, best[:, None]).squeeze(1).clamp_min(0)], bounds
 
     def chooses_in_one_call(self, n_queries: int) -> bool:
-        """Whether ``act`` takes :meth:`LazyKernel.choose` for this many robots: scoring in the
-        kernel, float32 contiguous actions, and a batch the kernel would run in one part."""
+        """Whether ``act`` takes :meth:`LazyKernel.choose` for this many robots (kernel scoring,
+        float32 contiguous actions, a batch the kernel runs in one part)."""
         key = (n_queries, self._threads())
         known = self._one_call.get(key)
         if known is None:
@@ -243,23 +220,12 @@ class CompiledStages:
 
     def act(self, situations: Tensor) -> Tensor:
         if not self.chooses_in_one_call(situations.shape[0]):
-            require_finite(situations)
-            return self.decide(situations)[0]
+            return super().act(situations)
         generators = (self.situation_matcher.generator, self.key_matcher.generator)
         states = [generator.get_state() for generator in generators]  # a refused call draws nothing
-        rules = self._rules()
+        queries = situations if situations.is_contiguous() else situations.contiguous()
         try:
-            return self.kernel.choose(
-                situations if situations.is_contiguous() else situations.contiguous(),
-                self.rule.width,
-                self.rule.set_size,
-                candidate_rule=rules[0],
-                key_rule=rules[1],
-                aggregation=self.aggregation,
-                order=self.rule.order,
-                action_table=self.memory.actions if self.grid is None else self.grid,
-                grid=self.weighted_grid,
-            )
+            return self.kernel.choose(queries, aggregation=self.aggregation, action_table=self._table, **self._call())
         except ValueError as error:
             failure = error
         for generator, state in zip(generators, states):
