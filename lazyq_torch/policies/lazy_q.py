@@ -1,22 +1,5 @@
-"""Lazy Q-learning with the Pessimistic Algorithm (docs/design.md §4; paper sections 2 and 5).
-
-For B robots with situations s (B, D):
-
-1. situation matcher: the K = ``n_candidates`` nearest memory entries to s by L1; candidate c
-   proposes its stored action a_c;
-2. similar sets: for each (robot, candidate), the k = ``set_size`` nearest entries to the key
-   ``[s, w a_c]`` in the key space ``[s_i, w a_i]``; their values (utilities) (B, K, k);
-3. aggregator: ``min`` over k (the pessimistic lower bound), or ``mean`` / ``max`` -> (B, K);
-4. action comparator: the candidate with the greatest bound; ties go to the candidate nearest
-   to s, and candidates at equal distance are in random order (the matcher breaks ties at random
-   per query), so ties among those are random too.
-
-No random action and no stored Q-value: bounds are computed when needed. The rule is written
-once, as stages, in :mod:`lazyq_torch.lazy.rule`; every option of this policy (beyond the paper,
-docs/beyond.md) is a choice of one stage, and one of two backends (:mod:`lazyq_torch.lazy.backends`)
-computes it: the compiled CPU engine whenever the configuration is inside what it supports,
-else the torch reference. ``act`` and ``decide`` give the same actions on both.
-"""
+"""Lazy Q-learning with the Pessimistic Algorithm, :class:`LazyQPolicy` (docs/design.md §4, §7.2;
+paper sections 2 and 5): the rule of :mod:`lazyq_torch.lazy.rule`, its stages and a backend."""
 
 from __future__ import annotations
 
@@ -49,34 +32,25 @@ class LazyQPolicy(Policy):
 
     Args:
         memory: the lazy memory (N entries of dimension D).
-        stages: the stage choices (:class:`~lazyq_torch.lazy.stages.LazyStages`: the rule, the
-            per-entry values, the situation transform); default the paper's.
-        matcher: a matcher name (``cdist``, ``kernel``, ``faiss_flat``, ``faiss_ivf``,
-            ``kernel_ivf``, ``auto``) or a factory returning a new empty
-            :class:`~lazyq_torch.matchers.Matcher` (a Hydra ``_partial_`` node); two matchers are
-            built, one over situations (N, D), one over keys (N, D + 2). Their
-            :attr:`~lazyq_torch.matchers.Matcher.capabilities` select the backend: with exact L1
-            matchers that delegate (cdist, kernel, auto) the compiled engine computes both
-            searches on CPU; others (FAISS, IVF, a user's matcher) do the searches themselves.
-        backend: ``"auto"`` (the compiled engine wherever it supports the configuration, else the
-            torch reference), ``"compiled"`` (required: refused where unsupported) or ``"torch"``
-            (the reference: the matchers' own searches and the torch stages).
+        stages: the stage choices (:class:`~lazyq_torch.lazy.stages.LazyStages`); default the paper's.
+        matcher: a matcher name (``cdist``, ``kernel``, ``faiss_flat``, ``faiss_ivf``, ``kernel_ivf``,
+            ``auto``) or a factory returning a new empty :class:`~lazyq_torch.matchers.Matcher` (a
+            Hydra ``_partial_`` node); two are built, over situations (N, D) and keys (N, D + 2).
+        backend: ``"auto"`` (the compiled engine where the matchers and stages allow it, else the torch
+            reference), ``"compiled"`` (refused where unsupported) or ``"torch"`` (docs/design.md §7.2).
         seed: seed of the matchers' tie-breaking generators (situations: seed, keys: seed + 1).
         **options: stage options by name, replacing those of ``stages``
-            (:meth:`~lazyq_torch.lazy.stages.LazyStages.from_options`): of the rule
-            (:class:`~lazyq_torch.lazy.rule.LazyRule`: ``n_candidates``, ``set_size``,
-            ``action_weight``, ``aggregator``, ``candidates``, ``grid_rotations``,
-            ``grid_forwards``, ``order``, ``set_size_rule``, ``coherence_set_sizes``), of the
-            values (:class:`~lazyq_torch.lazy.values.ValueSpec`: ``utility``, ``discount``,
-            ``n_sweeps``, ``baseline``, ``baseline_size``) and of the transform
-            (:class:`~lazyq_torch.lazy.stages.TransformSpec`: ``situation_dim``,
-            ``ring_smoothing``, ``n_sectors``, ``situation_transform``). A config node's keys are
-            these names (``conf/policy/lazy_*.yaml``; beyond the paper: docs/beyond.md).
+            (:meth:`~lazyq_torch.lazy.stages.LazyStages.from_options`), the keys of
+            ``conf/policy/lazy_*.yaml``: of the rule (:class:`~lazyq_torch.lazy.rule.LazyRule`:
+            ``n_candidates``, ``set_size``, ``action_weight``, ``aggregator``, ``candidates``,
+            ``grid_rotations``, ``grid_forwards``, ``order``, ``set_size_rule``,
+            ``coherence_set_sizes``), of the values (:class:`~lazyq_torch.lazy.values.ValueSpec`:
+            ``utility``, ``discount``, ``n_sweeps``, ``baseline``, ``baseline_size``) and of the
+            transform (:class:`~lazyq_torch.lazy.stages.TransformSpec`: ``situation_dim``,
+            ``ring_smoothing``, ``n_sectors``, ``situation_transform``).
 
     A K or k larger than N is clamped to N with a warning (the same decisions: padding never wins).
-
-    ``act(situations (..., D)) -> actions (..., 2)``: any leading shape, e.g. (E, R, D).
-    ``decide(queries (B, D)) -> (actions (B, 2), bounds (B, K))``.
+    ``act(situations (..., D)) -> actions (..., 2)``; ``decide(queries (B, D)) -> (actions (B, 2), bounds (B, K))``.
     """
 
     def __init__(
@@ -115,7 +89,6 @@ class LazyQPolicy(Policy):
                 )
             memory = memory.select_dims(transform.situation_dim)
         learned = transform.situation_transform
-        # Learned from the memory alone (its own tensors), once, when the memory is set.
         self.embedding: Optional[FittedEmbedding] = None if learned is None else learned.fit(memory, rule.action_weight)
         self._matched_memory = memory if self.embedding is None else embed_memory(memory, self.embedding)
         if rule.set_size_rule == "coherence":
@@ -123,8 +96,7 @@ class LazyQPolicy(Policy):
                 rule,
                 set_size=coherent_set_size(self._matched_memory, rule.coherence_set_sizes, rule.action_weight, seed),
             )
-        # More candidates or a larger similar set than the memory has entries only pads (padded
-        # entries never win), and a huge K or k made the searches take minutes: clamp to N.
+        # More candidates or a larger similar set than the memory has entries only pads: clamp to N.
         for name in ("n_candidates", "set_size"):
             if getattr(rule, name) > len(memory) and (name == "set_size" or rule.candidates == "memory"):
                 warnings.warn(
@@ -150,7 +122,6 @@ class LazyQPolicy(Policy):
         self._ring_weights: Optional[torch.Tensor] = None
         self._device: Optional[torch.device] = None
 
-    # ------------------------------------------------------------------ options, for reading
     n_candidates = property(lambda self: self.rule.n_candidates)
     set_size = property(lambda self: self.rule.set_size)
     aggregator = property(lambda self: self.rule.aggregator)
@@ -170,7 +141,6 @@ class LazyQPolicy(Policy):
             + ")"
         )
 
-    # ------------------------------------------------------------------ set-up
     def _make_matcher(self, offset: int) -> Matcher:
         spec = self._matcher_spec
         if isinstance(spec, str):
@@ -183,12 +153,10 @@ class LazyQPolicy(Policy):
         return matcher
 
     def _prepare(self, device: torch.device) -> None:
-        """Move the memory to the queries' device, choose the backend, compute the values (once
-        per device)."""
+        """Move the memory to the queries' device, choose the backend, compute the values (once per device)."""
         if self._device == device:
             return
         self.memory = self.memory.to(device)
-        # what the matchers search: the memory, or its embedding (the same entries)
         matched = self._matched_memory = self._matched_memory.to(device)
         matchers = (self._situation_matcher, self._key_matcher)
         why_not = CompiledStages.supports(self.rule, device, *matchers)
@@ -206,8 +174,7 @@ class LazyQPolicy(Policy):
 
     @property
     def path(self) -> Optional[str]:
-        """Which backend computes the decisions (``"compiled"`` or ``"torch"``); None before the
-        first decision."""
+        """Which backend computes the decisions (``"compiled"`` or ``"torch"``); None before the first."""
         return None if self.backend is None else self.backend.path
 
     @property
@@ -216,10 +183,8 @@ class LazyQPolicy(Policy):
         self._prepare(self.memory.device)
         return self.backend.values
 
-    # ------------------------------------------------------------------ decision
     def _queries(self, situations: torch.Tensor, name: str = "situations") -> torch.Tensor:
-        """Check: (B, D) float32 queries of the memory's dimension, the backend ready for their
-        device."""
+        """(B, D) float32 queries of the memory's dimension, checked, the backend ready for their device."""
         if not isinstance(situations, torch.Tensor):
             situations = torch.as_tensor(situations)
         check_device(situations, name)
@@ -238,7 +203,7 @@ class LazyQPolicy(Policy):
         return queries if queries.dtype == torch.float32 else queries.to(torch.float32)
 
     def _transform(self, queries: torch.Tensor) -> torch.Tensor:
-        """Transform: the queries as the memory was (the ring blur, then the learned embedding)."""
+        """The queries transformed as the memory was (the ring blur, then the learned embedding)."""
         if self.transform.ring_smoothing > 0:
             queries = smooth_rings(queries, self.transform.ring_smoothing, self.n_sectors, self._ring_weights)
         if self.embedding is not None:
@@ -246,8 +211,7 @@ class LazyQPolicy(Policy):
         return queries
 
     def act(self, situations: torch.Tensor, sim=None) -> torch.Tensor:
-        """Args: situations (..., D). Returns: actions (..., 2), normalised: what ``decide``
-        chooses (check, transform, the backend's ``act``)."""
+        """Normalised actions (..., 2) of situations (..., D): what ``decide`` chooses."""
         if not isinstance(situations, torch.Tensor):
             situations = torch.as_tensor(situations)
         queries = self._transform(self._queries(situations))
@@ -255,14 +219,8 @@ class LazyQPolicy(Policy):
 
     @torch.no_grad()
     def decide(self, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The decision rule for a flat batch.
-
-        Args:
-            queries: (B, D) situations.
-
-        Returns:
-            actions (B, 2) and the bounds (B, K) of the candidates (``-inf`` for padding).
-        """
+        """The decision rule for queries (B, D): actions (B, 2) and the candidates' bounds (B, K)
+        (``-inf`` for padding)."""
         if isinstance(queries, torch.Tensor):
             check_device(queries, "queries")
         queries = torch.as_tensor(queries)
