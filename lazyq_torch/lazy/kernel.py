@@ -234,17 +234,12 @@ class LazyKernel:
         """The candidates' weighted actions and their count: the grid's (checked), or the memory's and -1."""
         if grid is None:
             return self.actions, -1
-        table = self._table(grid, "grid")
+        table = grid.detach().to("cpu", torch.float32).contiguous()
+        if table.ndim != 2 or table.shape[1] != 2 or table.shape[0] < 1 or not all_finite(table):
+            raise ValueError(f"grid must be finite, of shape (G, 2), got {tuple(table.shape)}")
         if table.shape[0] != K:
             raise ValueError(f"a grid of {table.shape[0]} actions needs n_candidates = {table.shape[0]}, got {K}")
         return table, int(table.shape[0])
-
-    @staticmethod
-    def _table(actions: Tensor, name: str) -> Tensor:
-        table = actions.detach().to("cpu", torch.float32).contiguous()
-        if table.ndim != 2 or table.shape[1] != 2 or table.shape[0] < 1 or not all_finite(table):
-            raise ValueError(f"{name} must be finite, of shape (G, 2), got {tuple(table.shape)}")
-        return table
 
     def parts(self, n_queries: int, n_candidates: int, n_threads: int | None = None) -> int:
         """How many threads :meth:`search` splits a batch over (1: one call, as :meth:`choose` makes)."""
@@ -278,23 +273,12 @@ class LazyKernel:
         if aggregation is None:
             raise ValueError(f"aggregation must be one of {tuple(AGGREGATIONS)} with utilities, got None")
         K, k, code = self._check_call(n_candidates, set_size, aggregation, order)
-        if not (
-            queries.dtype == torch.float32
-            and queries.device.type == "cpu"
-            and queries.is_contiguous()
-            and queries.ndim == 2
-            and queries.shape[1] == self.dim
-        ):
+        if not (_cpu_float32(queries) and queries.ndim == 2 and queries.shape[1] == self.dim):
             raise ValueError(f"queries must be a contiguous float32 CPU tensor of shape (B, {self.dim})")
         table, n_actions = self._grid(grid, K)
         width = self.n_keys if n_actions < 0 else n_actions
         if self._checked_table is None or action_table is not self._checked_table[0] or width != self._checked_table[1]:
-            if not (
-                action_table.dtype == torch.float32
-                and action_table.device.type == "cpu"
-                and action_table.is_contiguous()
-                and tuple(action_table.shape) == (width, 2)
-            ):
+            if not (_cpu_float32(action_table) and tuple(action_table.shape) == (width, 2)):
                 raise ValueError(f"action_table must be a contiguous float32 tensor of shape ({width}, 2)")
             self._checked_table = (action_table, width)
         chosen = torch.empty((n_queries, 2), dtype=torch.float32)
@@ -305,6 +289,10 @@ class LazyKernel:
             (queries.data_ptr(), n_queries, 0), outputs, (K, k, code), (table, n_actions), (candidate_rule, key_rule)
         )
         return chosen
+
+
+def _cpu_float32(tensor: Tensor) -> bool:
+    return tensor.dtype == torch.float32 and tensor.device.type == "cpu" and tensor.is_contiguous()
 
 
 def _tie_arguments(rule: tuple[str, tuple[int, int]]) -> tuple[int, int, int]:
