@@ -68,13 +68,10 @@ class LazyKernel:
         self.block_columns = None
         lib = library()
         if lib is not None and self.dim <= 64:
-            self.block_columns = torch.empty(self.packed.shape[0], dtype=torch.int64)
-            native.check(
-                lib.lq_block_columns(
-                    self.packed.data_ptr(), self.dim, self.packed.shape[0], self.block_columns.data_ptr()
-                ),
-                "lq_block_columns",
-            )
+            blocks = self.packed.shape[0]
+            self.block_columns = torch.empty(blocks, dtype=torch.int64)
+            status = lib.lq_block_columns(self.packed.data_ptr(), self.dim, blocks, self.block_columns.data_ptr())
+            native.check(status, "lq_block_columns")
         self.actions = weighted_actions.detach().to("cpu", torch.float32).contiguous()
         if tuple(self.actions.shape) != (self.n_keys, 2):
             raise ValueError(f"weighted_actions must have shape (N, 2) = {(self.n_keys, 2)}")
