@@ -1,9 +1,5 @@
-"""The lazy-Q decision rule written once, as its stages (docs/design.md §4.1, §4.3; paper sections 2, 5).
-
-:class:`LazyRule` holds the stage choices, :class:`Sets` a batch's two searches (what a backend
-supplies), :func:`decide` the rule over them: the bounds (:func:`bounds_of`), then the comparator
-(:func:`compare`).
-"""
+"""The lazy-Q decision rule written once, as its stages (docs/design.md §4.1, §4.3; paper sections 2, 5):
+the choices (:class:`LazyRule`), a backend's two searches (:class:`Sets`) and the rule over them (:func:`decide`)."""
 
 from __future__ import annotations
 
