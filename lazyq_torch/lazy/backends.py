@@ -48,7 +48,7 @@ def builtin_aggregation(rule: LazyRule) -> Optional[str]:
 
 class _Backend:
     """What both backends share: the matchers (the situation matcher filled), the values and the
-    torch scoring of :func:`lazyq_torch.lazy.rule.decide` over :meth:`sets`."""
+    torch scoring of :func:`lazyq_torch.lazy.rule.decide` over their ``sets``."""
 
     def __init__(self, memory: LazyMemory, rule: LazyRule, situation_matcher: Matcher, key_matcher: Matcher) -> None:
         self.memory, self.rule = memory, rule
