@@ -42,7 +42,8 @@ def as_matrix(data: ArrayLike, name: str, rows: str, dim: int | None, finite: bo
         )
     if tensor.shape[1] < 1:
         raise ValueError(f"{name} must have shape {expected} with D >= 1, got shape {tuple(tensor.shape)}")
-    tensor = tensor.to(torch.float32)  # before the finiteness check: float64 values may overflow float32
+    if tensor.dtype != torch.float32:  # before the finiteness check: float64 values may overflow float32
+        tensor = tensor.to(torch.float32)
     if finite and not all_finite(tensor):
         raise ValueError(not_finite(name, tensor))
     return tensor
