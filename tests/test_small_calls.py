@@ -57,12 +57,15 @@ def test_block_columns_given_once_give_the_same_search(sparse):
 
 @pytest.mark.parametrize("tie_break", ["random", "index"])
 @pytest.mark.parametrize("k", [1, 4, 30])
-def test_the_c_flags_path_equals_the_torch_path(monkeypatch, tie_break, k):
+@pytest.mark.parametrize("name", ["kernel", "cdist"])  # overflowed distances: -1 padding, or real ids
+def test_the_c_flags_path_equals_the_torch_path(monkeypatch, tie_break, k, name):
     """search_with_ties with the C flags (CPU) == with the torch expressions (as on an accelerator)."""
     g = torch.Generator().manual_seed(k)
     keys = torch.randint(0, 3, (500, 8), generator=g).float()  # many exact ties
+    overflowing = torch.full((3, 8), 3e38)  # every distance +inf: equal, but not a tie to break
     queries = torch.cat([keys[:20], torch.randint(0, 3, (20, 8), generator=g).float(), torch.rand(10, 8, generator=g)])
-    matcher = make_matcher("kernel", tie_break=tie_break)
+    queries = torch.cat([queries, overflowing])
+    matcher = make_matcher(name, tie_break=tie_break)
     matcher.add(keys)
 
     def run():
