@@ -241,15 +241,22 @@ def test_fuzz_every_mutation_is_refused_or_loads_the_original(tmp_path):
 
 # ------------------------------------------------------------------------------ what is not a memory file
 def _load_in_subprocess(path: str) -> subprocess.CompletedProcess:
-    """Load in a fresh process (a hang fails the test by its timeout); prints the error and the peak RSS."""
+    """Load in a fresh process (a hang fails the test by its timeout); prints the error and the
+    process's own peak RSS: Linux's VmHWM (``ru_maxrss`` of a child started by fork and exec can
+    report the parent's RSS at the fork, the test process's, not the load's), else ``ru_maxrss``."""
     code = textwrap.dedent(f"""
-        import resource, sys
+        import re, resource, sys
         from lazyq_torch.memory import LazyMemory, MemoryFileError
         try:
             LazyMemory.load({path!r})
         except MemoryFileError as err:
             print("refused:", err)
-        print("peak_rss_mb:", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+        try:
+            with open("/proc/self/status") as status:
+                peak = int(re.search(r"VmHWM:\\s+(\\d+) kB", status.read()).group(1)) // 1024
+        except OSError:
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024
+        print("peak_rss_mb:", peak)
     """)
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
 
