@@ -3,11 +3,21 @@ after training, the torch fallback (docs/design.md §4, §7, §8)."""
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 
 from lazyq_torch import native
-from lazyq_torch.matchers import CdistMatcher, KernelIVFMatcher, kernel_ivf, kernels, load_matcher, make_matcher
+from lazyq_torch.matchers import (
+    CdistMatcher,
+    FaissIVFMatcher,
+    KernelIVFMatcher,
+    kernel_ivf,
+    kernels,
+    load_matcher,
+    make_matcher,
+)
 from lazyq_torch.testing import check_matcher, check_search_result
 
 needs_kernels = pytest.mark.skipif(not kernel_ivf.available(), reason=f"no compiled kernels: {native.failure()}")
@@ -227,9 +237,10 @@ def test_make_matcher_and_validation():
 
 
 def test_sizes_are_integers_and_every_setting_that_changes_results_is_saved():
-    for bad in (2.5, True, "8"):
-        with pytest.raises((ValueError, TypeError), match="nlist must be an integer >= 1"):
-            KernelIVFMatcher(bad, 2)
+    for matcher_class in (KernelIVFMatcher, FaissIVFMatcher):
+        for bad in (2.5, True, "8", 0):
+            with pytest.raises(ValueError, match=f"^nlist must be an integer >= 1, got {re.escape(repr(bad))}$"):
+                matcher_class(bad, 2)
     capabilities = KernelIVFMatcher(4, 2).capabilities
     assert (capabilities.engine, capabilities.exact, capabilities.delegate, capabilities.mutable) == (
         "kernel",

@@ -200,7 +200,7 @@ class FaissIVFMatcher(InvertedFileMatcher, _FaissMatcher):
         seed: int = 0,
     ) -> None:
         super().__init__(n_threads=n_threads, tie_break=tie_break, seed=seed)
-        self._set_sizes(False, nlist=(nlist, 1), nprobe=(nprobe, 1), min_points_per_list=(min_points_per_list, 1))
+        self._set_sizes(nlist=(nlist, 1), nprobe=(nprobe, 1), min_points_per_list=(min_points_per_list, 1))
         self._pending: list[np.ndarray] = []
         self._quantizer: Any = None
 

@@ -21,11 +21,11 @@ class InvertedFileMatcher(Matcher):
     """The constructor arguments that :meth:`state_config` saves."""
     IMMUTABLE_REASON = INVERTED_LISTS_REASON
 
-    def _set_sizes(self, integer: bool, **sizes: tuple[Any, int]) -> None:
-        """Set each ``name=(value, low)`` as an int; ``ValueError`` below ``low`` (or not an integer, with ``integer``)."""
+    def _set_sizes(self, **sizes: tuple[Any, int]) -> None:
+        """Set each ``name=(value, low)`` as an int; ``ValueError`` unless it is an integer >= ``low``."""
         for name, (value, low) in sizes.items():
-            if (integer and (isinstance(value, bool) or not isinstance(value, numbers.Integral))) or value < low:
-                raise ValueError(f"{name} must be {'an integer ' if integer else ''}>= {low}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
             setattr(self, name, int(value))
 
     def _trained(self) -> tuple[int, int] | None:

@@ -98,7 +98,6 @@ class KernelIVFMatcher(InvertedFileMatcher):
     ) -> None:
         super().__init__(tie_break=tie_break, seed=seed)
         self._set_sizes(
-            True,
             nlist=(nlist, 1),
             nprobe=(nprobe, 1),
             min_points_per_list=(min_points_per_list, 1),
