@@ -145,6 +145,13 @@ class CompiledStages(_Backend):
             self.grid = rule.grid.to(torch.float32).contiguous()
             self.weighted_grid = (rule.action_weight * self.grid).contiguous()
         self._table = memory.actions if self.grid is None else self.grid  # what candidates index
+        # the kernel call's widths, order and grid: the same in every call
+        self._options = {
+            "n_candidates": rule.width,
+            "set_size": rule.set_size,
+            "order": rule.order,
+            "grid": self.weighted_grid,
+        }
 
     def set_values(self, values: Tensor) -> None:
         """The per-entry values the kernel aggregates (the prepared memory rebuilt with them)."""
@@ -169,28 +176,20 @@ class CompiledStages(_Backend):
             raw_search, queries, int(width), n_keys, tie_break=matcher.tie_break, generator=matcher.generator
         )[1]
 
-    def _call(self) -> dict:
-        """The kernel call's widths, order, grid and both matchers' tie rules with this call's
-        seeds (one draw from each random matcher's generator)."""
+    def _rules(self) -> dict[str, tuple[str, tuple[int, int]]]:
+        """Both matchers' tie rules with this call's seeds (one draw from each random matcher's generator)."""
         rules = []
         for matcher in (self.situation_matcher, self.key_matcher):
             seeds = draw_tie_seeds(matcher.generator, self._seeds) if matcher.tie_break == "random" else (0, 0)
             rules.append((matcher.tie_break, seeds))
-        return dict(
-            n_candidates=self.rule.width,
-            set_size=self.rule.set_size,
-            candidate_rule=rules[0],
-            key_rule=rules[1],
-            order=self.rule.order,
-            grid=self.weighted_grid,
-        )
+        return {"candidate_rule": rules[0], "key_rule": rules[1]}
 
     def _search(self, situations: Tensor, aggregation: Optional[str]):
-        call, threads = self._call(), self._threads()
+        rules, threads = self._rules(), self._threads()
         # The kernel splits a large call over the threads itself; the small torch ops around it
         # run faster on one (two threads stall when another process holds a core).
         with torch_threads(1 if torch.get_num_threads() > 1 else None):
-            return self.kernel.search(situations, aggregation=aggregation, n_threads=threads, **call)
+            return self.kernel.search(situations, aggregation=aggregation, n_threads=threads, **rules, **self._options)
 
     def sets(self, situations: Tensor) -> Sets:
         candidates, similar, _, _ = self._search(situations, None)
@@ -225,7 +224,10 @@ class CompiledStages(_Backend):
         states = [generator.get_state() for generator in generators]  # a refused call draws nothing
         queries = situations if situations.is_contiguous() else situations.contiguous()
         try:
-            return self.kernel.choose(queries, aggregation=self.aggregation, action_table=self._table, **self._call())
+            rules = self._rules()
+            return self.kernel.choose(
+                queries, aggregation=self.aggregation, action_table=self._table, **rules, **self._options
+            )
         except ValueError as error:
             failure = error
         for generator, state in zip(generators, states):

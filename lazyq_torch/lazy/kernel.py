@@ -175,6 +175,7 @@ class LazyKernel:
         outputs: candidates, similar, bounds, best, action_table, chosen (addresses or None);
         widths: :meth:`_check_call`'s; grid: :meth:`_grid`'s; rules: the candidate and key rules."""
         (queries, n_queries, row0), (K, k, code), (table, n_actions) = rows, widths, grid
+        (candidate_tie, (ca, cb)), (key_tie, (ka, kb)) = rules
         candidates, similar, bounds, best, action_table, chosen = outputs
         packed, actions, columns, neighbours, utilities, block_columns = self._pointers
         if n_actions >= 0:  # a grid: its actions, no neighbour bound (that bounds memory entries' keys)
@@ -190,8 +191,12 @@ class LazyKernel:
             self.n_keys,
             K,
             k,
-            *_tie_arguments(rules[0]),
-            *_tie_arguments(rules[1]),
+            int(candidate_tie == "random"),
+            ca,
+            cb,
+            int(key_tie == "random"),
+            ka,
+            kb,
             row0,
             candidates,
             similar,
@@ -290,11 +295,6 @@ class LazyKernel:
 
 def _cpu_float32(tensor: Tensor) -> bool:
     return tensor.dtype == torch.float32 and tensor.device.type == "cpu" and tensor.is_contiguous()
-
-
-def _tie_arguments(rule: tuple[str, tuple[int, int]]) -> tuple[int, int, int]:
-    tie_break, (seed_a, seed_b) = rule
-    return int(tie_break == "random"), seed_a, seed_b
 
 
 def lazy_sets(
